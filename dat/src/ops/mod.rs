@@ -1,0 +1,83 @@
+//! The convolution, padding, normalisation and pooling ops every network in this crate uses.
+//!
+//! Models call these functions and layers, never Candle's conv methods directly, so the
+//! implementation behind them can change (fast CPU kernels with their own backward, or
+//! Candle's own ops for comparison and for CUDA) without touching model code.
+//!
+//! [`reference`] builds each op from Candle primitives that Candle can differentiate; it is
+//! the behaviour every faster implementation must match.
+
+pub mod reference;
+
+mod layers;
+
+pub use layers::{Conv2d, ConvTranspose2d};
+
+use candle_core::{Result, Tensor};
+
+/// Stride and padding of a 2-D convolution or transposed convolution (square, dilation 1,
+/// groups 1: all that PARL's networks use).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvParams {
+    pub stride: usize,
+    pub padding: usize,
+    /// Extra rows/columns added at the bottom/right of a transposed convolution's output
+    /// (PyTorch's `output_padding`); ignored by `conv2d`.
+    pub output_padding: usize,
+}
+
+impl ConvParams {
+    pub const fn new(stride: usize, padding: usize) -> Self {
+        Self {
+            stride,
+            padding,
+            output_padding: 0,
+        }
+    }
+
+    pub const fn with_output_padding(self, output_padding: usize) -> Self {
+        Self {
+            output_padding,
+            ..self
+        }
+    }
+}
+
+/// 2-D convolution. `xs`: (b, c_in, h, w); `weight`: (c_out, c_in, k, k); `bias`: (c_out).
+pub fn conv2d(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    params: ConvParams,
+) -> Result<Tensor> {
+    reference::conv2d(xs, weight, bias, params)
+}
+
+/// 2-D transposed convolution. `xs`: (b, c_in, h, w); `weight`: (c_in, c_out, k, k) as in
+/// PyTorch; output side `(h - 1)·stride - 2·padding + k + output_padding`.
+pub fn conv_transpose2d(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    params: ConvParams,
+) -> Result<Tensor> {
+    reference::conv_transpose2d(xs, weight, bias, params)
+}
+
+/// Reflection padding of the last two dims by `pad` on every side (PyTorch's
+/// `ReflectionPad2d`); needs `pad < h` and `pad < w`.
+pub fn reflection_pad2d(xs: &Tensor, pad: usize) -> Result<Tensor> {
+    reference::reflection_pad2d(xs, pad)
+}
+
+/// Instance normalisation without affine parameters: each (sample, channel) plane is shifted
+/// to mean 0 and scaled to variance 1 (biased variance, as PyTorch's `InstanceNorm2d`).
+pub fn instance_norm(xs: &Tensor, eps: f64) -> Result<Tensor> {
+    reference::instance_norm(xs, eps)
+}
+
+/// Average pooling with `count_include_pad = false` (padded cells are not counted), as
+/// Pix2PixHD uses between discriminator scales: `AvgPool2d(3, stride 2, padding 1)`.
+pub fn avg_pool2d(xs: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
+    reference::avg_pool2d(xs, kernel, stride, padding)
+}

@@ -1,0 +1,1 @@
+//! PARL world: see the crate description.
