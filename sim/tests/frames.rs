@@ -1,0 +1,173 @@
+//! Frames, maps and labels as the rest of PARL relies on them.
+
+use std::collections::HashMap;
+
+use parl_sim::classes;
+use parl_sim::environments;
+use parl_sim::frames::{Frame, RecordingConfig, balanced_eval_set, record};
+use parl_sim::world::Task;
+
+fn small() -> RecordingConfig {
+    RecordingConfig {
+        height: 32,
+        width: 64,
+        ..RecordingConfig::default()
+    }
+}
+
+#[test]
+fn same_seed_same_frames_other_seed_other_frames() {
+    let env = environments::by_name("downtown").expect("env");
+    let a = record(&env, 11, 4, small());
+    let b = record(&env, 11, 4, small());
+    let c = record(&env, 12, 4, small());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.rgb, y.rgb);
+        assert_eq!(x.semantic, y.semantic);
+        assert_eq!(x.instance, y.instance);
+        assert_eq!(x.torque, y.torque);
+        assert_eq!(x.task, y.task);
+    }
+    assert_ne!(a[3].rgb, c[3].rgb);
+}
+
+fn check_maps(f: &Frame) {
+    let (w, h) = f.rgb.dimensions();
+    assert_eq!(f.semantic.dimensions(), (w, h));
+    assert_eq!(f.instance.dimensions(), (w, h));
+    for (sem, inst) in f.semantic.pixels().zip(f.instance.pixels()) {
+        let (sem, inst) = (sem.0[0], inst.0[0]);
+        assert!(classes::is_valid(sem), "class {sem}");
+        if inst != 0 {
+            assert!(classes::is_valid_instance(inst), "instance {inst}");
+            assert_eq!(
+                classes::instance_class(inst),
+                Some(sem),
+                "instance {inst} on class {sem}"
+            );
+        } else {
+            assert!(
+                !classes::is_thing(sem),
+                "thing class {sem} without instance"
+            );
+        }
+    }
+    assert!((0.0..=1.0).contains(&f.torque));
+}
+
+#[test]
+fn maps_match_the_frame_and_every_instance_pixel_is_a_thing() {
+    let mut instances_seen = 0;
+    for env in environments::all() {
+        for (h, w) in [(32, 64), (64, 128)] {
+            for f in balanced_eval_set(&env, 5, 3, h, w) {
+                check_maps(&f);
+                instances_seen += f.instance.pixels().filter(|p| p.0[0] != 0).count();
+            }
+        }
+    }
+    assert!(instances_seen > 100, "scenes contain cars and people");
+}
+
+#[test]
+fn the_road_is_below_the_sky() {
+    let env = environments::by_name("suburb").expect("env");
+    let f = &balanced_eval_set(&env, 2, 1, 64, 128)[2];
+    assert_eq!(f.task, Task::Straight);
+    let at = |x, y| f.semantic.get_pixel(x, y).0[0];
+    assert_eq!(at(64, 63), classes::ROAD);
+    assert_eq!(at(64, 2), classes::SKY);
+}
+
+#[test]
+fn balanced_eval_set_has_equal_task_counts() {
+    for env in environments::all() {
+        let frames = balanced_eval_set(&env, 9, 4, 16, 32);
+        let mut counts: HashMap<Task, usize> = HashMap::new();
+        for f in &frames {
+            *counts.entry(f.task).or_default() += 1;
+            assert_eq!(f.environment, env.name);
+        }
+        assert_eq!(frames.len(), 12);
+        for t in Task::ALL {
+            assert_eq!(counts.get(&t), Some(&4), "{} {t}", env.name);
+        }
+    }
+}
+
+#[test]
+fn turn_frames_steer_and_straight_frames_do_not() {
+    let env = environments::by_name("mountain").expect("env");
+    let frames = balanced_eval_set(&env, 3, 6, 16, 32);
+    let mean_dev = |t: Task| {
+        let v: Vec<f32> = frames
+            .iter()
+            .filter(|f| f.task == t)
+            .map(|f| (f.torque - 0.5).abs())
+            .collect();
+        v.iter().sum::<f32>() / v.len() as f32
+    };
+    assert!(mean_dev(Task::Turn) > 0.05, "turn {}", mean_dev(Task::Turn));
+    assert!(
+        mean_dev(Task::Straight) < 0.03,
+        "straight {}",
+        mean_dev(Task::Straight)
+    );
+}
+
+/// Each environment's own data lacks what a peer has (the situation of the
+/// paper's Table IV), and environments look different.
+#[test]
+fn environments_differ_in_mix_of_situations_and_style() {
+    let cfg = RecordingConfig {
+        height: 16,
+        width: 32,
+        ..RecordingConfig::default()
+    };
+    let mut share: HashMap<(&str, Task), f32> = HashMap::new();
+    let mut mean_rgb: Vec<[f32; 3]> = Vec::new();
+    for env in environments::all() {
+        let frames = record(&env, 1, 400, cfg);
+        let mut m = [0.0f32; 3];
+        for f in &frames {
+            *share.entry((env.name, f.task)).or_default() += 1.0 / frames.len() as f32;
+            for p in f.rgb.pixels() {
+                for c in 0..3 {
+                    m[c] += p.0[c] as f32 / (frames.len() * 512) as f32;
+                }
+            }
+        }
+        mean_rgb.push(m);
+    }
+    let s = |e, t| share.get(&(e, t)).copied().unwrap_or(0.0);
+    let others_max = |e: &str, t| {
+        environments::ENVIRONMENT_NAMES
+            .iter()
+            .filter(|n| **n != e)
+            .map(|n| s(n, t))
+            .fold(0.0, f32::max)
+    };
+    assert!(
+        s("suburb", Task::Obstacle) * 3.0 < others_max("suburb", Task::Obstacle),
+        "{share:?}"
+    );
+    assert!(
+        s("downtown", Task::Turn) * 3.0 < others_max("downtown", Task::Turn),
+        "{share:?}"
+    );
+    assert!(
+        s("mountain", Task::Straight) * 2.0 < others_max("mountain", Task::Straight),
+        "{share:?}"
+    );
+    for i in 0..mean_rgb.len() {
+        for j in 0..i {
+            let dist: f32 = (0..3)
+                .map(|c| (mean_rgb[i][c] - mean_rgb[j][c]).abs())
+                .sum();
+            assert!(
+                dist > 15.0,
+                "environments {i} and {j} look alike: {mean_rgb:?}"
+            );
+        }
+    }
+}
