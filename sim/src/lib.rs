@@ -13,6 +13,7 @@
 //! * [`preview`] — palette images and the preview grid.
 
 pub mod classes;
+pub mod closed_loop;
 pub mod environments;
 pub mod expert;
 pub mod frames;

@@ -1,0 +1,248 @@
+//! Closed-loop evaluation: a policy drives episodes of each task type, and we
+//! count failures (lane departure or collision). This is how PARL measures the
+//! paper's Table IV ("error % per task type") for its policies.
+//!
+//! Episodes are forced scenarios ([`World::scenario`]) in the environment's
+//! style, so every task type is tested equally often even where the robot's own
+//! data rarely shows it. The ego moves by the kinematic bicycle model of
+//! [`World::step`] at the environment's speed; the policy only steers.
+
+use image::RgbImage;
+use rand::Rng;
+use serde::Serialize;
+
+use crate::environments::Environment;
+use crate::expert::{Expert, steer_from_torque};
+use crate::render::{FrameBuffers, Renderer};
+use crate::world::{EgoState, Task, World, rng_for};
+
+/// What a policy gets each step. Learned policies must use only `rgb` (the
+/// camera, as on a real robot); `world` and `ego` are privileged state for
+/// reference drivers such as [`ExpertPolicy`].
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    pub rgb: &'a RgbImage,
+    pub world: &'a World,
+    pub ego: &'a EgoState,
+}
+
+/// A driving policy: camera frame → steering torque in [0, 1]
+/// (0.5 straight, < 0.5 left, > 0.5 right; values outside are clamped and
+/// non-finite values mean straight).
+pub trait Policy {
+    fn torque(&mut self, obs: &Observation<'_>) -> f32;
+}
+
+/// Any closure from the RGB frame to a torque is a policy (e.g. a neural net).
+impl<F: FnMut(&RgbImage) -> f32> Policy for F {
+    fn torque(&mut self, obs: &Observation<'_>) -> f32 {
+        self(obs.rgb)
+    }
+}
+
+/// The expert driver as a policy (privileged: reads the world, not the image).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ExpertPolicy(pub Expert);
+
+impl Policy for ExpertPolicy {
+    fn torque(&mut self, obs: &Observation<'_>) -> f32 {
+        self.0.torque(obs.world, obs.ego)
+    }
+}
+
+/// Always the same torque (0.5 = never steer): the trivial baseline.
+#[derive(Debug, Clone, Copy)]
+pub struct ConstantPolicy(pub f32);
+
+impl Policy for ConstantPolicy {
+    fn torque(&mut self, _obs: &Observation<'_>) -> f32 {
+        self.0
+    }
+}
+
+/// Closed-loop settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ClosedLoopConfig {
+    pub episodes_per_task: usize,
+    /// Camera resolution the policy sees.
+    pub height: u32,
+    pub width: u32,
+    /// Control period (s).
+    pub dt: f32,
+    /// Uniform start perturbation: lateral (m) and heading (rad).
+    pub start_offset: f32,
+    pub start_heading: f32,
+}
+
+impl Default for ClosedLoopConfig {
+    fn default() -> Self {
+        ClosedLoopConfig {
+            episodes_per_task: 10,
+            height: crate::render::DEFAULT_HEIGHT,
+            width: crate::render::DEFAULT_WIDTH,
+            dt: 0.1,
+            start_offset: 0.2,
+            start_heading: 0.01,
+        }
+    }
+}
+
+/// How one episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    Completed,
+    LaneDeparture,
+    Collision,
+    /// The episode's distance was not covered in twice the nominal time.
+    Timeout,
+}
+
+/// Results for one task type.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TaskResult {
+    pub task: Task,
+    pub episodes: usize,
+    pub lane_departures: usize,
+    pub collisions: usize,
+    pub timeouts: usize,
+}
+
+impl TaskResult {
+    pub fn failures(&self) -> usize {
+        self.lane_departures + self.collisions + self.timeouts
+    }
+
+    /// Failures / episodes (0 when there were no episodes).
+    pub fn failure_rate(&self) -> f32 {
+        if self.episodes == 0 {
+            0.0
+        } else {
+            self.failures() as f32 / self.episodes as f32
+        }
+    }
+}
+
+/// Failure rates per task type in one environment.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClosedLoopReport {
+    pub environment: String,
+    pub seed: u64,
+    pub per_task: Vec<TaskResult>,
+}
+
+impl ClosedLoopReport {
+    pub fn task(&self, task: Task) -> Option<&TaskResult> {
+        self.per_task.iter().find(|r| r.task == task)
+    }
+
+    pub fn failure_rate(&self, task: Task) -> f32 {
+        self.task(task).map_or(0.0, TaskResult::failure_rate)
+    }
+
+    /// Failure rate over all episodes.
+    pub fn overall_failure_rate(&self) -> f32 {
+        let episodes: usize = self.per_task.iter().map(|r| r.episodes).sum();
+        let failures: usize = self.per_task.iter().map(TaskResult::failures).sum();
+        if episodes == 0 {
+            0.0
+        } else {
+            failures as f32 / episodes as f32
+        }
+    }
+}
+
+/// Runs `cfg.episodes_per_task` episodes of each task type; deterministic for
+/// (policy, environment, seed, cfg).
+pub fn evaluate(
+    policy: &mut dyn Policy,
+    env: &Environment,
+    seed: u64,
+    cfg: &ClosedLoopConfig,
+) -> ClosedLoopReport {
+    let mut renderer = Renderer::new(cfg.height, cfg.width);
+    let mut buffers = FrameBuffers::new(cfg.height, cfg.width);
+    let mut rng = rng_for(env.name, seed, 200);
+    let per_task = Task::ALL
+        .into_iter()
+        .map(|task| {
+            let mut result = TaskResult {
+                task,
+                episodes: 0,
+                lane_departures: 0,
+                collisions: 0,
+                timeouts: 0,
+            };
+            for episode in 0..cfg.episodes_per_task {
+                let world_seed =
+                    seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ (episode as u64) ^ 0xc105ed;
+                let world = World::scenario(env, task, world_seed);
+                let mut start = world.start_state(world.scenario_span(task).0);
+                start.d += cfg.start_offset * (2.0 * rng.random::<f32>() - 1.0);
+                start.heading_error += cfg.start_heading * (2.0 * rng.random::<f32>() - 1.0);
+                let outcome = run_episode(
+                    policy,
+                    &world,
+                    task,
+                    start,
+                    cfg,
+                    &mut renderer,
+                    &mut buffers,
+                );
+                result.episodes += 1;
+                match outcome {
+                    Outcome::Completed => {}
+                    Outcome::LaneDeparture => result.lane_departures += 1,
+                    Outcome::Collision => result.collisions += 1,
+                    Outcome::Timeout => result.timeouts += 1,
+                }
+            }
+            result
+        })
+        .collect();
+    ClosedLoopReport {
+        environment: env.name.to_string(),
+        seed,
+        per_task,
+    }
+}
+
+/// Drives one episode from `start` to the end of the scenario's span.
+pub fn run_episode(
+    policy: &mut dyn Policy,
+    world: &World,
+    task: Task,
+    start: EgoState,
+    cfg: &ClosedLoopConfig,
+    renderer: &mut Renderer,
+    buffers: &mut FrameBuffers,
+) -> Outcome {
+    let (_, s_end) = world.scenario_span(task);
+    let nominal_steps = (s_end - start.s) / (start.speed.max(0.1) * cfg.dt);
+    let max_steps = (2.0 * nominal_steps).ceil() as usize + 10;
+    let mut ego = start;
+    for step in 0..max_steps {
+        if ego.s >= s_end {
+            return Outcome::Completed;
+        }
+        renderer.render(world, &ego, step as u64, buffers);
+        let obs = Observation {
+            rgb: &buffers.rgb,
+            world,
+            ego: &ego,
+        };
+        let torque = policy.torque(&obs);
+        ego = world.step(&ego, steer_from_torque(torque), cfg.dt);
+        if world.collides(&ego) {
+            return Outcome::Collision;
+        }
+        if world.off_road(&ego) || ego.heading_error.abs() > 1.2 {
+            return Outcome::LaneDeparture;
+        }
+    }
+    if ego.s >= s_end {
+        Outcome::Completed
+    } else {
+        Outcome::Timeout
+    }
+}

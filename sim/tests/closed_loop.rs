@@ -1,0 +1,61 @@
+//! Closed loop: the expert drives safely, a policy that never steers does not.
+
+use parl_sim::closed_loop::{ClosedLoopConfig, ConstantPolicy, ExpertPolicy, evaluate};
+use parl_sim::environments;
+use parl_sim::world::Task;
+
+fn cfg() -> ClosedLoopConfig {
+    ClosedLoopConfig {
+        episodes_per_task: 6,
+        height: 16,
+        width: 32,
+        ..ClosedLoopConfig::default()
+    }
+}
+
+#[test]
+fn expert_drives_every_environment_with_almost_no_failures() {
+    for env in environments::all() {
+        let report = evaluate(&mut ExpertPolicy::default(), &env, 1, &cfg());
+        assert_eq!(report.per_task.len(), 3);
+        assert!(report.overall_failure_rate() <= 0.06, "{report:?}");
+        for t in &report.per_task {
+            assert_eq!(t.episodes, 6);
+        }
+    }
+}
+
+#[test]
+fn never_steering_fails_most_turns_and_obstacles() {
+    for env in environments::all() {
+        let report = evaluate(&mut ConstantPolicy(0.5), &env, 1, &cfg());
+        assert!(report.failure_rate(Task::Turn) >= 0.8, "{report:?}");
+        assert!(report.failure_rate(Task::Obstacle) >= 0.8, "{report:?}");
+        assert!(report.failure_rate(Task::Straight) <= 0.2, "{report:?}");
+    }
+}
+
+#[test]
+fn evaluation_is_deterministic_and_takes_camera_closures() {
+    let env = environments::by_name("harbour").expect("env");
+    // A camera-only policy: steer towards the brighter half of the lower image.
+    let mut camera_policy = |rgb: &image::RgbImage| {
+        let (w, h) = rgb.dimensions();
+        let half = |x0: u32, x1: u32| -> f32 {
+            (h / 2..h)
+                .flat_map(|y| (x0..x1).map(move |x| (x, y)))
+                .map(|(x, y)| rgb.get_pixel(x, y).0[0] as f32)
+                .sum()
+        };
+        if half(0, w / 2) > half(w / 2, w) {
+            0.45
+        } else {
+            0.55
+        }
+    };
+    let a = evaluate(&mut camera_policy, &env, 3, &cfg());
+    let b = evaluate(&mut camera_policy, &env, 3, &cfg());
+    assert_eq!(a, b);
+    let c = evaluate(&mut ConstantPolicy(0.5), &env, 3, &cfg());
+    assert_ne!(a, c);
+}
