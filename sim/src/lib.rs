@@ -14,6 +14,7 @@
 
 pub mod classes;
 pub mod closed_loop;
+pub mod dataset;
 pub mod environments;
 pub mod expert;
 pub mod frames;
