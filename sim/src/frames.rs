@@ -48,7 +48,7 @@ impl Default for RecordingConfig {
             width: crate::render::DEFAULT_WIDTH,
             dt: 0.1,
             steps_per_frame: 3,
-            steer_noise: 0.05,
+            steer_noise: 0.02,
             drive_length: 800.0,
         }
     }
