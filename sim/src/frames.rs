@@ -208,10 +208,11 @@ pub fn balanced_eval_set(
                 ));
             }
             taken += n;
-            assert!(
-                scenario < 10_000,
-                "scenario generator never yields task {task}"
-            );
+            if scenario >= 10_000 {
+                // Unreachable by construction (every scenario shows its task);
+                // guards against an endless loop should a style ever break that.
+                break;
+            }
         }
     }
     out

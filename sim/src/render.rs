@@ -133,6 +133,7 @@ pub struct Renderer {
     rows: Vec<RowGeom>,
     centre: Vec<CentrePoint>,
     skyline: Vec<f32>,
+    cloud: Vec<f32>,
     billboards: Vec<Billboard>,
     next_k: [u16; NUM_CLASSES],
 }
@@ -185,6 +186,34 @@ fn value_noise(x: f32, y: f32, seed: u32) -> f32 {
     let top = a + (b - a) * tx;
     let bot = c + (d - c) * tx;
     top + (bot - top) * ty
+}
+
+/// Adds `weight · value_noise(x0 + u·dx, y)` to `out[u]`, hashing each lattice
+/// cell once per row instead of once per pixel.
+fn add_value_noise_row(out: &mut [f32], x0: f32, dx: f32, y: f32, seed: u32, weight: f32) {
+    let yf = y.floor();
+    let ty = y - yf;
+    let ty = ty * ty * (3.0 - 2.0 * ty);
+    let yi = yf as i32;
+    let mut cell = i32::MIN;
+    let (mut top_l, mut top_r, mut bot_l, mut bot_r) = (0.0, 0.0, 0.0, 0.0);
+    for (u, o) in out.iter_mut().enumerate() {
+        let x = x0 + u as f32 * dx;
+        let xf = x.floor();
+        let xi = xf as i32;
+        if xi != cell {
+            cell = xi;
+            top_l = hash01(xi, yi, seed);
+            top_r = hash01(xi + 1, yi, seed);
+            bot_l = hash01(xi, yi + 1, seed);
+            bot_r = hash01(xi + 1, yi + 1, seed);
+        }
+        let tx = x - xf;
+        let tx = tx * tx * (3.0 - 2.0 * tx);
+        let top = top_l + (top_r - top_l) * tx;
+        let bot = bot_l + (bot_r - bot_l) * tx;
+        *o += weight * (top + (bot - top) * ty);
+    }
 }
 
 #[inline(always)]
@@ -240,6 +269,7 @@ impl Renderer {
             rows: vec![RowGeom::default(); h],
             centre: Vec::with_capacity(160),
             skyline: vec![0.0; w],
+            cloud: vec![0.0; w],
             billboards: Vec::with_capacity(256),
             next_k: [0; NUM_CLASSES],
         }
@@ -253,7 +283,8 @@ impl Renderer {
         self.width as u32
     }
 
-    /// Renders the ego's view into `out` (which must have this renderer's size).
+    /// Renders the ego's view into `out` (reallocated if its size differs from
+    /// the renderer's).
     /// `noise_seed` varies the sensor noise and rain between frames.
     pub fn render(
         &mut self,
@@ -262,10 +293,13 @@ impl Renderer {
         noise_seed: u64,
         out: &mut FrameBuffers,
     ) {
-        assert!(
-            out.rgb.width() as usize == self.width && out.rgb.height() as usize == self.height,
-            "FrameBuffers size differs from the renderer's"
-        );
+        let size_ok = |w: u32, h: u32| w as usize == self.width && h as usize == self.height;
+        if !(size_ok(out.rgb.width(), out.rgb.height())
+            && size_ok(out.semantic.width(), out.semantic.height())
+            && size_ok(out.instance.width(), out.instance.height()))
+        {
+            *out = FrameBuffers::new(self.height as u32, self.width as u32);
+        }
         let style = &world.environment.style;
         let road = &world.road;
         let centre = road.pose_at(ego.s);
@@ -385,6 +419,12 @@ impl Renderer {
                 style.sky_horizon[2] + (style.sky_zenith[2] - style.sky_horizon[2]) * t,
             ];
             let cy = v as f32 / (0.12 * self.height as f32);
+            if style.clouds > 0.0 {
+                let (x0, dx) = (-pose.yaw * 0.35 * 7.0, 7.0 / w as f32);
+                self.cloud.fill(0.0);
+                add_value_noise_row(&mut self.cloud, x0, dx, cy, 17, 0.7);
+                add_value_noise_row(&mut self.cloud, 2.3 * x0, 2.3 * dx, 2.3 * cy, 23, 0.3);
+            }
             for u in 0..w {
                 let i = v * w + u;
                 ins[i] = 0;
@@ -396,10 +436,7 @@ impl Renderer {
                 sem[i] = classes::SKY;
                 let mut c = base;
                 if style.clouds > 0.0 {
-                    let cxn = (u as f32 / w as f32 - pose.yaw * 0.35) * 7.0;
-                    let n =
-                        value_noise(cxn, cy, 17) * 0.7 + value_noise(cxn * 2.3, cy * 2.3, 23) * 0.3;
-                    let amount = ((n - (1.0 - style.clouds)) * 3.0).clamp(0.0, 1.0);
+                    let amount = ((self.cloud[u] - (1.0 - style.clouds)) * 3.0).clamp(0.0, 1.0);
                     c = [
                         c[0] + (style.cloud_color[0] - c[0]) * amount,
                         c[1] + (style.cloud_color[1] - c[1]) * amount,
@@ -437,6 +474,8 @@ impl Renderer {
             }
             let mark_half = (0.075f32).max(0.35 * r.dd.abs());
             let tex_fade = (1.0 - r.z / 60.0).max(0.0);
+            // Grain about one pixel wide (at least 8 cm): fine texture, no blocks.
+            let grain_scale = 1.0 / r.dd.abs().max(0.08);
             let headlight = if style.headlights {
                 1.6 * (-r.z / 16.0).exp()
             } else {
@@ -472,7 +511,7 @@ impl Renderer {
                 } else {
                     (classes::TERRAIN, lit.terrain, style.terrain_texture)
                 };
-                let grain = hash01((s * 3.0) as i32, (d * 3.0) as i32, 99) - 0.5;
+                let grain = hash01((s * grain_scale) as i32, (d * grain_scale) as i32, 99) - 0.5;
                 let mut k = 1.0 + 2.0 * tex_amp * tex_fade * grain;
                 if style.headlights {
                     let q = x * beam;
