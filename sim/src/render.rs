@@ -175,7 +175,7 @@ fn hash01(x: i32, y: i32, seed: u32) -> f32 {
 
 /// Smooth 2-D value noise in [0, 1).
 fn value_noise(x: f32, y: f32, seed: u32) -> f32 {
-    let (xi, yi) = (x.floor(), y.floor());
+    let (xi, yi) = (floor(x), floor(y));
     let (tx, ty) = (x - xi, y - yi);
     let (tx, ty) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
     let (xi, yi) = (xi as i32, yi as i32);
@@ -191,7 +191,7 @@ fn value_noise(x: f32, y: f32, seed: u32) -> f32 {
 /// Adds `weight · value_noise(x0 + u·dx, y)` to `out[u]`, hashing each lattice
 /// cell once per row instead of once per pixel.
 fn add_value_noise_row(out: &mut [f32], x0: f32, dx: f32, y: f32, seed: u32, weight: f32) {
-    let yf = y.floor();
+    let yf = floor(y);
     let ty = y - yf;
     let ty = ty * ty * (3.0 - 2.0 * ty);
     let yi = yf as i32;
@@ -199,7 +199,7 @@ fn add_value_noise_row(out: &mut [f32], x0: f32, dx: f32, y: f32, seed: u32, wei
     let (mut top_l, mut top_r, mut bot_l, mut bot_r) = (0.0, 0.0, 0.0, 0.0);
     for (u, o) in out.iter_mut().enumerate() {
         let x = x0 + u as f32 * dx;
-        let xf = x.floor();
+        let xf = floor(x);
         let xi = xf as i32;
         if xi != cell {
             cell = xi;
@@ -234,9 +234,17 @@ fn put(rgb: &mut [u8], i: usize, c: Rgb, fog: f32, fog_color: Rgb) {
     rgb[3 * i + 2] = (c[2] * g + fog_color[2] * fog).clamp(0.0, 255.0) as u8;
 }
 
+/// `floor` without a libm call (baseline x86-64 has no SSE4.1 `roundss`);
+/// exact for |x| < 2³¹, which covers every coordinate here.
+#[inline(always)]
+fn floor(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x { t - 1.0 } else { t }
+}
+
 #[inline(always)]
 fn frac(x: f32) -> f32 {
-    x - x.floor()
+    x - floor(x)
 }
 
 /// Colours of one frame after lighting.
@@ -925,19 +933,22 @@ impl Renderer {
         }
         let w = self.width;
         let streak = (self.height / 16).max(2) as i32;
+        let amplitude = (2.0 * style.noise).round() as i32;
+        let rain = (style.rain * 0.06 * 16_777_216.0) as u32;
+        let offset = seed as i32 & 63;
         let rgb: &mut [u8] = &mut out.rgb;
-        for (i, px) in rgb.chunks_exact_mut(3).enumerate() {
-            let (u, v) = ((i % w) as i32, (i / w) as i32);
-            let n = hash(u, v, seed);
-            let mut delta = ((n >> 8) & 0xff) as f32 * (1.0 / 255.0) - 0.5;
-            delta *= 2.0 * style.noise;
-            if style.rain > 0.0
-                && hash01(u, (v + (seed as i32 & 63)) / streak, seed ^ 0x55) < style.rain * 0.06
-            {
-                delta += 45.0;
-            }
-            for c in px {
-                *c = (*c as f32 + delta).clamp(0.0, 255.0) as u8;
+        for (v, row) in rgb.chunks_exact_mut(3 * w).enumerate() {
+            let band = (v as i32 + offset) / streak;
+            for (u, px) in row.chunks_exact_mut(3).enumerate() {
+                let n = hash(u as i32, v as i32, seed);
+                // Uniform in [-amplitude/2, amplitude/2].
+                let mut delta = (((n >> 8) & 0xff) as i32 * amplitude) / 255 - amplitude / 2;
+                if rain > 0 && (hash(u as i32, band, seed ^ 0x55) >> 8) < rain {
+                    delta += 45;
+                }
+                for c in px {
+                    *c = (*c as i32 + delta).clamp(0, 255) as u8;
+                }
             }
         }
     }
