@@ -1,12 +1,33 @@
 //! `parl`: runs PARL's server and robots together over loopback gRPC.
 
-use clap::Parser;
+use clap::{Parser, Subcommand};
 
 /// Peer-Assisted Robotic Learning.
 #[derive(Debug, Parser)]
 #[command(version, about)]
-struct Cli {}
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
 
-fn main() {
-    let _cli = Cli::parse();
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the PARL server (same flags as `parl-server serve`).
+    Serve(parl_server::ServeArgs),
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    parl_server::init_tracing(false);
+    match cli.command {
+        Command::Serve(args) => {
+            let config = parl_server::Config::load(&args)?;
+            let listener = tokio::net::TcpListener::bind(config.listen).await?;
+            // On stdout so scripts and tests started with port 0 learn the port.
+            println!("parl-server listening on {}", listener.local_addr()?);
+            parl_server::serve_on(listener, config, parl_server::shutdown_signal()).await?;
+        }
+    }
+    Ok(())
 }

@@ -1,1 +1,12 @@
-//! PARL client.
+//! PARL robot side: connection to the server, the robot's state file, and
+//! resumable artifact transfers. The `parl-client` binary is a thin CLI over
+//! this library.
+
+pub mod cli;
+pub mod connection;
+pub mod robot_state;
+pub mod transfer;
+
+pub use connection::{Connection, ConnectionError};
+pub use robot_state::{RobotState, StateFileError};
+pub use transfer::{TransferError, download_to_file, sha256_file, upload_file, upload_file_hashed};

@@ -1,1 +1,168 @@
-//! PARL server.
+//! PARL cloud server: the `parl.v1` gRPC services over a SQLite artifact
+//! store and the persisted round state machine.
+//!
+//! [`serve`] runs until its shutdown future resolves, then drains and returns;
+//! `main.rs` only parses flags and wires SIGINT/SIGTERM.
+
+pub mod api;
+pub mod artifacts;
+pub mod auth;
+pub mod config;
+pub mod error;
+pub mod round;
+pub mod state;
+pub mod store;
+pub mod validate;
+
+use std::future::Future;
+use std::net::SocketAddr;
+
+use parl_proto::v1::{admin_server::AdminServer, parl_server::ParlServer};
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio_stream::wrappers::TcpListenerStream;
+
+pub use config::{Config, ServeArgs};
+pub use error::{Error, Result};
+pub use store::{MIGRATOR, Store};
+
+/// Largest gRPC message: a 1 MiB chunk plus framing.
+const MAX_MESSAGE_BYTES: usize = parl_proto::MAX_CHUNK_BYTES + 64 * 1024;
+
+/// Why the server stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// Could not bind the listen address.
+    #[error("binding {addr}: {source}")]
+    Bind {
+        /// Address.
+        addr: SocketAddr,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Could not open or migrate the database.
+    #[error("opening database {path}: {source}")]
+    Database {
+        /// File.
+        path: std::path::PathBuf,
+        /// Why.
+        source: Error,
+    },
+    /// Reflection descriptors are broken (a build problem).
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    /// The transport failed.
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Binds `config.listen` and serves until `shutdown` resolves.
+pub async fn serve(
+    config: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let listener = TcpListener::bind(config.listen)
+        .await
+        .map_err(|source| ServeError::Bind {
+            addr: config.listen,
+            source,
+        })?;
+    serve_on(listener, config, shutdown).await
+}
+
+/// Serves on an already bound listener (tests bind `127.0.0.1:0` first).
+/// Opens and migrates the database, serves `parl.v1.Parl`, `parl.v1.Admin`,
+/// `grpc.health.v1.Health` and reflection, and after `shutdown` resolves
+/// ends open streams, drains in-flight calls and closes the database.
+pub async fn serve_on(
+    listener: TcpListener,
+    config: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let store = Store::open(&config.db, config.read_connections)
+        .await
+        .map_err(|source| ServeError::Database {
+            path: config.db.clone(),
+            source,
+        })?;
+    let local = listener.local_addr().map_err(|source| ServeError::Bind {
+        addr: config.listen,
+        source,
+    })?;
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let state = state::ServerState::new(store.clone(), config, stop_rx);
+
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_serving::<ParlServer<api::parl::ParlService>>()
+        .await;
+    health_reporter
+        .set_serving::<AdminServer<api::admin::AdminService>>()
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(parl_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+
+    let parl = ParlServer::new(api::parl::ParlService::new(state.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let admin = AdminServer::new(api::admin::AdminService::new(state))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+
+    tracing::info!(%local, "parl-server listening");
+    let signal = async move {
+        shutdown.await;
+        tracing::info!("shutting down: ending streams, draining calls");
+        let _ = stop_tx.send(true);
+    };
+    tonic::transport::Server::builder()
+        .initial_stream_window_size(Some(4 << 20))
+        .initial_connection_window_size(Some(16 << 20))
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(parl)
+        .add_service(admin)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
+        .await?;
+    store.close().await;
+    tracing::info!("parl-server stopped");
+    Ok(())
+}
+
+/// Logs to stderr (`RUST_LOG` filters, default `info`), as JSON when `json`.
+pub fn init_tracing(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut sig) => {
+                sig.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {}
+        () = term => {}
+    }
+}

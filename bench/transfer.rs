@@ -1,0 +1,225 @@
+//! Transfer benchmark (not a test): uploads and downloads 1, 64 and 256 MiB
+//! artifacts over loopback through the real client library into a real
+//! `parl-server` child process, with one robot and with 8 robots at once, and
+//! prints throughput and the server's resident memory.
+//!
+//! Run: `cargo bench -p parl-server --bench transfer` (add `-- --full` for
+//! 8 × 256 MiB too). Targets (issue 2): one stream ≥ 300 MB/s each way;
+//! 8 × 64 MiB ≥ 450 MiB/s aggregate; server RSS growth < 64 MiB.
+//!
+//! Upload time excludes the client hashing its file beforehand; download time
+//! includes the client hashing as bytes arrive and writing to disk.
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use parl_client::Connection;
+use parl_proto::v1::{ArtifactKind, RegisterRequest};
+
+const KEY: &str = "bench-enrollment-key";
+const ADMIN: &str = "bench-admin-token";
+const MIB: u64 = 1 << 20;
+
+struct Server {
+    child: Child,
+    url: String,
+}
+
+impl Server {
+    fn start(db: &Path) -> Result<Self> {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_parl-server"))
+            .args(["serve", "--listen", "127.0.0.1:0", "--db"])
+            .arg(db)
+            .args(["--enrollment-key", KEY, "--admin-token", ADMIN])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .spawn()
+            .context("spawn parl-server")?;
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().context("stdout")?).read_line(&mut line)?;
+        let addr = line
+            .trim()
+            .rsplit(' ')
+            .next()
+            .context("no address")?
+            .to_owned();
+        Ok(Self {
+            child,
+            url: format!("http://{addr}"),
+        })
+    }
+
+    /// (VmRSS, VmHWM) in KiB.
+    fn memory(&self) -> Result<(u64, u64)> {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))?;
+        let field = |name: &str| {
+            status
+                .lines()
+                .find(|l| l.starts_with(name))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0)
+        };
+        Ok((field("VmRSS:"), field("VmHWM:")))
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A valid safetensors file of exactly `size` bytes (one U8 tensor), whose
+/// data is pseudo-random from `seed` so every robot's content differs.
+fn write_artifact(path: &Path, size: u64, seed: u64) -> Result<()> {
+    let mut header_len = 0;
+    let mut json = String::new();
+    for _ in 0..3 {
+        let data = size - 8 - header_len;
+        json = format!(r#"{{"w":{{"dtype":"U8","shape":[{data}],"data_offsets":[0,{data}]}}}}"#);
+        header_len = json.len() as u64;
+    }
+    let data = size - 8 - header_len;
+    anyhow::ensure!(
+        json.contains(&format!("[0,{data}]")),
+        "header length did not converge"
+    );
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
+    out.write_all(&header_len.to_le_bytes())?;
+    out.write_all(json.as_bytes())?;
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut block = vec![0u8; MIB as usize];
+    let mut left = data;
+    while left > 0 {
+        for b in block.chunks_mut(8) {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            b.copy_from_slice(&x.to_le_bytes()[..b.len()]);
+        }
+        let n = left.min(MIB) as usize;
+        out.write_all(&block[..n])?;
+        left -= n as u64;
+    }
+    out.flush()?;
+    Ok(())
+}
+
+struct Row {
+    size_mib: u64,
+    robots: usize,
+    up_s: f64,
+    down_s: f64,
+    rss_before_kib: u64,
+    rss_after_kib: u64,
+    hwm_kib: u64,
+}
+
+async fn scenario(
+    server: &Server,
+    dir: &Path,
+    size_mib: u64,
+    robots: usize,
+    seed: u64,
+) -> Result<Row> {
+    let size = size_mib * MIB;
+    let mut files = Vec::new();
+    let mut conns = Vec::new();
+    for r in 0..robots {
+        let path = dir.join(format!("a-{size_mib}-{robots}-{r}.safetensors"));
+        write_artifact(&path, size, seed * 100 + r as u64)?;
+        let (sha, len) = parl_client::sha256_file(&path).await?;
+        let anonymous = Connection::connect(&server.url, None).await?;
+        let reg = anonymous
+            .robot()
+            .register(RegisterRequest {
+                enrollment_key: KEY.into(),
+                name: format!("bench-{r}"),
+            })
+            .await?
+            .into_inner();
+        conns.push(anonymous.with_token(&reg.token)?);
+        files.push((path, sha, len));
+    }
+    let (rss_before_kib, _) = server.memory()?;
+
+    let start = Instant::now();
+    let uploads = files.iter().zip(&conns).map(|((path, sha, len), conn)| {
+        parl_client::upload_file_hashed(conn, path, ArtifactKind::EncoderUpdate, 0, sha, *len)
+    });
+    for result in futures::future::join_all(uploads).await {
+        result?;
+    }
+    let up_s = start.elapsed().as_secs_f64();
+
+    let start = Instant::now();
+    let outs: Vec<PathBuf> = (0..robots)
+        .map(|r| dir.join(format!("d-{size_mib}-{robots}-{r}")))
+        .collect();
+    let downloads = files
+        .iter()
+        .zip(&conns)
+        .zip(&outs)
+        .map(|(((_, sha, _), conn), out)| parl_client::download_to_file(conn, sha, out));
+    for result in futures::future::join_all(downloads).await {
+        result?;
+    }
+    let down_s = start.elapsed().as_secs_f64();
+    let (rss_after_kib, hwm_kib) = server.memory()?;
+    for ((path, _, _), out) in files.iter().zip(&outs) {
+        std::fs::remove_file(path)?;
+        std::fs::remove_file(out)?;
+    }
+    Ok(Row {
+        size_mib,
+        robots,
+        up_s,
+        down_s,
+        rss_before_kib,
+        rss_after_kib,
+        hwm_kib,
+    })
+}
+
+#[tokio::main]
+async fn main() -> Result<()> {
+    let full = std::env::args().any(|a| a == "--full");
+    let dir = tempfile::tempdir()?;
+    let server = Server::start(&dir.path().join("bench.db"))?;
+    // Let the server settle, then take its baseline memory.
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let (rss_start_kib, _) = server.memory()?;
+
+    let mut plan = vec![(1, 1), (64, 1), (256, 1), (1, 8), (64, 8)];
+    if full {
+        plan.push((256, 8));
+    }
+    println!("server start RSS {:.1} MiB", rss_start_kib as f64 / 1024.0);
+    println!(
+        "| size | robots | upload MB/s | upload MiB/s | download MB/s | download MiB/s | RSS after MiB | peak RSS (VmHWM) MiB | peak growth MiB |"
+    );
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for (seed, (size_mib, robots)) in plan.into_iter().enumerate() {
+        let row = scenario(&server, dir.path(), size_mib, robots, seed as u64 + 1).await?;
+        let bytes = (row.size_mib * MIB) as f64 * row.robots as f64;
+        println!(
+            "| {} MiB | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.1} | {:.1} | {:.1} |",
+            row.size_mib,
+            row.robots,
+            bytes / row.up_s / 1e6,
+            bytes / row.up_s / MIB as f64,
+            bytes / row.down_s / 1e6,
+            bytes / row.down_s / MIB as f64,
+            row.rss_after_kib as f64 / 1024.0,
+            row.hwm_kib as f64 / 1024.0,
+            (row.hwm_kib.saturating_sub(rss_start_kib)) as f64 / 1024.0,
+        );
+        let _ = row.rss_before_kib;
+    }
+    Ok(())
+}

@@ -1,0 +1,429 @@
+//! `parl-client` command line: register a robot, show its status, move
+//! artifacts, and the operator's debugging calls.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
+
+use crate::connection::Connection;
+use crate::robot_state::RobotState;
+use crate::transfer::{download_to_file, upload_file};
+
+/// PARL robot client.
+#[derive(Debug, Parser)]
+#[command(name = "parl-client", version, about)]
+pub struct Cli {
+    /// The robot's state file (client id + token, mode 0600).
+    #[arg(
+        long,
+        global = true,
+        env = "PARL_STATE",
+        default_value = "parl-robot.json"
+    )]
+    pub state: PathBuf,
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Enrol this robot and write the state file.
+    Register {
+        /// Server URL.
+        #[arg(long, env = "PARL_SERVER", default_value = "http://127.0.0.1:50051")]
+        server: String,
+        /// Fleet enrollment key.
+        #[arg(long, env = "PARL_ENROLLMENT_KEY", hide_env_values = true)]
+        enrollment_key: String,
+        /// Robot name.
+        #[arg(long)]
+        name: String,
+    },
+    /// Show who this robot is and the rounds it joined.
+    Status,
+    /// Join an OPEN round.
+    Join {
+        /// Round id.
+        round: u64,
+    },
+    /// Upload a file as an artifact (resumes an interrupted upload).
+    Upload {
+        /// The file.
+        file: PathBuf,
+        /// Artifact kind, e.g. `style_head`, `map_bundle`, `metrics`.
+        #[arg(long, value_parser = parse_kind)]
+        kind: ArtifactKind,
+        /// Round it belongs to (0 for none).
+        #[arg(long, default_value_t = 0)]
+        round: u64,
+    },
+    /// Download an artifact by SHA-256 (resumes a partial download).
+    Download {
+        /// Lowercase hex SHA-256.
+        sha256: String,
+        /// Where to write it.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// List this robot's uploads.
+    List {
+        /// Only this round.
+        #[arg(long, default_value_t = 0)]
+        round: u64,
+    },
+    /// Lease one work item now and print it.
+    Poll {
+        /// Only this round (0 = any joined round).
+        #[arg(long, default_value_t = 0)]
+        round: u64,
+    },
+    /// Complete a leased work item.
+    Complete {
+        /// Work item id.
+        work: u64,
+        /// Output artifacts (SHA-256 of your uploads).
+        #[arg(long = "output")]
+        outputs: Vec<String>,
+        /// Result as a JSON object.
+        #[arg(long, default_value = "{}")]
+        result: String,
+    },
+    /// Give a leased work item back.
+    Fail {
+        /// Work item id.
+        work: u64,
+        /// Why.
+        #[arg(long)]
+        reason: String,
+        /// Do not offer it again.
+        #[arg(long)]
+        permanent: bool,
+    },
+    /// Operator calls (need the admin token).
+    Admin(AdminArgs),
+    // The `sim` subcommand (client/src/sim_cmd.rs) is added here by the lead.
+}
+
+/// Operator options.
+#[derive(Debug, Args)]
+pub struct AdminArgs {
+    /// Server URL.
+    #[arg(long, env = "PARL_SERVER", default_value = "http://127.0.0.1:50051")]
+    pub server: String,
+    /// Admin token.
+    #[arg(long, env = "PARL_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: String,
+    /// Operator call.
+    #[command(subcommand)]
+    pub command: AdminCommand,
+}
+
+/// Operator calls.
+#[derive(Debug, Subcommand)]
+pub enum AdminCommand {
+    /// Start a round with default config (or a few overrides).
+    StartRound {
+        /// Lease length, seconds.
+        #[arg(long, default_value_t = 0)]
+        lease_seconds: u32,
+        /// Robots needed to leave OPEN.
+        #[arg(long, default_value_t = 0)]
+        min_robots: u32,
+    },
+    /// Show a round with its history.
+    Round {
+        /// Round id.
+        round: u64,
+    },
+    /// List rounds.
+    Rounds,
+    /// Move a round to a stage, e.g. `generator_training` or `failed`.
+    Advance {
+        /// Round id.
+        round: u64,
+        /// Stage to enter.
+        #[arg(value_parser = parse_stage)]
+        to: RoundStage,
+        /// Why.
+        #[arg(long, default_value = "")]
+        reason: String,
+    },
+    /// List registered robots.
+    Robots,
+    /// List a round's work items.
+    Work {
+        /// Round id.
+        round: u64,
+    },
+    /// Upload a cloud-owned artifact (e.g. the initial shared encoder).
+    Upload {
+        /// The file.
+        file: PathBuf,
+        /// Artifact kind.
+        #[arg(long, value_parser = parse_kind)]
+        kind: ArtifactKind,
+        /// Round (0 for none).
+        #[arg(long, default_value_t = 0)]
+        round: u64,
+    },
+}
+
+fn parse_kind(s: &str) -> Result<ArtifactKind, String> {
+    let name = format!("ARTIFACT_KIND_{}", s.to_ascii_uppercase().replace('-', "_"));
+    ArtifactKind::from_str_name(&name)
+        .filter(|k| *k != ArtifactKind::Unspecified)
+        .ok_or_else(|| format!("unknown artifact kind {s}"))
+}
+
+fn parse_stage(s: &str) -> Result<RoundStage, String> {
+    let name = format!("ROUND_STAGE_{}", s.to_ascii_uppercase().replace('-', "_"));
+    RoundStage::from_str_name(&name)
+        .filter(|k| *k != RoundStage::Unspecified)
+        .ok_or_else(|| format!("unknown round stage {s}"))
+}
+
+/// Runs a parsed command line.
+pub async fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Register {
+            server,
+            enrollment_key,
+            name,
+        } => register(&cli.state, &server, &enrollment_key, &name).await,
+        Command::Admin(args) => admin(args).await,
+        command => robot_command(&cli.state, command).await,
+    }
+}
+
+async fn register(
+    state: &std::path::Path,
+    server: &str,
+    enrollment_key: &str,
+    name: &str,
+) -> Result<()> {
+    let conn = Connection::connect(server, None).await?;
+    let response = conn
+        .robot()
+        .register(pb::RegisterRequest {
+            enrollment_key: enrollment_key.to_owned(),
+            name: name.to_owned(),
+        })
+        .await
+        .context("register")?
+        .into_inner();
+    let robot = RobotState {
+        server: server.to_owned(),
+        client_id: response.client_id,
+        token: response.token,
+        name: name.to_owned(),
+    };
+    robot.save(state)?;
+    println!(
+        "registered robot {} ({name}); state in {}",
+        robot.client_id,
+        state.display()
+    );
+    Ok(())
+}
+
+async fn robot_command(state: &std::path::Path, command: Command) -> Result<()> {
+    let robot = RobotState::load(state)
+        .with_context(|| "no robot state: run `parl-client register` first")?;
+    let conn = Connection::connect(&robot.server, Some(&robot.token)).await?;
+    let mut client = conn.robot();
+    match command {
+        Command::Status => {
+            let me = client.who_am_i(pb::WhoAmIRequest {}).await?.into_inner();
+            println!("robot {} ({}) at {}", me.client_id, me.name, robot.server);
+            for round_id in me.rounds {
+                let round = client
+                    .get_round(pb::GetRoundRequest { round_id })
+                    .await?
+                    .into_inner();
+                println!("  round {round_id}: {}", stage_name(round.stage));
+            }
+        }
+        Command::Join { round } => {
+            let joined = client
+                .join_round(pb::JoinRoundRequest { round_id: round })
+                .await?
+                .into_inner();
+            println!("joined round {round}");
+            if let Some(encoder) = joined.shared_encoder {
+                println!("  shared encoder {}", encoder.sha256);
+            }
+        }
+        Command::Upload { file, kind, round } => {
+            let response = upload_file(&conn, &file, kind, round).await?;
+            let info = response.artifact.context("server sent no artifact info")?;
+            println!(
+                "{} {} bytes{}",
+                info.sha256,
+                info.size,
+                if response.deduplicated {
+                    " (already stored)"
+                } else {
+                    ""
+                }
+            );
+        }
+        Command::Download { sha256, out } => {
+            let info = download_to_file(&conn, &sha256, &out).await?;
+            println!("{} {} bytes -> {}", info.sha256, info.size, out.display());
+        }
+        Command::List { round } => {
+            let list = client
+                .list_artifacts(pb::ListArtifactsRequest {
+                    round_id: round,
+                    kind: 0,
+                })
+                .await?
+                .into_inner();
+            for a in list.artifacts {
+                println!(
+                    "{} {:>12} {} round {}",
+                    a.sha256,
+                    a.size,
+                    kind_name(a.kind),
+                    a.round_id
+                );
+            }
+        }
+        Command::Poll { round } => {
+            let polled = client
+                .poll_work(pb::PollWorkRequest { round_id: round })
+                .await?
+                .into_inner();
+            match polled.item {
+                Some(item) => println!("{item:#?}"),
+                None => println!("no work now"),
+            }
+        }
+        Command::Complete {
+            work,
+            outputs,
+            result,
+        } => {
+            let done = client
+                .complete_work(pb::CompleteWorkRequest {
+                    work_id: work,
+                    outputs,
+                    result_json: result,
+                })
+                .await?;
+            println!("{:#?}", done.into_inner().item);
+        }
+        Command::Fail {
+            work,
+            reason,
+            permanent,
+        } => {
+            let failed = client
+                .fail_work(pb::FailWorkRequest {
+                    work_id: work,
+                    reason,
+                    permanent,
+                })
+                .await?;
+            println!("{:#?}", failed.into_inner().item);
+        }
+        Command::Register { .. } | Command::Admin(_) => bail!("handled elsewhere"),
+    }
+    Ok(())
+}
+
+async fn admin(args: AdminArgs) -> Result<()> {
+    let conn = Connection::connect(&args.server, Some(&args.admin_token)).await?;
+    let mut admin = conn.operator();
+    match args.command {
+        AdminCommand::StartRound {
+            lease_seconds,
+            min_robots,
+        } => {
+            let config = pb::RoundConfig {
+                lease_seconds,
+                min_robots,
+                ..Default::default()
+            };
+            let round = admin
+                .start_round(pb::StartRoundRequest {
+                    config: Some(config),
+                })
+                .await?
+                .into_inner();
+            println!("round {} started", round.id);
+        }
+        AdminCommand::Round { round } => {
+            println!(
+                "{:#?}",
+                admin
+                    .get_round(pb::GetRoundRequest { round_id: round })
+                    .await?
+                    .into_inner()
+            );
+        }
+        AdminCommand::Rounds => {
+            for round in admin
+                .list_rounds(pb::ListRoundsRequest {})
+                .await?
+                .into_inner()
+                .rounds
+            {
+                println!(
+                    "round {}: {} ({} robots)",
+                    round.id,
+                    stage_name(round.stage),
+                    round.participants.len()
+                );
+            }
+        }
+        AdminCommand::Advance { round, to, reason } => {
+            let round = admin
+                .advance_round(pb::AdvanceRoundRequest {
+                    round_id: round,
+                    to: to as i32,
+                    reason,
+                })
+                .await?
+                .into_inner();
+            println!("round {} is now {}", round.id, stage_name(round.stage));
+        }
+        AdminCommand::Robots => {
+            for robot in admin
+                .list_robots(pb::ListRobotsRequest {})
+                .await?
+                .into_inner()
+                .robots
+            {
+                println!("{} {}", robot.client_id, robot.name);
+            }
+        }
+        AdminCommand::Work { round } => {
+            for item in admin
+                .list_work_items(pb::ListWorkItemsRequest { round_id: round })
+                .await?
+                .into_inner()
+                .items
+            {
+                println!("{:#?}", item);
+            }
+        }
+        AdminCommand::Upload { file, kind, round } => {
+            let info = crate::transfer::admin_upload_file(&conn, &file, kind, round).await?;
+            println!("{} {} bytes", info.sha256, info.size);
+        }
+    }
+    Ok(())
+}
+
+fn stage_name(stage: i32) -> &'static str {
+    RoundStage::try_from(stage).map_or("UNKNOWN", |s| s.as_str_name())
+}
+
+fn kind_name(kind: i32) -> &'static str {
+    ArtifactKind::try_from(kind).map_or("UNKNOWN", |k| k.as_str_name())
+}

@@ -1,0 +1,6 @@
+//! gRPC handlers: thin — authenticate, validate the request, call the domain,
+//! convert. All proto ↔ domain conversions live in [`convert`].
+
+pub mod admin;
+pub mod convert;
+pub mod parl;

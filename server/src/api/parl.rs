@@ -1,0 +1,308 @@
+//! `parl.v1.Parl`: what robots call.
+
+use std::pin::Pin;
+use std::time::Duration;
+
+use futures::Stream;
+use parl_proto::v1::{self as pb, parl_server::Parl};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use super::convert;
+use crate::artifacts::{self, DownloadStream};
+use crate::auth::{self, RobotId};
+use crate::error::{Error, Result};
+use crate::round;
+use crate::state::ServerState;
+use crate::store::Uploader;
+
+/// How often an idle `Subscribe` stream looks for expired leases.
+const SUBSCRIBE_POLL: Duration = Duration::from_millis(500);
+
+/// The robot service.
+#[derive(Debug, Clone)]
+pub struct ParlService {
+    state: ServerState,
+}
+
+impl ParlService {
+    /// A service over shared state.
+    pub fn new(state: ServerState) -> Self {
+        Self { state }
+    }
+
+    async fn robot<T>(&self, request: &Request<T>) -> Result<RobotId> {
+        auth::authenticate_robot(&self.state.store, request.metadata()).await
+    }
+}
+
+type WorkStream = Pin<Box<dyn Stream<Item = Result<pb::WorkItem, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Parl for ParlService {
+    async fn register(
+        &self,
+        request: Request<pb::RegisterRequest>,
+    ) -> Result<Response<pb::RegisterResponse>, Status> {
+        let req = request.into_inner();
+        auth::check_enrollment_key(&self.state.enrollment_key_hash, &req.enrollment_key)?;
+        let name = req.name.trim();
+        if name.is_empty() || name.chars().count() > 128 {
+            return Err(
+                Error::InvalidArgument("robot name must be 1-128 characters".into()).into(),
+            );
+        }
+        let (token, hash) = auth::new_token();
+        let robot = self.state.store.insert_robot(name, &hash).await?;
+        tracing::info!(robot = robot.0, name, "robot registered");
+        Ok(Response::new(pb::RegisterResponse {
+            client_id: robot.0 as u64,
+            token,
+        }))
+    }
+
+    async fn who_am_i(
+        &self,
+        request: Request<pb::WhoAmIRequest>,
+    ) -> Result<Response<pb::WhoAmIResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let name = self
+            .state
+            .store
+            .robot_name(robot)
+            .await?
+            .unwrap_or_default();
+        let rounds = self.state.store.rounds_of_robot(robot).await?;
+        Ok(Response::new(pb::WhoAmIResponse {
+            client_id: robot.0 as u64,
+            name,
+            rounds: rounds.into_iter().map(|r| r as u64).collect(),
+        }))
+    }
+
+    async fn join_round(
+        &self,
+        request: Request<pb::JoinRoundRequest>,
+    ) -> Result<Response<pb::JoinRoundResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let round_id = convert::id(request.get_ref().round_id, "round_id")?;
+        let view = round::join_round(&self.state, robot, round_id).await?;
+        let encoder = self
+            .state
+            .store
+            .latest_cloud_artifact(pb::ArtifactKind::SharedEncoder as i32, round_id)
+            .await?;
+        Ok(Response::new(pb::JoinRoundResponse {
+            round: Some(convert::round(&view, false)),
+            shared_encoder: encoder.as_ref().map(convert::artifact_info),
+        }))
+    }
+
+    async fn get_round(
+        &self,
+        request: Request<pb::GetRoundRequest>,
+    ) -> Result<Response<pb::Round>, Status> {
+        self.robot(&request).await?;
+        let round_id = convert::id(request.get_ref().round_id, "round_id")?;
+        let view = round::round_view(&self.state, round_id).await?;
+        Ok(Response::new(convert::round(&view, true)))
+    }
+
+    type SubscribeStream = WorkStream;
+
+    async fn subscribe(
+        &self,
+        request: Request<pb::SubscribeRequest>,
+    ) -> Result<Response<Self::SubscribeStream>, Status> {
+        let robot = self.robot(&request).await?;
+        let round_id = convert::id(request.get_ref().round_id, "round_id")?;
+        let (tx, rx) = mpsc::channel(1);
+        let state = self.state.clone();
+        tokio::spawn(async move {
+            let mut shutdown = state.shutdown.clone();
+            loop {
+                // Lease only once the robot can take the item (channel has
+                // room), so items are not leased into a full buffer.
+                let Ok(permit) = tx.reserve().await else {
+                    return;
+                };
+                let changed = state.work_changed.notified();
+                match round::lease_work(&state, robot, round_id).await {
+                    Ok(Some(work)) => {
+                        permit.send(Ok(convert::work_item(&work)));
+                        continue;
+                    }
+                    Ok(None) => drop(permit),
+                    Err(error) => {
+                        permit.send(Err(error.into()));
+                        return;
+                    }
+                }
+                tokio::select! {
+                    () = changed => {}
+                    () = tokio::time::sleep(SUBSCRIBE_POLL) => {}
+                    () = tx.closed() => return,
+                    () = async { let _ = shutdown.wait_for(|down| *down).await; } => {
+                        let _ = tx.send(Err(Error::ShuttingDown.into())).await;
+                        return;
+                    }
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn poll_work(
+        &self,
+        request: Request<pb::PollWorkRequest>,
+    ) -> Result<Response<pb::PollWorkResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let round_id = convert::id(request.get_ref().round_id, "round_id")?;
+        let work = round::lease_work(&self.state, robot, round_id).await?;
+        Ok(Response::new(pb::PollWorkResponse {
+            item: work.as_ref().map(convert::work_item),
+            retry_after_ms: if work.is_some() {
+                0
+            } else {
+                SUBSCRIBE_POLL.as_millis() as u32
+            },
+        }))
+    }
+
+    async fn complete_work(
+        &self,
+        request: Request<pb::CompleteWorkRequest>,
+    ) -> Result<Response<pb::WorkItemResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let req = request.into_inner();
+        let work_id = convert::id(req.work_id, "work_id")?;
+        let work =
+            round::complete_work(&self.state, robot, work_id, &req.outputs, &req.result_json)
+                .await?;
+        Ok(Response::new(pb::WorkItemResponse {
+            item: Some(convert::work_item(&work)),
+        }))
+    }
+
+    async fn fail_work(
+        &self,
+        request: Request<pb::FailWorkRequest>,
+    ) -> Result<Response<pb::WorkItemResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let req = request.into_inner();
+        let work_id = convert::id(req.work_id, "work_id")?;
+        let work =
+            round::fail_work(&self.state, robot, work_id, &req.reason, req.permanent).await?;
+        Ok(Response::new(pb::WorkItemResponse {
+            item: Some(convert::work_item(&work)),
+        }))
+    }
+
+    async fn submit_labels(
+        &self,
+        request: Request<pb::SubmitLabelsRequest>,
+    ) -> Result<Response<pb::SubmitLabelsResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let req = request.into_inner();
+        let work_id = convert::id(req.work_id, "work_id")?;
+        let labels: Vec<(u32, f32)> = req
+            .labels
+            .iter()
+            .map(|l| (l.frame_index, l.torque))
+            .collect();
+        let work = round::submit_labels(&self.state, robot, work_id, &labels).await?;
+        Ok(Response::new(pb::SubmitLabelsResponse {
+            accepted: labels.len() as u32,
+            item: Some(convert::work_item(&work)),
+        }))
+    }
+
+    async fn upload_artifact(
+        &self,
+        request: Request<Streaming<pb::UploadRequest>>,
+    ) -> Result<Response<pb::UploadResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let outcome =
+            artifacts::receive_upload(&self.state, Uploader::Robot(robot), request.into_inner())
+                .await?;
+        Ok(Response::new(pb::UploadResponse {
+            artifact: Some(convert::artifact_info(&outcome.artifact)),
+            deduplicated: outcome.deduplicated,
+        }))
+    }
+
+    async fn get_upload_status(
+        &self,
+        request: Request<pb::GetUploadStatusRequest>,
+    ) -> Result<Response<pb::GetUploadStatusResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let req = request.into_inner();
+        let kind = convert::artifact_kind(req.kind, false)?;
+        let round_id = convert::id(req.round_id, "round_id")?;
+        let (offset, total, committed) = artifacts::upload_status(
+            &self.state,
+            Uploader::Robot(robot),
+            &req.sha256,
+            kind,
+            round_id,
+        )
+        .await?;
+        Ok(Response::new(pb::GetUploadStatusResponse {
+            committed_offset: offset,
+            total_size: total,
+            committed,
+        }))
+    }
+
+    type DownloadArtifactStream = DownloadStream;
+
+    async fn download_artifact(
+        &self,
+        request: Request<pb::DownloadRequest>,
+    ) -> Result<Response<Self::DownloadArtifactStream>, Status> {
+        let robot = self.robot(&request).await?;
+        let req = request.into_inner();
+        let stream = artifacts::download(
+            &self.state.store,
+            Uploader::Robot(robot),
+            &req.sha256,
+            req.offset,
+        )
+        .await?;
+        Ok(Response::new(stream))
+    }
+
+    async fn get_artifact(
+        &self,
+        request: Request<pb::GetArtifactRequest>,
+    ) -> Result<Response<pb::ArtifactInfo>, Status> {
+        let robot = self.robot(&request).await?;
+        let sha256 = &request.get_ref().sha256;
+        artifacts::check_sha256(sha256)?;
+        let row =
+            artifacts::readable_ref(&self.state.store, Uploader::Robot(robot), sha256).await?;
+        Ok(Response::new(convert::artifact_info(&row)))
+    }
+
+    async fn list_artifacts(
+        &self,
+        request: Request<pb::ListArtifactsRequest>,
+    ) -> Result<Response<pb::ListArtifactsResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let req = request.into_inner();
+        let kind = convert::artifact_kind(req.kind, true)?;
+        let rows = self
+            .state
+            .store
+            .list_artifacts(
+                Some(robot),
+                convert::id(req.round_id, "round_id")?,
+                kind as i32,
+            )
+            .await?;
+        Ok(Response::new(pb::ListArtifactsResponse {
+            artifacts: rows.iter().map(convert::artifact_info).collect(),
+        }))
+    }
+}

@@ -1,0 +1,98 @@
+//! Downloads: chunks read from SQLite one at a time into a bounded channel,
+//! so a slow reader holds at most a few MiB in the server.
+
+use std::pin::Pin;
+
+use futures::Stream;
+use parl_proto::v1::{ArtifactInfo, DownloadResponse, download_response};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Status;
+
+use super::{check_sha256, readable_ref};
+use crate::api::convert::artifact_info;
+use crate::error::{Error, Result};
+use crate::store::{Store, Uploader};
+
+/// The stream a download handler returns.
+pub type DownloadStream = Pin<Box<dyn Stream<Item = Result<DownloadResponse, Status>> + Send>>;
+
+/// Chunks buffered between SQLite and the socket.
+const IN_FLIGHT_CHUNKS: usize = 4;
+
+/// Starts streaming `sha256` from `offset` to `reader`, after the access
+/// check: an info message, then the bytes.
+pub async fn download(
+    store: &Store,
+    reader: Uploader,
+    sha256: &str,
+    offset: u64,
+) -> Result<DownloadStream> {
+    check_sha256(sha256)?;
+    let artifact = readable_ref(store, reader, sha256).await?;
+    let (upload_id, size) = store
+        .find_blob(sha256)
+        .await?
+        .ok_or_else(|| Error::Internal(format!("artifact {sha256} has no blob")))?;
+    if offset > size {
+        return Err(Error::InvalidArgument(format!(
+            "offset {offset} is past the artifact's {size} bytes"
+        )));
+    }
+    let info = artifact_info(&artifact);
+    let (tx, rx) = mpsc::channel(IN_FLIGHT_CHUNKS);
+    let store = store.clone();
+    tokio::spawn(async move {
+        if let Err(error) = send_chunks(&store, upload_id, size, offset, info, &tx).await {
+            let _ = tx.send(Err(error.into())).await;
+        }
+    });
+    Ok(Box::pin(ReceiverStream::new(rx)))
+}
+
+async fn send_chunks(
+    store: &Store,
+    upload_id: i64,
+    size: u64,
+    mut offset: u64,
+    info: ArtifactInfo,
+    tx: &mpsc::Sender<Result<DownloadResponse, Status>>,
+) -> Result<()> {
+    let msg = |m| Ok(DownloadResponse { msg: Some(m) });
+    if tx
+        .send(msg(download_response::Msg::Info(info)))
+        .await
+        .is_err()
+    {
+        return Ok(());
+    }
+    let mut first = true;
+    while offset < size {
+        let chunk = store
+            .read_chunk(upload_id, offset, !first)
+            .await?
+            .ok_or_else(|| Error::Internal(format!("upload {upload_id}: no chunk at {offset}")))?;
+        let skip = offset
+            .checked_sub(chunk.offset)
+            .ok_or_else(|| Error::Internal(format!("upload {upload_id}: gap at {offset}")))?;
+        let mut data = chunk.data;
+        if skip > 0 {
+            data.drain(..skip as usize);
+        }
+        if data.is_empty() {
+            return Err(Error::Internal(format!(
+                "upload {upload_id}: empty chunk at {offset}"
+            )));
+        }
+        offset += data.len() as u64;
+        first = false;
+        if tx
+            .send(msg(download_response::Msg::Chunk(data)))
+            .await
+            .is_err()
+        {
+            return Ok(());
+        }
+    }
+    Ok(())
+}

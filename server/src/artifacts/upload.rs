@@ -1,0 +1,302 @@
+//! Uploads: header, then chunks written to SQLite as they arrive while the
+//! SHA-256 and the kind's validator run over them; at the end size, hash and
+//! content are checked and the artifact committed in one transaction.
+//!
+//! A stream that ends early or carries bad content is refused and its staged
+//! bytes deleted; a stream that *breaks* (transport error) keeps them, so the
+//! robot can ask `GetUploadStatus` for the committed offset and resume.
+
+use futures::{Stream, StreamExt};
+use parl_proto::v1::{ArtifactKind, UploadHeader, UploadRequest, upload_request};
+use sha2::{Digest, Sha256};
+use tonic::Status;
+
+use super::{check_sha256, size_cap};
+use crate::error::{Error, Result};
+use crate::state::{ServerState, UploadKey};
+use crate::store::{ArtifactRow, StagingUpload, Uploader};
+use crate::validate::{ContentValidator, Rules};
+
+/// A committed upload.
+#[derive(Debug)]
+pub struct UploadOutcome {
+    /// The reference stored.
+    pub artifact: ArtifactRow,
+    /// True when the content was already stored.
+    pub deduplicated: bool,
+}
+
+/// Where an unfinished upload stands: (committed offset, total size,
+/// already committed).
+pub async fn upload_status(
+    state: &ServerState,
+    uploader: Uploader,
+    sha256: &str,
+    kind: ArtifactKind,
+    round_id: i64,
+) -> Result<(u64, u64, bool)> {
+    check_sha256(sha256)?;
+    let committed = state
+        .store
+        .has_artifact_ref(uploader, sha256, kind as i32, round_id)
+        .await?;
+    let staging = state
+        .store
+        .find_staging_upload(uploader, sha256, kind as i32, round_id)
+        .await?;
+    Ok(staging.map_or((0, 0, committed), |s| (s.received, s.total_size, committed)))
+}
+
+/// Receives one upload stream. Cancel safety: if the future is dropped
+/// mid-way, the chunks stored so far stay staged and resumable.
+pub async fn receive_upload<S>(
+    state: &ServerState,
+    uploader: Uploader,
+    mut stream: S,
+) -> Result<UploadOutcome>
+where
+    S: Stream<Item = Result<UploadRequest, Status>> + Unpin,
+{
+    let header = match stream.next().await {
+        Some(Ok(UploadRequest {
+            msg: Some(upload_request::Msg::Header(header)),
+        })) => header,
+        Some(Ok(_)) => {
+            return Err(Error::InvalidArgument(
+                "the first upload message must be the header".into(),
+            ));
+        }
+        Some(Err(status)) => return Err(Error::StreamBroken(status.message().to_owned())),
+        None => return Err(Error::InvalidArgument("empty upload stream".into())),
+    };
+    let kind = check_header(state, &header).await?;
+    let round_id = header.round_id as i64;
+    let key = UploadKey {
+        uploader,
+        sha256: header.sha256.clone(),
+        kind: kind as i32,
+        round_id,
+    };
+    let _guard = state.claim_upload(key)?;
+
+    let staging = stage(state, uploader, &header, kind).await?;
+    let rules = Rules {
+        specs: &state.config.model_specs,
+        class_ids: &state.config.class_ids,
+    };
+    let mut validator = ContentValidator::new(kind, header.total_size, rules)
+        .ok_or_else(|| Error::InvalidArgument("artifact kind is unspecified".into()))?;
+    let mut hasher = Sha256::new();
+    replay_staged(state, &staging, &mut hasher, &mut validator).await?;
+
+    let result = receive_chunks(
+        state,
+        &staging,
+        &header,
+        &mut stream,
+        &mut hasher,
+        &mut validator,
+    )
+    .await;
+    let finished = match result {
+        Ok(received) => finish(hasher, validator, &header, received),
+        Err(error @ Error::StreamBroken(_)) => {
+            tracing::info!(upload = staging.id, %error, "upload stream broke; staged bytes kept for resume");
+            return Err(error);
+        }
+        Err(error) => Err(error),
+    };
+    if let Err(error) = finished {
+        state.store.discard_upload(staging.id).await?;
+        tracing::info!(upload = staging.id, %error, "upload refused; staged bytes deleted");
+        return Err(error);
+    }
+    let (artifact, deduplicated) = state
+        .store
+        .commit_upload(
+            staging.id,
+            uploader,
+            &header.sha256,
+            kind as i32,
+            round_id,
+            header.total_size,
+        )
+        .await?;
+    tracing::info!(sha256 = %artifact.sha256, kind = kind.as_str_name(), size = artifact.size, deduplicated, "artifact committed");
+    Ok(UploadOutcome {
+        artifact,
+        deduplicated,
+    })
+}
+
+async fn check_header(state: &ServerState, header: &UploadHeader) -> Result<ArtifactKind> {
+    let kind = ArtifactKind::try_from(header.kind)
+        .ok()
+        .filter(|k| *k != ArtifactKind::Unspecified)
+        .ok_or_else(|| Error::InvalidArgument(format!("unknown artifact kind {}", header.kind)))?;
+    check_sha256(&header.sha256)?;
+    if header.total_size == 0 {
+        return Err(Error::InvalidArgument(
+            "total_size is 0: empty artifacts are not valid".into(),
+        ));
+    }
+    let cap = size_cap(&state.config.size_caps, kind);
+    if header.total_size > cap {
+        return Err(Error::TooLarge {
+            kind: kind.as_str_name(),
+            size: header.total_size,
+            cap,
+        });
+    }
+    if header.offset > header.total_size {
+        return Err(Error::InvalidArgument(format!(
+            "offset {} is past total_size {}",
+            header.offset, header.total_size
+        )));
+    }
+    if header.round_id != 0
+        && state
+            .store
+            .get_round(header.round_id as i64)
+            .await?
+            .is_none()
+    {
+        return Err(Error::NotFound(format!("round {}", header.round_id)));
+    }
+    Ok(kind)
+}
+
+/// A new staging upload for offset 0, or the existing one to resume.
+async fn stage(
+    state: &ServerState,
+    uploader: Uploader,
+    header: &UploadHeader,
+    kind: ArtifactKind,
+) -> Result<StagingUpload> {
+    let round_id = header.round_id as i64;
+    if header.offset == 0 {
+        return state
+            .store
+            .begin_upload(
+                uploader,
+                &header.sha256,
+                kind as i32,
+                round_id,
+                header.total_size,
+            )
+            .await;
+    }
+    let staging = state
+        .store
+        .find_staging_upload(uploader, &header.sha256, kind as i32, round_id)
+        .await?;
+    match staging {
+        Some(s) if s.received == header.offset && s.total_size == header.total_size => Ok(s),
+        Some(s) => Err(Error::FailedPrecondition(format!(
+            "resume offset {} of {} bytes, but the server holds {} of {}: resume from {}",
+            header.offset, header.total_size, s.received, s.total_size, s.received
+        ))),
+        None => Err(Error::FailedPrecondition(format!(
+            "no unfinished upload to resume at offset {}: start at offset 0",
+            header.offset
+        ))),
+    }
+}
+
+/// Runs hash and validator over the bytes a previous stream stored.
+async fn replay_staged(
+    state: &ServerState,
+    staging: &StagingUpload,
+    hasher: &mut Sha256,
+    validator: &mut ContentValidator,
+) -> Result<()> {
+    let mut offset = 0;
+    while offset < staging.received {
+        let chunk = state
+            .store
+            .read_chunk(staging.id, offset, true)
+            .await?
+            .filter(|c| c.offset == offset)
+            .ok_or_else(|| {
+                Error::Internal(format!(
+                    "upload {}: staged chunk missing at {offset}",
+                    staging.id
+                ))
+            })?;
+        hasher.update(&chunk.data);
+        validator.feed(&chunk.data)?;
+        offset += chunk.data.len() as u64;
+    }
+    Ok(())
+}
+
+async fn receive_chunks<S>(
+    state: &ServerState,
+    staging: &StagingUpload,
+    header: &UploadHeader,
+    stream: &mut S,
+    hasher: &mut Sha256,
+    validator: &mut ContentValidator,
+) -> Result<u64>
+where
+    S: Stream<Item = Result<UploadRequest, Status>> + Unpin,
+{
+    let mut offset = staging.received;
+    while let Some(message) = stream.next().await {
+        let chunk = match message {
+            Ok(UploadRequest {
+                msg: Some(upload_request::Msg::Chunk(chunk)),
+            }) => chunk,
+            Ok(_) => {
+                return Err(Error::InvalidArgument(
+                    "only chunks may follow the header".into(),
+                ));
+            }
+            Err(status) => return Err(Error::StreamBroken(status.message().to_owned())),
+        };
+        if chunk.len() > parl_proto::MAX_CHUNK_BYTES {
+            return Err(Error::InvalidArgument(format!(
+                "chunk of {} bytes exceeds {} bytes",
+                chunk.len(),
+                parl_proto::MAX_CHUNK_BYTES
+            )));
+        }
+        if chunk.is_empty() {
+            continue;
+        }
+        let end = offset + chunk.len() as u64;
+        if end > header.total_size {
+            return Err(Error::InvalidArgument(format!(
+                "stream carries more than the declared {} bytes",
+                header.total_size
+            )));
+        }
+        hasher.update(&chunk);
+        validator.feed(&chunk)?;
+        state.store.append_chunk(staging.id, offset, &chunk).await?;
+        offset = end;
+    }
+    Ok(offset)
+}
+
+fn finish(
+    hasher: Sha256,
+    validator: ContentValidator,
+    header: &UploadHeader,
+    received: u64,
+) -> Result<()> {
+    if received != header.total_size {
+        return Err(Error::InvalidArgument(format!(
+            "stream ended after {received} of {} bytes",
+            header.total_size
+        )));
+    }
+    let actual = hex::encode(hasher.finalize());
+    if actual != header.sha256 {
+        return Err(Error::InvalidArgument(format!(
+            "SHA-256 mismatch: content hashes to {actual}, header says {}",
+            header.sha256
+        )));
+    }
+    validator.finish().map_err(Error::InvalidContent)
+}

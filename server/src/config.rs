@@ -1,0 +1,205 @@
+//! Server settings: defaults, then a TOML file, then environment variables,
+//! then command-line flags (later wins).
+
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::validate::{ClassIds, ModelSpecs};
+
+/// Everything `serve` needs.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Address to listen on (`127.0.0.1:50051`); port 0 picks a free port,
+    /// which the server logs and prints on stdout.
+    pub listen: SocketAddr,
+    /// SQLite database file, created if missing (`parl.db`).
+    pub db: PathBuf,
+    /// Shared secret robots present to `Register`. Required, non-empty.
+    pub enrollment_key: String,
+    /// Bearer token of the `Admin` service. Required, non-empty.
+    pub admin_token: String,
+    /// Per-kind upload size caps, bytes.
+    pub size_caps: SizeCaps,
+    /// Class ids a semantic map may hold (default 0..=19 and 255 = ignore).
+    pub class_ids: ClassIds,
+    /// Required tensors per safetensors artifact kind; kinds not listed only
+    /// get the structural safetensors check. Filled from `parl-dat`'s model
+    /// presets by whoever builds the config (see `ModelSpecs`).
+    pub model_specs: ModelSpecs,
+    /// Read connections to SQLite (8); writes go through one connection.
+    pub read_connections: u32,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            db: PathBuf::from("parl.db"),
+            enrollment_key: String::new(),
+            admin_token: String::new(),
+            size_caps: SizeCaps::default(),
+            class_ids: ClassIds::default(),
+            model_specs: ModelSpecs::default(),
+            read_connections: 8,
+        }
+    }
+}
+
+/// Upload size caps in bytes, by class of kind. Past its cap an upload is
+/// RESOURCE_EXHAUSTED.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SizeCaps {
+    /// Safetensors kinds: encoder, head, discriminator, policies (1 GiB).
+    pub model: u64,
+    /// Map bundles and image sets (2 GiB).
+    pub bundle: u64,
+    /// JSON kinds: metrics, dataset stats, label sets (16 MiB).
+    pub json: u64,
+    /// Overrides by kind name (e.g. `metrics = 1024`), as in
+    /// `ArtifactKind::as_str_name` without the `ARTIFACT_KIND_` prefix,
+    /// lowercase.
+    pub by_kind: BTreeMap<String, u64>,
+}
+
+impl Default for SizeCaps {
+    fn default() -> Self {
+        Self {
+            model: 1 << 30,
+            bundle: 2 << 30,
+            json: 16 << 20,
+            by_kind: BTreeMap::new(),
+        }
+    }
+}
+
+/// Command-line flags of `serve` (also read from `PARL_*` environment
+/// variables); each overrides the TOML file.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ServeArgs {
+    /// TOML config file (fields as in `Config`).
+    #[arg(long, env = "PARL_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Address to listen on.
+    #[arg(long, env = "PARL_LISTEN")]
+    pub listen: Option<SocketAddr>,
+    /// SQLite database file.
+    #[arg(long, env = "PARL_DB")]
+    pub db: Option<PathBuf>,
+    /// Enrollment key robots register with.
+    #[arg(long, env = "PARL_ENROLLMENT_KEY", hide_env_values = true)]
+    pub enrollment_key: Option<String>,
+    /// Admin bearer token.
+    #[arg(long, env = "PARL_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: Option<String>,
+}
+
+/// Why a config could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The TOML file could not be read.
+    #[error("reading config {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The TOML file is malformed.
+    #[error("parsing config {path}: {source}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: toml::de::Error,
+    },
+    /// A required setting is missing.
+    #[error("{0} is required (flag, PARL_* env var or config file)")]
+    Missing(&'static str),
+}
+
+impl Config {
+    /// Reads a TOML file over the defaults.
+    pub fn from_toml_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        toml::from_str(&text).map_err(|source| ConfigError::Parse {
+            path: path.to_owned(),
+            source,
+        })
+    }
+
+    /// Defaults, then `args.config`'s file, then env vars and flags.
+    pub fn load(args: &ServeArgs) -> Result<Self, ConfigError> {
+        let mut config = match &args.config {
+            Some(path) => Self::from_toml_file(path)?,
+            None => Self::default(),
+        };
+        if let Some(listen) = args.listen {
+            config.listen = listen;
+        }
+        if let Some(db) = &args.db {
+            config.db = db.clone();
+        }
+        if let Some(key) = &args.enrollment_key {
+            config.enrollment_key = key.clone();
+        }
+        if let Some(token) = &args.admin_token {
+            config.admin_token = token.clone();
+        }
+        config.check()?;
+        Ok(config)
+    }
+
+    /// Rejects configs the server cannot run with.
+    pub fn check(&self) -> Result<(), ConfigError> {
+        if self.enrollment_key.is_empty() {
+            return Err(ConfigError::Missing("enrollment_key"));
+        }
+        if self.admin_token.is_empty() {
+            return Err(ConfigError::Missing("admin_token"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_override_the_file_and_the_file_overrides_defaults() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("parl.toml");
+        std::fs::write(
+            &path,
+            "db = \"from-file.db\"\nenrollment_key = \"file-key\"\nadmin_token = \"file-admin\"\n[size_caps]\njson = 10\n",
+        )
+        .expect("write");
+        let args = ServeArgs {
+            config: Some(path),
+            enrollment_key: Some("flag-key".into()),
+            ..ServeArgs::default()
+        };
+        let config = Config::load(&args).expect("load");
+        assert_eq!(config.db, PathBuf::from("from-file.db"));
+        assert_eq!(config.enrollment_key, "flag-key");
+        assert_eq!(config.admin_token, "file-admin");
+        assert_eq!(config.size_caps.json, 10);
+        assert_eq!(config.size_caps.model, 1 << 30);
+    }
+
+    #[test]
+    fn missing_secrets_are_refused() {
+        assert!(matches!(
+            Config::load(&ServeArgs::default()),
+            Err(ConfigError::Missing("enrollment_key"))
+        ));
+    }
+}

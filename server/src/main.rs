@@ -1,0 +1,37 @@
+//! `parl-server serve`: the PARL cloud.
+
+use clap::{Parser, Subcommand};
+use parl_server::{Config, ServeArgs};
+
+/// PARL cloud server.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Cli {
+    /// Log as JSON lines.
+    #[arg(long, global = true)]
+    log_json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Serve the parl.v1 gRPC services until SIGINT/SIGTERM.
+    Serve(ServeArgs),
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    parl_server::init_tracing(cli.log_json);
+    match cli.command {
+        Command::Serve(args) => {
+            let config = Config::load(&args)?;
+            let listener = tokio::net::TcpListener::bind(config.listen).await?;
+            // On stdout so scripts and tests started with port 0 learn the port.
+            println!("parl-server listening on {}", listener.local_addr()?);
+            parl_server::serve_on(listener, config, parl_server::shutdown_signal()).await?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,136 @@
+//! Starting, joining and moving rounds.
+
+use parl_proto::v1::ArtifactKind;
+
+use super::{RoundConfig, Stage, check_transition, stage_work};
+use crate::auth::RobotId;
+use crate::error::{Error, Result};
+use crate::state::ServerState;
+use crate::store::{RoundRow, TransitionRow};
+
+/// A round with its config parsed, participants and history.
+#[derive(Debug, Clone)]
+pub struct RoundView {
+    /// The row.
+    pub row: RoundRow,
+    /// Its stage.
+    pub stage: Stage,
+    /// Its config.
+    pub config: RoundConfig,
+    /// Robots that joined.
+    pub participants: Vec<i64>,
+    /// Transitions, oldest first.
+    pub history: Vec<TransitionRow>,
+}
+
+/// Loads a round; NOT_FOUND when it does not exist.
+pub async fn round_view(state: &ServerState, round_id: i64) -> Result<RoundView> {
+    let row = state
+        .store
+        .get_round(round_id)
+        .await?
+        .ok_or_else(|| Error::NotFound(format!("round {round_id}")))?;
+    let stage = Stage::from_db(row.stage)
+        .ok_or_else(|| Error::Internal(format!("round {round_id} has stage {}", row.stage)))?;
+    let config: RoundConfig = serde_json::from_str(&row.config_json)
+        .map_err(|e| Error::Internal(format!("round {round_id} config: {e}")))?;
+    let participants = state.store.round_participants(round_id).await?;
+    let history = state.store.round_history(round_id).await?;
+    Ok(RoundView {
+        row,
+        stage,
+        config,
+        participants,
+        history,
+    })
+}
+
+/// Creates a round in OPEN.
+pub async fn start_round(state: &ServerState, config: RoundConfig) -> Result<RoundView> {
+    let json = serde_json::to_string(&config).map_err(|e| Error::Internal(e.to_string()))?;
+    let row = state.store.insert_round(Stage::Open.to_db(), &json).await?;
+    tracing::info!(round = row.id, "round started");
+    round_view(state, row.id).await
+}
+
+/// Adds a robot to an OPEN round (joining twice is a no-op).
+pub async fn join_round(state: &ServerState, robot: RobotId, round_id: i64) -> Result<RoundView> {
+    let view = round_view(state, round_id).await?;
+    if !state
+        .store
+        .join_round(round_id, robot, Stage::Open.to_db())
+        .await?
+    {
+        return Err(Error::FailedPrecondition(format!(
+            "round {round_id} is {}, not OPEN: it can no longer be joined",
+            view.stage.to_proto().as_str_name()
+        )));
+    }
+    tracing::info!(round = round_id, robot = robot.0, "robot joined round");
+    round_view(state, round_id).await
+}
+
+/// Moves a round to `to` if legal, queueing the new stage's robot work.
+pub async fn advance_round(
+    state: &ServerState,
+    round_id: i64,
+    to: Stage,
+    reason: &str,
+) -> Result<RoundView> {
+    let view = round_view(state, round_id).await?;
+    check_transition(view.stage, to)?;
+    if view.stage == Stage::Open
+        && to != Stage::Failed
+        && (view.participants.len() as u32) < view.config.min_robots
+    {
+        return Err(Error::FailedPrecondition(format!(
+            "round {round_id} has {} of the {} robots it needs to leave OPEN",
+            view.participants.len(),
+            view.config.min_robots
+        )));
+    }
+    if to == Stage::Failed && reason.trim().is_empty() {
+        return Err(Error::InvalidArgument(
+            "failing a round needs a reason".into(),
+        ));
+    }
+    let shared_kind = match to {
+        Stage::GeneratorTraining => Some(ArtifactKind::SharedEncoder),
+        Stage::FineTuning => Some(ArtifactKind::AssistedPolicy),
+        _ => None,
+    };
+    let shared_input = match shared_kind {
+        Some(kind) => state
+            .store
+            .latest_cloud_artifact(kind as i32, round_id)
+            .await?
+            .map(|a| a.sha256),
+        None => None,
+    };
+    let work = stage_work(
+        to,
+        &view.config,
+        &view.participants,
+        shared_input.as_deref(),
+    );
+    let failure_reason = if to == Stage::Failed { reason } else { "" };
+    let moved = state
+        .store
+        .transition_round(
+            round_id,
+            view.stage.to_db(),
+            to.to_db(),
+            reason,
+            failure_reason,
+            &work,
+        )
+        .await?;
+    if !moved {
+        return Err(Error::FailedPrecondition(format!(
+            "round {round_id} moved concurrently; read it again"
+        )));
+    }
+    tracing::info!(round = round_id, from = ?view.stage, to = ?to, work_items = work.len(), "round transition");
+    state.work_changed.notify_waiters();
+    round_view(state, round_id).await
+}

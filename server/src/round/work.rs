@@ -1,0 +1,208 @@
+//! Round config (defaults filled in) and the robot work a stage queues when a
+//! round enters it.
+
+use parl_proto::v1::{self as pb, WorkKind};
+use serde::{Deserialize, Serialize};
+
+use super::Stage;
+use crate::store::NewWorkItem;
+
+/// How a round runs; stored as JSON with the round. See `parl.v1.RoundConfig`
+/// for each field's meaning and default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoundConfig {
+    /// Federated generator sub-rounds.
+    pub generator_sub_rounds: u32,
+    /// Local generator epochs per sub-round.
+    pub generator_local_epochs: u32,
+    /// Instances inserted per map, k.
+    pub instances_per_map: u32,
+    /// Discriminator filter threshold, [0, 1].
+    pub filter_threshold: f32,
+    /// Labeller disagreement bound, torque units.
+    pub aggregation_bound: f32,
+    /// Lease length, seconds.
+    pub lease_seconds: u32,
+    /// Model preset name.
+    pub model_preset: String,
+    /// Image height, pixels.
+    pub image_height: u32,
+    /// Image width, pixels.
+    pub image_width: u32,
+    /// Participants needed to leave OPEN.
+    pub min_robots: u32,
+    /// Fine-tuning epochs.
+    pub fine_tune_epochs: u32,
+    /// Leases per work item before it fails.
+    pub max_attempts: u32,
+}
+
+impl Default for RoundConfig {
+    fn default() -> Self {
+        Self {
+            generator_sub_rounds: 3,
+            generator_local_epochs: 1,
+            instances_per_map: 2,
+            filter_threshold: 0.5,
+            aggregation_bound: 0.1,
+            lease_seconds: 300,
+            model_preset: "tiny".into(),
+            image_height: 64,
+            image_width: 128,
+            min_robots: 1,
+            fine_tune_epochs: 2,
+            max_attempts: 5,
+        }
+    }
+}
+
+fn or<T: PartialEq + Default>(value: T, default: T) -> T {
+    if value == T::default() {
+        default
+    } else {
+        value
+    }
+}
+
+impl RoundConfig {
+    /// The proto config with zero fields replaced by defaults; out-of-range
+    /// values are refused.
+    pub fn from_proto(config: &pb::RoundConfig) -> Result<Self, String> {
+        let d = Self::default();
+        let config = Self {
+            generator_sub_rounds: or(config.generator_sub_rounds, d.generator_sub_rounds),
+            generator_local_epochs: or(config.generator_local_epochs, d.generator_local_epochs),
+            instances_per_map: or(config.instances_per_map, d.instances_per_map),
+            filter_threshold: or(config.filter_threshold, d.filter_threshold),
+            aggregation_bound: or(config.aggregation_bound, d.aggregation_bound),
+            lease_seconds: or(config.lease_seconds, d.lease_seconds),
+            model_preset: or(config.model_preset.clone(), d.model_preset),
+            image_height: or(config.image_height, d.image_height),
+            image_width: or(config.image_width, d.image_width),
+            min_robots: or(config.min_robots, d.min_robots),
+            fine_tune_epochs: or(config.fine_tune_epochs, d.fine_tune_epochs),
+            max_attempts: or(config.max_attempts, d.max_attempts),
+        };
+        if !(0.0..=1.0).contains(&config.filter_threshold) {
+            return Err(format!(
+                "filter_threshold {} is outside [0, 1]",
+                config.filter_threshold
+            ));
+        }
+        if !(config.aggregation_bound > 0.0 && config.aggregation_bound <= 1.0) {
+            return Err(format!(
+                "aggregation_bound {} is outside (0, 1]",
+                config.aggregation_bound
+            ));
+        }
+        if config.image_height % 16 != 0 || config.image_width % 16 != 0 {
+            return Err(format!(
+                "resolution {}x{} must be a multiple of 16 in both dimensions (generator down-sampling)",
+                config.image_height, config.image_width
+            ));
+        }
+        Ok(config)
+    }
+
+    /// The proto config.
+    pub fn to_proto(&self) -> pb::RoundConfig {
+        pb::RoundConfig {
+            generator_sub_rounds: self.generator_sub_rounds,
+            generator_local_epochs: self.generator_local_epochs,
+            instances_per_map: self.instances_per_map,
+            filter_threshold: self.filter_threshold,
+            aggregation_bound: self.aggregation_bound,
+            lease_seconds: self.lease_seconds,
+            model_preset: self.model_preset.clone(),
+            image_height: self.image_height,
+            image_width: self.image_width,
+            min_robots: self.min_robots,
+            fine_tune_epochs: self.fine_tune_epochs,
+            max_attempts: self.max_attempts,
+        }
+    }
+
+    /// Lease length, milliseconds.
+    pub fn lease_ms(&self) -> i64 {
+        i64::from(self.lease_seconds) * 1000
+    }
+}
+
+/// The work items robots get when a round enters `stage`: one per
+/// participant for the robot-side stages (sub-round 0 of generator training,
+/// uploads, fine-tuning); none for cloud-side stages. Labelling tasks are
+/// queued by the labelling farm with their image sets, not here.
+///
+/// `shared_input`: the artifact the stage's work reads (the shared encoder
+/// for generator training, the assisted policy for fine-tuning), if published.
+pub fn stage_work(
+    stage: Stage,
+    config: &RoundConfig,
+    participants: &[i64],
+    shared_input: Option<&str>,
+) -> Vec<NewWorkItem> {
+    let kind = match stage {
+        Stage::GeneratorTraining => WorkKind::TrainGenerator,
+        Stage::Uploads => WorkKind::UploadArtifacts,
+        Stage::FineTuning => WorkKind::FineTune,
+        Stage::Open
+        | Stage::Augmenting
+        | Stage::Labelling
+        | Stage::PolicyTraining
+        | Stage::Closed
+        | Stage::Failed => return Vec::new(),
+    };
+    participants
+        .iter()
+        .map(|&robot| NewWorkItem {
+            stage,
+            kind,
+            robot_id: Some(robot),
+            sub_round: 0,
+            inputs: shared_input.map(str::to_owned).into_iter().collect(),
+            params_json: "{}".into(),
+            max_attempts: config.max_attempts,
+            lease_ms: config.lease_ms(),
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zero_fields_take_defaults_and_bad_values_are_refused() {
+        let config = RoundConfig::from_proto(&pb::RoundConfig {
+            lease_seconds: 7,
+            ..Default::default()
+        })
+        .expect("ok");
+        assert_eq!(config.lease_seconds, 7);
+        assert_eq!(config.generator_sub_rounds, 3);
+        assert!(
+            RoundConfig::from_proto(&pb::RoundConfig {
+                filter_threshold: 2.0,
+                ..Default::default()
+            })
+            .is_err()
+        );
+        assert!(
+            RoundConfig::from_proto(&pb::RoundConfig {
+                image_height: 50,
+                ..Default::default()
+            })
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn robot_stages_queue_one_item_per_participant() {
+        let config = RoundConfig::default();
+        let items = stage_work(Stage::GeneratorTraining, &config, &[1, 2], Some("abc"));
+        assert_eq!(items.len(), 2);
+        assert_eq!(items[1].robot_id, Some(2));
+        assert_eq!(items[0].inputs, vec!["abc".to_owned()]);
+        assert!(stage_work(Stage::Augmenting, &config, &[1, 2], None).is_empty());
+    }
+}

@@ -1,0 +1,383 @@
+//! Uploads, chunks, blobs and artifact references.
+//!
+//! An upload is staged chunk by chunk (each chunk its own small transaction,
+//! so the committed offset is always durable); a commit turns it into a blob
+//! plus a reference in one transaction, or, when the content is already
+//! stored, drops the staged bytes and adds only the reference.
+
+use sqlx::Row;
+
+use super::{Store, now_s};
+use crate::auth::RobotId;
+use crate::error::{Error, Result};
+
+/// Who uploads: a robot, or the cloud/an operator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Uploader {
+    /// A registered robot.
+    Robot(RobotId),
+    /// The cloud or an operator (stored as NULL robot).
+    Cloud,
+}
+
+impl Uploader {
+    fn robot_id(self) -> Option<i64> {
+        match self {
+            Self::Robot(id) => Some(id.0),
+            Self::Cloud => None,
+        }
+    }
+}
+
+/// An unfinished upload.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StagingUpload {
+    /// Row id.
+    pub id: i64,
+    /// Declared total size, bytes.
+    pub total_size: u64,
+    /// Bytes durably stored.
+    pub received: u64,
+}
+
+/// A visible artifact reference.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ArtifactRow {
+    /// Content hash, lowercase hex.
+    pub sha256: String,
+    /// `ArtifactKind` value.
+    pub kind: i32,
+    /// Size, bytes.
+    pub size: u64,
+    /// Round, 0 for none.
+    pub round_id: i64,
+    /// Uploading robot, `None` for the cloud.
+    pub robot_id: Option<i64>,
+    /// Commit time, Unix seconds.
+    pub created_at: i64,
+}
+
+/// A stored chunk.
+#[derive(Debug)]
+pub struct ChunkRow {
+    /// Byte offset of its first byte.
+    pub offset: u64,
+    /// Its bytes.
+    pub data: Vec<u8>,
+}
+
+fn artifact_row(row: &sqlx::sqlite::SqliteRow) -> ArtifactRow {
+    ArtifactRow {
+        sha256: row.get("sha256"),
+        kind: row.get("kind"),
+        size: row.get::<i64, _>("size") as u64,
+        round_id: row.get("round_id"),
+        robot_id: row.get("robot_id"),
+        created_at: row.get("created_at"),
+    }
+}
+
+const ARTIFACT_COLUMNS: &str = "a.sha256, a.kind, b.size, a.round_id, a.robot_id, a.created_at";
+
+impl Store {
+    /// The uploader's unfinished upload of this content, kind and round.
+    pub async fn find_staging_upload(
+        &self,
+        uploader: Uploader,
+        sha256: &str,
+        kind: i32,
+        round_id: i64,
+    ) -> Result<Option<StagingUpload>> {
+        let row = sqlx::query(
+            r#"SELECT id, total_size, received FROM uploads
+               WHERE ifnull(robot_id, 0) = ifnull(?, 0) AND sha256 = ? AND kind = ? AND round_id = ?
+                 AND state = 'staging'"#,
+        )
+        .bind(uploader.robot_id())
+        .bind(sha256)
+        .bind(kind)
+        .bind(round_id)
+        .fetch_optional(&self.writer)
+        .await?;
+        Ok(row.map(|row| StagingUpload {
+            id: row.get("id"),
+            total_size: row.get::<i64, _>("total_size") as u64,
+            received: row.get::<i64, _>("received") as u64,
+        }))
+    }
+
+    /// Starts a new staging upload, dropping any unfinished one of the same key.
+    pub async fn begin_upload(
+        &self,
+        uploader: Uploader,
+        sha256: &str,
+        kind: i32,
+        round_id: i64,
+        total_size: u64,
+    ) -> Result<StagingUpload> {
+        let mut tx = self.writer.begin().await?;
+        sqlx::query(
+            r#"DELETE FROM uploads
+               WHERE ifnull(robot_id, 0) = ifnull(?, 0) AND sha256 = ? AND kind = ? AND round_id = ?
+                 AND state = 'staging'"#,
+        )
+        .bind(uploader.robot_id())
+        .bind(sha256)
+        .bind(kind)
+        .bind(round_id)
+        .execute(&mut *tx)
+        .await?;
+        let now = now_s();
+        let id: i64 = sqlx::query_scalar(
+            r#"INSERT INTO uploads (robot_id, kind, round_id, sha256, total_size, received, state, created_at, updated_at)
+               VALUES (?, ?, ?, ?, ?, 0, 'staging', ?, ?) RETURNING id"#,
+        )
+        .bind(uploader.robot_id())
+        .bind(kind)
+        .bind(round_id)
+        .bind(sha256)
+        .bind(total_size as i64)
+        .bind(now)
+        .bind(now)
+        .fetch_one(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(StagingUpload {
+            id,
+            total_size,
+            received: 0,
+        })
+    }
+
+    /// Durably appends a chunk at `offset` (which must be the upload's
+    /// received count) and advances it.
+    pub async fn append_chunk(&self, upload_id: i64, offset: u64, data: &[u8]) -> Result<()> {
+        let mut tx = self.writer.begin().await?;
+        sqlx::query(r#"INSERT INTO upload_chunks (upload_id, byte_offset, data) VALUES (?, ?, ?)"#)
+            .bind(upload_id)
+            .bind(offset as i64)
+            .bind(data)
+            .execute(&mut *tx)
+            .await?;
+        let updated = sqlx::query(
+            r#"UPDATE uploads SET received = received + ?, updated_at = ?
+               WHERE id = ? AND state = 'staging' AND received = ?"#,
+        )
+        .bind(data.len() as i64)
+        .bind(now_s())
+        .bind(upload_id)
+        .bind(offset as i64)
+        .execute(&mut *tx)
+        .await?;
+        if updated.rows_affected() != 1 {
+            return Err(Error::Internal(format!(
+                "upload {upload_id} moved under us at offset {offset}"
+            )));
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Deletes a staging upload and its chunks.
+    pub async fn discard_upload(&self, upload_id: i64) -> Result<()> {
+        sqlx::query(r#"DELETE FROM uploads WHERE id = ? AND state = 'staging'"#)
+            .bind(upload_id)
+            .execute(&self.writer)
+            .await?;
+        Ok(())
+    }
+
+    /// Commits a fully received, validated upload in one transaction.
+    /// Returns the reference and whether the content was already stored.
+    pub async fn commit_upload(
+        &self,
+        upload_id: i64,
+        uploader: Uploader,
+        sha256: &str,
+        kind: i32,
+        round_id: i64,
+        size: u64,
+    ) -> Result<(ArtifactRow, bool)> {
+        let mut tx = self.writer.begin().await?;
+        let now = now_s();
+        let existing: Option<i64> =
+            sqlx::query_scalar(r#"SELECT size FROM blobs WHERE sha256 = ?"#)
+                .bind(sha256)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let deduplicated = existing.is_some();
+        if deduplicated {
+            sqlx::query(r#"DELETE FROM uploads WHERE id = ?"#)
+                .bind(upload_id)
+                .execute(&mut *tx)
+                .await?;
+        } else {
+            sqlx::query(r#"UPDATE uploads SET state = 'committed', updated_at = ? WHERE id = ? AND state = 'staging'"#)
+                .bind(now)
+                .bind(upload_id)
+                .execute(&mut *tx)
+                .await?;
+            sqlx::query(
+                r#"INSERT INTO blobs (sha256, size, upload_id, created_at) VALUES (?, ?, ?, ?)"#,
+            )
+            .bind(sha256)
+            .bind(size as i64)
+            .bind(upload_id)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        }
+        sqlx::query(
+            r#"INSERT INTO artifacts (sha256, kind, round_id, robot_id, created_at) VALUES (?, ?, ?, ?, ?)
+               ON CONFLICT DO NOTHING"#,
+        )
+        .bind(sha256)
+        .bind(kind)
+        .bind(round_id)
+        .bind(uploader.robot_id())
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        let row = sqlx::query(&format!(
+            r#"SELECT {ARTIFACT_COLUMNS} FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
+               WHERE a.sha256 = ? AND a.kind = ? AND a.round_id = ? AND ifnull(a.robot_id, 0) = ifnull(?, 0)"#
+        ))
+        .bind(sha256)
+        .bind(kind)
+        .bind(round_id)
+        .bind(uploader.robot_id())
+        .fetch_one(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok((artifact_row(&row), deduplicated))
+    }
+
+    /// Whether the uploader already holds this exact reference.
+    pub async fn has_artifact_ref(
+        &self,
+        uploader: Uploader,
+        sha256: &str,
+        kind: i32,
+        round_id: i64,
+    ) -> Result<bool> {
+        let found: Option<i64> = sqlx::query_scalar(
+            r#"SELECT 1 FROM artifacts WHERE sha256 = ? AND kind = ? AND round_id = ? AND ifnull(robot_id, 0) = ifnull(?, 0)"#,
+        )
+        .bind(sha256)
+        .bind(kind)
+        .bind(round_id)
+        .bind(uploader.robot_id())
+        .fetch_optional(&self.reader)
+        .await?;
+        Ok(found.is_some())
+    }
+
+    /// The chunk holding byte `offset` of an upload, or the first chunk at or
+    /// after it (`at_or_after`).
+    pub async fn read_chunk(
+        &self,
+        upload_id: i64,
+        offset: u64,
+        at_or_after: bool,
+    ) -> Result<Option<ChunkRow>> {
+        let sql = if at_or_after {
+            r#"SELECT byte_offset, data FROM upload_chunks WHERE upload_id = ? AND byte_offset >= ?
+               ORDER BY byte_offset LIMIT 1"#
+        } else {
+            r#"SELECT byte_offset, data FROM upload_chunks WHERE upload_id = ? AND byte_offset <= ?
+               ORDER BY byte_offset DESC LIMIT 1"#
+        };
+        let row = sqlx::query(sql)
+            .bind(upload_id)
+            .bind(offset as i64)
+            .fetch_optional(&self.reader)
+            .await?;
+        Ok(row.map(|row| ChunkRow {
+            offset: row.get::<i64, _>("byte_offset") as u64,
+            data: row.get("data"),
+        }))
+    }
+
+    /// The committed upload holding a blob, and its size.
+    pub async fn find_blob(&self, sha256: &str) -> Result<Option<(i64, u64)>> {
+        let row = sqlx::query(r#"SELECT upload_id, size FROM blobs WHERE sha256 = ?"#)
+            .bind(sha256)
+            .fetch_optional(&self.reader)
+            .await?;
+        Ok(row.map(|row| (row.get("upload_id"), row.get::<i64, _>("size") as u64)))
+    }
+
+    /// References to some content, the robot's own first, then the cloud's.
+    pub async fn artifact_refs(&self, sha256: &str) -> Result<Vec<ArtifactRow>> {
+        let rows = sqlx::query(&format!(
+            r#"SELECT {ARTIFACT_COLUMNS} FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
+               WHERE a.sha256 = ? ORDER BY a.id"#
+        ))
+        .bind(sha256)
+        .fetch_all(&self.reader)
+        .await?;
+        Ok(rows.iter().map(artifact_row).collect())
+    }
+
+    /// Whether a work item that reads `sha256` is leased to `robot` now.
+    pub async fn is_input_of_lease(
+        &self,
+        robot: RobotId,
+        sha256: &str,
+        now_ms: i64,
+    ) -> Result<bool> {
+        let found: Option<i64> = sqlx::query_scalar(
+            r#"SELECT 1 FROM work_inputs i JOIN work_items w ON w.id = i.work_id
+               WHERE i.sha256 = ? AND w.state = 'leased' AND w.lease_owner = ? AND w.lease_expires_at >= ?
+               LIMIT 1"#,
+        )
+        .bind(sha256)
+        .bind(robot.0)
+        .bind(now_ms)
+        .fetch_optional(&self.reader)
+        .await?;
+        Ok(found.is_some())
+    }
+
+    /// Artifact references, filtered; `robot` = `Some` limits to its own.
+    pub async fn list_artifacts(
+        &self,
+        robot: Option<RobotId>,
+        round_id: i64,
+        kind: i32,
+    ) -> Result<Vec<ArtifactRow>> {
+        let rows = sqlx::query(&format!(
+            r#"SELECT {ARTIFACT_COLUMNS} FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
+               WHERE (? IS NULL OR a.robot_id = ?) AND (? = 0 OR a.round_id = ?) AND (? = 0 OR a.kind = ?)
+               ORDER BY a.id"#
+        ))
+        .bind(robot.map(|r| r.0))
+        .bind(robot.map(|r| r.0))
+        .bind(round_id)
+        .bind(round_id)
+        .bind(kind)
+        .bind(kind)
+        .fetch_all(&self.reader)
+        .await?;
+        Ok(rows.iter().map(artifact_row).collect())
+    }
+
+    /// The newest cloud-made artifact of a kind, preferring the round's own.
+    pub async fn latest_cloud_artifact(
+        &self,
+        kind: i32,
+        round_id: i64,
+    ) -> Result<Option<ArtifactRow>> {
+        let row = sqlx::query(&format!(
+            r#"SELECT {ARTIFACT_COLUMNS} FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
+               WHERE a.robot_id IS NULL AND a.kind = ? AND (a.round_id = ? OR a.round_id = 0)
+               ORDER BY (a.round_id = ?) DESC, a.id DESC LIMIT 1"#
+        ))
+        .bind(kind)
+        .bind(round_id)
+        .bind(round_id)
+        .fetch_optional(&self.reader)
+        .await?;
+        Ok(row.as_ref().map(artifact_row))
+    }
+}

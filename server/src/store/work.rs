@@ -1,0 +1,289 @@
+//! Work items and their leases, coordinated in the database (row leases, not
+//! in-memory locks) so a restart or a second replica never hands one item
+//! to two robots at once.
+
+use sqlx::sqlite::SqliteRow;
+use sqlx::{Row, Sqlite, Transaction};
+
+use super::{Store, now_ms, now_s};
+use crate::auth::RobotId;
+use crate::error::{Error, Result};
+use crate::round::Stage;
+
+/// A work item to queue.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewWorkItem {
+    /// Stage it belongs to: offered only while the round is in it.
+    pub stage: Stage,
+    /// `WorkKind`.
+    pub kind: parl_proto::v1::WorkKind,
+    /// Addressee; `None` = any participant.
+    pub robot_id: Option<i64>,
+    /// Generator sub-round.
+    pub sub_round: u32,
+    /// Artifacts read (lowercase hex SHA-256).
+    pub inputs: Vec<String>,
+    /// Parameters, JSON object.
+    pub params_json: String,
+    /// Leases before it fails.
+    pub max_attempts: u32,
+    /// Lease length, milliseconds.
+    pub lease_ms: i64,
+}
+
+/// A stored work item.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WorkRow {
+    /// Id.
+    pub id: i64,
+    /// Round.
+    pub round_id: i64,
+    /// `WorkKind` value.
+    pub kind: i32,
+    /// Addressee.
+    pub robot_id: Option<i64>,
+    /// Sub-round.
+    pub sub_round: i64,
+    /// Inputs, JSON array of SHA-256.
+    pub inputs_json: String,
+    /// Parameters JSON.
+    pub params_json: String,
+    /// 'pending' | 'leased' | 'done' | 'failed'.
+    pub state: String,
+    /// Lease holder.
+    pub lease_owner: Option<i64>,
+    /// Lease end, Unix ms.
+    pub lease_expires_at: Option<i64>,
+    /// Leases so far.
+    pub attempts: i64,
+}
+
+const WORK_COLUMNS: &str = "id, round_id, kind, robot_id, sub_round, inputs_json, params_json, state, lease_owner, lease_expires_at, attempts";
+
+fn work_row(row: &SqliteRow) -> WorkRow {
+    WorkRow {
+        id: row.get("id"),
+        round_id: row.get("round_id"),
+        kind: row.get("kind"),
+        robot_id: row.get("robot_id"),
+        sub_round: row.get("sub_round"),
+        inputs_json: row.get("inputs_json"),
+        params_json: row.get("params_json"),
+        state: row.get("state"),
+        lease_owner: row.get("lease_owner"),
+        lease_expires_at: row.get("lease_expires_at"),
+        attempts: row.get("attempts"),
+    }
+}
+
+/// Inserts items (and their input rows) inside a caller's transaction.
+pub(super) async fn insert_work_items(
+    tx: &mut Transaction<'_, Sqlite>,
+    round_id: i64,
+    items: &[NewWorkItem],
+) -> Result<Vec<i64>> {
+    let now = now_s();
+    let mut ids = Vec::with_capacity(items.len());
+    for item in items {
+        let inputs_json =
+            serde_json::to_string(&item.inputs).map_err(|e| Error::Internal(e.to_string()))?;
+        let id: i64 = sqlx::query_scalar(
+            r#"INSERT INTO work_items (round_id, stage, kind, robot_id, sub_round, inputs_json, params_json, state,
+                                       max_attempts, lease_ms, created_at, updated_at)
+               VALUES (?, ?, ?, ?, ?, ?, ?, 'pending', ?, ?, ?, ?) RETURNING id"#,
+        )
+        .bind(round_id)
+        .bind(item.stage.to_db())
+        .bind(item.kind as i32)
+        .bind(item.robot_id)
+        .bind(item.sub_round)
+        .bind(inputs_json)
+        .bind(&item.params_json)
+        .bind(item.max_attempts)
+        .bind(item.lease_ms)
+        .bind(now)
+        .bind(now)
+        .fetch_one(&mut **tx)
+        .await?;
+        for sha in &item.inputs {
+            sqlx::query(
+                r#"INSERT INTO work_inputs (work_id, sha256) VALUES (?, ?) ON CONFLICT DO NOTHING"#,
+            )
+            .bind(id)
+            .bind(sha)
+            .execute(&mut **tx)
+            .await?;
+        }
+        ids.push(id);
+    }
+    Ok(ids)
+}
+
+impl Store {
+    /// Queues one work item.
+    pub async fn insert_work_item(&self, round_id: i64, item: &NewWorkItem) -> Result<WorkRow> {
+        let mut tx = self.writer.begin().await?;
+        let ids = insert_work_items(&mut tx, round_id, std::slice::from_ref(item)).await?;
+        tx.commit().await?;
+        let id = ids
+            .first()
+            .copied()
+            .ok_or_else(|| Error::Internal("no work item id".into()))?;
+        self.get_work(id)
+            .await?
+            .ok_or_else(|| Error::Internal(format!("work item {id} vanished")))
+    }
+
+    /// A work item by id.
+    pub async fn get_work(&self, id: i64) -> Result<Option<WorkRow>> {
+        let row = sqlx::query(&format!(
+            "SELECT {WORK_COLUMNS} FROM work_items WHERE id = ?"
+        ))
+        .bind(id)
+        .fetch_optional(&self.writer)
+        .await?;
+        Ok(row.as_ref().map(work_row))
+    }
+
+    /// A round's items, oldest first.
+    pub async fn list_work(&self, round_id: i64) -> Result<Vec<WorkRow>> {
+        let rows = sqlx::query(&format!(
+            "SELECT {WORK_COLUMNS} FROM work_items WHERE round_id = ? ORDER BY id"
+        ))
+        .bind(round_id)
+        .fetch_all(&self.reader)
+        .await?;
+        Ok(rows.iter().map(work_row).collect())
+    }
+
+    /// Leases the oldest item the robot may take now: pending, or leased with
+    /// an expired lease, of the stage its round is in, addressed to the robot
+    /// or to any participant. Items whose expired lease was their last
+    /// attempt are failed first.
+    pub async fn lease_next_work(&self, robot: RobotId, round_id: i64) -> Result<Option<WorkRow>> {
+        let now = now_ms();
+        let mut tx = self.writer.begin().await?;
+        sqlx::query(
+            r#"UPDATE work_items SET state = 'failed', failure_reason = 'lease expired on the last attempt', updated_at = ?1
+               WHERE state = 'leased' AND lease_expires_at < ?2 AND attempts >= max_attempts"#,
+        )
+        .bind(now / 1000)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        let row = sqlx::query(&format!(
+            r#"UPDATE work_items
+               SET state = 'leased', lease_owner = ?1, lease_expires_at = ?2 + lease_ms, attempts = attempts + 1,
+                   updated_at = ?3
+               WHERE id = (
+                   SELECT w.id FROM work_items w
+                   JOIN rounds r ON r.id = w.round_id
+                   JOIN round_participants p ON p.round_id = w.round_id AND p.robot_id = ?1
+                   WHERE w.stage = r.stage
+                     AND (w.robot_id IS NULL OR w.robot_id = ?1)
+                     AND (?4 = 0 OR w.round_id = ?4)
+                     AND (w.state = 'pending' OR (w.state = 'leased' AND w.lease_expires_at < ?2))
+                   ORDER BY w.id LIMIT 1)
+               RETURNING {WORK_COLUMNS}"#
+        ))
+        .bind(robot.0)
+        .bind(now)
+        .bind(now / 1000)
+        .bind(round_id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        tx.commit().await?;
+        Ok(row.as_ref().map(work_row))
+    }
+
+    /// Marks an item the robot holds as done with its outputs; false when
+    /// the robot does not hold its lease (expired and re-leased, or never).
+    pub async fn complete_work(
+        &self,
+        robot: RobotId,
+        id: i64,
+        outputs_json: &str,
+        result_json: &str,
+    ) -> Result<bool> {
+        let done = sqlx::query(
+            r#"UPDATE work_items SET state = 'done', outputs_json = ?, result_json = ?, updated_at = ?
+               WHERE id = ? AND state = 'leased' AND lease_owner = ?"#,
+        )
+        .bind(outputs_json)
+        .bind(result_json)
+        .bind(now_s())
+        .bind(id)
+        .bind(robot.0)
+        .execute(&self.writer)
+        .await?;
+        Ok(done.rows_affected() == 1)
+    }
+
+    /// Gives an item back: pending again, or failed when `permanent` or out
+    /// of attempts; false when the robot does not hold its lease.
+    pub async fn fail_work(
+        &self,
+        robot: RobotId,
+        id: i64,
+        reason: &str,
+        permanent: bool,
+    ) -> Result<bool> {
+        let failed = sqlx::query(
+            r#"UPDATE work_items
+               SET state = CASE WHEN ? OR attempts >= max_attempts THEN 'failed' ELSE 'pending' END,
+                   failure_reason = ?, lease_owner = NULL, lease_expires_at = NULL, updated_at = ?
+               WHERE id = ? AND state = 'leased' AND lease_owner = ?"#,
+        )
+        .bind(permanent)
+        .bind(reason)
+        .bind(now_s())
+        .bind(id)
+        .bind(robot.0)
+        .execute(&self.writer)
+        .await?;
+        Ok(failed.rows_affected() == 1)
+    }
+
+    /// Stores a labelling task's answers with provenance and completes the
+    /// task, in one transaction; false when the robot does not hold its lease.
+    pub async fn submit_labels(
+        &self,
+        robot: RobotId,
+        work: &WorkRow,
+        image_set: &str,
+        labels: &[(u32, f32)],
+    ) -> Result<bool> {
+        let mut tx = self.writer.begin().await?;
+        let now = now_s();
+        let done = sqlx::query(
+            r#"UPDATE work_items SET state = 'done', result_json = ?, updated_at = ?
+               WHERE id = ? AND state = 'leased' AND lease_owner = ?"#,
+        )
+        .bind(format!(r#"{{"labels": {}}}"#, labels.len()))
+        .bind(now)
+        .bind(work.id)
+        .bind(robot.0)
+        .execute(&mut *tx)
+        .await?;
+        if done.rows_affected() != 1 {
+            return Ok(false);
+        }
+        for (frame, torque) in labels {
+            sqlx::query(
+                r#"INSERT INTO labels (work_id, round_id, robot_id, image_set, frame_index, torque, created_at)
+                   VALUES (?, ?, ?, ?, ?, ?, ?)"#,
+            )
+            .bind(work.id)
+            .bind(work.round_id)
+            .bind(robot.0)
+            .bind(image_set)
+            .bind(frame)
+            .bind(f64::from(*torque))
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(true)
+    }
+}

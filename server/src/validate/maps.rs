@@ -1,0 +1,318 @@
+//! Map bundles and image sets: PNG members decoded and checked one at a time
+//! (see `parl_proto::bundle` for the container).
+//!
+//! Semantic maps are 8-bit grey PNGs of class ids; instance maps are 16-bit
+//! grey PNGs in Cityscapes encoding (`class_id * 1000 + k` on thing pixels,
+//! below 1000 elsewhere), and a thing pixel's class must be the semantic
+//! map's class at that pixel; generated images are 8-bit RGB PNGs. Every
+//! member has the index's height and width.
+
+use std::io::Cursor;
+
+use image::{DynamicImage, GrayImage, ImageFormat, ImageReader, Limits};
+use parl_proto::bundle::{BundleIndex, BundleSplitter, Layer, Member};
+use serde::Deserialize;
+
+use super::ValidationError;
+
+/// The class ids a semantic map may hold.
+///
+/// Default: Cityscapes train ids 0–18, the world's extra id 19 (lane
+/// marking, see `parl-sim`'s class table) and 255 (ignore). Configure a
+/// different set as a list, e.g. `class_ids = [0, 1, 2, 255]`.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(from = "Vec<u8>")]
+pub struct ClassIds {
+    valid: Box<[bool; 256]>,
+}
+
+impl From<Vec<u8>> for ClassIds {
+    fn from(ids: Vec<u8>) -> Self {
+        let mut valid = Box::new([false; 256]);
+        for id in ids {
+            valid[id as usize] = true;
+        }
+        Self { valid }
+    }
+}
+
+impl Default for ClassIds {
+    fn default() -> Self {
+        Self::from((0..=19).chain([255]).collect::<Vec<u8>>())
+    }
+}
+
+impl ClassIds {
+    /// Whether `id` may appear in a semantic map.
+    pub fn contains(&self, id: u8) -> bool {
+        self.valid[id as usize]
+    }
+}
+
+/// The ignore id: valid in semantic maps, never the class of an instance.
+const IGNORE: u8 = 255;
+
+/// Validates a bundle fed in pieces.
+#[derive(Debug)]
+pub struct BundleValidator {
+    splitter: BundleSplitter,
+    expected_layers: Vec<Layer>,
+    class_ids: ClassIds,
+    /// The current frame's semantic map, kept until its instance map arrives.
+    semantic: Option<GrayImage>,
+}
+
+impl BundleValidator {
+    /// Semantic + instance map bundles.
+    pub fn maps(class_ids: ClassIds) -> Self {
+        Self {
+            splitter: BundleSplitter::new(),
+            expected_layers: vec![Layer::Semantic, Layer::Instance],
+            class_ids,
+            semantic: None,
+        }
+    }
+
+    /// RGB image sets.
+    pub fn images() -> Self {
+        Self {
+            splitter: BundleSplitter::new(),
+            expected_layers: vec![Layer::Image],
+            class_ids: ClassIds::default(),
+            semantic: None,
+        }
+    }
+
+    /// Checks the next bytes.
+    pub fn feed(&mut self, bytes: &[u8]) -> Result<(), ValidationError> {
+        let had_index = self.splitter.index().is_some();
+        let members = self.splitter.feed(bytes)?;
+        if !had_index && let Some(index) = self.splitter.index() {
+            if index.layers != self.expected_layers {
+                return Err(ValidationError::Bundle(
+                    parl_proto::bundle::BundleError::BadIndex(format!(
+                        "layers {:?}, this kind needs {:?}",
+                        index.layers, self.expected_layers
+                    )),
+                ));
+            }
+        }
+        for member in members {
+            self.check_member(member)?;
+        }
+        Ok(())
+    }
+
+    /// Checks the bundle is complete.
+    pub fn finish(self) -> Result<(), ValidationError> {
+        self.splitter.finish()?;
+        Ok(())
+    }
+
+    fn check_member(&mut self, member: Member) -> Result<(), ValidationError> {
+        let index = self
+            .splitter
+            .index()
+            .cloned()
+            .ok_or_else(|| map_error(&member, "member before index".into()))?;
+        let image = decode(&member, &index)?;
+        match member.layer {
+            Layer::Semantic => {
+                let DynamicImage::ImageLuma8(map) = image else {
+                    return Err(map_error(
+                        &member,
+                        format!("{:?} PNG, need 8-bit grey", image.color()),
+                    ));
+                };
+                if let Some((i, id)) = map
+                    .as_raw()
+                    .iter()
+                    .enumerate()
+                    .find(|(_, id)| !self.class_ids.contains(**id))
+                {
+                    return Err(map_error(
+                        &member,
+                        format!("invalid class id {id} at pixel {}", pixel(i, index.width)),
+                    ));
+                }
+                self.semantic = Some(map);
+            }
+            Layer::Instance => {
+                let DynamicImage::ImageLuma16(map) = image else {
+                    return Err(map_error(
+                        &member,
+                        format!("{:?} PNG, need 16-bit grey", image.color()),
+                    ));
+                };
+                let semantic = self
+                    .semantic
+                    .take()
+                    .ok_or_else(|| map_error(&member, "no semantic map".into()))?;
+                for (i, (&value, &class)) in map.as_raw().iter().zip(semantic.as_raw()).enumerate()
+                {
+                    if value < 1000 {
+                        continue;
+                    }
+                    let instance_class = value / 1000;
+                    if instance_class >= IGNORE as u16 || instance_class as u8 != class {
+                        return Err(map_error(
+                            &member,
+                            format!(
+                                "instance value {value} (class {instance_class}) at pixel {} where the semantic map has class {class}",
+                                pixel(i, index.width)
+                            ),
+                        ));
+                    }
+                }
+            }
+            Layer::Image => {
+                if !matches!(image, DynamicImage::ImageRgb8(_)) {
+                    return Err(map_error(
+                        &member,
+                        format!("{:?} PNG, need 8-bit RGB", image.color()),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn decode(member: &Member, index: &BundleIndex) -> Result<DynamicImage, ValidationError> {
+    let mut reader = ImageReader::with_format(Cursor::new(&member.png), ImageFormat::Png);
+    let mut limits = Limits::default();
+    limits.max_image_width = Some(index.width);
+    limits.max_image_height = Some(index.height);
+    reader.limits(limits);
+    let image = reader.decode().map_err(|e| {
+        map_error(
+            member,
+            format!("not a {}x{} PNG: {e}", index.width, index.height),
+        )
+    })?;
+    if image.width() != index.width || image.height() != index.height {
+        return Err(map_error(
+            member,
+            format!(
+                "{}x{} PNG, index says {}x{}",
+                image.width(),
+                image.height(),
+                index.width,
+                index.height
+            ),
+        ));
+    }
+    Ok(image)
+}
+
+fn pixel(i: usize, width: u32) -> String {
+    format!("(x {}, y {})", i % width as usize, i / width as usize)
+}
+
+fn map_error(member: &Member, problem: String) -> ValidationError {
+    let layer = match member.layer {
+        Layer::Semantic => "semantic",
+        Layer::Instance => "instance",
+        Layer::Image => "image",
+    };
+    ValidationError::Map {
+        frame: member.frame,
+        layer,
+        problem,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use image::{ImageBuffer, Luma, Rgb};
+    use parl_proto::bundle::{BundleWriter, VERSION};
+
+    use super::*;
+
+    fn png(image: DynamicImage) -> Vec<u8> {
+        let mut out = Cursor::new(Vec::new());
+        image.write_to(&mut out, ImageFormat::Png).expect("png");
+        out.into_inner()
+    }
+
+    fn bundle(semantic: &[u8], instance: &[u16]) -> Vec<u8> {
+        let index = BundleIndex {
+            version: VERSION,
+            layers: vec![Layer::Semantic, Layer::Instance],
+            height: 1,
+            width: semantic.len() as u32,
+            frames: vec!["f0".into()],
+        };
+        let w = semantic.len() as u32;
+        let sem = ImageBuffer::<Luma<u8>, _>::from_raw(w, 1, semantic.to_vec()).expect("sem");
+        let ins = ImageBuffer::<Luma<u16>, _>::from_raw(w, 1, instance.to_vec()).expect("ins");
+        let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
+        writer
+            .push_frame(&[
+                &png(DynamicImage::ImageLuma8(sem)),
+                &png(DynamicImage::ImageLuma16(ins)),
+            ])
+            .expect("frame");
+        writer.finish().expect("finish")
+    }
+
+    fn check(bytes: &[u8]) -> Result<(), ValidationError> {
+        let mut v = BundleValidator::maps(ClassIds::default());
+        for chunk in bytes.chunks(13) {
+            v.feed(chunk)?;
+        }
+        v.finish()
+    }
+
+    #[test]
+    fn accepts_consistent_maps() {
+        check(&bundle(&[0, 13, 13, 255], &[0, 13001, 13002, 255])).expect("valid");
+    }
+
+    #[test]
+    fn rejects_bad_class_ids_and_inconsistent_instances() {
+        assert!(matches!(
+            check(&bundle(&[0, 42], &[0, 0])),
+            Err(ValidationError::Map {
+                layer: "semantic",
+                ..
+            })
+        ));
+        assert!(matches!(
+            check(&bundle(&[0, 13], &[0, 11001])),
+            Err(ValidationError::Map {
+                layer: "instance",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn rejects_wrong_pixel_formats() {
+        let index = BundleIndex {
+            version: VERSION,
+            layers: vec![Layer::Image],
+            height: 1,
+            width: 1,
+            frames: vec!["f".into()],
+        };
+        let grey = png(DynamicImage::ImageLuma8(ImageBuffer::from_pixel(
+            1,
+            1,
+            Luma([0u8]),
+        )));
+        let rgb = png(DynamicImage::ImageRgb8(ImageBuffer::from_pixel(
+            1,
+            1,
+            Rgb([1u8, 2, 3]),
+        )));
+        for (member, ok) in [(grey, false), (rgb, true)] {
+            let mut writer = BundleWriter::new(Vec::new(), index.clone()).expect("writer");
+            writer.push_frame(&[&member]).expect("frame");
+            let bytes = writer.finish().expect("finish");
+            let mut v = BundleValidator::images();
+            let result = v.feed(&bytes).and_then(|()| v.finish());
+            assert_eq!(result.is_ok(), ok);
+        }
+    }
+}
