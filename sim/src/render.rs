@@ -151,7 +151,7 @@ struct Pose {
 impl Pose {
     /// (forward, right) of a world point.
     #[inline]
-    fn to_cam(&self, x: f32, y: f32) -> (f32, f32) {
+    fn to_cam(self, x: f32, y: f32) -> (f32, f32) {
         let (dx, dy) = (x - self.x, y - self.y);
         (dx * self.cos + dy * self.sin, dx * self.sin - dy * self.cos)
     }

@@ -354,15 +354,18 @@ impl World {
             segments.push(seg);
         }
         let road = Road::from_segments(&segments, st.lane_width, st.sidewalk_width);
+        // Poisson process with a 50 m minimum gap (room to pass and return).
         let mut obstacles = Vec::new();
-        let mut s = 60.0;
         let rate = st.obstacles_per_100m / 100.0;
-        while rate > 0.0 {
-            s += 50.0 - (1.0 - rng.random::<f32>()).ln() / rate;
-            if s > road.length() - 120.0 {
-                break;
+        let mut s = 60.0;
+        if rate > 0.0 {
+            loop {
+                s += 50.0 - (1.0 - rng.random::<f32>()).ln() / rate;
+                if s > road.length() - 120.0 {
+                    break;
+                }
+                obstacles.push(vehicle(&mut rng, env, s, false));
             }
-            obstacles.push(vehicle(&mut rng, env, s, false));
         }
         World::assemble(env, seed, road, obstacles, &mut rng)
     }

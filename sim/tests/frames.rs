@@ -132,8 +132,8 @@ fn environments_differ_in_mix_of_situations_and_style() {
         for f in &frames {
             *share.entry((env.name, f.task)).or_default() += 1.0 / frames.len() as f32;
             for p in f.rgb.pixels() {
-                for c in 0..3 {
-                    m[c] += p.0[c] as f32 / (frames.len() * 512) as f32;
+                for (acc, v) in m.iter_mut().zip(p.0) {
+                    *acc += v as f32 / (frames.len() * 512) as f32;
                 }
             }
         }
