@@ -7,6 +7,34 @@
 //! generator's one-hot input has [`NUM_CLASSES`] channels, so ids are stable:
 //! new classes may only be appended.
 //!
+//! | id | name | colour (RGB) | thing | Cityscapes labelId |
+//! |---|---|---|---|---|
+//! | 0 | road | 128, 64, 128 | | 7 |
+//! | 1 | sidewalk | 244, 35, 232 | | 8 |
+//! | 2 | building | 70, 70, 70 | | 11 |
+//! | 3 | wall | 102, 102, 156 | | 12 |
+//! | 4 | fence | 190, 153, 153 | | 13 |
+//! | 5 | pole | 153, 153, 153 | | 17 |
+//! | 6 | traffic light | 250, 170, 30 | | 19 |
+//! | 7 | traffic sign | 220, 220, 0 | | 20 |
+//! | 8 | vegetation | 107, 142, 35 | | 21 |
+//! | 9 | terrain | 152, 251, 152 | | 22 |
+//! | 10 | sky | 70, 130, 180 | | 23 |
+//! | 11 | person | 220, 20, 60 | yes | 24 |
+//! | 12 | rider | 255, 0, 0 | yes | 25 |
+//! | 13 | car | 0, 0, 142 | yes | 26 |
+//! | 14 | truck | 0, 0, 70 | yes | 27 |
+//! | 15 | bus | 0, 60, 100 | yes | 28 |
+//! | 16 | train | 0, 80, 100 | yes | 31 |
+//! | 17 | motorcycle | 0, 0, 230 | yes | 32 |
+//! | 18 | bicycle | 119, 11, 32 | yes | 33 |
+//! | 19 | lane marking | 255, 255, 255 | | — (ours) |
+//! | 255 | ignore / void | 0, 0, 0 | | all other labelIds |
+//!
+//! The world renders road, sidewalk, building, pole, traffic light, traffic
+//! sign, vegetation, terrain, sky, person, car, truck, bus and lane marking;
+//! the other ids arrive with Cityscapes data.
+//!
 //! Instance maps use the Cityscapes encoding `class_id * 1000 + k` (k = 0, 1, …
 //! per frame), but with our *train* id as `class_id`, so `instance / 1000` is
 //! always the pixel's semantic class. Stuff pixels carry instance 0 (no thing
@@ -134,6 +162,11 @@ pub fn color(id: u8) -> [u8; 3] {
     class(id).map_or(IGNORE_COLOR, |c| c.color)
 }
 
+/// Palette of all classes, indexed by id (for one-hot / colour conversions).
+pub fn palette() -> [[u8; 3]; NUM_CLASSES] {
+    CLASSES.map(|c| c.color)
+}
+
 /// Highest Cityscapes `labelIds` value (`bicycle`, 33).
 pub const CITYSCAPES_MAX_LABEL_ID: u8 = 33;
 
@@ -180,6 +213,7 @@ mod tests {
             assert_eq!(class_by_name(c.name).map(|c| c.id), Some(c.id));
         }
         assert!(class(IGNORE).is_none());
+        assert_eq!(palette()[CAR as usize], [0, 0, 142]);
         assert!(is_valid(IGNORE) && !is_valid(NUM_CLASSES as u8));
     }
 

@@ -31,6 +31,9 @@ pub struct Observation<'a> {
 /// non-finite values mean straight).
 pub trait Policy {
     fn torque(&mut self, obs: &Observation<'_>) -> f32;
+
+    /// Called before each episode (for policies with memory).
+    fn reset(&mut self) {}
 }
 
 /// Any closure from the RGB frame to a torque is a policy (e.g. a neural net).
@@ -221,6 +224,7 @@ pub fn run_episode(
     let nominal_steps = (s_end - start.s) / (start.speed.max(0.1) * cfg.dt);
     let max_steps = (2.0 * nominal_steps).ceil() as usize + 10;
     let mut ego = start;
+    policy.reset();
     for step in 0..max_steps {
         if ego.s >= s_end {
             return Outcome::Completed;

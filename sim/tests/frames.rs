@@ -171,3 +171,39 @@ fn environments_differ_in_mix_of_situations_and_style() {
         }
     }
 }
+
+#[test]
+fn turn_labels_steer_into_the_curve() {
+    let (mut agree, mut total) = (0, 0);
+    for env in environments::all() {
+        let frames = balanced_eval_set(&env, 21, 6, 16, 32);
+        for f in frames.iter().filter(|f| f.task == Task::Turn) {
+            // Far ahead (row 8 of 16, just below the horizon) the road lies on
+            // the side the curve bends to; the expert must steer that way.
+            let w = f.rgb.width();
+            let road_cols: Vec<u32> = (0..w)
+                .filter(|&x| {
+                    let c = f.semantic.get_pixel(x, 8).0[0];
+                    c == classes::ROAD || c == classes::LANE_MARKING
+                })
+                .collect();
+            if road_cols.is_empty() || (f.torque - 0.5).abs() < 0.03 {
+                continue;
+            }
+            let centre = road_cols.iter().sum::<u32>() as f32 / road_cols.len() as f32;
+            let road_left = centre < 0.5 * w as f32;
+            total += 1;
+            if road_left == (f.torque < 0.5) {
+                agree += 1;
+            }
+        }
+    }
+    assert!(
+        total >= 20,
+        "too few turn frames with a visible road: {total}"
+    );
+    assert!(
+        agree as f32 >= 0.8 * total as f32,
+        "{agree}/{total} turn labels steer towards the road ahead"
+    );
+}
