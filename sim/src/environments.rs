@@ -16,7 +16,9 @@
 //! Style and statistics differ on every axis a camera policy can latch onto
 //! (sky and asphalt colour, brightness, noise, what stands beside the road, lane
 //! width), so a policy trained in one environment meets a shifted input
-//! distribution in another.
+//! distribution in another. `cargo run --release -p parl-sim --example
+//! island_gap` measures it with a camera-only linear policy (train on one
+//! environment's data, test on every balanced evaluation set).
 
 use serde::Serialize;
 

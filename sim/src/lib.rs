@@ -10,6 +10,7 @@
 //! * [`frames`] — frame generation and balanced evaluation sets.
 //! * [`closed_loop`] — `Policy` trait and closed-loop failure rates.
 //! * [`dataset`] — in-memory dataset and the on-disk formats.
+//! * [`maps`] — instance edges (Pix2PixHD input), class and instance statistics.
 //! * [`preview`] — palette images and the preview grid.
 
 pub mod classes;
@@ -18,6 +19,7 @@ pub mod dataset;
 pub mod environments;
 pub mod expert;
 pub mod frames;
+pub mod maps;
 pub mod preview;
 pub mod render;
 pub mod world;
