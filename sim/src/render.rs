@@ -120,6 +120,19 @@ struct Billboard {
     seed: u32,
 }
 
+/// A vehicle to draw: its back as a billboard (when in front of the camera) and
+/// the side facing the camera as a quad along the road.
+#[derive(Debug, Clone, Copy)]
+struct VehicleDraw {
+    /// Camera depth of the vehicle centre (draw order).
+    z: f32,
+    back: Option<Billboard>,
+    /// Camera-space ground points of the side's back and front ends.
+    side: Option<((f32, f32), (f32, f32))>,
+    kind: VehicleKind,
+    color: Rgb,
+}
+
 /// Renders frames of one resolution; holds scratch buffers.
 #[derive(Debug)]
 pub struct Renderer {
@@ -135,6 +148,7 @@ pub struct Renderer {
     skyline: Vec<f32>,
     cloud: Vec<f32>,
     billboards: Vec<Billboard>,
+    vehicles: Vec<VehicleDraw>,
     next_k: [u16; NUM_CLASSES],
 }
 
@@ -149,6 +163,11 @@ struct Pose {
 }
 
 impl Pose {
+    #[inline]
+    fn to_cam_point(self, (x, y): (f32, f32)) -> (f32, f32) {
+        self.to_cam(x, y)
+    }
+
     /// (forward, right) of a world point.
     #[inline]
     fn to_cam(self, x: f32, y: f32) -> (f32, f32) {
@@ -279,6 +298,7 @@ impl Renderer {
             skyline: vec![0.0; w],
             cloud: vec![0.0; w],
             billboards: Vec::with_capacity(256),
+            vehicles: Vec::with_capacity(32),
             next_k: [0; NUM_CLASSES],
         }
     }
@@ -328,6 +348,8 @@ impl Renderer {
         self.sky(style, &pose, out);
         self.ground(world, out);
         self.buildings(world, ego, &pose, out);
+        self.collect_vehicles(world, ego, &pose);
+        self.draw_vehicles(style, out);
         self.collect_billboards(world, ego, &pose);
         self.draw_billboards(style, out);
         self.sensor_noise(style, seed, out);
@@ -553,36 +575,67 @@ impl Renderer {
             }
             let facade = tinted(b.color, tint);
             let side = b.d.signum();
-            let p0 = world.road.point(b.s0, b.d);
-            let p1 = world.road.point(b.s1, b.d);
-            self.wall(pose, p0, p1, 0.0, b.s1 - b.s0, b, facade, style, out);
+            let p0 = pose.to_cam_point(world.road.point(b.s0, b.d));
+            let p1 = pose.to_cam_point(world.road.point(b.s1, b.d));
+            self.quad(
+                p0,
+                p1,
+                (0.0, b.s1 - b.s0),
+                b.height,
+                style,
+                out,
+                |t, y, light| {
+                    Some((
+                        classes::BUILDING,
+                        0,
+                        building_pixel(b, facade, t, y, light, style),
+                    ))
+                },
+            );
             if b.s0 > ego.s {
-                let p2 = world.road.point(b.s0, b.d + side * b.depth);
-                self.wall(pose, p2, p0, 0.0, b.depth, b, mul(facade, 0.7), style, out);
+                let p2 = pose.to_cam_point(world.road.point(b.s0, b.d + side * b.depth));
+                let end = mul(facade, 0.7);
+                self.quad(
+                    p2,
+                    p0,
+                    (0.0, b.depth),
+                    b.height,
+                    style,
+                    out,
+                    |t, y, light| {
+                        Some((
+                            classes::BUILDING,
+                            0,
+                            building_pixel(b, end, t, y, light, style),
+                        ))
+                    },
+                );
             }
         }
     }
 
-    /// A vertical quad from ground point `a` to `b` (along-wall coordinate ta..tb).
+    /// Draws a vertical quad standing on the ground between camera-space points
+    /// `a` and `b` (forward, right), `height` metres tall, depth-tested. `pixel`
+    /// gets the along-quad coordinate `t` (interpolated perspective-correctly
+    /// over `t_range`), the height above ground `y` and the light level, and
+    /// returns class, instance and lit colour, or `None` where transparent.
+    /// Returns whether any pixel was drawn.
     #[allow(clippy::too_many_arguments)]
-    fn wall(
+    fn quad(
         &mut self,
-        pose: &Pose,
         a: (f32, f32),
         b: (f32, f32),
-        ta: f32,
-        tb: f32,
-        building: &crate::world::Building,
-        color: Rgb,
+        t_range: (f32, f32),
+        height: f32,
         style: &Style,
         out: &mut FrameBuffers,
-    ) {
+        mut pixel: impl FnMut(f32, f32, f32) -> Option<(u8, u16, Rgb)>,
+    ) -> bool {
         const NEAR: f32 = 0.3;
-        let (mut za, mut xa) = pose.to_cam(a.0, a.1);
-        let (mut zb, mut xb) = pose.to_cam(b.0, b.1);
-        let (mut ta, mut tb) = (ta, tb);
+        let ((mut za, mut xa), (mut zb, mut xb)) = (a, b);
+        let (mut ta, mut tb) = t_range;
         if za < NEAR && zb < NEAR {
-            return;
+            return false;
         }
         if za < NEAR || zb < NEAR {
             let t = (NEAR - za) / (zb - za);
@@ -603,58 +656,42 @@ impl Renderer {
         let u_start = (ua - 0.5).ceil().max(0.0) as usize;
         let u_end = ((ub - 0.5).ceil().max(0.0) as usize).min(self.width);
         if u_start >= u_end || ub - ua < 1e-4 {
-            return;
+            return false;
         }
         let (f, h, vh, w) = (self.f, self.camera.height, self.vh, self.width);
         let (iza, izb) = (1.0 / za, 1.0 / zb);
         let rgb: &mut [u8] = &mut out.rgb;
         let sem: &mut [u8] = &mut out.semantic;
         let ins: &mut [u16] = &mut out.instance;
+        let mut drawn = false;
         for u in u_start..u_end {
             let alpha = ((u as f32 + 0.5 - ua) / (ub - ua)).clamp(0.0, 1.0);
             let iz = iza + (izb - iza) * alpha;
             let z = 1.0 / iz;
             let t = (ta * iza + (tb * izb - ta * iza) * alpha) * z;
-            let v_top = vh + f * (h - building.height) / z;
+            let v_top = vh + f * (h - height) / z;
             let v_bot = vh + f * h / z;
             let v0 = (v_top - 0.5).ceil().max(0.0) as usize;
             let v1 = ((v_bot - 0.5).ceil().max(0.0) as usize).min(self.height);
             let fog = 1.0 - (-z / style.fog_distance).exp();
             let light = self.light_at(style, z, (u as f32 + 0.5 - self.cx) * z / f);
-            let column_window = frac(t / building.window_pitch);
-            let in_column = (0.25..0.72).contains(&column_window);
-            let win_x = (t / building.window_pitch).floor() as i32;
             for v in v0..v1 {
                 let i = v * w + u;
                 if self.zbuf[i] <= z {
                     continue;
                 }
-                self.zbuf[i] = z;
                 let y = h - (v as f32 + 0.5 - vh) * z / f;
-                let floor_t = frac(y / 3.2);
-                let window = in_column
-                    && (0.35..0.8).contains(&floor_t)
-                    && y > 1.2
-                    && y < building.height - 0.8;
-                let c = if window {
-                    let lit = style.lit_windows
-                        && hash01(win_x, (y / 3.2) as i32, building.s0.to_bits()) < 0.45;
-                    if lit {
-                        style.window
-                    } else {
-                        mul(
-                            tinted(style.window, style.tint),
-                            style.ambient.max(0.3) * light * 0.6,
-                        )
-                    }
-                } else {
-                    mul(color, light)
+                let Some((class, instance, c)) = pixel(t, y, light) else {
+                    continue;
                 };
-                sem[i] = classes::BUILDING;
-                ins[i] = 0;
+                self.zbuf[i] = z;
+                sem[i] = class;
+                ins[i] = instance;
                 put(rgb, i, c, fog, style.fog);
+                drawn = true;
             }
         }
+        drawn
     }
 
     fn collect_billboards(&mut self, world: &World, ego: &EgoState, pose: &Pose) {
@@ -691,37 +728,6 @@ impl Renderer {
                 seed,
             });
         };
-        for (idx, o) in world.obstacles.iter().enumerate() {
-            if o.s > ego.s - 10.0 && o.s < ego.s + depth {
-                let (_, width, height) = o.kind.size();
-                push(
-                    self,
-                    o.s,
-                    world.road.ego_lane(),
-                    width,
-                    0.0,
-                    height,
-                    o.kind.class(),
-                    Shape::Vehicle(o.kind, o.color),
-                    idx as u32,
-                );
-            }
-        }
-        for (idx, c) in world.companions.iter().enumerate() {
-            let (s, d) = world.companion_position(c, ego.s);
-            let (_, width, height) = c.kind.size();
-            push(
-                self,
-                s,
-                d,
-                width,
-                0.0,
-                height,
-                c.kind.class(),
-                Shape::Vehicle(c.kind, c.color),
-                1000 + idx as u32,
-            );
-        }
         let lo = world.props.partition_point(|p| p.s < ego.s - 5.0);
         for (idx, p) in world.props[lo..].iter().enumerate() {
             if p.s > ego.s + depth {
@@ -859,72 +865,160 @@ impl Renderer {
         self.billboards.sort_by(|a, b| b.z.total_cmp(&a.z));
     }
 
-    fn draw_billboards(&mut self, style: &Style, out: &mut FrameBuffers) {
-        let (f, h, vh, w) = (self.f, self.camera.height, self.vh, self.width);
-        let tint = mul(style.tint, style.ambient);
-        let billboards = std::mem::take(&mut self.billboards);
-        for bb in &billboards {
-            let z = bb.z;
-            let u_mid = self.cx + f * bb.right / z;
-            let half = 0.5 * f * bb.width / z;
-            let (ul, ur) = (u_mid - half, u_mid + half);
-            let v_top = vh + f * (h - bb.top) / z;
-            let v_bot = vh + f * (h - bb.bottom) / z;
-            let u0 = (ul - 0.5).ceil().max(0.0) as usize;
-            let u1 = ((ur - 0.5).ceil().max(0.0) as usize).min(w);
-            let v0 = (v_top - 0.5).ceil().max(0.0) as usize;
-            let v1 = ((v_bot - 0.5).ceil().max(0.0) as usize).min(self.height);
-            if u0 >= u1 || v0 >= v1 {
+    fn collect_vehicles(&mut self, world: &World, ego: &EgoState, pose: &Pose) {
+        self.vehicles.clear();
+        let depth = self.camera.object_depth;
+        let obstacles = world
+            .obstacles
+            .iter()
+            .map(|o| (o, o.s, world.road.ego_lane()));
+        let companions = world.companions.iter().map(|c| {
+            let (s, d) = world.companion_position(c, ego.s);
+            (c, s, d)
+        });
+        for (idx, (v, s, d)) in obstacles.chain(companions).enumerate() {
+            if s < ego.s - 15.0 || s > ego.s + depth {
                 continue;
             }
+            let (length, width, height) = v.kind.size();
+            let (back_s, front_s) = (s - 0.5 * length, s + 0.5 * length);
+            let (bz, bright) = pose.to_cam_point(world.road.point(back_s, d));
+            let (fz, _) = pose.to_cam_point(world.road.point(front_s, d));
+            if fz < 0.3 {
+                continue;
+            }
+            let back = (bz >= 0.8).then_some(Billboard {
+                z: bz,
+                right: bright,
+                width,
+                bottom: 0.0,
+                top: height,
+                class: v.kind.class(),
+                shape: Shape::Vehicle(v.kind, v.color),
+                seed: idx as u32,
+            });
+            // The camera sees the side it is on, once it is beside the body.
+            let offset = ego.d - d;
+            let side = (offset.abs() > 0.5 * width).then(|| {
+                let sd = d + 0.5 * width * offset.signum();
+                (
+                    pose.to_cam_point(world.road.point(back_s, sd)),
+                    pose.to_cam_point(world.road.point(front_s, sd)),
+                )
+            });
+            let (cz, _) = pose.to_cam_point(world.road.point(s, d));
+            self.vehicles.push(VehicleDraw {
+                z: cz,
+                back,
+                side,
+                kind: v.kind,
+                color: v.color,
+            });
+        }
+        self.vehicles.sort_by(|a, b| b.z.total_cmp(&a.z));
+    }
+
+    fn draw_vehicles(&mut self, style: &Style, out: &mut FrameBuffers) {
+        let tint = mul(style.tint, style.ambient);
+        let vehicles = std::mem::take(&mut self.vehicles);
+        for v in &vehicles {
+            let class = v.kind.class();
+            let instance = classes::instance_id(class, self.next_k[class as usize].min(999));
+            let mut drawn = false;
+            if let Some((a, b)) = v.side {
+                let (length, _, height) = v.kind.size();
+                drawn |= self.quad(a, b, (0.0, 1.0), height, style, out, |t, y, light| {
+                    vehicle_side_pixel(v.kind, v.color, t, 1.0 - y / height, length, height)
+                        .map(|c| (class, instance, mul(tinted(c, tint), light)))
+                });
+            }
+            if let Some(bb) = &v.back {
+                drawn |= self.draw_billboard(bb, instance, style, out);
+            }
+            if drawn {
+                self.next_k[class as usize] += 1;
+            }
+        }
+        self.vehicles = vehicles;
+    }
+
+    fn draw_billboards(&mut self, style: &Style, out: &mut FrameBuffers) {
+        let billboards = std::mem::take(&mut self.billboards);
+        for bb in &billboards {
             let thing = classes::is_thing(bb.class);
             let instance = if thing {
-                let k = self.next_k[bb.class as usize];
-                classes::instance_id(bb.class, k.min(999))
+                classes::instance_id(bb.class, self.next_k[bb.class as usize].min(999))
             } else {
                 0
             };
-            let mut drawn = false;
-            let fog = 1.0 - (-z / style.fog_distance).exp();
-            let light = self.light_at(style, z, bb.right);
-            let (inv_w, inv_h) = (1.0 / (ur - ul), 1.0 / (v_bot - v_top));
-            let rgb: &mut [u8] = &mut out.rgb;
-            let sem: &mut [u8] = &mut out.semantic;
-            let ins: &mut [u16] = &mut out.instance;
-            for v in v0..v1 {
-                let b = (v as f32 + 0.5 - v_top) * inv_h;
-                for u in u0..u1 {
-                    let i = v * w + u;
-                    if self.zbuf[i] <= z {
-                        continue;
-                    }
-                    let a = (u as f32 + 0.5 - ul) * inv_w;
-                    let Some((class, color, emissive)) =
-                        shape_pixel(bb, a, b, style, (u as i32, v as i32))
-                    else {
-                        continue;
-                    };
-                    let c = if emissive {
-                        color
-                    } else {
-                        mul(tinted(color, tint), light)
-                    };
-                    self.zbuf[i] = z;
-                    sem[i] = class;
-                    ins[i] = if classes::is_thing(class) {
-                        instance
-                    } else {
-                        0
-                    };
-                    put(rgb, i, c, fog, style.fog);
-                    drawn = true;
-                }
-            }
-            if drawn && thing {
+            if self.draw_billboard(bb, instance, style, out) && thing {
                 self.next_k[bb.class as usize] += 1;
             }
         }
         self.billboards = billboards;
+    }
+
+    /// Draws one camera-facing billboard; thing pixels get `instance`.
+    /// Returns whether any pixel was drawn.
+    fn draw_billboard(
+        &mut self,
+        bb: &Billboard,
+        instance: u16,
+        style: &Style,
+        out: &mut FrameBuffers,
+    ) -> bool {
+        let (f, h, vh, w) = (self.f, self.camera.height, self.vh, self.width);
+        let tint = mul(style.tint, style.ambient);
+        let z = bb.z;
+        let u_mid = self.cx + f * bb.right / z;
+        let half = 0.5 * f * bb.width / z;
+        let (ul, ur) = (u_mid - half, u_mid + half);
+        let v_top = vh + f * (h - bb.top) / z;
+        let v_bot = vh + f * (h - bb.bottom) / z;
+        let u0 = (ul - 0.5).ceil().max(0.0) as usize;
+        let u1 = ((ur - 0.5).ceil().max(0.0) as usize).min(w);
+        let v0 = (v_top - 0.5).ceil().max(0.0) as usize;
+        let v1 = ((v_bot - 0.5).ceil().max(0.0) as usize).min(self.height);
+        if u0 >= u1 || v0 >= v1 {
+            return false;
+        }
+        let mut drawn = false;
+        let fog = 1.0 - (-z / style.fog_distance).exp();
+        let light = self.light_at(style, z, bb.right);
+        let (inv_w, inv_h) = (1.0 / (ur - ul), 1.0 / (v_bot - v_top));
+        let rgb: &mut [u8] = &mut out.rgb;
+        let sem: &mut [u8] = &mut out.semantic;
+        let ins: &mut [u16] = &mut out.instance;
+        for v in v0..v1 {
+            let b = (v as f32 + 0.5 - v_top) * inv_h;
+            for u in u0..u1 {
+                let i = v * w + u;
+                if self.zbuf[i] <= z {
+                    continue;
+                }
+                let a = (u as f32 + 0.5 - ul) * inv_w;
+                let Some((class, color, emissive)) =
+                    shape_pixel(bb, a, b, style, (u as i32, v as i32))
+                else {
+                    continue;
+                };
+                let c = if emissive {
+                    color
+                } else {
+                    mul(tinted(color, tint), light)
+                };
+                self.zbuf[i] = z;
+                sem[i] = class;
+                ins[i] = if classes::is_thing(class) {
+                    instance
+                } else {
+                    0
+                };
+                put(rgb, i, c, fog, style.fog);
+                drawn = true;
+            }
+        }
+        drawn
     }
 
     fn sensor_noise(&self, style: &Style, seed: u32, out: &mut FrameBuffers) {
@@ -950,6 +1044,105 @@ impl Renderer {
                     *c = (*c as i32 + delta).clamp(0, 255) as u8;
                 }
             }
+        }
+    }
+}
+
+/// Lit colour of a façade point `t` metres along, `y` metres up.
+fn building_pixel(
+    b: &crate::world::Building,
+    color: Rgb,
+    t: f32,
+    y: f32,
+    light: f32,
+    style: &Style,
+) -> Rgb {
+    let in_column = (0.25..0.72).contains(&frac(t / b.window_pitch));
+    let window = in_column && (0.35..0.8).contains(&frac(y / 3.2)) && y > 1.2 && y < b.height - 0.8;
+    if !window {
+        return mul(color, light);
+    }
+    let win_x = floor(t / b.window_pitch) as i32;
+    if style.lit_windows && hash01(win_x, (y / 3.2) as i32, b.s0.to_bits()) < 0.45 {
+        style.window
+    } else {
+        mul(
+            tinted(style.window, style.tint),
+            style.ambient.max(0.3) * light * 0.6,
+        )
+    }
+}
+
+/// Colour of a vehicle's side at `a` (0 back → 1 front) and `b` (0 top → 1
+/// bottom), `None` above the body where the cabin is narrower.
+fn vehicle_side_pixel(
+    kind: VehicleKind,
+    body: Rgb,
+    a: f32,
+    b: f32,
+    length: f32,
+    height: f32,
+) -> Option<Rgb> {
+    let glass = [35.0, 45.0, 60.0];
+    let tyre = [20.0, 20.0, 22.0];
+    let wheel = |centre: f32| {
+        let r = 0.36;
+        let (dx, dy) = ((a - centre) * length, (1.0 - b) * height - r);
+        dx * dx + dy * dy < r * r
+    };
+    match kind {
+        VehicleKind::Car => {
+            if wheel(0.18) || wheel(0.8) {
+                return Some(tyre);
+            }
+            if b < 0.42 {
+                let (t0, t1) = (
+                    0.12 + 0.15 * (1.0 - b / 0.42),
+                    0.78 - 0.2 * (1.0 - b / 0.42),
+                );
+                if a < t0 || a > t1 {
+                    return None;
+                }
+                let window = b > 0.08 && a > t0 + 0.04 && a < t1 - 0.04 && (a - 0.47).abs() > 0.025;
+                Some(if window { glass } else { mul(body, 0.8) })
+            } else if b > 0.9 {
+                Some(mul(body, 0.3))
+            } else if (a - 0.5).abs() < 0.006 {
+                Some(mul(body, 0.6))
+            } else {
+                Some(mul(body, 0.92 - 0.25 * (b - 0.42)))
+            }
+        }
+        VehicleKind::Truck => {
+            if wheel(0.12) || wheel(0.25) || wheel(0.88) {
+                return Some(tyre);
+            }
+            if a > 0.78 {
+                if b < 0.3 {
+                    return None;
+                }
+                let window = (0.36..0.55).contains(&b) && a > 0.82;
+                Some(if window { glass } else { body })
+            } else if b < 0.75 && a < 0.76 {
+                Some(mul([205.0, 205.0, 200.0], 0.9 - 0.1 * b))
+            } else if b > 0.88 || a >= 0.76 {
+                Some(mul(body, 0.3))
+            } else {
+                Some(mul(body, 0.7))
+            }
+        }
+        VehicleKind::Bus => {
+            if wheel(0.15) || wheel(0.82) {
+                return Some(tyre);
+            }
+            let window = (0.12..0.45).contains(&b) && frac(a * 7.0) > 0.08;
+            Some(if window {
+                glass
+            } else if b > 0.9 {
+                mul(body, 0.3)
+            } else {
+                body
+            })
         }
     }
 }
@@ -1149,9 +1342,9 @@ mod tests {
         let mut r = Renderer::new(64, 128);
         let mut out = FrameBuffers::new(64, 128);
         r.render(&world, &ego, 0, &mut out);
-        // The car stands straight ahead: its bottom edge projects at
-        // v = v_h + f·h / z with z ≈ 12 − camera offset.
-        let z = 12.0 - Camera::default().forward_offset;
+        // The car stands straight ahead: its back's bottom edge projects at
+        // v = v_h + f·h / z, z = 12 m − half a car − camera offset.
+        let z = 12.0 - 0.5 * crate::world::CAR_LENGTH - Camera::default().forward_offset;
         let v = (r.vh + r.f * Camera::default().height / z) as u32 - 1;
         assert_eq!(
             class_at(&out, 64, v),
