@@ -12,6 +12,23 @@
 //! * [`dataset`] — in-memory dataset and the on-disk formats.
 //! * [`maps`] — instance edges (Pix2PixHD input), class and instance statistics.
 //! * [`preview`] — palette images and the preview grid.
+//!
+//! A robot's own data, written in our format and read back:
+//!
+//! ```
+//! use parl_sim::dataset::{Dataset, ours};
+//! use parl_sim::frames::{RecordingConfig, record};
+//!
+//! let env = parl_sim::environments::by_name("suburb").expect("built-in");
+//! let cfg = RecordingConfig { height: 16, width: 32, ..RecordingConfig::default() };
+//! let data = Dataset::from_frames(record(&env, 7, 3, cfg));
+//! let dir = tempfile::tempdir()?;
+//! ours::write(dir.path(), &data)?;
+//! let back = ours::read(dir.path())?;
+//! assert_eq!(back.len(), 3);
+//! assert!(back.iter().all(|s| s.torque.is_some() && s.semantic.is_some()));
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
 
 pub mod classes;
 pub mod closed_loop;

@@ -252,6 +252,14 @@ fn cityscapes_labels_become_train_ids_and_instances_ours() {
     .expect("load");
     assert_eq!(resized.resolution(), Some((2, 3)));
     assert!(cityscapes::load(dir.path(), "train", &CityscapesOptions::default()).is_err());
+    let zero = CityscapesOptions {
+        resize: Some((0, 3)),
+        limit: None,
+    };
+    assert!(matches!(
+        cityscapes::load(dir.path(), "val", &zero),
+        Err(DatasetError::Layout { .. })
+    ));
 }
 
 #[test]

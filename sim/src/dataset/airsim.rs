@@ -8,7 +8,10 @@
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
 
-use super::{Dataset, DatasetError, Result, Sample, check_size, io_err, read_rgb, resize_sample};
+use super::{
+    Dataset, DatasetError, Result, Sample, check_resize, check_size, io_err, read_rgb,
+    resize_sample,
+};
 
 pub const RECORD_FILE: &str = "airsim_rec.txt";
 
@@ -21,6 +24,7 @@ pub struct AirSimOptions {
 
 /// Loads one run folder, or every run folder directly under `root`.
 pub fn load(root: &Path, options: &AirSimOptions) -> Result<Dataset> {
+    check_resize(root, options.resize)?;
     let runs: Vec<PathBuf> = if root.join(RECORD_FILE).is_file() {
         vec![root.to_path_buf()]
     } else {

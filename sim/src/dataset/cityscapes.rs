@@ -18,8 +18,8 @@ use std::path::{Path, PathBuf};
 use image::Luma;
 
 use super::{
-    Dataset, DatasetError, Result, Sample, check_size, io_err, read_gray8, read_gray16, read_rgb,
-    resize_sample,
+    Dataset, DatasetError, Result, Sample, check_resize, check_size, io_err, read_gray8,
+    read_gray16, read_rgb, resize_sample,
 };
 use crate::classes::{self, INSTANCE_DIVISOR};
 use crate::render::{InstanceMap, SemanticMap};
@@ -46,6 +46,7 @@ fn sorted_entries(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// Loads `split` (e.g. `train`, `val`) of a Cityscapes-layout tree.
 pub fn load(root: &Path, split: &str, options: &CityscapesOptions) -> Result<Dataset> {
+    check_resize(root, options.resize)?;
     let images = root.join("leftImg8bit").join(split);
     if !images.is_dir() {
         return Err(DatasetError::Missing { path: images });

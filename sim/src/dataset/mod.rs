@@ -320,6 +320,17 @@ where
         })
 }
 
+/// Checks a requested resize target (both sides at least 1 pixel).
+pub(crate) fn check_resize(root: &Path, resize: Option<(u32, u32)>) -> Result<()> {
+    match resize {
+        Some((h, w)) if h == 0 || w == 0 => Err(DatasetError::Layout {
+            path: root.to_path_buf(),
+            message: format!("cannot resize to {h}x{w}"),
+        }),
+        _ => Ok(()),
+    }
+}
+
 /// Resizes a sample's images to (height, width): bilinear for RGB, nearest for
 /// maps (ids must not blend).
 pub fn resize_sample(sample: &mut Sample, height: u32, width: u32) {
