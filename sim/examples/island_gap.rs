@@ -3,11 +3,14 @@
 //! in for the neural policy) is trained on each environment's own data and
 //! tested on every environment's balanced evaluation set. Prints the mean
 //! absolute torque error; off-diagonal entries above the diagonal mean a policy
-//! does worse outside its own environment.
+//! does worse outside its own environment. A second table splits the error on
+//! the own environment's evaluation set by task type: the situations that are
+//! rare in an environment's data are where its own policy errs most.
 //!
 //! `cargo run --release -p parl-sim --example island_gap -- [TRAIN_FRAMES] [EVAL_PER_TASK]`
 use image::imageops::{FilterType, resize};
 use parl_sim::frames::{Frame, RecordingConfig, balanced_eval_set, record};
+use parl_sim::world::Task;
 
 const TH: u32 = 16;
 const TW: u32 = 32;
@@ -78,24 +81,33 @@ fn main() -> anyhow::Result<()> {
         print!(" {} |", e.name);
     }
     println!("\n|---|{}", "---|".repeat(envs.len()));
+    let mut own = Vec::new();
     for env in &envs {
         let frames = record(env, 1, train_n, RecordingConfig::default());
         let xs: Vec<Vec<f64>> = frames.iter().map(features).collect();
         let ys: Vec<f64> = frames.iter().map(|f| f.torque as f64).collect();
         let w = ridge(&xs, &ys, 1.0);
+        let error = |f: &Frame| {
+            let p: f64 = features(f).iter().zip(&w).map(|(a, b)| a * b).sum();
+            (p.clamp(0.0, 1.0) - f.torque as f64).abs()
+        };
         print!("| {} |", env.name);
-        for eval in &evals {
-            let mae: f64 = eval
-                .iter()
-                .map(|f| {
-                    let p: f64 = features(f).iter().zip(&w).map(|(a, b)| a * b).sum();
-                    (p.clamp(0.0, 1.0) - f.torque as f64).abs()
-                })
-                .sum::<f64>()
-                / eval.len() as f64;
+        for (eval, other) in evals.iter().zip(&envs) {
+            let mae = eval.iter().map(error).sum::<f64>() / eval.len() as f64;
             print!(" {mae:.3} |");
+            if other.name == env.name {
+                let per_task = Task::ALL.map(|t| {
+                    let errs: Vec<f64> = eval.iter().filter(|f| f.task == t).map(error).collect();
+                    errs.iter().sum::<f64>() / errs.len().max(1) as f64
+                });
+                own.push((env.name, per_task));
+            }
         }
         println!();
+    }
+    println!("\n| own environment, per task | turn | obstacle | straight |\n|---|---|---|---|");
+    for (name, [turn, obstacle, straight]) in own {
+        println!("| {name} | {turn:.3} | {obstacle:.3} | {straight:.3} |");
     }
     Ok(())
 }

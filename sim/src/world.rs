@@ -115,10 +115,14 @@ impl Road {
     /// Integrates a piecewise-constant curvature profile `(length, curvature)`,
     /// smoothed over 10 m so curves enter along clothoid-like ramps.
     pub fn from_segments(segments: &[(f32, f32)], lane_width: f32, sidewalk_width: f32) -> Road {
-        let raw: Vec<f32> = segments
+        let mut raw: Vec<f32> = segments
             .iter()
             .flat_map(|&(len, k)| std::iter::repeat_n(k, (len / DS).round().max(1.0) as usize))
             .collect();
+        if raw.len() < 2 {
+            // At least one step of road, so lookups always interpolate.
+            raw.resize(2, 0.0);
+        }
         let half = (5.0 / DS) as usize;
         let mut prefix = vec![0.0f64; raw.len() + 1];
         for (i, k) in raw.iter().enumerate() {
@@ -699,6 +703,13 @@ mod tests {
         assert_eq!(a.road.samples, b.road.samples);
         assert_eq!(a.props, b.props);
         assert_ne!(a.road.samples, c.road.samples);
+    }
+
+    #[test]
+    fn an_empty_profile_is_a_short_straight_road() {
+        let road = Road::from_segments(&[], 3.5, 0.0);
+        assert_eq!(road.pose_at(10.0).x, 10.0);
+        assert_eq!(road.max_abs_curvature(0.0, 5.0), 0.0);
     }
 
     #[test]
