@@ -1,0 +1,152 @@
+//! The whole DAT network's configuration with named presets, and the expected tensor layout
+//! of every parameter set a robot uploads (the server validates uploads against it).
+
+use serde::Deserialize;
+
+use crate::checkpoint::TensorSpecs;
+use crate::discriminator::{DiscriminatorConfig, MultiscaleDiscriminator};
+use crate::error::{Error, Result};
+use crate::generator::{Encoder, GeneratorConfig, StyleHead};
+use crate::optim::AdamConfig;
+use crate::policy::{PilotNet, PolicyConfig};
+use crate::train::gan::GanTrainConfig;
+
+/// Every network's hyper-parameters at one resolution and class count.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Semantic classes (Cityscapes' 19 train ids + lane marking = 20 by default).
+    pub num_classes: usize,
+    pub height: usize,
+    pub width: usize,
+    pub generator: GeneratorConfig,
+    pub discriminator: DiscriminatorConfig,
+    pub policy: PolicyConfig,
+    pub gan: GanTrainConfig,
+    pub policy_adam: AdamConfig,
+}
+
+impl Config {
+    /// 16×32, a handful of channels: unit tests.
+    pub fn tiny() -> Self {
+        Self {
+            num_classes: 20,
+            height: 16,
+            width: 32,
+            generator: GeneratorConfig::tiny(),
+            discriminator: DiscriminatorConfig::tiny(),
+            policy: PolicyConfig::tiny(),
+            gan: GanTrainConfig::default(),
+            policy_adam: AdamConfig::default(),
+        }
+    }
+
+    /// The default: 64×128, sized to train on two CPU cores.
+    pub fn two_core() -> Self {
+        Self {
+            num_classes: 20,
+            height: 64,
+            width: 128,
+            generator: GeneratorConfig::two_core(),
+            discriminator: DiscriminatorConfig::two_core(),
+            policy: PolicyConfig::two_core(),
+            gan: GanTrainConfig::default(),
+            policy_adam: AdamConfig::default(),
+        }
+    }
+
+    /// Pix2PixHD and PilotNet as published (Pix2PixHD at 256×512, PilotNet at its 66×200).
+    pub fn paper() -> Self {
+        Self {
+            num_classes: 20,
+            height: 256,
+            width: 512,
+            generator: GeneratorConfig::paper(),
+            discriminator: DiscriminatorConfig::paper(),
+            policy: PolicyConfig::paper(),
+            gan: GanTrainConfig::default(),
+            policy_adam: AdamConfig::default(),
+        }
+    }
+
+    /// Checks that the parts agree with each other and with the resolution.
+    pub fn validate(&self) -> Result<()> {
+        if self.generator.num_classes != self.num_classes
+            || self.discriminator.num_classes != self.num_classes
+        {
+            return Err(Error::Config(format!(
+                "num_classes {} but generator has {} and discriminator {}",
+                self.num_classes, self.generator.num_classes, self.discriminator.num_classes
+            )));
+        }
+        self.generator.check_resolution(self.height, self.width)?;
+        self.policy.conv_output()?;
+        Ok(())
+    }
+
+    /// Expected names and shapes of one parameter set's safetensors file.
+    pub fn tensor_specs(&self, set: ParameterSetKind) -> Result<TensorSpecs> {
+        Ok(match set {
+            ParameterSetKind::Encoder => Encoder::tensor_specs(&self.generator)?,
+            ParameterSetKind::StyleHead => StyleHead::tensor_specs(&self.generator)?,
+            ParameterSetKind::Discriminator => {
+                MultiscaleDiscriminator::tensor_specs(&self.discriminator)?
+            }
+            ParameterSetKind::Policy => PilotNet::tensor_specs(&self.policy)?,
+        })
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self::two_core()
+    }
+}
+
+/// The parameter sets that travel between robots and the cloud, each its own file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum ParameterSetKind {
+    /// E, shared and averaged.
+    Encoder,
+    /// H_i, one per robot.
+    StyleHead,
+    /// D_i, one per robot (the cloud's quality filter).
+    Discriminator,
+    Policy,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_consistent_and_deserialise_with_defaults() -> anyhow::Result<()> {
+        for cfg in [Config::tiny(), Config::two_core(), Config::paper()] {
+            cfg.validate()?;
+        }
+        let cfg: Config = serde_json::from_str(r#"{"height": 64, "width": 128}"#)?;
+        assert_eq!(cfg, Config::two_core());
+        assert!(serde_json::from_str::<Config>(r#"{"hieght": 64}"#).is_err());
+        let mut bad = Config::two_core();
+        bad.height = 60;
+        assert!(matches!(bad.validate(), Err(Error::Config(_))));
+        Ok(())
+    }
+
+    #[test]
+    fn specs_list_every_parameter_with_its_shape() -> anyhow::Result<()> {
+        let cfg = Config::two_core();
+        let enc = cfg.tensor_specs(ParameterSetKind::Encoder)?;
+        assert_eq!(enc["stem.weight"], vec![32, 21, 7, 7]);
+        assert_eq!(enc["down.2.weight"], vec![256, 128, 3, 3]);
+        let head = cfg.tensor_specs(ParameterSetKind::StyleHead)?;
+        assert_eq!(head["up.0.weight"], vec![256, 128, 3, 3]);
+        assert_eq!(head["out.weight"], vec![3, 32, 7, 7]);
+        let d = cfg.tensor_specs(ParameterSetKind::Discriminator)?;
+        assert_eq!(d["scale.2.layer.0.weight"], vec![32, 24, 4, 4]);
+        assert_eq!(d.len(), 3 * 5 * 2);
+        let p = cfg.tensor_specs(ParameterSetKind::Policy)?;
+        assert_eq!(p["fc.0.weight"], vec![100, 64 * 9]);
+        Ok(())
+    }
+}
