@@ -7,11 +7,13 @@
 
 pub mod ops;
 
+pub mod augment;
 pub mod checkpoint;
 pub mod config;
 pub mod discriminator;
 pub mod encoding;
 pub mod error;
+pub mod fedavg;
 pub mod generator;
 pub mod init;
 pub mod losses;
