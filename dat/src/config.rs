@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 use crate::generator::{Encoder, GeneratorConfig, StyleHead};
 use crate::optim::AdamConfig;
 use crate::policy::{PilotNet, PolicyConfig};
+use crate::segmenter::{Segmenter, SegmenterConfig};
 use crate::train::gan::GanTrainConfig;
 
 /// Every network's hyper-parameters at one resolution and class count.
@@ -22,6 +23,7 @@ pub struct Config {
     pub generator: GeneratorConfig,
     pub discriminator: DiscriminatorConfig,
     pub policy: PolicyConfig,
+    pub segmenter: SegmenterConfig,
     pub gan: GanTrainConfig,
     pub policy_adam: AdamConfig,
 }
@@ -36,6 +38,7 @@ impl Config {
             generator: GeneratorConfig::tiny(),
             discriminator: DiscriminatorConfig::tiny(),
             policy: PolicyConfig::tiny(),
+            segmenter: SegmenterConfig::tiny(),
             gan: GanTrainConfig::default(),
             policy_adam: AdamConfig::default(),
         }
@@ -50,6 +53,7 @@ impl Config {
             generator: GeneratorConfig::two_core(),
             discriminator: DiscriminatorConfig::two_core(),
             policy: PolicyConfig::two_core(),
+            segmenter: SegmenterConfig::two_core(),
             gan: GanTrainConfig::default(),
             policy_adam: AdamConfig::default(),
         }
@@ -64,6 +68,7 @@ impl Config {
             generator: GeneratorConfig::paper(),
             discriminator: DiscriminatorConfig::paper(),
             policy: PolicyConfig::paper(),
+            segmenter: SegmenterConfig::paper(),
             gan: GanTrainConfig::default(),
             policy_adam: AdamConfig::default(),
         }
@@ -73,6 +78,7 @@ impl Config {
     pub fn validate(&self) -> Result<()> {
         if self.generator.num_classes != self.num_classes
             || self.discriminator.num_classes != self.num_classes
+            || self.segmenter.num_classes != self.num_classes
         {
             return Err(Error::Config(format!(
                 "num_classes {} but generator has {} and discriminator {}",
@@ -81,6 +87,13 @@ impl Config {
         }
         self.generator.check_resolution(self.height, self.width)?;
         self.policy.conv_output()?;
+        let f = 1usize << self.segmenter.depth;
+        if self.height % f != 0 || self.width % f != 0 {
+            return Err(Error::Config(format!(
+                "segmenter depth {} needs a resolution divisible by {f}, got {}x{}",
+                self.segmenter.depth, self.height, self.width
+            )));
+        }
         Ok(())
     }
 
@@ -93,6 +106,7 @@ impl Config {
                 MultiscaleDiscriminator::tensor_specs(&self.discriminator)?
             }
             ParameterSetKind::Policy => PilotNet::tensor_specs(&self.policy)?,
+            ParameterSetKind::Segmenter => Segmenter::tensor_specs(&self.segmenter)?,
         })
     }
 }
@@ -113,6 +127,7 @@ pub enum ParameterSetKind {
     /// D_i, one per robot (the cloud's quality filter).
     Discriminator,
     Policy,
+    Segmenter,
 }
 
 #[cfg(test)]

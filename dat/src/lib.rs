@@ -20,6 +20,7 @@ pub mod losses;
 pub mod nn;
 pub mod optim;
 pub mod policy;
+pub mod segmenter;
 pub mod train;
 
 #[cfg(test)]
