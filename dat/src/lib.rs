@@ -21,6 +21,7 @@ pub mod nn;
 pub mod optim;
 pub mod policy;
 pub mod segmenter;
+pub mod spatial;
 pub mod train;
 
 #[cfg(test)]
