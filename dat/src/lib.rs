@@ -23,6 +23,7 @@ pub mod policy;
 pub mod segmenter;
 pub mod spatial;
 pub mod train;
+pub mod where_what;
 
 #[cfg(test)]
 pub(crate) mod testing;
