@@ -1,7 +1,7 @@
 //! Data augmentations with one interface, so that the experiments of Table I/III compare them
 //! on equal terms: the two photometric/geometric baselines here (colour jitter, random resized
 //! crop, as torchvision defines them) and the DAT augmentation (instance insertion + style
-//! re-painting + discriminator filter, [`crate::dat::DatAugmentation`]).
+//! re-painting + discriminator filter, [`DatAugmentation`]).
 //!
 //! A steering label belongs to the scene; an augmentation returns new frames of the scene and
 //! the caller keeps (or, for DAT, obtains from the labelling farm) their labels.
@@ -10,7 +10,11 @@ use candle_core::{Device, Tensor};
 use rand::{Rng, RngCore};
 use serde::Deserialize;
 
+use crate::discriminator::MultiscaleDiscriminator;
+use crate::encoding::generator_input;
 use crate::error::{Error, Result};
+use crate::generator::Generator;
+use crate::where_what::WhereWhat;
 
 /// What an augmentation may look at: the frame, and its maps where the robot has them.
 #[derive(Debug, Clone)]
@@ -258,6 +262,125 @@ impl Augmentation for RandomResizedCrop {
     }
 }
 
+/// One robot's style: its generator G_j = H_j ∘ E and its discriminator D_j (the quality
+/// filter for images painted in that style).
+#[derive(Debug, Clone)]
+pub struct Style {
+    pub generator: Generator,
+    pub discriminator: MultiscaleDiscriminator,
+}
+
+/// The DAT augmentation (paper Fig. 4 and PARL steps 4–6): insert new instances into the map
+/// (Where/What), paint the augmented map in every robot's style, keep the images whose
+/// style's discriminator scores them at least `threshold`.
+#[derive(Debug, Clone)]
+pub struct DatAugmentation {
+    pub where_what: WhereWhat,
+    pub styles: Vec<Style>,
+    /// (class, instances per map) to insert, e.g. [(13, 1), (11, 1)].
+    pub insert: Vec<(u8, usize)>,
+    pub num_classes: usize,
+    pub height: usize,
+    pub width: usize,
+    pub threshold: f32,
+}
+
+/// A map painted in one style, with the filter's verdict.
+#[derive(Debug, Clone)]
+pub struct Painted {
+    pub style: usize,
+    /// (3, h, w) in [−1, 1].
+    pub frame: Tensor,
+    pub score: f32,
+}
+
+impl DatAugmentation {
+    /// Semantic augmentation: the maps with new instances of every class in `insert`.
+    pub fn augment_maps(
+        &self,
+        semantic: &[u8],
+        instances: &[u32],
+        rng: &mut dyn RngCore,
+    ) -> Result<(Vec<u8>, Vec<u32>)> {
+        let (mut sem, mut inst) = (semantic.to_vec(), instances.to_vec());
+        for &(class, k) in &self.insert {
+            let out =
+                self.where_what
+                    .insert(&sem, &inst, self.height, self.width, class, k, rng)?;
+            sem = out.semantic;
+            inst = out.instances;
+        }
+        Ok((sem, inst))
+    }
+
+    /// Style augmentation and filter: the map painted by every style, each scored by its own
+    /// discriminator (kept or not is the caller's `threshold` decision, see `augment`).
+    pub fn paint(
+        &self,
+        semantic: &[u8],
+        instances: &[u32],
+        device: &Device,
+    ) -> Result<Vec<Painted>> {
+        let cond = generator_input(
+            semantic,
+            instances,
+            self.height,
+            self.width,
+            self.num_classes,
+            device,
+        )?
+        .unsqueeze(0)?;
+        self.styles
+            .iter()
+            .enumerate()
+            .map(|(j, s)| {
+                let frame = candle_core::Module::forward(&s.generator, &cond)?;
+                let score = s
+                    .discriminator
+                    .score(&cond, &frame)?
+                    .get(0)?
+                    .to_scalar::<f32>()?;
+                Ok(Painted {
+                    style: j,
+                    frame: frame.squeeze(0)?,
+                    score,
+                })
+            })
+            .collect()
+    }
+}
+
+impl Augmentation for DatAugmentation {
+    fn name(&self) -> &'static str {
+        "DAT"
+    }
+
+    /// `copies` semantic augmentations, each painted in every style; images below the
+    /// threshold are dropped, so up to `copies × styles` samples come back.
+    fn augment(
+        &self,
+        scene: &Scene,
+        copies: usize,
+        rng: &mut dyn RngCore,
+    ) -> Result<Vec<Augmented>> {
+        let mut out = Vec::new();
+        for _ in 0..copies {
+            let (sem, inst) = self.augment_maps(&scene.semantic, &scene.instances, rng)?;
+            for p in self.paint(&sem, &inst, scene.frame.device())? {
+                if p.score >= self.threshold {
+                    out.push(Augmented {
+                        frame: p.frame,
+                        semantic: Some(sem.clone()),
+                        instances: Some(inst.clone()),
+                        style: Some(p.style),
+                    });
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -325,6 +448,62 @@ mod tests {
             .max_all()?
             .to_scalar::<f32>()?;
         assert!(d < 1e-5);
+        Ok(())
+    }
+
+    #[test]
+    fn dat_paints_every_style_and_filters_by_its_discriminator() -> anyhow::Result<()> {
+        use crate::config::Config;
+        use crate::init::seeded_var_builder;
+        use candle_nn::VarMap;
+        let cfg = Config::tiny();
+        let dev = Device::Cpu;
+        let style = |seed| -> anyhow::Result<Style> {
+            let (e, h, d) = (VarMap::new(), VarMap::new(), VarMap::new());
+            Ok(Style {
+                generator: Generator::new(
+                    &cfg.generator,
+                    seeded_var_builder(&e, 0, &dev),
+                    seeded_var_builder(&h, seed, &dev),
+                )?,
+                discriminator: MultiscaleDiscriminator::new(
+                    &cfg.discriminator,
+                    seeded_var_builder(&d, seed, &dev),
+                )?,
+            })
+        };
+        let ww = WhereWhat::new(&cfg.where_what, seeded_var_builder(&VarMap::new(), 3, &dev))?;
+        let (h, w) = (16, 32);
+        let semantic: Vec<u8> = (0..h * w).map(|i| if i / w < 8 { 10 } else { 0 }).collect();
+        let scene = Scene {
+            frame: Tensor::zeros((3, h, w), candle_core::DType::F32, &dev)?,
+            semantic: semantic.clone(),
+            instances: semantic.iter().map(|&c| c as u32).collect(),
+        };
+        let mut dat = DatAugmentation {
+            where_what: ww,
+            styles: vec![style(1)?, style(2)?],
+            insert: vec![(13, 1)],
+            num_classes: 20,
+            height: h,
+            width: w,
+            threshold: f32::NEG_INFINITY,
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let all = dat.augment(&scene, 2, &mut rng)?;
+        assert_eq!(all.len(), 4);
+        assert_eq!(all.iter().filter(|a| a.style == Some(1)).count(), 2);
+        let sem = all[0].semantic.as_ref().expect("maps");
+        assert!(sem.iter().any(|&c| c == 13), "a car was inserted");
+        assert!(sem.iter().zip(&semantic).all(|(a, b)| a == b || *a == 13));
+        // Two styles paint the same map differently.
+        let d = (&all[0].frame - &all[1].frame)?
+            .abs()?
+            .mean_all()?
+            .to_scalar::<f32>()?;
+        assert!(d > 1e-4);
+        dat.threshold = f32::INFINITY;
+        assert!(dat.augment(&scene, 1, &mut rng)?.is_empty());
         Ok(())
     }
 }

@@ -11,6 +11,7 @@ use crate::optim::AdamConfig;
 use crate::policy::{PilotNet, PolicyConfig};
 use crate::segmenter::{Segmenter, SegmenterConfig};
 use crate::train::gan::GanTrainConfig;
+use crate::where_what::{WhereWhat, WhereWhatConfig};
 
 /// Every network's hyper-parameters at one resolution and class count.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -24,6 +25,7 @@ pub struct Config {
     pub discriminator: DiscriminatorConfig,
     pub policy: PolicyConfig,
     pub segmenter: SegmenterConfig,
+    pub where_what: WhereWhatConfig,
     pub gan: GanTrainConfig,
     pub policy_adam: AdamConfig,
 }
@@ -39,6 +41,7 @@ impl Config {
             discriminator: DiscriminatorConfig::tiny(),
             policy: PolicyConfig::tiny(),
             segmenter: SegmenterConfig::tiny(),
+            where_what: WhereWhatConfig::tiny(),
             gan: GanTrainConfig::default(),
             policy_adam: AdamConfig::default(),
         }
@@ -54,6 +57,7 @@ impl Config {
             discriminator: DiscriminatorConfig::two_core(),
             policy: PolicyConfig::two_core(),
             segmenter: SegmenterConfig::two_core(),
+            where_what: WhereWhatConfig::two_core(),
             gan: GanTrainConfig::default(),
             policy_adam: AdamConfig::default(),
         }
@@ -69,6 +73,7 @@ impl Config {
             discriminator: DiscriminatorConfig::paper(),
             policy: PolicyConfig::paper(),
             segmenter: SegmenterConfig::paper(),
+            where_what: WhereWhatConfig::paper(),
             gan: GanTrainConfig::default(),
             policy_adam: AdamConfig::default(),
         }
@@ -79,6 +84,7 @@ impl Config {
         if self.generator.num_classes != self.num_classes
             || self.discriminator.num_classes != self.num_classes
             || self.segmenter.num_classes != self.num_classes
+            || self.where_what.num_classes != self.num_classes
         {
             return Err(Error::Config(format!(
                 "num_classes {} but generator has {} and discriminator {}",
@@ -107,6 +113,10 @@ impl Config {
             }
             ParameterSetKind::Policy => PilotNet::tensor_specs(&self.policy)?,
             ParameterSetKind::Segmenter => Segmenter::tensor_specs(&self.segmenter)?,
+            ParameterSetKind::WhereWhat => WhereWhat::tensor_specs(&self.where_what)?.0,
+            ParameterSetKind::WhereWhatDiscriminators => {
+                WhereWhat::tensor_specs(&self.where_what)?.1
+            }
         })
     }
 }
@@ -128,6 +138,9 @@ pub enum ParameterSetKind {
     Discriminator,
     Policy,
     Segmenter,
+    /// The Where/What generators and VAE encoders (trained in the cloud).
+    WhereWhat,
+    WhereWhatDiscriminators,
 }
 
 #[cfg(test)]
