@@ -494,7 +494,7 @@ mod tests {
         assert_eq!(all.len(), 4);
         assert_eq!(all.iter().filter(|a| a.style == Some(1)).count(), 2);
         let sem = all[0].semantic.as_ref().expect("maps");
-        assert!(sem.iter().any(|&c| c == 13), "a car was inserted");
+        assert!(sem.contains(&13), "a car was inserted");
         assert!(sem.iter().zip(&semantic).all(|(a, b)| a == b || *a == 13));
         // Two styles paint the same map differently.
         let d = (&all[0].frame - &all[1].frame)?

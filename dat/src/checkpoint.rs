@@ -168,7 +168,9 @@ mod tests {
         let path = dir.path().join("m.safetensors");
         save_varmap(&map_with((3, 2))?, &path)?;
         load_varmap(&map_with((3, 2))?, &path)?;
-        let err = load_varmap(&map_with((3, 4))?, &path).unwrap_err();
+        let Err(err) = load_varmap(&map_with((3, 4))?, &path) else {
+            panic!("a shape mismatch must be an error")
+        };
         assert!(
             matches!(&err, Error::ShapeMismatch { name, expected, found, .. }
                 if name == "layer.weight" && expected == &[3, 4] && found == &[3, 2]),
@@ -176,7 +178,9 @@ mod tests {
         );
         let other = VarMap::new();
         other.get(3, "layer.bias", Init::Const(0.), DType::F32, &Device::Cpu)?;
-        let err = load_varmap(&other, &path).unwrap_err();
+        let Err(err) = load_varmap(&other, &path) else {
+            panic!("an extra tensor must be an error")
+        };
         assert!(matches!(err, Error::UnexpectedTensor { ref name, .. } if name == "layer.weight"));
         let missing = dir.path().join("nope.safetensors");
         assert!(matches!(
@@ -197,7 +201,9 @@ mod tests {
         let bytes = to_safetensors_bytes(&parameters_of(&map)?)?;
         let params = validate_safetensors(&specs_of(&map), &bytes)?;
         assert_eq!(params["layer.bias"].to_vec1::<f32>()?, vec![0.5; 3]);
-        let err = validate_safetensors(&specs_of(&map_with((2, 2))?), &bytes).unwrap_err();
+        let Err(err) = validate_safetensors(&specs_of(&map_with((2, 2))?), &bytes) else {
+            panic!("a shape mismatch must be an error")
+        };
         assert!(matches!(err, Error::ShapeMismatch { .. }));
         Ok(())
     }

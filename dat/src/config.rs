@@ -94,7 +94,7 @@ impl Config {
         self.generator.check_resolution(self.height, self.width)?;
         self.policy.conv_output()?;
         let f = 1usize << self.segmenter.depth;
-        if self.height % f != 0 || self.width % f != 0 {
+        if !self.height.is_multiple_of(f) || !self.width.is_multiple_of(f) {
             return Err(Error::Config(format!(
                 "segmenter depth {} needs a resolution divisible by {f}, got {}x{}",
                 self.segmenter.depth, self.height, self.width

@@ -68,7 +68,7 @@ impl GeneratorConfig {
     /// The generator restores the input size only if both sides divide by 2^n_downsampling.
     pub fn check_resolution(&self, height: usize, width: usize) -> crate::Result<()> {
         let f = 1usize << self.n_downsampling;
-        if height % f != 0 || width % f != 0 || height / f < 1 {
+        if !height.is_multiple_of(f) || !width.is_multiple_of(f) || height / f < 1 {
             return Err(crate::Error::Config(format!(
                 "generator with {} down-samplings needs a resolution divisible by {f}, got {height}x{width}",
                 self.n_downsampling

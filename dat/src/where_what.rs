@@ -598,7 +598,10 @@ pub struct WhereWhatLosses {
 
 impl WhereWhat {
     pub fn new(cfg: &WhereWhatConfig, vb: VarBuilder) -> Result<Self> {
-        if cfg.layout_height % 8 != 0 || cfg.layout_width % 8 != 0 || cfg.mask_size % 4 != 0 {
+        if !cfg.layout_height.is_multiple_of(8)
+            || !cfg.layout_width.is_multiple_of(8)
+            || !cfg.mask_size.is_multiple_of(4)
+        {
             candle_core::bail!(
                 "Where/What needs a layout resolution divisible by 8 and a mask size divisible by 4, got {}x{} and {}",
                 cfg.layout_height,
