@@ -630,6 +630,15 @@ impl WhereWhat {
         &self.cfg
     }
 
+    /// The same networks with other insertion settings (`max_tries`, `require_support`,
+    /// `support_fraction`, `occupied_classes`); the architecture fields must not change.
+    pub fn with_config(&self, cfg: &WhereWhatConfig) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            ..self.clone()
+        }
+    }
+
     /// The scene with a box or an instance pasted into its class channel.
     fn with_layer(&self, scene: &Tensor, layer: &Tensor, class: &Tensor) -> Result<Tensor> {
         Tensor::cat(&[scene, &class_planes(layer, class)?], 1)
@@ -1379,6 +1388,15 @@ mod tests {
             items.extend(real_instances(&cfg(), &sem, &inst, H, W, &Device::Cpu)?);
         }
         Ok(instance_tensors(&cfg(), &items, &Device::Cpu)?)
+    }
+
+    #[test]
+    fn resampling_and_new_ids() {
+        let src: Vec<u8> = (0..16).collect(); // 4x4
+        assert_eq!(resample_nearest(&src, 4, 4, 2, 2), vec![5, 7, 13, 15]);
+        assert_eq!(resample_nearest(&src, 4, 4, 4, 4), src);
+        assert_eq!(next_instance_id(&[0, 26000, 26004, 24001], 26), 26005);
+        assert_eq!(next_instance_id(&[0, 7], 24), 24000);
     }
 
     #[test]

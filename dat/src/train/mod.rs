@@ -234,3 +234,43 @@ fn load_history(path: &Path, names: &[String]) -> Result<Vec<EpochLosses>> {
         })
         .collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sources_and_loops_reject_bad_input() -> anyhow::Result<()> {
+        let a = Tensor::zeros((3, 2), candle_core::DType::F32, &Device::Cpu)?;
+        let b = Tensor::zeros(4, candle_core::DType::F32, &Device::Cpu)?;
+        assert!(matches!(
+            TensorSource::new(vec![a.clone(), b]),
+            Err(Error::Input(_))
+        ));
+        let src = TensorSource::new(vec![a])?;
+        assert_eq!(src.len(), 3);
+        assert_eq!(src.batch(&[2, 0])?[0].dims(), &[2, 2]);
+        let mut t = crate::train::policy::PolicyTrainer::new(
+            &crate::policy::PolicyConfig::tiny(),
+            crate::optim::AdamConfig::default(),
+            0,
+            &Device::Cpu,
+        )?;
+        let empty = TensorSource::new(vec![])?;
+        assert!(matches!(
+            run_epochs(&mut t, &empty, &LoopConfig::default(), None),
+            Err(Error::Input(_))
+        ));
+        let zero_batch = LoopConfig {
+            batch_size: 0,
+            ..LoopConfig::default()
+        };
+        assert!(matches!(
+            run_epochs(&mut t, &src, &zero_batch, None),
+            Err(Error::Config(_))
+        ));
+        // A batch of the wrong arity is a typed error, not a panic.
+        assert!(matches!(t.train_batch(&[]), Err(Error::Input(_))));
+        Ok(())
+    }
+}
