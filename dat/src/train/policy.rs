@@ -143,6 +143,25 @@ mod tests {
         Ok(())
     }
 
+    /// PilotNet at its published 66×200 reaches a stride-2 convolution (31×98 → 14×47) whose
+    /// backward needs output padding 0 in height but 1 in width; Candle 0.11's conv2d backward
+    /// (behind the reference ops) derives both from the height and fails. Enable once
+    /// `parl_dat::ops::conv2d` has its own backward.
+    #[test]
+    #[ignore = "needs ops::conv2d backward with per-axis output padding"]
+    fn paper_resolution_trains() -> anyhow::Result<()> {
+        let mut t = PolicyTrainer::new(
+            &PolicyConfig::paper(),
+            AdamConfig::default(),
+            0,
+            &Device::Cpu,
+        )?;
+        let frames = rand_tensor(&[2, 3, 66, 200], 3, -1., 1.);
+        let torques = Tensor::new(&[0.3f32, 0.7], &Device::Cpu)?;
+        t.train_batch(&[frames, torques])?;
+        Ok(())
+    }
+
     #[test]
     fn overfits_a_tiny_set_and_reloads_identically() -> anyhow::Result<()> {
         let mut t = PolicyTrainer::new(
