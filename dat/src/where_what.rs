@@ -25,7 +25,10 @@
 //! One deviation from the identity initialisation of a spatial transformer: the box starts at
 //! `init_box` (a small box below the horizon) rather than the whole frame, so that training
 //! does not spend its first hundreds of steps shrinking a full-frame box; it is still a pure
-//! scale + translation, as the identity-initialised, shear-masked θ of Lee et al.
+//! scale + translation, as the identity-initialised, shear-masked θ of Lee et al. The noise
+//! also reaches the box through a direct linear path (`z_out`, translations spread wide,
+//! scales narrow), so that an untrained or young module already proposes diverse boxes for
+//! the validity check to choose from.
 
 use std::collections::HashMap;
 use std::path::Path;
