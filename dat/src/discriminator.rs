@@ -29,11 +29,14 @@ pub struct DiscriminatorConfig {
 }
 
 impl DiscriminatorConfig {
+    /// Three scales as equation 5, two layers per PatchGAN: at 16×32 the third scale sees a
+    /// 4×8 image, and Candle 0.11's conv2d backward (behind the reference ops) fails on the
+    /// 3-layer stack there (it derives the width's output padding from the height).
     pub const fn tiny() -> Self {
         Self {
             num_classes: 20,
             ndf: 4,
-            n_layers: 3,
+            n_layers: 2,
             num_d: 3,
         }
     }

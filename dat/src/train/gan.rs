@@ -241,20 +241,15 @@ mod tests {
         .expect("trainer")
     }
 
-    /// Two 32×64 scenes: top half class 10 (sky), bottom class 0 (road), one a car box.
-    ///
-    /// 32×64 rather than 16×32: Candle 0.11's conv2d backward (behind the reference ops)
-    /// derives the width's output padding from the height, which breaks the third scale's
-    /// stride-2 layers at 16×32 (4×8 → 3×5 → 2×3 → 2×2); 32×64 and 64×128 keep both parities
-    /// equal.
+    /// Two 16×32 scenes: top half class 10 (sky), bottom class 0 (road), one a car box.
     fn tiny_batch() -> (Tensor, Tensor) {
-        let (h, w) = (32, 64);
+        let (h, w) = (16, 32);
         let mut maps = Vec::new();
         for car in [false, true] {
             let labels: Vec<u8> = (0..h * w)
                 .map(|i| {
                     let (y, x) = (i / w, i % w);
-                    if car && (18..26).contains(&y) && (20..36).contains(&x) {
+                    if car && (9..13).contains(&y) && (10..18).contains(&x) {
                         13
                     } else if y < h / 2 {
                         10
@@ -307,17 +302,17 @@ mod tests {
         let t = trainer(0);
         let (cond, real) = tiny_batch();
         let z = t.generator().encoder.forward(&cond)?;
-        assert_eq!(z.dims(), &[2, 16, 8, 16]);
+        assert_eq!(z.dims(), &[2, 16, 4, 8]);
         let fake = t.generator().forward(&cond)?;
-        assert_eq!(fake.dims(), &[2, 3, 32, 64]);
+        assert_eq!(fake.dims(), &[2, 3, 16, 32]);
         let max = fake.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(max <= 1.0);
         let feats = t.discriminator().forward(&cond, &real)?;
         assert_eq!(feats.len(), 3);
-        assert!(feats.iter().all(|f| f.len() == 5));
-        assert_eq!(feats[0][0].dims(), &[2, 4, 17, 33]);
-        assert_eq!(feats[2][0].dims(), &[2, 4, 5, 9]);
-        assert_eq!(feats[0][4].dims()[..2], [2, 1]);
+        assert!(feats.iter().all(|f| f.len() == 4));
+        assert_eq!(feats[0][0].dims(), &[2, 4, 9, 17]);
+        assert_eq!(feats[2][0].dims(), &[2, 4, 3, 5]);
+        assert_eq!(feats[0][3].dims()[..2], [2, 1]);
         assert_eq!(t.discriminator().score(&cond, &real)?.dims(), &[2]);
         Ok(())
     }
