@@ -92,6 +92,25 @@ pub fn assign(map: &VarMap, params: &ParameterSet, source_name: &str) -> Result<
     Ok(())
 }
 
+/// A `VarBuilder` over a validated parameter set (e.g. an uploaded head), to build a model
+/// for inference: `StyleHead::new(&cfg, var_builder_from(&params, &specs, &dev)?)`.
+pub fn var_builder_from(
+    params: &ParameterSet,
+    specs: &TensorSpecs,
+    device: &Device,
+) -> Result<candle_nn::VarBuilder<'static>> {
+    check_against(specs, params.iter(), "parameter set")?;
+    let tensors: HashMap<String, Tensor> = params
+        .iter()
+        .map(|(k, v)| Ok((k.clone(), v.to_dtype(DType::F32)?.to_device(device)?)))
+        .collect::<Result<_>>()?;
+    Ok(candle_nn::VarBuilder::from_tensors(
+        tensors,
+        DType::F32,
+        device,
+    ))
+}
+
 /// Serialises a parameter set as safetensors bytes (f32, names sorted).
 pub fn to_safetensors_bytes(params: &ParameterSet) -> Result<Vec<u8>> {
     let owned: Vec<(String, Tensor)> = params

@@ -431,6 +431,38 @@ mod tests {
     }
 
     #[test]
+    fn a_head_rebuilt_from_uploaded_bytes_paints_identically() -> anyhow::Result<()> {
+        use crate::checkpoint::{
+            parameters_of, to_safetensors_bytes, validate_safetensors, var_builder_from,
+        };
+        use crate::generator::{Encoder, StyleHead};
+        let t = trainer(6);
+        let cfg = Config::tiny();
+        let (cond, _) = tiny_batch();
+        let bytes_e = to_safetensors_bytes(&parameters_of(t.encoder_vars())?)?;
+        let bytes_h = to_safetensors_bytes(&parameters_of(t.head_vars())?)?;
+        let spec_e = Encoder::tensor_specs(&cfg.generator)?;
+        let spec_h = StyleHead::tensor_specs(&cfg.generator)?;
+        let e = validate_safetensors(&spec_e, &bytes_e)?;
+        let h = validate_safetensors(&spec_h, &bytes_h)?;
+        let g = Generator::new(
+            &cfg.generator,
+            var_builder_from(&e, &spec_e, &Device::Cpu)?,
+            var_builder_from(&h, &spec_h, &Device::Cpu)?,
+        )?;
+        let a = g.forward(&cond)?.flatten_all()?.to_vec1::<f32>()?;
+        let b = t
+            .generator()
+            .forward(&cond)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        assert_eq!(a, b);
+        // An encoder file offered as a head is rejected by name.
+        assert!(validate_safetensors(&spec_h, &bytes_e).is_err());
+        Ok(())
+    }
+
+    #[test]
     fn set_encoder_rejects_mismatched_parameters() -> anyhow::Result<()> {
         let t = trainer(5);
         let mut params = crate::checkpoint::parameters_of(t.encoder_vars())?;
