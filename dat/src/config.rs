@@ -177,4 +177,41 @@ mod tests {
         assert_eq!(p["fc.0.weight"], vec![100, 64 * 9]);
         Ok(())
     }
+
+    /// The default preset's networks run at 64×128 (forward only: cheap enough for a unit test).
+    #[test]
+    fn two_core_networks_run_at_64x128() -> anyhow::Result<()> {
+        use crate::discriminator::MultiscaleDiscriminator;
+        use crate::generator::Generator;
+        use crate::init::seeded_var_builder;
+        use crate::where_what::WhereWhat;
+        use candle_core::{Device, Module};
+        use candle_nn::VarMap;
+        use rand::SeedableRng;
+        let mut cfg = Config::two_core();
+        cfg.where_what.max_tries = 4;
+        let dev = Device::Cpu;
+        let vb = |seed| seeded_var_builder(&VarMap::new(), seed, &dev);
+        let (h, w) = (cfg.height, cfg.width);
+        let semantic: Vec<u8> = (0..h * w)
+            .map(|i| if i / w < h / 2 { 10 } else { 0 })
+            .collect();
+        let instances: Vec<u32> = semantic.iter().map(|&c| c as u32).collect();
+        let cond = crate::encoding::generator_input(&semantic, &instances, h, w, 20, &dev)?
+            .unsqueeze(0)?;
+        let g = Generator::new(&cfg.generator, vb(0), vb(1))?;
+        let frame = g.forward(&cond)?;
+        assert_eq!(frame.dims(), &[1, 3, h, w]);
+        let d = MultiscaleDiscriminator::new(&cfg.discriminator, vb(2))?;
+        assert_eq!(d.score(&cond, &frame)?.dims(), &[1]);
+        let p = PilotNet::new(&cfg.policy, vb(3))?;
+        assert_eq!(p.forward(&frame)?.dims(), &[1]);
+        let s = Segmenter::new(&cfg.segmenter, vb(4))?;
+        assert_eq!(s.forward(&frame)?.dims(), &[1, 20, h, w]);
+        let ww = WhereWhat::new(&cfg.where_what, vb(5))?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let out = ww.insert(&semantic, &instances, h, w, 13, 1, &mut rng)?;
+        assert_eq!(out.semantic.len(), h * w);
+        Ok(())
+    }
 }
