@@ -105,7 +105,8 @@ pub enum Command {
     },
     /// Operator calls (need the admin token).
     Admin(AdminArgs),
-    // The `sim` subcommand (client/src/sim_cmd.rs) is added here by the lead.
+    /// The built-in driving world: list environments, generate datasets, preview.
+    Sim(crate::sim_cmd::SimArgs),
 }
 
 /// Operator options.
@@ -195,6 +196,10 @@ pub async fn run(cli: Cli) -> Result<()> {
             name,
         } => register(&cli.state, &server, &enrollment_key, &name).await,
         Command::Admin(args) => admin(args).await,
+        // Rendering is CPU-bound: keep it off the async runtime's threads.
+        Command::Sim(args) => {
+            tokio::task::spawn_blocking(move || crate::sim_cmd::run(args)).await?
+        }
         command => robot_command(&cli.state, command).await,
     }
 }
@@ -331,7 +336,9 @@ async fn robot_command(state: &std::path::Path, command: Command) -> Result<()> 
                 .await?;
             println!("{:#?}", failed.into_inner().item);
         }
-        Command::Register { .. } | Command::Admin(_) => bail!("handled elsewhere"),
+        Command::Register { .. } | Command::Admin(_) | Command::Sim(_) => {
+            bail!("handled elsewhere")
+        }
     }
     Ok(())
 }

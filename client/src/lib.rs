@@ -5,6 +5,7 @@
 pub mod cli;
 pub mod connection;
 pub mod robot_state;
+pub mod sim_cmd;
 pub mod transfer;
 
 pub use connection::{Connection, ConnectionError};

@@ -79,6 +79,28 @@ impl Config {
         }
     }
 
+    /// A named preset (`tiny`, `two_core`, `paper`), as a round config names it.
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "tiny" => Ok(Self::tiny()),
+            "two_core" => Ok(Self::two_core()),
+            "paper" => Ok(Self::paper()),
+            other => Err(Error::Config(format!(
+                "unknown model preset {other:?} (known: tiny, two_core, paper)"
+            ))),
+        }
+    }
+
+    /// The same networks at another frame resolution; the policy's fully connected input
+    /// follows the new size. [`Config::validate`] says whether the networks fit it.
+    pub fn at_resolution(mut self, height: usize, width: usize) -> Self {
+        self.height = height;
+        self.width = width;
+        self.policy.height = height;
+        self.policy.width = width;
+        self
+    }
+
     /// Checks that the parts agree with each other and with the resolution.
     pub fn validate(&self) -> Result<()> {
         if self.generator.num_classes != self.num_classes
@@ -158,6 +180,20 @@ mod tests {
         let mut bad = Config::two_core();
         bad.height = 60;
         assert!(matches!(bad.validate(), Err(Error::Config(_))));
+        Ok(())
+    }
+
+    #[test]
+    fn presets_by_name_and_resolution_change_the_policy_input() -> anyhow::Result<()> {
+        assert_eq!(Config::preset("two_core")?, Config::two_core());
+        assert!(matches!(Config::preset("huge"), Err(Error::Config(_))));
+        let cfg = Config::two_core().at_resolution(128, 256);
+        cfg.validate()?;
+        let default_fc =
+            Config::two_core().tensor_specs(ParameterSetKind::Policy)?["fc.0.weight"].clone();
+        let larger_fc = cfg.tensor_specs(ParameterSetKind::Policy)?["fc.0.weight"].clone();
+        assert_eq!(default_fc[0], larger_fc[0]);
+        assert!(larger_fc[1] > default_fc[1]);
         Ok(())
     }
 

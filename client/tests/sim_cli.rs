@@ -1,8 +1,7 @@
-//! The `parl-client sim` CLI (client/src/sim_cmd.rs), end to end.
-#[path = "../../client/src/sim_cmd.rs"]
-mod sim_cmd;
+//! The `parl-client sim` CLI, end to end.
 
 use clap::Parser;
+use parl_client::sim_cmd;
 use parl_sim::dataset::ours;
 
 #[derive(Debug, Parser)]
