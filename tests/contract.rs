@@ -325,8 +325,11 @@ async fn map_bundles_are_validated_per_png() {
 
     let not_png = {
         let mut b = map_bundle(1, None);
-        let n = b.len();
-        b[n - 20..].fill(0);
+        let at = b
+            .windows(4)
+            .position(|w| w == b"IHDR")
+            .expect("a PNG header");
+        b[at..at + 4].copy_from_slice(b"XXXX");
         b
     };
     assert_refused(

@@ -5,7 +5,9 @@
 //! power loss may lose the last commits but never corrupts), 64 KiB pages so
 //! 1 MiB chunk blobs take few overflow pages. Writes go through one connection
 //! (SQLite has one writer anyway; this avoids busy-waiting), reads through a
-//! pool.
+//! pool. Page caches are kept at 2 MiB per connection: chunk blobs are
+//! written once and streamed once, so a big cache would only grow the
+//! server's memory with the number of connections.
 
 mod artifacts;
 mod robots;
@@ -47,7 +49,7 @@ impl Store {
             .synchronous(SqliteSynchronous::Normal)
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(30))
-            .pragma("cache_size", "-8192")
+            .pragma("cache_size", "-2048")
             .pragma("temp_store", "memory")
             .statement_cache_capacity(64);
         let writer = SqlitePoolOptions::new()
