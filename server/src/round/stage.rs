@@ -124,7 +124,7 @@ mod tests {
     fn only_forward_by_one_or_to_failed() {
         for (i, &from) in ALL.iter().enumerate() {
             for (j, &to) in ALL.iter().enumerate() {
-                let legal = (j == i + 1 && i < 7) || (to == Stage::Failed && i < 7);
+                let legal = i < 7 && (j == i + 1 || to == Stage::Failed);
                 assert_eq!(
                     check_transition(from, to).is_ok(),
                     legal,

@@ -95,7 +95,7 @@ impl RoundConfig {
                 config.aggregation_bound
             ));
         }
-        if config.image_height % 16 != 0 || config.image_width % 16 != 0 {
+        if !config.image_height.is_multiple_of(16) || !config.image_width.is_multiple_of(16) {
             return Err(format!(
                 "resolution {}x{} must be a multiple of 16 in both dimensions (generator down-sampling)",
                 config.image_height, config.image_width

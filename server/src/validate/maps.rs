@@ -87,15 +87,16 @@ impl BundleValidator {
     pub fn feed(&mut self, bytes: &[u8]) -> Result<(), ValidationError> {
         let had_index = self.splitter.index().is_some();
         let members = self.splitter.feed(bytes)?;
-        if !had_index && let Some(index) = self.splitter.index() {
-            if index.layers != self.expected_layers {
-                return Err(ValidationError::Bundle(
-                    parl_proto::bundle::BundleError::BadIndex(format!(
-                        "layers {:?}, this kind needs {:?}",
-                        index.layers, self.expected_layers
-                    )),
-                ));
-            }
+        if !had_index
+            && let Some(index) = self.splitter.index()
+            && index.layers != self.expected_layers
+        {
+            return Err(ValidationError::Bundle(
+                parl_proto::bundle::BundleError::BadIndex(format!(
+                    "layers {:?}, this kind needs {:?}",
+                    index.layers, self.expected_layers
+                )),
+            ));
         }
         for member in members {
             self.check_member(member)?;
