@@ -4,13 +4,19 @@
 //! implementation behind them can change (fast CPU kernels with their own backward, or
 //! Candle's own ops for comparison and for CUDA) without touching model code.
 //!
+//! [`backend`] selects the implementation: [`fast`] (default for f32 on the CPU) or
+//! Candle's ops ([`reference`], always used on other devices and dtypes).
+//!
 //! [`reference`] builds each op from Candle primitives that Candle can differentiate; it is
 //! the behaviour every faster implementation must match.
 
+mod backend;
+pub mod fast;
 pub mod reference;
 
 mod layers;
 
+pub use backend::{Backend, backend, set_backend};
 pub use layers::{Conv2d, ConvTranspose2d};
 
 use candle_core::{Result, Tensor};
@@ -50,6 +56,9 @@ pub fn conv2d(
     bias: Option<&Tensor>,
     params: ConvParams,
 ) -> Result<Tensor> {
+    if backend::use_fast(&[xs, weight]) && bias.is_none_or(|b| backend::use_fast(&[b])) {
+        return fast::conv2d(xs, weight, bias, params);
+    }
     reference::conv2d(xs, weight, bias, params)
 }
 
@@ -61,6 +70,9 @@ pub fn conv_transpose2d(
     bias: Option<&Tensor>,
     params: ConvParams,
 ) -> Result<Tensor> {
+    if backend::use_fast(&[xs, weight]) && bias.is_none_or(|b| backend::use_fast(&[b])) {
+        return fast::conv_transpose2d(xs, weight, bias, params);
+    }
     reference::conv_transpose2d(xs, weight, bias, params)
 }
 

@@ -1,0 +1,605 @@
+//! Convolution and transposed convolution as im2col / col2im plus one matrix product per
+//! batch element.
+//!
+//! Three kernels, each the others' adjoint, cover both ops and all their gradients. With
+//! `A` the convolution `x (c_in, h, w) ↦ y (c_out, oh, ow)` of weight `W (c_out, c_in, k, k)`:
+//! * [`ConvForward`]: `y = A x = W · im2col(x)`;
+//! * [`ConvInputGrad`]: `Aᵀ g = col2im(Wᵀ · g)`: the conv input gradient and, with the same
+//!   weight layout `(c_in_T, c_out_T, k, k)`, the transposed convolution's forward pass;
+//! * [`ConvWeightGrad`]: `dW = Σ_b g_b · im2col(x_b)ᵀ`.
+//!
+//! For stride 1, when the gradient has fewer channels than the input (the generator's final
+//! 7×7 conv 32→3, a PatchGAN's 1-channel head), `Aᵀ g` and `dW` are computed instead from
+//! the small im2col of `g` padded by `k-1-p` with the kernel flipped ("flipped" mode), which
+//! avoids materialising the `c_in·k² × oh·ow` column matrix that makes Candle slow there.
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::gemm::{Operand, engine, sgemm_with};
+use super::storage::{contiguous_f32, pool_threads};
+
+/// Spatial geometry of the convolution `A` (input side `h × w`, output side `oh × ow`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvGeometry {
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub c_out: usize,
+    pub oh: usize,
+    pub ow: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl ConvGeometry {
+    fn in_plane(&self) -> usize {
+        self.h * self.w
+    }
+    fn out_plane(&self) -> usize {
+        self.oh * self.ow
+    }
+    /// Rows of the forward column matrix.
+    fn kdim(&self) -> usize {
+        self.c_in * self.k * self.k
+    }
+    /// Whether the flipped (im2col of the gradient) path is valid and moves less data.
+    fn use_flipped(&self) -> bool {
+        self.stride == 1
+            && self.pad < self.k
+            && self.c_out * self.in_plane() < self.c_in * self.out_plane()
+    }
+}
+
+/// `col[(c, ky, kx), (oy, ox)] = src[c, oy·s + ky − p, ox·s + kx − p]` (0 outside).
+#[allow(clippy::too_many_arguments)]
+pub fn im2col(
+    src: &[f32],
+    c: usize,
+    hs: usize,
+    ws: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+    oh: usize,
+    ow: usize,
+    col: &mut [f32],
+) {
+    let plane = oh * ow;
+    for ci in 0..c {
+        let sp = &src[ci * hs * ws..(ci + 1) * hs * ws];
+        for ky in 0..k {
+            for kx in 0..k {
+                let row = &mut col[((ci * k + ky) * k + kx) * plane..][..plane];
+                let (lo, hi) = valid_range(kx, p, s, ws, ow);
+                for oy in 0..oh {
+                    let out = &mut row[oy * ow..(oy + 1) * ow];
+                    let iy = (oy * s + ky) as isize - p as isize;
+                    if iy < 0 || iy >= hs as isize {
+                        out.fill(0.);
+                        continue;
+                    }
+                    let srow = &sp[iy as usize * ws..][..ws];
+                    out[..lo].fill(0.);
+                    out[hi..].fill(0.);
+                    if hi == lo {
+                    } else if s == 1 {
+                        let ix0 = lo + kx - p;
+                        out[lo..hi].copy_from_slice(&srow[ix0..ix0 + hi - lo]);
+                    } else {
+                        for (ox, o) in out.iter_mut().enumerate().take(hi).skip(lo) {
+                            *o = srow[ox * s + kx - p];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col`]: `dst[c, iy, ix] += col[(c, ky, kx), (oy, ox)]` over every
+/// window position reading `(iy, ix)`. `dst` is overwritten.
+#[allow(clippy::too_many_arguments)]
+pub fn col2im(
+    col: &[f32],
+    c: usize,
+    hs: usize,
+    ws: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+    oh: usize,
+    ow: usize,
+    dst: &mut [f32],
+) {
+    dst[..c * hs * ws].fill(0.);
+    let plane = oh * ow;
+    for ci in 0..c {
+        let dp = &mut dst[ci * hs * ws..(ci + 1) * hs * ws];
+        for ky in 0..k {
+            for kx in 0..k {
+                let row = &col[((ci * k + ky) * k + kx) * plane..][..plane];
+                let (lo, hi) = valid_range(kx, p, s, ws, ow);
+                for oy in 0..oh {
+                    let iy = (oy * s + ky) as isize - p as isize;
+                    if iy < 0 || iy >= hs as isize {
+                        continue;
+                    }
+                    let src = &row[oy * ow..(oy + 1) * ow];
+                    let drow = &mut dp[iy as usize * ws..][..ws];
+                    if hi == lo {
+                    } else if s == 1 {
+                        let ix0 = lo + kx - p;
+                        for (d, v) in drow[ix0..ix0 + hi - lo].iter_mut().zip(&src[lo..hi]) {
+                            *d += v;
+                        }
+                    } else {
+                        for ox in lo..hi {
+                            drow[ox * s + kx - p] += src[ox];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Output columns `[lo, hi)` whose input column `ox·s + kx − p` lies in `[0, ws)`.
+fn valid_range(kx: usize, p: usize, s: usize, ws: usize, ow: usize) -> (usize, usize) {
+    let lo = if p > kx { (p - kx).div_ceil(s) } else { 0 }.min(ow);
+    let hi = (ws + p).saturating_sub(kx).div_ceil(s).min(ow).max(lo);
+    (lo, hi)
+}
+
+/// Runs `f(sample, out_chunk, scratch)` for every batch element, split over the rayon pool;
+/// returns the GEMM thread count each call should use (all threads when the batch cannot be
+/// split).
+fn for_each_sample<F>(b: usize, out: &mut [f32], scratch_len: usize, f: F)
+where
+    F: Fn(usize, &mut [f32], &mut Vec<f32>, usize) + Sync + Send,
+{
+    let per = out.len() / b.max(1);
+    let threads = pool_threads();
+    if b < 2 || threads < 2 {
+        let mut scratch = vec![0f32; scratch_len];
+        for (i, o) in out.chunks_mut(per.max(1)).enumerate() {
+            f(i, o, &mut scratch, threads);
+        }
+        return;
+    }
+    out.par_chunks_mut(per.max(1))
+        .enumerate()
+        .with_min_len(b.div_ceil(threads))
+        .for_each_init(
+            || vec![0f32; scratch_len],
+            |scratch, (i, o)| f(i, o, scratch, 1),
+        );
+}
+
+/// `y = A x`.
+pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    let mut y = vec![0f32; b * g.c_out * g.out_plane()];
+    let direct = g.k == 1 && g.stride == 1 && g.pad == 0;
+    let scratch = if direct { 0 } else { g.kdim() * g.out_plane() };
+    for_each_sample(b, &mut y, scratch, |i, yb, col, t| {
+        let xb = &x[i * g.c_in * g.in_plane()..][..g.c_in * g.in_plane()];
+        let cols: &[f32] = if direct {
+            xb
+        } else {
+            im2col(xb, g.c_in, g.h, g.w, g.k, g.stride, g.pad, g.oh, g.ow, col);
+            col
+        };
+        sgemm_with(
+            engine(),
+            t,
+            g.c_out,
+            g.out_plane(),
+            g.kdim(),
+            Operand::plain(wt),
+            Operand::plain(cols),
+            yb,
+            false,
+        );
+    });
+    y
+}
+
+/// `Wf[ci, (co, a, b)] = W[co, ci, k−1−a, k−1−b]`: the flipped, transposed kernel.
+fn flipped_weight(wt: &[f32], g: &ConvGeometry) -> Vec<f32> {
+    let k = g.k;
+    let mut wf = vec![0f32; wt.len()];
+    for co in 0..g.c_out {
+        for ci in 0..g.c_in {
+            for a in 0..k {
+                for bb in 0..k {
+                    wf[((ci * g.c_out + co) * k + a) * k + bb] =
+                        wt[((co * g.c_in + ci) * k + (k - 1 - a)) * k + (k - 1 - bb)];
+                }
+            }
+        }
+    }
+    wf
+}
+
+/// im2col of one gradient sample on the input grid (flipped mode).
+fn grad_columns(gb: &[f32], g: &ConvGeometry, col: &mut [f32]) {
+    im2col(
+        gb,
+        g.c_out,
+        g.oh,
+        g.ow,
+        g.k,
+        1,
+        g.k - 1 - g.pad,
+        g.h,
+        g.w,
+        col,
+    );
+}
+
+/// `dx = Aᵀ dy`.
+pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    let mut dx = vec![0f32; b * g.c_in * g.in_plane()];
+    let dy_len = g.c_out * g.out_plane();
+    if g.use_flipped() {
+        let wf = flipped_weight(wt, g);
+        let kd = g.c_out * g.k * g.k;
+        for_each_sample(b, &mut dx, kd * g.in_plane(), |i, dxb, col, t| {
+            grad_columns(&dy[i * dy_len..][..dy_len], g, col);
+            sgemm_with(
+                engine(),
+                t,
+                g.c_in,
+                g.in_plane(),
+                kd,
+                Operand::plain(&wf),
+                Operand::plain(col),
+                dxb,
+                false,
+            );
+        });
+    } else {
+        for_each_sample(b, &mut dx, g.kdim() * g.out_plane(), |i, dxb, col, t| {
+            sgemm_with(
+                engine(),
+                t,
+                g.kdim(),
+                g.out_plane(),
+                g.c_out,
+                Operand::transposed(wt),
+                Operand::plain(&dy[i * dy_len..][..dy_len]),
+                col,
+                false,
+            );
+            col2im(col, g.c_in, g.h, g.w, g.k, g.stride, g.pad, g.oh, g.ow, dxb);
+        });
+    }
+    dx
+}
+
+/// `dW = Σ_b dy_b · im2col(x_b)ᵀ`, accumulated per worker and summed.
+pub fn conv_weight_grad(x: &[f32], dy: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    let wlen = g.c_out * g.kdim();
+    let x_len = g.c_in * g.in_plane();
+    let dy_len = g.c_out * g.out_plane();
+    let flipped = g.use_flipped();
+    let kd_f = g.c_out * g.k * g.k;
+    let scratch = if flipped {
+        kd_f * g.in_plane()
+    } else {
+        g.kdim() * g.out_plane()
+    };
+    let accumulate = |i: usize, acc: &mut [f32], col: &mut [f32], t: usize| {
+        let xb = &x[i * x_len..][..x_len];
+        let gb = &dy[i * dy_len..][..dy_len];
+        if flipped {
+            grad_columns(gb, g, col);
+            // acc = G[ci, (co, a, b)] += x_b · colᵀ.
+            sgemm_with(
+                engine(),
+                t,
+                g.c_in,
+                kd_f,
+                g.in_plane(),
+                Operand::plain(xb),
+                Operand::transposed(col),
+                acc,
+                true,
+            );
+        } else {
+            im2col(xb, g.c_in, g.h, g.w, g.k, g.stride, g.pad, g.oh, g.ow, col);
+            sgemm_with(
+                engine(),
+                t,
+                g.c_out,
+                g.kdim(),
+                g.out_plane(),
+                Operand::plain(gb),
+                Operand::transposed(col),
+                acc,
+                true,
+            );
+        }
+    };
+    let threads = pool_threads();
+    let acc = if b < 2 || threads < 2 {
+        let mut acc = vec![0f32; wlen];
+        let mut col = vec![0f32; scratch];
+        for i in 0..b {
+            accumulate(i, &mut acc, &mut col, threads);
+        }
+        acc
+    } else {
+        (0..b)
+            .into_par_iter()
+            .with_min_len(b.div_ceil(threads))
+            .fold(
+                || (vec![0f32; wlen], vec![0f32; scratch]),
+                |(mut acc, mut col), i| {
+                    accumulate(i, &mut acc, &mut col, 1);
+                    (acc, col)
+                },
+            )
+            .map(|(acc, _)| acc)
+            .reduce(
+                || vec![0f32; wlen],
+                |mut a, b| {
+                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                    a
+                },
+            )
+    };
+    if !flipped {
+        return acc;
+    }
+    let k = g.k;
+    let mut dw = vec![0f32; wlen];
+    for co in 0..g.c_out {
+        for ci in 0..g.c_in {
+            for ky in 0..k {
+                for kx in 0..k {
+                    dw[((co * g.c_in + ci) * k + ky) * k + kx] =
+                        acc[ci * kd_f + (co * k + (k - 1 - ky)) * k + (k - 1 - kx)];
+                }
+            }
+        }
+    }
+    dw
+}
+
+/// Shape checks shared by the ops: `x (b, c, h, w)` against the geometry's input side.
+fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
+    match l.shape().dims() {
+        &[b, c, h, w] => Ok((b, c, h, w)),
+        d => candle_core::bail!("{what}: expected a 4-D tensor, got shape {d:?}"),
+    }
+}
+
+/// `A x` for `x (b, c_in, h, w)` and `W (c_out, c_in, k, k)`; differentiable in both.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvForward {
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl CustomOp2 for ConvForward {
+    fn name(&self) -> &'static str {
+        "parl-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, c_in, h, w) = dims4(l1, "conv2d input")?;
+        let (c_out, c_in_w, k, k2) = dims4(l2, "conv2d weight")?;
+        if c_in_w != c_in || k != k2 {
+            candle_core::bail!(
+                "conv2d: weight {:?} does not fit input {:?}",
+                l2.dims(),
+                l1.dims()
+            )
+        }
+        if h + 2 * self.pad < k || w + 2 * self.pad < k {
+            candle_core::bail!("conv2d: kernel {k} larger than padded input {h}x{w}")
+        }
+        let g = ConvGeometry {
+            c_in,
+            h,
+            w,
+            c_out,
+            oh: (h + 2 * self.pad - k) / self.stride + 1,
+            ow: (w + 2 * self.pad - k) / self.stride + 1,
+            k,
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let x = contiguous_f32(s1, l1)?;
+        let wt = contiguous_f32(s2, l2)?;
+        let y = conv_forward(x, wt, b, &g);
+        Ok((CpuStorage::F32(y), Shape::from((b, c_out, g.oh, g.ow))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wt: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let (_, _, h, w) = x.dims4()?;
+        let dx = if x.track_op() {
+            let op = ConvInputGrad {
+                stride: self.stride,
+                pad: self.pad,
+                h,
+                w,
+            };
+            Some(dy.apply_op2_no_bwd(wt, &op)?)
+        } else {
+            None
+        };
+        let wg = ConvWeightGrad {
+            stride: self.stride,
+            pad: self.pad,
+            k: wt.dim(2)?,
+        };
+        let dw = wt
+            .track_op()
+            .then(|| x.apply_op2_no_bwd(&dy, &wg))
+            .transpose()?;
+        Ok((dx, dw))
+    }
+}
+
+/// `Aᵀ g` for `g (b, c_out, oh, ow)` and `W (c_out, c_in, k, k)`, producing `(b, c_in, h, w)`:
+/// as a forward op this is the transposed convolution of weight `(c_in_T, c_out_T, k, k)`.
+/// Differentiable in both (its adjoint is [`ConvForward`]).
+#[derive(Debug, Clone, Copy)]
+pub struct ConvInputGrad {
+    pub stride: usize,
+    pub pad: usize,
+    /// Side of the produced (convolution-input) grid; fixes the output padding.
+    pub h: usize,
+    pub w: usize,
+}
+
+impl ConvInputGrad {
+    fn geometry(&self, lg: &Layout, lw: &Layout) -> Result<(usize, ConvGeometry)> {
+        let (b, c_out, oh, ow) = dims4(lg, "transposed conv input")?;
+        let (c_out_w, c_in, k, k2) = dims4(lw, "transposed conv weight")?;
+        if c_out_w != c_out || k != k2 {
+            candle_core::bail!(
+                "transposed conv: weight {:?} does not fit input {:?}",
+                lw.dims(),
+                lg.dims()
+            )
+        }
+        let g = ConvGeometry {
+            c_in,
+            h: self.h,
+            w: self.w,
+            c_out,
+            oh,
+            ow,
+            k,
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let fits = |n: usize, o: usize| {
+            n + 2 * self.pad >= k && (n + 2 * self.pad - k) / self.stride + 1 == o
+        };
+        if !fits(self.h, oh) || !fits(self.w, ow) {
+            candle_core::bail!(
+                "transposed conv: output {}x{} inconsistent with input {oh}x{ow}, kernel {k}, stride {}, padding {}",
+                self.h,
+                self.w,
+                self.stride,
+                self.pad
+            )
+        }
+        Ok((b, g))
+    }
+}
+
+impl CustomOp2 for ConvInputGrad {
+    fn name(&self) -> &'static str {
+        "parl-conv-transpose2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, g) = self.geometry(l1, l2)?;
+        let dy = contiguous_f32(s1, l1)?;
+        let wt = contiguous_f32(s2, l2)?;
+        let dx = conv_input_grad(dy, wt, b, &g);
+        Ok((CpuStorage::F32(dx), Shape::from((b, g.c_in, g.h, g.w))))
+    }
+
+    fn bwd(
+        &self,
+        xs: &Tensor,
+        wt: &Tensor,
+        _res: &Tensor,
+        dout: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dout = dout.contiguous()?;
+        let fwd = ConvForward {
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let dx = xs
+            .track_op()
+            .then(|| dout.apply_op2_no_bwd(wt, &fwd))
+            .transpose()?;
+        let wg = ConvWeightGrad {
+            stride: self.stride,
+            pad: self.pad,
+            k: wt.dim(2)?,
+        };
+        let dw = wt
+            .track_op()
+            .then(|| dout.apply_op2_no_bwd(xs, &wg))
+            .transpose()?;
+        Ok((dx, dw))
+    }
+}
+
+/// `dW (c_out, c_in, k, k)` from `x (b, c_in, h, w)` and `dy (b, c_out, oh, ow)`.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvWeightGrad {
+    pub stride: usize,
+    pub pad: usize,
+    pub k: usize,
+}
+
+impl CustomOp2 for ConvWeightGrad {
+    fn name(&self) -> &'static str {
+        "parl-conv2d-weight-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let ConvWeightGrad { stride, pad, k } = *self;
+        let (b, c_in, h, w) = dims4(l1, "conv weight grad input")?;
+        let (b2, c_out, oh, ow) = dims4(l2, "conv weight grad gradient")?;
+        let side = |n: usize| (n + 2 * pad >= k).then(|| (n + 2 * pad - k) / stride + 1);
+        if b != b2 || side(h) != Some(oh) || side(w) != Some(ow) {
+            candle_core::bail!(
+                "conv weight grad: shapes {:?} and {:?} disagree for kernel {k}",
+                l1.dims(),
+                l2.dims()
+            )
+        }
+        let g = ConvGeometry {
+            c_in,
+            h,
+            w,
+            c_out,
+            oh,
+            ow,
+            k,
+            stride,
+            pad,
+        };
+        let x = contiguous_f32(s1, l1)?;
+        let dy = contiguous_f32(s2, l2)?;
+        let dw = conv_weight_grad(x, dy, b, &g);
+        Ok((CpuStorage::F32(dw), Shape::from((c_out, c_in, k, k))))
+    }
+}

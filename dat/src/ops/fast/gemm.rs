@@ -1,0 +1,310 @@
+//! Single-precision matrix products for the fast CPU ops.
+//!
+//! Two engines, chosen by measurement (`docs/perf-ops.md`): the pure-Rust `gemm` crate that
+//! Candle itself uses (always available), and OpenBLAS, loaded at run time with `dlopen` when
+//! `libopenblas.so.0` is installed (Debian: `libopenblas-dev`), so a fresh machine without it
+//! still builds and runs. `PARL_GEMM=gemm|openblas` forces one; the default is OpenBLAS when
+//! it loads, else `gemm`.
+
+use std::ffi::{CStr, c_char, c_int, c_void};
+use std::sync::OnceLock;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// Which library computes the products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GemmEngine {
+    /// The `gemm` crate (pure Rust, what Candle's matmul uses).
+    GemmCrate,
+    /// OpenBLAS through its CBLAS interface, loaded at run time.
+    OpenBlas,
+}
+
+/// A row-major matrix operand: `rows × cols` after the optional transposition of a
+/// contiguous buffer (when `trans`, the buffer holds the `cols × rows` matrix).
+#[derive(Debug, Clone, Copy)]
+pub struct Operand<'a> {
+    pub data: &'a [f32],
+    pub trans: bool,
+}
+
+impl<'a> Operand<'a> {
+    pub fn plain(data: &'a [f32]) -> Self {
+        Self { data, trans: false }
+    }
+    pub fn transposed(data: &'a [f32]) -> Self {
+        Self { data, trans: true }
+    }
+}
+
+static THREADS: AtomicUsize = AtomicUsize::new(1);
+
+/// Threads one product may use. The conv ops parallelise over the batch and call the GEMM
+/// single-threaded; a product outside a parallel region may use more.
+pub fn set_threads(n: usize) {
+    THREADS.store(n.max(1), Ordering::Relaxed);
+}
+
+pub fn threads() -> usize {
+    THREADS.load(Ordering::Relaxed)
+}
+
+type CblasSgemm = unsafe extern "C" fn(
+    c_int,
+    c_int,
+    c_int,
+    c_int,
+    c_int,
+    c_int,
+    f32,
+    *const f32,
+    c_int,
+    *const f32,
+    c_int,
+    f32,
+    *mut f32,
+    c_int,
+);
+type SetThreads = unsafe extern "C" fn(c_int);
+
+#[derive(Debug)]
+struct OpenBlas {
+    sgemm: CblasSgemm,
+    set_threads: Option<SetThreads>,
+}
+
+unsafe extern "C" {
+    fn dlopen(filename: *const c_char, flag: c_int) -> *mut c_void;
+    fn dlsym(handle: *mut c_void, symbol: *const c_char) -> *mut c_void;
+}
+
+const RTLD_NOW: c_int = 2;
+
+fn load_openblas() -> Option<OpenBlas> {
+    let names: [&CStr; 2] = [c"libopenblas.so.0", c"libopenblas.so"];
+    let handle = names
+        .iter()
+        // SAFETY: dlopen with a valid NUL-terminated name; a null result is handled.
+        .map(|n| unsafe { dlopen(n.as_ptr(), RTLD_NOW) })
+        .find(|h| !h.is_null())?;
+    // SAFETY: the handle is valid; symbols are checked for null before use and have the
+    // CBLAS / OpenBLAS C signatures declared above.
+    unsafe {
+        let sgemm = dlsym(handle, c"cblas_sgemm".as_ptr());
+        if sgemm.is_null() {
+            return None;
+        }
+        let st = dlsym(handle, c"openblas_set_num_threads".as_ptr());
+        Some(OpenBlas {
+            sgemm: std::mem::transmute::<*mut c_void, CblasSgemm>(sgemm),
+            set_threads: (!st.is_null())
+                .then(|| std::mem::transmute::<*mut c_void, SetThreads>(st)),
+        })
+    }
+}
+
+fn openblas() -> Option<&'static OpenBlas> {
+    static LIB: OnceLock<Option<OpenBlas>> = OnceLock::new();
+    LIB.get_or_init(load_openblas).as_ref()
+}
+
+/// Whether OpenBLAS could be loaded on this machine.
+pub fn openblas_available() -> bool {
+    openblas().is_some()
+}
+
+static ENGINE: OnceLock<std::sync::RwLock<GemmEngine>> = OnceLock::new();
+
+fn engine_cell() -> &'static std::sync::RwLock<GemmEngine> {
+    ENGINE.get_or_init(|| {
+        let wanted = std::env::var("PARL_GEMM").unwrap_or_default();
+        let e = match wanted.as_str() {
+            "gemm" => GemmEngine::GemmCrate,
+            _ if openblas_available() => GemmEngine::OpenBlas,
+            _ => GemmEngine::GemmCrate,
+        };
+        std::sync::RwLock::new(e)
+    })
+}
+
+/// The engine in use.
+pub fn engine() -> GemmEngine {
+    *engine_cell().read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Selects the engine; returns false (and keeps the current one) if OpenBLAS is asked for
+/// but not installed.
+pub fn set_engine(e: GemmEngine) -> bool {
+    if e == GemmEngine::OpenBlas && !openblas_available() {
+        return false;
+    }
+    *engine_cell().write().unwrap_or_else(|e| e.into_inner()) = e;
+    true
+}
+
+/// `c (m×n) = a (m×k) · b (k×n)`, or `c += a · b` when `accumulate`; all row-major and
+/// contiguous (see [`Operand`] for transposed operands).
+pub fn sgemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Operand<'_>,
+    b: Operand<'_>,
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    assert!(a.data.len() >= m * k && b.data.len() >= k * n && c.len() >= m * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            c[..m * n].fill(0.);
+        }
+        return;
+    }
+    sgemm_with(engine(), threads(), m, n, k, a, b, c, accumulate)
+}
+
+/// [`sgemm`] with an explicit engine and thread count (for the GEMM benchmark).
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm_with(
+    engine: GemmEngine,
+    threads: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Operand<'_>,
+    b: Operand<'_>,
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    assert!(a.data.len() >= m * k && b.data.len() >= k * n && c.len() >= m * n);
+    match (engine, openblas()) {
+        (GemmEngine::OpenBlas, Some(lib)) => {
+            const ROW_MAJOR: c_int = 101;
+            const NO_TRANS: c_int = 111;
+            const TRANS: c_int = 112;
+            let (ta, lda) = if a.trans { (TRANS, m) } else { (NO_TRANS, k) };
+            let (tb, ldb) = if b.trans { (TRANS, k) } else { (NO_TRANS, n) };
+            // SAFETY: buffer sizes checked above; leading dimensions match the contiguous
+            // row-major layouts.
+            unsafe {
+                if let Some(st) = lib.set_threads {
+                    st(threads as c_int);
+                }
+                (lib.sgemm)(
+                    ROW_MAJOR,
+                    ta,
+                    tb,
+                    m as c_int,
+                    n as c_int,
+                    k as c_int,
+                    1.0,
+                    a.data.as_ptr(),
+                    lda as c_int,
+                    b.data.as_ptr(),
+                    ldb as c_int,
+                    if accumulate { 1.0 } else { 0.0 },
+                    c.as_mut_ptr(),
+                    n as c_int,
+                );
+            }
+        }
+        _ => {
+            // Strides (column stride, row stride) of each row-major operand.
+            let (a_cs, a_rs) = if a.trans { (m, 1) } else { (1, k) };
+            let (b_cs, b_rs) = if b.trans { (k, 1) } else { (1, n) };
+            let par = if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            };
+            // SAFETY: buffer sizes checked above; strides describe in-bounds layouts.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    c.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    accumulate,
+                    a.data.as_ptr(),
+                    a_cs as isize,
+                    a_rs as isize,
+                    b.data.as_ptr(),
+                    b_cs as isize,
+                    b_rs as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    par,
+                );
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn naive(m: usize, n: usize, k: usize, a: Operand, b: Operand) -> Vec<f32> {
+        let at = |i: usize, p: usize| {
+            if a.trans {
+                a.data[p * m + i]
+            } else {
+                a.data[i * k + p]
+            }
+        };
+        let bt = |p: usize, j: usize| {
+            if b.trans {
+                b.data[j * k + p]
+            } else {
+                b.data[p * n + j]
+            }
+        };
+        let mut c = vec![0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                c[i * n + j] = (0..k).map(|p| at(i, p) * bt(p, j)).sum();
+            }
+        }
+        c
+    }
+
+    #[test]
+    fn both_engines_match_naive_product_for_all_transpositions() {
+        let (m, n, k) = (7, 13, 5);
+        let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+        let mut engines = vec![GemmEngine::GemmCrate];
+        if openblas_available() {
+            engines.push(GemmEngine::OpenBlas);
+        }
+        for e in engines {
+            for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+                let ao = Operand {
+                    data: &a,
+                    trans: ta,
+                };
+                let bo = Operand {
+                    data: &b,
+                    trans: tb,
+                };
+                let want = naive(m, n, k, ao, bo);
+                let mut c = vec![1f32; m * n];
+                sgemm_with(e, 1, m, n, k, ao, bo, &mut c, true);
+                for (x, y) in c.iter().zip(&want) {
+                    assert!((x - 1.0 - y).abs() < 1e-5, "{e:?} {ta} {tb}");
+                }
+                sgemm_with(e, 2, m, n, k, ao, bo, &mut c, false);
+                for (x, y) in c.iter().zip(&want) {
+                    assert!((x - y).abs() < 1e-5, "{e:?} {ta} {tb}");
+                }
+            }
+        }
+    }
+}
