@@ -79,17 +79,26 @@ pub fn conv_transpose2d(
 /// Reflection padding of the last two dims by `pad` on every side (PyTorch's
 /// `ReflectionPad2d`); needs `pad < h` and `pad < w`.
 pub fn reflection_pad2d(xs: &Tensor, pad: usize) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::reflection_pad2d(xs, pad);
+    }
     reference::reflection_pad2d(xs, pad)
 }
 
 /// Instance normalisation without affine parameters: each (sample, channel) plane is shifted
 /// to mean 0 and scaled to variance 1 (biased variance, as PyTorch's `InstanceNorm2d`).
 pub fn instance_norm(xs: &Tensor, eps: f64) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::instance_norm(xs, eps);
+    }
     reference::instance_norm(xs, eps)
 }
 
 /// Average pooling with `count_include_pad = false` (padded cells are not counted), as
 /// Pix2PixHD uses between discriminator scales: `AvgPool2d(3, stride 2, padding 1)`.
 pub fn avg_pool2d(xs: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::avg_pool2d(xs, kernel, stride, padding);
+    }
     reference::avg_pool2d(xs, kernel, stride, padding)
 }

@@ -7,6 +7,7 @@
 
 pub mod conv;
 pub mod gemm;
+pub mod plane;
 mod storage;
 
 use candle_core::{Result, Tensor};
@@ -60,6 +61,29 @@ pub fn conv_transpose2d(
     };
     let ys = xs.contiguous()?.apply_op2(&weight.contiguous()?, op)?;
     add_channel_bias(ys, bias)
+}
+
+/// Reflection padding; same contract as [`super::reflection_pad2d`].
+pub fn reflection_pad2d(xs: &Tensor, pad: usize) -> Result<Tensor> {
+    if pad == 0 {
+        return Ok(xs.clone());
+    }
+    xs.contiguous()?.apply_op1(plane::ReflectionPad { pad })
+}
+
+/// Fused instance norm; same contract as [`super::instance_norm`].
+pub fn instance_norm(xs: &Tensor, eps: f64) -> Result<Tensor> {
+    xs.contiguous()?.apply_op1(plane::InstanceNorm { eps })
+}
+
+/// Average pooling without padded cells; same contract as [`super::avg_pool2d`].
+pub fn avg_pool2d(xs: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
+    let op = plane::AvgPool {
+        k: kernel,
+        stride,
+        pad: padding,
+    };
+    xs.contiguous()?.apply_op1(op)
 }
 
 fn add_channel_bias(ys: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {

@@ -1,0 +1,309 @@
+//! Per-plane ops (each (sample, channel) plane independent): instance norm, reflection
+//! padding and average pooling, each with its backward as a second custom op.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::storage::contiguous_f32;
+
+fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
+    match l.shape().dims() {
+        &[b, c, h, w] => Ok((b, c, h, w)),
+        d => candle_core::bail!("{what}: expected a 4-D tensor, got shape {d:?}"),
+    }
+}
+
+/// Mean and 1/√(var + eps) of one plane (biased variance, two passes in f64).
+fn plane_stats(x: &[f32], eps: f64) -> (f32, f32) {
+    let n = x.len().max(1) as f64;
+    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+    (mean as f32, (1.0 / (var + eps).sqrt()) as f32)
+}
+
+/// Instance norm without affine parameters (PyTorch's `InstanceNorm2d(affine=False)`).
+#[derive(Debug, Clone, Copy)]
+pub struct InstanceNorm {
+    pub eps: f64,
+}
+
+impl CustomOp1 for InstanceNorm {
+    fn name(&self) -> &'static str {
+        "parl-instance-norm"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (_, _, h, w) = dims4(l, "instance norm")?;
+        let x = contiguous_f32(s, l)?;
+        let plane = (h * w).max(1);
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(plane)
+            .zip(x.par_chunks(plane))
+            .for_each(|(yp, xp)| {
+                let (mean, rstd) = plane_stats(xp, self.eps);
+                for (o, &v) in yp.iter_mut().zip(xp) {
+                    *o = (v - mean) * rstd;
+                }
+            });
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(x.apply_op2_no_bwd(
+            &g.contiguous()?,
+            &InstanceNormGrad { eps: self.eps },
+        )?))
+    }
+}
+
+/// `dx = rstd · (g − mean(g) − x̂ · mean(g · x̂))` per plane, from `x` and `g`.
+#[derive(Debug, Clone, Copy)]
+pub struct InstanceNormGrad {
+    pub eps: f64,
+}
+
+impl CustomOp2 for InstanceNormGrad {
+    fn name(&self) -> &'static str {
+        "parl-instance-norm-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, _, h, w) = dims4(l1, "instance norm grad")?;
+        if l1.dims() != l2.dims() {
+            candle_core::bail!("instance norm grad: {:?} vs {:?}", l1.dims(), l2.dims())
+        }
+        let x = contiguous_f32(s1, l1)?;
+        let g = contiguous_f32(s2, l2)?;
+        let plane = (h * w).max(1);
+        let mut dx = vec![0f32; x.len()];
+        dx.par_chunks_mut(plane)
+            .zip(x.par_chunks(plane).zip(g.par_chunks(plane)))
+            .for_each(|(dp, (xp, gp))| {
+                let (mean, rstd) = plane_stats(xp, self.eps);
+                let n = xp.len() as f64;
+                let (mut sg, mut sgx) = (0f64, 0f64);
+                for (&xv, &gv) in xp.iter().zip(gp) {
+                    sg += gv as f64;
+                    sgx += gv as f64 * ((xv - mean) * rstd) as f64;
+                }
+                let (mg, mgx) = ((sg / n) as f32, (sgx / n) as f32);
+                for ((o, &xv), &gv) in dp.iter_mut().zip(xp).zip(gp) {
+                    let xh = (xv - mean) * rstd;
+                    *o = rstd * (gv - mg - xh * mgx);
+                }
+            });
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+/// Source index of padded position `i` in `[-pad, n + pad)`: `-1 → 1`, `n → n − 2`.
+fn reflect(i: isize, n: usize) -> usize {
+    let last = n as isize - 1;
+    let r = if i < 0 {
+        -i
+    } else if i > last {
+        2 * last - i
+    } else {
+        i
+    };
+    r as usize
+}
+
+/// Reflection padding by `pad` on every side of the last two dims.
+#[derive(Debug, Clone, Copy)]
+pub struct ReflectionPad {
+    pub pad: usize,
+}
+
+impl CustomOp1 for ReflectionPad {
+    fn name(&self) -> &'static str {
+        "parl-reflection-pad2d"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = dims4(l, "reflection pad")?;
+        let p = self.pad;
+        if p >= h || p >= w {
+            candle_core::bail!("reflection padding {p} needs a plane larger than {h}x{w}")
+        }
+        let x = contiguous_f32(s, l)?;
+        let (ph, pw) = (h + 2 * p, w + 2 * p);
+        let mut y = vec![0f32; b * c * ph * pw];
+        y.par_chunks_mut(ph * pw)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(yp, xp)| {
+                for oy in 0..ph {
+                    let src = &xp[reflect(oy as isize - p as isize, h) * w..][..w];
+                    let dst = &mut yp[oy * pw..(oy + 1) * pw];
+                    dst[p..p + w].copy_from_slice(src);
+                    for j in 0..p {
+                        dst[j] = src[p - j];
+                        dst[p + w + j] = src[w - 2 - j];
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(y), Shape::from((b, c, ph, pw))))
+    }
+
+    fn bwd(&self, _x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            g.contiguous()?
+                .apply_op1_no_bwd(&ReflectionPadGrad { pad: self.pad })?,
+        ))
+    }
+}
+
+/// The adjoint of [`ReflectionPad`]: each padded cell's gradient is added to its source.
+#[derive(Debug, Clone, Copy)]
+pub struct ReflectionPadGrad {
+    pub pad: usize,
+}
+
+impl CustomOp1 for ReflectionPadGrad {
+    fn name(&self) -> &'static str {
+        "parl-reflection-pad2d-grad"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, ph, pw) = dims4(l, "reflection pad grad")?;
+        let p = self.pad;
+        if ph < 3 * p + 1 || pw < 3 * p + 1 {
+            candle_core::bail!("reflection pad grad: {ph}x{pw} too small for padding {p}")
+        }
+        let (h, w) = (ph - 2 * p, pw - 2 * p);
+        let g = contiguous_f32(s, l)?;
+        let mut dx = vec![0f32; b * c * h * w];
+        dx.par_chunks_mut(h * w)
+            .zip(g.par_chunks(ph * pw))
+            .for_each(|(dp, gp)| {
+                for oy in 0..ph {
+                    let drow = &mut dp[reflect(oy as isize - p as isize, h) * w..][..w];
+                    let grow = &gp[oy * pw..(oy + 1) * pw];
+                    for (d, v) in drow.iter_mut().zip(&grow[p..p + w]) {
+                        *d += v;
+                    }
+                    for j in 0..p {
+                        drow[p - j] += grow[j];
+                        drow[w - 2 - j] += grow[p + w + j];
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(dx), Shape::from((b, c, h, w))))
+    }
+}
+
+/// Window `[lo, hi)` of input indices covered by output index `o` (padding excluded).
+fn window(o: usize, k: usize, s: usize, p: usize, n: usize) -> (usize, usize) {
+    let start = (o * s) as isize - p as isize;
+    let lo = start.max(0) as usize;
+    let hi = ((start + k as isize).max(0) as usize).min(n);
+    (lo.min(hi), hi)
+}
+
+/// Average pooling with `count_include_pad = false`.
+#[derive(Debug, Clone, Copy)]
+pub struct AvgPool {
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl AvgPool {
+    fn out_side(&self, n: usize) -> Result<usize> {
+        if n + 2 * self.pad < self.k || self.pad > self.k / 2 || self.stride == 0 {
+            candle_core::bail!(
+                "avg_pool2d: kernel {}, stride {}, padding {} invalid for side {n}",
+                self.k,
+                self.stride,
+                self.pad
+            )
+        }
+        Ok((n + 2 * self.pad - self.k) / self.stride + 1)
+    }
+}
+
+impl CustomOp1 for AvgPool {
+    fn name(&self) -> &'static str {
+        "parl-avg-pool2d"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, h, w) = dims4(l, "avg_pool2d")?;
+        let (oh, ow) = (self.out_side(h)?, self.out_side(w)?);
+        let x = contiguous_f32(s, l)?;
+        let &AvgPool { k, stride, pad } = self;
+        let mut y = vec![0f32; b * c * oh * ow];
+        y.par_chunks_mut(oh * ow)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(yp, xp)| {
+                for oy in 0..oh {
+                    let (y0, y1) = window(oy, k, stride, pad, h);
+                    for ox in 0..ow {
+                        let (x0, x1) = window(ox, k, stride, pad, w);
+                        let mut sum = 0f32;
+                        for iy in y0..y1 {
+                            sum += xp[iy * w + x0..iy * w + x1].iter().sum::<f32>();
+                        }
+                        let n = ((y1 - y0) * (x1 - x0)).max(1);
+                        yp[oy * ow + ox] = sum / n as f32;
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(y), Shape::from((b, c, oh, ow))))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let (_, _, h, w) = x.dims4()?;
+        let op = AvgPoolGrad { pool: *self, h, w };
+        Ok(Some(g.contiguous()?.apply_op1_no_bwd(&op)?))
+    }
+}
+
+/// The adjoint of [`AvgPool`]: each output's gradient spread evenly over its window.
+#[derive(Debug, Clone, Copy)]
+pub struct AvgPoolGrad {
+    pub pool: AvgPool,
+    pub h: usize,
+    pub w: usize,
+}
+
+impl CustomOp1 for AvgPoolGrad {
+    fn name(&self) -> &'static str {
+        "parl-avg-pool2d-grad"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, oh, ow) = dims4(l, "avg_pool2d grad")?;
+        let &AvgPoolGrad { pool, h, w } = self;
+        if pool.out_side(h)? != oh || pool.out_side(w)? != ow {
+            candle_core::bail!("avg_pool2d grad: {oh}x{ow} does not pool {h}x{w}")
+        }
+        let g = contiguous_f32(s, l)?;
+        let AvgPool { k, stride, pad } = pool;
+        let mut dx = vec![0f32; b * c * h * w];
+        dx.par_chunks_mut(h * w)
+            .zip(g.par_chunks(oh * ow))
+            .for_each(|(dp, gp)| {
+                for oy in 0..oh {
+                    let (y0, y1) = window(oy, k, stride, pad, h);
+                    for ox in 0..ow {
+                        let (x0, x1) = window(ox, k, stride, pad, w);
+                        let n = ((y1 - y0) * (x1 - x0)).max(1);
+                        let v = gp[oy * ow + ox] / n as f32;
+                        for iy in y0..y1 {
+                            dp[iy * w + x0..iy * w + x1]
+                                .iter_mut()
+                                .for_each(|d| *d += v);
+                        }
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(dx), Shape::from((b, c, h, w))))
+    }
+}
