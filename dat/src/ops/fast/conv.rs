@@ -177,8 +177,90 @@ where
         );
 }
 
+/// Whether the forward pass uses shifted products instead of im2col: stride 1 with few
+/// output channels, where the im2col matrix (`c_in·k²` rows) would dwarf the output.
+fn use_shifted(g: &ConvGeometry) -> bool {
+    let forced = std::env::var("PARL_CONV_SHIFTED").ok();
+    g.stride == 1 && g.k > 1 && forced.map_or(g.c_out <= 8, |v| v == "1")
+}
+
+/// `y = A x` for stride 1 without im2col: with the input zero-padded to `hp × wp` and
+/// flattened, tap `(ky, kx)` reads the same flat array at offset `ky·wp + kx`, so
+/// `y' += W[:, :, ky, kx] · Xp[:, off..off + n']` is a plain product on a strided view;
+/// `y'` lives on the padded-width grid and is cropped to `ow` columns at the end.
+fn conv_forward_shifted(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    let (hp, wp, k) = (g.h + 2 * g.pad, g.w + 2 * g.pad, g.k);
+    let np = (g.oh - 1) * wp + g.ow;
+    // Wr[(ky, kx)] = W[:, :, ky, kx] as a contiguous (c_out × c_in) matrix.
+    let mut wr = vec![0f32; wt.len()];
+    for co in 0..g.c_out {
+        for ci in 0..g.c_in {
+            for t in 0..k * k {
+                wr[(t * g.c_out + co) * g.c_in + ci] = wt[(co * g.c_in + ci) * k * k + t];
+            }
+        }
+    }
+    let mut y = vec![0f32; b * g.c_out * g.out_plane()];
+    let xp_len = g.c_in * hp * wp;
+    let scratch = xp_len + g.c_out * np;
+    for_each_sample(b, &mut y, scratch, |i, yb, buf, t| {
+        let (xp, yp) = buf.split_at_mut(xp_len);
+        let xb = &x[i * g.c_in * g.in_plane()..][..g.c_in * g.in_plane()];
+        xp.fill(0.);
+        for ci in 0..g.c_in {
+            for iy in 0..g.h {
+                let dst = &mut xp[(ci * hp + iy + g.pad) * wp + g.pad..][..g.w];
+                dst.copy_from_slice(&xb[(ci * g.h + iy) * g.w..][..g.w]);
+            }
+        }
+        for ky in 0..k {
+            for kx in 0..k {
+                let tap = ky * k + kx;
+                let off = ky * wp + kx;
+                sgemm_strided_b(
+                    t,
+                    g.c_out,
+                    np,
+                    g.c_in,
+                    &wr[tap * g.c_out * g.c_in..][..g.c_out * g.c_in],
+                    &xp[off..],
+                    hp * wp,
+                    yp,
+                    tap > 0,
+                );
+            }
+        }
+        for co in 0..g.c_out {
+            for oy in 0..g.oh {
+                yb[(co * g.oh + oy) * g.ow..][..g.ow]
+                    .copy_from_slice(&yp[co * np + oy * wp..][..g.ow]);
+            }
+        }
+    });
+    y
+}
+
+/// `c (m×n) (+)= a (m×k) · b` where row `r` of `b` starts at `b[r·ldb]`.
+#[allow(clippy::too_many_arguments)]
+fn sgemm_strided_b(
+    threads: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    super::gemm::sgemm_ld(engine(), threads, m, n, k, a, b, ldb, c, accumulate);
+}
+
 /// `y = A x`.
 pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    if use_shifted(g) {
+        return conv_forward_shifted(x, wt, b, g);
+    }
     let mut y = vec![0f32; b * g.c_out * g.out_plane()];
     let direct = g.k == 1 && g.stride == 1 && g.pad == 0;
     let scratch = if direct { 0 } else { g.kdim() * g.out_plane() };

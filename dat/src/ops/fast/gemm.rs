@@ -247,6 +247,88 @@ pub fn sgemm_with(
     }
 }
 
+/// `c (m×n) (+)= a (m×k, contiguous) · b (k×n)` where row `r` of `b` starts at `b[r·ldb]`
+/// (a strided view into a larger buffer; `b` must hold `(k−1)·ldb + n` elements).
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm_ld(
+    engine: GemmEngine,
+    threads: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    assert!(a.len() >= m * k && c.len() >= m * n && ldb >= n);
+    assert!(k == 0 || b.len() >= (k - 1) * ldb + n);
+    if m == 0 || n == 0 || k == 0 {
+        if !accumulate {
+            c[..m * n].fill(0.);
+        }
+        return;
+    }
+    match (engine, openblas()) {
+        (GemmEngine::OpenBlas, Some(lib)) => {
+            // SAFETY: sizes checked above; row-major with leading dimensions k, ldb, n.
+            unsafe {
+                if let Some(st) = lib.set_threads {
+                    st(threads as c_int);
+                }
+                (lib.sgemm)(
+                    101,
+                    111,
+                    111,
+                    m as c_int,
+                    n as c_int,
+                    k as c_int,
+                    1.0,
+                    a.as_ptr(),
+                    k as c_int,
+                    b.as_ptr(),
+                    ldb as c_int,
+                    if accumulate { 1.0 } else { 0.0 },
+                    c.as_mut_ptr(),
+                    n as c_int,
+                );
+            }
+        }
+        _ => {
+            let par = if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            };
+            // SAFETY: sizes checked above; strides describe in-bounds layouts.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    c.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    accumulate,
+                    a.as_ptr(),
+                    1,
+                    k as isize,
+                    b.as_ptr(),
+                    1,
+                    ldb as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    par,
+                );
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
