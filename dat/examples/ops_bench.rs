@@ -122,7 +122,8 @@ impl Generator {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let norm_relu = |t: Tensor| -> Result<Tensor> { Ok(ops::instance_norm(&t, 1e-5)?.relu()?) };
+        let norm_relu =
+            |t: Tensor| -> Result<Tensor> { Ok(ops::relu(&ops::instance_norm(&t, 1e-5)?)?) };
         let mut h = norm_relu(self.c_in.forward(x)?)?;
         for c in &self.down {
             h = norm_relu(c.forward(&h)?)?;
@@ -134,7 +135,7 @@ impl Generator {
         for u in &self.up {
             h = norm_relu(u.forward(&h)?)?;
         }
-        Ok(self.c_out.forward(&h)?.tanh()?)
+        Ok(ops::tanh(&self.c_out.forward(&h)?)?)
     }
 }
 
@@ -171,13 +172,13 @@ impl PilotNet {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
         for c in &self.convs {
-            h = c.forward(&h)?.relu()?;
+            h = ops::relu(&c.forward(&h)?)?;
         }
         h = h.flatten_from(1)?;
         for (i, l) in self.fcs.iter().enumerate() {
             h = l.forward(&h)?;
             if i + 1 < self.fcs.len() {
-                h = h.relu()?;
+                h = ops::relu(&h)?;
             }
         }
         Ok(h)
@@ -219,7 +220,7 @@ impl PatchGan {
                 h = ops::instance_norm(&h, 1e-5)?;
             }
             if i < last {
-                h = candle_nn::ops::leaky_relu(&h, 0.2)?;
+                h = ops::leaky_relu(&h, 0.2)?;
             }
             feats.push(h.clone());
         }
@@ -461,7 +462,7 @@ fn run_steps(net: &str, a: &Args) -> Result<()> {
     };
     println!(
         "RESULT framework=candle-{backend} net={net} threads={} steps_per_s={sps:.3} ms_per_step={:.1} fwd_ms={:.1} bwd_ms={:.1} opt_ms={:.1} fwd_gflop={:.3} step_gflop={:.3} gflops={:.2} repeats={:?}",
-        rayon::current_num_threads(),
+        parl_dat::ops::fast::threads(),
         1e3 / sps,
         median(tf),
         median(tb),

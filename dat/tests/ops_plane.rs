@@ -178,3 +178,42 @@ fn candle_max_pool_backward_is_wrong() {
         "Candle's max_pool2d backward is now correct: {g:?}"
     );
 }
+
+#[test]
+fn activations_match_candle_over_random_shapes() {
+    let mut r = rng(24);
+    for i in 0..10 {
+        let dims = random_dims(&mut r, 1);
+        let x = (randn(&mut r, &dims) * 2.0).expect("x");
+        compare(
+            &x,
+            300 + i,
+            Box::new(fast::relu),
+            Box::new(|t| t.relu()),
+            "relu",
+        );
+        compare(
+            &x,
+            400 + i,
+            Box::new(fast::tanh),
+            Box::new(|t| t.tanh()),
+            "tanh",
+        );
+        compare(
+            &x,
+            500 + i,
+            Box::new(|t| fast::leaky_relu(t, 0.2)),
+            Box::new(|t| candle_nn::ops::leaky_relu(t, 0.2)),
+            "leaky relu",
+        );
+    }
+    // Large enough to be split over the pool in several chunks plus a tail.
+    let x = randn(&mut r, &[3, 5, 67, 131]);
+    compare(
+        &x,
+        600,
+        Box::new(fast::tanh),
+        Box::new(|t| t.tanh()),
+        "tanh large",
+    );
+}

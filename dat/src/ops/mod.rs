@@ -102,3 +102,27 @@ pub fn avg_pool2d(xs: &Tensor, kernel: usize, stride: usize, padding: usize) -> 
     }
     reference::avg_pool2d(xs, kernel, stride, padding)
 }
+
+/// ReLU. Same as Candle's `relu`, with a one-pass backward on the CPU.
+pub fn relu(xs: &Tensor) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::relu(xs);
+    }
+    xs.relu()
+}
+
+/// Leaky ReLU with `slope` for negative inputs (Pix2PixHD's discriminators use 0.2).
+pub fn leaky_relu(xs: &Tensor, slope: f64) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::leaky_relu(xs, slope);
+    }
+    candle_nn::ops::leaky_relu(xs, slope)
+}
+
+/// tanh. Same as Candle's `tanh`, parallel and with a one-pass backward on the CPU.
+pub fn tanh(xs: &Tensor) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::tanh(xs);
+    }
+    xs.tanh()
+}

@@ -14,10 +14,9 @@
 //! avoids materialising the `c_in·k² × oh·ow` column matrix that makes Candle slow there.
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 use super::gemm::{Operand, engine, sgemm_with};
-use super::storage::{contiguous_f32, pool_threads};
+use super::storage::{contiguous_f32, par_chunks_mut, par_strided, pool_threads, with_scratch};
 
 /// Spatial geometry of the convolution `A` (input side `h × w`, output side `oh × ow`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -152,29 +151,25 @@ fn valid_range(kx: usize, p: usize, s: usize, ws: usize, ow: usize) -> (usize, u
     (lo, hi)
 }
 
-/// Runs `f(sample, out_chunk, scratch)` for every batch element, split over the rayon pool;
-/// returns the GEMM thread count each call should use (all threads when the batch cannot be
-/// split).
+/// Runs `f(sample, out_chunk, scratch, gemm_threads)` for every batch element, split over
+/// the pool; a batch of one gets every thread inside its matrix products instead.
 fn for_each_sample<F>(b: usize, out: &mut [f32], scratch_len: usize, f: F)
 where
-    F: Fn(usize, &mut [f32], &mut Vec<f32>, usize) + Sync + Send,
+    F: Fn(usize, &mut [f32], &mut [f32], usize) + Sync,
 {
     let per = out.len() / b.max(1);
     let threads = pool_threads();
     if b < 2 || threads < 2 {
-        let mut scratch = vec![0f32; scratch_len];
-        for (i, o) in out.chunks_mut(per.max(1)).enumerate() {
-            f(i, o, &mut scratch, threads);
-        }
+        with_scratch(scratch_len, |scratch| {
+            for (i, o) in out.chunks_mut(per.max(1)).enumerate() {
+                f(i, o, scratch, threads);
+            }
+        });
         return;
     }
-    out.par_chunks_mut(per.max(1))
-        .enumerate()
-        .with_min_len(b.div_ceil(threads))
-        .for_each_init(
-            || vec![0f32; scratch_len],
-            |scratch, (i, o)| f(i, o, scratch, 1),
-        );
+    par_chunks_mut(out, per, |i, o| {
+        with_scratch(scratch_len, |scratch| f(i, o, scratch, 1))
+    });
 }
 
 /// Whether the forward pass uses shifted products instead of im2col: stride 1 with few
@@ -405,33 +400,26 @@ pub fn conv_weight_grad(x: &[f32], dy: &[f32], b: usize, g: &ConvGeometry) -> Ve
         }
     };
     let threads = pool_threads();
-    let acc = if b < 2 || threads < 2 {
+    let gemm_threads = if b < 2 { threads } else { 1 };
+    let partial: Vec<std::sync::Mutex<Vec<f32>>> = (0..threads)
+        .map(|_| std::sync::Mutex::new(Vec::new()))
+        .collect();
+    par_strided(b, |tid, items| {
         let mut acc = vec![0f32; wlen];
-        let mut col = vec![0f32; scratch];
-        for i in 0..b {
-            accumulate(i, &mut acc, &mut col, threads);
+        with_scratch(scratch, |col| {
+            for i in items {
+                accumulate(i, &mut acc, col, gemm_threads);
+            }
+        });
+        *partial[tid].lock().unwrap_or_else(|e| e.into_inner()) = acc;
+    });
+    let mut acc = vec![0f32; wlen];
+    for p in partial {
+        let p = p.into_inner().unwrap_or_else(|e| e.into_inner());
+        for (a, v) in acc.iter_mut().zip(&p) {
+            *a += v;
         }
-        acc
-    } else {
-        (0..b)
-            .into_par_iter()
-            .with_min_len(b.div_ceil(threads))
-            .fold(
-                || (vec![0f32; wlen], vec![0f32; scratch]),
-                |(mut acc, mut col), i| {
-                    accumulate(i, &mut acc, &mut col, 1);
-                    (acc, col)
-                },
-            )
-            .map(|(acc, _)| acc)
-            .reduce(
-                || vec![0f32; wlen],
-                |mut a, b| {
-                    a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-                    a
-                },
-            )
-    };
+    }
     if !flipped {
         return acc;
     }

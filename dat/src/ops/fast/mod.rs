@@ -1,18 +1,24 @@
 //! Fast CPU kernels for f32, exposed as Candle custom ops with their own backward.
 //!
 //! Every convolution is an im2col/col2im plus one matrix product per batch element
-//! ([`gemm`]); work is split over the batch with rayon. The backward of each op is itself a
+//! ([`gemm`]); work is split over the batch on Candle's own CPU thread pool. The backward of each op is itself a
 //! custom op, so Candle's `backward()` drives them like any built-in op, and a gradient
 //! nobody needs (the input gradient of a layer fed with data) is never computed.
 
 pub mod conv;
 pub mod gemm;
 pub mod plane;
+pub mod pointwise;
 mod storage;
 
 use candle_core::{Result, Tensor};
 
 use super::ConvParams;
+
+/// Threads the kernels split work over (Candle's CPU pool plus the calling thread).
+pub fn threads() -> usize {
+    storage::pool_threads()
+}
 
 /// 2-D convolution; same contract as [`super::conv2d`], inputs must be f32 on the CPU.
 pub fn conv2d(
@@ -25,8 +31,7 @@ pub fn conv2d(
         stride: params.stride.max(1),
         pad: params.padding,
     };
-    let ys = xs.contiguous()?.apply_op2(&weight.contiguous()?, op)?;
-    add_channel_bias(ys, bias)
+    apply_with_bias(xs, weight, bias, op)
 }
 
 /// 2-D transposed convolution; same contract as [`super::conv_transpose2d`].
@@ -59,8 +64,40 @@ pub fn conv_transpose2d(
         h: oh,
         w: ow,
     };
-    let ys = xs.contiguous()?.apply_op2(&weight.contiguous()?, op)?;
-    add_channel_bias(ys, bias)
+    apply_with_bias(xs, weight, bias, op)
+}
+
+/// Applies a convolution op, with its bias fused in when there is one.
+fn apply_with_bias<Op>(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    op: Op,
+) -> Result<Tensor>
+where
+    Op: candle_core::CustomOp2 + Copy + Send + Sync + 'static,
+{
+    let (xs, weight) = (xs.contiguous()?, weight.contiguous()?);
+    match bias {
+        None => xs.apply_op2(&weight, op),
+        Some(b) => xs.apply_op3(&weight, &b.contiguous()?, pointwise::WithBias(op)),
+    }
+}
+
+/// ReLU with a one-pass backward.
+pub fn relu(xs: &Tensor) -> Result<Tensor> {
+    xs.contiguous()?.apply_op1(pointwise::Activation::Relu)
+}
+
+/// Leaky ReLU (`x` for `x > 0`, else `slope·x`) with a one-pass backward.
+pub fn leaky_relu(xs: &Tensor, slope: f64) -> Result<Tensor> {
+    xs.contiguous()?
+        .apply_op1(pointwise::Activation::LeakyRelu(slope as f32))
+}
+
+/// tanh, parallel, with a one-pass backward from its output.
+pub fn tanh(xs: &Tensor) -> Result<Tensor> {
+    xs.contiguous()?.apply_op1(pointwise::Activation::Tanh)
 }
 
 /// Reflection padding; same contract as [`super::reflection_pad2d`].
@@ -84,11 +121,4 @@ pub fn avg_pool2d(xs: &Tensor, kernel: usize, stride: usize, padding: usize) -> 
         pad: padding,
     };
     xs.contiguous()?.apply_op1(op)
-}
-
-fn add_channel_bias(ys: Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    match bias {
-        None => Ok(ys),
-        Some(b) => ys.broadcast_add(&b.reshape((1, b.elem_count(), 1, 1))?),
-    }
 }

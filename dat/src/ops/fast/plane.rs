@@ -2,9 +2,9 @@
 //! padding and average pooling, each with its backward as a second custom op.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
-use super::storage::contiguous_f32;
+use super::pointwise::lane_sum;
+use super::storage::{contiguous_f32, par_chunks_mut};
 
 fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
     match l.shape().dims() {
@@ -13,12 +13,25 @@ fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
     }
 }
 
-/// Mean and 1/√(var + eps) of one plane (biased variance, two passes in f64).
+/// Mean and 1/√(var + eps) of one plane (biased variance, two vectorisable passes with
+/// eight-lane f32 sums).
 fn plane_stats(x: &[f32], eps: f64) -> (f32, f32) {
-    let n = x.len().max(1) as f64;
-    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
-    (mean as f32, (1.0 / (var + eps).sqrt()) as f32)
+    let n = x.len().max(1) as f32;
+    let mean = lane_sum(x) / n;
+    let mut lanes = [0f32; 8];
+    let mut chunks = x.chunks_exact(8);
+    for ch in &mut chunks {
+        for (l, v) in lanes.iter_mut().zip(ch) {
+            *l += (v - mean) * (v - mean);
+        }
+    }
+    let rest: f32 = chunks
+        .remainder()
+        .iter()
+        .map(|v| (v - mean) * (v - mean))
+        .sum();
+    let var = (lanes.iter().sum::<f32>() + rest) / n;
+    (mean, (1.0 / (var as f64 + eps).sqrt()) as f32)
 }
 
 /// Instance norm without affine parameters (PyTorch's `InstanceNorm2d(affine=False)`).
@@ -37,14 +50,15 @@ impl CustomOp1 for InstanceNorm {
         let x = contiguous_f32(s, l)?;
         let plane = (h * w).max(1);
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(plane)
-            .zip(x.par_chunks(plane))
-            .for_each(|(yp, xp)| {
+        par_chunks_mut(&mut y, plane, |i, yp| {
+            let xp = &x[i * plane..][..plane];
+            {
                 let (mean, rstd) = plane_stats(xp, self.eps);
                 for (o, &v) in yp.iter_mut().zip(xp) {
                     *o = (v - mean) * rstd;
                 }
-            });
+            }
+        });
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 
@@ -82,22 +96,32 @@ impl CustomOp2 for InstanceNormGrad {
         let g = contiguous_f32(s2, l2)?;
         let plane = (h * w).max(1);
         let mut dx = vec![0f32; x.len()];
-        dx.par_chunks_mut(plane)
-            .zip(x.par_chunks(plane).zip(g.par_chunks(plane)))
-            .for_each(|(dp, (xp, gp))| {
+        par_chunks_mut(&mut dx, plane, |i, dp| {
+            let (xp, gp) = (&x[i * plane..][..plane], &g[i * plane..][..plane]);
+            {
                 let (mean, rstd) = plane_stats(xp, self.eps);
-                let n = xp.len() as f64;
-                let (mut sg, mut sgx) = (0f64, 0f64);
-                for (&xv, &gv) in xp.iter().zip(gp) {
-                    sg += gv as f64;
-                    sgx += gv as f64 * ((xv - mean) * rstd) as f64;
+                let n = xp.len() as f32;
+                let mut lanes = [0f32; 8];
+                let mut chunks = xp.chunks_exact(8).zip(gp.chunks_exact(8));
+                for (xc, gc) in &mut chunks {
+                    for ((l, &xv), &gv) in lanes.iter_mut().zip(xc).zip(gc) {
+                        *l += gv * (xv - mean);
+                    }
                 }
-                let (mg, mgx) = ((sg / n) as f32, (sgx / n) as f32);
+                let tail = xp.len() / 8 * 8;
+                let rest: f32 = xp[tail..]
+                    .iter()
+                    .zip(&gp[tail..])
+                    .map(|(&xv, &gv)| gv * (xv - mean))
+                    .sum();
+                let sgx = (lanes.iter().sum::<f32>() + rest) * rstd;
+                let (mg, mgx) = (lane_sum(gp) / n, sgx / n);
                 for ((o, &xv), &gv) in dp.iter_mut().zip(xp).zip(gp) {
                     let xh = (xv - mean) * rstd;
                     *o = rstd * (gv - mg - xh * mgx);
                 }
-            });
+            }
+        });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }
@@ -135,9 +159,9 @@ impl CustomOp1 for ReflectionPad {
         let x = contiguous_f32(s, l)?;
         let (ph, pw) = (h + 2 * p, w + 2 * p);
         let mut y = vec![0f32; b * c * ph * pw];
-        y.par_chunks_mut(ph * pw)
-            .zip(x.par_chunks(h * w))
-            .for_each(|(yp, xp)| {
+        par_chunks_mut(&mut y, ph * pw, |i, yp| {
+            let xp = &x[i * h * w..][..h * w];
+            {
                 for oy in 0..ph {
                     let src = &xp[reflect(oy as isize - p as isize, h) * w..][..w];
                     let dst = &mut yp[oy * pw..(oy + 1) * pw];
@@ -147,7 +171,8 @@ impl CustomOp1 for ReflectionPad {
                         dst[p + w + j] = src[w - 2 - j];
                     }
                 }
-            });
+            }
+        });
         Ok((CpuStorage::F32(y), Shape::from((b, c, ph, pw))))
     }
 
@@ -179,9 +204,9 @@ impl CustomOp1 for ReflectionPadGrad {
         let (h, w) = (ph - 2 * p, pw - 2 * p);
         let g = contiguous_f32(s, l)?;
         let mut dx = vec![0f32; b * c * h * w];
-        dx.par_chunks_mut(h * w)
-            .zip(g.par_chunks(ph * pw))
-            .for_each(|(dp, gp)| {
+        par_chunks_mut(&mut dx, h * w, |i, dp| {
+            let gp = &g[i * ph * pw..][..ph * pw];
+            {
                 for oy in 0..ph {
                     let drow = &mut dp[reflect(oy as isize - p as isize, h) * w..][..w];
                     let grow = &gp[oy * pw..(oy + 1) * pw];
@@ -193,7 +218,8 @@ impl CustomOp1 for ReflectionPadGrad {
                         drow[w - 2 - j] += grow[p + w + j];
                     }
                 }
-            });
+            }
+        });
         Ok((CpuStorage::F32(dx), Shape::from((b, c, h, w))))
     }
 }
@@ -239,9 +265,9 @@ impl CustomOp1 for AvgPool {
         let x = contiguous_f32(s, l)?;
         let &AvgPool { k, stride, pad } = self;
         let mut y = vec![0f32; b * c * oh * ow];
-        y.par_chunks_mut(oh * ow)
-            .zip(x.par_chunks(h * w))
-            .for_each(|(yp, xp)| {
+        par_chunks_mut(&mut y, oh * ow, |i, yp| {
+            let xp = &x[i * h * w..][..h * w];
+            {
                 for oy in 0..oh {
                     let (y0, y1) = window(oy, k, stride, pad, h);
                     for ox in 0..ow {
@@ -254,7 +280,8 @@ impl CustomOp1 for AvgPool {
                         yp[oy * ow + ox] = sum / n as f32;
                     }
                 }
-            });
+            }
+        });
         Ok((CpuStorage::F32(y), Shape::from((b, c, oh, ow))))
     }
 
@@ -287,9 +314,9 @@ impl CustomOp1 for AvgPoolGrad {
         let g = contiguous_f32(s, l)?;
         let AvgPool { k, stride, pad } = pool;
         let mut dx = vec![0f32; b * c * h * w];
-        dx.par_chunks_mut(h * w)
-            .zip(g.par_chunks(oh * ow))
-            .for_each(|(dp, gp)| {
+        par_chunks_mut(&mut dx, h * w, |i, dp| {
+            let gp = &g[i * oh * ow..][..oh * ow];
+            {
                 for oy in 0..oh {
                     let (y0, y1) = window(oy, k, stride, pad, h);
                     for ox in 0..ow {
@@ -303,7 +330,8 @@ impl CustomOp1 for AvgPoolGrad {
                         }
                     }
                 }
-            });
+            }
+        });
         Ok((CpuStorage::F32(dx), Shape::from((b, c, h, w))))
     }
 }

@@ -1,0 +1,234 @@
+//! Bias addition fused into the convolutions, and activations with a one-pass backward.
+//!
+//! Candle's backward of `broadcast_add` reduces the gradient over three strided dims, and
+//! its ReLU backward builds a mask tensor, converts it and multiplies: each several passes
+//! over an activation. Here each is one pass, split over the pool.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::storage::{contiguous_f32, par_chunks_mut};
+
+/// Elements per parallel work item of the elementwise kernels.
+const CHUNK: usize = 1 << 14;
+
+/// A convolution op plus a per-channel bias `(c_out)` added to its `(b, c_out, h, w)`
+/// output; the bias gradient is the gradient summed over batch and plane.
+#[derive(Debug, Clone, Copy)]
+pub struct WithBias<Op>(pub Op);
+
+impl<Op: CustomOp2 + Copy + Send + Sync + 'static> CustomOp3 for WithBias<Op> {
+    fn name(&self) -> &'static str {
+        "parl-conv-with-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (out, shape) = self.0.cpu_fwd(s1, l1, s2, l2)?;
+        let bias = contiguous_f32(s3, l3)?;
+        let CpuStorage::F32(mut y) = out else {
+            candle_core::bail!("conv with bias: expected f32 output")
+        };
+        let &[_, c, h, w] = shape.dims() else {
+            candle_core::bail!("conv with bias: expected a 4-D output, got {shape:?}")
+        };
+        if bias.len() != c {
+            candle_core::bail!("conv with bias: {} biases for {c} channels", bias.len())
+        }
+        let plane = (h * w).max(1);
+        par_chunks_mut(&mut y, plane, |i, p| {
+            let b = bias[i % c];
+            p.iter_mut().for_each(|v| *v += b);
+        });
+        Ok((CpuStorage::F32(y), shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wt: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let (dx, dw) = self.0.bwd(x, wt, res, &dy)?;
+        let db = bias
+            .track_op()
+            .then(|| dy.apply_op1_no_bwd(&ChannelSum))
+            .transpose()?;
+        Ok((dx, dw, db))
+    }
+}
+
+/// `(b, c, h, w) ↦ (c)`: the sum over batch and plane.
+#[derive(Debug, Clone, Copy)]
+pub struct ChannelSum;
+
+impl CustomOp1 for ChannelSum {
+    fn name(&self) -> &'static str {
+        "parl-channel-sum"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let &[b, c, h, w] = l.dims() else {
+            candle_core::bail!("channel sum: expected a 4-D tensor, got {:?}", l.dims())
+        };
+        let g = contiguous_f32(s, l)?;
+        let plane = h * w;
+        let mut sums = vec![0f32; c];
+        par_chunks_mut(&mut sums, 1, |ci, out| {
+            let mut acc = 0f64;
+            for bi in 0..b {
+                acc += lane_sum(&g[(bi * c + ci) * plane..][..plane]) as f64;
+            }
+            out[0] = acc as f32;
+        });
+        Ok((CpuStorage::F32(sums), Shape::from(c)))
+    }
+}
+
+/// Sum in eight independent lanes (vectorisable; error like a pairwise sum of depth 8).
+pub fn lane_sum(v: &[f32]) -> f32 {
+    let mut lanes = [0f32; 8];
+    let mut chunks = v.chunks_exact(8);
+    for ch in &mut chunks {
+        for (l, x) in lanes.iter_mut().zip(ch) {
+            *l += x;
+        }
+    }
+    lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
+}
+
+/// Pointwise activations.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Activation {
+    Relu,
+    LeakyRelu(f32),
+    Tanh,
+}
+
+impl Activation {
+    fn apply(self, v: f32) -> f32 {
+        match self {
+            Activation::Relu => v.max(0.),
+            Activation::LeakyRelu(s) => {
+                if v > 0. {
+                    v
+                } else {
+                    v * s
+                }
+            }
+            Activation::Tanh => v.tanh(),
+        }
+    }
+
+    /// Derivative from the input `x` (ReLU family) or the output `y` (tanh).
+    fn derivative(self, x: f32, y: f32) -> f32 {
+        match self {
+            Activation::Relu => {
+                if x > 0. {
+                    1.
+                } else {
+                    0.
+                }
+            }
+            Activation::LeakyRelu(s) => {
+                if x > 0. {
+                    1.
+                } else {
+                    s
+                }
+            }
+            Activation::Tanh => 1. - y * y,
+        }
+    }
+}
+
+fn map_chunks(src: &[f32], f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
+    let mut out = vec![0f32; src.len()];
+    let full = src.len() / CHUNK * CHUNK;
+    let (head, tail) = out.split_at_mut(full);
+    par_chunks_mut(head, CHUNK, |i, o| f(&src[i * CHUNK..][..CHUNK], o));
+    f(&src[full..], tail);
+    out
+}
+
+impl CustomOp1 for Activation {
+    fn name(&self) -> &'static str {
+        "parl-activation"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l)?;
+        let act = *self;
+        let y = map_chunks(x, |src, dst| {
+            for (d, &v) in dst.iter_mut().zip(src) {
+                *d = act.apply(v);
+            }
+        });
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let op = ActivationGrad(*self);
+        let g = g.contiguous()?;
+        Ok(Some(x.contiguous()?.apply_op3_no_bwd(
+            &res.contiguous()?,
+            &g,
+            &op,
+        )?))
+    }
+}
+
+/// `dx = g · act'(x, y)` from the input, the output and the output gradient.
+#[derive(Debug, Clone, Copy)]
+pub struct ActivationGrad(pub Activation);
+
+impl CustomOp3 for ActivationGrad {
+    fn name(&self) -> &'static str {
+        "parl-activation-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.dims() != l2.dims() || l1.dims() != l3.dims() {
+            candle_core::bail!(
+                "activation grad: shapes {:?} {:?} {:?}",
+                l1.dims(),
+                l2.dims(),
+                l3.dims()
+            )
+        }
+        let (x, y, g) = (
+            contiguous_f32(s1, l1)?,
+            contiguous_f32(s2, l2)?,
+            contiguous_f32(s3, l3)?,
+        );
+        let act = self.0;
+        let mut dx = vec![0f32; x.len()];
+        let run = |off: usize, d: &mut [f32]| {
+            for (j, o) in d.iter_mut().enumerate() {
+                *o = g[off + j] * act.derivative(x[off + j], y[off + j]);
+            }
+        };
+        let full = x.len() / CHUNK * CHUNK;
+        let (head, tail) = dx.split_at_mut(full);
+        par_chunks_mut(head, CHUNK, |i, d| run(i * CHUNK, d));
+        run(full, tail);
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
