@@ -87,8 +87,9 @@ pub fn im2col(
                         let ix0 = lo + kx - p;
                         out[lo..hi].copy_from_slice(&srow[ix0..ix0 + hi - lo]);
                     } else {
-                        for (ox, o) in out.iter_mut().enumerate().take(hi).skip(lo) {
-                            *o = srow[ox * s + kx - p];
+                        let src = srow[lo * s + kx - p..].iter().step_by(s);
+                        for (o, &v) in out[lo..hi].iter_mut().zip(src) {
+                            *o = v;
                         }
                     }
                 }
@@ -134,8 +135,9 @@ pub fn col2im(
                             *d += v;
                         }
                     } else {
-                        for ox in lo..hi {
-                            drow[ox * s + kx - p] += src[ox];
+                        let dst = drow[lo * s + kx - p..].iter_mut().step_by(s);
+                        for (d, v) in dst.zip(&src[lo..hi]) {
+                            *d += v;
                         }
                     }
                 }

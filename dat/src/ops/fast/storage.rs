@@ -1,10 +1,10 @@
 //! Access to Candle's CPU storage, and the thread pool the kernels share with Candle.
 //!
-//! Candle 0.11 runs its CPU ops on its own barrier pool whose workers spin between ops;
-//! a second pool (rayon's) on the same two cores would fight them, so the kernels split
-//! their work over Candle's pool instead.
+//! The kernels use as many threads as Candle's CPU backend, on short-lived scoped threads
+//! that block rather than spin (see [`run_on_threads`]).
 
-use std::cell::RefCell;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use candle_core::backend::BackendStorage;
 use candle_core::utils::barrier_pool;
@@ -22,8 +22,8 @@ pub fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
     }
 }
 
-/// Threads available (Candle's pool workers plus the calling thread; honours
-/// `CANDLE_NUM_THREADS` / `RAYON_NUM_THREADS` as Candle does).
+/// Threads available (Candle's CPU thread count: `CANDLE_NUM_THREADS`, else
+/// `RAYON_NUM_THREADS`, else the cores Candle sees).
 pub fn pool_threads() -> usize {
     barrier_pool().n_workers() + 1
 }
@@ -35,52 +35,74 @@ struct SharedMut(*mut f32);
 unsafe impl Sync for SharedMut {}
 unsafe impl Send for SharedMut {}
 
-/// Runs `f(i, &mut out[i·per..(i+1)·per])` for every chunk, split over the pool.
+/// Runs `work(tid)` on `threads` threads: the caller plus scoped helpers that block (never
+/// spin) when done. Candle's barrier pool spins its waiting threads, which on two shared
+/// cores steals the time of whichever thread still has work; a scoped spawn costs tens of
+/// microseconds against the milliseconds of each kernel call.
+fn run_on_threads(threads: usize, work: impl Fn(usize) + Sync) {
+    std::thread::scope(|s| {
+        for tid in 1..threads {
+            let work = &work;
+            s.spawn(move || work(tid));
+        }
+        work(0);
+    });
+}
+
+/// Runs `f(i, &mut out[i·per..(i+1)·per])` for every chunk, split over the threads.
 pub fn par_chunks_mut(out: &mut [f32], per: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
     if per == 0 {
         return;
     }
     let n = out.len() / per;
-    if n < 2 || pool_threads() < 2 {
+    let threads = pool_threads().min(n);
+    if threads < 2 {
         out.chunks_mut(per).enumerate().for_each(|(i, c)| f(i, c));
         return;
     }
     let base = SharedMut(out.as_mut_ptr());
-    barrier_pool().execute_chunked(n, |range| {
+    let cursor = AtomicUsize::new(0);
+    run_on_threads(threads, |_| {
         let base = base;
-        for i in range {
-            // SAFETY: `execute_chunked` hands each index to exactly one call, so the
-            // slices are disjoint and inside `out` (i < n = len / per).
+        loop {
+            let i = cursor.fetch_add(1, Ordering::Relaxed);
+            if i >= n {
+                break;
+            }
+            // SAFETY: the cursor hands each index to exactly one thread, so the slices
+            // are disjoint and inside `out` (i < n = len / per).
             let chunk = unsafe { std::slice::from_raw_parts_mut(base.0.add(i * per), per) };
             f(i, chunk);
         }
     });
 }
 
-/// Runs `f(tid, items)` once per pool thread with the items `tid, tid + T, …` of `0..n`
+/// Runs `f(tid, items)` once per thread with the items `tid, tid + T, …` of `0..n`
 /// (T = thread count); used where each thread keeps its own accumulator.
 pub fn par_strided(n: usize, f: impl Fn(usize, &mut dyn Iterator<Item = usize>) + Sync) {
-    let t = pool_threads();
-    if n < 2 || t < 2 {
+    let t = pool_threads().min(n);
+    if t < 2 {
         f(0, &mut (0..n));
         return;
     }
-    barrier_pool().execute(|tid| f(tid, &mut (tid..n).step_by(t)));
+    run_on_threads(t, |tid| f(tid, &mut (tid..n).step_by(t)));
 }
 
-thread_local! {
-    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
-}
+/// Scratch buffers kept between calls so large im2col buffers are not re-allocated and
+/// page-faulted on every call (helper threads are short-lived, so not thread-local).
+static SCRATCH: Mutex<Vec<Vec<f32>>> = Mutex::new(Vec::new());
 
-/// Calls `f` with this thread's reusable scratch buffer of at least `len` elements
-/// (contents unspecified): large im2col buffers are not re-allocated and page-faulted on
-/// every call.
+/// Calls `f` with a scratch buffer of `len` elements (contents unspecified).
 pub fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    SCRATCH.with(|s| {
-        let mut s = s.borrow_mut();
-        if s.len() < len {
-            s.resize(len, 0.);
-        }
-        f(&mut s[..len])
-    })
+    let mut buf = {
+        let mut pool = SCRATCH.lock().unwrap_or_else(|e| e.into_inner());
+        let best = (0..pool.len()).max_by_key(|&i| pool[i].len());
+        best.map(|i| pool.swap_remove(i)).unwrap_or_default()
+    };
+    if buf.len() < len {
+        buf.resize(len, 0.);
+    }
+    let r = f(&mut buf[..len]);
+    SCRATCH.lock().unwrap_or_else(|e| e.into_inner()).push(buf);
+    r
 }
