@@ -4,6 +4,8 @@
 #
 #   bench/compare_ops.sh [PYTHON]      (PYTHON: a venv python with torch; default python3)
 #
+# ONLY_STEPS=1 skips the GEMM / per-layer tables and the (slow) Candle-ops baseline.
+#
 # Builds the release examples first. Prints RESULT lines; quote medians.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,10 +13,12 @@ PY="${1:-python3}"
 cargo build --release -p parl-dat --example ops_bench --example gemm_bench >&2
 T="${CARGO_TARGET_DIR:-target}/release/examples"
 echo "## uptime: $(uptime)"
-echo "## GEMM"
-"$T/gemm_bench"
-echo "## per-layer (2 threads)"
-"$T/ops_bench" layers
+if [ -z "${ONLY_STEPS:-}" ]; then
+  echo "## GEMM"
+  "$T/gemm_bench"
+  echo "## per-layer (2 threads)"
+  "$T/ops_bench" layers
+fi
 run() { # net steps repeats warmup
   "$PY" bench/torch_reference.py "$1" --steps "$2" --repeats "$3" --warmup "$4" --threads "$THREADS" 2>/dev/null | grep RESULT
   RAYON_NUM_THREADS=$THREADS "$T/ops_bench" step "$1" --backend fast --steps "$2" --repeats "$3" --warmup "$4" 2>/dev/null
@@ -25,6 +29,7 @@ for THREADS in 2 1; do
   run gen 3 3 1
   run gen_d 2 3 1
 done
+if [ -n "${ONLY_STEPS:-}" ]; then echo "## done: $(uptime)"; exit 0; fi
 echo "## Candle's own ops, 2 threads"
 RAYON_NUM_THREADS=2 "$T/ops_bench" step pilot --backend candle --steps 5 --repeats 3 --warmup 1 2>/dev/null
 RAYON_NUM_THREADS=2 "$T/ops_bench" step gen --backend candle --steps 1 --repeats 3 --warmup 1 2>/dev/null

@@ -297,3 +297,31 @@ fn conv2d_rejects_mismatched_channels() {
     let w = randn(&mut r, &[4, 3, 3, 3]);
     assert!(fast::conv2d(&x, &w, None, ConvParams::new(1, 1)).is_err());
 }
+
+/// Candle 0.11's conv2d backward derives the output padding of its input-gradient
+/// transposed convolution from the height and applies it to the width too: with stride 2,
+/// a 6×7 input (remainders 1 and 0) gets a gradient of the wrong shape, or an error.
+/// Our op gives the right shape and matches finite differences (checked above). When this
+/// test fails, Candle has fixed it.
+#[test]
+fn candle_conv2d_backward_breaks_when_height_and_width_remainders_differ() {
+    let mut r = rng(8);
+    let x = randn(&mut r, &[1, 2, 6, 7]);
+    let w = randn(&mut r, &[3, 2, 3, 3]);
+    let params = ConvParams::new(2, 1);
+    let candle = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        let xv = candle_core::Var::from_tensor(&x).expect("var");
+        let y = reference::conv2d(xv.as_tensor(), &w, None, params).expect("forward");
+        let grads = y.sum_all().and_then(|s| s.backward());
+        grads.map(|g| g.get(xv.as_tensor()).map(|t| t.dims().to_vec()))
+    }));
+    let candle_ok = matches!(candle, Ok(Ok(Some(ref d))) if d == &[1, 2, 6, 7]);
+    assert!(
+        !candle_ok,
+        "Candle's conv2d backward now handles this shape"
+    );
+    let (_, g) = run_with_grads(&[(&x, true), (&w, false)], 9, |a| {
+        fast::conv2d(&a[0], &a[1], None, params)
+    });
+    assert_eq!(g[0].as_ref().expect("grad").dims(), &[1, 2, 6, 7]);
+}
