@@ -9,6 +9,8 @@
 //! `PARL_OPS=fast|candle` picks the backend (`--backend` overrides); threads come from
 //! `RAYON_NUM_THREADS` (default: all cores). Prints `RESULT` lines in the Python script's format.
 
+#![allow(clippy::unit_arg)]
+
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
@@ -359,7 +361,8 @@ fn gen_d_step() -> Result<Step> {
     let label = one_hot_labels(8, 12, 64, 128)?;
     let real = rand_uniform(&[8, 3, 64, 128], -1., 1.)?;
     let real_in = Tensor::cat(&[&label, &real], 1)?;
-    let fm_weight = (1. / 3.) * (4. / 4.) * 10.;
+    let (num_d, n_layers, lambda) = (3., 3., 10.);
+    let fm_weight = (1. / num_d) * (4. / (n_layers + 1.)) * lambda;
     Ok(Box::new(move || {
         let mut t = Timing {
             fwd: 0.,

@@ -3,6 +3,8 @@
 //!
 //! cargo run --release -p parl-dat --example ops_micro
 
+#![allow(clippy::unit_arg)]
+
 use std::time::Instant;
 
 use anyhow::Result;

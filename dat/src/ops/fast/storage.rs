@@ -63,6 +63,9 @@ pub fn par_chunks_mut(out: &mut [f32], per: usize, f: impl Fn(usize, &mut [f32])
     let base = SharedMut(out.as_mut_ptr());
     let cursor = AtomicUsize::new(0);
     run_on_threads(threads, |_| {
+        // Rebinding makes the closure capture the whole `SharedMut` (which is `Sync`), not
+        // its raw-pointer field.
+        #[allow(clippy::redundant_locals)]
         let base = base;
         loop {
             let i = cursor.fetch_add(1, Ordering::Relaxed);
