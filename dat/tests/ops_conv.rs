@@ -174,6 +174,9 @@ fn conv2d_matches_candle_on_the_benchmark_networks_worst_layers() {
         (3, 8, 16, 17, 33, 3, 2, 1),
         (2, 16, 8, 10, 12, 1, 1, 0),
         (2, 3, 24, 30, 40, 5, 2, 0),
+        // Stride 1 on a plane of 512+ cells with many output channels (shifted forward).
+        (2, 12, 16, 24, 24, 3, 1, 1),
+        (3, 5, 12, 20, 30, 7, 1, 3),
     ];
     for (i, (b, c_in, c_out, h, w, k, stride, pad)) in cases.into_iter().enumerate() {
         let c = Case {

@@ -174,11 +174,15 @@ where
     });
 }
 
-/// Whether the forward pass uses shifted products instead of im2col: stride 1 with few
-/// output channels, where the im2col matrix (`c_in·k²` rows) would dwarf the output.
+/// Whether the forward pass uses shifted products instead of im2col (stride 1 only): with
+/// few output channels the im2col matrix (`c_in·k²` rows) would dwarf the output, and on
+/// planes of 512+ cells the products are long enough to beat writing the column matrix
+/// (measured: 7×7 12→32 at 64×128 50 vs 69 ms, 3×3 128→128 at 16×32 14.6 vs 19.4 ms, but
+/// 4×4 128→256 at 10×18 24.7 vs 20.9 ms; docs/perf-ops.md). `PARL_CONV_SHIFTED=0|1` forces it.
 fn use_shifted(g: &ConvGeometry) -> bool {
     let forced = std::env::var("PARL_CONV_SHIFTED").ok();
-    g.stride == 1 && g.k > 1 && forced.map_or(g.c_out <= 8, |v| v == "1")
+    let auto = g.c_out <= 8 || g.out_plane() >= 512;
+    g.stride == 1 && g.k > 1 && forced.map_or(auto, |v| v == "1")
 }
 
 /// `y = A x` for stride 1 without im2col: with the input zero-padded to `hp × wp` and
@@ -202,14 +206,11 @@ fn conv_forward_shifted(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
     let scratch = xp_len + g.c_out * np;
     for_each_sample(b, &mut y, scratch, |i, yb, buf, t| {
         let (xp, yp) = buf.split_at_mut(xp_len);
-        let xb = &x[i * g.c_in * g.in_plane()..][..g.c_in * g.in_plane()];
-        xp.fill(0.);
-        for ci in 0..g.c_in {
-            for iy in 0..g.h {
-                let dst = &mut xp[(ci * hp + iy + g.pad) * wp + g.pad..][..g.w];
-                dst.copy_from_slice(&xb[(ci * g.h + iy) * g.w..][..g.w]);
-            }
-        }
+        pad_into(
+            &x[i * g.c_in * g.in_plane()..][..g.c_in * g.in_plane()],
+            g,
+            xp,
+        );
         for ky in 0..k {
             for kx in 0..k {
                 let tap = ky * k + kx;
@@ -357,8 +358,23 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
     dx
 }
 
+/// Copies sample `xb` (c × h × w) into `xp` zero-padded to `c × hp × wp`.
+fn pad_into(xb: &[f32], g: &ConvGeometry, xp: &mut [f32]) {
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    xp.fill(0.);
+    for ci in 0..g.c_in {
+        for iy in 0..g.h {
+            xp[(ci * hp + iy + g.pad) * wp + g.pad..][..g.w]
+                .copy_from_slice(&xb[(ci * g.h + iy) * g.w..][..g.w]);
+        }
+    }
+}
+
 /// `dW = Σ_b dy_b · im2col(x_b)ᵀ`, accumulated per worker and summed.
 pub fn conv_weight_grad(x: &[f32], dy: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    // A shifted-product weight gradient (the adjoint of `conv_forward_shifted`) was
+    // measured slower here: 99–111 vs 66–72 ms on the 7×7 12→32 layer, whose 49 taps
+    // become 32×12 products.
     let wlen = g.c_out * g.kdim();
     let x_len = g.c_in * g.in_plane();
     let dy_len = g.c_out * g.out_plane();

@@ -262,8 +262,28 @@ pub fn sgemm_ld(
     c: &mut [f32],
     accumulate: bool,
 ) {
-    assert!(a.len() >= m * k && c.len() >= m * n && ldb >= n);
-    assert!(k == 0 || b.len() >= (k - 1) * ldb + n);
+    sgemm_ld_t(engine, threads, m, n, k, a, b, false, ldb, c, accumulate)
+}
+
+/// [`sgemm_ld`], or with `b_trans` the product with `bᵀ`, where `b` is `n × k` and its row
+/// `j` starts at `b[j·ldb]`.
+#[allow(clippy::too_many_arguments)]
+pub fn sgemm_ld_t(
+    engine: GemmEngine,
+    threads: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    b_trans: bool,
+    ldb: usize,
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    let (rows, cols) = if b_trans { (n, k) } else { (k, n) };
+    assert!(a.len() >= m * k && c.len() >= m * n && ldb >= cols);
+    assert!(rows == 0 || b.len() >= (rows - 1) * ldb + cols);
     if m == 0 || n == 0 || k == 0 {
         if !accumulate {
             c[..m * n].fill(0.);
@@ -280,7 +300,7 @@ pub fn sgemm_ld(
                 (lib.sgemm)(
                     101,
                     111,
-                    111,
+                    if b_trans { 112 } else { 111 },
                     m as c_int,
                     n as c_int,
                     k as c_int,
@@ -315,8 +335,8 @@ pub fn sgemm_ld(
                     1,
                     k as isize,
                     b.as_ptr(),
-                    1,
-                    ldb as isize,
+                    if b_trans { ldb as isize } else { 1 },
+                    if b_trans { 1 } else { ldb as isize },
                     1.0,
                     1.0,
                     false,
