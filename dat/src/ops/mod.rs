@@ -4,13 +4,19 @@
 //! implementation behind them can change (fast CPU kernels with their own backward, or
 //! Candle's own ops for comparison and for CUDA) without touching model code.
 //!
+//! [`backend`] selects the implementation: [`fast`] (default for f32 on the CPU) or
+//! Candle's ops ([`reference`], always used on other devices and dtypes).
+//!
 //! [`reference`] builds each op from Candle primitives that Candle can differentiate; it is
 //! the behaviour every faster implementation must match.
 
+mod backend;
+pub mod fast;
 pub mod reference;
 
 mod layers;
 
+pub use backend::{Backend, backend, set_backend};
 pub use layers::{Conv2d, ConvTranspose2d};
 
 use candle_core::{Result, Tensor};
@@ -50,6 +56,9 @@ pub fn conv2d(
     bias: Option<&Tensor>,
     params: ConvParams,
 ) -> Result<Tensor> {
+    if backend::use_fast(&[xs, weight]) && bias.is_none_or(|b| backend::use_fast(&[b])) {
+        return fast::conv2d(xs, weight, bias, params);
+    }
     reference::conv2d(xs, weight, bias, params)
 }
 
@@ -61,23 +70,59 @@ pub fn conv_transpose2d(
     bias: Option<&Tensor>,
     params: ConvParams,
 ) -> Result<Tensor> {
+    if backend::use_fast(&[xs, weight]) && bias.is_none_or(|b| backend::use_fast(&[b])) {
+        return fast::conv_transpose2d(xs, weight, bias, params);
+    }
     reference::conv_transpose2d(xs, weight, bias, params)
 }
 
 /// Reflection padding of the last two dims by `pad` on every side (PyTorch's
 /// `ReflectionPad2d`); needs `pad < h` and `pad < w`.
 pub fn reflection_pad2d(xs: &Tensor, pad: usize) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::reflection_pad2d(xs, pad);
+    }
     reference::reflection_pad2d(xs, pad)
 }
 
 /// Instance normalisation without affine parameters: each (sample, channel) plane is shifted
 /// to mean 0 and scaled to variance 1 (biased variance, as PyTorch's `InstanceNorm2d`).
 pub fn instance_norm(xs: &Tensor, eps: f64) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::instance_norm(xs, eps);
+    }
     reference::instance_norm(xs, eps)
 }
 
 /// Average pooling with `count_include_pad = false` (padded cells are not counted), as
 /// Pix2PixHD uses between discriminator scales: `AvgPool2d(3, stride 2, padding 1)`.
 pub fn avg_pool2d(xs: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::avg_pool2d(xs, kernel, stride, padding);
+    }
     reference::avg_pool2d(xs, kernel, stride, padding)
+}
+
+/// ReLU. Same as Candle's `relu`, with a one-pass backward on the CPU.
+pub fn relu(xs: &Tensor) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::relu(xs);
+    }
+    xs.relu()
+}
+
+/// Leaky ReLU with `slope` for negative inputs (Pix2PixHD's discriminators use 0.2).
+pub fn leaky_relu(xs: &Tensor, slope: f64) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::leaky_relu(xs, slope);
+    }
+    candle_nn::ops::leaky_relu(xs, slope)
+}
+
+/// tanh. Same as Candle's `tanh`, parallel and with a one-pass backward on the CPU.
+pub fn tanh(xs: &Tensor) -> Result<Tensor> {
+    if backend::use_fast(&[xs]) {
+        return fast::tanh(xs);
+    }
+    xs.tanh()
 }

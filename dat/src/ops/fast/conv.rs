@@ -1,0 +1,693 @@
+//! Convolution and transposed convolution as im2col / col2im plus one matrix product per
+//! batch element.
+//!
+//! Three kernels, each the others' adjoint, cover both ops and all their gradients. With
+//! `A` the convolution `x (c_in, h, w) ↦ y (c_out, oh, ow)` of weight `W (c_out, c_in, k, k)`:
+//! * [`ConvForward`]: `y = A x = W · im2col(x)`;
+//! * [`ConvInputGrad`]: `Aᵀ g = col2im(Wᵀ · g)`: the conv input gradient and, with the same
+//!   weight layout `(c_in_T, c_out_T, k, k)`, the transposed convolution's forward pass;
+//! * [`ConvWeightGrad`]: `dW = Σ_b g_b · im2col(x_b)ᵀ`.
+//!
+//! For stride 1, when the gradient has fewer channels than the input (the generator's final
+//! 7×7 conv 32→3, a PatchGAN's 1-channel head), `Aᵀ g` and `dW` are computed instead from
+//! the small im2col of `g` padded by `k-1-p` with the kernel flipped ("flipped" mode), which
+//! avoids materialising the `c_in·k² × oh·ow` column matrix that makes Candle slow there.
+
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+use super::gemm::{Operand, engine, sgemm_with};
+use super::storage::{contiguous_f32, par_chunks_mut, par_strided, pool_threads, with_scratch};
+
+/// Spatial geometry of the convolution `A` (input side `h × w`, output side `oh × ow`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvGeometry {
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub c_out: usize,
+    pub oh: usize,
+    pub ow: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl ConvGeometry {
+    fn in_plane(&self) -> usize {
+        self.h * self.w
+    }
+    fn out_plane(&self) -> usize {
+        self.oh * self.ow
+    }
+    /// Rows of the forward column matrix.
+    fn kdim(&self) -> usize {
+        self.c_in * self.k * self.k
+    }
+    /// Whether the flipped (im2col of the gradient) path is valid and moves less data.
+    fn use_flipped(&self) -> bool {
+        self.stride == 1
+            && self.pad < self.k
+            && self.c_out * self.in_plane() < self.c_in * self.out_plane()
+    }
+}
+
+/// `col[(c, ky, kx), (oy, ox)] = src[c, oy·s + ky − p, ox·s + kx − p]` (0 outside).
+#[allow(clippy::too_many_arguments)]
+pub fn im2col(
+    src: &[f32],
+    c: usize,
+    hs: usize,
+    ws: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+    oh: usize,
+    ow: usize,
+    col: &mut [f32],
+) {
+    let plane = oh * ow;
+    for ci in 0..c {
+        let sp = &src[ci * hs * ws..(ci + 1) * hs * ws];
+        for ky in 0..k {
+            for kx in 0..k {
+                let row = &mut col[((ci * k + ky) * k + kx) * plane..][..plane];
+                let (lo, hi) = valid_range(kx, p, s, ws, ow);
+                for oy in 0..oh {
+                    let out = &mut row[oy * ow..(oy + 1) * ow];
+                    let iy = (oy * s + ky) as isize - p as isize;
+                    if iy < 0 || iy >= hs as isize {
+                        out.fill(0.);
+                        continue;
+                    }
+                    let srow = &sp[iy as usize * ws..][..ws];
+                    out[..lo].fill(0.);
+                    out[hi..].fill(0.);
+                    if hi == lo {
+                    } else if s == 1 {
+                        let ix0 = lo + kx - p;
+                        out[lo..hi].copy_from_slice(&srow[ix0..ix0 + hi - lo]);
+                    } else {
+                        let src = srow[lo * s + kx - p..].iter().step_by(s);
+                        for (o, &v) in out[lo..hi].iter_mut().zip(src) {
+                            *o = v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col`]: `dst[c, iy, ix] += col[(c, ky, kx), (oy, ox)]` over every
+/// window position reading `(iy, ix)`. `dst` is overwritten.
+#[allow(clippy::too_many_arguments)]
+pub fn col2im(
+    col: &[f32],
+    c: usize,
+    hs: usize,
+    ws: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+    oh: usize,
+    ow: usize,
+    dst: &mut [f32],
+) {
+    dst[..c * hs * ws].fill(0.);
+    let plane = oh * ow;
+    for ci in 0..c {
+        let dp = &mut dst[ci * hs * ws..(ci + 1) * hs * ws];
+        for ky in 0..k {
+            for kx in 0..k {
+                let row = &col[((ci * k + ky) * k + kx) * plane..][..plane];
+                let (lo, hi) = valid_range(kx, p, s, ws, ow);
+                for oy in 0..oh {
+                    let iy = (oy * s + ky) as isize - p as isize;
+                    if iy < 0 || iy >= hs as isize {
+                        continue;
+                    }
+                    let src = &row[oy * ow..(oy + 1) * ow];
+                    let drow = &mut dp[iy as usize * ws..][..ws];
+                    if hi == lo {
+                    } else if s == 1 {
+                        let ix0 = lo + kx - p;
+                        for (d, v) in drow[ix0..ix0 + hi - lo].iter_mut().zip(&src[lo..hi]) {
+                            *d += v;
+                        }
+                    } else {
+                        let dst = drow[lo * s + kx - p..].iter_mut().step_by(s);
+                        for (d, v) in dst.zip(&src[lo..hi]) {
+                            *d += v;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Output columns `[lo, hi)` whose input column `ox·s + kx − p` lies in `[0, ws)`.
+fn valid_range(kx: usize, p: usize, s: usize, ws: usize, ow: usize) -> (usize, usize) {
+    let lo = if p > kx { (p - kx).div_ceil(s) } else { 0 }.min(ow);
+    let hi = (ws + p).saturating_sub(kx).div_ceil(s).min(ow).max(lo);
+    (lo, hi)
+}
+
+/// Runs `f(sample, out_chunk, scratch, gemm_threads)` for every batch element, split over
+/// the pool; a batch of one gets every thread inside its matrix products instead.
+fn for_each_sample<F>(b: usize, out: &mut [f32], scratch_len: usize, f: F)
+where
+    F: Fn(usize, &mut [f32], &mut [f32], usize) + Sync,
+{
+    let per = out.len() / b.max(1);
+    let threads = pool_threads();
+    if b < 2 || threads < 2 {
+        with_scratch(scratch_len, |scratch| {
+            for (i, o) in out.chunks_mut(per.max(1)).enumerate() {
+                f(i, o, scratch, threads);
+            }
+        });
+        return;
+    }
+    par_chunks_mut(out, per, |i, o| {
+        with_scratch(scratch_len, |scratch| f(i, o, scratch, 1))
+    });
+}
+
+/// Whether the forward pass uses shifted products instead of im2col (stride 1 only): with
+/// few output channels the im2col matrix (`c_in·k²` rows) would dwarf the output, and on
+/// planes of 512+ cells the products are long enough to beat writing the column matrix
+/// (measured: 7×7 12→32 at 64×128 50 vs 69 ms, 3×3 128→128 at 16×32 14.6 vs 19.4 ms, but
+/// 4×4 128→256 at 10×18 24.7 vs 20.9 ms; docs/perf-ops.md). `PARL_CONV_SHIFTED=0|1` forces it.
+fn use_shifted(g: &ConvGeometry) -> bool {
+    let forced = std::env::var("PARL_CONV_SHIFTED").ok();
+    let auto = g.c_out <= 8 || g.out_plane() >= 512;
+    g.stride == 1 && g.k > 1 && forced.map_or(auto, |v| v == "1")
+}
+
+/// `y = A x` for stride 1 without im2col: with the input zero-padded to `hp × wp` and
+/// flattened, tap `(ky, kx)` reads the same flat array at offset `ky·wp + kx`, so
+/// `y' += W[:, :, ky, kx] · Xp[:, off..off + n']` is a plain product on a strided view;
+/// `y'` lives on the padded-width grid and is cropped to `ow` columns at the end.
+fn conv_forward_shifted(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    let (hp, wp, k) = (g.h + 2 * g.pad, g.w + 2 * g.pad, g.k);
+    let np = (g.oh - 1) * wp + g.ow;
+    // Wr[(ky, kx)] = W[:, :, ky, kx] as a contiguous (c_out × c_in) matrix.
+    let mut wr = vec![0f32; wt.len()];
+    for co in 0..g.c_out {
+        for ci in 0..g.c_in {
+            for t in 0..k * k {
+                wr[(t * g.c_out + co) * g.c_in + ci] = wt[(co * g.c_in + ci) * k * k + t];
+            }
+        }
+    }
+    let mut y = vec![0f32; b * g.c_out * g.out_plane()];
+    let xp_len = g.c_in * hp * wp;
+    let scratch = xp_len + g.c_out * np;
+    for_each_sample(b, &mut y, scratch, |i, yb, buf, t| {
+        let (xp, yp) = buf.split_at_mut(xp_len);
+        pad_into(
+            &x[i * g.c_in * g.in_plane()..][..g.c_in * g.in_plane()],
+            g,
+            xp,
+        );
+        for ky in 0..k {
+            for kx in 0..k {
+                let tap = ky * k + kx;
+                let off = ky * wp + kx;
+                sgemm_strided_b(
+                    t,
+                    g.c_out,
+                    np,
+                    g.c_in,
+                    &wr[tap * g.c_out * g.c_in..][..g.c_out * g.c_in],
+                    &xp[off..],
+                    hp * wp,
+                    yp,
+                    tap > 0,
+                );
+            }
+        }
+        for co in 0..g.c_out {
+            for oy in 0..g.oh {
+                yb[(co * g.oh + oy) * g.ow..][..g.ow]
+                    .copy_from_slice(&yp[co * np + oy * wp..][..g.ow]);
+            }
+        }
+    });
+    y
+}
+
+/// `c (m×n) (+)= a (m×k) · b` where row `r` of `b` starts at `b[r·ldb]`.
+#[allow(clippy::too_many_arguments)]
+fn sgemm_strided_b(
+    threads: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    accumulate: bool,
+) {
+    super::gemm::sgemm_ld(engine(), threads, m, n, k, a, b, ldb, c, accumulate);
+}
+
+/// `y = A x`.
+pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    if use_shifted(g) {
+        return conv_forward_shifted(x, wt, b, g);
+    }
+    let mut y = vec![0f32; b * g.c_out * g.out_plane()];
+    let direct = g.k == 1 && g.stride == 1 && g.pad == 0;
+    let scratch = if direct { 0 } else { g.kdim() * g.out_plane() };
+    for_each_sample(b, &mut y, scratch, |i, yb, col, t| {
+        let xb = &x[i * g.c_in * g.in_plane()..][..g.c_in * g.in_plane()];
+        let cols: &[f32] = if direct {
+            xb
+        } else {
+            im2col(xb, g.c_in, g.h, g.w, g.k, g.stride, g.pad, g.oh, g.ow, col);
+            col
+        };
+        sgemm_with(
+            engine(),
+            t,
+            g.c_out,
+            g.out_plane(),
+            g.kdim(),
+            Operand::plain(wt),
+            Operand::plain(cols),
+            yb,
+            false,
+        );
+    });
+    y
+}
+
+/// `Wf[ci, (co, a, b)] = W[co, ci, k−1−a, k−1−b]`: the flipped, transposed kernel.
+fn flipped_weight(wt: &[f32], g: &ConvGeometry) -> Vec<f32> {
+    let k = g.k;
+    let mut wf = vec![0f32; wt.len()];
+    for co in 0..g.c_out {
+        for ci in 0..g.c_in {
+            for a in 0..k {
+                for bb in 0..k {
+                    wf[((ci * g.c_out + co) * k + a) * k + bb] =
+                        wt[((co * g.c_in + ci) * k + (k - 1 - a)) * k + (k - 1 - bb)];
+                }
+            }
+        }
+    }
+    wf
+}
+
+/// im2col of one gradient sample on the input grid (flipped mode).
+fn grad_columns(gb: &[f32], g: &ConvGeometry, col: &mut [f32]) {
+    im2col(
+        gb,
+        g.c_out,
+        g.oh,
+        g.ow,
+        g.k,
+        1,
+        g.k - 1 - g.pad,
+        g.h,
+        g.w,
+        col,
+    );
+}
+
+/// `dx = Aᵀ dy`.
+pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    let mut dx = vec![0f32; b * g.c_in * g.in_plane()];
+    let dy_len = g.c_out * g.out_plane();
+    if g.use_flipped() {
+        let wf = flipped_weight(wt, g);
+        let kd = g.c_out * g.k * g.k;
+        for_each_sample(b, &mut dx, kd * g.in_plane(), |i, dxb, col, t| {
+            grad_columns(&dy[i * dy_len..][..dy_len], g, col);
+            sgemm_with(
+                engine(),
+                t,
+                g.c_in,
+                g.in_plane(),
+                kd,
+                Operand::plain(&wf),
+                Operand::plain(col),
+                dxb,
+                false,
+            );
+        });
+    } else {
+        for_each_sample(b, &mut dx, g.kdim() * g.out_plane(), |i, dxb, col, t| {
+            sgemm_with(
+                engine(),
+                t,
+                g.kdim(),
+                g.out_plane(),
+                g.c_out,
+                Operand::transposed(wt),
+                Operand::plain(&dy[i * dy_len..][..dy_len]),
+                col,
+                false,
+            );
+            col2im(col, g.c_in, g.h, g.w, g.k, g.stride, g.pad, g.oh, g.ow, dxb);
+        });
+    }
+    dx
+}
+
+/// Copies sample `xb` (c × h × w) into `xp` zero-padded to `c × hp × wp`.
+fn pad_into(xb: &[f32], g: &ConvGeometry, xp: &mut [f32]) {
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    xp.fill(0.);
+    for ci in 0..g.c_in {
+        for iy in 0..g.h {
+            xp[(ci * hp + iy + g.pad) * wp + g.pad..][..g.w]
+                .copy_from_slice(&xb[(ci * g.h + iy) * g.w..][..g.w]);
+        }
+    }
+}
+
+/// `dW = Σ_b dy_b · im2col(x_b)ᵀ`, accumulated per worker and summed.
+pub fn conv_weight_grad(x: &[f32], dy: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+    // A shifted-product weight gradient (the adjoint of `conv_forward_shifted`) was
+    // measured slower here: 99–111 vs 66–72 ms on the 7×7 12→32 layer, whose 49 taps
+    // become 32×12 products.
+    let wlen = g.c_out * g.kdim();
+    let x_len = g.c_in * g.in_plane();
+    let dy_len = g.c_out * g.out_plane();
+    let flipped = g.use_flipped();
+    let kd_f = g.c_out * g.k * g.k;
+    let scratch = if flipped {
+        kd_f * g.in_plane()
+    } else {
+        g.kdim() * g.out_plane()
+    };
+    let accumulate = |i: usize, acc: &mut [f32], col: &mut [f32], t: usize| {
+        let xb = &x[i * x_len..][..x_len];
+        let gb = &dy[i * dy_len..][..dy_len];
+        if flipped {
+            grad_columns(gb, g, col);
+            // acc = G[ci, (co, a, b)] += x_b · colᵀ.
+            sgemm_with(
+                engine(),
+                t,
+                g.c_in,
+                kd_f,
+                g.in_plane(),
+                Operand::plain(xb),
+                Operand::transposed(col),
+                acc,
+                true,
+            );
+        } else {
+            im2col(xb, g.c_in, g.h, g.w, g.k, g.stride, g.pad, g.oh, g.ow, col);
+            sgemm_with(
+                engine(),
+                t,
+                g.c_out,
+                g.kdim(),
+                g.out_plane(),
+                Operand::plain(gb),
+                Operand::transposed(col),
+                acc,
+                true,
+            );
+        }
+    };
+    let threads = pool_threads();
+    let gemm_threads = if b < 2 { threads } else { 1 };
+    let partial: Vec<std::sync::Mutex<Vec<f32>>> = (0..threads)
+        .map(|_| std::sync::Mutex::new(Vec::new()))
+        .collect();
+    par_strided(b, |tid, items| {
+        let mut acc = vec![0f32; wlen];
+        with_scratch(scratch, |col| {
+            for i in items {
+                accumulate(i, &mut acc, col, gemm_threads);
+            }
+        });
+        *partial[tid].lock().unwrap_or_else(|e| e.into_inner()) = acc;
+    });
+    let mut acc = vec![0f32; wlen];
+    for p in partial {
+        let p = p.into_inner().unwrap_or_else(|e| e.into_inner());
+        for (a, v) in acc.iter_mut().zip(&p) {
+            *a += v;
+        }
+    }
+    if !flipped {
+        return acc;
+    }
+    let k = g.k;
+    let mut dw = vec![0f32; wlen];
+    for co in 0..g.c_out {
+        for ci in 0..g.c_in {
+            for ky in 0..k {
+                for kx in 0..k {
+                    dw[((co * g.c_in + ci) * k + ky) * k + kx] =
+                        acc[ci * kd_f + (co * k + (k - 1 - ky)) * k + (k - 1 - kx)];
+                }
+            }
+        }
+    }
+    dw
+}
+
+/// Shape checks shared by the ops: `x (b, c, h, w)` against the geometry's input side.
+fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
+    match l.shape().dims() {
+        &[b, c, h, w] => Ok((b, c, h, w)),
+        d => candle_core::bail!("{what}: expected a 4-D tensor, got shape {d:?}"),
+    }
+}
+
+/// `A x` for `x (b, c_in, h, w)` and `W (c_out, c_in, k, k)`; differentiable in both.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvForward {
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl CustomOp2 for ConvForward {
+    fn name(&self) -> &'static str {
+        "parl-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, c_in, h, w) = dims4(l1, "conv2d input")?;
+        let (c_out, c_in_w, k, k2) = dims4(l2, "conv2d weight")?;
+        if c_in_w != c_in || k != k2 {
+            candle_core::bail!(
+                "conv2d: weight {:?} does not fit input {:?}",
+                l2.dims(),
+                l1.dims()
+            )
+        }
+        if h + 2 * self.pad < k || w + 2 * self.pad < k {
+            candle_core::bail!("conv2d: kernel {k} larger than padded input {h}x{w}")
+        }
+        let g = ConvGeometry {
+            c_in,
+            h,
+            w,
+            c_out,
+            oh: (h + 2 * self.pad - k) / self.stride + 1,
+            ow: (w + 2 * self.pad - k) / self.stride + 1,
+            k,
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let x = contiguous_f32(s1, l1)?;
+        let wt = contiguous_f32(s2, l2)?;
+        let y = conv_forward(x, wt, b, &g);
+        Ok((CpuStorage::F32(y), Shape::from((b, c_out, g.oh, g.ow))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wt: &Tensor,
+        _res: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = dy.contiguous()?;
+        let (_, _, h, w) = x.dims4()?;
+        let dx = if x.track_op() {
+            let op = ConvInputGrad {
+                stride: self.stride,
+                pad: self.pad,
+                h,
+                w,
+            };
+            Some(dy.apply_op2_no_bwd(wt, &op)?)
+        } else {
+            None
+        };
+        let wg = ConvWeightGrad {
+            stride: self.stride,
+            pad: self.pad,
+            k: wt.dim(2)?,
+        };
+        let dw = wt
+            .track_op()
+            .then(|| x.apply_op2_no_bwd(&dy, &wg))
+            .transpose()?;
+        Ok((dx, dw))
+    }
+}
+
+/// `Aᵀ g` for `g (b, c_out, oh, ow)` and `W (c_out, c_in, k, k)`, producing `(b, c_in, h, w)`:
+/// as a forward op this is the transposed convolution of weight `(c_in_T, c_out_T, k, k)`.
+/// Differentiable in both (its adjoint is [`ConvForward`]).
+#[derive(Debug, Clone, Copy)]
+pub struct ConvInputGrad {
+    pub stride: usize,
+    pub pad: usize,
+    /// Side of the produced (convolution-input) grid; fixes the output padding.
+    pub h: usize,
+    pub w: usize,
+}
+
+impl ConvInputGrad {
+    fn geometry(&self, lg: &Layout, lw: &Layout) -> Result<(usize, ConvGeometry)> {
+        let (b, c_out, oh, ow) = dims4(lg, "transposed conv input")?;
+        let (c_out_w, c_in, k, k2) = dims4(lw, "transposed conv weight")?;
+        if c_out_w != c_out || k != k2 {
+            candle_core::bail!(
+                "transposed conv: weight {:?} does not fit input {:?}",
+                lw.dims(),
+                lg.dims()
+            )
+        }
+        let g = ConvGeometry {
+            c_in,
+            h: self.h,
+            w: self.w,
+            c_out,
+            oh,
+            ow,
+            k,
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let fits = |n: usize, o: usize| {
+            n + 2 * self.pad >= k && (n + 2 * self.pad - k) / self.stride + 1 == o
+        };
+        if !fits(self.h, oh) || !fits(self.w, ow) {
+            candle_core::bail!(
+                "transposed conv: output {}x{} inconsistent with input {oh}x{ow}, kernel {k}, stride {}, padding {}",
+                self.h,
+                self.w,
+                self.stride,
+                self.pad
+            )
+        }
+        Ok((b, g))
+    }
+}
+
+impl CustomOp2 for ConvInputGrad {
+    fn name(&self) -> &'static str {
+        "parl-conv-transpose2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, g) = self.geometry(l1, l2)?;
+        let dy = contiguous_f32(s1, l1)?;
+        let wt = contiguous_f32(s2, l2)?;
+        let dx = conv_input_grad(dy, wt, b, &g);
+        Ok((CpuStorage::F32(dx), Shape::from((b, g.c_in, g.h, g.w))))
+    }
+
+    fn bwd(
+        &self,
+        xs: &Tensor,
+        wt: &Tensor,
+        _res: &Tensor,
+        dout: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dout = dout.contiguous()?;
+        let fwd = ConvForward {
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let dx = xs
+            .track_op()
+            .then(|| dout.apply_op2_no_bwd(wt, &fwd))
+            .transpose()?;
+        let wg = ConvWeightGrad {
+            stride: self.stride,
+            pad: self.pad,
+            k: wt.dim(2)?,
+        };
+        let dw = wt
+            .track_op()
+            .then(|| dout.apply_op2_no_bwd(xs, &wg))
+            .transpose()?;
+        Ok((dx, dw))
+    }
+}
+
+/// `dW (c_out, c_in, k, k)` from `x (b, c_in, h, w)` and `dy (b, c_out, oh, ow)`.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvWeightGrad {
+    pub stride: usize,
+    pub pad: usize,
+    pub k: usize,
+}
+
+impl CustomOp2 for ConvWeightGrad {
+    fn name(&self) -> &'static str {
+        "parl-conv2d-weight-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let ConvWeightGrad { stride, pad, k } = *self;
+        let (b, c_in, h, w) = dims4(l1, "conv weight grad input")?;
+        let (b2, c_out, oh, ow) = dims4(l2, "conv weight grad gradient")?;
+        let side = |n: usize| (n + 2 * pad >= k).then(|| (n + 2 * pad - k) / stride + 1);
+        if b != b2 || side(h) != Some(oh) || side(w) != Some(ow) {
+            candle_core::bail!(
+                "conv weight grad: shapes {:?} and {:?} disagree for kernel {k}",
+                l1.dims(),
+                l2.dims()
+            )
+        }
+        let g = ConvGeometry {
+            c_in,
+            h,
+            w,
+            c_out,
+            oh,
+            ow,
+            k,
+            stride,
+            pad,
+        };
+        let x = contiguous_f32(s1, l1)?;
+        let dy = contiguous_f32(s2, l2)?;
+        let dw = conv_weight_grad(x, dy, b, &g);
+        Ok((CpuStorage::F32(dw), Shape::from((c_out, c_in, k, k))))
+    }
+}
