@@ -234,10 +234,10 @@ impl Module for StyleHead {
             xs = b.forward(&xs)?;
         }
         for up in &self.ups {
-            xs = ops::instance_norm(&up.forward(&xs)?, crate::nn::IN_EPS)?.relu()?;
+            xs = ops::relu(&ops::instance_norm(&up.forward(&xs)?, crate::nn::IN_EPS)?)?;
         }
         let xs = ops::reflection_pad2d(&xs, 3)?;
-        self.out.forward(&xs)?.tanh()
+        ops::tanh(&self.out.forward(&xs)?)
     }
 }
 

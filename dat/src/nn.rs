@@ -11,11 +11,7 @@ use crate::ops::{self, Conv2d, ConvParams};
 /// Instance-norm epsilon (PyTorch's default).
 pub const IN_EPS: f64 = 1e-5;
 
-/// LeakyReLU as `relu(x) − slope·relu(−x)`: two ReLUs, so Candle's gradient is exact
-/// everywhere except the kink.
-pub fn leaky_relu(xs: &Tensor, slope: f64) -> Result<Tensor> {
-    xs.relu()? - (xs.neg()?.relu()? * slope)?
-}
+pub use crate::ops::leaky_relu;
 
 /// A fully connected layer with PyTorch's default initialisation
 /// (U(−1/√fan_in, 1/√fan_in) for weight and bias); keys `weight` (out, in) and `bias`.
@@ -67,7 +63,7 @@ impl Activation {
     pub fn apply(self, xs: &Tensor) -> Result<Tensor> {
         match self {
             Self::None => Ok(xs.clone()),
-            Self::Relu => xs.relu(),
+            Self::Relu => ops::relu(xs),
             Self::LeakyRelu(s) => leaky_relu(xs, s),
         }
     }

@@ -9,7 +9,7 @@ use serde::Deserialize;
 use crate::checkpoint::{TensorSpecs, specs_of};
 use crate::init::seeded_var_builder;
 use crate::nn::{Linear, conv_out};
-use crate::ops::{Conv2d, ConvParams};
+use crate::ops::{self, Conv2d, ConvParams};
 
 /// One convolution of the stack (no padding, as PilotNet).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -158,14 +158,14 @@ impl Module for PilotNet {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         let mut xs = xs.clone();
         for c in &self.convs {
-            xs = c.forward(&xs)?.relu()?;
+            xs = ops::relu(&c.forward(&xs)?)?;
         }
         let mut xs = xs.flatten_from(1)?;
         let last = self.fcs.len().saturating_sub(1);
         for (i, fc) in self.fcs.iter().enumerate() {
             xs = fc.forward(&xs)?;
             if i < last {
-                xs = xs.relu()?;
+                xs = ops::relu(&xs)?;
             }
         }
         xs.squeeze(1)? + 0.5
