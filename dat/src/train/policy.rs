@@ -145,10 +145,8 @@ mod tests {
 
     /// PilotNet at its published 66×200 reaches a stride-2 convolution (31×98 → 14×47) whose
     /// backward needs output padding 0 in height but 1 in width; Candle 0.11's conv2d backward
-    /// (behind the reference ops) derives both from the height and fails. Enable once
-    /// `parl_dat::ops::conv2d` has its own backward.
+    /// derives both from the height and fails, so this trains only through the fast ops.
     #[test]
-    #[ignore = "needs ops::conv2d backward with per-axis output padding"]
     fn paper_resolution_trains() -> anyhow::Result<()> {
         let mut t = PolicyTrainer::new(
             &PolicyConfig::paper(),
