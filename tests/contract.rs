@@ -209,17 +209,68 @@ async fn wrong_sha256_is_refused_and_nothing_is_stored() {
 }
 
 #[tokio::test]
-async fn truncated_stream_is_refused_and_nothing_is_stored() {
+/// A stream that ends early is refused and nothing of it is visible; since a robot that is
+/// cut off can look exactly like this to the server, its staged bytes stay resumable.
+async fn truncated_stream_is_refused_invisible_and_resumable() {
     let server = TestServer::start().await;
+    let (_, _, conn) = server.robot("uploader").await;
     let bytes = safetensors(&[("w", &[512, 1024])]);
     let mut messages = upload_messages(ArtifactKind::StyleHead, 0, &bytes, 1 << 20);
-    messages.pop();
-    let status = assert_refused(&server, messages, Code::InvalidArgument).await;
+    let last = messages.pop().expect("a last chunk");
+    let status = conn
+        .robot()
+        .upload_artifact(futures::stream::iter(messages))
+        .await
+        .expect_err("refused");
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
     assert!(
         status.message().contains("ended after"),
         "{}",
         status.message()
     );
+    for table in ["blobs", "artifacts"] {
+        assert_eq!(
+            server.count(table).await,
+            0,
+            "table {table} should be empty"
+        );
+    }
+    let sha = sha256_hex(&bytes);
+    let pending = conn
+        .robot()
+        .get_upload_status(pb::GetUploadStatusRequest {
+            sha256: sha.clone(),
+            kind: ArtifactKind::StyleHead as i32,
+            round_id: 0,
+        })
+        .await
+        .expect("status")
+        .into_inner();
+    let pb::UploadRequest {
+        msg: Some(pb::upload_request::Msg::Chunk(last)),
+    } = last
+    else {
+        panic!("the last message is a chunk");
+    };
+    assert_eq!(pending.committed_offset, (bytes.len() - last.len()) as u64);
+    let resume = UploadHeader {
+        kind: ArtifactKind::StyleHead as i32,
+        round_id: 0,
+        total_size: bytes.len() as u64,
+        sha256: sha.clone(),
+        offset: pending.committed_offset,
+    };
+    let done = conn
+        .robot()
+        .upload_artifact(futures::stream::iter(upload_messages_with(
+            resume,
+            &last,
+            1 << 20,
+        )))
+        .await
+        .expect("resumed")
+        .into_inner();
+    assert_eq!(done.artifact.expect("info").sha256, sha);
     server.stop().await;
 }
 
@@ -304,6 +355,79 @@ async fn bad_safetensors_and_missing_tensors_are_refused() {
     upload(&conn, ArtifactKind::StyleHead, 0, &good)
         .await
         .expect("valid head");
+    server.stop().await;
+}
+
+/// Inside a round, a model upload must hold exactly the tensors of the round's model preset
+/// at its resolution, as `parl-dat` defines them.
+#[tokio::test]
+async fn round_uploads_are_checked_against_the_rounds_model() {
+    let server = TestServer::start().await;
+    let admin = server.admin().await;
+    let mut ops = admin.operator();
+    let status = ops
+        .start_round(pb::StartRoundRequest {
+            config: Some(pb::RoundConfig {
+                model_preset: "enormous".into(),
+                ..Default::default()
+            }),
+        })
+        .await
+        .expect_err("unknown preset");
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(
+        status.message().contains("enormous"),
+        "{}",
+        status.message()
+    );
+
+    let (height, width) = (16, 32);
+    let round = ops
+        .start_round(pb::StartRoundRequest {
+            config: Some(pb::RoundConfig {
+                model_preset: "tiny".into(),
+                image_height: height,
+                image_width: width,
+                ..Default::default()
+            }),
+        })
+        .await
+        .expect("start")
+        .into_inner();
+    let model = parl_dat::Config::tiny().at_resolution(height as usize, width as usize);
+    let head_specs = model
+        .tensor_specs(parl_dat::ParameterSetKind::StyleHead)
+        .expect("head specs");
+    let shapes: Vec<(String, Vec<u64>)> = head_specs
+        .iter()
+        .map(|(name, shape)| (name.clone(), shape.iter().map(|&d| d as u64).collect()))
+        .collect();
+    let tensors = |skip: usize| -> Vec<u8> {
+        let kept: Vec<(&str, &[u64])> = shapes
+            .iter()
+            .skip(skip)
+            .map(|(n, s)| (n.as_str(), s.as_slice()))
+            .collect();
+        safetensors(&kept)
+    };
+
+    let missing_one = tensors(1);
+    let status = assert_refused(
+        &server,
+        upload_messages(ArtifactKind::StyleHead, round.id, &missing_one, 4096),
+        Code::InvalidArgument,
+    )
+    .await;
+    assert!(
+        status.message().contains(&shapes[0].0),
+        "{}",
+        status.message()
+    );
+
+    let (_, _, conn) = server.robot("painter").await;
+    upload(&conn, ArtifactKind::StyleHead, round.id, &tensors(0))
+        .await
+        .expect("a head of the round's model");
     server.stop().await;
 }
 
@@ -683,8 +807,7 @@ async fn expired_leases_are_offered_again_and_completion_needs_the_lease() {
             .code(),
         Code::InvalidArgument
     );
-    let update = safetensors(&[("e", &[4])]);
-    let sha = upload(&robot, ArtifactKind::EncoderUpdate, round.id, &update)
+    let sha = upload(&robot, ArtifactKind::Metrics, round.id, br#"{"loss": 0.5}"#)
         .await
         .expect("upload")
         .artifact

@@ -1,6 +1,6 @@
 //! State shared by the service handlers.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 
 use tokio::sync::{Notify, watch};
@@ -8,7 +8,9 @@ use tokio::sync::{Notify, watch};
 use crate::auth::token_hash;
 use crate::config::Config;
 use crate::error::{Error, Result};
+use crate::round::RoundConfig;
 use crate::store::{Store, Uploader};
+use crate::validate::ModelSpecs;
 
 /// Identity of an upload in progress.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
@@ -40,6 +42,10 @@ pub struct ServerState {
     /// Becomes true when the server shuts down, ending open streams.
     pub shutdown: watch::Receiver<bool>,
     active_uploads: Arc<Mutex<HashSet<UploadKey>>>,
+    /// `Config::model_specs`, for uploads outside any round.
+    unrounded_specs: Arc<ModelSpecs>,
+    /// Each round's required tensors, derived from its model preset on first use.
+    round_specs: Arc<Mutex<HashMap<i64, Arc<ModelSpecs>>>>,
 }
 
 impl ServerState {
@@ -49,11 +55,58 @@ impl ServerState {
             store,
             admin_token_hash: token_hash(&config.admin_token),
             enrollment_key_hash: token_hash(&config.enrollment_key),
+            unrounded_specs: Arc::new(config.model_specs.clone()),
             config: Arc::new(config),
             work_changed: Arc::new(Notify::new()),
             shutdown,
             active_uploads: Arc::new(Mutex::new(HashSet::new())),
+            round_specs: Arc::new(Mutex::new(HashMap::new())),
         }
+    }
+
+    /// The tensors a safetensors upload to `round_id` must hold: those of the round's model
+    /// preset and resolution, or the configured `model_specs` outside a round (id 0).
+    pub async fn model_specs(&self, round_id: i64) -> Result<Arc<ModelSpecs>> {
+        if round_id == 0 {
+            return Ok(Arc::clone(&self.unrounded_specs));
+        }
+        if let Some(specs) = self.cached_round_specs(round_id)? {
+            return Ok(specs);
+        }
+        let row = self
+            .store
+            .get_round(round_id)
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("round {round_id}")))?;
+        let config: RoundConfig = serde_json::from_str(&row.config_json)
+            .map_err(|e| Error::Internal(format!("round {round_id} config: {e}")))?;
+        let specs = round_model_specs(&config)
+            .await?
+            .map_err(|e| Error::FailedPrecondition(format!("round {round_id} model: {e}")))?;
+        self.remember_round_specs(round_id, specs)
+    }
+
+    /// Caches a round's required tensors (computed when the round starts).
+    pub fn remember_round_specs(
+        &self,
+        round_id: i64,
+        specs: ModelSpecs,
+    ) -> Result<Arc<ModelSpecs>> {
+        let specs = Arc::new(specs);
+        self.round_specs
+            .lock()
+            .map_err(|_| Error::Internal("model specs cache poisoned".into()))?
+            .insert(round_id, Arc::clone(&specs));
+        Ok(specs)
+    }
+
+    fn cached_round_specs(&self, round_id: i64) -> Result<Option<Arc<ModelSpecs>>> {
+        Ok(self
+            .round_specs
+            .lock()
+            .map_err(|_| Error::Internal("model specs cache poisoned".into()))?
+            .get(&round_id)
+            .cloned())
     }
 
     /// Claims an upload key for the life of the guard: two streams writing
@@ -74,6 +127,19 @@ impl ServerState {
             active: Arc::clone(&self.active_uploads),
         })
     }
+}
+
+/// The tensors of a round's model preset at its resolution, or why the networks cannot take
+/// them. Instantiating the networks allocates their weights, so it runs off the async threads.
+pub async fn round_model_specs(config: &RoundConfig) -> Result<Result<ModelSpecs, String>> {
+    let (preset, h, w) = (
+        config.model_preset.clone(),
+        config.image_height,
+        config.image_width,
+    );
+    tokio::task::spawn_blocking(move || ModelSpecs::for_model(&preset, h, w))
+        .await
+        .map_err(|e| Error::Internal(format!("model specs task: {e}")))
 }
 
 /// Releases an upload key when dropped.

@@ -8,7 +8,7 @@ use crate::artifacts::{self, DownloadStream};
 use crate::auth;
 use crate::error::{Error, Result};
 use crate::round::{self, RoundConfig, Stage};
-use crate::state::ServerState;
+use crate::state::{ServerState, round_model_specs};
 use crate::store::{NewWorkItem, Uploader};
 
 /// The operator service.
@@ -37,7 +37,13 @@ impl Admin for AdminService {
         self.admin(&request)?;
         let config = request.into_inner().config.unwrap_or_default();
         let config = RoundConfig::from_proto(&config).map_err(Error::InvalidArgument)?;
+        // Refused before any robot trains for it: a preset or resolution the networks
+        // cannot take.
+        let specs = round_model_specs(&config)
+            .await?
+            .map_err(Error::InvalidArgument)?;
         let view = round::start_round(&self.state, config).await?;
+        self.state.remember_round_specs(view.row.id, specs)?;
         Ok(Response::new(convert::round(&view, true)))
     }
 

@@ -80,8 +80,9 @@ where
     let _guard = state.claim_upload(key)?;
 
     let staging = stage(state, uploader, &header, kind).await?;
+    let specs = state.model_specs(round_id).await?;
     let rules = Rules {
-        specs: &state.config.model_specs,
+        specs: &specs,
         class_ids: &state.config.class_ids,
     };
     let mut validator = ContentValidator::new(kind, header.total_size, rules)
@@ -99,6 +100,17 @@ where
     )
     .await;
     let finished = match result {
+        // A robot whose call is cut off can look to the server like a clean but early end of
+        // stream (measured: aborting a client mid-upload sometimes arrives as END_STREAM), so
+        // an early end is treated like a broken stream: refused, invisible, resumable.
+        Ok(received) if received < header.total_size => {
+            let error = Error::InvalidArgument(format!(
+                "stream ended after {received} of {} bytes; resume from offset {received}",
+                header.total_size
+            ));
+            tracing::info!(upload = staging.id, %error, "upload ended early; staged bytes kept for resume");
+            return Err(error);
+        }
         Ok(received) => finish(hasher, validator, &header, received),
         Err(error @ Error::StreamBroken(_)) => {
             tracing::info!(upload = staging.id, %error, "upload stream broke; staged bytes kept for resume");

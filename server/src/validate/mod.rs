@@ -3,6 +3,7 @@
 
 mod json;
 mod maps;
+mod model_specs;
 mod safetensors;
 
 use std::collections::BTreeMap;
