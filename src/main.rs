@@ -2,6 +2,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod demo;
+
 /// Peer-Assisted Robotic Learning.
 #[derive(Debug, Parser)]
 #[command(version, about)]
@@ -14,6 +16,8 @@ struct Cli {
 enum Command {
     /// Run the PARL server (same flags as `parl-server serve`).
     Serve(parl_server::ServeArgs),
+    /// One PARL round on loopback with 3 simulated robots, and a report.
+    Demo(demo::DemoArgs),
 }
 
 #[tokio::main]
@@ -28,6 +32,7 @@ async fn main() -> anyhow::Result<()> {
             println!("parl-server listening on {}", listener.local_addr()?);
             parl_server::serve_on(listener, config, parl_server::shutdown_signal()).await?;
         }
+        Command::Demo(args) => demo::run(args).await?,
     }
     Ok(())
 }

@@ -105,6 +105,9 @@ pub enum Command {
     },
     /// Operator calls (need the admin token).
     Admin(AdminArgs),
+    /// Run this robot's part of a round: train local IL on `--data`,
+    /// evaluate, upload map bundle, local policy and metrics.
+    Run(crate::run_cmd::RunArgs),
     // The `sim` subcommand (client/src/sim_cmd.rs) is added here by the lead.
 }
 
@@ -195,6 +198,7 @@ pub async fn run(cli: Cli) -> Result<()> {
             name,
         } => register(&cli.state, &server, &enrollment_key, &name).await,
         Command::Admin(args) => admin(args).await,
+        Command::Run(args) => crate::run_cmd::run(&cli.state, args).await,
         command => robot_command(&cli.state, command).await,
     }
 }
@@ -331,7 +335,9 @@ async fn robot_command(state: &std::path::Path, command: Command) -> Result<()> 
                 .await?;
             println!("{:#?}", failed.into_inner().item);
         }
-        Command::Register { .. } | Command::Admin(_) => bail!("handled elsewhere"),
+        Command::Register { .. } | Command::Admin(_) | Command::Run(_) => {
+            bail!("handled elsewhere")
+        }
     }
     Ok(())
 }

@@ -4,7 +4,9 @@
 
 pub mod cli;
 pub mod connection;
+pub mod pipeline;
 pub mod robot_state;
+pub mod run_cmd;
 pub mod transfer;
 
 pub use connection::{Connection, ConnectionError};

@@ -1,0 +1,165 @@
+//! A robot's dataset as the pipeline uses it: the training split, the
+//! held-out split, and the tensors PilotNet trains on.
+//!
+//! Layout of `--data DIR` (our dataset format, `parl_sim::dataset::ours`):
+//! either `DIR/train` + `DIR/heldout` (world data: the held-out set is a
+//! balanced evaluation set of the robot's own environment, so situations
+//! rare in its own driving are tested as often as common ones, paper
+//! Table IV), or one dataset in `DIR` whose last fifth is held out.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+use image::imageops::FilterType;
+use parl_dat::encoding::image_from_rgb8;
+use parl_sim::dataset::{Dataset, DatasetError, Sample, ours};
+
+/// Fraction of a single dataset that is held out when no `heldout/` exists.
+const HOLDOUT_FRACTION: f64 = 0.2;
+
+/// Why a robot's data cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// The dataset could not be read.
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    /// The dataset has no steering labels to imitate.
+    #[error("{path}: no sample has a steering torque; local IL needs labelled frames")]
+    Unlabelled {
+        /// The dataset directory.
+        path: PathBuf,
+    },
+    /// Too few samples to split.
+    #[error("{path}: {found} labelled samples, need at least {needed} to hold some out")]
+    TooSmall {
+        /// The dataset directory.
+        path: PathBuf,
+        /// Labelled samples found.
+        found: usize,
+        /// Needed.
+        needed: usize,
+    },
+    /// Tensor conversion failed.
+    #[error("building tensors: {0}")]
+    Tensor(#[from] parl_dat::Error),
+    /// Tensor conversion failed inside Candle.
+    #[error("building tensors: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// Training and held-out samples of one robot.
+#[derive(Debug, Clone)]
+pub struct RobotData {
+    /// Where the data came from.
+    pub source: PathBuf,
+    /// Frames the robot trains on.
+    pub train: Vec<Sample>,
+    /// Frames it is evaluated on, never trained on.
+    pub heldout: Vec<Sample>,
+    /// The built-in world environment the data was recorded in, if every
+    /// sample comes from one (closed-loop evaluation is possible then).
+    pub world_environment: Option<String>,
+}
+
+impl RobotData {
+    /// Reads `dir` (see the module docs for the layout).
+    pub fn load(dir: &Path) -> Result<Self, DataError> {
+        let train_dir = dir.join("train");
+        let heldout_dir = dir.join("heldout");
+        let (train, heldout) = if train_dir.is_dir() && heldout_dir.is_dir() {
+            (
+                labelled(ours::read(&train_dir)?),
+                labelled(ours::read(&heldout_dir)?),
+            )
+        } else {
+            let all = labelled(ours::read(dir)?);
+            if all.len() < 5 {
+                return Err(DataError::TooSmall {
+                    path: dir.to_owned(),
+                    found: all.len(),
+                    needed: 5,
+                });
+            }
+            let n_out = ((all.len() as f64 * HOLDOUT_FRACTION).round() as usize).max(1);
+            let mut train = all;
+            let heldout = train.split_off(train.len() - n_out);
+            (train, heldout)
+        };
+        if train.is_empty() || heldout.is_empty() {
+            return Err(DataError::Unlabelled {
+                path: dir.to_owned(),
+            });
+        }
+        let world_environment = world_environment(train.iter().chain(&heldout));
+        Ok(Self {
+            source: dir.to_owned(),
+            train,
+            heldout,
+            world_environment,
+        })
+    }
+
+    /// Training samples that carry semantic and instance maps (what the map
+    /// bundle is built from). Frames without maps would have to be segmented
+    /// first (design, "A round", step 1).
+    pub fn train_with_maps(&self) -> impl Iterator<Item = &Sample> {
+        self.train
+            .iter()
+            .filter(|s| s.semantic.is_some() && s.instance.is_some())
+    }
+}
+
+fn labelled(data: Dataset) -> Vec<Sample> {
+    data.iter()
+        .filter(|s| s.torque.is_some())
+        .cloned()
+        .collect()
+}
+
+fn world_environment<'a>(mut samples: impl Iterator<Item = &'a Sample>) -> Option<String> {
+    let first = samples.next()?.environment.clone();
+    let known = parl_sim::environments::by_name(&first).is_some();
+    (known && samples.all(|s| s.environment == first)).then_some(first)
+}
+
+/// `rgb` at `height`×`width` as a (3, h, w) tensor in [−1, 1] (resized when
+/// the data was recorded at another resolution than the policy's).
+pub fn frame_tensor(
+    rgb: &RgbImage,
+    height: usize,
+    width: usize,
+    device: &Device,
+) -> Result<Tensor, DataError> {
+    let resized;
+    let rgb = if rgb.height() as usize != height || rgb.width() as usize != width {
+        resized = image::imageops::resize(rgb, width as u32, height as u32, FilterType::Triangle);
+        &resized
+    } else {
+        rgb
+    };
+    Ok(image_from_rgb8(rgb.as_raw(), height, width, device)?)
+}
+
+/// [frames (n, 3, h, w), torques (n,)] of labelled samples, the batch layout
+/// `PolicyTrainer` trains on.
+pub fn policy_tensors<'a>(
+    samples: impl IntoIterator<Item = &'a Sample>,
+    height: usize,
+    width: usize,
+    device: &Device,
+) -> Result<(Tensor, Tensor), DataError> {
+    let mut frames = Vec::new();
+    let mut torques = Vec::new();
+    for s in samples {
+        if let Some(t) = s.torque {
+            frames.push(frame_tensor(&s.rgb, height, width, device)?);
+            torques.push(t);
+        }
+    }
+    let n = torques.len();
+    Ok((
+        Tensor::stack(&frames, 0)?,
+        Tensor::from_vec(torques, n, device)?,
+    ))
+}

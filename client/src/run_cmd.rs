@@ -1,0 +1,112 @@
+//! `parl-client run`: one robot's part of a round, from the command line.
+//! Registers first when the state file does not exist yet (needs
+//! `--enrollment-key`), then runs [`crate::pipeline::run_robot`].
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use parl_proto::v1 as pb;
+
+use crate::connection::Connection;
+use crate::pipeline::data::RobotData;
+use crate::pipeline::training::TrainingConfig;
+use crate::pipeline::{PipelineConfig, policy_for_resolution, run_robot};
+use crate::robot_state::RobotState;
+
+/// `parl-client run`.
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Server URL.
+    #[arg(long, env = "PARL_SERVER", default_value = "http://127.0.0.1:50051")]
+    pub server: String,
+    /// The robot's dataset: `DIR/train` + `DIR/heldout`, or one dataset
+    /// whose last fifth is held out (our format, see `parl-client sim`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Round to join (must be OPEN).
+    #[arg(long)]
+    pub round: u64,
+    /// Enrollment key, used only when the state file does not exist yet.
+    #[arg(long, env = "PARL_ENROLLMENT_KEY", hide_env_values = true)]
+    pub enrollment_key: Option<String>,
+    /// Robot name when registering.
+    #[arg(long, default_value = "robot")]
+    pub name: String,
+    /// Checkpoint and upload files (default: `<data>/parl-work`).
+    #[arg(long)]
+    pub work_dir: Option<PathBuf>,
+    /// Local IL epochs.
+    #[arg(long, default_value_t = 8)]
+    pub epochs: usize,
+    /// Mini-batch size.
+    #[arg(long, default_value_t = 16)]
+    pub batch_size: usize,
+    /// Closed-loop episodes per task type (world data only; 0 = none).
+    #[arg(long, default_value_t = 4)]
+    pub closed_loop_episodes: usize,
+    /// Seed of training and closed-loop scenarios.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+async fn robot_connection(state: &Path, args: &RunArgs) -> Result<(RobotState, Connection)> {
+    if let Ok(robot) = RobotState::load(state) {
+        let conn = Connection::connect(&robot.server, Some(&robot.token)).await?;
+        return Ok((robot, conn));
+    }
+    let key = args
+        .enrollment_key
+        .as_deref()
+        .context("no robot state file: pass --enrollment-key to register")?;
+    let anonymous = Connection::connect(&args.server, None).await?;
+    let registered = anonymous
+        .robot()
+        .register(pb::RegisterRequest {
+            enrollment_key: key.to_owned(),
+            name: args.name.clone(),
+        })
+        .await
+        .context("register")?
+        .into_inner();
+    let robot = RobotState {
+        server: args.server.clone(),
+        client_id: registered.client_id,
+        token: registered.token,
+        name: args.name.clone(),
+    };
+    robot.save(state)?;
+    let conn = anonymous.with_token(&robot.token)?;
+    Ok((robot, conn))
+}
+
+/// Runs the robot pipeline and prints its measurements.
+pub async fn run(state: &Path, args: RunArgs) -> Result<()> {
+    let (robot, conn) = robot_connection(state, &args).await?;
+    let data = RobotData::load(&args.data)?;
+    let (h, w) = data
+        .train
+        .first()
+        .map(|s| s.size())
+        .context("empty training split")?;
+    let cfg = PipelineConfig {
+        round_id: args.round,
+        policy: policy_for_resolution(h as usize, w as usize),
+        training: TrainingConfig {
+            epochs: args.epochs,
+            batch_size: args.batch_size,
+            seed: args.seed,
+            ..TrainingConfig::default()
+        },
+        error_threshold: 0.1,
+        closed_loop_episodes: args.closed_loop_episodes,
+        closed_loop_seed: args.seed,
+        work_dir: args
+            .work_dir
+            .clone()
+            .unwrap_or_else(|| args.data.join("parl-work")),
+    };
+    let outcome = run_robot(&conn, &robot.name, data, &cfg).await?;
+    println!("{}", serde_json::to_string_pretty(&outcome)?);
+    Ok(())
+}

@@ -1,0 +1,140 @@
+//! PNG charts of the report: training-loss curves (local IL per robot and
+//! centralised IL) and held-out MAE per robot and task type.
+
+use std::path::Path;
+
+use anyhow::{Result, anyhow};
+use plotters::prelude::*;
+
+const COLOURS: [RGBColor; 5] = [
+    RGBColor(214, 39, 40),
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(80, 80, 80),
+];
+
+fn err(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow!("chart: {e}")
+}
+
+/// One line per run: (label, mean MSE per epoch).
+pub fn loss_curves(path: &Path, runs: &[(String, Vec<f32>)]) -> Result<()> {
+    let root = BitMapBackend::new(path, (800, 480)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let epochs = runs.iter().map(|(_, l)| l.len()).max().unwrap_or(1).max(2);
+    let finite = runs
+        .iter()
+        .flat_map(|(_, l)| l.iter().copied())
+        .filter(|v| v.is_finite());
+    let y_max = finite.fold(0f32, f32::max).max(1e-4) * 1.1;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Training loss (MSE) per epoch", ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(1f32..epochs as f32, 0f32..y_max)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("epoch")
+        .y_desc("mean MSE")
+        .draw()
+        .map_err(err)?;
+    for (i, (label, losses)) in runs.iter().enumerate() {
+        let colour = COLOURS[i % COLOURS.len()];
+        let points: Vec<(f32, f32)> = losses
+            .iter()
+            .enumerate()
+            .map(|(e, v)| ((e + 1) as f32, *v))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(points.clone(), colour.stroke_width(2)))
+            .map_err(err)?
+            .label(label.as_str())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+            });
+        chart
+            .draw_series(
+                points
+                    .into_iter()
+                    .map(|p| Circle::new(p, 3, colour.filled())),
+            )
+            .map_err(err)?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// Grouped bars: for each group (robot), one bar per series (policy × task).
+/// `series[k] = (label, values per group)`.
+pub fn grouped_bars(
+    path: &Path,
+    title: &str,
+    y_desc: &str,
+    groups: &[String],
+    series: &[(String, Vec<f32>)],
+) -> Result<()> {
+    let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let y_max = series
+        .iter()
+        .flat_map(|(_, v)| v.iter().copied())
+        .filter(|v| v.is_finite())
+        .fold(0f32, f32::max)
+        .max(1e-3)
+        * 1.25;
+    let n_series = series.len().max(1) as f32;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f32..groups.len() as f32, 0f32..y_max)
+        .map_err(err)?;
+    let names = groups.to_vec();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(groups.len() * 2 + 1)
+        .x_label_formatter(&move |x| {
+            let i = x.floor() as usize;
+            if (x - x.floor() - 0.5).abs() < 0.01 {
+                names.get(i).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .y_desc(y_desc)
+        .draw()
+        .map_err(err)?;
+    let width = 0.8 / n_series;
+    for (k, (label, values)) in series.iter().enumerate() {
+        let colour = COLOURS[k % COLOURS.len()];
+        let bars = values.iter().enumerate().map(|(g, v)| {
+            let x0 = g as f32 + 0.1 + k as f32 * width;
+            Rectangle::new([(x0, 0.0), (x0 + width * 0.9, *v)], colour.filled())
+        });
+        chart
+            .draw_series(bars)
+            .map_err(err)?
+            .label(label.as_str())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}

@@ -1,0 +1,247 @@
+//! `parl demo`: one PARL round on loopback, as far as the implemented
+//! stages go, with a report.
+//!
+//! * [`settings`] — run sizes (`--tiny`, `--quick`, default);
+//! * [`worlds`] — each robot's own data and held-out set from the world;
+//! * [`server`] — the in-process `parl-server` and the operator's round control;
+//! * `parl_client::pipeline` — what each robot does, over gRPC;
+//! * [`baselines`] — centralised IL and the cross-environment matrix;
+//! * [`privacy`] — the audit that no stored artifact holds a frame;
+//! * [`report`], [`charts`] — `report.md`, PNGs and the stdout summary.
+
+pub mod baselines;
+pub mod charts;
+pub mod privacy;
+pub mod report;
+pub mod server;
+pub mod settings;
+pub mod worlds;
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use parl_client::pipeline::data::RobotData;
+use parl_client::pipeline::training::TrainingConfig;
+use parl_client::pipeline::{PipelineConfig, RobotOutcome, policy_for_resolution, run_robot};
+use parl_proto::v1::RoundStage;
+
+use settings::{DemoSettings, ROBOT_ENVIRONMENTS};
+
+/// `parl demo` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemoArgs {
+    /// CI size: ≤ 3 minutes on 2 cores (release).
+    #[arg(long, conflicts_with = "tiny")]
+    pub quick: bool,
+    /// Test size: 16×32 frames, 40 per robot, 1 epoch (seconds).
+    #[arg(long)]
+    pub tiny: bool,
+    /// Report directory (replaced files inside; other files kept).
+    #[arg(long, default_value = "demo-out")]
+    pub out: PathBuf,
+    /// Master seed (worlds, initialisation, shuffling, scenarios).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Everything a demo run produced, for the report.
+#[derive(Debug)]
+pub struct DemoRun {
+    /// Its sizes.
+    pub settings: DemoSettings,
+    /// The command line.
+    pub command: String,
+    /// The round.
+    pub round_id: u64,
+    /// Stages the round went through, oldest first (proto names).
+    pub stages: Vec<String>,
+    /// Work items queued at the end: (kind, state) per item.
+    pub pending_work: Vec<(String, String)>,
+    /// Per robot, in environment order.
+    pub robots: Vec<(worlds::RobotWorld, RobotOutcome)>,
+    /// Centralised IL.
+    pub centralised: baselines::Centralised,
+    /// Local policies across environments.
+    pub cross: baselines::CrossEnvironment,
+    /// The privacy audit.
+    pub privacy: privacy::PrivacyAudit,
+    /// Seconds per phase.
+    pub seconds: Vec<(String, f64)>,
+}
+
+fn settings_for(args: &DemoArgs) -> DemoSettings {
+    if args.tiny {
+        DemoSettings::tiny(args.seed)
+    } else if args.quick {
+        DemoSettings::quick(args.seed)
+    } else {
+        DemoSettings::full(args.seed)
+    }
+}
+
+fn pipeline_config(
+    s: &DemoSettings,
+    round_id: u64,
+    work_dir: PathBuf,
+    seed: u64,
+) -> PipelineConfig {
+    PipelineConfig {
+        round_id,
+        policy: policy_for_resolution(s.height as usize, s.width as usize),
+        training: TrainingConfig {
+            epochs: s.epochs,
+            batch_size: s.batch_size,
+            learning_rate: s.learning_rate,
+            seed,
+            progress: false,
+        },
+        error_threshold: 0.1,
+        closed_loop_episodes: s.closed_loop_episodes,
+        closed_loop_seed: s.seed,
+        work_dir,
+    }
+}
+
+fn phase(seconds: &mut Vec<(String, f64)>, name: &str, started: Instant) {
+    let s = started.elapsed().as_secs_f64();
+    tracing::info!(phase = name, seconds = format!("{s:.1}"), "phase done");
+    seconds.push((name.to_owned(), s));
+}
+
+/// Runs the demo and writes the report.
+pub async fn run(args: DemoArgs) -> Result<()> {
+    let wall = Instant::now();
+    let settings = settings_for(&args);
+    let out = args.out.clone();
+    // Fresh robot state each run: no resume from an older demo's checkpoints.
+    for stale in ["robots", "work", "centralised_checkpoint"] {
+        let p = out.join(stale);
+        if p.exists() {
+            std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
+        }
+    }
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let mut seconds = Vec::new();
+
+    tracing::info!(
+        preset = settings.preset,
+        "stage 1/6: generating the robots' worlds"
+    );
+    let started = Instant::now();
+    let mut worlds_made = Vec::new();
+    for (i, env) in ROBOT_ENVIRONMENTS.iter().enumerate() {
+        let world = worlds::generate(&settings, i, env, &out.join("robots"))?;
+        tracing::info!(robot = %world.name, frames = settings.train_frames, "recorded");
+        worlds_made.push(world);
+    }
+    phase(&mut seconds, "worlds", started);
+
+    tracing::info!("stage 2/6: starting parl-server on loopback and a round");
+    let policy = policy_for_resolution(settings.height as usize, settings.width as usize);
+    let server = server::DemoServer::start(&out, &policy).await?;
+    let operator = server.operator().await?;
+    let round = server::start_round(
+        &operator,
+        ROBOT_ENVIRONMENTS.len() as u32,
+        settings.height,
+        settings.width,
+    )
+    .await?;
+    tracing::info!(url = %server.url, db = %server.db.display(), round = round.id, "round OPEN");
+
+    tracing::info!("stage 3/6: robots register, join, train local IL, evaluate, upload");
+    let started = Instant::now();
+    let mut tasks = Vec::new();
+    for (i, world) in worlds_made.iter().enumerate() {
+        let conn = server.register(&world.name).await?;
+        let cfg = pipeline_config(
+            &settings,
+            round.id,
+            out.join("work").join(&world.name),
+            settings.robot_seed(i),
+        );
+        let world = world.clone();
+        tasks.push(tokio::spawn(async move {
+            let data = RobotData::load(&world.data_dir)?;
+            let outcome = run_robot(&conn, &world.name, data, &cfg).await?;
+            anyhow::Ok((world, outcome))
+        }));
+    }
+    let mut robots = Vec::new();
+    for t in tasks {
+        robots.push(t.await.context("robot task")??);
+    }
+    phase(&mut seconds, "robots", started);
+
+    let round = server::advance_to_generator_training(&operator, round.id).await?;
+    let stages = std::iter::once(RoundStage::Open.as_str_name().to_owned())
+        .chain(round.history.iter().map(|t| {
+            RoundStage::try_from(t.to)
+                .map_or("UNKNOWN", |s| s.as_str_name())
+                .to_owned()
+        }))
+        .collect();
+    let pending_work = server::work_items(&operator, round.id)
+        .await?
+        .iter()
+        .map(|w| {
+            (
+                parl_proto::v1::WorkKind::try_from(w.kind)
+                    .map_or("UNKNOWN", |k| k.as_str_name())
+                    .to_owned(),
+                parl_proto::v1::WorkState::try_from(w.state)
+                    .map_or("UNKNOWN", |k| k.as_str_name())
+                    .to_owned(),
+            )
+        })
+        .collect();
+
+    tracing::info!("stage 4/6: privacy audit of the stored artifacts");
+    let privacy = privacy::audit(&operator, round.id).await?;
+
+    tracing::info!("stage 5/6: baselines (centralised IL on pooled frames, cross-environment)");
+    let started = Instant::now();
+    let robot_data: Vec<(String, RobotData)> = robots
+        .iter()
+        .map(|(w, _)| Ok((w.name.clone(), RobotData::load(&w.data_dir)?)))
+        .collect::<Result<_>>()?;
+    let cfg = pipeline_config(&settings, round.id, out.join("work"), settings.seed);
+    let checkpoint = out.join("centralised_checkpoint");
+    let policies = robots
+        .iter()
+        .map(|(w, o)| {
+            Ok((
+                w.name.clone(),
+                baselines::load_policy(&o.policy_path, &cfg.policy)?,
+            ))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let (centralised, cross) = tokio::task::spawn_blocking(move || -> Result<_> {
+        let centralised = baselines::centralised(&robot_data, &cfg, &checkpoint)?;
+        let cross = baselines::cross_environment(&policies, &robot_data, &cfg)?;
+        Ok((centralised, cross))
+    })
+    .await??;
+    phase(&mut seconds, "baselines", started);
+    server.stop().await?;
+
+    tracing::info!("stage 6/6: writing the report");
+    seconds.push(("total".into(), wall.elapsed().as_secs_f64()));
+    let run = DemoRun {
+        settings,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        round_id: round.id,
+        stages,
+        pending_work,
+        robots,
+        centralised,
+        cross,
+        privacy,
+        seconds,
+    };
+    report::write(&out, &run)?;
+    println!("{}", report::summary(&run));
+    println!("report: {}", out.join("report.md").display());
+    Ok(())
+}

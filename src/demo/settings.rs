@@ -1,0 +1,88 @@
+//! How big a demo run is. Three sizes: `tiny` (the end-to-end test, seconds
+//! in the dev profile), `quick` (CI, ≤ 3 minutes on 2 cores in release) and
+//! the default (≤ 15 minutes on 2 cores in release).
+
+use serde::Serialize;
+
+/// The environments of the three robots: one island each.
+pub const ROBOT_ENVIRONMENTS: [&str; 3] = ["suburb", "downtown", "mountain"];
+
+/// Every size knob of a demo run.
+#[derive(Debug, Clone, Serialize)]
+pub struct DemoSettings {
+    /// Preset name (`tiny`, `quick`, `default`).
+    pub preset: &'static str,
+    /// Frame height and width (the policy's input).
+    pub height: u32,
+    /// Frame width.
+    pub width: u32,
+    /// Frames each robot records in its own environment (its training data).
+    pub train_frames: usize,
+    /// Held-out frames per task type (balanced evaluation set).
+    pub heldout_per_task: usize,
+    /// Local and centralised IL epochs.
+    pub epochs: usize,
+    /// Mini-batch size.
+    pub batch_size: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Closed-loop episodes per task type.
+    pub closed_loop_episodes: usize,
+    /// Master seed.
+    pub seed: u64,
+}
+
+impl DemoSettings {
+    /// For the end-to-end test: 16×32, 40 frames, 1 epoch.
+    pub fn tiny(seed: u64) -> Self {
+        Self {
+            preset: "tiny",
+            height: 16,
+            width: 32,
+            train_frames: 40,
+            heldout_per_task: 4,
+            epochs: 1,
+            batch_size: 8,
+            learning_rate: 1e-3,
+            closed_loop_episodes: 1,
+            seed,
+        }
+    }
+
+    /// For CI: ≤ 3 minutes on 2 cores (release).
+    pub fn quick(seed: u64) -> Self {
+        Self {
+            preset: "quick",
+            height: 64,
+            width: 128,
+            train_frames: 200,
+            heldout_per_task: 20,
+            epochs: 3,
+            batch_size: 16,
+            learning_rate: 1e-3,
+            closed_loop_episodes: 2,
+            seed,
+        }
+    }
+
+    /// The README's main job: ≤ 15 minutes on 2 cores (release).
+    pub fn full(seed: u64) -> Self {
+        Self {
+            preset: "default",
+            height: 64,
+            width: 128,
+            train_frames: 2000,
+            heldout_per_task: 60,
+            epochs: 8,
+            batch_size: 16,
+            learning_rate: 1e-3,
+            closed_loop_episodes: 5,
+            seed,
+        }
+    }
+
+    /// World seed of robot `i` (distinct per robot, fixed by the master seed).
+    pub fn robot_seed(&self, i: usize) -> u64 {
+        self.seed.wrapping_mul(1000).wrapping_add(i as u64 + 1)
+    }
+}
