@@ -175,13 +175,16 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     phase(&mut seconds, "robots", started);
 
     let round = server::advance_to_generator_training(&operator, round.id).await?;
-    let stages = std::iter::once(RoundStage::Open.as_str_name().to_owned())
-        .chain(round.history.iter().map(|t| {
+    let mut stages: Vec<String> = round
+        .history
+        .iter()
+        .map(|t| {
             RoundStage::try_from(t.to)
                 .map_or("UNKNOWN", |s| s.as_str_name())
                 .to_owned()
-        }))
+        })
         .collect();
+    stages.dedup();
     let pending_work = server::work_items(&operator, round.id)
         .await?
         .iter()

@@ -150,3 +150,17 @@ pub fn closed_loop(
     let report = evaluate(&mut policy, env, seed, &cfg);
     ClosedLoopScores::from(&report)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scores_count_errors_above_the_threshold() {
+        let s = score(&[0.0, 0.05, 0.2, 0.3], 0.1);
+        assert_eq!(s.frames, 4);
+        assert!((s.mae - 0.1375).abs() < 1e-6);
+        assert!((s.error_rate - 0.5).abs() < 1e-6);
+        assert_eq!(score(&[], 0.1).frames, 0);
+    }
+}

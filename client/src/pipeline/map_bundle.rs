@@ -98,3 +98,53 @@ pub fn build<'a>(
     let n = frames.len();
     Ok((writer.finish()?, n))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use parl_proto::bundle::BundleSplitter;
+    use parl_sim::frames::{RecordingConfig, record};
+
+    #[test]
+    fn bundle_holds_grey_maps_of_every_frame_and_no_image_layer() {
+        let env = parl_sim::environments::by_name("suburb").expect("built-in");
+        let cfg = RecordingConfig {
+            height: 16,
+            width: 32,
+            ..RecordingConfig::default()
+        };
+        let samples: Vec<Sample> = record(&env, 1, 4, cfg)
+            .into_iter()
+            .map(Sample::from)
+            .collect();
+        let (bytes, n) = build(&samples).expect("bundle");
+        assert_eq!(n, 4);
+        let mut splitter = BundleSplitter::new();
+        let members = splitter.feed(&bytes).expect("members");
+        let index = splitter.finish().expect("complete");
+        assert_eq!(index.layers, vec![Layer::Semantic, Layer::Instance]);
+        assert_eq!((index.height, index.width, index.frames.len()), (16, 32, 4));
+        assert_eq!(members.len(), 8);
+        for m in &members {
+            let img = image::load_from_memory(&m.png).expect("png");
+            assert!(!img.color().has_color());
+        }
+        let first = image::load_from_memory(&members[0].png)
+            .expect("png")
+            .to_luma8();
+        assert_eq!(&first, samples[0].semantic.as_ref().expect("map"));
+    }
+
+    #[test]
+    fn frames_without_maps_are_refused_with_a_typed_error() {
+        let env = parl_sim::environments::by_name("suburb").expect("built-in");
+        let cfg = RecordingConfig {
+            height: 16,
+            width: 32,
+            ..RecordingConfig::default()
+        };
+        let mut s = Sample::from(record(&env, 1, 1, cfg).remove(0));
+        s.semantic = None;
+        assert!(matches!(build([&s]), Err(MapBundleError::NoMaps)));
+    }
+}
