@@ -37,6 +37,8 @@ pub fn loss_curves(path: &Path, runs: &[(String, Vec<f32>)]) -> Result<()> {
         .map_err(err)?;
     chart
         .configure_mesh()
+        .x_labels(epochs.min(12))
+        .x_label_formatter(&|x| format!("{x:.0}"))
         .x_desc("epoch")
         .y_desc("mean MSE")
         .draw()

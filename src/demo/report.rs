@@ -192,7 +192,7 @@ fn markdown(run: &DemoRun) -> String {
             "closed-loop episodes per task type",
             s.closed_loop_episodes.to_string(),
         ),
-        ("error threshold", "|torque error| > 0.1".into()),
+        ("error threshold", "\\|torque error\\| > 0.1".into()),
     ];
     for (k, v) in rows {
         let _ = writeln!(md, "| {k} | {v} |");
