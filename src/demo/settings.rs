@@ -65,15 +65,17 @@ impl DemoSettings {
         }
     }
 
-    /// The README's main job: ≤ 15 minutes on 2 cores (release).
+    /// The README's main job: ≤ 15 minutes on 2 cores (release). Measured:
+    /// 1500 frames × 6 epochs took 25.7 min on 2 cores at load average ~10
+    /// (other builds running); sized down by frames × epochs to fit.
     pub fn full(seed: u64) -> Self {
         Self {
             preset: "default",
             height: 64,
             width: 128,
-            train_frames: 1500,
+            train_frames: 1000,
             heldout_per_task: 60,
-            epochs: 6,
+            epochs: 5,
             batch_size: 16,
             learning_rate: 1e-3,
             closed_loop_episodes: 5,
