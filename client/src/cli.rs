@@ -107,6 +107,9 @@ pub enum Command {
     Admin(AdminArgs),
     /// The built-in driving world: list environments, generate datasets, preview.
     Sim(crate::sim_cmd::SimArgs),
+    /// Run this robot's part of a round: train local IL on `--data`,
+    /// evaluate, upload map bundle, local policy and metrics.
+    Run(crate::run_cmd::RunArgs),
 }
 
 /// Operator options.
@@ -200,6 +203,7 @@ pub async fn run(cli: Cli) -> Result<()> {
         Command::Sim(args) => {
             tokio::task::spawn_blocking(move || crate::sim_cmd::run(args)).await?
         }
+        Command::Run(args) => crate::run_cmd::run(&cli.state, args).await,
         command => robot_command(&cli.state, command).await,
     }
 }
@@ -336,7 +340,7 @@ async fn robot_command(state: &std::path::Path, command: Command) -> Result<()> 
                 .await?;
             println!("{:#?}", failed.into_inner().item);
         }
-        Command::Register { .. } | Command::Admin(_) | Command::Sim(_) => {
+        Command::Register { .. } | Command::Admin(_) | Command::Sim(_) | Command::Run(_) => {
             bail!("handled elsewhere")
         }
     }

@@ -1,10 +1,12 @@
-//! PARL robot side: connection to the server, the robot's state file, and
-//! resumable artifact transfers. The `parl-client` binary is a thin CLI over
-//! this library.
+//! PARL robot side: connection to the server, the robot's state file,
+//! resumable artifact transfers, and the robot's part of a round
+//! ([`pipeline`]). The `parl-client` binary is a thin CLI over this library.
 
 pub mod cli;
 pub mod connection;
+pub mod pipeline;
 pub mod robot_state;
+pub mod run_cmd;
 pub mod sim_cmd;
 pub mod transfer;
 
