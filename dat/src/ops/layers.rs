@@ -25,12 +25,7 @@ impl Conv2d {
         init: Init,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let weight = vb.get_with_hints((c_out, c_in, kernel, kernel), "weight", init)?;
-        let bias = if bias {
-            Some(vb.get_with_hints(c_out, "bias", Init::Const(0.))?)
-        } else {
-            None
-        };
+        let (weight, bias) = weight_and_bias((c_out, c_in, kernel, kernel), c_out, bias, init, vb)?;
         Ok(Self {
             weight,
             bias,
@@ -68,12 +63,7 @@ impl ConvTranspose2d {
         init: Init,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let weight = vb.get_with_hints((c_in, c_out, kernel, kernel), "weight", init)?;
-        let bias = if bias {
-            Some(vb.get_with_hints(c_out, "bias", Init::Const(0.))?)
-        } else {
-            None
-        };
+        let (weight, bias) = weight_and_bias((c_in, c_out, kernel, kernel), c_out, bias, init, vb)?;
         Ok(Self {
             weight,
             bias,
@@ -86,4 +76,19 @@ impl Module for ConvTranspose2d {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         super::conv_transpose2d(xs, &self.weight, self.bias.as_ref(), self.params)
     }
+}
+
+/// The `weight` of `shape` and, when asked for, a zero-initialised `bias` of `c_out`.
+fn weight_and_bias(
+    shape: (usize, usize, usize, usize),
+    c_out: usize,
+    bias: bool,
+    init: Init,
+    vb: VarBuilder,
+) -> Result<(Tensor, Option<Tensor>)> {
+    let weight = vb.get_with_hints(shape, "weight", init)?;
+    let bias = bias
+        .then(|| vb.get_with_hints(c_out, "bias", Init::Const(0.)))
+        .transpose()?;
+    Ok((weight, bias))
 }
