@@ -60,13 +60,13 @@ fn synthetic_map(seed: u64) -> (Vec<u8>, Vec<u32>) {
         let (w, h) = (rng.random_range(6..10), rng.random_range(4..6));
         let bottom = 22 + 5 * k + rng.random_range(0..3);
         let x0 = cx + rng.random_range(-3i32..3) - w as i32 / 2;
-        paint(x0, bottom - h, w, h, CAR, 26000 + k as u32);
+        paint(x0, bottom - h, w, h, CAR, 13000 + k as u32);
     }
     let y = 24 + rng.random_range(0..6);
     let half = 4. + (y - horizon - 4) as f32 * 1.6;
     let side = if rng.random_bool(0.5) { -1. } else { 1. };
     let px = (cx as f32 + side * (half + 3.)) as i32;
-    paint(px, y - 5, 2, 5, PERSON, 24000);
+    paint(px, y - 5, 2, 5, PERSON, 11000);
     (sem, inst)
 }
 

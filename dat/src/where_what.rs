@@ -57,8 +57,9 @@ use crate::train::Trainer;
 pub struct InsertClass {
     /// Semantic class id (train id: person 11, car 13).
     pub class: u8,
-    /// Class id in new instance ids `instance_class_id * 1000 + k` (Cityscapes label ids:
-    /// person 24, car 26).
+    /// Class id in new instance ids `instance_class_id * 1000 + k`. PARL's maps use the
+    /// semantic (train) id here, as `parl-sim` writes them and the server validates them
+    /// (`instance / 1000 == semantic`); Cityscapes files use label ids (person 24, car 26).
     pub instance_class_id: u32,
     /// Classes an instance may stand on (validity rule 4).
     pub support: Vec<u8>,
@@ -109,12 +110,12 @@ impl WhereWhatConfig {
             classes: vec![
                 InsertClass {
                     class: 11,
-                    instance_class_id: 24,
+                    instance_class_id: 11,
                     support: vec![0, 1],
                 },
                 InsertClass {
                     class: 13,
-                    instance_class_id: 26,
+                    instance_class_id: 13,
                     support: vec![0],
                 },
             ],
@@ -1370,13 +1371,13 @@ mod tests {
             let (w, h) = (rng.random_range(6..10), rng.random_range(4..6));
             let bottom = 22 + 5 * k + rng.random_range(0..3);
             let x0 = (cx + rng.random_range(-3i32..3) - w as i32 / 2) as usize;
-            paint(x0, bottom - h, w, h, CAR, 26000 + k as u32);
+            paint(x0, bottom - h, w, h, CAR, 13000 + k as u32);
         }
         let side = if rng.random_bool(0.5) { -1 } else { 1 };
         let y = 26usize;
         let half = 4. + (y - 16) as f32 * 1.6;
         let px = (cx as f32 + side as f32 * (half + 3.)) as usize;
-        paint(px, y - 5, 2, 5, PERSON, 24000);
+        paint(px, y - 5, 2, 5, PERSON, 11000);
         (sem, inst)
     }
 
@@ -1409,7 +1410,7 @@ mod tests {
         for y in 20..24 {
             for x in 10..18 {
                 sem[y * W + x] = CAR;
-                inst[y * W + x] = 26000;
+                inst[y * W + x] = 13000;
             }
         }
         let items = real_instances(&cfg(), &sem, &inst, H, W, &Device::Cpu)?;
