@@ -43,9 +43,17 @@ fn contains(haystack: &[u8], needle: &[u8]) -> bool {
     !needle.is_empty() && haystack.windows(needle.len()).any(|w| w == needle)
 }
 
-/// The robots' frames as written on disk: each PNG file and one raw RGB row
-/// from the middle of each frame.
-fn robot_frames(out: &Path) -> anyhow::Result<Vec<(String, Vec<u8>, Vec<u8>)>> {
+/// One robot frame as written on disk.
+struct RobotFrame {
+    name: String,
+    /// The PNG file's bytes.
+    png: Vec<u8>,
+    /// One raw RGB row from the middle of the frame.
+    row: Vec<u8>,
+}
+
+/// The robots' frames as written on disk.
+fn robot_frames(out: &Path) -> anyhow::Result<Vec<RobotFrame>> {
     let mut frames = Vec::new();
     for robot in std::fs::read_dir(out.join("robots"))? {
         let dir = robot?.path().join("train").join("frames");
@@ -56,7 +64,11 @@ fn robot_frames(out: &Path) -> anyhow::Result<Vec<(String, Vec<u8>, Vec<u8>)>> {
             let row_len = rgb.width() as usize * 3;
             let mid = rgb.height() as usize / 2;
             let row = rgb.as_raw()[mid * row_len..(mid + 1) * row_len].to_vec();
-            frames.push((path.display().to_string(), png, row));
+            frames.push(RobotFrame {
+                name: path.display().to_string(),
+                png,
+                row,
+            });
         }
     }
     Ok(frames)
@@ -100,7 +112,7 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
         let kind = ArtifactKind::try_from(*kind as i32)?;
         assert!(FRAME_FREE.contains(&kind), "stored a {kind:?}");
         assert!(robot.is_some(), "every artifact was uploaded by a robot");
-        for (name, png, row) in &frames {
+        for RobotFrame { name, png, row } in &frames {
             assert!(!contains(bytes, png), "{kind:?} contains frame file {name}");
             assert!(!contains(bytes, row), "{kind:?} contains pixels of {name}");
         }
