@@ -70,8 +70,8 @@ impl Connection {
                 url: url.to_owned(),
                 source,
             })?
-            .initial_stream_window_size(Some(4 << 20))
-            .initial_connection_window_size(Some(16 << 20))
+            .initial_stream_window_size(Some(2 << 20))
+            .initial_connection_window_size(Some(4 << 20))
             .tcp_nodelay(true);
         let channel = endpoint
             .connect()

@@ -118,8 +118,11 @@ pub async fn serve_on(
         let _ = stop_tx.send(true);
     };
     tonic::transport::Server::builder()
-        .initial_stream_window_size(Some(4 << 20))
-        .initial_connection_window_size(Some(16 << 20))
+        // Flow-control windows bound what a client can push ahead of SQLite:
+        // 2 MiB per stream keeps loopback streams full while 8 robots at
+        // once stay well inside the server's memory budget.
+        .initial_stream_window_size(Some(2 << 20))
+        .initial_connection_window_size(Some(4 << 20))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(parl)
@@ -129,6 +132,24 @@ pub async fn serve_on(
     store.close().await;
     tracing::info!("parl-server stopped");
     Ok(())
+}
+
+/// Makes freed transfer buffers go back to the OS (glibc only; call once at
+/// process start, before threads exist).
+///
+/// Chunks are 1 MiB buffers allocated and freed on many threads (tokio
+/// workers, SQLite connection threads). glibc raises its mmap threshold
+/// after the first such free, after which these buffers come from per-thread
+/// arenas that keep their pages: the server's RSS then grows with the number
+/// of concurrent transfers and never shrinks. A fixed 256 KiB threshold
+/// keeps every chunk buffer mmapped, so RSS stays flat.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called before the
+    // runtime starts any thread.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 * 1024);
+    }
 }
 
 /// Logs to stderr (`RUST_LOG` filters, default `info`), as JSON when `json`.

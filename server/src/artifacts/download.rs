@@ -18,7 +18,7 @@ use crate::store::{Store, Uploader};
 pub type DownloadStream = Pin<Box<dyn Stream<Item = Result<DownloadResponse, Status>> + Send>>;
 
 /// Chunks buffered between SQLite and the socket.
-const IN_FLIGHT_CHUNKS: usize = 4;
+const IN_FLIGHT_CHUNKS: usize = 2;
 
 /// Starts streaming `sha256` from `offset` to `reader`, after the access
 /// check: an info message, then the bytes.
