@@ -11,64 +11,11 @@ use std::collections::HashMap;
 
 use anyhow::Result;
 use candle_core::Device;
+use parl_dat::street_layout::{CAR, H, PERSON, ROAD, SIDEWALK, W, synthetic_street_map};
 use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
 use parl_dat::where_what::{WhereWhatConfig, WhereWhatTrainer, instance_tensors, real_instances};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-
-const H: usize = 32;
-const W: usize = 64;
-const ROAD: u8 = 0;
-const SIDEWALK: u8 = 1;
-const CAR: u8 = 13;
-const PERSON: u8 = 11;
-
-fn synthetic_map(seed: u64) -> (Vec<u8>, Vec<u32>) {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut sem = vec![10u8; H * W];
-    let mut inst: Vec<u32> = vec![10; H * W];
-    let cx = 32 + rng.random_range(-6i32..=6);
-    let horizon = 12 + rng.random_range(0..3);
-    for y in horizon..H {
-        for x in 0..W {
-            let c = if y < horizon + 4 {
-                2
-            } else {
-                let half = 4. + (y - horizon - 4) as f32 * 1.6;
-                let d = (x as f32 - cx as f32).abs();
-                if d <= half {
-                    ROAD
-                } else if d <= half + 6. {
-                    SIDEWALK
-                } else {
-                    9
-                }
-            };
-            sem[y * W + x] = c;
-            inst[y * W + x] = c as u32;
-        }
-    }
-    let mut paint = |x0: i32, y0: usize, w: usize, h: usize, class: u8, id: u32| {
-        for y in y0..(y0 + h).min(H) {
-            for x in x0.max(0) as usize..((x0 + w as i32).max(0) as usize).min(W) {
-                sem[y * W + x] = class;
-                inst[y * W + x] = id;
-            }
-        }
-    };
-    for k in 0..rng.random_range(1..=2) {
-        let (w, h) = (rng.random_range(6..10), rng.random_range(4..6));
-        let bottom = 22 + 5 * k + rng.random_range(0..3);
-        let x0 = cx + rng.random_range(-3i32..3) - w as i32 / 2;
-        paint(x0, bottom - h, w, h, CAR, 13000 + k as u32);
-    }
-    let y = 24 + rng.random_range(0..6);
-    let half = 4. + (y - horizon - 4) as f32 * 1.6;
-    let side = if rng.random_bool(0.5) { -1. } else { 1. };
-    let px = (cx as f32 + side * (half + 3.)) as i32;
-    paint(px, y - 5, 2, 5, PERSON, 11000);
-    (sem, inst)
-}
 
 fn bottom_on(sem: &[u8], inst: &[u32], id: u32, ok: &[u8]) -> bool {
     let mut bottom: HashMap<usize, usize> = HashMap::new();
@@ -89,7 +36,7 @@ fn main() -> Result<()> {
     cfg.max_tries = 64;
     let mut items = Vec::new();
     for s in 0..n_maps {
-        let (sem, inst) = synthetic_map(s);
+        let (sem, inst) = synthetic_street_map(s);
         items.extend(real_instances(&cfg, &sem, &inst, H, W, &dev)?);
     }
     println!(
@@ -121,7 +68,7 @@ fn main() -> Result<()> {
         let (mut cars, mut cars_on_road, mut people, mut people_ok, mut overlaps) = (0, 0, 0, 0, 0);
         let mut rejected = parl_dat::where_what::Rejections::default();
         for s in 0..100u64 {
-            let (sem, inst) = synthetic_map(1_000_000 + s);
+            let (sem, inst) = synthetic_street_map(1_000_000 + s);
             let model = trainer.model().with_config(&model_cfg);
             for class in [CAR, PERSON] {
                 let out = model.insert(&sem, &inst, H, W, class, 1, &mut rng)?;

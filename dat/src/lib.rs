@@ -22,6 +22,7 @@ pub mod optim;
 pub mod policy;
 pub mod segmenter;
 pub mod spatial;
+pub mod street_layout;
 pub mod train;
 pub mod where_what;
 

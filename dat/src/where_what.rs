@@ -1321,65 +1321,9 @@ impl Trainer for WhereWhatTrainer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::street_layout::{CAR, H, PERSON, ROAD, SIDEWALK, W, synthetic_street_map};
     use crate::testing::assert_every_parameter_gets_a_gradient;
     use crate::train::{LoopConfig, TensorSource, run_epochs};
-    use rand::Rng;
-
-    const H: usize = 32;
-    const W: usize = 64;
-    const ROAD: u8 = 0;
-    const SIDEWALK: u8 = 1;
-    const CAR: u8 = 13;
-    const PERSON: u8 = 11;
-
-    /// A road trapezoid with sidewalks, buildings and sky above, a few cars on the road and a
-    /// pedestrian on a sidewalk.
-    fn synthetic_map(seed: u64) -> (Vec<u8>, Vec<u32>) {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut sem = vec![10u8; H * W];
-        let mut inst: Vec<u32> = vec![10; H * W];
-        let cx = 32 + rng.random_range(-4i32..=4);
-        for y in 12..H {
-            for x in 0..W {
-                let c = if y < 16 {
-                    2
-                } else {
-                    let half = 4. + (y - 16) as f32 * 1.6;
-                    let d = (x as f32 - cx as f32).abs();
-                    if d <= half {
-                        ROAD
-                    } else if d <= half + 6. {
-                        SIDEWALK
-                    } else {
-                        9
-                    }
-                };
-                sem[y * W + x] = c;
-                inst[y * W + x] = c as u32;
-            }
-        }
-        let mut paint = |x0: usize, y0: usize, w: usize, h: usize, class: u8, id: u32| {
-            for y in y0..(y0 + h).min(H) {
-                for x in x0..(x0 + w).min(W) {
-                    sem[y * W + x] = class;
-                    inst[y * W + x] = id;
-                }
-            }
-        };
-        let cars = rng.random_range(1..=2);
-        for k in 0..cars {
-            let (w, h) = (rng.random_range(6..10), rng.random_range(4..6));
-            let bottom = 22 + 5 * k + rng.random_range(0..3);
-            let x0 = (cx + rng.random_range(-3i32..3) - w as i32 / 2) as usize;
-            paint(x0, bottom - h, w, h, CAR, 13000 + k as u32);
-        }
-        let side = if rng.random_bool(0.5) { -1 } else { 1 };
-        let y = 26usize;
-        let half = 4. + (y - 16) as f32 * 1.6;
-        let px = (cx as f32 + side as f32 * (half + 3.)) as usize;
-        paint(px, y - 5, 2, 5, PERSON, 11000);
-        (sem, inst)
-    }
 
     fn cfg() -> WhereWhatConfig {
         WhereWhatConfig::tiny()
@@ -1388,7 +1332,7 @@ mod tests {
     fn training_set(n: u64) -> anyhow::Result<Vec<Tensor>> {
         let mut items = Vec::new();
         for s in 0..n {
-            let (sem, inst) = synthetic_map(s);
+            let (sem, inst) = synthetic_street_map(s);
             items.extend(real_instances(&cfg(), &sem, &inst, H, W, &Device::Cpu)?);
         }
         Ok(instance_tensors(&cfg(), &items, &Device::Cpu)?)
@@ -1504,7 +1448,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let mut inserted = 0;
         for seed in 0..4 {
-            let (sem, inst) = synthetic_map(100 + seed);
+            let (sem, inst) = synthetic_street_map(100 + seed);
             for (class, support) in [(CAR, vec![ROAD]), (PERSON, vec![ROAD, SIDEWALK])] {
                 let out = t.model().insert(&sem, &inst, H, W, class, 2, &mut rng)?;
                 assert!(out.inserted.len() <= 2);
@@ -1541,7 +1485,7 @@ mod tests {
             }
         }
         assert!(inserted > 0, "nothing was inserted");
-        let (sem, inst) = synthetic_map(0);
+        let (sem, inst) = synthetic_street_map(0);
         assert!(t.model().insert(&sem, &inst, H, W, 5, 1, &mut rng).is_err());
         assert!(matches!(
             t.model().insert(&sem[1..], &inst, H, W, CAR, 1, &mut rng),
