@@ -881,6 +881,7 @@ async fn labelling_tasks_expose_their_images_and_take_valid_labels() {
             height: 2,
             width: 2,
             frames: vec!["a".into(), "b".into()],
+            source: Vec::new(),
         };
         let mut w = BundleWriter::new(Vec::new(), index).expect("w");
         let img = image::DynamicImage::ImageRgb8(image::ImageBuffer::from_pixel(

@@ -55,6 +55,36 @@ pub struct BundleIndex {
     pub width: u32,
     /// Frame names (e.g. the source frame's id), one per frame, in order.
     pub frames: Vec<String>,
+    /// Where each frame came from, one entry per frame when present (the
+    /// cloud's AUGMENTED_MAP_SET names the source robot and map of every
+    /// augmented map); empty, and left out of the JSON, otherwise.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub source: Vec<FrameSource>,
+}
+
+/// The origin of one frame of a bundle made from other bundles.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FrameSource {
+    /// Client id of the robot whose MAP_BUNDLE held the map.
+    pub robot: u64,
+    /// The map's frame index in that bundle.
+    pub map: u32,
+    /// The map's frame name in that bundle.
+    pub frame: String,
+    /// Instances the cloud inserted into it, in insertion order.
+    #[serde(default)]
+    pub inserted: Vec<InsertedInstance>,
+}
+
+/// One instance the cloud's Where/What module inserted into a map.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InsertedInstance {
+    /// Its id in the instance map (`class_id * 1000 + k`).
+    pub id: u32,
+    /// Its semantic class id.
+    pub class: u8,
+    /// Pixels it covers.
+    pub pixels: u32,
 }
 
 /// Why bytes are not a bundle.
@@ -110,6 +140,13 @@ impl BundleIndex {
         }
         if self.height == 0 || self.width == 0 {
             return Err(BundleError::BadIndex("zero height or width".into()));
+        }
+        if !self.source.is_empty() && self.source.len() != self.frames.len() {
+            return Err(BundleError::BadIndex(format!(
+                "{} source entries for {} frames",
+                self.source.len(),
+                self.frames.len()
+            )));
         }
         Ok(())
     }
@@ -387,6 +424,7 @@ mod tests {
             height: 2,
             width: 3,
             frames: (0..frames).map(|i| format!("f{i}")).collect(),
+            source: Vec::new(),
         }
     }
 

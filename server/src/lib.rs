@@ -7,6 +7,7 @@
 pub mod api;
 pub mod artifacts;
 pub mod auth;
+pub mod cloud;
 pub mod config;
 pub mod error;
 pub mod round;
@@ -72,8 +73,9 @@ pub async fn serve(
 
 /// Serves on an already bound listener (tests bind `127.0.0.1:0` first).
 /// Opens and migrates the database, serves `parl.v1.Parl`, `parl.v1.Admin`,
-/// `grpc.health.v1.Health` and reflection, and after `shutdown` resolves
-/// ends open streams, drains in-flight calls and closes the database.
+/// `grpc.health.v1.Health` and reflection, runs the round coordinator
+/// ([`cloud`]), and after `shutdown` resolves ends open streams, drains
+/// in-flight calls, stops the coordinator and closes the database.
 pub async fn serve_on(
     listener: TcpListener,
     config: Config,
@@ -104,6 +106,7 @@ pub async fn serve_on(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
 
+    let coordinator = cloud::spawn_coordinator(state.clone());
     let parl = ParlServer::new(api::parl::ParlService::new(state.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -117,7 +120,7 @@ pub async fn serve_on(
         tracing::info!("shutting down: ending streams, draining calls");
         let _ = stop_tx.send(true);
     };
-    tonic::transport::Server::builder()
+    let served = tonic::transport::Server::builder()
         // Flow-control windows bound what a client can push ahead of SQLite:
         // 2 MiB per stream keeps loopback streams full while 8 robots at
         // once stay well inside the server's memory budget.
@@ -128,8 +131,14 @@ pub async fn serve_on(
         .add_service(parl)
         .add_service(admin)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
-        .await?;
+        .await;
+    // The shutdown signal (or, on a transport error, the dropped sender)
+    // stops the coordinator; its last writes land before the store closes.
+    if let Err(error) = coordinator.await {
+        tracing::error!(%error, "round coordinator panicked");
+    }
     store.close().await;
+    served?;
     tracing::info!("parl-server stopped");
     Ok(())
 }

@@ -256,6 +256,7 @@ pub fn map_bundle(frames: usize, bad_class: Option<u8>) -> Vec<u8> {
         height: h,
         width: w,
         frames: (0..frames).map(|i| format!("frame{i:04}")).collect(),
+        source: Vec::new(),
     };
     let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
     for f in 0..frames {

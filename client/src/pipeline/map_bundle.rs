@@ -79,6 +79,7 @@ pub fn build<'a>(
         height,
         width,
         frames: frames.clone(),
+        source: Vec::new(),
     };
     let mut writer = BundleWriter::new(Vec::new(), index)?;
     for ((_, semantic, instance), name) in with_maps.iter().zip(&frames) {

@@ -105,6 +105,8 @@ pub async fn complete_work(
         return Err(lost_lease(work_id));
     }
     tracing::info!(work = work_id, robot = robot.0, "work completed");
+    // The coordinator may now have a stage's inputs complete.
+    state.work_changed.notify_waiters();
     reload(state, work_id).await
 }
 
@@ -187,6 +189,7 @@ pub async fn submit_labels(
         labels = labels.len(),
         "labels stored"
     );
+    state.work_changed.notify_waiters();
     reload(state, work_id).await
 }
 

@@ -6,7 +6,7 @@ use super::{RoundConfig, Stage, check_transition, stage_work};
 use crate::auth::RobotId;
 use crate::error::{Error, Result};
 use crate::state::ServerState;
-use crate::store::{RoundRow, TransitionRow};
+use crate::store::{NewWorkItem, RoundRow, TransitionRow};
 
 /// A round with its config parsed, participants and history.
 #[derive(Debug, Clone)]
@@ -94,18 +94,33 @@ pub async fn advance_round(
             "failing a round needs a reason".into(),
         ));
     }
-    let shared_kind = match to {
-        Stage::GeneratorTraining => Some(ArtifactKind::SharedEncoder),
-        Stage::FineTuning => Some(ArtifactKind::AssistedPolicy),
-        _ => None,
-    };
-    let shared_input = match shared_kind {
-        Some(kind) => state
-            .store
-            .latest_cloud_artifact(kind as i32, round_id)
-            .await?
-            .map(|a| a.sha256),
-        None => None,
+    let shared_input = if to == Stage::GeneratorTraining {
+        // Sub-round 0 reads the round's initial encoder, so it must exist
+        // before the items that name it are queued.
+        Some(
+            crate::cloud::encoder::ensure_initial_encoder(state, round_id, &view.config)
+                .await
+                .map_err(|e| match e {
+                    crate::cloud::CloudError::Store(e) => e,
+                    other => Error::FailedPrecondition(format!(
+                        "round {round_id}: no initial encoder: {other}"
+                    )),
+                })?,
+        )
+    } else {
+        let shared_kind = match to {
+            Stage::Uploads => Some(ArtifactKind::SharedEncoder),
+            Stage::FineTuning => Some(ArtifactKind::AssistedPolicy),
+            _ => None,
+        };
+        match shared_kind {
+            Some(kind) => state
+                .store
+                .latest_cloud_artifact(kind as i32, round_id)
+                .await?
+                .map(|a| a.sha256),
+            None => None,
+        }
     };
     let work = stage_work(
         to,
@@ -133,4 +148,35 @@ pub async fn advance_round(
     tracing::info!(round = round_id, from = ?view.stage, to = ?to, work_items = work.len(), "round transition");
     state.work_changed.notify_waiters();
     round_view(state, round_id).await
+}
+
+/// Moves a round from `from` to `to` queueing exactly `work` (the
+/// coordinator's move, after it stored the stage's outputs); false when the
+/// round is no longer in `from` (moved by someone else, nothing written).
+pub async fn advance_round_with_work(
+    state: &ServerState,
+    round_id: i64,
+    from: Stage,
+    to: Stage,
+    reason: &str,
+    work: &[NewWorkItem],
+) -> Result<bool> {
+    check_transition(from, to)?;
+    let failure_reason = if to == Stage::Failed { reason } else { "" };
+    let moved = state
+        .store
+        .transition_round(
+            round_id,
+            from.to_db(),
+            to.to_db(),
+            reason,
+            failure_reason,
+            work,
+        )
+        .await?;
+    if moved {
+        tracing::info!(round = round_id, from = ?from, to = ?to, work_items = work.len(), reason, "round transition");
+        state.work_changed.notify_waiters();
+    }
+    Ok(moved)
 }

@@ -11,11 +11,13 @@ mod stage;
 mod work;
 
 pub use stage::{Stage, check_transition};
-pub use work::{RoundConfig, stage_work};
+pub use work::{RoundConfig, generator_params, stage_work};
 mod leases;
 mod lifecycle;
 
 pub use leases::{
     LeasedWork, complete_work, create_work_item, fail_work, lease_work, submit_labels,
 };
-pub use lifecycle::{RoundView, advance_round, join_round, round_view, start_round};
+pub use lifecycle::{
+    RoundView, advance_round, advance_round_with_work, join_round, round_view, start_round,
+};

@@ -35,6 +35,39 @@ pub struct RoundConfig {
     pub fine_tune_epochs: u32,
     /// Leases per work item before it fails.
     pub max_attempts: u32,
+    /// Maps taken from each robot's MAP_BUNDLE for augmentation (evenly
+    /// spaced): bounds the cloud's work, which grows with robots × maps ×
+    /// styles. Defaulted when absent so rounds stored before it still load.
+    #[serde(default = "defaults::augment_maps_per_robot")]
+    pub augment_maps_per_robot: u32,
+    /// Frames per LABEL item: small tasks spread labelling over robots and
+    /// lose little work when a lease times out.
+    #[serde(default = "defaults::label_task_frames")]
+    pub label_task_frames: u32,
+    /// Epochs of the cloud's assisted-policy training.
+    #[serde(default = "defaults::assisted_policy_epochs")]
+    pub assisted_policy_epochs: u32,
+    /// Inlier votes a map needs to keep its label: one honest robot alone
+    /// cannot be told from a wrong one.
+    #[serde(default = "defaults::min_labellers")]
+    pub min_labellers: u32,
+}
+
+/// Defaults of the fields added after the first stored rounds (serde needs
+/// functions).
+mod defaults {
+    pub fn augment_maps_per_robot() -> u32 {
+        64
+    }
+    pub fn label_task_frames() -> u32 {
+        32
+    }
+    pub fn assisted_policy_epochs() -> u32 {
+        5
+    }
+    pub fn min_labellers() -> u32 {
+        2
+    }
 }
 
 impl Default for RoundConfig {
@@ -52,6 +85,10 @@ impl Default for RoundConfig {
             min_robots: 1,
             fine_tune_epochs: 2,
             max_attempts: 5,
+            augment_maps_per_robot: defaults::augment_maps_per_robot(),
+            label_task_frames: defaults::label_task_frames(),
+            assisted_policy_epochs: defaults::assisted_policy_epochs(),
+            min_labellers: defaults::min_labellers(),
         }
     }
 }
@@ -82,6 +119,10 @@ impl RoundConfig {
             min_robots: or(config.min_robots, d.min_robots),
             fine_tune_epochs: or(config.fine_tune_epochs, d.fine_tune_epochs),
             max_attempts: or(config.max_attempts, d.max_attempts),
+            augment_maps_per_robot: or(config.augment_maps_per_robot, d.augment_maps_per_robot),
+            label_task_frames: or(config.label_task_frames, d.label_task_frames),
+            assisted_policy_epochs: or(config.assisted_policy_epochs, d.assisted_policy_epochs),
+            min_labellers: or(config.min_labellers, d.min_labellers),
         };
         if !(0.0..=1.0).contains(&config.filter_threshold) {
             return Err(format!(
@@ -119,6 +160,10 @@ impl RoundConfig {
             min_robots: self.min_robots,
             fine_tune_epochs: self.fine_tune_epochs,
             max_attempts: self.max_attempts,
+            augment_maps_per_robot: self.augment_maps_per_robot,
+            label_task_frames: self.label_task_frames,
+            assisted_policy_epochs: self.assisted_policy_epochs,
+            min_labellers: self.min_labellers,
         }
     }
 
@@ -126,6 +171,11 @@ impl RoundConfig {
     pub fn lease_ms(&self) -> i64 {
         i64::from(self.lease_seconds) * 1000
     }
+}
+
+/// `params_json` of a TRAIN_GENERATOR item (docs/round.md).
+pub fn generator_params(config: &RoundConfig) -> serde_json::Value {
+    serde_json::json!({"local_epochs": config.generator_local_epochs})
 }
 
 /// The work items robots get when a round enters `stage`: one per
@@ -141,10 +191,13 @@ pub fn stage_work(
     participants: &[i64],
     shared_input: Option<&str>,
 ) -> Vec<NewWorkItem> {
-    let kind = match stage {
-        Stage::GeneratorTraining => WorkKind::TrainGenerator,
-        Stage::Uploads => WorkKind::UploadArtifacts,
-        Stage::FineTuning => WorkKind::FineTune,
+    let (kind, params) = match stage {
+        Stage::GeneratorTraining => (WorkKind::TrainGenerator, generator_params(config)),
+        Stage::Uploads => (WorkKind::UploadArtifacts, serde_json::json!({})),
+        Stage::FineTuning => (
+            WorkKind::FineTune,
+            serde_json::json!({"epochs": config.fine_tune_epochs}),
+        ),
         Stage::Open
         | Stage::Augmenting
         | Stage::Labelling
@@ -160,7 +213,7 @@ pub fn stage_work(
             robot_id: Some(robot),
             sub_round: 0,
             inputs: shared_input.map(str::to_owned).into_iter().collect(),
-            params_json: "{}".into(),
+            params_json: params.to_string(),
             max_attempts: config.max_attempts,
             lease_ms: config.lease_ms(),
         })
@@ -203,6 +256,9 @@ mod tests {
         assert_eq!(items.len(), 2);
         assert_eq!(items[1].robot_id, Some(2));
         assert_eq!(items[0].inputs, vec!["abc".to_owned()]);
+        assert_eq!(items[0].params_json, r#"{"local_epochs":1}"#);
+        let fine = stage_work(Stage::FineTuning, &config, &[1], Some("p"));
+        assert_eq!(fine[0].params_json, r#"{"epochs":2}"#);
         assert!(stage_work(Stage::Augmenting, &config, &[1, 2], None).is_empty());
     }
 }

@@ -10,6 +10,7 @@
 //! server's memory with the number of connections.
 
 mod artifacts;
+mod cloud;
 mod robots;
 mod rounds;
 mod work;
@@ -19,6 +20,7 @@ use std::str::FromStr;
 use std::time::Duration;
 
 pub use artifacts::{ArtifactRow, ChunkRow, StagingUpload, Uploader};
+pub use cloud::{LabelRow, WorkDetail, sha256_hex};
 pub use rounds::{RoundRow, TransitionRow};
 pub use work::{NewWorkItem, WorkRow};
 

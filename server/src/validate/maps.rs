@@ -243,6 +243,7 @@ mod tests {
             height: 1,
             width: semantic.len() as u32,
             frames: vec!["f0".into()],
+            source: Vec::new(),
         };
         let w = semantic.len() as u32;
         let sem = ImageBuffer::<Luma<u8>, _>::from_raw(w, 1, semantic.to_vec()).expect("sem");
@@ -296,6 +297,7 @@ mod tests {
             height: 1,
             width: 1,
             frames: vec!["f".into()],
+            source: Vec::new(),
         };
         let grey = png(DynamicImage::ImageLuma8(ImageBuffer::from_pixel(
             1,

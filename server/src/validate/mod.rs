@@ -110,7 +110,7 @@ pub fn format_of(kind: ArtifactKind) -> Option<Format> {
         | K::WhereWhat => Format::Safetensors,
         K::MapBundle | K::AugmentedMapSet => Format::MapBundle,
         K::GeneratedImageSet => Format::ImageBundle,
-        K::DatasetStats | K::LabelSet => Format::JsonObject,
+        K::DatasetStats | K::LabelSet | K::QualityScores => Format::JsonObject,
         K::Metrics => Format::Metrics,
     })
 }

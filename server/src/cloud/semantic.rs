@@ -1,0 +1,262 @@
+//! Semantic augmentation (design step 4): Where/What trained on the maps the
+//! robots uploaded, then `instances_per_map` new cars or pedestrians
+//! inserted into each. Stores the AUGMENTED_MAP_SET (whose index names each
+//! map's source robot, source map and inserted instances) and the trained
+//! WHERE_WHAT module, in one transaction.
+
+use candle_core::Device;
+use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
+use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
+use parl_dat::where_what::{WhereWhatConfig, WhereWhatTrainer, instance_tensors, real_instances};
+use parl_proto::bundle::{FrameSource, InsertedInstance};
+use parl_proto::v1::ArtifactKind;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::inputs::{MapFrame, RobotUploads, blob, decode_maps, encode_maps};
+use super::{Cancel, CloudError, CloudResult, blocking, model_config, publish, seed};
+use crate::round::RoundConfig;
+use crate::state::ServerState;
+
+/// Optimiser steps Where/What gets (rounded up to whole epochs): enough for
+/// its boxes to leave their initial position on a two-core budget; the
+/// validity check keeps insertions sensible either way.
+pub const WHERE_WHAT_STEPS: usize = 60;
+/// Where/What mini-batch size.
+const WHERE_WHAT_BATCH: usize = 32;
+
+/// What the step produced (also what a restarted step finds stored).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AugmentedMaps {
+    /// The AUGMENTED_MAP_SET.
+    pub map_set: String,
+    /// The WHERE_WHAT module.
+    pub where_what: String,
+}
+
+/// One robot's uploaded maps.
+#[derive(Debug, Clone)]
+pub struct RobotMaps {
+    /// Client id.
+    pub robot: i64,
+    /// Its MAP_BUNDLE, encoded.
+    pub bundle: Vec<u8>,
+}
+
+/// The round's augmented maps: found in the store, or computed and stored.
+pub async fn ensure_augmented_maps(
+    state: &ServerState,
+    round_id: i64,
+    config: &RoundConfig,
+    uploads: &[RobotUploads],
+    cancel: &Cancel,
+) -> CloudResult<AugmentedMaps> {
+    let store = &state.store;
+    let sets = store
+        .cloud_artifacts(round_id, ArtifactKind::AugmentedMapSet as i32)
+        .await?;
+    let modules = store
+        .cloud_artifacts(round_id, ArtifactKind::WhereWhat as i32)
+        .await?;
+    if let (Some(set), Some(module)) = (sets.first(), modules.first()) {
+        return Ok(AugmentedMaps {
+            map_set: set.sha256.clone(),
+            where_what: module.sha256.clone(),
+        });
+    }
+    let mut robots = Vec::with_capacity(uploads.len());
+    for upload in uploads {
+        robots.push(RobotMaps {
+            robot: upload.robot,
+            bundle: blob(store, &upload.map_bundle).await?,
+        });
+    }
+    let (config, cancel) = (config.clone(), cancel.clone());
+    let started = std::time::Instant::now();
+    let (set, module) = blocking(move || augment(&config, round_id, &robots, &cancel)).await?;
+    let shas = publish(
+        state,
+        round_id,
+        vec![
+            (ArtifactKind::WhereWhat, module),
+            (ArtifactKind::AugmentedMapSet, set),
+        ],
+    )
+    .await?;
+    let [where_what, map_set] = <[String; 2]>::try_from(shas)
+        .map_err(|_| CloudError::Task("semantic augmentation stored the wrong artifacts".into()))?;
+    tracing::info!(round = round_id, seconds = started.elapsed().as_secs_f32(), %map_set, "semantic augmentation stored");
+    Ok(AugmentedMaps {
+        map_set,
+        where_what,
+    })
+}
+
+/// At most `k` of `n` indices, evenly spaced from 0.
+pub fn evenly_spaced(n: usize, k: usize) -> Vec<usize> {
+    let k = k.min(n);
+    (0..k).map(|i| i * n / k).collect()
+}
+
+/// The pooled maps of every robot (at most `per_robot` each) with their
+/// provenance.
+pub fn pool_maps(
+    robots: &[RobotMaps],
+    config: &RoundConfig,
+) -> CloudResult<Vec<(MapFrame, FrameSource)>> {
+    let mut pooled = Vec::new();
+    for robot in robots {
+        let what = format!("robot {}'s MAP_BUNDLE", robot.robot);
+        let (_, maps) = decode_maps(
+            &robot.bundle,
+            config.image_height,
+            config.image_width,
+            &what,
+        )?;
+        for i in evenly_spaced(maps.len(), config.augment_maps_per_robot as usize) {
+            let map = &maps[i];
+            pooled.push((
+                map.clone(),
+                FrameSource {
+                    robot: robot.robot as u64,
+                    map: i as u32,
+                    frame: map.name.clone(),
+                    inserted: Vec::new(),
+                },
+            ));
+        }
+    }
+    if pooled.is_empty() {
+        return Err(CloudError::Input(
+            "the robots' MAP_BUNDLEs hold no map".into(),
+        ));
+    }
+    Ok(pooled)
+}
+
+/// Trains Where/What on the real car and pedestrian instances of `maps`
+/// (an untrained, seeded module when there are none), in whole epochs.
+pub fn train_where_what(
+    cfg: &WhereWhatConfig,
+    maps: &[MapFrame],
+    height: usize,
+    width: usize,
+    round_id: i64,
+    cancel: &Cancel,
+) -> CloudResult<WhereWhatTrainer> {
+    let dev = Device::Cpu;
+    let mut trainer = WhereWhatTrainer::new(cfg, seed(round_id, "where/what"), &dev)?;
+    let mut items = Vec::new();
+    for map in maps {
+        items.extend(real_instances(
+            cfg,
+            &map.semantic,
+            &map.instances,
+            height,
+            width,
+            &dev,
+        )?);
+    }
+    if items.is_empty() {
+        tracing::warn!(
+            round = round_id,
+            "no car or pedestrian in the pooled maps: Where/What inserts untrained"
+        );
+        return Ok(trainer);
+    }
+    let data = TensorSource::new(instance_tensors(cfg, &items, &dev)?)?;
+    let epochs = WHERE_WHAT_STEPS.div_ceil(items.len().div_ceil(WHERE_WHAT_BATCH));
+    let shuffle = seed(round_id, "where/what shuffle");
+    for epoch in 0..epochs {
+        cancel.check()?;
+        // One epoch per call, each shuffled by its own seed: the same
+        // sequence of batches as one call over all epochs.
+        run_epochs(
+            &mut trainer,
+            &data,
+            &LoopConfig {
+                epochs: 1,
+                batch_size: WHERE_WHAT_BATCH,
+                seed: shuffle.wrapping_add(epoch as u64),
+                progress: false,
+            },
+            None,
+        )?;
+    }
+    tracing::info!(
+        round = round_id,
+        instances = items.len(),
+        epochs,
+        "Where/What trained"
+    );
+    Ok(trainer)
+}
+
+/// The whole step: pool, train, insert; returns the encoded map set and
+/// the module's safetensors.
+pub fn augment(
+    config: &RoundConfig,
+    round_id: i64,
+    robots: &[RobotMaps],
+    cancel: &Cancel,
+) -> CloudResult<(Vec<u8>, Vec<u8>)> {
+    let model = model_config(config)?;
+    let (h, w) = (config.image_height as usize, config.image_width as usize);
+    let pooled = pool_maps(robots, config)?;
+    let maps: Vec<MapFrame> = pooled.iter().map(|(m, _)| m.clone()).collect();
+    let trainer = train_where_what(&model.where_what, &maps, h, w, round_id, cancel)?;
+    let module = trainer.model();
+    let classes: Vec<u8> = model.where_what.classes.iter().map(|c| c.class).collect();
+    if classes.is_empty() {
+        return Err(CloudError::Task(
+            "Where/What has no insertable class".into(),
+        ));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed(round_id, "insertion"));
+    let mut out_maps = Vec::with_capacity(pooled.len());
+    let mut sources = Vec::with_capacity(pooled.len());
+    for (map, mut source) in pooled {
+        cancel.check()?;
+        let (mut semantic, mut instances) = (map.semantic, map.instances);
+        for _ in 0..config.instances_per_map {
+            let class = classes[rng.random_range(0..classes.len())];
+            let out = module.insert(&semantic, &instances, h, w, class, 1, &mut rng)?;
+            source
+                .inserted
+                .extend(out.inserted.iter().map(|i| InsertedInstance {
+                    id: i.id,
+                    class: i.class,
+                    pixels: i.pixels as u32,
+                }));
+            (semantic, instances) = (out.semantic, out.instances);
+        }
+        out_maps.push(MapFrame {
+            name: format!("r{}/{}", source.robot, source.frame),
+            semantic,
+            instances,
+        });
+        sources.push(source);
+    }
+    let inserted: usize = sources.iter().map(|s| s.inserted.len()).sum();
+    tracing::info!(
+        round = round_id,
+        maps = out_maps.len(),
+        inserted,
+        "instances inserted"
+    );
+    let set = encode_maps(&out_maps, sources, config.image_height, config.image_width)?;
+    let module_bytes = to_safetensors_bytes(&parameters_of(trainer.generator_vars())?)?;
+    Ok((set, module_bytes))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn evenly_spaced_takes_at_most_k_spread_over_n() {
+        assert_eq!(evenly_spaced(10, 4), vec![0, 2, 5, 7]);
+        assert_eq!(evenly_spaced(3, 64), vec![0, 1, 2]);
+        assert!(evenly_spaced(0, 5).is_empty());
+    }
+}

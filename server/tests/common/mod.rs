@@ -1,0 +1,613 @@
+//! Harness for the coordinator tests: a real server on 127.0.0.1:0 over a
+//! SQLite file that can outlive it, and scripted robots that speak the
+//! round contract (docs/round.md) over gRPC without training anything:
+//! they upload parl-dat-initialised networks of the round's shapes, small
+//! map bundles of synthetic streets, and answer LABEL items with a rule.
+
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::io::Cursor;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use candle_core::{Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use futures::StreamExt;
+use image::{DynamicImage, ImageBuffer, ImageFormat, Luma};
+use parl_client::Connection;
+use parl_dat::checkpoint::{
+    ParameterSet, parameters_of, to_safetensors_bytes, validate_safetensors,
+};
+use parl_dat::discriminator::MultiscaleDiscriminator;
+use parl_dat::generator::{Encoder, StyleHead};
+use parl_dat::init::seeded_var_builder;
+use parl_dat::policy::PilotNet;
+use parl_dat::street_layout::synthetic_street_map;
+use parl_proto::bundle::{BundleIndex, BundleSplitter, BundleWriter, Layer, VERSION};
+use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
+use parl_server::Config;
+use parl_server::store::sha256_hex;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+use tonic::Code;
+
+pub const ENROLLMENT_KEY: &str = "coordinator-test-key";
+pub const ADMIN_TOKEN: &str = "coordinator-test-admin";
+/// The test rounds' resolution: the synthetic street layout's.
+pub const H: u32 = parl_dat::street_layout::H as u32;
+pub const W: u32 = parl_dat::street_layout::W as u32;
+/// Bounds every wait on the server, so a broken coordinator fails the test
+/// instead of hanging it (not a timing assertion: generous on purpose).
+pub const HANG_GUARD: Duration = Duration::from_secs(600);
+
+/// A running server.
+pub struct TestServer {
+    pub url: String,
+    stop: Option<oneshot::Sender<()>>,
+    task: Option<JoinHandle<Result<(), parl_server::ServeError>>>,
+}
+
+impl TestServer {
+    /// Serves the database at `db` (created if needed).
+    pub async fn start(db: &Path) -> Self {
+        let config = Config {
+            db: db.to_path_buf(),
+            enrollment_key: ENROLLMENT_KEY.into(),
+            admin_token: ADMIN_TOKEN.into(),
+            read_connections: 4,
+            ..Config::default()
+        };
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
+        let addr = listener.local_addr().expect("addr");
+        let (stop, stopped) = oneshot::channel::<()>();
+        let task = tokio::spawn(parl_server::serve_on(listener, config, async {
+            let _ = stopped.await;
+        }));
+        Self {
+            url: format!("http://{addr}"),
+            stop: Some(stop),
+            task: Some(task),
+        }
+    }
+
+    pub async fn connect(&self, token: Option<&str>) -> Connection {
+        Connection::connect(&self.url, token)
+            .await
+            .expect("connect")
+    }
+
+    pub async fn admin(&self) -> Connection {
+        self.connect(Some(ADMIN_TOKEN)).await
+    }
+
+    /// Registers a robot: (client id, token).
+    pub async fn register(&self, name: &str) -> (u64, String) {
+        let response = self
+            .connect(None)
+            .await
+            .robot()
+            .register(pb::RegisterRequest {
+                enrollment_key: ENROLLMENT_KEY.into(),
+                name: name.into(),
+            })
+            .await
+            .expect("register")
+            .into_inner();
+        (response.client_id, response.token)
+    }
+
+    /// Stops gracefully (the coordinator too) and waits.
+    pub async fn stop(mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        if let Some(task) = self.task.take() {
+            task.await.expect("join").expect("serve");
+        }
+    }
+}
+
+/// A fresh database path in a directory that lives as long as the guard.
+pub fn database() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("parl.db");
+    (dir, path)
+}
+
+/// The round config of the tests: tiny preset at the street layout's size,
+/// few maps, small label tasks.
+pub fn round_config(robots: u32, lease_seconds: u32) -> pb::RoundConfig {
+    pb::RoundConfig {
+        generator_sub_rounds: 2,
+        model_preset: "tiny".into(),
+        image_height: H,
+        image_width: W,
+        min_robots: robots,
+        lease_seconds,
+        augment_maps_per_robot: 5,
+        label_task_frames: 4,
+        assisted_policy_epochs: 2,
+        ..Default::default()
+    }
+}
+
+/// Starts a round, lets `tokens` join it and advances it to generator
+/// training; returns its id.
+pub async fn start_round(server: &TestServer, config: pb::RoundConfig, tokens: &[String]) -> u64 {
+    let mut ops = server.admin().await.operator();
+    let round = ops
+        .start_round(pb::StartRoundRequest {
+            config: Some(config),
+        })
+        .await
+        .expect("start round")
+        .into_inner();
+    for token in tokens {
+        server
+            .connect(Some(token))
+            .await
+            .robot()
+            .join_round(pb::JoinRoundRequest { round_id: round.id })
+            .await
+            .expect("join");
+    }
+    let moved = ops
+        .advance_round(pb::AdvanceRoundRequest {
+            round_id: round.id,
+            to: RoundStage::GeneratorTraining as i32,
+            reason: "all robots joined".into(),
+        })
+        .await
+        .expect("advance")
+        .into_inner();
+    assert_eq!(moved.stage, RoundStage::GeneratorTraining as i32);
+    round.id
+}
+
+pub async fn get_round(server: &TestServer, round_id: u64) -> pb::Round {
+    server
+        .admin()
+        .await
+        .operator()
+        .get_round(pb::GetRoundRequest { round_id })
+        .await
+        .expect("get round")
+        .into_inner()
+}
+
+/// Waits until the round reaches `stage` or a terminal stage; returns it.
+pub async fn wait_for_stage(server: &TestServer, round_id: u64, stage: RoundStage) -> pb::Round {
+    tokio::time::timeout(HANG_GUARD, async {
+        loop {
+            let round = get_round(server, round_id).await;
+            let terminal = [RoundStage::Closed as i32, RoundStage::Failed as i32];
+            if round.stage >= stage as i32 || terminal.contains(&round.stage) {
+                return round;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    })
+    .await
+    .expect("the round moves on")
+}
+
+/// Every artifact of a kind in a round, as the operator lists them.
+pub async fn artifacts(
+    server: &TestServer,
+    round_id: u64,
+    kind: ArtifactKind,
+) -> Vec<pb::ArtifactInfo> {
+    server
+        .admin()
+        .await
+        .operator()
+        .list_artifacts(pb::ListArtifactsRequest {
+            round_id,
+            kind: kind as i32,
+        })
+        .await
+        .expect("list artifacts")
+        .into_inner()
+        .artifacts
+}
+
+pub async fn work_items(server: &TestServer, round_id: u64) -> Vec<pb::WorkItem> {
+    server
+        .admin()
+        .await
+        .operator()
+        .list_work_items(pb::ListWorkItemsRequest { round_id })
+        .await
+        .expect("list work")
+        .into_inner()
+        .items
+}
+
+/// Downloads an artifact as the operator.
+pub async fn admin_download(server: &TestServer, sha256: &str) -> Vec<u8> {
+    let conn = server.admin().await;
+    let stream = conn
+        .operator()
+        .download_artifact(pb::DownloadRequest {
+            sha256: sha256.into(),
+            offset: 0,
+        })
+        .await
+        .expect("download")
+        .into_inner();
+    collect(stream).await.expect("download stream")
+}
+
+async fn collect(
+    mut stream: tonic::Streaming<pb::DownloadResponse>,
+) -> Result<Vec<u8>, tonic::Status> {
+    let mut bytes = Vec::new();
+    while let Some(message) = stream.next().await {
+        if let Some(pb::download_response::Msg::Chunk(c)) = message?.msg {
+            bytes.extend_from_slice(&c);
+        }
+    }
+    Ok(bytes)
+}
+
+/// The networks of the test rounds.
+pub fn model() -> parl_dat::Config {
+    parl_dat::Config::preset("tiny")
+        .expect("tiny")
+        .at_resolution(H as usize, W as usize)
+}
+
+/// A parameter set built by `build` from a seeded initialisation.
+pub fn seeded(seed: u64, build: impl FnOnce(VarBuilder<'static>)) -> ParameterSet {
+    let vars = VarMap::new();
+    build(seeded_var_builder(&vars, seed, &Device::Cpu));
+    parameters_of(&vars).expect("parameters")
+}
+
+pub fn encoder_update(seed: u64) -> ParameterSet {
+    let cfg = model();
+    seeded(seed, |vb| {
+        Encoder::new(&cfg.generator, vb).expect("encoder");
+    })
+}
+
+/// A discriminator whose every patch outputs about `score`: its last
+/// layer's biases set to it, so the quality filter's verdict is known.
+pub fn discriminator(seed: u64, score: f32) -> ParameterSet {
+    let cfg = model();
+    let mut params = seeded(seed, |vb| {
+        MultiscaleDiscriminator::new(&cfg.discriminator, vb).expect("discriminator");
+    });
+    let last = cfg.discriminator.n_layers + 1;
+    for k in 0..cfg.discriminator.num_d {
+        let name = format!("scale.{k}.layer.{last}.bias");
+        let bias = params.get(&name).expect("last layer bias");
+        let filled = Tensor::full(score, bias.dims(), &Device::Cpu).expect("bias");
+        params.insert(name, filled);
+    }
+    params
+}
+
+fn png(image: DynamicImage) -> Vec<u8> {
+    let mut out = Cursor::new(Vec::new());
+    image.write_to(&mut out, ImageFormat::Png).expect("png");
+    out.into_inner()
+}
+
+/// A MAP_BUNDLE of `frames` synthetic streets (cars, a pedestrian).
+pub fn map_bundle(frames: usize, seed: u64) -> Vec<u8> {
+    let index = BundleIndex {
+        version: VERSION,
+        layers: vec![Layer::Semantic, Layer::Instance],
+        height: H,
+        width: W,
+        frames: (0..frames).map(|i| format!("frame{i:04}")).collect(),
+        source: Vec::new(),
+    };
+    let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
+    for f in 0..frames {
+        let (sem, inst) = synthetic_street_map(seed * 1000 + f as u64);
+        let sem = ImageBuffer::<Luma<u8>, _>::from_raw(W, H, sem).expect("semantic");
+        let inst: Vec<u16> = inst.iter().map(|&i| i as u16).collect();
+        let inst = ImageBuffer::<Luma<u16>, _>::from_raw(W, H, inst).expect("instance");
+        writer
+            .push_frame(&[
+                &png(DynamicImage::ImageLuma8(sem)),
+                &png(DynamicImage::ImageLuma16(inst)),
+            ])
+            .expect("frame");
+    }
+    writer.finish().expect("finish")
+}
+
+/// The labelling rule every scripted robot follows, up to its own small
+/// offset: the label belongs to the scene (the map index), not the style.
+pub fn rule_torque(map: u32) -> f32 {
+    0.5 + 0.3 * (map as f32 * 0.7).sin()
+}
+
+/// How one scripted robot behaves.
+#[derive(Debug, Clone)]
+pub struct Script {
+    /// Its position among the round's robots (seeds its uploads).
+    pub index: u64,
+    /// The score its discriminator gives every image.
+    pub discriminator_score: f32,
+    /// Added to every torque it answers (its labelling bias).
+    pub label_offset: f32,
+    /// Leases one LABEL item, never answers it, and sits out the rest of
+    /// LABELLING (a robot that went away mid-task).
+    pub abandon_a_label: bool,
+    /// Stops once the round reaches this stage.
+    pub stop_at: Option<RoundStage>,
+}
+
+impl Script {
+    pub fn honest(index: u64) -> Self {
+        Self {
+            index,
+            discriminator_score: 0.9,
+            label_offset: 0.01 * index as f32,
+            abandon_a_label: false,
+            stop_at: None,
+        }
+    }
+}
+
+/// What a scripted robot did.
+#[derive(Debug, Default, Clone)]
+pub struct Log {
+    /// Encoder updates it uploaded: (sub-round, sha, samples).
+    pub updates: Vec<(u32, String, u64)>,
+    /// LABEL items it answered.
+    pub labelled: Vec<u64>,
+    /// The LABEL item it abandoned.
+    pub abandoned: Option<u64>,
+    /// Shared encoders it was given, by sub-round.
+    pub encoders: BTreeMap<u32, String>,
+}
+
+async fn upload(conn: &Connection, kind: ArtifactKind, round_id: u64, bytes: &[u8]) -> String {
+    let sha = sha256_hex(bytes);
+    let mut messages = vec![pb::UploadRequest {
+        msg: Some(pb::upload_request::Msg::Header(pb::UploadHeader {
+            kind: kind as i32,
+            round_id,
+            total_size: bytes.len() as u64,
+            sha256: sha.clone(),
+            offset: 0,
+        })),
+    }];
+    messages.extend(
+        bytes
+            .chunks(parl_proto::MAX_CHUNK_BYTES)
+            .map(|c| pb::UploadRequest {
+                msg: Some(pb::upload_request::Msg::Chunk(c.to_vec())),
+            }),
+    );
+    conn.robot()
+        .upload_artifact(futures::stream::iter(messages))
+        .await
+        .unwrap_or_else(|e| panic!("upload {}: {e}", kind.as_str_name()));
+    sha
+}
+
+async fn download(conn: &Connection, sha256: &str) -> Vec<u8> {
+    let stream = conn
+        .robot()
+        .download_artifact(pb::DownloadRequest {
+            sha256: sha256.into(),
+            offset: 0,
+        })
+        .await
+        .expect("download")
+        .into_inner();
+    collect(stream).await.expect("download stream")
+}
+
+fn safetensors(params: &ParameterSet) -> Vec<u8> {
+    to_safetensors_bytes(params).expect("safetensors")
+}
+
+/// Completes an item; a lost lease (the item expired and moved on) is not
+/// an error for a robot, it just goes on polling.
+async fn complete(
+    conn: &Connection,
+    item: &pb::WorkItem,
+    outputs: Vec<String>,
+    result: serde_json::Value,
+) {
+    let done = conn
+        .robot()
+        .complete_work(pb::CompleteWorkRequest {
+            work_id: item.id,
+            outputs,
+            result_json: result.to_string(),
+        })
+        .await;
+    match done {
+        Ok(_) => {}
+        Err(status) if status.code() == Code::FailedPrecondition => {}
+        Err(status) => panic!("complete work item {}: {status}", item.id),
+    }
+}
+
+/// Runs a scripted robot until the round is over (or its `stop_at`).
+pub async fn run_robot(url: String, token: String, round_id: u64, script: Script) -> Log {
+    let conn = Connection::connect(&url, Some(&token))
+        .await
+        .expect("connect");
+    let mut log = Log::default();
+    let mut sitting_out = false;
+    loop {
+        let round = conn
+            .robot()
+            .get_round(pb::GetRoundRequest { round_id })
+            .await
+            .expect("get round")
+            .into_inner();
+        let over = [RoundStage::Closed as i32, RoundStage::Failed as i32];
+        if over.contains(&round.stage) || script.stop_at.is_some_and(|s| round.stage >= s as i32) {
+            return log;
+        }
+        if sitting_out && round.stage == RoundStage::Labelling as i32 {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            continue;
+        }
+        let polled = conn
+            .robot()
+            .poll_work(pb::PollWorkRequest { round_id })
+            .await
+            .expect("poll")
+            .into_inner();
+        let Some(item) = polled.item else {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+            continue;
+        };
+        match WorkKind::try_from(item.kind).expect("kind") {
+            WorkKind::TrainGenerator => train_generator(&conn, &item, &script, &mut log).await,
+            WorkKind::UploadArtifacts => upload_artifacts(&conn, &item, &script).await,
+            WorkKind::Label if script.abandon_a_label && log.abandoned.is_none() => {
+                log.abandoned = Some(item.id);
+                sitting_out = true;
+            }
+            WorkKind::Label => label(&conn, &item, &script, &mut log).await,
+            WorkKind::FineTune => fine_tune(&conn, &item).await,
+            WorkKind::Unspecified => panic!("unspecified work"),
+        }
+    }
+}
+
+async fn train_generator(conn: &Connection, item: &pb::WorkItem, script: &Script, log: &mut Log) {
+    let params: serde_json::Value = serde_json::from_str(&item.params_json).expect("params");
+    assert_eq!(params["local_epochs"], 1, "TRAIN_GENERATOR params");
+    let encoder = item
+        .inputs
+        .first()
+        .expect("TRAIN_GENERATOR names its encoder");
+    let specs = Encoder::tensor_specs(&model().generator).expect("specs");
+    validate_safetensors(&specs, &download(conn, encoder).await).expect("a valid shared encoder");
+    log.encoders.insert(item.sub_round, encoder.clone());
+    let update = encoder_update(script.index * 100 + u64::from(item.sub_round));
+    let sha = upload(
+        conn,
+        ArtifactKind::EncoderUpdate,
+        item.round_id,
+        &safetensors(&update),
+    )
+    .await;
+    let samples = 10 * (script.index + 1);
+    log.updates.push((item.sub_round, sha.clone(), samples));
+    complete(
+        conn,
+        item,
+        vec![sha],
+        serde_json::json!({"samples": samples, "l1": 0.5, "d_real": 0.5, "d_fake": 0.5}),
+    )
+    .await;
+}
+
+async fn upload_artifacts(conn: &Connection, item: &pb::WorkItem, script: &Script) {
+    assert_eq!(item.inputs.len(), 1, "UPLOAD_ARTIFACTS names E_final");
+    let cfg = model();
+    let round = item.round_id;
+    let seed = script.index;
+    let head = seeded(seed + 10, |vb| {
+        StyleHead::new(&cfg.generator, vb).expect("head");
+    });
+    let policy = seeded(seed + 20, |vb| {
+        PilotNet::new(&cfg.policy, vb).expect("policy");
+    });
+    let outputs = vec![
+        upload(conn, ArtifactKind::StyleHead, round, &safetensors(&head)).await,
+        upload(
+            conn,
+            ArtifactKind::Discriminator,
+            round,
+            &safetensors(&discriminator(seed + 30, script.discriminator_score)),
+        )
+        .await,
+        upload(conn, ArtifactKind::MapBundle, round, &map_bundle(7, seed)).await,
+        upload(conn, ArtifactKind::DatasetStats, round, br#"{"frames": 7}"#).await,
+        upload(
+            conn,
+            ArtifactKind::LocalPolicy,
+            round,
+            &safetensors(&policy),
+        )
+        .await,
+        upload(
+            conn,
+            ArtifactKind::Metrics,
+            round,
+            br#"{"policy": "local_il", "offline": 0.2}"#,
+        )
+        .await,
+    ];
+    complete(conn, item, outputs, serde_json::json!({})).await;
+}
+
+async fn label(conn: &Connection, item: &pb::WorkItem, script: &Script, log: &mut Log) {
+    let params: serde_json::Value = serde_json::from_str(&item.params_json).expect("params");
+    let frames = params["frames"].as_u64().expect("frames") as u32;
+    let first_map = params["first_map"].as_u64().expect("first_map") as u32;
+    let set = download(conn, item.inputs.first().expect("image set")).await;
+    let mut splitter = BundleSplitter::new();
+    let members = splitter.feed(&set).expect("image set");
+    let index = splitter.finish().expect("complete image set");
+    assert_eq!(index.layers, vec![Layer::Image]);
+    assert_eq!(
+        (members.len() as u32, index.frames.len() as u32),
+        (frames, frames)
+    );
+    let labels = (0..frames)
+        .map(|f| pb::Label {
+            frame_index: f,
+            torque: (rule_torque(first_map + f) + script.label_offset).clamp(0., 1.),
+        })
+        .collect();
+    let answered = conn
+        .robot()
+        .submit_labels(pb::SubmitLabelsRequest {
+            work_id: item.id,
+            labels,
+        })
+        .await;
+    match answered {
+        Ok(_) => log.labelled.push(item.id),
+        Err(status) if status.code() == Code::FailedPrecondition => {}
+        Err(status) => panic!("labels for item {}: {status}", item.id),
+    }
+}
+
+async fn fine_tune(conn: &Connection, item: &pb::WorkItem) {
+    let params: serde_json::Value = serde_json::from_str(&item.params_json).expect("params");
+    assert!(
+        params["epochs"].as_u64().is_some(),
+        "FINE_TUNE params name epochs"
+    );
+    let policy = download(conn, item.inputs.first().expect("assisted policy")).await;
+    let specs = PilotNet::tensor_specs(&model().policy).expect("specs");
+    let params = validate_safetensors(&specs, &policy).expect("a PilotNet of the round's shape");
+    let round = item.round_id;
+    let outputs = vec![
+        upload(
+            conn,
+            ArtifactKind::LocalPolicy,
+            round,
+            &safetensors(&params),
+        )
+        .await,
+        upload(
+            conn,
+            ArtifactKind::Metrics,
+            round,
+            br#"{"policy": "parl", "offline": 0.1, "closed_loop": 0.0}"#,
+        )
+        .await,
+    ];
+    complete(conn, item, outputs, serde_json::json!({})).await;
+}

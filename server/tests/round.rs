@@ -1,0 +1,345 @@
+//! The coordinator drives whole rounds through real gRPC with scripted
+//! robots: the stage sequence, the cloud's artifacts, labels with their
+//! provenance, reassignment of abandoned LABEL items, and a restart
+//! mid-round.
+
+mod common;
+
+use common::*;
+use parl_dat::checkpoint::validate_safetensors;
+use parl_dat::fedavg::fedavg;
+use parl_dat::generator::Encoder;
+use parl_proto::bundle::BundleSplitter;
+use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind, WorkState};
+
+/// Registers `n` robots and spawns their scripts on a round made for them.
+async fn robots_on_round(
+    server: &TestServer,
+    scripts: Vec<Script>,
+    lease_seconds: u32,
+) -> (u64, Vec<(u64, String)>, Vec<tokio::task::JoinHandle<Log>>) {
+    let mut ids = Vec::new();
+    for script in &scripts {
+        ids.push(server.register(&format!("robot{}", script.index)).await);
+    }
+    let tokens: Vec<String> = ids.iter().map(|(_, t)| t.clone()).collect();
+    let round_id = start_round(
+        server,
+        round_config(scripts.len() as u32, lease_seconds),
+        &tokens,
+    )
+    .await;
+    let tasks = spawn_robots(server, round_id, &ids, scripts);
+    (round_id, ids, tasks)
+}
+
+fn spawn_robots(
+    server: &TestServer,
+    round_id: u64,
+    ids: &[(u64, String)],
+    scripts: Vec<Script>,
+) -> Vec<tokio::task::JoinHandle<Log>> {
+    ids.iter()
+        .zip(scripts)
+        .map(|((_, token), script)| {
+            tokio::spawn(run_robot(
+                server.url.clone(),
+                token.clone(),
+                round_id,
+                script,
+            ))
+        })
+        .collect()
+}
+
+async fn logs(tasks: Vec<tokio::task::JoinHandle<Log>>) -> Vec<Log> {
+    let mut out = Vec::new();
+    for task in tasks {
+        out.push(task.await.expect("robot script"));
+    }
+    out
+}
+
+fn stages(round: &pb::Round) -> Vec<i32> {
+    round.history.iter().map(|t| t.to).collect()
+}
+
+const FULL_ROUND: [RoundStage; 8] = [
+    RoundStage::Open,
+    RoundStage::GeneratorTraining,
+    RoundStage::Uploads,
+    RoundStage::Augmenting,
+    RoundStage::Labelling,
+    RoundStage::PolicyTraining,
+    RoundStage::FineTuning,
+    RoundStage::Closed,
+];
+
+async fn json(server: &TestServer, round_id: u64, kind: ArtifactKind) -> serde_json::Value {
+    let found = artifacts(server, round_id, kind).await;
+    assert_eq!(found.len(), 1, "one {}", kind.as_str_name());
+    assert_eq!(found[0].owner_client_id, 0, "made by the cloud");
+    serde_json::from_slice(&admin_download(server, &found[0].sha256).await).expect("json")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_round_runs_from_open_to_closed() {
+    let (_dir, db) = database();
+    let server = TestServer::start(&db).await;
+    // Robot 2's discriminator rejects every image of its style.
+    let mut scripts: Vec<Script> = (0..3).map(Script::honest).collect();
+    scripts[2].discriminator_score = 0.1;
+    let (round_id, ids, tasks) = robots_on_round(&server, scripts, 60).await;
+    let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
+    let logs = logs(tasks).await;
+    assert_eq!(
+        round.stage,
+        RoundStage::Closed as i32,
+        "{}",
+        round.failure_reason
+    );
+    assert_eq!(stages(&round), FULL_ROUND.map(|s| s as i32).to_vec());
+
+    // Shared encoders: the initial one, then the FedAvg of each sub-round.
+    let encoders = artifacts(&server, round_id, ArtifactKind::SharedEncoder).await;
+    assert_eq!(encoders.len(), 3);
+    assert!(encoders.iter().all(|e| e.owner_client_id == 0));
+    let specs = Encoder::tensor_specs(&model().generator).expect("specs");
+    let updates = |sub_round: u32| {
+        logs.iter()
+            .flat_map(|l| l.updates.iter().filter(move |u| u.0 == sub_round))
+            .map(|(_, _, samples)| *samples)
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(updates(0), vec![10, 20, 30]);
+    let sets: Vec<_> = (0..3u64)
+        .map(|i| (encoder_update(i * 100), 10 * (i + 1)))
+        .collect();
+    let expected = fedavg(&sets).expect("fedavg");
+    let published =
+        validate_safetensors(&specs, &admin_download(&server, &encoders[1].sha256).await)
+            .expect("E_1");
+    for (name, tensor) in &expected {
+        let diff = (tensor - &published[name])
+            .and_then(|d| d.abs())
+            .and_then(|d| d.max_all())
+            .and_then(|d| d.to_scalar::<f32>())
+            .expect("diff");
+        assert!(
+            diff < 1e-6,
+            "{name} differs from the weighted FedAvg by {diff}"
+        );
+    }
+    for log in &logs {
+        assert_eq!(
+            log.encoders[&0], encoders[0].sha256,
+            "sub-round 0 reads E_0"
+        );
+        assert_eq!(
+            log.encoders[&1], encoders[1].sha256,
+            "sub-round 1 reads E_1"
+        );
+    }
+    let work = work_items(&server, round_id).await;
+    let uploads: Vec<_> = work
+        .iter()
+        .filter(|w| w.kind == WorkKind::UploadArtifacts as i32)
+        .collect();
+    assert!(
+        uploads
+            .iter()
+            .all(|w| w.inputs == vec![encoders[2].sha256.clone()])
+    );
+
+    // The augmented maps name their source; instances were inserted.
+    let map_sets = artifacts(&server, round_id, ArtifactKind::AugmentedMapSet).await;
+    assert_eq!(map_sets.len(), 1);
+    let mut splitter = BundleSplitter::new();
+    splitter
+        .feed(&admin_download(&server, &map_sets[0].sha256).await)
+        .expect("map set");
+    let index = splitter.finish().expect("map set");
+    assert_eq!(index.frames.len(), 15, "5 maps from each of 3 robots");
+    assert_eq!(index.source.len(), 15);
+    let robots: Vec<u64> = ids.iter().map(|(id, _)| *id).collect();
+    assert_eq!(index.source[0].robot, robots[0]);
+    assert_eq!(index.source[14].robot, robots[2]);
+    assert_eq!(index.source[1].map, 1, "5 of 7 maps, evenly spaced");
+    assert!(index.source.iter().any(|s| !s.inserted.is_empty()));
+    assert_eq!(
+        artifacts(&server, round_id, ArtifactKind::WhereWhat)
+            .await
+            .len(),
+        1
+    );
+
+    // Quality scores per style; robot 2's style is filtered out.
+    let scores = json(&server, round_id, ArtifactKind::QualityScores).await;
+    assert_eq!(scores["map_set"], map_sets[0].sha256.as_str());
+    assert_eq!(scores["encoder"], encoders[2].sha256.as_str());
+    let styles = scores["styles"].as_array().expect("styles");
+    assert_eq!(styles.len(), 3);
+    assert_eq!(styles[0]["pass_rate"], 1.0);
+    assert_eq!(styles[2]["pass_rate"], 0.0);
+    assert_eq!(styles[1]["scores"].as_array().expect("scores").len(), 15);
+    let image_sets = artifacts(&server, round_id, ArtifactKind::GeneratedImageSet).await;
+    assert_eq!(
+        image_sets.len(),
+        3 * 4,
+        "15 maps in tasks of at most 4, per style"
+    );
+
+    // LABEL items: one per image set, addressed to the style's robot.
+    let labels: Vec<_> = work
+        .iter()
+        .filter(|w| w.kind == WorkKind::Label as i32)
+        .collect();
+    assert_eq!(labels.len(), 12);
+    assert!(labels.iter().all(|w| w.state == WorkState::Done as i32));
+    let params: serde_json::Value = serde_json::from_str(&labels[1].params_json).expect("params");
+    assert_eq!(params["frames"], 4);
+    assert_eq!(params["first_map"], 4);
+    assert_eq!(params["style_robot"], robots[0]);
+    assert_eq!(labels[1].client_id, robots[0]);
+
+    // Aggregated labels: one vote per robot, provenance, the rule's torque.
+    let label_set = json(&server, round_id, ArtifactKind::LabelSet).await;
+    assert_eq!(label_set["kept"], 15);
+    for (m, map) in label_set["maps"]
+        .as_array()
+        .expect("maps")
+        .iter()
+        .enumerate()
+    {
+        let votes = map["votes"].as_array().expect("votes");
+        assert_eq!(votes.len(), 3, "map {m}: one vote per robot");
+        let vote = &votes[0];
+        assert_eq!(vote["robot"], robots[0]);
+        let answer = &vote["answers"][0];
+        assert!(answer["work_item"].as_u64().is_some());
+        assert_eq!(answer["style_robot"], robots[0]);
+        let label = map["label"].as_f64().expect("kept label") as f32;
+        assert!(
+            (label - rule_torque(m as u32) - 0.01).abs() < 1e-4,
+            "map {m}: label {label} is the mean of the three robots' answers"
+        );
+    }
+
+    let policy = artifacts(&server, round_id, ArtifactKind::AssistedPolicy).await;
+    assert_eq!(policy.len(), 1);
+    let fine_tunes: Vec<_> = work
+        .iter()
+        .filter(|w| w.kind == WorkKind::FineTune as i32)
+        .collect();
+    assert_eq!(fine_tunes.len(), 3);
+    assert!(
+        fine_tunes
+            .iter()
+            .all(|w| w.inputs == vec![policy[0].sha256.clone()])
+    );
+    assert_eq!(fine_tunes[0].params_json, r#"{"epochs":2}"#);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_abandoned_label_task_goes_to_another_robot() {
+    let (_dir, db) = database();
+    let server = TestServer::start(&db).await;
+    let mut scripts: Vec<Script> = (0..3).map(Script::honest).collect();
+    scripts[1].abandon_a_label = true;
+    let (round_id, ids, tasks) = robots_on_round(&server, scripts, 3).await;
+    let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
+    let logs = logs(tasks).await;
+    assert_eq!(
+        round.stage,
+        RoundStage::Closed as i32,
+        "{}",
+        round.failure_reason
+    );
+    let abandoned = logs[1].abandoned.expect("robot 1 abandoned a LABEL item");
+    let item = work_items(&server, round_id)
+        .await
+        .into_iter()
+        .find(|w| w.id == abandoned)
+        .expect("the abandoned item");
+    assert_eq!(item.state, WorkState::Done as i32);
+    assert_eq!(item.client_id, 0, "offered to every participant");
+    assert!(item.attempt >= 2, "leased again after its lease expired");
+    let answered_by: Vec<usize> = logs
+        .iter()
+        .enumerate()
+        .filter(|(_, l)| l.labelled.contains(&abandoned))
+        .map(|(i, _)| i)
+        .collect();
+    assert_eq!(answered_by.len(), 1);
+    assert_ne!(answered_by[0], 1, "another robot answered it");
+    // Its labels count as the answering robot's votes.
+    let label_set = json(&server, round_id, ArtifactKind::LabelSet).await;
+    let answerer = ids[answered_by[0]].0;
+    let by_answerer = label_set["maps"]
+        .as_array()
+        .expect("maps")
+        .iter()
+        .flat_map(|m| m["votes"].as_array().cloned().unwrap_or_default())
+        .filter(|v| v["robot"] == answerer)
+        .flat_map(|v| v["answers"].as_array().cloned().unwrap_or_default())
+        .any(|a| a["work_item"] == abandoned);
+    assert!(by_answerer);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_restarted_mid_round_finishes_it() {
+    let (_dir, db) = database();
+    let server = TestServer::start(&db).await;
+    // The robots hand in everything, then stop while the cloud augments.
+    let scripts: Vec<Script> = (0..3)
+        .map(|i| Script {
+            stop_at: Some(RoundStage::Augmenting),
+            ..Script::honest(i)
+        })
+        .collect();
+    let (round_id, ids, tasks) = robots_on_round(&server, scripts, 60).await;
+    // They stop on seeing AUGMENTING; the server goes down right after,
+    // most likely in the middle of the cloud's augmentation.
+    logs(tasks).await;
+    server.stop().await;
+
+    let server = TestServer::start(&db).await;
+    let tasks = spawn_robots(
+        &server,
+        round_id,
+        &ids,
+        (0..3).map(Script::honest).collect(),
+    );
+    let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
+    logs(tasks).await;
+    assert_eq!(
+        round.stage,
+        RoundStage::Closed as i32,
+        "{}",
+        round.failure_reason
+    );
+    assert_eq!(stages(&round), FULL_ROUND.map(|s| s as i32).to_vec());
+    for kind in [
+        ArtifactKind::AugmentedMapSet,
+        ArtifactKind::WhereWhat,
+        ArtifactKind::QualityScores,
+        ArtifactKind::LabelSet,
+        ArtifactKind::AssistedPolicy,
+    ] {
+        assert_eq!(
+            artifacts(&server, round_id, kind).await.len(),
+            1,
+            "{} made once",
+            kind.as_str_name()
+        );
+    }
+    let labels = work_items(&server, round_id)
+        .await
+        .into_iter()
+        .filter(|w| w.kind == WorkKind::Label as i32)
+        .count();
+    assert_eq!(labels, 12, "label tasks queued once");
+    server.stop().await;
+}
