@@ -10,8 +10,10 @@ use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::{self as pb, ArtifactKind, download_response};
 use serde::Serialize;
 
-/// Kinds a robot may upload in this slice; none of them holds a frame.
-pub const FRAME_FREE_KINDS: [ArtifactKind; 4] = [
+/// Kinds stored in this slice's rounds; none of them holds a frame (the
+/// cloud's initial shared encoder holds only parameters).
+pub const FRAME_FREE_KINDS: [ArtifactKind; 5] = [
+    ArtifactKind::SharedEncoder,
     ArtifactKind::MapBundle,
     ArtifactKind::DatasetStats,
     ArtifactKind::LocalPolicy,
