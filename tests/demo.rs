@@ -9,7 +9,11 @@ use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::ArtifactKind;
 use sqlx::{Row, SqlitePool};
 
-const FRAME_FREE: [ArtifactKind; 4] = [
+/// What robots upload up to UPLOADS (the stages this build runs).
+const FRAME_FREE: [ArtifactKind; 7] = [
+    ArtifactKind::EncoderUpdate,
+    ArtifactKind::StyleHead,
+    ArtifactKind::Discriminator,
     ArtifactKind::MapBundle,
     ArtifactKind::DatasetStats,
     ArtifactKind::LocalPolicy,
@@ -103,8 +107,15 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
     }
 
     let artifacts = stored_artifacts(&out.join("parl.db")).await?;
-    // Three robots × map bundle, dataset stats, local policy, metrics.
-    assert_eq!(artifacts.len(), 12, "stored artifacts");
+    // The operator's initial shared encoder, then three robots × encoder
+    // update, style head, discriminator, map bundle, dataset stats, local
+    // policy, metrics.
+    assert_eq!(artifacts.len(), 1 + 3 * 7, "stored artifacts");
+    let (cloud, artifacts): (Vec<_>, Vec<_>) = artifacts
+        .into_iter()
+        .partition(|(_, robot, _)| robot.is_none());
+    assert_eq!(cloud.len(), 1);
+    assert_eq!(cloud[0].0, ArtifactKind::SharedEncoder as i64);
     let frames = robot_frames(&out)?;
     assert!(frames.len() >= 3 * 40, "{} frames on disk", frames.len());
     let mut bundles = 0;

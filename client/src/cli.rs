@@ -107,8 +107,9 @@ pub enum Command {
     Admin(AdminArgs),
     /// The built-in driving world: list environments, generate datasets, preview.
     Sim(crate::sim_cmd::SimArgs),
-    /// Run this robot's part of a round: train local IL on `--data`,
-    /// evaluate, upload map bundle, local policy and metrics.
+    /// Run this robot's part of a round until it closes: local IL on
+    /// `--data`, then the work the server leases (generator sub-rounds,
+    /// uploads, labelling, fine-tuning).
     Run(crate::run_cmd::RunArgs),
 }
 

@@ -1,6 +1,8 @@
 //! `parl-client run`: one robot's part of a round, from the command line.
 //! Registers first when the state file does not exist yet (needs
-//! `--enrollment-key`), then runs [`crate::pipeline::run_robot`].
+//! `--enrollment-key`), then runs [`crate::pipeline::run_robot`] until the
+//! round is CLOSED. Run it again after a crash: it resumes from the work
+//! dir's progress file.
 
 use std::path::{Path, PathBuf};
 
@@ -11,7 +13,7 @@ use parl_proto::v1 as pb;
 use crate::connection::Connection;
 use crate::pipeline::data::RobotData;
 use crate::pipeline::training::TrainingConfig;
-use crate::pipeline::{PipelineConfig, policy_for_resolution, run_robot};
+use crate::pipeline::{PipelineConfig, run_robot};
 use crate::robot_state::RobotState;
 
 /// `parl-client run`.
@@ -48,6 +50,15 @@ pub struct RunArgs {
     /// Seed of training and closed-loop scenarios.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Generator mini-batch size.
+    #[arg(long, default_value_t = 8)]
+    pub generator_batch_size: usize,
+    /// Segmenter epochs (only when some frames lack semantic maps).
+    #[arg(long, default_value_t = 8)]
+    pub segmenter_epochs: usize,
+    /// Draw progress bars on stderr.
+    #[arg(long)]
+    pub progress: bool,
 }
 
 async fn robot_connection(state: &Path, args: &RunArgs) -> Result<(RobotState, Connection)> {
@@ -84,27 +95,23 @@ async fn robot_connection(state: &Path, args: &RunArgs) -> Result<(RobotState, C
 pub async fn run(state: &Path, args: RunArgs) -> Result<()> {
     let (robot, conn) = robot_connection(state, &args).await?;
     let data = RobotData::load(&args.data)?;
-    let (h, w) = data
-        .train
-        .first()
-        .map(|s| s.size())
-        .context("empty training split")?;
+    let work_dir = args
+        .work_dir
+        .clone()
+        .unwrap_or_else(|| args.data.join("parl-work"));
     let cfg = PipelineConfig {
-        round_id: args.round,
-        policy: policy_for_resolution(h as usize, w as usize),
         training: TrainingConfig {
             epochs: args.epochs,
             batch_size: args.batch_size,
             seed: args.seed,
+            progress: args.progress,
             ..TrainingConfig::default()
         },
-        error_threshold: 0.1,
+        generator_batch_size: args.generator_batch_size,
+        segmenter_epochs: args.segmenter_epochs,
         closed_loop_episodes: args.closed_loop_episodes,
         closed_loop_seed: args.seed,
-        work_dir: args
-            .work_dir
-            .clone()
-            .unwrap_or_else(|| args.data.join("parl-work")),
+        ..PipelineConfig::new(args.round, work_dir)
     };
     let outcome = run_robot(&conn, &robot.name, data, &cfg).await?;
     println!("{}", serde_json::to_string_pretty(&outcome)?);

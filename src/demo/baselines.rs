@@ -43,6 +43,7 @@ pub struct Centralised {
 pub fn centralised(
     robots: &[(String, RobotData)],
     cfg: &PipelineConfig,
+    policy: &PolicyConfig,
     checkpoint: &Path,
 ) -> Result<Centralised> {
     let pooled = robots.iter().flat_map(|(_, d)| d.train.iter());
@@ -50,21 +51,11 @@ pub fn centralised(
     let mut on_epoch = |epoch: usize, mse: f32| {
         tracing::info!(epoch, of = cfg.training.epochs, mse, "centralised IL epoch");
     };
-    let trained = TrainedPolicy::train(
-        pooled,
-        &cfg.policy,
-        &cfg.training,
-        checkpoint,
-        &mut on_epoch,
-    )?;
+    let trained = TrainedPolicy::train(pooled, policy, &cfg.training, checkpoint, &mut on_epoch)?;
     let mut scores = Vec::new();
     for (name, data) in robots {
-        let offline = evaluation::offline(
-            trained.net(),
-            &cfg.policy,
-            &data.heldout,
-            cfg.error_threshold,
-        )?;
+        let offline =
+            evaluation::offline(trained.net(), policy, &data.heldout, cfg.error_threshold)?;
         let closed_loop = data
             .world_environment
             .as_deref()
@@ -73,7 +64,7 @@ pub fn centralised(
             .map(|env| {
                 evaluation::closed_loop(
                     trained.net(),
-                    &cfg.policy,
+                    policy,
                     &env,
                     cfg.closed_loop_seed,
                     cfg.closed_loop_episodes,
@@ -120,14 +111,13 @@ pub fn cross_environment(
     policies: &[(String, PilotNet)],
     robots: &[(String, RobotData)],
     cfg: &PipelineConfig,
+    policy: &PolicyConfig,
 ) -> Result<CrossEnvironment> {
     let mut matrix = Vec::new();
     for (_, net) in policies {
         let mut row = Vec::new();
         for (_, data) in robots {
-            row.push(
-                evaluation::offline(net, &cfg.policy, &data.heldout, cfg.error_threshold)?.overall,
-            );
+            row.push(evaluation::offline(net, policy, &data.heldout, cfg.error_threshold)?.overall);
         }
         matrix.push(row);
     }

@@ -1,5 +1,7 @@
 //! `parl demo`: one PARL round on loopback, as far as the implemented
-//! stages go, with a report.
+//! stages go, with a report. The robots run their full work loop
+//! (`parl_client::pipeline::run_robot`) and leave when the round reaches
+//! AUGMENTING, the first cloud step this build lacks.
 //!
 //! * [`settings`] — run sizes (`--tiny`, `--quick`, default);
 //! * [`worlds`] — each robot's own data and held-out set from the world;
@@ -23,8 +25,8 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use parl_client::pipeline::data::RobotData;
 use parl_client::pipeline::training::TrainingConfig;
-use parl_client::pipeline::{PipelineConfig, RobotOutcome, policy_for_resolution, run_robot};
-use parl_proto::v1::RoundStage;
+use parl_client::pipeline::{PipelineConfig, RobotOutcome, round_model, run_robot};
+use parl_proto::v1::{RoundStage, WorkKind};
 
 use settings::{DemoSettings, ROBOT_ENVIRONMENTS};
 
@@ -87,8 +89,6 @@ fn pipeline_config(
     seed: u64,
 ) -> PipelineConfig {
     PipelineConfig {
-        round_id,
-        policy: policy_for_resolution(s.height as usize, s.width as usize),
         training: TrainingConfig {
             epochs: s.epochs,
             batch_size: s.batch_size,
@@ -96,10 +96,12 @@ fn pipeline_config(
             seed,
             progress: false,
         },
-        error_threshold: 0.1,
         closed_loop_episodes: s.closed_loop_episodes,
         closed_loop_seed: s.seed,
-        work_dir,
+        // The cloud's augmentation is not in this build: the robots leave
+        // when the round gets there instead of waiting for LABEL items.
+        leave_at: Some(RoundStage::Augmenting),
+        ..PipelineConfig::new(round_id, work_dir)
     }
 }
 
@@ -107,6 +109,48 @@ fn phase(seconds: &mut Vec<(String, f64)>, name: &str, started: Instant) {
     let s = started.elapsed().as_secs_f64();
     tracing::info!(phase = name, seconds = format!("{s:.1}"), "phase done");
     seconds.push((name.to_owned(), s));
+}
+
+/// The operator's part while the robots work: wait for every robot to join,
+/// then, standing in for the cloud coordinator this build lacks, publish
+/// the seeded initial encoder, open generator training (one sub-round),
+/// move to UPLOADS when every TRAIN_GENERATOR item is done and to
+/// AUGMENTING when every UPLOAD_ARTIFACTS item is (the robots leave there).
+async fn drive_round(
+    operator: &parl_client::Connection,
+    out: &std::path::Path,
+    round_id: u64,
+    model: &parl_dat::Config,
+    robots: usize,
+    alive: impl Fn() -> bool,
+) -> Result<()> {
+    server::wait_joined(operator, round_id, robots, &alive).await?;
+    let e0 = server::publish_initial_encoder(operator, out, round_id, model).await?;
+    tracing::info!(round = round_id, encoder = %e0, "all robots joined; initial shared encoder published");
+    server::advance(
+        operator,
+        round_id,
+        RoundStage::GeneratorTraining,
+        "all robots joined",
+    )
+    .await?;
+    server::wait_done(operator, round_id, WorkKind::TrainGenerator, &alive).await?;
+    server::advance(
+        operator,
+        round_id,
+        RoundStage::Uploads,
+        "generator sub-round 0 done (one sub-round, no FedAvg: the coordinator is not in this build)",
+    )
+    .await?;
+    server::wait_done(operator, round_id, WorkKind::UploadArtifacts, &alive).await?;
+    server::advance(
+        operator,
+        round_id,
+        RoundStage::Augmenting,
+        "every robot uploaded",
+    )
+    .await?;
+    Ok(())
 }
 
 /// Runs the demo and writes the report.
@@ -138,8 +182,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     phase(&mut seconds, "worlds", started);
 
     tracing::info!("stage 2/6: starting parl-server on loopback and a round");
-    let policy = policy_for_resolution(settings.height as usize, settings.width as usize);
-    let server = server::DemoServer::start(&out, &policy).await?;
+    let server = server::DemoServer::start(&out, &parl_dat::Config::tiny().policy).await?;
     let operator = server.operator().await?;
     let round = server::start_round(
         &operator,
@@ -148,9 +191,12 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         settings.width,
     )
     .await?;
+    let model = round_model(round.id, &round.config.clone().unwrap_or_default())?;
     tracing::info!(url = %server.url, db = %server.db.display(), round = round.id, "round OPEN");
 
-    tracing::info!("stage 3/6: robots register, join, train local IL, evaluate, upload");
+    tracing::info!(
+        "stage 3/6: robots join, train local IL, evaluate; then generator training and uploads"
+    );
     let started = Instant::now();
     let mut tasks = Vec::new();
     for (i, world) in worlds_made.iter().enumerate() {
@@ -168,13 +214,24 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             anyhow::Ok((world, outcome))
         }));
     }
+    let alive = || tasks.iter().all(|t| !t.is_finished());
+    let driven = drive_round(&operator, &out, round.id, &model, tasks.len(), alive).await;
+    if let Err(e) = &driven {
+        // Robots wait for work until the round ends: end it, so they stop.
+        let reason = format!("demo operator: {e:#}");
+        if let Err(failed) = server::advance(&operator, round.id, RoundStage::Failed, &reason).await
+        {
+            tracing::warn!(%failed, "could not fail the round");
+        }
+    }
     let mut robots = Vec::new();
     for t in tasks {
         robots.push(t.await.context("robot task")??);
     }
+    driven?;
     phase(&mut seconds, "robots", started);
 
-    let round = server::advance_to_generator_training(&operator, round.id).await?;
+    let round = server::round(&operator, round.id).await?;
     let mut stages: Vec<String> = round
         .history
         .iter()
@@ -210,19 +267,20 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         .map(|(w, _)| Ok((w.name.clone(), RobotData::load(&w.data_dir)?)))
         .collect::<Result<_>>()?;
     let cfg = pipeline_config(&settings, round.id, out.join("work"), settings.seed);
+    let policy = model.policy.clone();
     let checkpoint = out.join("centralised_checkpoint");
     let policies = robots
         .iter()
         .map(|(w, o)| {
             Ok((
                 w.name.clone(),
-                baselines::load_policy(&o.policy_path, &cfg.policy)?,
+                baselines::load_policy(&o.policy_path, &policy)?,
             ))
         })
         .collect::<Result<Vec<_>>>()?;
     let (centralised, cross) = tokio::task::spawn_blocking(move || -> Result<_> {
-        let centralised = baselines::centralised(&robot_data, &cfg, &checkpoint)?;
-        let cross = baselines::cross_environment(&policies, &robot_data, &cfg)?;
+        let centralised = baselines::centralised(&robot_data, &cfg, &policy, &checkpoint)?;
+        let cross = baselines::cross_environment(&policies, &robot_data, &cfg, &policy)?;
         Ok((centralised, cross))
     })
     .await??;

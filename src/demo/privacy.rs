@@ -10,8 +10,13 @@ use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::{self as pb, ArtifactKind, download_response};
 use serde::Serialize;
 
-/// Kinds a robot may upload in this slice; none of them holds a frame.
-pub const FRAME_FREE_KINDS: [ArtifactKind; 4] = [
+/// Kinds stored in this build's rounds; none of them holds a frame (the
+/// network weights are trained on frames but store only parameters).
+pub const FRAME_FREE_KINDS: [ArtifactKind; 8] = [
+    ArtifactKind::SharedEncoder,
+    ArtifactKind::EncoderUpdate,
+    ArtifactKind::StyleHead,
+    ArtifactKind::Discriminator,
     ArtifactKind::MapBundle,
     ArtifactKind::DatasetStats,
     ArtifactKind::LocalPolicy,

@@ -13,13 +13,13 @@ use super::charts;
 use super::settings::ROBOT_ENVIRONMENTS;
 
 /// PARL's steps (design, "A round") and whether this slice runs them.
-const STAGES: [(&str, bool); 9] = [
+const STAGES: [(&str, bool); 10] = [
     (
         "Robot: load data, hold out a balanced evaluation set, train local IL, evaluate (offline per task type, closed loop)",
         true,
     ),
     (
-        "Robot: upload semantic + instance map bundle, dataset stats, local policy, metrics (never frames)",
+        "Robot: semantic + instance maps for every training frame (segmenter for frames recorded without)",
         true,
     ),
     (
@@ -27,10 +27,14 @@ const STAGES: [(&str, bool); 9] = [
         true,
     ),
     (
-        "Federated generator training (E ∘ H_i on robots, FedAvg of E in the cloud)",
-        false,
+        "Generator training on robots (E ∘ H_i from the shared E_0, ENCODER_UPDATE uploaded; one sub-round)",
+        true,
     ),
-    ("Uploads of style heads and discriminators", false),
+    ("FedAvg of E in the cloud over several sub-rounds", false),
+    (
+        "Robot uploads: style head, discriminator, map bundle, dataset stats, local policy, metrics (never frames)",
+        true,
+    ),
     (
         "Cloud augmentation: Where/What insertion, painting in every style, discriminator filter",
         false,
@@ -275,7 +279,7 @@ fn markdown(run: &DemoRun) -> String {
     );
     let _ = writeln!(
         md,
-        "## Privacy audit\n\nAfter the round, every artifact stored for round {} was listed and read back through the Admin service: {} artifacts, all of kinds map_bundle / dataset_stats / local_policy / metrics; {} map bundles with {} PNG members, all grey `semantic` / `instance` layers (no `image` layer, no RGB PNG).\n",
+        "## Privacy audit\n\nAfter the round, every artifact stored for round {} was listed and read back through the Admin service: {} artifacts, all of frame-free kinds (network weights, map bundles, statistics, metrics); {} map bundles with {} PNG members, all grey `semantic` / `instance` layers (no `image` layer, no RGB PNG).\n",
         run.round_id, run.privacy.artifacts, run.privacy.bundles, run.privacy.members
     );
     let _ = writeln!(md, "## Wall time\n\n| phase | seconds |\n|---|---:|");

@@ -1,13 +1,19 @@
-//! The cloud side of the demo as far as this slice goes: a real
+//! The cloud side of the demo as far as this build goes: a real
 //! `parl-server` on 127.0.0.1:0 with a fresh SQLite file, and the operator's
-//! round control through the Admin service.
+//! round control through the Admin service. Until the cloud coordinator
+//! lands, the operator also stands in for its first two steps: it publishes
+//! the seeded initial encoder E_0 and moves the round on when the robots'
+//! items of a stage are done (one generator sub-round, no FedAvg).
 
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use parl_client::Connection;
+use parl_client::transfer::admin_upload_file;
+use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
 use parl_dat::policy::{PilotNet, PolicyConfig};
-use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
+use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind, WorkState};
 use parl_server::Config;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
@@ -97,7 +103,12 @@ impl DemoServer {
     }
 }
 
-/// Starts a round that needs all `robots` to join, at the demo's resolution.
+/// The model preset of the demo's rounds: every network of robots and cloud
+/// is built from it (the tiny networks train on two cores at 64×128).
+pub const MODEL_PRESET: &str = "tiny";
+
+/// Starts a round that needs all `robots` to join, at the demo's resolution,
+/// with one generator sub-round.
 pub async fn start_round(
     operator: &Connection,
     robots: u32,
@@ -108,7 +119,8 @@ pub async fn start_round(
         min_robots: robots,
         image_height: height,
         image_width: width,
-        model_preset: if height == 16 { "tiny" } else { "two_core" }.into(),
+        model_preset: MODEL_PRESET.into(),
+        generator_sub_rounds: 1,
         ..Default::default()
     };
     Ok(operator
@@ -120,26 +132,106 @@ pub async fn start_round(
         .into_inner())
 }
 
-/// Leaves OPEN for GENERATOR_TRAINING once every robot has joined (the
-/// server refuses with fewer than `min_robots`). The TRAIN_GENERATOR items
-/// it queues wait for the federated generator training of the next slice.
-pub async fn advance_to_generator_training(
+/// Moves the round to `to` (the server refuses an illegal move).
+pub async fn advance(
     operator: &Connection,
     round_id: u64,
+    to: RoundStage,
+    reason: &str,
 ) -> Result<pb::Round> {
     let round = operator
         .operator()
         .advance_round(pb::AdvanceRoundRequest {
             round_id,
-            to: RoundStage::GeneratorTraining as i32,
-            reason: "all robots joined and uploaded their local results".into(),
+            to: to as i32,
+            reason: reason.into(),
         })
         .await?
         .into_inner();
-    if round.stage != RoundStage::GeneratorTraining as i32 {
-        bail!("round {round_id} did not enter GENERATOR_TRAINING");
+    if round.stage != to as i32 {
+        bail!("round {round_id} did not enter {}", to.as_str_name());
     }
     Ok(round)
+}
+
+/// The round as stored.
+pub async fn round(operator: &Connection, round_id: u64) -> Result<pb::Round> {
+    Ok(operator
+        .operator()
+        .get_round(pb::GetRoundRequest { round_id })
+        .await?
+        .into_inner())
+}
+
+/// Waits until `robots` robots have joined; `alive()` false (a robot task
+/// ended) stops the wait with an error, so a failed robot never hangs it.
+pub async fn wait_joined(
+    operator: &Connection,
+    round_id: u64,
+    robots: usize,
+    alive: impl Fn() -> bool,
+) -> Result<()> {
+    loop {
+        let ok = alive();
+        if round(operator, round_id).await?.participants.len() >= robots {
+            return Ok(());
+        }
+        if !ok {
+            bail!("a robot stopped before every robot joined round {round_id}");
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// Waits until every item of `kind` is DONE; a FAILED one, or a robot task
+/// that ended, is an error.
+pub async fn wait_done(
+    operator: &Connection,
+    round_id: u64,
+    kind: WorkKind,
+    alive: impl Fn() -> bool,
+) -> Result<()> {
+    loop {
+        let ok = alive();
+        let items: Vec<_> = work_items(operator, round_id)
+            .await?
+            .into_iter()
+            .filter(|w| w.kind == kind as i32)
+            .collect();
+        if let Some(failed) = items.iter().find(|w| w.state == WorkState::Failed as i32) {
+            bail!(
+                "{} item {} of round {round_id} failed (see the robot's log)",
+                kind.as_str_name(),
+                failed.id
+            );
+        }
+        if !items.is_empty() && items.iter().all(|w| w.state == WorkState::Done as i32) {
+            return Ok(());
+        }
+        if !ok {
+            bail!(
+                "a robot stopped before its {} items were done",
+                kind.as_str_name()
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// Publishes the round's initial shared encoder E_0, seeded by the round id
+/// (what the cloud coordinator does on entering GENERATOR_TRAINING).
+pub async fn publish_initial_encoder(
+    operator: &Connection,
+    dir: &Path,
+    round_id: u64,
+    model: &parl_dat::Config,
+) -> Result<String> {
+    let trainer = parl_client::pipeline::generator::new_trainer(model, round_id)?;
+    let bytes = to_safetensors_bytes(&parameters_of(trainer.encoder_vars())?)?;
+    let path = dir.join("initial_encoder.safetensors");
+    std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    let info = admin_upload_file(operator, &path, ArtifactKind::SharedEncoder, round_id).await?;
+    Ok(info.sha256)
 }
 
 /// The round's work items (to report what is queued).

@@ -58,6 +58,15 @@ fn score(errors: &[f32], threshold: f32) -> OfflineScore {
     }
 }
 
+/// The report of no frames (a robot that left before evaluating).
+pub fn empty_report() -> OfflineReport {
+    OfflineReport {
+        threshold: 0.0,
+        per_task: BTreeMap::new(),
+        overall: score(&[], 0.0),
+    }
+}
+
 /// Scores `net` on the labelled `samples`.
 pub fn offline(
     net: &PilotNet,

@@ -1,54 +1,101 @@
-//! The robot's side of a PARL round, stage by stage, through the gRPC
-//! contract (design, "A round"):
+//! The robot's side of a PARL round (design, "A round"; contract:
+//! docs/round.md), through the gRPC contract:
 //!
-//! 1. join the round;
-//! 2. train the local IL policy on the robot's own frames ([`training`]);
-//! 3. evaluate it offline on the held-out split per task type and, for world
-//!    data, in closed loop ([`evaluation`]);
-//! 4. upload the semantic + instance map bundle ([`map_bundle`], never
-//!    frames), dataset statistics, the local policy and the metrics.
+//! 1. join the round and read its config: every network is built from the
+//!    round's model preset at its resolution ([`round_model`]);
+//! 2. local steps, once per round ([`local`]): train the local IL policy on
+//!    the robot's own frames ([`training`]), evaluate it offline per task
+//!    type and, for world data, in closed loop ([`evaluation`]), and give
+//!    every training frame semantic + instance maps ([`segmentation`]);
+//! 3. the work loop ([`work`]): lease the items the server offers and do
+//!    them — TRAIN_GENERATOR ([`generator`]), UPLOAD_ARTIFACTS ([`uploads`],
+//!    [`map_bundle`]), LABEL ([`labelling`]), FINE_TUNE ([`fine_tune`]) —
+//!    until the round is CLOSED (or FAILED: an error naming the reason).
 //!
-//! Not in this slice (they need the cloud pipeline): federated generator
-//! training (TRAIN_GENERATOR items), head and discriminator uploads,
-//! labelling tasks, and fine-tuning the assisted policy. Each will be one
-//! more stage function here, driven by the work items the server leases.
+//! Everything the robot did is kept in a per-round progress file
+//! ([`progress`]), so a restarted robot resumes without redoing its local
+//! steps and redoes the item it held.
 
 pub mod data;
 pub mod evaluation;
+pub mod fine_tune;
+pub mod generator;
+pub mod labelling;
+pub mod local;
 pub mod map_bundle;
+pub mod progress;
+pub mod segmentation;
 pub mod training;
+pub mod uploads;
+pub mod work;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Instant;
 
-use parl_dat::policy::PolicyConfig;
-use parl_proto::v1::{self as pb, ArtifactKind};
-use serde::Serialize;
+use parl_proto::v1::{self as pb, RoundStage};
+use serde::{Deserialize, Serialize};
+use tonic::Code;
 
 use crate::connection::Connection;
-use crate::transfer::{TransferError, upload_file};
+use crate::transfer::TransferError;
 use data::{DataError, RobotData};
 use evaluation::{ClosedLoopScores, OfflineReport};
 use map_bundle::MapBundleError;
+use progress::{LabelsDone, Progress, ProgressError, SegmentationDone, SubRoundDone};
 use training::{TrainedPolicy, TrainingConfig};
 
-/// Why the pipeline stopped.
+/// Why the pipeline stopped (or, inside the work loop, why an item failed).
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
     /// The robot's data.
     #[error("data: {0}")]
     Data(#[from] DataError),
+    /// Predicting maps for frames without them.
+    #[error("segmentation: {0}")]
+    Segmentation(#[from] segmentation::SegmentationError),
     /// Building the map bundle.
     #[error("map bundle: {0}")]
     MapBundle(#[from] MapBundleError),
+    /// A model could not be built, trained or loaded.
+    #[error("model: {0}")]
+    Model(#[from] parl_dat::Error),
+    /// A labelling task's images.
+    #[error("labelling: {0}")]
+    Label(#[from] labelling::LabelError),
     /// A transfer.
-    #[error("upload: {0}")]
+    #[error("transfer: {0}")]
     Transfer(#[from] TransferError),
     /// A call the server refused.
     #[error("server: {0}")]
     Server(#[from] tonic::Status),
+    /// The round cannot be taken part in as configured.
+    #[error("round {round_id}: {problem}")]
+    Round {
+        /// The round.
+        round_id: u64,
+        /// What is wrong.
+        problem: String,
+    },
+    /// The round failed on the server.
+    #[error("round {round_id} FAILED: {reason}")]
+    RoundFailed {
+        /// The round.
+        round_id: u64,
+        /// The server's failure reason.
+        reason: String,
+    },
+    /// A work item the robot cannot do as given (bad or missing input).
+    #[error("work item {work_id}: {problem}")]
+    BadItem {
+        /// The item.
+        work_id: u64,
+        /// What is wrong.
+        problem: String,
+    },
+    /// The progress file.
+    #[error(transparent)]
+    Progress(#[from] ProgressError),
     /// Local files.
     #[error("{path}: {source}")]
     Io {
@@ -65,42 +112,113 @@ pub enum PipelineError {
     Worker(String),
 }
 
-/// How a robot runs its part of the round.
+impl From<candle_core::Error> for PipelineError {
+    fn from(e: candle_core::Error) -> Self {
+        Self::Model(parl_dat::Error::Candle(e))
+    }
+}
+
+impl PipelineError {
+    /// Whether retrying the same work item cannot help (bad input, data the
+    /// robot cannot learn from), so FailWork should say `permanent`.
+    pub fn is_permanent(&self) -> bool {
+        let refused = |s: &tonic::Status| {
+            matches!(
+                s.code(),
+                Code::InvalidArgument
+                    | Code::NotFound
+                    | Code::PermissionDenied
+                    | Code::ResourceExhausted
+            )
+        };
+        match self {
+            Self::Data(_)
+            | Self::Segmentation(_)
+            | Self::MapBundle(_)
+            | Self::Model(_)
+            | Self::Label(_)
+            | Self::Round { .. }
+            | Self::RoundFailed { .. }
+            | Self::BadItem { .. }
+            | Self::Json(_) => true,
+            Self::Server(s) | Self::Transfer(TransferError::Server(s)) => refused(s),
+            Self::Transfer(_) | Self::Progress(_) | Self::Io { .. } | Self::Worker(_) => false,
+        }
+    }
+}
+
+/// How a robot runs its part of the round. Network shapes are not here: the
+/// round's model preset decides them ([`round_model`]).
 #[derive(Debug, Clone)]
 pub struct PipelineConfig {
     /// The round to take part in.
     pub round_id: u64,
-    /// PilotNet geometry (its resolution is the one frames are fed at).
-    pub policy: PolicyConfig,
-    /// Local IL training.
+    /// Local IL training (epochs, batch, learning rate, seed, progress bar);
+    /// fine-tuning uses the same batch size and learning rate.
     pub training: TrainingConfig,
+    /// Generator mini-batch size.
+    pub generator_batch_size: usize,
+    /// Segmenter epochs, when some frames lack maps.
+    pub segmenter_epochs: usize,
     /// |torque error| above this is an offline error (0.1).
     pub error_threshold: f32,
     /// Closed-loop episodes per task type (0 skips closed loop).
     pub closed_loop_episodes: usize,
     /// Seeds the closed-loop scenarios.
     pub closed_loop_seed: u64,
-    /// Where the robot keeps its checkpoint and the files it uploads.
+    /// Where the robot keeps checkpoints, progress and the files it uploads
+    /// (one `round-N` directory per round).
     pub work_dir: PathBuf,
+    /// Leave the work loop once the round has reached this stage and no work
+    /// is offered (e.g. a robot that contributes only up to its uploads);
+    /// `None`: stay until the round is CLOSED.
+    pub leave_at: Option<RoundStage>,
 }
 
-/// The policy preset for a frame resolution: the tiny PilotNet at 16×32,
-/// PilotNet's five convolutions otherwise.
-pub fn policy_for_resolution(height: usize, width: usize) -> PolicyConfig {
-    let tiny = PolicyConfig::tiny();
-    if (height, width) == (tiny.height, tiny.width) {
-        tiny
-    } else {
-        PolicyConfig {
-            height,
-            width,
-            ..PolicyConfig::two_core()
+impl PipelineConfig {
+    /// A config with the defaults of `parl-client run`.
+    pub fn new(round_id: u64, work_dir: PathBuf) -> Self {
+        Self {
+            round_id,
+            training: TrainingConfig::default(),
+            generator_batch_size: 8,
+            segmenter_epochs: 8,
+            error_threshold: 0.1,
+            closed_loop_episodes: 4,
+            closed_loop_seed: 0,
+            work_dir,
+            leave_at: None,
         }
+    }
+
+    /// The round's directory inside the work dir.
+    pub fn round_dir(&self) -> PathBuf {
+        self.work_dir.join(format!("round-{}", self.round_id))
     }
 }
 
+/// Every network of a round: `parl_dat::Config::preset(model_preset)` at the
+/// round's resolution, validated (docs/round.md, "Models").
+pub fn round_model(
+    round_id: u64,
+    config: &pb::RoundConfig,
+) -> Result<parl_dat::Config, PipelineError> {
+    let problem = |e: parl_dat::Error| PipelineError::Round {
+        round_id,
+        problem: format!(
+            "model preset {:?} at {}x{}: {e}",
+            config.model_preset, config.image_height, config.image_width
+        ),
+    };
+    let model = parl_dat::Config::preset(&config.model_preset)
+        .map_err(problem)?
+        .at_resolution(config.image_height as usize, config.image_width as usize);
+    model.validate().map_err(problem)?;
+    Ok(model)
+}
+
 /// One artifact the robot uploaded.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Uploaded {
     /// Its kind (proto name).
     pub kind: String,
@@ -110,6 +228,22 @@ pub struct Uploaded {
     pub size: u64,
 }
 
+/// The PARL policy (the cloud's assisted policy fine-tuned on the robot's
+/// frames) as measured by the robot.
+#[derive(Debug, Clone, Serialize)]
+pub struct ParlScores {
+    /// Mean MSE per fine-tuning epoch.
+    pub fine_tune_losses: Vec<f32>,
+    /// The assisted policy before fine-tuning, on the held-out split.
+    pub assisted_before_fine_tune: OfflineReport,
+    /// The fine-tuned policy on the held-out split.
+    pub offline: OfflineReport,
+    /// The fine-tuned policy in closed loop (world data only).
+    pub closed_loop: Option<ClosedLoopScores>,
+    /// Its file (safetensors) on the robot.
+    pub policy_path: PathBuf,
+}
+
 /// What the robot did and measured in the round.
 #[derive(Debug, Clone, Serialize)]
 pub struct RobotOutcome {
@@ -117,36 +251,58 @@ pub struct RobotOutcome {
     pub name: String,
     /// Its id on the server.
     pub client_id: u64,
+    /// The round.
+    pub round_id: u64,
+    /// The round's stage when the robot left (proto name).
+    pub final_stage: String,
+    /// The round's model preset and resolution.
+    pub model_preset: String,
+    /// Frame height of the round.
+    pub height: u32,
+    /// Frame width of the round.
+    pub width: u32,
     /// Training frames.
     pub train_frames: usize,
     /// Held-out frames.
     pub heldout_frames: usize,
     /// Training frames per task type (the robot's situation mix).
     pub train_tasks: BTreeMap<String, usize>,
+    /// Maps predicted for frames recorded without them, if any were.
+    pub segmentation: Option<SegmentationDone>,
     /// Mean MSE per epoch of local IL.
     pub epoch_losses: Vec<f32>,
     /// Local IL on the held-out split.
     pub offline: OfflineReport,
     /// Local IL in closed loop (world data only).
     pub closed_loop: Option<ClosedLoopScores>,
-    /// Frames in the uploaded map bundle.
-    pub bundle_frames: usize,
-    /// Uploads, in order.
-    pub uploads: Vec<Uploaded>,
     /// The local policy file (safetensors) on the robot.
     pub policy_path: PathBuf,
+    /// Generator sub-rounds trained, with their losses.
+    pub generator: Vec<SubRoundDone>,
+    /// Frames in the uploaded map bundle (0 before UPLOAD_ARTIFACTS).
+    pub bundle_frames: usize,
+    /// LABEL items answered.
+    pub labels: Vec<LabelsDone>,
+    /// Labels answered in all.
+    pub labels_answered: usize,
+    /// The PARL policy, once FINE_TUNE is done.
+    pub parl: Option<ParlScores>,
+    /// Uploads, in order.
+    pub uploads: Vec<Uploaded>,
+    /// Local steps taken from the progress file instead of being redone.
+    pub resumed: Vec<String>,
     /// Seconds per stage.
     pub seconds: BTreeMap<String, f64>,
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError + '_ {
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> PipelineError + '_ {
     move |source| PipelineError::Io {
         path: path.to_owned(),
         source,
     }
 }
 
-async fn blocking<T: Send + 'static>(
+pub(crate) async fn blocking<T: Send + 'static>(
     f: impl FnOnce() -> Result<T, PipelineError> + Send + 'static,
 ) -> Result<T, PipelineError> {
     tokio::task::spawn_blocking(f)
@@ -154,198 +310,76 @@ async fn blocking<T: Send + 'static>(
         .map_err(|e| PipelineError::Worker(e.to_string()))?
 }
 
-/// Runs the robot's stages of round `cfg.round_id` on `conn` (a robot
-/// connection) with `data`; `name` labels log lines.
+/// Runs the robot's part of round `cfg.round_id` on `conn` (a robot
+/// connection) with `data`; `name` labels log lines. Returns when the round
+/// is CLOSED (or `cfg.leave_at` is reached); a FAILED round is an error with
+/// the server's reason.
 pub async fn run_robot(
     conn: &Connection,
     name: &str,
     data: RobotData,
     cfg: &PipelineConfig,
 ) -> Result<RobotOutcome, PipelineError> {
-    let mut seconds = BTreeMap::new();
     let mut robot = conn.robot();
     let me = robot.who_am_i(pb::WhoAmIRequest {}).await?.into_inner();
-    robot
-        .join_round(pb::JoinRoundRequest {
-            round_id: cfg.round_id,
-        })
-        .await?;
+    let round = join(conn, me.client_id, cfg.round_id).await?;
     tracing::info!(robot = name, round = cfg.round_id, "joined round");
-    std::fs::create_dir_all(&cfg.work_dir).map_err(io(&cfg.work_dir))?;
-
-    let data = Arc::new(data);
-    let started = Instant::now();
-    let trained = {
-        let (data, cfg, name) = (Arc::clone(&data), cfg.clone(), name.to_owned());
-        blocking(move || train_logged(&name, &data, &cfg)).await?
-    };
-    seconds.insert("train".into(), started.elapsed().as_secs_f64());
-
-    let started = Instant::now();
-    let trained = Arc::new(trained);
-    let (offline, closed_loop) = {
-        let (data, cfg, trained) = (Arc::clone(&data), cfg.clone(), Arc::clone(&trained));
-        blocking(move || evaluate(&data, &cfg, &trained)).await?
-    };
-    seconds.insert("evaluate".into(), started.elapsed().as_secs_f64());
-    tracing::info!(
-        robot = name,
-        mae = offline.overall.mae,
-        error_rate = offline.overall.error_rate,
-        closed_loop_failure = closed_loop.as_ref().map(|c| c.overall_failure_rate),
-        "evaluated local IL on held-out data"
-    );
-
-    let started = Instant::now();
-    let files = write_artifacts(&data, cfg, &trained, &offline, closed_loop.as_ref())?;
-    let mut uploads = Vec::new();
-    for (path, kind) in &files.uploads {
-        let response = upload_file(conn, path, *kind, cfg.round_id).await?;
-        let info = response.artifact.unwrap_or_default();
-        tracing::info!(
-            robot = name,
-            kind = kind.as_str_name(),
-            size = info.size,
-            "uploaded"
-        );
-        uploads.push(Uploaded {
-            kind: kind.as_str_name().to_owned(),
-            sha256: info.sha256,
-            size: info.size,
-        });
-    }
-    seconds.insert("upload".into(), started.elapsed().as_secs_f64());
-
-    Ok(RobotOutcome {
+    let round_config = round.config.unwrap_or_default();
+    let model = Arc::new(round_model(cfg.round_id, &round_config)?);
+    let dir = cfg.round_dir();
+    std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+    let mut progress = Progress::load_or_new(&dir, cfg.round_id)?;
+    let prepared = local::prepare(name, data, cfg, &model, &dir, &mut progress).await?;
+    let mut worker = work::Worker {
+        conn,
         name: name.to_owned(),
-        client_id: me.client_id,
-        train_frames: data.train.len(),
-        heldout_frames: data.heldout.len(),
-        train_tasks: task_counts(&data.train),
-        epoch_losses: trained.epoch_losses.clone(),
-        offline,
-        closed_loop,
-        bundle_frames: files.bundle_frames,
-        uploads,
-        policy_path: files.policy_path,
-        seconds,
+        cfg: cfg.clone(),
+        round: round_config.clone(),
+        model,
+        dir,
+        progress,
+        local: prepared,
+        pairs: None,
+    };
+    let final_stage = worker.run().await?;
+    Ok(worker.outcome(me.client_id, final_stage))
+}
+
+/// Joins the round, or, for a robot that already joined (a restart after the
+/// round left OPEN), just reads it.
+async fn join(
+    conn: &Connection,
+    client_id: u64,
+    round_id: u64,
+) -> Result<pb::Round, PipelineError> {
+    let mut robot = conn.robot();
+    let round = robot
+        .get_round(pb::GetRoundRequest { round_id })
+        .await?
+        .into_inner();
+    if round.participants.contains(&client_id) {
+        return Ok(round);
+    }
+    let joined = robot
+        .join_round(pb::JoinRoundRequest { round_id })
+        .await?
+        .into_inner();
+    joined.round.ok_or_else(|| PipelineError::Round {
+        round_id,
+        problem: "the server's join answer has no round".into(),
     })
 }
 
-/// Trains epoch by epoch through the checkpoint directory, so every epoch
-/// is logged and a restarted robot resumes after its last finished epoch.
-fn train_logged(
-    name: &str,
-    data: &RobotData,
-    cfg: &PipelineConfig,
-) -> Result<TrainedPolicy, PipelineError> {
-    let checkpoint = cfg.work_dir.join("local_il_checkpoint");
-    let mut on_epoch = |epoch: usize, mse: f32| {
-        tracing::info!(
-            robot = name,
-            epoch,
-            of = cfg.training.epochs,
-            mse,
-            "local IL epoch"
-        );
-    };
-    Ok(TrainedPolicy::train(
-        &data.train,
-        &cfg.policy,
-        &cfg.training,
-        &checkpoint,
-        &mut on_epoch,
-    )?)
-}
-
-fn evaluate(
-    data: &RobotData,
-    cfg: &PipelineConfig,
-    trained: &TrainedPolicy,
-) -> Result<(OfflineReport, Option<ClosedLoopScores>), PipelineError> {
-    let offline = evaluation::offline(
-        trained.net(),
-        &cfg.policy,
-        &data.heldout,
-        cfg.error_threshold,
-    )?;
-    let env = data
-        .world_environment
-        .as_deref()
-        .and_then(parl_sim::environments::by_name);
-    let closed_loop = match env {
-        Some(env) if cfg.closed_loop_episodes > 0 => Some(evaluation::closed_loop(
-            trained.net(),
-            &cfg.policy,
-            &env,
-            cfg.closed_loop_seed,
-            cfg.closed_loop_episodes,
-        )),
-        _ => None,
-    };
-    Ok((offline, closed_loop))
-}
-
-fn task_counts(samples: &[parl_sim::dataset::Sample]) -> BTreeMap<String, usize> {
-    let mut counts = BTreeMap::new();
-    for s in samples {
-        if let Some(t) = s.task {
-            *counts.entry(t.as_str().to_owned()).or_default() += 1;
-        }
-    }
-    counts
-}
-
-struct ArtifactFiles {
-    uploads: Vec<(PathBuf, ArtifactKind)>,
-    bundle_frames: usize,
-    policy_path: PathBuf,
-}
-
-/// Writes what the robot uploads into its work dir: map bundle, dataset
-/// stats, local policy, metrics. None of them holds a frame.
-fn write_artifacts(
-    data: &RobotData,
-    cfg: &PipelineConfig,
-    trained: &TrainedPolicy,
-    offline: &OfflineReport,
-    closed_loop: Option<&ClosedLoopScores>,
-) -> Result<ArtifactFiles, PipelineError> {
-    let dir = &cfg.work_dir;
-    let write = |file: &str, bytes: &[u8]| -> Result<PathBuf, PipelineError> {
-        let path = dir.join(file);
-        std::fs::write(&path, bytes).map_err(io(&path))?;
-        Ok(path)
-    };
-    let (bundle, bundle_frames) = map_bundle::build(data.train_with_maps())?;
-    let bundle_path = write("map_bundle.parlbndl", &bundle)?;
-    let stats = serde_json::json!({
-        "train_frames": data.train.len(),
-        "heldout_frames": data.heldout.len(),
-        "frames_with_maps": bundle_frames,
-        "train_tasks": task_counts(&data.train),
-        "environment": data.world_environment.clone().unwrap_or_default(),
-    });
-    let stats_path = write("dataset_stats.json", &serde_json::to_vec_pretty(&stats)?)?;
-    let policy_path = write("local_policy.safetensors", &trained.safetensors()?)?;
-    let mut metrics = serde_json::json!({
-        "policy": "local_il",
-        "epochs": cfg.training.epochs,
-        "final_train_mse": trained.epoch_losses.last().copied().unwrap_or(0.0),
-        "offline": offline,
-    });
-    if let Some(cl) = closed_loop {
-        metrics["closed_loop"] = serde_json::to_value(cl)?;
-    }
-    let metrics_path = write("metrics.json", &serde_json::to_vec_pretty(&metrics)?)?;
-    Ok(ArtifactFiles {
-        uploads: vec![
-            (bundle_path, ArtifactKind::MapBundle),
-            (stats_path, ArtifactKind::DatasetStats),
-            (policy_path.clone(), ArtifactKind::LocalPolicy),
-            (metrics_path, ArtifactKind::Metrics),
-        ],
-        bundle_frames,
-        policy_path,
-    })
+/// The local IL policy and the data as the work items use them.
+#[derive(Debug)]
+pub struct Prepared {
+    /// Training and held-out frames; every training frame has maps at the
+    /// round's resolution.
+    pub data: Arc<RobotData>,
+    /// The local IL policy.
+    pub policy: Arc<TrainedPolicy>,
+    /// Its file.
+    pub policy_path: PathBuf,
+    /// Local steps restored from the progress file.
+    pub resumed: Vec<String>,
 }

@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use candle_core::{Device, Module, Tensor};
-use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
+use parl_dat::checkpoint::{ParameterSet, assign, parameters_of, to_safetensors_bytes};
 use parl_dat::optim::AdamConfig;
 use parl_dat::policy::{PilotNet, PolicyConfig};
 use parl_dat::train::policy::PolicyTrainer;
@@ -66,6 +66,38 @@ impl TrainedPolicy {
         checkpoint: &Path,
         on_epoch: &mut dyn FnMut(usize, f32),
     ) -> Result<Self, DataError> {
+        Self::train_from(samples, config, training, None, checkpoint, on_epoch)
+    }
+
+    /// [`TrainedPolicy::train`] starting from `initial` parameters instead of
+    /// a fresh initialisation (fine-tuning the cloud's assisted policy on the
+    /// robot's own frames, design step 9). The optimiser starts fresh.
+    pub fn fine_tune<'a>(
+        samples: impl IntoIterator<Item = &'a Sample>,
+        config: &PolicyConfig,
+        training: &TrainingConfig,
+        initial: &ParameterSet,
+        checkpoint: &Path,
+        on_epoch: &mut dyn FnMut(usize, f32),
+    ) -> Result<Self, DataError> {
+        Self::train_from(
+            samples,
+            config,
+            training,
+            Some(initial),
+            checkpoint,
+            on_epoch,
+        )
+    }
+
+    fn train_from<'a>(
+        samples: impl IntoIterator<Item = &'a Sample>,
+        config: &PolicyConfig,
+        training: &TrainingConfig,
+        initial: Option<&ParameterSet>,
+        checkpoint: &Path,
+        on_epoch: &mut dyn FnMut(usize, f32),
+    ) -> Result<Self, DataError> {
         let device = Device::Cpu;
         let (frames, torques) = policy_tensors(samples, config.height, config.width, &device)?;
         let source = TensorSource::new(vec![frames, torques])?;
@@ -74,6 +106,9 @@ impl TrainedPolicy {
             ..AdamConfig::default()
         };
         let mut trainer = PolicyTrainer::new(config, adam, training.seed, &device)?;
+        if let Some(initial) = initial {
+            assign(trainer.vars(), initial, "initial policy")?;
+        }
         let mut history = Vec::new();
         for epoch in 1..=training.epochs {
             let loop_cfg = LoopConfig {
@@ -93,6 +128,22 @@ impl TrainedPolicy {
             .iter()
             .map(|h| h.get("mse").unwrap_or(f32::NAN))
             .collect();
+        Ok(Self {
+            trainer,
+            config: config.clone(),
+            epoch_losses,
+        })
+    }
+
+    /// A policy from stored parameters (no training), e.g. the local policy
+    /// reloaded from its checkpoint by a restarted robot.
+    pub fn from_parameters(
+        config: &PolicyConfig,
+        params: &ParameterSet,
+        epoch_losses: Vec<f32>,
+    ) -> Result<Self, DataError> {
+        let trainer = PolicyTrainer::new(config, AdamConfig::default(), 0, &Device::Cpu)?;
+        assign(trainer.vars(), params, "stored policy")?;
         Ok(Self {
             trainer,
             config: config.clone(),

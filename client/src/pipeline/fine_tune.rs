@@ -1,0 +1,110 @@
+//! FINE_TUNE (design, "A round", step 9): the cloud's assisted policy,
+//! fine-tuned on the robot's own training frames and evaluated as local IL
+//! was — offline per task type before and after fine-tuning, in closed loop
+//! after — then uploaded as LOCAL_POLICY with METRICS `{"policy": "parl"}`.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use parl_dat::ParameterSetKind;
+use parl_proto::v1::{self as pb, ArtifactKind};
+use serde_json::json;
+
+use super::local::evaluate;
+use super::progress::FineTuneDone;
+use super::training::{TrainedPolicy, TrainingConfig};
+use super::work::{Finish, Worker};
+use super::{PipelineError, blocking, evaluation};
+
+/// The fine-tuned policy's file in the round directory.
+pub const PARL_POLICY_FILE: &str = "parl_policy.safetensors";
+
+impl Worker<'_> {
+    /// Downloads, evaluates, fine-tunes, evaluates, uploads.
+    pub(super) async fn fine_tune(&mut self, item: &pb::WorkItem) -> Result<Finish, PipelineError> {
+        let sha = Self::first_input(item, "the ASSISTED_POLICY to fine-tune")?;
+        let default_epochs = u64::from(self.round.fine_tune_epochs.max(1));
+        let epochs = Self::u64_param(item, "epochs", default_epochs)? as usize;
+        let assisted = self
+            .download_parameters_for(item, &sha, ParameterSetKind::Policy)
+            .await?;
+        let training = TrainingConfig {
+            epochs,
+            ..self.cfg.training.clone()
+        };
+        let (data, cfg, model, name) = (
+            Arc::clone(&self.local.data),
+            self.cfg.clone(),
+            Arc::clone(&self.model),
+            self.name.clone(),
+        );
+        let checkpoint = self.dir.join(format!(
+            "fine_tune_checkpoint-{}",
+            &sha[..16.min(sha.len())]
+        ));
+        let started = Instant::now();
+        let (tuned, before, offline, closed_loop) = blocking(move || {
+            let initial = TrainedPolicy::from_parameters(&model.policy, &assisted, Vec::new())?;
+            let before = evaluation::offline(
+                initial.net(),
+                &model.policy,
+                &data.heldout,
+                cfg.error_threshold,
+            )?;
+            tracing::info!(robot = %name, mae = before.overall.mae, error_rate = before.overall.error_rate, "assisted policy before fine-tuning");
+            let mut on_epoch = |epoch: usize, mse: f32| {
+                tracing::info!(robot = %name, epoch, of = epochs, mse, "fine-tuning epoch");
+            };
+            let tuned = TrainedPolicy::fine_tune(
+                &data.train,
+                &model.policy,
+                &training,
+                &assisted,
+                &checkpoint,
+                &mut on_epoch,
+            )?;
+            let (offline, closed_loop) = evaluate(&data, &cfg, tuned.net(), &model.policy)?;
+            tracing::info!(
+                robot = %name,
+                mae = offline.overall.mae,
+                error_rate = offline.overall.error_rate,
+                closed_loop_failure = closed_loop.as_ref().map(|c| c.overall_failure_rate),
+                "evaluated the PARL policy on held-out data"
+            );
+            Ok((tuned, before, offline, closed_loop))
+        })
+        .await?;
+        self.progress
+            .add_seconds("fine_tune_and_evaluate", started.elapsed().as_secs_f64());
+        let policy_path = self.write(PARL_POLICY_FILE, &tuned.safetensors()?)?;
+        let mut metrics = json!({
+            "policy": "parl",
+            "robot": self.name,
+            "epochs": epochs,
+            "final_train_mse": tuned.epoch_losses.last().copied().unwrap_or(0.0),
+            "offline": offline,
+            "assisted_before_fine_tune": { "offline": before },
+        });
+        if let Some(cl) = &closed_loop {
+            metrics["closed_loop"] = serde_json::to_value(cl)?;
+        }
+        let metrics_path =
+            self.write("metrics_parl.json", &serde_json::to_vec_pretty(&metrics)?)?;
+        let outputs = vec![
+            self.upload(&policy_path, ArtifactKind::LocalPolicy).await?,
+            self.upload(&metrics_path, ArtifactKind::Metrics).await?,
+        ];
+        self.progress.fine_tune = Some(FineTuneDone {
+            work_id: item.id,
+            assisted_policy: sha,
+            epoch_losses: tuned.epoch_losses.clone(),
+            assisted_before_fine_tune: before,
+            offline,
+            closed_loop,
+        });
+        Ok(Finish::Complete {
+            outputs,
+            result: json!({ "epochs": epochs }),
+        })
+    }
+}

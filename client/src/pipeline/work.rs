@@ -1,0 +1,487 @@
+//! The work loop: lease what the server offers (PollWork), do it, answer
+//! (CompleteWork / SubmitLabels), or give it back with FailWork — permanent
+//! when retrying cannot help — and carry on. Stops when the round is CLOSED;
+//! a FAILED round is an error with the server's reason.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use parl_dat::ParameterSetKind;
+use parl_dat::checkpoint::{ParameterSet, validate_safetensors};
+use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
+use serde_json::json;
+use tonic::Code;
+
+use super::generator::{GeneratorTraining, PairSource, parameter_files, train_sub_round};
+use super::labelling::{label_frames, read_image_set};
+use super::progress::{HeldItem, LabelsDone, Progress, SubRoundDone};
+use super::{
+    ParlScores, PipelineConfig, PipelineError, Prepared, RobotOutcome, Uploaded, blocking, io,
+};
+use crate::connection::Connection;
+use crate::transfer::{download_to_file, upload_file};
+
+/// Longest pause between polls when no work is offered.
+const MAX_IDLE: Duration = Duration::from_secs(2);
+/// Shortest pause between polls.
+const MIN_IDLE: Duration = Duration::from_millis(20);
+
+/// What finishing an item takes after its handler ran.
+#[derive(Debug)]
+pub enum Finish {
+    /// CompleteWork with these outputs and result.
+    Complete {
+        /// Artifact ids.
+        outputs: Vec<String>,
+        /// Result object.
+        result: serde_json::Value,
+    },
+    /// The handler already answered (SubmitLabels completes the item).
+    Answered,
+}
+
+/// The stage a work kind belongs to.
+fn stage_of(kind: i32) -> Option<RoundStage> {
+    Some(match WorkKind::try_from(kind).ok()? {
+        WorkKind::TrainGenerator => RoundStage::GeneratorTraining,
+        WorkKind::UploadArtifacts => RoundStage::Uploads,
+        WorkKind::Label => RoundStage::Labelling,
+        WorkKind::FineTune => RoundStage::FineTuning,
+        WorkKind::Unspecified => return None,
+    })
+}
+
+fn kind_name(kind: i32) -> &'static str {
+    WorkKind::try_from(kind).map_or("UNKNOWN", |k| k.as_str_name())
+}
+
+/// The robot while it works through a round.
+#[derive(Debug)]
+pub struct Worker<'a> {
+    /// Its connection.
+    pub conn: &'a Connection,
+    /// Its name (log lines).
+    pub name: String,
+    /// Its settings.
+    pub cfg: PipelineConfig,
+    /// The round's config.
+    pub round: pb::RoundConfig,
+    /// The round's networks.
+    pub model: Arc<parl_dat::Config>,
+    /// The round directory.
+    pub dir: PathBuf,
+    /// What is done so far.
+    pub progress: Progress,
+    /// Local IL and the data.
+    pub local: Prepared,
+    /// Generator training pairs, built on first use.
+    pub pairs: Option<Arc<PairSource>>,
+}
+
+impl Worker<'_> {
+    /// Works until the round is CLOSED (or `leave_at` is reached with no work
+    /// offered); returns the stage it left at.
+    pub async fn run(&mut self) -> Result<RoundStage, PipelineError> {
+        let round_id = self.cfg.round_id;
+        let mut robot = self.conn.robot();
+        loop {
+            let round = robot
+                .get_round(pb::GetRoundRequest { round_id })
+                .await?
+                .into_inner();
+            let stage = RoundStage::try_from(round.stage).unwrap_or(RoundStage::Unspecified);
+            match stage {
+                RoundStage::Closed => return Ok(stage),
+                RoundStage::Failed => {
+                    return Err(PipelineError::RoundFailed {
+                        round_id,
+                        reason: round.failure_reason,
+                    });
+                }
+                _ => {}
+            }
+            let held = self
+                .progress
+                .held
+                .take()
+                .filter(|h| stage_of(h.kind) == Some(stage))
+                .map(|h| h.to_work_item(round_id));
+            let (item, retry_ms) = match held {
+                Some(item) => {
+                    tracing::info!(robot = %self.name, work = item.id, kind = kind_name(item.kind), "redoing the item held before a restart");
+                    (Some(item), 0)
+                }
+                None => {
+                    let polled = robot
+                        .poll_work(pb::PollWorkRequest { round_id })
+                        .await?
+                        .into_inner();
+                    (polled.item, polled.retry_after_ms)
+                }
+            };
+            let Some(item) = item else {
+                if self
+                    .cfg
+                    .leave_at
+                    .is_some_and(|at| stage as i32 >= at as i32)
+                {
+                    tracing::info!(robot = %self.name, stage = stage.as_str_name(), "leaving the round's work loop");
+                    return Ok(stage);
+                }
+                let idle = Duration::from_millis(u64::from(retry_ms)).clamp(MIN_IDLE, MAX_IDLE);
+                tokio::time::sleep(idle).await;
+                continue;
+            };
+            self.progress.held = Some(HeldItem::from(&item));
+            self.progress.save(&self.dir)?;
+            self.process(&item).await?;
+            self.progress.held = None;
+            self.progress.save(&self.dir)?;
+        }
+    }
+
+    /// Does one item and answers the server; an item that fails is given back
+    /// (an error only when the server cannot be told).
+    async fn process(&mut self, item: &pb::WorkItem) -> Result<(), PipelineError> {
+        let kind = kind_name(item.kind);
+        tracing::info!(robot = %self.name, work = item.id, kind, sub_round = item.sub_round, attempt = item.attempt, "work item leased");
+        let started = Instant::now();
+        let outcome = match WorkKind::try_from(item.kind) {
+            Ok(WorkKind::TrainGenerator) => self.train_generator(item).await,
+            Ok(WorkKind::UploadArtifacts) => self.upload_artifacts(item).await,
+            Ok(WorkKind::Label) => self.label(item).await,
+            Ok(WorkKind::FineTune) => self.fine_tune(item).await,
+            _ => Err(PipelineError::BadItem {
+                work_id: item.id,
+                problem: format!("unknown work kind {}", item.kind),
+            }),
+        };
+        let mut robot = self.conn.robot();
+        let answer = match outcome {
+            Ok(Finish::Complete { outputs, result }) => robot
+                .complete_work(pb::CompleteWorkRequest {
+                    work_id: item.id,
+                    outputs,
+                    result_json: result.to_string(),
+                })
+                .await
+                .map(|_| ()),
+            Ok(Finish::Answered) => Ok(()),
+            Err(error) => {
+                let permanent = error.is_permanent();
+                tracing::warn!(robot = %self.name, work = item.id, kind, permanent, %error, "work item failed; giving it back");
+                robot
+                    .fail_work(pb::FailWorkRequest {
+                        work_id: item.id,
+                        reason: format!("{}: {error}", self.name),
+                        permanent,
+                    })
+                    .await
+                    .map(|_| ())
+            }
+        };
+        match answer {
+            Ok(()) => {}
+            // The lease expired and the item went elsewhere (or was finished):
+            // nothing to answer any more.
+            Err(status) if status.code() == Code::FailedPrecondition => {
+                tracing::warn!(robot = %self.name, work = item.id, %status, "lease lost before answering");
+            }
+            Err(status) => return Err(status.into()),
+        }
+        let seconds = started.elapsed().as_secs_f64();
+        self.progress.add_seconds(
+            &kind.to_ascii_lowercase().replace("work_kind_", ""),
+            seconds,
+        );
+        tracing::info!(robot = %self.name, work = item.id, kind, seconds = format!("{seconds:.1}"), "work item finished");
+        Ok(())
+    }
+
+    /// The first input of an item, or a permanent error naming what it should be.
+    pub(super) fn first_input(item: &pb::WorkItem, what: &str) -> Result<String, PipelineError> {
+        item.inputs
+            .first()
+            .cloned()
+            .ok_or_else(|| PipelineError::BadItem {
+                work_id: item.id,
+                problem: format!("no input: the item needs {what}"),
+            })
+    }
+
+    /// A `u64` parameter of the item, or `default`.
+    pub(super) fn u64_param(
+        item: &pb::WorkItem,
+        name: &str,
+        default: u64,
+    ) -> Result<u64, PipelineError> {
+        if item.params_json.trim().is_empty() {
+            return Ok(default);
+        }
+        let params: serde_json::Value =
+            serde_json::from_str(&item.params_json).map_err(|e| PipelineError::BadItem {
+                work_id: item.id,
+                problem: format!("params_json: {e}"),
+            })?;
+        match params.get(name) {
+            None => Ok(default),
+            Some(v) => v.as_u64().ok_or_else(|| PipelineError::BadItem {
+                work_id: item.id,
+                problem: format!("params_json.{name} is {v}, need a non-negative integer"),
+            }),
+        }
+    }
+
+    /// Downloads an input artifact into the round's `downloads/`.
+    async fn download(&self, sha256: &str, ext: &str) -> Result<PathBuf, PipelineError> {
+        let dir = self.dir.join("downloads");
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        let path = dir.join(format!("{sha256}.{ext}"));
+        download_to_file(self.conn, sha256, &path).await?;
+        Ok(path)
+    }
+
+    /// A downloaded safetensors input checked against the round's shapes of
+    /// `set`; a mismatch is a permanent error naming the file.
+    pub(super) async fn download_parameters_for(
+        &self,
+        item: &pb::WorkItem,
+        sha256: &str,
+        set: ParameterSetKind,
+    ) -> Result<ParameterSet, PipelineError> {
+        let path = self.download(sha256, "safetensors").await?;
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        let specs = self.model.tensor_specs(set)?;
+        validate_safetensors(&specs, &bytes).map_err(|e| PipelineError::BadItem {
+            work_id: item.id,
+            problem: format!("input {sha256} ({}): {e}", path.display()),
+        })
+    }
+
+    /// Uploads a file for the round and records it.
+    pub(super) async fn upload(
+        &mut self,
+        path: &std::path::Path,
+        kind: ArtifactKind,
+    ) -> Result<String, PipelineError> {
+        let response = upload_file(self.conn, path, kind, self.cfg.round_id).await?;
+        let info = response.artifact.unwrap_or_default();
+        tracing::info!(robot = %self.name, kind = kind.as_str_name(), size = info.size, "uploaded");
+        self.progress.uploads.push(Uploaded {
+            kind: kind.as_str_name().to_owned(),
+            sha256: info.sha256.clone(),
+            size: info.size,
+        });
+        Ok(info.sha256)
+    }
+
+    /// Writes `bytes` into the round directory.
+    pub(super) fn write(&self, file: &str, bytes: &[u8]) -> Result<PathBuf, PipelineError> {
+        let path = self.dir.join(file);
+        std::fs::write(&path, bytes).map_err(io(&path))?;
+        Ok(path)
+    }
+
+    fn pairs(&mut self) -> Result<Arc<PairSource>, PipelineError> {
+        if let Some(p) = &self.pairs {
+            return Ok(Arc::clone(p));
+        }
+        let pairs = Arc::new(PairSource::new(
+            &self.local.data.train,
+            self.model.num_classes,
+            self.model.height,
+            self.model.width,
+        )?);
+        self.pairs = Some(Arc::clone(&pairs));
+        Ok(pairs)
+    }
+
+    /// TRAIN_GENERATOR: one federated sub-round from the shared encoder E_s.
+    async fn train_generator(&mut self, item: &pb::WorkItem) -> Result<Finish, PipelineError> {
+        let encoder_in = Self::first_input(item, "the SHARED_ENCODER E_s to start from")?;
+        let default_epochs = u64::from(self.round.generator_local_epochs.max(1));
+        let epochs = Self::u64_param(item, "local_epochs", default_epochs)? as usize;
+        let encoder = self
+            .download_parameters_for(item, &encoder_in, ParameterSetKind::Encoder)
+            .await?;
+        let s = item.sub_round;
+        let previous = self
+            .progress
+            .generator
+            .iter()
+            .map(|d| d.sub_round)
+            .filter(|&p| p < s)
+            .max();
+        let pairs = self.pairs()?;
+        let training = GeneratorTraining {
+            batch_size: self.cfg.generator_batch_size,
+            seed: self.cfg.training.seed,
+            progress: self.cfg.training.progress,
+        };
+        let (model, dir, name) = (
+            Arc::clone(&self.model),
+            self.dir.join("generator"),
+            self.name.clone(),
+        );
+        let (encoder_update, losses) = blocking(move || {
+            let mut on_epoch = |epoch: usize, l: &super::generator::SubRoundLosses| {
+                tracing::info!(robot = %name, sub_round = s, epoch, of = epochs, l1 = l.l1, d_real = l.d_real, d_fake = l.d_fake, g_gan = l.g_gan, g_fm = l.g_fm, "generator epoch");
+            };
+            let (trainer, losses) = train_sub_round(
+                &model, &pairs, &encoder, &dir, s, previous, epochs, &training, &mut on_epoch,
+            )?;
+            let [e, _, _] = parameter_files(&trainer)?;
+            Ok((e, losses))
+        })
+        .await?;
+        let path = self.write(
+            &format!("generator/encoder_update-{s}.safetensors"),
+            &encoder_update,
+        )?;
+        let sha = self.upload(&path, ArtifactKind::EncoderUpdate).await?;
+        self.progress.generator.retain(|d| d.sub_round != s);
+        self.progress.generator.push(SubRoundDone {
+            work_id: item.id,
+            sub_round: s,
+            encoder_in,
+            encoder_update: sha.clone(),
+            samples: losses.samples,
+            epochs: losses.epochs,
+            l1: losses.l1,
+            d_real: losses.d_real,
+            d_fake: losses.d_fake,
+            g_gan: losses.g_gan,
+            g_fm: losses.g_fm,
+        });
+        Ok(Finish::Complete {
+            outputs: vec![sha],
+            result: json!({
+                "samples": losses.samples,
+                "l1": losses.l1,
+                "d_real": losses.d_real,
+                "d_fake": losses.d_fake,
+            }),
+        })
+    }
+
+    /// LABEL: the local policy's torque for every frame of the image set.
+    async fn label(&mut self, item: &pb::WorkItem) -> Result<Finish, PipelineError> {
+        let set = Self::first_input(item, "the GENERATED_IMAGE_SET to label")?;
+        let path = self.download(&set, "parlbndl").await?;
+        let expected = Self::u64_param(item, "frames", 0)? as usize;
+        let policy = Arc::clone(&self.local.policy);
+        let (name, progress, work_id) = (self.name.clone(), self.cfg.training.progress, item.id);
+        let labels = blocking(move || {
+            let mut frames = read_image_set(&path)?;
+            if frames.len() < expected {
+                return Err(PipelineError::BadItem {
+                    work_id,
+                    problem: format!(
+                        "image set {} has {} frames, the task has {expected}",
+                        path.display(),
+                        frames.len()
+                    ),
+                });
+            }
+            if expected > 0 {
+                frames.truncate(expected);
+            }
+            let bar = if progress {
+                indicatif::ProgressBar::new(frames.len() as u64)
+            } else {
+                indicatif::ProgressBar::hidden()
+            };
+            let labels = label_frames(policy.net(), &policy.config, &frames, &mut |n| {
+                bar.inc(n as u64);
+            })?;
+            bar.finish_and_clear();
+            tracing::info!(robot = %name, work = work_id, frames = labels.len(), "labelled");
+            Ok(labels)
+        })
+        .await?;
+        let response = self
+            .conn
+            .robot()
+            .submit_labels(pb::SubmitLabelsRequest {
+                work_id: item.id,
+                labels: labels
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &torque)| pb::Label {
+                        frame_index: i as u32,
+                        torque,
+                    })
+                    .collect(),
+            })
+            .await;
+        let accepted = match response {
+            Ok(r) => r.into_inner().accepted,
+            Err(status) if status.code() == Code::FailedPrecondition => {
+                tracing::warn!(robot = %self.name, work = item.id, %status, "lease lost before the labels were stored");
+                return Ok(Finish::Answered);
+            }
+            Err(status) => return Err(status.into()),
+        };
+        let mean = labels.iter().sum::<f32>() / labels.len().max(1) as f32;
+        self.progress.labels.retain(|l| l.work_id != item.id);
+        self.progress.labels.push(LabelsDone {
+            work_id: item.id,
+            image_set: set,
+            frames: labels.len(),
+            mean_torque: mean,
+            accepted,
+        });
+        Ok(Finish::Answered)
+    }
+
+    /// What the robot did, for a report.
+    pub fn outcome(&self, client_id: u64, final_stage: RoundStage) -> RobotOutcome {
+        let p = &self.progress;
+        let data = &self.local.data;
+        let local = p.local_il.clone();
+        let bundle_frames = p
+            .uploads
+            .iter()
+            .any(|u| u.kind == ArtifactKind::MapBundle.as_str_name())
+            .then(|| data.train_with_maps().count())
+            .unwrap_or(0);
+        RobotOutcome {
+            name: self.name.clone(),
+            client_id,
+            round_id: self.cfg.round_id,
+            final_stage: final_stage.as_str_name().to_owned(),
+            model_preset: self.round.model_preset.clone(),
+            height: self.round.image_height,
+            width: self.round.image_width,
+            train_frames: data.train.len(),
+            heldout_frames: data.heldout.len(),
+            train_tasks: super::uploads::task_counts(&data.train),
+            segmentation: p.segmentation.clone(),
+            epoch_losses: local
+                .as_ref()
+                .map(|l| l.epoch_losses.clone())
+                .unwrap_or_default(),
+            offline: local
+                .as_ref()
+                .map(|l| l.offline.clone())
+                .unwrap_or_else(super::evaluation::empty_report),
+            closed_loop: local.and_then(|l| l.closed_loop),
+            policy_path: self.local.policy_path.clone(),
+            generator: p.generator.clone(),
+            bundle_frames,
+            labels: p.labels.clone(),
+            labels_answered: p.labels.iter().map(|l| l.frames).sum(),
+            parl: p.fine_tune.as_ref().map(|f| ParlScores {
+                fine_tune_losses: f.epoch_losses.clone(),
+                assisted_before_fine_tune: f.assisted_before_fine_tune.clone(),
+                offline: f.offline.clone(),
+                closed_loop: f.closed_loop.clone(),
+                policy_path: self.dir.join(super::fine_tune::PARL_POLICY_FILE),
+            }),
+            uploads: p.uploads.clone(),
+            resumed: self.local.resumed.clone(),
+            seconds: p.seconds.clone(),
+        }
+    }
+}
