@@ -98,9 +98,6 @@ fn pipeline_config(
         },
         closed_loop_episodes: s.closed_loop_episodes,
         closed_loop_seed: s.seed,
-        // The cloud's augmentation is not in this build: the robots leave
-        // when the round gets there instead of waiting for LABEL items.
-        leave_at: Some(RoundStage::Augmenting),
         ..PipelineConfig::new(round_id, work_dir)
     }
 }
@@ -125,29 +122,12 @@ async fn drive_round(
     alive: impl Fn() -> bool,
 ) -> Result<()> {
     server::wait_joined(operator, round_id, robots, &alive).await?;
-    let e0 = server::publish_initial_encoder(operator, out, round_id, model).await?;
-    tracing::info!(round = round_id, encoder = %e0, "all robots joined; initial shared encoder published");
+    tracing::info!(round = round_id, "all robots joined");
     server::advance(
         operator,
         round_id,
         RoundStage::GeneratorTraining,
         "all robots joined",
-    )
-    .await?;
-    server::wait_done(operator, round_id, WorkKind::TrainGenerator, &alive).await?;
-    server::advance(
-        operator,
-        round_id,
-        RoundStage::Uploads,
-        "generator sub-round 0 done (one sub-round, no FedAvg: the coordinator is not in this build)",
-    )
-    .await?;
-    server::wait_done(operator, round_id, WorkKind::UploadArtifacts, &alive).await?;
-    server::advance(
-        operator,
-        round_id,
-        RoundStage::Augmenting,
-        "every robot uploaded",
     )
     .await?;
     Ok(())
@@ -184,13 +164,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     tracing::info!("stage 2/6: starting parl-server on loopback and a round");
     let server = server::DemoServer::start(&out, &parl_dat::Config::tiny().policy).await?;
     let operator = server.operator().await?;
-    let round = server::start_round(
-        &operator,
-        ROBOT_ENVIRONMENTS.len() as u32,
-        settings.height,
-        settings.width,
-    )
-    .await?;
+    let round = server::start_round(&operator, ROBOT_ENVIRONMENTS.len() as u32, &settings).await?;
     let model = round_model(round.id, &round.config.clone().unwrap_or_default())?;
     tracing::info!(url = %server.url, db = %server.db.display(), round = round.id, "round OPEN");
 

@@ -15,6 +15,8 @@ use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
 use parl_dat::policy::{PilotNet, PolicyConfig};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind, WorkState};
 use parl_server::Config;
+
+use super::settings::DemoSettings;
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
@@ -103,24 +105,23 @@ impl DemoServer {
     }
 }
 
-/// The model preset of the demo's rounds: every network of robots and cloud
-/// is built from it (the tiny networks train on two cores at 64×128).
-pub const MODEL_PRESET: &str = "tiny";
-
 /// Starts a round that needs all `robots` to join, at the demo's resolution,
-/// with one generator sub-round.
-pub async fn start_round(
-    operator: &Connection,
-    robots: u32,
-    height: u32,
-    width: u32,
-) -> Result<pb::Round> {
+/// configured by the demo's size.
+pub async fn start_round(operator: &Connection, robots: u32, s: &DemoSettings) -> Result<pb::Round> {
+    let k = &s.round;
     let config = pb::RoundConfig {
         min_robots: robots,
-        image_height: height,
-        image_width: width,
-        model_preset: MODEL_PRESET.into(),
-        generator_sub_rounds: 1,
+        image_height: s.height,
+        image_width: s.width,
+        model_preset: k.model_preset.into(),
+        generator_sub_rounds: k.generator_sub_rounds,
+        generator_local_epochs: k.generator_local_epochs,
+        augment_maps_per_robot: k.augment_maps_per_robot,
+        instances_per_map: k.instances_per_map,
+        filter_threshold: k.filter_threshold,
+        aggregation_bound: k.aggregation_bound,
+        assisted_policy_epochs: k.assisted_policy_epochs,
+        fine_tune_epochs: k.fine_tune_epochs,
         ..Default::default()
     };
     Ok(operator

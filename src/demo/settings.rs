@@ -30,6 +30,31 @@ pub struct DemoSettings {
     pub closed_loop_episodes: usize,
     /// Master seed.
     pub seed: u64,
+    /// How the round runs (the fields the demo sets; zero = server default).
+    pub round: RoundKnobs,
+}
+
+/// The round config the demo starts its round with.
+#[derive(Debug, Clone, Serialize)]
+pub struct RoundKnobs {
+    /// Model preset of every network (robots and cloud).
+    pub model_preset: &'static str,
+    /// Federated generator sub-rounds.
+    pub generator_sub_rounds: u32,
+    /// Generator epochs per sub-round on a robot.
+    pub generator_local_epochs: u32,
+    /// Maps of each robot the cloud augments.
+    pub augment_maps_per_robot: u32,
+    /// Instances Where/What inserts per map.
+    pub instances_per_map: u32,
+    /// D_j score a painted image needs to be kept.
+    pub filter_threshold: f32,
+    /// Labeller disagreement bound (torque units).
+    pub aggregation_bound: f32,
+    /// Cloud epochs of the assisted policy.
+    pub assisted_policy_epochs: u32,
+    /// Robot epochs of fine-tuning the assisted policy.
+    pub fine_tune_epochs: u32,
 }
 
 impl DemoSettings {
@@ -46,6 +71,19 @@ impl DemoSettings {
             learning_rate: 1e-3,
             closed_loop_episodes: 1,
             seed,
+            // Untrained policies disagree widely: a loose bound keeps labels,
+            // and the barely trained discriminators score everything low.
+            round: RoundKnobs {
+                model_preset: "tiny",
+                generator_sub_rounds: 2,
+                generator_local_epochs: 1,
+                augment_maps_per_robot: 8,
+                instances_per_map: 2,
+                filter_threshold: 0.01,
+                aggregation_bound: 0.5,
+                assisted_policy_epochs: 1,
+                fine_tune_epochs: 1,
+            },
         }
     }
 
@@ -62,6 +100,17 @@ impl DemoSettings {
             learning_rate: 1e-3,
             closed_loop_episodes: 2,
             seed,
+            round: RoundKnobs {
+                model_preset: "tiny",
+                generator_sub_rounds: 2,
+                generator_local_epochs: 1,
+                augment_maps_per_robot: 48,
+                instances_per_map: 2,
+                filter_threshold: 0.05,
+                aggregation_bound: 0.15,
+                assisted_policy_epochs: 3,
+                fine_tune_epochs: 3,
+            },
         }
     }
 
@@ -80,6 +129,17 @@ impl DemoSettings {
             learning_rate: 1e-3,
             closed_loop_episodes: 5,
             seed,
+            round: RoundKnobs {
+                model_preset: "tiny",
+                generator_sub_rounds: 3,
+                generator_local_epochs: 1,
+                augment_maps_per_robot: 200,
+                instances_per_map: 2,
+                filter_threshold: 0.05,
+                aggregation_bound: 0.1,
+                assisted_policy_epochs: 5,
+                fine_tune_epochs: 5,
+            },
         }
     }
 
