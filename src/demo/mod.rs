@@ -11,6 +11,7 @@
 
 pub mod baselines;
 pub mod charts;
+pub mod grid;
 pub mod privacy;
 pub mod report;
 pub mod server;
@@ -109,6 +110,21 @@ fn phase(seconds: &mut Vec<(String, f64)>, name: &str, started: Instant) {
     seconds.push((name.to_owned(), s));
 }
 
+/// Pixel identities of every robot's frames (training and held-out), for the
+/// privacy audit.
+fn robot_frame_digests(
+    robots: &[(worlds::RobotWorld, RobotOutcome)],
+) -> Result<std::collections::HashSet<[u8; 32]>> {
+    let mut digests = std::collections::HashSet::new();
+    for (world, _) in robots {
+        let data = RobotData::load(&world.data_dir)?;
+        digests.extend(privacy::frame_digests(
+            data.train.iter().chain(&data.heldout).map(|s| &s.rgb),
+        ));
+    }
+    Ok(digests)
+}
+
 /// Runs the demo and writes the report.
 pub async fn run(args: DemoArgs) -> Result<()> {
     let wall = Instant::now();
@@ -201,7 +217,8 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         .collect();
 
     tracing::info!("stage 4/6: privacy audit of the stored artifacts");
-    let privacy = privacy::audit(&operator, round.id).await?;
+    let frames = robot_frame_digests(&robots)?;
+    let privacy = privacy::audit(&operator, round.id, &frames).await?;
 
     tracing::info!("stage 5/6: baselines (centralised IL on pooled frames, cross-environment)");
     let started = Instant::now();
