@@ -13,6 +13,7 @@
 
 pub mod baselines;
 pub mod charts;
+pub mod grid;
 pub mod privacy;
 pub mod report;
 pub mod server;
@@ -26,7 +27,7 @@ use anyhow::{Context, Result};
 use parl_client::pipeline::data::RobotData;
 use parl_client::pipeline::training::TrainingConfig;
 use parl_client::pipeline::{PipelineConfig, RobotOutcome, round_model, run_robot};
-use parl_proto::v1::{RoundStage, WorkKind};
+use parl_proto::v1::RoundStage;
 
 use settings::{DemoSettings, ROBOT_ENVIRONMENTS};
 
@@ -108,16 +109,12 @@ fn phase(seconds: &mut Vec<(String, f64)>, name: &str, started: Instant) {
     seconds.push((name.to_owned(), s));
 }
 
-/// The operator's part while the robots work: wait for every robot to join,
-/// then, standing in for the cloud coordinator this build lacks, publish
-/// the seeded initial encoder, open generator training (one sub-round),
-/// move to UPLOADS when every TRAIN_GENERATOR item is done and to
-/// AUGMENTING when every UPLOAD_ARTIFACTS item is (the robots leave there).
+/// The operator's part: wait for every robot to join, then open generator
+/// training. From there the server's coordinator runs the round; the robots
+/// return when it is CLOSED (or FAILED).
 async fn drive_round(
     operator: &parl_client::Connection,
-    out: &std::path::Path,
     round_id: u64,
-    model: &parl_dat::Config,
     robots: usize,
     alive: impl Fn() -> bool,
 ) -> Result<()> {
@@ -131,6 +128,21 @@ async fn drive_round(
     )
     .await?;
     Ok(())
+}
+
+/// Pixel identities of every robot's frames (training and held-out), for the
+/// privacy audit.
+fn robot_frame_digests(
+    robots: &[(worlds::RobotWorld, RobotOutcome)],
+) -> Result<std::collections::HashSet<[u8; 32]>> {
+    let mut digests = std::collections::HashSet::new();
+    for (world, _) in robots {
+        let data = RobotData::load(&world.data_dir)?;
+        digests.extend(privacy::frame_digests(
+            data.train.iter().chain(&data.heldout).map(|s| &s.rgb),
+        ));
+    }
+    Ok(digests)
 }
 
 /// Runs the demo and writes the report.
@@ -189,7 +201,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         }));
     }
     let alive = || tasks.iter().all(|t| !t.is_finished());
-    let driven = drive_round(&operator, &out, round.id, &model, tasks.len(), alive).await;
+    let driven = drive_round(&operator, round.id, tasks.len(), alive).await;
     if let Err(e) = &driven {
         // Robots wait for work until the round ends: end it, so they stop.
         let reason = format!("demo operator: {e:#}");
@@ -232,7 +244,8 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         .collect();
 
     tracing::info!("stage 4/6: privacy audit of the stored artifacts");
-    let privacy = privacy::audit(&operator, round.id).await?;
+    let frames = robot_frame_digests(&robots)?;
+    let privacy = privacy::audit(&operator, round.id, &frames).await?;
 
     tracing::info!("stage 5/6: baselines (centralised IL on pooled frames, cross-environment)");
     let started = Instant::now();

@@ -10,10 +10,8 @@ use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use parl_client::Connection;
-use parl_client::transfer::admin_upload_file;
-use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
 use parl_dat::policy::{PilotNet, PolicyConfig};
-use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind, WorkState};
+use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 use parl_server::Config;
 
 use super::settings::DemoSettings;
@@ -107,7 +105,11 @@ impl DemoServer {
 
 /// Starts a round that needs all `robots` to join, at the demo's resolution,
 /// configured by the demo's size.
-pub async fn start_round(operator: &Connection, robots: u32, s: &DemoSettings) -> Result<pb::Round> {
+pub async fn start_round(
+    operator: &Connection,
+    robots: u32,
+    s: &DemoSettings,
+) -> Result<pb::Round> {
     let k = &s.round;
     let config = pb::RoundConfig {
         min_robots: robots,
@@ -182,57 +184,6 @@ pub async fn wait_joined(
         }
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
-}
-
-/// Waits until every item of `kind` is DONE; a FAILED one, or a robot task
-/// that ended, is an error.
-pub async fn wait_done(
-    operator: &Connection,
-    round_id: u64,
-    kind: WorkKind,
-    alive: impl Fn() -> bool,
-) -> Result<()> {
-    loop {
-        let ok = alive();
-        let items: Vec<_> = work_items(operator, round_id)
-            .await?
-            .into_iter()
-            .filter(|w| w.kind == kind as i32)
-            .collect();
-        if let Some(failed) = items.iter().find(|w| w.state == WorkState::Failed as i32) {
-            bail!(
-                "{} item {} of round {round_id} failed (see the robot's log)",
-                kind.as_str_name(),
-                failed.id
-            );
-        }
-        if !items.is_empty() && items.iter().all(|w| w.state == WorkState::Done as i32) {
-            return Ok(());
-        }
-        if !ok {
-            bail!(
-                "a robot stopped before its {} items were done",
-                kind.as_str_name()
-            );
-        }
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-}
-
-/// Publishes the round's initial shared encoder E_0, seeded by the round id
-/// (what the cloud coordinator does on entering GENERATOR_TRAINING).
-pub async fn publish_initial_encoder(
-    operator: &Connection,
-    dir: &Path,
-    round_id: u64,
-    model: &parl_dat::Config,
-) -> Result<String> {
-    let trainer = parl_client::pipeline::generator::new_trainer(model, round_id)?;
-    let bytes = to_safetensors_bytes(&parameters_of(trainer.encoder_vars())?)?;
-    let path = dir.join("initial_encoder.safetensors");
-    std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
-    let info = admin_upload_file(operator, &path, ArtifactKind::SharedEncoder, round_id).await?;
-    Ok(info.sha256)
 }
 
 /// The round's work items (to report what is queued).
