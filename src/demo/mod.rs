@@ -13,6 +13,7 @@
 
 pub mod baselines;
 pub mod charts;
+pub mod cloud;
 pub mod grid;
 pub mod privacy;
 pub mod report;
@@ -69,6 +70,8 @@ pub struct DemoRun {
     pub cross: baselines::CrossEnvironment,
     /// The privacy audit.
     pub privacy: privacy::PrivacyAudit,
+    /// What the cloud did, from its stored artifacts.
+    pub cloud: cloud::CloudOutcome,
     /// Seconds per phase.
     pub seconds: Vec<(String, f64)>,
 }
@@ -246,6 +249,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     tracing::info!("stage 4/6: privacy audit of the stored artifacts");
     let frames = robot_frame_digests(&robots)?;
     let privacy = privacy::audit(&operator, round.id, &frames).await?;
+    let cloud = cloud::read(&operator, round.id, &robots).await?;
 
     tracing::info!("stage 5/6: baselines (centralised IL on pooled frames, cross-environment)");
     let started = Instant::now();
@@ -286,6 +290,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         centralised,
         cross,
         privacy,
+        cloud,
         seconds,
     };
     report::write(&out, &run)?;

@@ -67,7 +67,7 @@ pub fn frame_digests<'a>(
         .collect()
 }
 
-async fn download(operator: &Connection, sha256: &str) -> Result<Vec<u8>> {
+pub async fn download(operator: &Connection, sha256: &str) -> Result<Vec<u8>> {
     let mut stream = operator
         .operator()
         .download_artifact(pb::DownloadRequest {

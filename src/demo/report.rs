@@ -5,49 +5,26 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use parl_client::pipeline::RobotOutcome;
 use parl_client::pipeline::evaluation::{ClosedLoopScores, OfflineReport};
 use parl_sim::world::Task;
 
 use super::DemoRun;
 use super::charts;
+use super::grid;
 use super::settings::ROBOT_ENVIRONMENTS;
 
-/// PARL's steps (design, "A round") and whether this slice runs them.
-const STAGES: [(&str, bool); 10] = [
-    (
-        "Robot: load data, hold out a balanced evaluation set, train local IL, evaluate (offline per task type, closed loop)",
-        true,
-    ),
-    (
-        "Robot: semantic + instance maps for every training frame (segmenter for frames recorded without)",
-        true,
-    ),
-    (
-        "Round: OPEN → GENERATOR_TRAINING once min_robots joined (TRAIN_GENERATOR items queued)",
-        true,
-    ),
-    (
-        "Generator training on robots (E ∘ H_i from the shared E_0, ENCODER_UPDATE uploaded; one sub-round)",
-        true,
-    ),
-    ("FedAvg of E in the cloud over several sub-rounds", false),
-    (
-        "Robot uploads: style head, discriminator, map bundle, dataset stats, local policy, metrics (never frames)",
-        true,
-    ),
-    (
-        "Cloud augmentation: Where/What insertion, painting in every style, discriminator filter",
-        false,
-    ),
-    (
-        "Labelling farm: robots label generated images, robust aggregation",
-        false,
-    ),
-    ("Cloud trains the assisted policy", false),
-    (
-        "Robots fine-tune the assisted policy and evaluate it",
-        false,
-    ),
+/// PARL's steps (design, "A round"), as the demo's round runs them.
+const STAGES: [&str; 9] = [
+    "Robots: load data (segmenting frames without maps), hold out a balanced evaluation set of their environment, train local IL, evaluate it offline per task type and in closed loop",
+    "Operator: OPEN → GENERATOR_TRAINING once every robot joined; the cloud publishes the seeded initial encoder E_0",
+    "Federated generator training: each robot trains E ∘ H_i against its multi-scale discriminators and uploads its E; the cloud averages E (FedAvg by sample count) every sub-round",
+    "Robots upload style head, discriminator, semantic + instance map bundle, dataset stats, local policy and metrics — never frames",
+    "Cloud: Where/What trained on the pooled maps inserts new instances; every augmented map is painted in every robot's style and scored by that robot's discriminator",
+    "Labelling farm: each robot labels the maps painted in its own style with its local policy; labels are aggregated robustly per map (median, inliers within the bound, strict majority)",
+    "Cloud trains the assisted policy on the labelled painted images that passed the filter and publishes it",
+    "Robots fine-tune the assisted policy on their own frames and evaluate it (offline per task type, closed loop)",
+    "Round CLOSED; every intermediate set is a stored artifact of the round",
 ];
 
 fn pct(v: f32) -> String {
@@ -68,54 +45,163 @@ fn closed_cell(cl: Option<&ClosedLoopScores>, task: &str) -> String {
         .map_or("–".into(), |v| pct(*v))
 }
 
-/// The per robot × task type table: local IL vs centralised IL.
+/// A policy's scores on one robot's held-out set.
+struct PolicyScores<'a> {
+    offline: &'a OfflineReport,
+    closed_loop: Option<&'a ClosedLoopScores>,
+}
+
+impl PolicyScores<'_> {
+    /// (error %, MAE, closed-loop failure %) for a task type or "all".
+    fn cells(&self, task: &str) -> (String, String, String) {
+        if task == "all" {
+            let o = &self.offline.overall;
+            return (
+                pct(o.error_rate),
+                format!("{:.4}", o.mae),
+                self.closed_loop
+                    .map_or("–".into(), |c| pct(c.overall_failure_rate)),
+            );
+        }
+        let (e, m) = task_cell(self.offline, task);
+        (e, m, closed_cell(self.closed_loop, task))
+    }
+}
+
+fn local_scores(o: &RobotOutcome) -> PolicyScores<'_> {
+    PolicyScores {
+        offline: &o.offline,
+        closed_loop: o.closed_loop.as_ref(),
+    }
+}
+
+fn parl_scores(o: &RobotOutcome) -> Option<PolicyScores<'_>> {
+    o.parl.as_ref().map(|p| PolicyScores {
+        offline: &p.offline,
+        closed_loop: p.closed_loop.as_ref(),
+    })
+}
+
+/// Table IV: per robot × task type, local IL vs PARL (the fine-tuned
+/// assisted policy).
 fn results_table(run: &DemoRun) -> String {
     let mut t = String::new();
-    t.push_str("| robot | task | local IL error % | local IL MAE | local IL closed-loop failure % | centralised IL error % | centralised IL MAE | centralised IL closed-loop failure % |\n");
+    t.push_str("| robot | task | local IL error % | PARL error % | local IL MAE | PARL MAE | local IL closed-loop failure % | PARL closed-loop failure % |\n");
     t.push_str("|---|---|---:|---:|---:|---:|---:|---:|\n");
     for (world, outcome) in &run.robots {
-        let central = run
-            .centralised
-            .scores
-            .iter()
-            .find(|c| c.robot == world.name);
+        let local = local_scores(outcome);
+        let parl = parl_scores(outcome);
         for task in Task::ALL.iter().map(|t| t.as_str()).chain(["all"]) {
-            let (le, lm, lc) = if task == "all" {
-                let o = &outcome.offline.overall;
-                (
-                    pct(o.error_rate),
-                    format!("{:.4}", o.mae),
-                    outcome
-                        .closed_loop
-                        .as_ref()
-                        .map_or("–".into(), |c| pct(c.overall_failure_rate)),
-                )
-            } else {
-                let (e, m) = task_cell(&outcome.offline, task);
-                (e, m, closed_cell(outcome.closed_loop.as_ref(), task))
-            };
-            let (ce, cm, cc) = match central {
-                Some(c) if task == "all" => (
-                    pct(c.offline.overall.error_rate),
-                    format!("{:.4}", c.offline.overall.mae),
-                    c.closed_loop
-                        .as_ref()
-                        .map_or("–".into(), |c| pct(c.overall_failure_rate)),
-                ),
-                Some(c) => {
-                    let (e, m) = task_cell(&c.offline, task);
-                    (e, m, closed_cell(c.closed_loop.as_ref(), task))
-                }
-                None => ("–".into(), "–".into(), "–".into()),
-            };
+            let (le, lm, lc) = local.cells(task);
+            let (pe, pm, pc) = parl
+                .as_ref()
+                .map_or(("–".into(), "–".into(), "–".into()), |p| p.cells(task));
             let _ = writeln!(
                 t,
-                "| {} | {task} | {le} | {lm} | {lc} | {ce} | {cm} | {cc} |",
+                "| {} | {task} | {le} | {pe} | {lm} | {pm} | {lc} | {pc} |",
                 world.name
             );
         }
     }
     t
+}
+
+/// Table V: overall torque MAE on each robot's held-out set, every policy.
+fn overall_table(run: &DemoRun) -> String {
+    let mut t = String::from("| robot | local IL | assisted (before fine-tuning) | PARL (fine-tuned) | centralised IL | PARL beats local IL |\n|---|---:|---:|---:|---:|---|\n");
+    let mut sums = [0f32; 4];
+    for (world, o) in &run.robots {
+        let central = run
+            .centralised
+            .scores
+            .iter()
+            .find(|c| c.robot == world.name)
+            .map(|c| c.offline.overall.mae);
+        let assisted = o.parl.as_ref().map(|p| p.assisted_before_fine_tune.overall.mae);
+        let parl = o.parl.as_ref().map(|p| p.offline.overall.mae);
+        let local = o.offline.overall.mae;
+        for (sum, v) in sums.iter_mut().zip([Some(local), assisted, parl, central]) {
+            *sum += v.unwrap_or(f32::NAN);
+        }
+        let cell = |v: Option<f32>| v.map_or("–".into(), |v| format!("{v:.4}"));
+        let _ = writeln!(
+            t,
+            "| {} | {local:.4} | {} | {} | {} | {} |",
+            world.name,
+            cell(assisted),
+            cell(parl),
+            cell(central),
+            match parl {
+                Some(p) if p < local => "yes",
+                Some(_) => "**no**",
+                None => "–",
+            }
+        );
+    }
+    let n = run.robots.len().max(1) as f32;
+    let _ = writeln!(
+        t,
+        "| mean | {:.4} | {:.4} | {:.4} | {:.4} | |",
+        sums[0] / n,
+        sums[1] / n,
+        sums[2] / n,
+        sums[3] / n
+    );
+    t
+}
+
+/// The cloud's side in numbers: augmentation, filter, labelling farm.
+fn cloud_section(run: &DemoRun) -> String {
+    let c = &run.cloud;
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "Semantic augmentation: {} maps taken from the robots' bundles, {} new instances inserted by Where/What ({} maps received at least one).\n",
+        c.maps.len(),
+        c.inserted_instances,
+        c.maps_with_insertions
+    );
+    let _ = writeln!(
+        md,
+        "Style augmentation and quality filter (threshold {:.2} on D_j's mean patch score):\n\n| style (robot) | painted | passed | pass rate | mean score |\n|---|---:|---:|---:|---:|",
+        c.quality.threshold
+    );
+    for style in &c.quality.styles {
+        let name = robot_name(run, style.style_robot);
+        let passed = style.passed.iter().filter(|&&p| p).count();
+        let mean = style.scores.iter().sum::<f32>() / style.scores.len().max(1) as f32;
+        let _ = writeln!(
+            md,
+            "| {name} | {} | {passed} | {} % | {mean:.3} |",
+            style.scores.len(),
+            pct(style.pass_rate)
+        );
+    }
+    let f = &c.farm;
+    let _ = writeln!(
+        md,
+        "\nLabelling farm (bound {:.2}, at least {} inlier votes): {} maps, {} kept a label, mean {:.2} votes per kept map, mean inlier spread {:.3}.\n",
+        c.labels.bound, c.labels.min_labellers, f.maps, f.kept, f.mean_votes, f.mean_inlier_spread
+    );
+    if !f.dropped.is_empty() {
+        md.push_str("| dropped because | maps |\n|---|---:|\n");
+        for (why, n) in &f.dropped {
+            let _ = writeln!(md, "| {why} | {n} |");
+        }
+        md.push('\n');
+    }
+    md.push_str("| labeller | answers |\n|---|---:|\n");
+    for (robot, n) in &f.answers_per_robot {
+        let _ = writeln!(md, "| {} | {n} |", robot_name(run, *robot));
+    }
+    md
+}
+
+fn robot_name(run: &DemoRun, client_id: i64) -> String {
+    run.robots
+        .iter()
+        .find(|(_, o)| o.client_id as i64 == client_id)
+        .map_or_else(|| format!("robot {client_id}"), |(w, _)| w.name.clone())
 }
 
 fn cross_table(run: &DemoRun) -> String {
@@ -140,16 +226,21 @@ fn cross_table(run: &DemoRun) -> String {
 /// The tables printed to stdout at the end of a run.
 pub fn summary(run: &DemoRun) -> String {
     format!(
-        "\nPARL demo ({} preset, seed {}), round {}: {}\n\nHeld-out results (error % = share of frames with |torque error| > 0.1):\n\n{}\nCross-environment MAE (error %):\n\n{}\nPrivacy audit: {} stored artifacts, {} map bundles, {} PNG members, all grey maps, no frames.\nWall time: {:.1} s\n",
+        "\nPARL demo ({} preset, seed {}), round {}: {}\n\nOverall torque MAE on each robot's held-out set:\n\n{}\nPer task type (error % = share of frames with |torque error| > 0.1):\n\n{}\nCross-environment MAE of the local policies (error %):\n\n{}\nLabelling farm: {} of {} augmented maps kept a label. Privacy audit: {} stored artifacts, {} robot map bundles ({} grey PNG members), {} cloud-painted images compared with {} robot frames: no frame stored.\nWall time: {:.1} s\n",
         run.settings.preset,
         run.settings.seed,
         run.round_id,
         run.stages.join(" → "),
+        overall_table(run),
         results_table(run),
         cross_table(run),
+        run.cloud.farm.kept,
+        run.cloud.farm.maps,
         run.privacy.artifacts,
         run.privacy.bundles,
         run.privacy.members,
+        run.privacy.generated_images,
+        run.privacy.frames_compared,
         run.seconds
             .iter()
             .find(|(n, _)| n == "total")
@@ -208,29 +299,32 @@ fn markdown(run: &DemoRun) -> String {
         run.round_id,
         run.stages.join(" → ")
     );
-    for (stage, done) in STAGES {
-        let _ = writeln!(
-            md,
-            "- [{}] {stage}{}",
-            if done { "x" } else { " " },
-            if done {
-                ""
-            } else {
-                " — **not implemented yet**"
-            }
-        );
+    for stage in STAGES {
+        let _ = writeln!(md, "- {stage}");
     }
+    let k = &s.round;
     let _ = writeln!(
         md,
-        "\nWork items queued at the end (waiting for the next slice):\n"
+        "\nRound config: model preset `{}`, {} generator sub-rounds × {} local epochs, {} maps per robot augmented with {} instances each, filter threshold {}, aggregation bound {}, assisted policy {} epochs, fine-tuning {} epochs.\n",
+        k.model_preset,
+        k.generator_sub_rounds,
+        k.generator_local_epochs,
+        k.augment_maps_per_robot,
+        k.instances_per_map,
+        k.filter_threshold,
+        k.aggregation_bound,
+        k.assisted_policy_epochs,
+        k.fine_tune_epochs
     );
-    for (kind, state) in &run.pending_work {
-        let _ = writeln!(md, "- {kind}: {state}");
+    let _ = writeln!(md, "Work items of the round:\n\n| kind | state | items |\n|---|---|---:|");
+    let mut counts = std::collections::BTreeMap::new();
+    for item in &run.pending_work {
+        *counts.entry(item).or_insert(0) += 1;
     }
-    let _ = writeln!(
-        md,
-        "\nNo assisted-policy numbers exist yet, so none are reported.\n"
-    );
+    for ((kind, state), n) in counts {
+        let _ = writeln!(md, "| {kind} | {state} | {n} |");
+    }
+    md.push('\n');
     let _ = writeln!(
         md,
         "## Robots' data\n\n| robot | training frames | turn | obstacle | straight | held-out frames | bundle frames | uploads |\n|---|---:|---:|---:|---:|---:|---:|---|"
@@ -263,10 +357,18 @@ fn markdown(run: &DemoRun) -> String {
     }
     let _ = writeln!(
         md,
-        "\n## Results on each robot's held-out set\n\nLocal IL: the robot's own PilotNet. Centralised IL: one PilotNet trained on all {} raw frames pooled (privacy-violating upper reference, computed in the demo process, not by PARL). Error % = share of held-out frames with |torque error| > 0.1; closed-loop failure % = lane departures, collisions and timeouts in forced scenarios of the robot's environment.\n",
+        "\n## Results on each robot's held-out set\n\nLocal IL: the robot's own PilotNet. PARL: the assisted policy the cloud trained on the labelled augmented set, fine-tuned by the robot on its own frames. Centralised IL: one PilotNet trained on all {} raw frames pooled (the privacy-violating upper reference, computed in the demo process, not by PARL). Error % = share of held-out frames with |torque error| > 0.1; closed-loop failure % = lane departures, collisions and timeouts in forced scenarios of the robot's environment.\n\n### Overall torque MAE (the paper's Table V)\n",
         run.centralised.train_frames
     );
+    md.push_str(&overall_table(run));
+    md.push_str("\n### Per task type (the paper's Table IV)\n\n");
     md.push_str(&results_table(run));
+    let _ = writeln!(
+        md,
+        "\n## The cloud's work\n\n{}\n## Augmentation grid (the paper's Fig. 5)\n\nOne row per source robot: its camera frame (never uploaded; shown from the robot's disk) → its semantic map → the map with instances inserted by Where/What → the augmented map painted in each robot's style ({}).\n\n![augmentation grid](augmentation.png)\n",
+        cloud_section(run),
+        run.robots.iter().map(|(w, _)| w.name.as_str()).collect::<Vec<_>>().join(", ")
+    );
     let _ = writeln!(
         md,
         "\n![MAE](mae.png)\n\n## Cross-environment matrix\n\nEach robot's local policy on every environment's held-out set: MAE (error %). The diagonal is the robot's own environment.\n"
@@ -279,8 +381,14 @@ fn markdown(run: &DemoRun) -> String {
     );
     let _ = writeln!(
         md,
-        "## Privacy audit\n\nAfter the round, every artifact stored for round {} was listed and read back through the Admin service: {} artifacts, all of frame-free kinds (network weights, map bundles, statistics, metrics); {} map bundles with {} PNG members, all grey `semantic` / `instance` layers (no `image` layer, no RGB PNG).\n",
-        run.round_id, run.privacy.artifacts, run.privacy.bundles, run.privacy.members
+        "## Privacy audit\n\nAfter the round, every artifact stored for round {} was listed and read back through the Admin service: {} artifacts, {} of them uploaded by robots, all of frame-free kinds (network weights, map bundles, statistics, metrics); {} robot map bundles with {} PNG members, all grey `semantic` / `instance` layers. The {} images the cloud painted were compared pixel for pixel with all {} robot frames (training and held-out): none is a copy.\n",
+        run.round_id,
+        run.privacy.artifacts,
+        run.privacy.robot_artifacts,
+        run.privacy.bundles,
+        run.privacy.members,
+        run.privacy.generated_images,
+        run.privacy.frames_compared
     );
     let _ = writeln!(md, "## Wall time\n\n| phase | seconds |\n|---|---:|");
     for (k, v) in &run.seconds {
@@ -314,6 +422,14 @@ pub fn write(out: &Path, run: &DemoRun) -> Result<()> {
         "centralised IL".into(),
         run.centralised.epoch_losses.clone(),
     ));
+    for (w, o) in &run.robots {
+        if let Some(p) = &o.parl {
+            runs.push((
+                format!("PARL fine-tuning {}", w.environment),
+                p.fine_tune_losses.clone(),
+            ));
+        }
+    }
     charts::loss_curves(&out.join("loss_curves.png"), &runs)?;
     let groups: Vec<String> = run.robots.iter().map(|(w, _)| w.name.clone()).collect();
     let mut series = Vec::new();
@@ -331,6 +447,13 @@ pub fn write(out: &Path, run: &DemoRun) -> Result<()> {
         run.robots
             .iter()
             .map(|(_, o)| o.offline.overall.mae)
+            .collect(),
+    ));
+    series.push((
+        "PARL, all".into(),
+        run.robots
+            .iter()
+            .map(|(_, o)| o.parl.as_ref().map_or(0.0, |p| p.offline.overall.mae))
             .collect(),
     ));
     series.push((
@@ -360,6 +483,11 @@ pub fn write(out: &Path, run: &DemoRun) -> Result<()> {
     let grid = parl_sim::preview::preview_grid(&envs, run.settings.seed, 64, 128);
     grid.save(out.join("environments.png"))
         .context("writing environments.png")?;
+    if !run.cloud.grid.is_empty() {
+        grid::augmentation_grid(&run.cloud.grid)?
+            .save(out.join("augmentation.png"))
+            .context("writing augmentation.png")?;
+    }
     let path = out.join("report.md");
     std::fs::write(&path, markdown(run)).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
