@@ -67,7 +67,11 @@ pub struct CloudOutcome {
     pub grid: Vec<GridRow>,
 }
 
-async fn only_artifact(operator: &Connection, round_id: u64, kind: ArtifactKind) -> Result<Vec<u8>> {
+async fn only_artifact(
+    operator: &Connection,
+    round_id: u64,
+    kind: ArtifactKind,
+) -> Result<Vec<u8>> {
     let listed = operator
         .operator()
         .list_artifacts(pb::ListArtifactsRequest {
@@ -149,7 +153,12 @@ fn farm_summary(labels: &LabelSet) -> FarmSummary {
         }
         if map.kept {
             votes += map.votes.len();
-            let inliers: Vec<f32> = map.votes.iter().filter(|v| v.inlier).map(|v| v.torque).collect();
+            let inliers: Vec<f32> = map
+                .votes
+                .iter()
+                .filter(|v| v.inlier)
+                .map(|v| v.torque)
+                .collect();
             let (lo, hi) = inliers
                 .iter()
                 .fold((f32::MAX, f32::MIN), |(lo, hi), &t| (lo.min(t), hi.max(t)));
@@ -157,7 +166,10 @@ fn farm_summary(labels: &LabelSet) -> FarmSummary {
                 spread += hi - lo;
             }
         } else {
-            let why = map.reason.as_deref().map_or("no reason given".into(), reason_kind);
+            let why = map
+                .reason
+                .as_deref()
+                .map_or("no reason given".into(), reason_kind);
             *dropped.entry(why).or_default() += 1;
         }
     }
@@ -179,7 +191,8 @@ pub async fn read(
     round_id: u64,
     robots: &[(RobotWorld, RobotOutcome)],
 ) -> Result<CloudOutcome> {
-    let maps = decode_maps(&only_artifact(operator, round_id, ArtifactKind::AugmentedMapSet).await?)?;
+    let maps =
+        decode_maps(&only_artifact(operator, round_id, ArtifactKind::AugmentedMapSet).await?)?;
     let quality: QualityScores = serde_json::from_slice(
         &only_artifact(operator, round_id, ArtifactKind::QualityScores).await?,
     )
@@ -202,7 +215,12 @@ pub async fn read(
         let Some(source) = sources.get(&map.name) else {
             continue;
         };
-        let before = instance_ids(source.instance.iter().flat_map(|i| i.pixels().map(|p| u32::from(p.0[0]))));
+        let before = instance_ids(
+            source
+                .instance
+                .iter()
+                .flat_map(|i| i.pixels().map(|p| u32::from(p.0[0]))),
+        );
         let after = instance_ids(map.instance.iter().map(|&i| u32::from(i)));
         let new = after.difference(&before).count();
         inserted += new;

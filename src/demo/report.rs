@@ -95,7 +95,9 @@ fn results_table(run: &DemoRun) -> String {
             let (le, lm, lc) = local.cells(task);
             let (pe, pm, pc) = parl
                 .as_ref()
-                .map_or(("–".into(), "–".into(), "–".into()), |p| p.cells(task));
+                .map_or(("–".into(), "–".into(), "–".into()), |p| {
+                    p.cells(task)
+                });
             let _ = writeln!(
                 t,
                 "| {} | {task} | {le} | {pe} | {lm} | {pm} | {lc} | {pc} |",
@@ -108,7 +110,9 @@ fn results_table(run: &DemoRun) -> String {
 
 /// Table V: overall torque MAE on each robot's held-out set, every policy.
 fn overall_table(run: &DemoRun) -> String {
-    let mut t = String::from("| robot | local IL | assisted (before fine-tuning) | PARL (fine-tuned) | centralised IL | PARL beats local IL |\n|---|---:|---:|---:|---:|---|\n");
+    let mut t = String::from(
+        "| robot | local IL | assisted (before fine-tuning) | PARL (fine-tuned) | centralised IL | PARL beats local IL |\n|---|---:|---:|---:|---:|---|\n",
+    );
     let mut sums = [0f32; 4];
     for (world, o) in &run.robots {
         let central = run
@@ -117,7 +121,10 @@ fn overall_table(run: &DemoRun) -> String {
             .iter()
             .find(|c| c.robot == world.name)
             .map(|c| c.offline.overall.mae);
-        let assisted = o.parl.as_ref().map(|p| p.assisted_before_fine_tune.overall.mae);
+        let assisted = o
+            .parl
+            .as_ref()
+            .map(|p| p.assisted_before_fine_tune.overall.mae);
         let parl = o.parl.as_ref().map(|p| p.offline.overall.mae);
         let local = o.offline.overall.mae;
         for (sum, v) in sums.iter_mut().zip([Some(local), assisted, parl, central]) {
@@ -316,7 +323,10 @@ fn markdown(run: &DemoRun) -> String {
         k.assisted_policy_epochs,
         k.fine_tune_epochs
     );
-    let _ = writeln!(md, "Work items of the round:\n\n| kind | state | items |\n|---|---|---:|");
+    let _ = writeln!(
+        md,
+        "Work items of the round:\n\n| kind | state | items |\n|---|---|---:|"
+    );
     let mut counts = std::collections::BTreeMap::new();
     for item in &run.pending_work {
         *counts.entry(item).or_insert(0) += 1;
@@ -367,7 +377,11 @@ fn markdown(run: &DemoRun) -> String {
         md,
         "\n## The cloud's work\n\n{}\n## Augmentation grid (the paper's Fig. 5)\n\nOne row per source robot: its camera frame (never uploaded; shown from the robot's disk) → its semantic map → the map with instances inserted by Where/What → the augmented map painted in each robot's style ({}).\n\n![augmentation grid](augmentation.png)\n",
         cloud_section(run),
-        run.robots.iter().map(|(w, _)| w.name.as_str()).collect::<Vec<_>>().join(", ")
+        run.robots
+            .iter()
+            .map(|(w, _)| w.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     let _ = writeln!(
         md,

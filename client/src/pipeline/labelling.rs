@@ -119,3 +119,10 @@ pub fn label_frames(
     }
     Ok(out)
 }
+
+/// `n` uniform random torques in [0, 1] from `seed` (a faulty labeller).
+pub fn random_labels(seed: u64, n: usize) -> Vec<f32> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    (0..n).map(|_| rng.random::<f32>()).collect()
+}

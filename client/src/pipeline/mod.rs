@@ -25,6 +25,7 @@ pub mod local;
 pub mod map_bundle;
 pub mod progress;
 pub mod segmentation;
+pub mod supervise;
 pub mod training;
 pub mod uploads;
 pub mod work;
@@ -173,6 +174,23 @@ pub struct PipelineConfig {
     /// is offered (e.g. a robot that contributes only up to its uploads);
     /// `None`: stay until the round is CLOSED.
     pub leave_at: Option<RoundStage>,
+    /// What the robot answers to labelling tasks: its local policy, or (to
+    /// test the farm's robustness) uniform random torques.
+    pub labeller: Labeller,
+}
+
+/// Where a robot's labels come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Labeller {
+    /// The local IL policy, as PARL prescribes.
+    #[default]
+    LocalPolicy,
+    /// Uniform random torques in [0, 1] from this seed: a faulty or hostile
+    /// labeller, for robustness tests and experiments.
+    Random {
+        /// Seed of the torques.
+        seed: u64,
+    },
 }
 
 impl PipelineConfig {
@@ -188,6 +206,7 @@ impl PipelineConfig {
             closed_loop_seed: 0,
             work_dir,
             leave_at: None,
+            labeller: Labeller::LocalPolicy,
         }
     }
 

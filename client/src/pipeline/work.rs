@@ -14,10 +14,11 @@ use serde_json::json;
 use tonic::Code;
 
 use super::generator::{GeneratorTraining, PairSource, parameter_files, train_sub_round};
-use super::labelling::{label_frames, read_image_set};
+use super::labelling::{label_frames, random_labels, read_image_set};
 use super::progress::{HeldItem, LabelsDone, Progress, SubRoundDone};
 use super::{
-    ParlScores, PipelineConfig, PipelineError, Prepared, RobotOutcome, Uploaded, blocking, io,
+    Labeller, ParlScores, PipelineConfig, PipelineError, Prepared, RobotOutcome, Uploaded,
+    blocking, io,
 };
 use crate::connection::Connection;
 use crate::transfer::{download_to_file, upload_file};
@@ -372,6 +373,7 @@ impl Worker<'_> {
         let expected = Self::u64_param(item, "frames", 0)? as usize;
         let policy = Arc::clone(&self.local.policy);
         let (name, progress, work_id) = (self.name.clone(), self.cfg.training.progress, item.id);
+        let labeller = self.cfg.labeller;
         let labels = blocking(move || {
             let mut frames = read_image_set(&path)?;
             if frames.len() < expected {
@@ -392,9 +394,14 @@ impl Worker<'_> {
             } else {
                 indicatif::ProgressBar::hidden()
             };
-            let labels = label_frames(policy.net(), &policy.config, &frames, &mut |n| {
-                bar.inc(n as u64);
-            })?;
+            let labels = match labeller {
+                Labeller::LocalPolicy => {
+                    label_frames(policy.net(), &policy.config, &frames, &mut |n| {
+                        bar.inc(n as u64);
+                    })?
+                }
+                Labeller::Random { seed } => random_labels(seed ^ work_id, frames.len()),
+            };
             bar.finish_and_clear();
             tracing::info!(robot = %name, work = work_id, frames = labels.len(), "labelled");
             Ok(labels)

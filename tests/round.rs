@@ -1,0 +1,340 @@
+//! Full rounds end to end with real robots (`parl-client`'s work loop, local
+//! IL, generator training, labelling, fine-tuning) and a real server with its
+//! cloud coordinator, over gRPC on loopback, at 16×32 with the tiny preset:
+//!
+//! * a robot that answers every labelling task with random torques, among
+//!   three labellers, moves no aggregated label by more than the bound;
+//! * the server binary SIGKILLed mid-round and restarted on the same
+//!   database and port completes the round, each cloud artifact made once,
+//!   no label stored twice.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{ADMIN_TOKEN, ENROLLMENT_KEY};
+use futures::StreamExt;
+use parl_client::Connection;
+use parl_client::pipeline::data::RobotData;
+use parl_client::pipeline::supervise::{RetryPolicy, run_robot_supervised};
+use parl_client::pipeline::training::TrainingConfig;
+use parl_client::pipeline::{Labeller, PipelineConfig, RobotOutcome};
+use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, download_response};
+use parl_server::cloud::aggregate::{Answer, LabelSet, aggregate_map};
+use parl_sim::dataset::{Dataset, ours};
+use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
+
+const ENVIRONMENTS: [&str; 3] = ["suburb", "downtown", "mountain"];
+const BOUND: f32 = 0.3;
+
+/// Records a small world for robot `i` under `root`; its data directory.
+fn world(root: &Path, i: usize) -> PathBuf {
+    let env = parl_sim::environments::by_name(ENVIRONMENTS[i]).expect("environment");
+    let dir = root.join(ENVIRONMENTS[i]);
+    let cfg = RecordingConfig {
+        height: 16,
+        width: 32,
+        ..RecordingConfig::default()
+    };
+    let seed = 100 + i as u64;
+    ours::write(&dir.join("train"), &Dataset::from_frames(record(&env, seed, 48, cfg)))
+        .expect("train data");
+    ours::write(
+        &dir.join("heldout"),
+        &Dataset::from_frames(balanced_eval_set(&env, seed + 7, 4, 16, 32)),
+    )
+    .expect("held-out data");
+    dir
+}
+
+fn round_config() -> pb::RoundConfig {
+    pb::RoundConfig {
+        min_robots: 3,
+        image_height: 16,
+        image_width: 32,
+        model_preset: "tiny".into(),
+        generator_sub_rounds: 1,
+        augment_maps_per_robot: 8,
+        filter_threshold: 0.01,
+        aggregation_bound: BOUND,
+        assisted_policy_epochs: 1,
+        fine_tune_epochs: 1,
+        lease_seconds: 5,
+        ..Default::default()
+    }
+}
+
+fn pipeline(round_id: u64, work_dir: PathBuf, seed: u64, labeller: Labeller) -> PipelineConfig {
+    PipelineConfig {
+        training: TrainingConfig {
+            epochs: 2,
+            batch_size: 8,
+            learning_rate: 1e-3,
+            seed,
+            progress: false,
+        },
+        closed_loop_episodes: 0,
+        labeller,
+        ..PipelineConfig::new(round_id, work_dir)
+    }
+}
+
+async fn register(url: &str, name: &str) -> Connection {
+    let anonymous = Connection::connect(url, None).await.expect("connect");
+    let token = anonymous
+        .robot()
+        .register(pb::RegisterRequest {
+            enrollment_key: ENROLLMENT_KEY.into(),
+            name: name.into(),
+        })
+        .await
+        .expect("register")
+        .into_inner()
+        .token;
+    anonymous.with_token(&token).expect("token")
+}
+
+async fn get_round(admin: &Connection, round_id: u64) -> pb::Round {
+    admin
+        .operator()
+        .get_round(pb::GetRoundRequest { round_id })
+        .await
+        .expect("get round")
+        .into_inner()
+}
+
+/// Waits (at most `limit`) until the round is in `stage` or has ended.
+async fn wait_for(admin: &Connection, round_id: u64, stage: RoundStage, limit: Duration) -> pb::Round {
+    let started = Instant::now();
+    loop {
+        if let Ok(r) = admin.operator().get_round(pb::GetRoundRequest { round_id }).await {
+            let r = r.into_inner();
+            if r.stage >= stage as i32 {
+                return r;
+            }
+        }
+        assert!(started.elapsed() < limit, "round {round_id} did not reach {stage:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Starts a round, three robots on it (robot `i` labels with `labellers[i]`),
+/// waits until they joined and opens generator training.
+async fn start_robots(
+    url: &str,
+    root: &Path,
+    labellers: [Labeller; 3],
+) -> (u64, Vec<tokio::task::JoinHandle<RobotOutcome>>) {
+    let admin = Connection::connect(url, Some(ADMIN_TOKEN)).await.expect("admin");
+    let round_id = admin
+        .operator()
+        .start_round(pb::StartRoundRequest {
+            config: Some(round_config()),
+        })
+        .await
+        .expect("start round")
+        .into_inner()
+        .id;
+    let mut tasks = Vec::new();
+    for (i, labeller) in labellers.into_iter().enumerate() {
+        let data_dir = world(root, i);
+        let conn = register(url, ENVIRONMENTS[i]).await;
+        let cfg = pipeline(round_id, root.join("work").join(ENVIRONMENTS[i]), i as u64, labeller);
+        tasks.push(tokio::spawn(async move {
+            run_robot_supervised(
+                &conn,
+                ENVIRONMENTS[i],
+                || Ok(RobotData::load(&data_dir)?),
+                &cfg,
+                RetryPolicy::default(),
+            )
+            .await
+            .expect("robot")
+        }));
+    }
+    let started = Instant::now();
+    while get_round(&admin, round_id).await.participants.len() < 3 {
+        assert!(started.elapsed() < Duration::from_secs(120), "robots did not join");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    admin
+        .operator()
+        .advance_round(pb::AdvanceRoundRequest {
+            round_id,
+            to: RoundStage::GeneratorTraining as i32,
+            reason: "all robots joined".into(),
+        })
+        .await
+        .expect("open generator training");
+    (round_id, tasks)
+}
+
+async fn cloud_artifact(admin: &Connection, round_id: u64, kind: ArtifactKind) -> Vec<Vec<u8>> {
+    let listed = admin
+        .operator()
+        .list_artifacts(pb::ListArtifactsRequest {
+            round_id,
+            kind: kind as i32,
+        })
+        .await
+        .expect("list")
+        .into_inner()
+        .artifacts;
+    let mut out = Vec::new();
+    for a in listed.iter().filter(|a| a.owner_client_id == 0) {
+        let mut stream = admin
+            .operator()
+            .download_artifact(pb::DownloadRequest {
+                sha256: a.sha256.clone(),
+                offset: 0,
+            })
+            .await
+            .expect("download")
+            .into_inner();
+        let mut bytes = Vec::new();
+        while let Some(msg) = stream.next().await {
+            if let Some(download_response::Msg::Chunk(c)) = msg.expect("chunk").msg {
+                bytes.extend_from_slice(&c);
+            }
+        }
+        out.push(bytes);
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
+    let server = common::TestServer::start().await;
+    let root = tempfile::tempdir().expect("tempdir");
+    let labellers = [
+        Labeller::LocalPolicy,
+        Labeller::Random { seed: 9 },
+        Labeller::LocalPolicy,
+    ];
+    let (round_id, tasks) = start_robots(&server.url, root.path(), labellers).await;
+    let mut outcomes = Vec::new();
+    for t in tasks {
+        outcomes.push(t.await.expect("robot task"));
+    }
+    let admin = server.connect(Some(ADMIN_TOKEN)).await;
+    let round = get_round(&admin, round_id).await;
+    assert_eq!(round.stage, RoundStage::Closed as i32, "{}", round.failure_reason);
+    let random_robot = outcomes[1].client_id as i64;
+
+    let sets = cloud_artifact(&admin, round_id, ArtifactKind::LabelSet).await;
+    assert_eq!(sets.len(), 1, "one LABEL_SET");
+    let set: LabelSet = serde_json::from_slice(&sets[0]).expect("label set JSON");
+    assert!(!set.maps.is_empty());
+    let mut compared = 0;
+    for map in &set.maps {
+        assert!(
+            map.votes.iter().any(|v| v.robot == random_robot),
+            "map {}: the random robot labelled every map",
+            map.map
+        );
+        let Some(label) = map.label else { continue };
+        // The same farm's verdict without the random robot's vote.
+        let honest: Vec<Answer> = map
+            .votes
+            .iter()
+            .filter(|v| v.robot != random_robot)
+            .flat_map(|v| {
+                v.answers.iter().map(move |a| Answer {
+                    map: map.map,
+                    robot: v.robot,
+                    work_item: a.work_item,
+                    style_robot: a.style_robot,
+                    frame_index: a.frame_index,
+                    torque: a.torque,
+                })
+            })
+            .collect();
+        let refs: Vec<&Answer> = honest.iter().collect();
+        if let Some(honest_label) = aggregate_map(map.map, map.frame.clone(), &refs, BOUND, 2).label {
+            assert!(
+                (label - honest_label).abs() <= BOUND,
+                "map {}: label {label} vs {honest_label} without the random labeller",
+                map.map
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared > 0, "no map kept a label with and without the random labeller");
+    server.stop().await;
+}
+
+/// `parl serve` on `listen`; the child and its URL.
+fn spawn_server(db: &Path, listen: &str) -> (Child, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_parl"))
+        .args(["serve", "--listen", listen, "--db"])
+        .arg(db)
+        .args(["--enrollment-key", ENROLLMENT_KEY, "--admin-token", ADMIN_TOKEN])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn parl serve");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).expect("read port line");
+    let addr = line.trim().rsplit(' ').next().expect("address").to_owned();
+    (child, format!("http://{addr}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_killed_mid_round_and_restarted_completes_it() {
+    let root = tempfile::tempdir().expect("tempdir");
+    let db = root.path().join("parl.db");
+    let (mut child, url) = spawn_server(&db, "127.0.0.1:0");
+    let listen = url.trim_start_matches("http://").to_owned();
+    let (round_id, tasks) = start_robots(&url, root.path(), [Labeller::LocalPolicy; 3]).await;
+
+    let admin = Connection::connect(&url, Some(ADMIN_TOKEN)).await.expect("admin");
+    let reached = wait_for(&admin, round_id, RoundStage::Augmenting, Duration::from_secs(300)).await;
+    assert!(reached.stage < RoundStage::Closed as i32, "round ended before the kill");
+    child.kill().expect("SIGKILL");
+    child.wait().expect("reap");
+
+    let (mut child, url_again) = spawn_server(&db, &listen);
+    assert_eq!(url_again, url, "restarted on the same port");
+    let mut outcomes = Vec::new();
+    for t in tasks {
+        outcomes.push(t.await.expect("robot task"));
+    }
+    let round = get_round(&admin, round_id).await;
+    assert_eq!(round.stage, RoundStage::Closed as i32, "{}", round.failure_reason);
+    for o in &outcomes {
+        assert!(o.parl.is_some(), "{} fine-tuned the assisted policy", o.name);
+    }
+    for kind in [
+        ArtifactKind::AugmentedMapSet,
+        ArtifactKind::QualityScores,
+        ArtifactKind::LabelSet,
+        ArtifactKind::AssistedPolicy,
+    ] {
+        assert_eq!(
+            cloud_artifact(&admin, round_id, kind).await.len(),
+            1,
+            "{} made once",
+            kind.as_str_name()
+        );
+    }
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}?mode=ro", db.display()))
+        .await
+        .expect("db");
+    let (labels, distinct): (i64, i64) = sqlx::query_as(
+        "SELECT COUNT(*), COUNT(DISTINCT work_id || ':' || frame_index) FROM labels WHERE round_id = ?",
+    )
+    .bind(round_id as i64)
+    .fetch_one(&pool)
+    .await
+    .expect("labels");
+    assert!(labels > 0);
+    assert_eq!(labels, distinct, "no frame of a task labelled twice");
+    pool.close().await;
+    child.kill().expect("stop server");
+    child.wait().expect("reap");
+}
