@@ -108,15 +108,17 @@ impl WhereWhatConfig {
             z_dim: 4,
             hidden: 32,
             classes: vec![
+                // Lane markings (19, PARL's class appended to Cityscapes' train ids) are
+                // painted road surface: a car across a lane line still stands on the road.
                 InsertClass {
                     class: 11,
                     instance_class_id: 11,
-                    support: vec![0, 1],
+                    support: vec![0, 1, 19],
                 },
                 InsertClass {
                     class: 13,
                     instance_class_id: 13,
-                    support: vec![0],
+                    support: vec![0, 19],
                 },
             ],
             occupied_classes: (11..=18).collect(),

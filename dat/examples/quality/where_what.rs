@@ -12,7 +12,7 @@ use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
 use parl_dat::where_what::{
     Rejections, WhereWhatConfig, WhereWhatTrainer, instance_tensors, real_instances,
 };
-use parl_sim::classes::{CAR, PERSON, ROAD, SIDEWALK};
+use parl_sim::classes::{CAR, LANE_MARKING, PERSON, ROAD, SIDEWALK};
 use parl_sim::frames::Frame;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -186,7 +186,11 @@ pub fn run(args: &WhereWhatArgs, seed: u64, report: &mut Report) -> Result<()> {
                         t.inserted += 1;
                         t.pixels += i.pixels;
                         t.overlaps += (0..H * W).any(|p| out.instances[p] == i.id && inst[p] >= 1000) as usize;
-                        let ok: &[u8] = if class == CAR { &[ROAD] } else { &[ROAD, SIDEWALK] };
+                        let ok: &[u8] = if class == CAR {
+                            &[ROAD, LANE_MARKING]
+                        } else {
+                            &[ROAD, LANE_MARKING, SIDEWALK]
+                        };
                         t.supported += stands_on(&sem, &out.instances, i.id, ok) as usize;
                         for p in (0..H * W).filter(|&p| out.instances[p] == i.id) {
                             after_all.0[p] = class;
@@ -220,7 +224,7 @@ pub fn run(args: &WhereWhatArgs, seed: u64, report: &mut Report) -> Result<()> {
         }
     }
     report.table(&summary);
-    report.note("on support: cars with most of their bottom edge on road; pedestrians on road or sidewalk (targets ≥ 90 % and ≥ 80 %). Overlap: a new instance covering any pixel of an existing thing instance (must be 0).\n");
+    report.note("on support: cars with most of their bottom edge on road (lane markings count as road); pedestrians on road or sidewalk (targets ≥ 90 % and ≥ 80 %). Overlap: a new instance covering any pixel of an existing thing instance (must be 0).\n");
     let path = report.out().join("where_what.png");
     save_png(&grid(&pictures), &path)?;
     report.note(&format!(

@@ -1,0 +1,106 @@
+//! Floors on what the networks learn from the world (`parl-sim`), at 16×32 so that they train
+//! in seconds. Each floor is relative to a baseline that learns nothing (the majority class,
+//! the mean torque), with a wide margin under what the tiny networks reach across seeds; the
+//! measured numbers at 64×128 are in `docs/quality.md`.
+
+use candle_core::{Device, Tensor};
+use parl_dat::encoding::image_from_rgb8;
+use parl_dat::optim::AdamConfig;
+use parl_dat::policy::PolicyConfig;
+use parl_dat::segmenter::{SegmenterConfig, SegmenterTrainer, mean_iou};
+use parl_dat::train::policy::PolicyTrainer;
+use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
+use parl_sim::environments;
+use parl_sim::frames::{Frame, RecordingConfig, record};
+
+const H: usize = 16;
+const W: usize = 32;
+
+fn frames(env: &str, seed: u64, n: usize, steps_per_frame: usize) -> Vec<Frame> {
+    let env = environments::by_name(env).expect("built-in environment");
+    let cfg = RecordingConfig {
+        height: H as u32,
+        width: W as u32,
+        steps_per_frame,
+        ..RecordingConfig::default()
+    };
+    record(&env, seed, n, cfg)
+}
+
+fn images(frames: &[Frame]) -> Tensor {
+    let items: Vec<Tensor> = frames
+        .iter()
+        .map(|f| image_from_rgb8(f.rgb.as_raw(), H, W, &Device::Cpu).expect("frame"))
+        .collect();
+    Tensor::stack(&items, 0).expect("stack")
+}
+
+fn mean(v: impl Iterator<Item = f32>) -> f32 {
+    let (s, n) = v.fold((0f32, 0usize), |(s, n), x| (s + x, n + 1));
+    s / n.max(1) as f32
+}
+
+fn loop_cfg(epochs: usize, batch_size: usize) -> LoopConfig {
+    LoopConfig {
+        epochs,
+        batch_size,
+        seed: 0,
+        progress: false,
+    }
+}
+
+/// The segmenter, trained on world frames, labels held-out frames of other worlds far better
+/// than the majority class does.
+#[test]
+fn segmenter_learns_the_world_classes() -> anyhow::Result<()> {
+    let train = frames("suburb", 1, 48, 6);
+    let held = frames("suburb", 99, 16, 9);
+    let labels: Vec<u32> = train
+        .iter()
+        .flat_map(|f| f.semantic.as_raw().iter().map(|&c| c as u32))
+        .collect();
+    let data = TensorSource::new(vec![
+        images(&train),
+        Tensor::from_vec(labels, (train.len(), H, W), &Device::Cpu)?,
+    ])?;
+    let cfg = SegmenterConfig::tiny();
+    let mut t = SegmenterTrainer::new(&cfg, AdamConfig::default().with_lr(1e-2), 0, &Device::Cpu)?;
+    run_epochs(&mut t, &data, &loop_cfg(25, 8), None)?;
+    let pred = t.net().predict(&images(&held))?;
+    let miou = mean(
+        pred.iter()
+            .zip(&held)
+            .map(|(p, f)| mean_iou(p, f.semantic.as_raw(), 20)),
+    );
+    let majority = mean(held.iter().map(|f| {
+        let sem = f.semantic.as_raw();
+        let mut counts = [0usize; 256];
+        sem.iter().for_each(|&c| counts[c as usize] += 1);
+        let top = (0..20).max_by_key(|&c| counts[c]).unwrap_or(0) as u8;
+        mean_iou(&vec![top; sem.len()], sem, 20)
+    }));
+    eprintln!("held-out mIoU {miou:.3}, majority class {majority:.3}");
+    // Seeds 1–7 give 0.73–0.91 against a majority class of 0.03–0.04.
+    assert!(miou > 5. * majority && miou > 0.5, "mIoU {miou} vs majority {majority}");
+    Ok(())
+}
+
+/// PilotNet, trained on one environment's frames, steers held-out frames of other worlds of
+/// that environment much better than the mean torque does.
+#[test]
+fn policy_beats_the_mean_torque_on_held_out_world_frames() -> anyhow::Result<()> {
+    let train = frames("suburb", 1, 240, 3);
+    let held = frames("suburb", 99, 60, 9);
+    let torques = |fr: &[Frame]| Tensor::from_vec(fr.iter().map(|f| f.torque).collect(), fr.len(), &Device::Cpu);
+    let data = TensorSource::new(vec![images(&train), torques(&train)?])?;
+    let mut t = PolicyTrainer::new(&PolicyConfig::tiny(), AdamConfig::default(), 0, &Device::Cpu)?;
+    run_epochs(&mut t, &data, &loop_cfg(15, 16), None)?;
+    let held_src = TensorSource::new(vec![images(&held), torques(&held)?])?;
+    let mae = t.mean_abs_error(&held_src, 32)?;
+    let mean_t = mean(train.iter().map(|f| f.torque));
+    let constant = mean(held.iter().map(|f| (f.torque - mean_t).abs()));
+    eprintln!("held-out MAE {mae:.4}, constant {constant:.4}");
+    // Seeds 1–7 give 0.32–0.59 of the constant's error.
+    assert!(mae < 0.75 * constant, "MAE {mae} vs constant {constant}");
+    Ok(())
+}
