@@ -81,7 +81,10 @@ fn segmenter_learns_the_world_classes() -> anyhow::Result<()> {
     }));
     eprintln!("held-out mIoU {miou:.3}, majority class {majority:.3}");
     // Seeds 1–7 give 0.73–0.91 against a majority class of 0.03–0.04.
-    assert!(miou > 5. * majority && miou > 0.5, "mIoU {miou} vs majority {majority}");
+    assert!(
+        miou > 5. * majority && miou > 0.5,
+        "mIoU {miou} vs majority {majority}"
+    );
     Ok(())
 }
 
@@ -91,9 +94,20 @@ fn segmenter_learns_the_world_classes() -> anyhow::Result<()> {
 fn policy_beats_the_mean_torque_on_held_out_world_frames() -> anyhow::Result<()> {
     let train = frames("suburb", 1, 240, 3);
     let held = frames("suburb", 99, 60, 9);
-    let torques = |fr: &[Frame]| Tensor::from_vec(fr.iter().map(|f| f.torque).collect(), fr.len(), &Device::Cpu);
+    let torques = |fr: &[Frame]| {
+        Tensor::from_vec(
+            fr.iter().map(|f| f.torque).collect(),
+            fr.len(),
+            &Device::Cpu,
+        )
+    };
     let data = TensorSource::new(vec![images(&train), torques(&train)?])?;
-    let mut t = PolicyTrainer::new(&PolicyConfig::tiny(), AdamConfig::default(), 0, &Device::Cpu)?;
+    let mut t = PolicyTrainer::new(
+        &PolicyConfig::tiny(),
+        AdamConfig::default(),
+        0,
+        &Device::Cpu,
+    )?;
     run_epochs(&mut t, &data, &loop_cfg(15, 16), None)?;
     let held_src = TensorSource::new(vec![images(&held), torques(&held)?])?;
     let mae = t.mean_abs_error(&held_src, 32)?;

@@ -81,7 +81,10 @@ fn class_mean_painter(train: &[Frame], eval: &[Frame], dev: &Device) -> Result<T
     for fr in eval {
         let sem = fr.semantic.as_raw();
         for k in 0..3 {
-            v.extend(sem.iter().map(|&c| (mean(c as usize, k) / 127.5 - 1.) as f32));
+            v.extend(
+                sem.iter()
+                    .map(|&c| (mean(c as usize, k) / 127.5 - 1.) as f32),
+            );
         }
     }
     Ok(Tensor::from_vec(v, (eval.len(), 3, H, W), dev)?)
@@ -100,7 +103,12 @@ pub fn run(args: &GeneratorArgs, seed: u64, report: &mut Report) -> Result<()> {
     let eval_real = world::images(&eval, &dev)?;
     let data = TensorSource::new(vec![train_cond, train_real.clone()])?;
     let painter = l1(&class_mean_painter(&train, &eval, &dev)?, &eval_real)?;
-    let mean_frame = l1(&train_real.mean_keepdim(0)?.broadcast_as(eval_real.shape())?, &eval_real)?;
+    let mean_frame = l1(
+        &train_real
+            .mean_keepdim(0)?
+            .broadcast_as(eval_real.shape())?,
+        &eval_real,
+    )?;
     report.note(&format!(
         "generator + 3-scale discriminators, `{}` preset (ngf {}, {} down-samplings, {} residual \
          blocks; D ndf {}), {H}×{W}, `{}`: {} training pairs, {} held-out maps (other worlds), \
@@ -125,11 +133,27 @@ pub fn run(args: &GeneratorArgs, seed: u64, report: &mut Report) -> Result<()> {
     let mut trainer = GanTrainer::new(&cfg.generator, &cfg.discriminator, &cfg.gan, seed, &dev)?;
     let mut table = Table::new(
         "Generator training (means over the epoch's steps; held-out L1 after the epoch)",
-        &["epoch", "D real", "D fake", "G GAN", "G FM", "train L1", "held-out L1", "s"],
+        &[
+            "epoch",
+            "D real",
+            "D fake",
+            "G GAN",
+            "G FM",
+            "train L1",
+            "held-out L1",
+            "s",
+        ],
     );
     let untrained = l1(&generate(&trainer, &eval_cond)?, &eval_real)?;
     table.row(vec![
-        "0".into(), "".into(), "".into(), "".into(), "".into(), "".into(), f(untrained, 4), "".into(),
+        "0".into(),
+        "".into(),
+        "".into(),
+        "".into(),
+        "".into(),
+        "".into(),
+        f(untrained, 4),
+        "".into(),
     ]);
     let t_train = Instant::now();
     for epoch in 0..args.epochs {
@@ -174,7 +198,9 @@ pub fn run(args: &GeneratorArgs, seed: u64, report: &mut Report) -> Result<()> {
         rows[1].push(rgb_image(image_to_rgb8(&fake.get(k)?)?, H, W)?);
         rows[2].push(eval[k].rgb.clone());
     }
-    let path = report.out().join(format!("generator_{}_{}.png", args.preset, args.env));
+    let path = report
+        .out()
+        .join(format!("generator_{}_{}.png", args.preset, args.env));
     save_png(&grid(&rows), &path)?;
     report.note(&format!(
         "image: `{}` (rows: held-out semantic map → generated → real; held-out maps {pick:?})",

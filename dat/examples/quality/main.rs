@@ -62,7 +62,9 @@ fn main() -> Result<()> {
     report.note(&format!(
         "threads: {} (candle), load average at start: {}",
         candle_core::utils::get_num_threads(),
-        std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim()
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
     ));
     let t0 = std::time::Instant::now();
     match &cli.part {
@@ -74,7 +76,9 @@ fn main() -> Result<()> {
     report.note(&format!(
         "\ntotal {:.0} s; load average at the end: {}",
         t0.elapsed().as_secs_f32(),
-        std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim()
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
     ));
     report.finish()
 }

@@ -98,7 +98,10 @@ fn augmented(frames: &[Frame], args: &PolicyArgs, seed: u64, dev: &Device) -> Re
         xs.push(Tensor::stack(&copies, 0)?);
         ys.push(torques.clone());
     }
-    Ok(TensorSource::new(vec![Tensor::cat(&xs, 0)?, Tensor::cat(&ys, 0)?])?)
+    Ok(TensorSource::new(vec![
+        Tensor::cat(&xs, 0)?,
+        Tensor::cat(&ys, 0)?,
+    ])?)
 }
 
 pub fn run(args: &PolicyArgs, seed: u64, report: &mut Report) -> Result<()> {
@@ -116,7 +119,12 @@ pub fn run(args: &PolicyArgs, seed: u64, report: &mut Report) -> Result<()> {
         let bal = world::balanced_frames(&e, seed, args.per_task);
         for (kind, frames) in [("recorded", held), ("balanced", bal)] {
             let data = source(&frames, &dev)?;
-            sets.push(EvalSet { env: name.to_string(), kind, frames, data });
+            sets.push(EvalSet {
+                env: name.to_string(),
+                kind,
+                frames,
+                data,
+            });
         }
     }
     let own_train = EvalSet {
@@ -149,11 +157,22 @@ pub fn run(args: &PolicyArgs, seed: u64, report: &mut Report) -> Result<()> {
         t0.elapsed().as_secs_f32(),
         sd(&own_train.frames),
     ));
-    let cfg = PolicyConfig { height: H, width: W, ..PolicyConfig::two_core() };
+    let cfg = PolicyConfig {
+        height: H,
+        width: W,
+        ..PolicyConfig::two_core()
+    };
     let mut trainer = PolicyTrainer::new(&cfg, AdamConfig::default().with_lr(args.lr), seed, &dev)?;
     let mut table = Table::new(
         &format!("Policy training on `{}`", args.env),
-        &["epoch", "train MSE", "train MAE", "held-out MAE (recorded)", "held-out MAE (balanced)", "s"],
+        &[
+            "epoch",
+            "train MSE",
+            "train MAE",
+            "held-out MAE (recorded)",
+            "held-out MAE (balanced)",
+            "s",
+        ],
     );
     let t_train = Instant::now();
     for epoch in 0..args.epochs {
@@ -178,24 +197,54 @@ pub fn run(args: &PolicyArgs, seed: u64, report: &mut Report) -> Result<()> {
             f(bal, 4),
             f(secs, 0),
         ]);
-        println!("epoch {}: mse {mse:.5} train MAE {tr:.4} held-out {rec:.4} / balanced {bal:.4} ({secs:.0} s)", epoch + 1);
+        println!(
+            "epoch {}: mse {mse:.5} train MAE {tr:.4} held-out {rec:.4} / balanced {bal:.4} ({secs:.0} s)",
+            epoch + 1
+        );
     }
     let secs = t_train.elapsed().as_secs_f32();
     report.table(&table);
     report.note(&format!("training took {secs:.0} s\n"));
 
     let mut summary = Table::new(
-        &format!("Torque MAE of the `{}` policy per environment (constant = always the training mean torque)", args.env),
-        &["environment", "set", "frames", "label std", "constant MAE", "policy MAE", "turn", "obstacle", "straight"],
+        &format!(
+            "Torque MAE of the `{}` policy per environment (constant = always the training mean torque)",
+            args.env
+        ),
+        &[
+            "environment",
+            "set",
+            "frames",
+            "label std",
+            "constant MAE",
+            "policy MAE",
+            "turn",
+            "obstacle",
+            "straight",
+        ],
     );
     for s in &sets {
         let err = abs_errors(&trainer, s)?;
         let by_task = |t: Task| {
-            let v: Vec<f32> = s.frames.iter().zip(&err).filter(|(f, _)| f.task == t).map(|(_, e)| *e).collect();
-            if v.is_empty() { "–".to_string() } else { format!("{:.4} ({})", mean(v.iter().copied()), v.len()) }
+            let v: Vec<f32> = s
+                .frames
+                .iter()
+                .zip(&err)
+                .filter(|(f, _)| f.task == t)
+                .map(|(_, e)| *e)
+                .collect();
+            if v.is_empty() {
+                "–".to_string()
+            } else {
+                format!("{:.4} ({})", mean(v.iter().copied()), v.len())
+            }
         };
         summary.row(vec![
-            if s.env == args.env { format!("**{}** (own)", s.env) } else { s.env.clone() },
+            if s.env == args.env {
+                format!("**{}** (own)", s.env)
+            } else {
+                s.env.clone()
+            },
             s.kind.to_string(),
             s.frames.len().to_string(),
             f(sd(&s.frames), 4),

@@ -72,7 +72,8 @@ impl Report {
 
     pub fn table(&mut self, t: &Table) {
         let md = t.markdown();
-        println!("{md}");
+        println!("\n{md}");
+        self.text.push('\n');
         self.text.push_str(&md);
         self.text.push('\n');
     }
@@ -115,7 +116,12 @@ pub fn grid(cells: &[Vec<RgbImage>]) -> RgbImage {
 pub fn save_png(img: &RgbImage, path: &Path) -> Result<()> {
     img.save(path)
         .with_context(|| format!("writing {}", path.display()))?;
-    println!("wrote {} ({}x{})", path.display(), img.width(), img.height());
+    println!(
+        "wrote {} ({}x{})",
+        path.display(),
+        img.width(),
+        img.height()
+    );
     Ok(())
 }
 
@@ -127,7 +133,9 @@ pub fn rgb_image(rgb: Vec<u8>, height: usize, width: usize) -> Result<RgbImage> 
 /// A row-major class-id map in the Cityscapes palette.
 pub fn palette_image(classes: &[u8], height: usize, width: usize) -> RgbImage {
     RgbImage::from_fn(width as u32, height as u32, |x, y| {
-        Rgb(parl_sim::classes::color(classes[y as usize * width + x as usize]))
+        Rgb(parl_sim::classes::color(
+            classes[y as usize * width + x as usize],
+        ))
     })
 }
 

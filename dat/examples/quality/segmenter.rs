@@ -19,7 +19,11 @@ use crate::world::{self, H, W};
 #[derive(Debug, Args)]
 pub struct SegmenterArgs {
     /// Environments whose frames it trains on.
-    #[arg(long, value_delimiter = ',', default_value = "suburb,downtown,mountain")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "suburb,downtown,mountain"
+    )]
     pub train_envs: Vec<String>,
     /// Environments it never sees in training, measured as well.
     #[arg(long, value_delimiter = ',', default_value = "harbour")]
@@ -128,7 +132,11 @@ pub fn run(args: &SegmenterArgs, seed: u64, report: &mut Report) -> Result<()> {
     let t0 = Instant::now();
     let mut train = Vec::new();
     for (i, name) in args.train_envs.iter().enumerate() {
-        train.extend(world::train_frames(&world::env(name)?, seed + i as u64, args.frames));
+        train.extend(world::train_frames(
+            &world::env(name)?,
+            seed + i as u64,
+            args.frames,
+        ));
     }
     let mut sets = Vec::new();
     for (i, name) in args.train_envs.iter().chain(&args.other_envs).enumerate() {
@@ -140,7 +148,10 @@ pub fn run(args: &SegmenterArgs, seed: u64, report: &mut Report) -> Result<()> {
             images,
         });
     }
-    let data = TensorSource::new(vec![world::images(&train, &dev)?, world::labels(&train, &dev)?])?;
+    let data = TensorSource::new(vec![
+        world::images(&train, &dev)?,
+        world::labels(&train, &dev)?,
+    ])?;
     report.note(&format!(
         "segmenter `{}` preset at {H}×{W}: {} training frames ({} per environment of {:?}), \
          {} held-out frames per environment (other worlds), {} epochs, batch {}, Adam lr {}; \
@@ -156,11 +167,18 @@ pub fn run(args: &SegmenterArgs, seed: u64, report: &mut Report) -> Result<()> {
         t0.elapsed().as_secs_f32()
     ));
     let cfg: SegmenterConfig = parl_dat::Config::preset(&args.preset)?.segmenter;
-    let mut trainer = SegmenterTrainer::new(&cfg, AdamConfig::default().with_lr(args.lr), seed, &dev)?;
+    let mut trainer =
+        SegmenterTrainer::new(&cfg, AdamConfig::default().with_lr(args.lr), seed, &dev)?;
     let own = args.train_envs.len();
     let mut per_epoch = Table::new(
         "Segmenter training (held-out mIoU over the training environments' held-out frames)",
-        &["epoch", "train cross-entropy", "held-out cross-entropy", "held-out mIoU", "s"],
+        &[
+            "epoch",
+            "train cross-entropy",
+            "held-out cross-entropy",
+            "held-out mIoU",
+            "s",
+        ],
     );
     let t_train = Instant::now();
     for epoch in 0..args.epochs {
@@ -172,14 +190,20 @@ pub fn run(args: &SegmenterArgs, seed: u64, report: &mut Report) -> Result<()> {
             progress: true,
         };
         let hist = run_epochs(&mut trainer, &data, &lc, None)?;
-        let ce = hist.last().and_then(|h| h.get("cross_entropy")).unwrap_or(f32::NAN);
+        let ce = hist
+            .last()
+            .and_then(|h| h.get("cross_entropy"))
+            .unwrap_or(f32::NAN);
         let secs = te.elapsed().as_secs_f32();
         let mut counts = IouCounts::new(NUM_CLASSES);
         let mut held_ce = 0f32;
         for s in &sets[..own] {
             let (c, _) = evaluate(&trainer, s)?;
             merge(&mut counts, &c);
-            let logits = trainer.net().forward(&s.images.narrow(0, 0, s.frames.len().min(16))?)?;
+            let logits =
+                trainer
+                    .net()
+                    .forward(&s.images.narrow(0, 0, s.frames.len().min(16))?)?;
             let labels = world::labels(&s.frames[..s.frames.len().min(16)], &dev)?;
             held_ce += cross_entropy_ignoring(&logits, &labels)?.to_scalar::<f32>()? / own as f32;
         }
@@ -190,12 +214,18 @@ pub fn run(args: &SegmenterArgs, seed: u64, report: &mut Report) -> Result<()> {
             f(counts.miou(), 3),
             f(secs, 1),
         ]);
-        println!("epoch {}: ce {ce:.4}, held-out mIoU {:.3} ({secs:.1} s)", epoch + 1, counts.miou());
+        println!(
+            "epoch {}: ce {ce:.4}, held-out mIoU {:.3} ({secs:.1} s)",
+            epoch + 1,
+            counts.miou()
+        );
     }
     let train_secs = t_train.elapsed().as_secs_f32();
     report.table(&per_epoch);
-    report.note(&format!("training took {train_secs:.0} s ({:.1} frames/s)\n",
-        (args.epochs * train.len()) as f32 / train_secs));
+    report.note(&format!(
+        "training took {train_secs:.0} s ({:.1} frames/s)\n",
+        (args.epochs * train.len()) as f32 / train_secs
+    ));
 
     let mut results = Vec::new();
     for s in &sets {
@@ -203,7 +233,13 @@ pub fn run(args: &SegmenterArgs, seed: u64, report: &mut Report) -> Result<()> {
     }
     let mut summary = Table::new(
         "Segmenter on held-out frames",
-        &["environment", "in training", "frames", "mIoU", "pixel accuracy"],
+        &[
+            "environment",
+            "in training",
+            "frames",
+            "mIoU",
+            "pixel accuracy",
+        ],
     );
     for (i, (s, (c, _))) in sets.iter().zip(&results).enumerate() {
         summary.row(vec![
@@ -221,7 +257,10 @@ pub fn run(args: &SegmenterArgs, seed: u64, report: &mut Report) -> Result<()> {
         header.push(format!("{} IoU (share of px)", s.name));
     }
     let header: Vec<&str> = header.iter().map(String::as_str).collect();
-    let mut per_class = Table::new("Per-class IoU on held-out frames (– : class absent)", &header);
+    let mut per_class = Table::new(
+        "Per-class IoU on held-out frames (– : class absent)",
+        &header,
+    );
     for c in 0..NUM_CLASSES {
         if results.iter().all(|(r, _)| r.iou(c).is_none()) {
             continue;

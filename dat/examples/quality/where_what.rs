@@ -23,7 +23,11 @@ use crate::world::{self, H, W};
 #[derive(Debug, Args)]
 pub struct WhereWhatArgs {
     /// Environments whose maps it trains on and is measured on.
-    #[arg(long, value_delimiter = ',', default_value = "suburb,downtown,mountain,harbour")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "suburb,downtown,mountain,harbour"
+    )]
     pub envs: Vec<String>,
     /// Training maps per environment.
     #[arg(long, default_value_t = 150)]
@@ -54,7 +58,10 @@ fn stands_on(sem_before: &[u8], inst_after: &[u32], id: u32, ok: &[u8]) -> bool 
         let e = bottom.entry(p % W).or_insert(p);
         *e = (*e).max(p);
     }
-    let on = bottom.values().filter(|&&p| ok.contains(&sem_before[p])).count();
+    let on = bottom
+        .values()
+        .filter(|&&p| ok.contains(&sem_before[p]))
+        .count();
     on * 2 >= bottom.len()
 }
 
@@ -89,21 +96,45 @@ pub fn run(args: &WhereWhatArgs, seed: u64, report: &mut Report) -> Result<()> {
     for (i, name) in args.envs.iter().enumerate() {
         let env = world::env(name)?;
         for fr in world::train_frames(&env, seed + i as u64, args.frames) {
-            let found = real_instances(&cfg, &world::semantic(&fr), &world::instances(&fr), H, W, &dev)?;
+            let found = real_instances(
+                &cfg,
+                &world::semantic(&fr),
+                &world::instances(&fr),
+                H,
+                W,
+                &dev,
+            )?;
             for it in &found {
-                *counts.entry((name.clone(), it.class_index)).or_insert(0usize) += 1;
+                *counts
+                    .entry((name.clone(), it.class_index))
+                    .or_insert(0usize) += 1;
             }
             items.extend(found);
         }
-        evals.push((name.clone(), world::heldout_frames(&env, seed + i as u64, args.eval_maps)));
+        evals.push((
+            name.clone(),
+            world::heldout_frames(&env, seed + i as u64, args.eval_maps),
+        ));
     }
-    let class_name = |ci: usize| if cfg.classes[ci].class == CAR { "cars" } else { "pedestrians" };
+    let class_name = |ci: usize| {
+        if cfg.classes[ci].class == CAR {
+            "cars"
+        } else {
+            "pedestrians"
+        }
+    };
     let per_env: Vec<String> = args
         .envs
         .iter()
         .map(|e| {
             let c = |ci| counts.get(&(e.clone(), ci)).copied().unwrap_or(0);
-            format!("{e}: {} {}, {} {}", c(0), class_name(0), c(1), class_name(1))
+            format!(
+                "{e}: {} {}, {} {}",
+                c(0),
+                class_name(0),
+                c(1),
+                class_name(1)
+            )
         })
         .collect();
     report.note(&format!(
@@ -137,7 +168,17 @@ pub fn run(args: &WhereWhatArgs, seed: u64, report: &mut Report) -> Result<()> {
     let t_train = Instant::now();
     let hist = run_epochs(&mut trainer, &data, &lc, None)?;
     let secs = t_train.elapsed().as_secs_f32();
-    let keys = ["recon_box", "recon_mask", "kl_where", "kl_what", "penalty", "g_adv_box", "d_layout_box", "d_affine", "d_shape"];
+    let keys = [
+        "recon_box",
+        "recon_mask",
+        "kl_where",
+        "kl_what",
+        "penalty",
+        "g_adv_box",
+        "d_layout_box",
+        "d_affine",
+        "d_shape",
+    ];
     let mut header = vec!["epoch"];
     header.extend(keys);
     let mut table = Table::new("Where/What training losses", &header);
@@ -146,7 +187,10 @@ pub fn run(args: &WhereWhatArgs, seed: u64, report: &mut Report) -> Result<()> {
     shown.dedup();
     for e in shown {
         let mut row = vec![(e + 1).to_string()];
-        row.extend(keys.iter().map(|k| f(hist[e].get(k).unwrap_or(f32::NAN), 4)));
+        row.extend(
+            keys.iter()
+                .map(|k| f(hist[e].get(k).unwrap_or(f32::NAN), 4)),
+        );
         table.row(row);
     }
     report.table(&table);
@@ -155,8 +199,15 @@ pub fn run(args: &WhereWhatArgs, seed: u64, report: &mut Report) -> Result<()> {
     let mut summary = Table::new(
         "Insertions into held-out world maps",
         &[
-            "support rule", "environment", "class", "inserted / tried", "on support",
-            "overlap with existing", "map changed outside the new instance", "mean px", "rejected candidates (empty / outside / overlap / no support)",
+            "support rule",
+            "environment",
+            "class",
+            "inserted / tried",
+            "on support",
+            "overlap with existing",
+            "map changed outside the new instance",
+            "mean px",
+            "rejected candidates (empty / outside / overlap / no support)",
         ],
     );
     let mut pictures = Vec::new();
@@ -179,13 +230,15 @@ pub fn run(args: &WhereWhatArgs, seed: u64, report: &mut Report) -> Result<()> {
                     let new: Vec<bool> = (0..H * W)
                         .map(|p| out.inserted.iter().any(|i| out.instances[p] == i.id))
                         .collect();
-                    t.changed_outside += (0..H * W)
-                        .any(|p| !new[p] && (out.semantic[p] != sem[p] || out.instances[p] != inst[p]))
-                        as usize;
+                    t.changed_outside += (0..H * W).any(|p| {
+                        !new[p] && (out.semantic[p] != sem[p] || out.instances[p] != inst[p])
+                    }) as usize;
                     for i in &out.inserted {
                         t.inserted += 1;
                         t.pixels += i.pixels;
-                        t.overlaps += (0..H * W).any(|p| out.instances[p] == i.id && inst[p] >= 1000) as usize;
+                        t.overlaps += (0..H * W)
+                            .any(|p| out.instances[p] == i.id && inst[p] >= 1000)
+                            as usize;
                         let ok: &[u8] = if class == CAR {
                             &[ROAD, LANE_MARKING]
                         } else {
@@ -244,7 +297,14 @@ fn row(require_support: bool, env: &str, class: u8, t: &Tally) -> Vec<String> {
         pct(t.supported, t.inserted),
         t.overlaps.to_string(),
         t.changed_outside.to_string(),
-        if t.inserted > 0 { format!("{:.1}", t.pixels as f32 / t.inserted as f32) } else { "–".into() },
-        format!("{} / {} / {} / {}", r.empty, r.outside_image, r.overlap, r.no_support),
+        if t.inserted > 0 {
+            format!("{:.1}", t.pixels as f32 / t.inserted as f32)
+        } else {
+            "–".into()
+        },
+        format!(
+            "{} / {} / {} / {}",
+            r.empty, r.outside_image, r.overlap, r.no_support
+        ),
     ]
 }

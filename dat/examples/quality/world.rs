@@ -33,7 +33,12 @@ fn recording(steps_per_frame: usize) -> RecordingConfig {
 
 /// `n` frames of `env`'s own driving, recorded as the demo's robots record their training data.
 pub fn train_frames(env: &Environment, seed: u64, n: usize) -> Vec<Frame> {
-    record(env, seed, n, recording(RecordingConfig::default().steps_per_frame))
+    record(
+        env,
+        seed,
+        n,
+        recording(RecordingConfig::default().steps_per_frame),
+    )
 }
 
 /// `n` frames of the same driving process in other worlds (another seed), three times sparser
@@ -45,7 +50,13 @@ pub fn heldout_frames(env: &Environment, seed: u64, n: usize) -> Vec<Frame> {
 
 /// The demo's held-out set: `per_task` frames each of turn, obstacle and straight.
 pub fn balanced_frames(env: &Environment, seed: u64, per_task: usize) -> Vec<Frame> {
-    balanced_eval_set(env, seed ^ HELDOUT_SEED ^ 0xba1a, per_task, H as u32, W as u32)
+    balanced_eval_set(
+        env,
+        seed ^ HELDOUT_SEED ^ 0xba1a,
+        per_task,
+        H as u32,
+        W as u32,
+    )
 }
 
 /// (n, 3, h, w) in [−1, 1].
