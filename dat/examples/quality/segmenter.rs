@@ -261,11 +261,11 @@ pub fn run(args: &SegmenterArgs, seed: u64, report: &mut Report) -> Result<()> {
         "Per-class IoU on held-out frames (– : class absent)",
         &header,
     );
-    for c in 0..NUM_CLASSES {
+    for (c, class) in CLASSES.iter().enumerate() {
         if results.iter().all(|(r, _)| r.iou(c).is_none()) {
             continue;
         }
-        let mut row = vec![CLASSES[c].name.to_string()];
+        let mut row = vec![class.name.to_string()];
         for (r, _) in &results {
             row.push(match r.iou(c) {
                 Some(v) => format!("{v:.3} ({:.1} %)", 100. * r.frequency(c)),
