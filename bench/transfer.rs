@@ -30,7 +30,11 @@ struct Server {
 
 impl Server {
     fn start(db: &Path) -> Result<Self> {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_parl-server"))
+        // PARL_BENCH_SERVER runs another build's server (to compare versions
+        // side by side on one machine); default: this build's.
+        let binary = std::env::var_os("PARL_BENCH_SERVER")
+            .map_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_parl-server")), PathBuf::from);
+        let mut child = Command::new(binary)
             .args(["serve", "--listen", "127.0.0.1:0", "--db"])
             .arg(db)
             .args(["--enrollment-key", KEY, "--admin-token", ADMIN])
