@@ -4,11 +4,15 @@
 //! prints throughput and the server's resident memory.
 //!
 //! Run: `cargo bench -p parl-server --bench transfer` (add `-- --full` for
-//! 8 × 256 MiB too). Targets (issue 2): one stream ≥ 300 MB/s each way;
+//! 8 × 256 MiB too, or `-- --only 64x1,64x8` for chosen SIZExROBOTS cases).
+//! `PARL_BENCH_SERVER=<path>` runs another build's server. Targets (issue 2): one stream ≥ 300 MB/s each way;
 //! 8 × 64 MiB ≥ 450 MiB/s aggregate; server RSS growth < 64 MiB.
 //!
 //! Upload time excludes the client hashing its file beforehand; download time
-//! includes the client hashing as bytes arrive and writing to disk.
+//! includes the client hashing as bytes arrive and writing to disk. Between
+//! the phases the bench waits for the server to go idle and prints how long
+//! that took ("busy after upload"): work the server defers past its answer
+//! (WAL checkpoints) shows there instead of slowing the downloads.
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -69,6 +73,41 @@ impl Server {
         };
         Ok((field("VmRSS:"), field("VmHWM:")))
     }
+
+    /// CPU time the server has used, in clock ticks (utime + stime).
+    fn cpu_ticks(&self) -> Result<u64> {
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id()))?;
+        // Fields after the parenthesised command name; utime and stime are 14 and 15.
+        let rest = stat.rsplit_once(')').context("malformed stat")?.1;
+        let fields: Vec<&str> = rest.split_whitespace().collect();
+        let ticks = |i: usize| -> Result<u64> {
+            Ok(fields.get(i).context("short stat")?.parse()?)
+        };
+        Ok(ticks(11)? + ticks(12)?)
+    }
+
+    /// Waits until the server is idle (no CPU used over 200 ms, at most
+    /// 30 s), so work it does after answering (copying the WAL into the
+    /// database) is not charged to the next phase; returns the seconds waited.
+    async fn settle(&self) -> Result<f64> {
+        let start = Instant::now();
+        let mut last = self.cpu_ticks()?;
+        while start.elapsed().as_secs() < 30 {
+            tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+            let now = self.cpu_ticks()?;
+            if now == last {
+                break;
+            }
+            last = now;
+        }
+        Ok(start.elapsed().as_secs_f64())
+    }
+
+    /// Resets the server's peak RSS (VmHWM) to its current RSS, so each
+    /// phase's peak is its own; false where the kernel does not allow it.
+    fn reset_peak(&self) -> bool {
+        std::fs::write(format!("/proc/{}/clear_refs", self.child.id()), "5").is_ok()
+    }
 }
 
 impl Drop for Server {
@@ -119,9 +158,12 @@ struct Row {
     robots: usize,
     up_s: f64,
     down_s: f64,
-    rss_before_kib: u64,
-    rss_after_kib: u64,
-    hwm_kib: u64,
+    /// Seconds the server stayed busy after the uploads had been answered.
+    settle_s: f64,
+    /// Peak RSS during the uploads, KiB.
+    up_peak_kib: u64,
+    /// Peak RSS during the downloads, KiB.
+    down_peak_kib: u64,
 }
 
 async fn scenario(
@@ -150,8 +192,7 @@ async fn scenario(
         conns.push(anonymous.with_token(&reg.token)?);
         files.push((path, sha, len));
     }
-    let (rss_before_kib, _) = server.memory()?;
-
+    server.reset_peak();
     let start = Instant::now();
     let uploads = files.iter().zip(&conns).map(|((path, sha, len), conn)| {
         parl_client::upload_file_hashed(conn, path, ArtifactKind::EncoderUpdate, 0, sha, *len)
@@ -160,7 +201,10 @@ async fn scenario(
         result?;
     }
     let up_s = start.elapsed().as_secs_f64();
+    let settle_s = server.settle().await?;
+    let (_, up_peak_kib) = server.memory()?;
 
+    server.reset_peak();
     let start = Instant::now();
     let outs: Vec<PathBuf> = (0..robots)
         .map(|r| dir.join(format!("d-{size_mib}-{robots}-{r}")))
@@ -174,7 +218,7 @@ async fn scenario(
         result?;
     }
     let down_s = start.elapsed().as_secs_f64();
-    let (rss_after_kib, hwm_kib) = server.memory()?;
+    let (_, down_peak_kib) = server.memory()?;
     for ((path, _, _), out) in files.iter().zip(&outs) {
         std::fs::remove_file(path)?;
         std::fs::remove_file(out)?;
@@ -184,33 +228,57 @@ async fn scenario(
         robots,
         up_s,
         down_s,
-        rss_before_kib,
-        rss_after_kib,
-        hwm_kib,
+        settle_s,
+        up_peak_kib,
+        down_peak_kib,
     })
+}
+
+/// `SIZExROBOTS` pairs, e.g. `64x8`.
+fn parse_plan(list: &str) -> Result<Vec<(u64, usize)>> {
+    list.split(',')
+        .map(|item| {
+            let (size, robots) = item
+                .split_once('x')
+                .with_context(|| format!("--only {item:?}: expected SIZExROBOTS, e.g. 64x8"))?;
+            Ok((size.trim().parse()?, robots.trim().parse()?))
+        })
+        .collect()
 }
 
 #[tokio::main]
 async fn main() -> Result<()> {
-    let full = std::env::args().any(|a| a == "--full");
+    let args: Vec<String> = std::env::args().collect();
+    let full = args.iter().any(|a| a == "--full");
+    let only = args
+        .iter()
+        .position(|a| a == "--only")
+        .and_then(|i| args.get(i + 1));
+    let plan = match only {
+        Some(list) => parse_plan(list)?,
+        None if full => vec![(1, 1), (64, 1), (256, 1), (1, 8), (64, 8), (256, 8)],
+        None => vec![(1, 1), (64, 1), (256, 1), (1, 8), (64, 8)],
+    };
     let dir = tempfile::tempdir()?;
     let server = Server::start(&dir.path().join("bench.db"))?;
     // Let the server settle, then take its baseline memory.
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
     let (rss_start_kib, _) = server.memory()?;
+    server.settle().await?;
+    let per_phase = server.reset_peak();
 
-    let mut plan = vec![(1, 1), (64, 1), (256, 1), (1, 8), (64, 8)];
-    if full {
-        plan.push((256, 8));
-    }
     println!("server start RSS {:.1} MiB", rss_start_kib as f64 / 1024.0);
+    if !per_phase {
+        println!("(peak RSS cannot be reset here: each peak is the highest so far)");
+    }
     println!(
-        "| size | robots | upload MB/s | upload MiB/s | download MB/s | download MiB/s | RSS after MiB | peak RSS (VmHWM) MiB | peak growth MiB |"
+        "| size | robots | upload MB/s | upload MiB/s | download MB/s | download MiB/s | busy after upload s | upload peak RSS growth MiB | download peak RSS growth MiB |"
     );
     println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (seed, (size_mib, robots)) in plan.into_iter().enumerate() {
         let row = scenario(&server, dir.path(), size_mib, robots, seed as u64 + 1).await?;
         let bytes = (row.size_mib * MIB) as f64 * row.robots as f64;
+        let growth = |peak: u64| peak.saturating_sub(rss_start_kib) as f64 / 1024.0;
         println!(
             "| {} MiB | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.1} | {:.1} | {:.1} |",
             row.size_mib,
@@ -219,11 +287,10 @@ async fn main() -> Result<()> {
             bytes / row.up_s / MIB as f64,
             bytes / row.down_s / 1e6,
             bytes / row.down_s / MIB as f64,
-            row.rss_after_kib as f64 / 1024.0,
-            row.hwm_kib as f64 / 1024.0,
-            (row.hwm_kib.saturating_sub(rss_start_kib)) as f64 / 1024.0,
+            row.settle_s,
+            growth(row.up_peak_kib),
+            growth(row.down_peak_kib),
         );
-        let _ = row.rss_before_kib;
     }
     Ok(())
 }

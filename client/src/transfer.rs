@@ -148,6 +148,15 @@ pub async fn upload_file_hashed(
                 tracing::warn!(%status, attempt, "upload broke; resuming");
                 tokio::time::sleep(Duration::from_millis(200 * u64::from(attempt))).await;
             }
+            // The staged bytes went away between the status and the resume (the
+            // server collected them as abandoned): ask again, which says start at 0.
+            Err(status)
+                if offset > 0
+                    && status.code() == Code::FailedPrecondition
+                    && attempt < MAX_ATTEMPTS =>
+            {
+                tracing::warn!(%status, attempt, "staged upload gone; starting over");
+            }
             Err(status) => return Err(status.into()),
         }
     }

@@ -32,6 +32,14 @@ pub struct Config {
     pub model_specs: ModelSpecs,
     /// Read connections to SQLite (8); writes go through one connection.
     pub read_connections: u32,
+    /// A staged upload no chunk has reached for this long, seconds, is
+    /// abandoned: it is deleted with its chunks (86400 = one day; 0 deletes
+    /// every staged upload not in progress at each pass). A robot resumes a
+    /// broken upload within seconds, so a day only catches the dead ones.
+    pub staged_upload_max_age_s: u64,
+    /// Seconds between passes over staged uploads (600); one pass also runs
+    /// at start, before the server listens.
+    pub staged_upload_gc_interval_s: u64,
 }
 
 impl Default for Config {
@@ -45,6 +53,8 @@ impl Default for Config {
             class_ids: ClassIds::default(),
             model_specs: ModelSpecs::default(),
             read_connections: 8,
+            staged_upload_max_age_s: 24 * 60 * 60,
+            staged_upload_gc_interval_s: 600,
         }
     }
 }
@@ -96,6 +106,12 @@ pub struct ServeArgs {
     /// Admin bearer token.
     #[arg(long, env = "PARL_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
+    /// Age in seconds past which an unfinished staged upload is deleted.
+    #[arg(long, env = "PARL_STAGED_UPLOAD_MAX_AGE_S")]
+    pub staged_upload_max_age_s: Option<u64>,
+    /// Seconds between garbage-collection passes over staged uploads.
+    #[arg(long, env = "PARL_STAGED_UPLOAD_GC_INTERVAL_S")]
+    pub staged_upload_gc_interval_s: Option<u64>,
 }
 
 /// Why a config could not be built.
@@ -120,6 +136,14 @@ pub enum ConfigError {
     /// A required setting is missing.
     #[error("{0} is required (flag, PARL_* env var or config file)")]
     Missing(&'static str),
+    /// A setting has a value the server cannot run with.
+    #[error("{setting}: {problem}")]
+    Invalid {
+        /// The setting.
+        setting: &'static str,
+        /// What is wrong with its value.
+        problem: &'static str,
+    },
 }
 
 impl Config {
@@ -153,6 +177,12 @@ impl Config {
         if let Some(token) = &args.admin_token {
             config.admin_token = token.clone();
         }
+        if let Some(age) = args.staged_upload_max_age_s {
+            config.staged_upload_max_age_s = age;
+        }
+        if let Some(interval) = args.staged_upload_gc_interval_s {
+            config.staged_upload_gc_interval_s = interval;
+        }
         config.check()?;
         Ok(config)
     }
@@ -164,6 +194,12 @@ impl Config {
         }
         if self.admin_token.is_empty() {
             return Err(ConfigError::Missing("admin_token"));
+        }
+        if self.staged_upload_gc_interval_s == 0 {
+            return Err(ConfigError::Invalid {
+                setting: "staged_upload_gc_interval_s",
+                problem: "must be at least 1 second",
+            });
         }
         Ok(())
     }
@@ -193,6 +229,44 @@ mod tests {
         assert_eq!(config.admin_token, "file-admin");
         assert_eq!(config.size_caps.json, 10);
         assert_eq!(config.size_caps.model, 1 << 30);
+        assert_eq!(config.staged_upload_max_age_s, 24 * 60 * 60);
+    }
+
+    #[test]
+    fn staged_upload_gc_settings_come_from_file_and_flags() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("parl.toml");
+        std::fs::write(
+            &path,
+            "enrollment_key = \"k\"\nadmin_token = \"a\"\nstaged_upload_max_age_s = 60\nstaged_upload_gc_interval_s = 5\n",
+        )
+        .expect("write");
+        let from_file = Config::load(&ServeArgs {
+            config: Some(path.clone()),
+            ..ServeArgs::default()
+        })
+        .expect("load");
+        assert_eq!(from_file.staged_upload_max_age_s, 60);
+        assert_eq!(from_file.staged_upload_gc_interval_s, 5);
+        let flagged = Config::load(&ServeArgs {
+            config: Some(path.clone()),
+            staged_upload_max_age_s: Some(0),
+            ..ServeArgs::default()
+        })
+        .expect("load");
+        assert_eq!(flagged.staged_upload_max_age_s, 0);
+        let never = Config::load(&ServeArgs {
+            config: Some(path),
+            staged_upload_gc_interval_s: Some(0),
+            ..ServeArgs::default()
+        });
+        assert!(matches!(
+            never,
+            Err(ConfigError::Invalid {
+                setting: "staged_upload_gc_interval_s",
+                ..
+            })
+        ));
     }
 
     #[test]

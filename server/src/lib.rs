@@ -91,6 +91,17 @@ pub async fn serve_on(
     })?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let state = state::ServerState::new(store.clone(), config, stop_rx);
+    // Abandoned staged uploads: one pass before listening, then periodically.
+    if let Err(error) = artifacts::collect_stale_uploads(
+        &state,
+        state.config.staged_upload_max_age_s,
+        store::now_s(),
+    )
+    .await
+    {
+        tracing::warn!(%error, "garbage collection of staged uploads at start failed");
+    }
+    let gc = tokio::spawn(artifacts::run_staged_upload_gc(state.clone()));
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter
@@ -117,18 +128,24 @@ pub async fn serve_on(
         tracing::info!("shutting down: ending streams, draining calls");
         let _ = stop_tx.send(true);
     };
-    tonic::transport::Server::builder()
+    let served = tonic::transport::Server::builder()
         // Flow-control windows bound what a client can push ahead of SQLite:
-        // 2 MiB per stream keeps loopback streams full while 8 robots at
-        // once stay well inside the server's memory budget.
-        .initial_stream_window_size(Some(2 << 20))
-        .initial_connection_window_size(Some(4 << 20))
+        // a robot whose upload waits for the writer parks up to a window of
+        // bytes here. Uploads read continuously (the writer works in the
+        // background), so 1 MiB per stream keeps loopback streams full while
+        // it keeps 8 waiting robots to 8 MiB.
+        .initial_stream_window_size(Some(1 << 20))
+        .initial_connection_window_size(Some(2 << 20))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(parl)
         .add_service(admin)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
-        .await?;
+        .await;
+    // The signal future is gone either way, so the collector sees the
+    // shutdown (or its sender dropped) and ends.
+    let _ = gc.await;
+    served?;
     store.close().await;
     tracing::info!("parl-server stopped");
     Ok(())

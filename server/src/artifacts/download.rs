@@ -1,5 +1,7 @@
 //! Downloads: chunks read from SQLite one at a time into a bounded channel,
-//! so a slow reader holds at most a few MiB in the server.
+//! so a slow reader holds at most a couple of chunks in the server: the one
+//! queued and the one being encoded. A chunk is read only once it has a
+//! place in the channel, and that read overlaps the sending of the last.
 
 use std::pin::Pin;
 
@@ -17,8 +19,8 @@ use crate::store::{Store, Uploader};
 /// The stream a download handler returns.
 pub type DownloadStream = Pin<Box<dyn Stream<Item = Result<DownloadResponse, Status>> + Send>>;
 
-/// Chunks buffered between SQLite and the socket.
-const IN_FLIGHT_CHUNKS: usize = 2;
+/// Chunks queued between SQLite and the socket.
+const IN_FLIGHT_CHUNKS: usize = 1;
 
 /// Starts streaming `sha256` from `offset` to `reader`, after the access
 /// check: an info message, then the bytes.
@@ -68,6 +70,10 @@ async fn send_chunks(
     }
     let mut first = true;
     while offset < size {
+        // A slot first, then the read: a stalled reader holds no chunk here.
+        let Ok(slot) = tx.reserve().await else {
+            return Ok(());
+        };
         let chunk = store
             .read_chunk(upload_id, offset, !first)
             .await?
@@ -86,13 +92,7 @@ async fn send_chunks(
         }
         offset += data.len() as u64;
         first = false;
-        if tx
-            .send(msg(download_response::Msg::Chunk(data)))
-            .await
-            .is_err()
-        {
-            return Ok(());
-        }
+        slot.send(msg(download_response::Msg::Chunk(data)));
     }
     Ok(())
 }

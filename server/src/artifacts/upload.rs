@@ -2,19 +2,28 @@
 //! SHA-256 and the kind's validator run over them; at the end size, hash and
 //! content are checked and the artifact committed in one transaction.
 //!
+//! Receiving and storing overlap: the handler hashes and validates chunk
+//! n + 1 while a writer task stores chunk n, and the writer stages whatever
+//! has queued meanwhile in one transaction. Chunks waiting for SQLite draw
+//! on a server-wide budget, so many robots at once queue in their own flow
+//! control windows rather than in the server's memory.
+//!
 //! A stream that ends early or carries bad content is refused and its staged
 //! bytes deleted; a stream that *breaks* (transport error) keeps them, so the
 //! robot can ask `GetUploadStatus` for the committed offset and resume.
 
+use std::sync::Arc;
+
 use futures::{Stream, StreamExt};
 use parl_proto::v1::{ArtifactKind, UploadHeader, UploadRequest, upload_request};
 use sha2::{Digest, Sha256};
+use tokio::sync::{OwnedSemaphorePermit, mpsc};
 use tonic::Status;
 
 use super::{check_sha256, size_cap};
 use crate::error::{Error, Result};
-use crate::state::{ServerState, UploadKey};
-use crate::store::{ArtifactRow, StagingUpload, Uploader};
+use crate::state::{ServerState, UploadClaim, UploadKey};
+use crate::store::{ArtifactRow, StagingUpload, Store, Uploader};
 use crate::validate::{ContentValidator, Rules};
 
 /// A committed upload.
@@ -48,7 +57,9 @@ pub async fn upload_status(
 }
 
 /// Receives one upload stream. Cancel safety: if the future is dropped
-/// mid-way, the chunks stored so far stay staged and resumable.
+/// mid-way, the chunks received so far are still stored by the writer task,
+/// which keeps the upload claimed until it is done, and stay staged and
+/// resumable.
 pub async fn receive_upload<S>(
     state: &ServerState,
     uploader: Uploader,
@@ -77,7 +88,7 @@ where
         kind: kind as i32,
         round_id,
     };
-    let _guard = state.claim_upload(key)?;
+    let claim = Arc::new(state.claim_upload(key)?);
 
     let staging = stage(state, uploader, &header, kind).await?;
     let specs = state.model_specs(round_id).await?;
@@ -92,6 +103,7 @@ where
 
     let result = receive_chunks(
         state,
+        &claim,
         &staging,
         &header,
         &mut stream,
@@ -242,13 +254,72 @@ async fn replay_staged(
     Ok(())
 }
 
+/// Chunks a stream may queue for its writer beyond the run being written:
+/// enough that the next chunk is received and hashed while SQLite stores the
+/// last, few enough to keep a stream's footprint small.
+const QUEUED_CHUNKS: usize = 2;
+
+/// Most bytes staged in one transaction. A run is only what is already
+/// queued, so a slow stream still commits every chunk as it comes, and the
+/// committed offset a resume starts from trails the received bytes by at
+/// most this much.
+const RUN_BYTES: usize = 4 << 20;
+
+/// A chunk on its way to SQLite, with its share of the server-wide budget.
+type Queued = (Vec<u8>, OwnedSemaphorePermit);
+
+/// Receives chunks, hashing and validating each, while a writer task stores
+/// the previous ones (see [`write_chunks`]). Returns the bytes stored, which
+/// after a clean end are the bytes received. Whatever ends the stream, every
+/// chunk received before it is stored before this returns (a broken stream
+/// thus stays resumable from its last byte), and the writer has ended.
 async fn receive_chunks<S>(
+    state: &ServerState,
+    claim: &Arc<UploadClaim>,
+    staging: &StagingUpload,
+    header: &UploadHeader,
+    stream: &mut S,
+    hasher: &mut Sha256,
+    validator: &mut ContentValidator,
+) -> Result<u64>
+where
+    S: Stream<Item = Result<UploadRequest, Status>> + Unpin,
+{
+    let (queue, queued) = mpsc::channel(QUEUED_CHUNKS);
+    let writer = tokio::spawn(write_chunks(
+        state.store.clone(),
+        Arc::clone(claim),
+        staging.id,
+        staging.received,
+        queued,
+    ));
+    let received = feed_chunks(state, staging, header, stream, hasher, validator, queue).await;
+    let stored = writer
+        .await
+        .map_err(|e| Error::Internal(format!("upload {}: writer task: {e}", staging.id)))?;
+    // The stream's own failure says more than the writer's refusal to go on.
+    let received = received?;
+    let stored = stored?;
+    if stored != received {
+        return Err(Error::Internal(format!(
+            "upload {}: received {received} bytes but stored {stored}",
+            staging.id
+        )));
+    }
+    Ok(stored)
+}
+
+/// Reads the stream, checks, hashes and validates each chunk and queues it
+/// for the writer; returns the bytes received. Dropping `queue` at the end
+/// tells the writer no more chunks come.
+async fn feed_chunks<S>(
     state: &ServerState,
     staging: &StagingUpload,
     header: &UploadHeader,
     stream: &mut S,
     hasher: &mut Sha256,
     validator: &mut ContentValidator,
+    queue: mpsc::Sender<Queued>,
 ) -> Result<u64>
 where
     S: Stream<Item = Result<UploadRequest, Status>> + Unpin,
@@ -285,8 +356,44 @@ where
         }
         hasher.update(&chunk);
         validator.feed(&chunk)?;
-        state.store.append_chunk(staging.id, offset, &chunk).await?;
+        // Taken only once the chunk is here, so a robot that stalls holds
+        // none of the budget; given back when its run is committed.
+        let permit = state.store.chunk_buffer_permit().await?;
+        if queue.send((chunk, permit)).await.is_err() {
+            // The writer failed; receive_chunks reports its error.
+            return Ok(offset);
+        }
         offset = end;
+    }
+    Ok(offset)
+}
+
+/// Stores queued chunks in runs: each transaction takes whatever is queued
+/// (up to [`RUN_BYTES`]), so while SQLite writes one run the next chunks
+/// arrive. Returns the upload's received count once the queue is closed and
+/// drained, or the first error (after which it stops taking chunks).
+async fn write_chunks(
+    store: Store,
+    _claim: Arc<UploadClaim>,
+    upload_id: i64,
+    mut offset: u64,
+    mut queued: mpsc::Receiver<Queued>,
+) -> Result<u64> {
+    while let Some(first) = queued.recv().await {
+        let mut bytes = first.0.len();
+        let mut run = vec![first];
+        while bytes < RUN_BYTES {
+            match queued.try_recv() {
+                Ok(next) => {
+                    bytes += next.0.len();
+                    run.push(next);
+                }
+                Err(_) => break,
+            }
+        }
+        let (chunks, permits): (Vec<_>, Vec<_>) = run.into_iter().unzip();
+        offset = store.append_chunks(upload_id, offset, chunks).await?;
+        drop(permits);
     }
     Ok(offset)
 }

@@ -1,7 +1,8 @@
 //! Uploads, chunks, blobs and artifact references.
 //!
-//! An upload is staged chunk by chunk (each chunk its own small transaction,
-//! so the committed offset is always durable); a commit turns it into a blob
+//! An upload is staged in runs of consecutive chunks, each run one
+//! transaction that also advances the upload's received count, so the
+//! committed offset is always durable and moves only at commits; a commit turns it into a blob
 //! plus a reference in one transaction, or, when the content is already
 //! stored, drops the staged bytes and adds only the reference.
 
@@ -37,6 +38,24 @@ pub struct StagingUpload {
     /// Declared total size, bytes.
     pub total_size: u64,
     /// Bytes durably stored.
+    pub received: u64,
+}
+
+/// A staged upload no chunk has touched since a cutoff: a candidate for
+/// garbage collection.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StaleUpload {
+    /// Row id.
+    pub id: i64,
+    /// Who started it.
+    pub uploader: Uploader,
+    /// Declared content hash.
+    pub sha256: String,
+    /// `ArtifactKind` value.
+    pub kind: i32,
+    /// Round, 0 for none.
+    pub round_id: i64,
+    /// Bytes staged.
     pub received: u64,
 }
 
@@ -76,6 +95,9 @@ fn artifact_row(row: &sqlx::sqlite::SqliteRow) -> ArtifactRow {
         created_at: row.get("created_at"),
     }
 }
+
+/// Content bytes one 64 KiB overflow page holds (the rest is its link).
+const OVERFLOW_PAGE_BYTES: u64 = 65536 - 4;
 
 const ARTIFACT_COLUMNS: &str = "a.sha256, a.kind, b.size, a.round_id, a.robot_id, a.created_at";
 
@@ -152,18 +174,42 @@ impl Store {
     /// Durably appends a chunk at `offset` (which must be the upload's
     /// received count) and advances it.
     pub async fn append_chunk(&self, upload_id: i64, offset: u64, data: &[u8]) -> Result<()> {
+        self.append_chunks(upload_id, offset, vec![data.to_vec()])
+            .await
+            .map(|_| ())
+    }
+
+    /// Durably appends consecutive chunks starting at `offset` (which must be
+    /// the upload's received count) in one transaction and advances the
+    /// count past them; returns the new count. The chunks are moved into the
+    /// statements, not copied.
+    pub async fn append_chunks(
+        &self,
+        upload_id: i64,
+        offset: u64,
+        chunks: Vec<Vec<u8>>,
+    ) -> Result<u64> {
         let mut tx = self.writer.begin().await?;
-        sqlx::query(r#"INSERT INTO upload_chunks (upload_id, byte_offset, data) VALUES (?, ?, ?)"#)
+        let mut end = offset;
+        let mut pages = 3; // the chunk table, its index and the upload's row
+        for data in chunks {
+            let len = data.len() as u64;
+            sqlx::query(
+                r#"INSERT INTO upload_chunks (upload_id, byte_offset, data) VALUES (?, ?, ?)"#,
+            )
             .bind(upload_id)
-            .bind(offset as i64)
+            .bind(end as i64)
             .bind(data)
             .execute(&mut *tx)
             .await?;
+            end += len;
+            pages += len.div_ceil(OVERFLOW_PAGE_BYTES);
+        }
         let updated = sqlx::query(
-            r#"UPDATE uploads SET received = received + ?, updated_at = ?
+            r#"UPDATE uploads SET received = ?, updated_at = ?
                WHERE id = ? AND state = 'staging' AND received = ?"#,
         )
-        .bind(data.len() as i64)
+        .bind(end as i64)
         .bind(now_s())
         .bind(upload_id)
         .bind(offset as i64)
@@ -175,7 +221,8 @@ impl Store {
             )));
         }
         tx.commit().await?;
-        Ok(())
+        self.wal.wrote(pages);
+        Ok(end)
     }
 
     /// Deletes a staging upload and its chunks.
@@ -185,6 +232,44 @@ impl Store {
             .execute(&self.writer)
             .await?;
         Ok(())
+    }
+
+    /// Staged uploads last touched at or before `cutoff_s` (Unix seconds),
+    /// oldest first.
+    pub async fn stale_staging_uploads(&self, cutoff_s: i64) -> Result<Vec<StaleUpload>> {
+        let rows = sqlx::query(
+            r#"SELECT id, robot_id, sha256, kind, round_id, received FROM uploads
+               WHERE state = 'staging' AND updated_at <= ? ORDER BY updated_at, id"#,
+        )
+        .bind(cutoff_s)
+        .fetch_all(&self.reader)
+        .await?;
+        Ok(rows
+            .iter()
+            .map(|row| StaleUpload {
+                id: row.get("id"),
+                uploader: row
+                    .get::<Option<i64>, _>("robot_id")
+                    .map_or(Uploader::Cloud, |id| Uploader::Robot(RobotId(id))),
+                sha256: row.get("sha256"),
+                kind: row.get("kind"),
+                round_id: row.get("round_id"),
+                received: row.get::<i64, _>("received") as u64,
+            })
+            .collect())
+    }
+
+    /// Deletes a staged upload and its chunks if it is still staged and
+    /// untouched since `cutoff_s`; whether it was deleted.
+    pub async fn discard_stale_upload(&self, upload_id: i64, cutoff_s: i64) -> Result<bool> {
+        let done = sqlx::query(
+            r#"DELETE FROM uploads WHERE id = ? AND state = 'staging' AND updated_at <= ?"#,
+        )
+        .bind(upload_id)
+        .bind(cutoff_s)
+        .execute(&self.writer)
+        .await?;
+        Ok(done.rows_affected() == 1)
     }
 
     /// Commits a fully received, validated upload in one transaction.
@@ -273,7 +358,8 @@ impl Store {
     }
 
     /// The chunk holding byte `offset` of an upload, or the first chunk at or
-    /// after it (`at_or_after`).
+    /// after it (`at_or_after`). At most a few reads run at once server-wide
+    /// (see `CHUNK_READS`).
     pub async fn read_chunk(
         &self,
         upload_id: i64,
@@ -287,6 +373,11 @@ impl Store {
             r#"SELECT byte_offset, data FROM upload_chunks WHERE upload_id = ? AND byte_offset <= ?
                ORDER BY byte_offset DESC LIMIT 1"#
         };
+        let _turn = self
+            .chunk_reads
+            .acquire()
+            .await
+            .map_err(|_| Error::Internal("chunk read gate closed".into()))?;
         let row = sqlx::query(sql)
             .bind(upload_id)
             .bind(offset as i64)
