@@ -194,11 +194,16 @@ async fn scenario(
     }
     server.reset_peak();
     let start = Instant::now();
+    // Each robot is its own task, as each would be its own process.
     let uploads = files.iter().zip(&conns).map(|((path, sha, len), conn)| {
-        parl_client::upload_file_hashed(conn, path, ArtifactKind::EncoderUpdate, 0, sha, *len)
+        let (conn, path, sha, len) = (conn.clone(), path.clone(), sha.clone(), *len);
+        tokio::spawn(async move {
+            parl_client::upload_file_hashed(&conn, &path, ArtifactKind::EncoderUpdate, 0, &sha, len)
+                .await
+        })
     });
     for result in futures::future::join_all(uploads).await {
-        result?;
+        result??;
     }
     let up_s = start.elapsed().as_secs_f64();
     let settle_s = server.settle().await?;
@@ -213,9 +218,12 @@ async fn scenario(
         .iter()
         .zip(&conns)
         .zip(&outs)
-        .map(|(((_, sha, _), conn), out)| parl_client::download_to_file(conn, sha, out));
+        .map(|(((_, sha, _), conn), out)| {
+            let (conn, sha, out) = (conn.clone(), sha.clone(), out.clone());
+            tokio::spawn(async move { parl_client::download_to_file(&conn, &sha, &out).await })
+        });
     for result in futures::future::join_all(downloads).await {
-        result?;
+        result??;
     }
     let down_s = start.elapsed().as_secs_f64();
     let (_, down_peak_kib) = server.memory()?;

@@ -6,6 +6,7 @@
 //! `<path>.part`, resume from its length after a break, check size and
 //! SHA-256, then rename into place.
 
+use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -15,7 +16,7 @@ use parl_proto::v1::{
     UploadHeader, UploadRequest, UploadResponse, download_response, upload_request,
 };
 use sha2::{Digest, Sha256};
-use tokio::io::{AsyncReadExt, AsyncSeekExt, AsyncWriteExt};
+use tokio::io::AsyncReadExt;
 use tonic::{Code, Status};
 
 use crate::connection::Connection;
@@ -162,46 +163,57 @@ pub async fn upload_file_hashed(
     }
 }
 
-/// The header, then the file from `header.offset` in 1 MiB chunks.
+/// The header, then the file from `header.offset` in 1 MiB chunks. Chunks
+/// are read on a blocking thread one ahead of the network, straight into
+/// the buffer that is sent (no zeroing, no intermediate copy).
 async fn file_stream(
     path: &Path,
     header: UploadHeader,
 ) -> Result<impl futures::Stream<Item = UploadRequest> + Send + 'static, TransferError> {
-    let mut file = tokio::fs::File::open(path).await.map_err(io(path))?;
+    let mut file = std::fs::File::open(path).map_err(io(path))?;
     file.seek(std::io::SeekFrom::Start(header.offset))
-        .await
         .map_err(io(path))?;
     let first = UploadRequest {
         msg: Some(upload_request::Msg::Header(header)),
     };
-    let chunks = futures::stream::unfold(Some(file), |file| async move {
-        let mut file = file?;
-        let mut buf = vec![0u8; parl_proto::MAX_CHUNK_BYTES];
-        let mut filled = 0;
-        while filled < buf.len() {
-            match file.read(&mut buf[filled..]).await {
-                Ok(0) => break,
-                Ok(n) => filled += n,
-                // A read error ends the stream early; the server then refuses
-                // the short upload and the caller sees INVALID_ARGUMENT.
-                Err(error) => {
-                    tracing::error!(%error, "reading upload");
-                    return None;
-                }
+    let ahead = tokio::task::spawn_blocking(move || read_chunk(file));
+    let chunks = futures::stream::unfold(Some(ahead), |ahead| async move {
+        let read = ahead?.await;
+        let (file, buf) = match read {
+            Ok(Ok(read)) => read,
+            // A read error ends the stream early; the server then refuses
+            // the short upload and the caller sees INVALID_ARGUMENT.
+            Ok(Err(error)) => {
+                tracing::error!(%error, "reading upload");
+                return None;
             }
-        }
-        if filled == 0 {
+            Err(error) => {
+                tracing::error!(%error, "reading upload: task failed");
+                return None;
+            }
+        };
+        if buf.is_empty() {
             return None;
         }
-        buf.truncate(filled);
+        let next = tokio::task::spawn_blocking(move || read_chunk(file));
         Some((
             UploadRequest {
                 msg: Some(upload_request::Msg::Chunk(buf)),
             },
-            Some(file),
+            Some(next),
         ))
     });
     Ok(futures::stream::iter([first]).chain(chunks))
+}
+
+/// The next chunk of at most 1 MiB (empty at the end), read into a fresh
+/// buffer's spare capacity.
+fn read_chunk(file: std::fs::File) -> std::io::Result<(std::fs::File, Vec<u8>)> {
+    let mut buf = Vec::with_capacity(parl_proto::MAX_CHUNK_BYTES);
+    (&file)
+        .take(parl_proto::MAX_CHUNK_BYTES as u64)
+        .read_to_end(&mut buf)?;
+    Ok((file, buf))
 }
 
 /// Downloads `sha256` to `path`, resuming a partial `<path>.part`, and
@@ -266,7 +278,7 @@ async fn download_once(
     sha256: &str,
     part: &Path,
     offset: u64,
-    mut hasher: Sha256,
+    hasher: Sha256,
 ) -> Result<(ArtifactInfo, Sha256, u64), TransferError> {
     let mut stream = robot
         .download_artifact(DownloadRequest {
@@ -275,31 +287,90 @@ async fn download_once(
         })
         .await?
         .into_inner();
-    let mut file = tokio::fs::OpenOptions::new()
+    let file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(part)
-        .await
         .map_err(io(part))?;
+    let mut sink = PartWriter::new(part, file, hasher);
     let mut info = None;
     let mut size = offset;
     while let Some(message) = stream.next().await {
-        match message?.msg {
+        let message = match message {
+            Ok(message) => message,
+            Err(status) => {
+                // What arrived is on disk before a resume hashes it again.
+                sink.finish().await?;
+                return Err(status.into());
+            }
+        };
+        match message.msg {
             Some(download_response::Msg::Info(i)) => info = Some(i),
             Some(download_response::Msg::Chunk(chunk)) => {
-                hasher.update(&chunk);
                 size += chunk.len() as u64;
-                file.write_all(&chunk).await.map_err(io(part))?;
+                sink.push(chunk).await?;
             }
             None => {}
         }
     }
-    file.flush().await.map_err(io(part))?;
+    let hasher = sink.finish().await?;
     let info = info.ok_or_else(|| TransferError::Corrupt {
         sha256: sha256.to_owned(),
         problem: "no info message".into(),
     })?;
     Ok((info, hasher, size))
+}
+
+/// Hashes and appends downloaded chunks on a blocking thread, one chunk
+/// behind the network: while chunk n is hashed and written, chunk n + 1
+/// arrives. The chunk is moved to the thread, not copied.
+struct PartWriter {
+    path: PathBuf,
+    state: PartState,
+}
+
+type Written = std::io::Result<(std::fs::File, Sha256)>;
+
+enum PartState {
+    Idle(std::fs::File, Sha256),
+    Busy(tokio::task::JoinHandle<Written>),
+    Failed,
+}
+
+impl PartWriter {
+    fn new(path: &Path, file: std::fs::File, hasher: Sha256) -> Self {
+        Self {
+            path: path.to_owned(),
+            state: PartState::Idle(file, hasher),
+        }
+    }
+
+    /// Waits for the chunk in progress; the file and hash state.
+    async fn idle(&mut self) -> Result<(std::fs::File, Sha256), TransferError> {
+        let written = match std::mem::replace(&mut self.state, PartState::Failed) {
+            PartState::Idle(file, hasher) => Ok((file, hasher)),
+            PartState::Busy(task) => task.await.unwrap_or_else(|e| Err(std::io::Error::other(e))),
+            PartState::Failed => Err(std::io::Error::other("an earlier write failed")),
+        };
+        written.map_err(io(&self.path))
+    }
+
+    /// Starts hashing and writing `chunk` once the previous one is done.
+    async fn push(&mut self, chunk: Vec<u8>) -> Result<(), TransferError> {
+        let (mut file, mut hasher) = self.idle().await?;
+        self.state = PartState::Busy(tokio::task::spawn_blocking(move || {
+            hasher.update(&chunk);
+            file.write_all(&chunk)?;
+            Ok((file, hasher))
+        }));
+        Ok(())
+    }
+
+    /// Waits for the last chunk; the hash of everything written.
+    async fn finish(mut self) -> Result<Sha256, TransferError> {
+        let (_, hasher) = self.idle().await?;
+        Ok(hasher)
+    }
 }
 
 /// Uploads a file as a cloud-owned artifact through `Admin.UploadArtifact`
