@@ -36,8 +36,10 @@ impl Server {
     fn start(db: &Path) -> Result<Self> {
         // PARL_BENCH_SERVER runs another build's server (to compare versions
         // side by side on one machine); default: this build's.
-        let binary = std::env::var_os("PARL_BENCH_SERVER")
-            .map_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_parl-server")), PathBuf::from);
+        let binary = std::env::var_os("PARL_BENCH_SERVER").map_or_else(
+            || PathBuf::from(env!("CARGO_BIN_EXE_parl-server")),
+            PathBuf::from,
+        );
         let mut child = Command::new(binary)
             .args(["serve", "--listen", "127.0.0.1:0", "--db"])
             .arg(db)
@@ -80,9 +82,7 @@ impl Server {
         // Fields after the parenthesised command name; utime and stime are 14 and 15.
         let rest = stat.rsplit_once(')').context("malformed stat")?.1;
         let fields: Vec<&str> = rest.split_whitespace().collect();
-        let ticks = |i: usize| -> Result<u64> {
-            Ok(fields.get(i).context("short stat")?.parse()?)
-        };
+        let ticks = |i: usize| -> Result<u64> { Ok(fields.get(i).context("short stat")?.parse()?) };
         Ok(ticks(11)? + ticks(12)?)
     }
 

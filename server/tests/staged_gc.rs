@@ -104,7 +104,7 @@ async fn restart_with_max_age_zero_deletes_an_abandoned_partial_upload() {
             })),
         },
         UploadRequest {
-            msg: Some(upload_request::Msg::Chunk(bytes[..1 << 20].to_vec().into())),
+            msg: Some(upload_request::Msg::Chunk(bytes[..1 << 20].to_vec())),
         },
     ];
     let refused = conn
@@ -113,7 +113,10 @@ async fn restart_with_max_age_zero_deletes_an_abandoned_partial_upload() {
         .await
         .expect_err("an early end is refused");
     assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
-    assert_eq!(staged_status(&conn, &sha256).await.committed_offset, 1 << 20);
+    assert_eq!(
+        staged_status(&conn, &sha256).await.committed_offset,
+        1 << 20
+    );
     server.stop().await;
 
     // Restarted under the default limit the upload is still resumable.
@@ -121,7 +124,10 @@ async fn restart_with_max_age_zero_deletes_an_abandoned_partial_upload() {
     let conn = Connection::connect(&server.url, Some(&token))
         .await
         .expect("connect");
-    assert_eq!(staged_status(&conn, &sha256).await.committed_offset, 1 << 20);
+    assert_eq!(
+        staged_status(&conn, &sha256).await.committed_offset,
+        1 << 20
+    );
     server.stop().await;
     assert_eq!(rows(&db, "upload_chunks").await, 1);
 

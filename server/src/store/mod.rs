@@ -21,7 +21,7 @@ use std::str::FromStr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-pub use artifacts::{ArtifactRow, ChunkRow, StaleUpload, StagingUpload, Uploader};
+pub use artifacts::{ArtifactRow, ChunkRow, StagingUpload, StaleUpload, Uploader};
 pub use rounds::{RoundRow, TransitionRow};
 pub use work::{NewWorkItem, WorkRow};
 
