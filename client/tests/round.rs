@@ -11,6 +11,7 @@ use std::time::Duration;
 use futures::StreamExt;
 use parl_client::Connection;
 use parl_client::pipeline::data::RobotData;
+use parl_client::pipeline::progress::{HeldItem, Progress};
 use parl_client::pipeline::training::TrainingConfig;
 use parl_client::pipeline::{PipelineConfig, RobotOutcome, run_robot};
 use parl_client::transfer::admin_upload_file;
@@ -580,17 +581,32 @@ async fn a_restarted_robot_resumes_without_redoing_local_il() -> anyhow::Result<
         .join("policy.safetensors");
     let trained_at = std::fs::metadata(&checkpoint)?.modified()?;
 
-    // Second run after the round moved on: local IL comes from the progress
-    // file, the sub-round's head and discriminator from its checkpoint.
+    // The robot leases its UPLOAD_ARTIFACTS item and dies before answering:
+    // the lease is still its own, so the server would not offer the item
+    // again for minutes; the restarted robot must redo it from its record.
     advance(&admin, round_id, RoundStage::Uploads).await?;
+    let leased = conn
+        .robot()
+        .poll_work(pb::PollWorkRequest { round_id })
+        .await?
+        .into_inner()
+        .item
+        .ok_or_else(|| anyhow::anyhow!("no UPLOAD_ARTIFACTS item to lease"))?;
+    assert_eq!(leased.kind, WorkKind::UploadArtifacts as i32);
+    let round_dir = work.join(format!("round-{round_id}"));
+    let mut progress = Progress::load_or_new(&round_dir, round_id)?;
+    progress.held = Some(HeldItem::from(&leased));
+    progress.save(&round_dir)?;
+
+    // Second run: local IL comes from the progress file, the sub-round's
+    // head and discriminator from its checkpoint.
     let cfg = PipelineConfig {
         leave_at: Some(RoundStage::Uploads),
         ..pipeline(round_id, &work)
     };
     let robot = spawn_robot(conn, robot_data(2, 0), cfg);
-    let upload = last_item(&admin, round_id, WorkKind::UploadArtifacts).await?;
     assert_eq!(
-        settled(&admin, &robot, round_id, upload.id).await?.state,
+        settled(&admin, &robot, round_id, leased.id).await?.state,
         WorkState::Done as i32
     );
     let second = robot.await??;
