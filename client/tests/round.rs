@@ -99,7 +99,7 @@ fn robot_data(seed: u64, unmapped: usize) -> RobotData {
         width: W as u32,
         ..RecordingConfig::default()
     };
-    let mut train: Vec<Sample> = record(&env, seed, 14, cfg.clone())
+    let mut train: Vec<Sample> = record(&env, seed, 14, cfg)
         .into_iter()
         .map(Sample::from)
         .collect();

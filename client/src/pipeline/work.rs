@@ -440,12 +440,15 @@ impl Worker<'_> {
         let p = &self.progress;
         let data = &self.local.data;
         let local = p.local_il.clone();
-        let bundle_frames = p
+        let uploaded_bundle = p
             .uploads
             .iter()
-            .any(|u| u.kind == ArtifactKind::MapBundle.as_str_name())
-            .then(|| data.train_with_maps().count())
-            .unwrap_or(0);
+            .any(|u| u.kind == ArtifactKind::MapBundle.as_str_name());
+        let bundle_frames = if uploaded_bundle {
+            data.train_with_maps().count()
+        } else {
+            0
+        };
         RobotOutcome {
             name: self.name.clone(),
             client_id,
