@@ -306,6 +306,7 @@ fn image_set(n: usize) -> anyhow::Result<Vec<u8>> {
         height: H as u32,
         width: W as u32,
         frames: (0..n).map(|i| format!("aug{i}")).collect(),
+        source: Vec::new(),
     };
     let mut writer = BundleWriter::new(Vec::new(), index)?;
     let env = parl_sim::environments::by_name("downtown").expect("built-in environment");

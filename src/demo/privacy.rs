@@ -188,6 +188,7 @@ mod tests {
             height: h,
             width: w,
             frames: (0..images.len()).map(|i| format!("painted-{i}")).collect(),
+            source: Vec::new(),
         };
         let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
         for img in images {
