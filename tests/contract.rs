@@ -411,20 +411,31 @@ async fn round_uploads_are_checked_against_the_rounds_model() {
         safetensors(&kept)
     };
 
+    // Uploads to a round need its participants.
+    let (_, _, conn) = server.robot("painter").await;
+    conn.robot()
+        .join_round(pb::JoinRoundRequest { round_id: round.id })
+        .await
+        .expect("join");
     let missing_one = tensors(1);
-    let status = assert_refused(
-        &server,
-        upload_messages(ArtifactKind::StyleHead, round.id, &missing_one, 4096),
-        Code::InvalidArgument,
-    )
-    .await;
+    let status = conn
+        .robot()
+        .upload_artifact(futures::stream::iter(upload_messages(
+            ArtifactKind::StyleHead,
+            round.id,
+            &missing_one,
+            4096,
+        )))
+        .await
+        .expect_err("refused");
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    server.assert_nothing_stored().await;
     assert!(
         status.message().contains(&shapes[0].0),
         "{}",
         status.message()
     );
 
-    let (_, _, conn) = server.robot("painter").await;
     upload(&conn, ArtifactKind::StyleHead, round.id, &tensors(0))
         .await
         .expect("a head of the round's model");

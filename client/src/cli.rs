@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 
-use crate::connection::Connection;
+use crate::connection::{Connection, Tls};
 use crate::robot_state::RobotState;
 use crate::transfer::{download_to_file, upload_file};
 
@@ -23,6 +23,10 @@ pub struct Cli {
         default_value = "parl-robot.json"
     )]
     pub state: PathBuf,
+    /// PEM CA certificate to verify an `https://` server with (default: the
+    /// public web PKI roots). Refused with an `http://` server.
+    #[arg(long, global = true, env = "PARL_CA")]
+    pub ca: Option<PathBuf>,
     /// What to do.
     #[command(subcommand)]
     pub command: Command,
@@ -174,6 +178,33 @@ pub enum AdminCommand {
         #[arg(long, default_value_t = 0)]
         round: u64,
     },
+    /// Revoke a robot's token at once (its open streams end, its leases go back).
+    Revoke {
+        /// The robot's client id.
+        client_id: u64,
+        /// Why (kept with the robot).
+        #[arg(long, default_value = "")]
+        reason: String,
+    },
+    /// Create an enrollment key admitting `--uses` registrations; prints the key once.
+    CreateEnrollmentKey {
+        /// Registrations it admits (1 = single-use).
+        #[arg(long, default_value_t = 1)]
+        uses: u32,
+        /// Lifetime in seconds (0 = no expiry).
+        #[arg(long, default_value_t = 0)]
+        ttl_seconds: u64,
+        /// Free-text label.
+        #[arg(long, default_value = "")]
+        label: String,
+    },
+    /// List created enrollment keys and their uses.
+    EnrollmentKeys,
+    /// Revoke an enrollment key: it admits no more robots.
+    RevokeEnrollmentKey {
+        /// The key's id.
+        id: u64,
+    },
 }
 
 fn parse_kind(s: &str) -> Result<ArtifactKind, String> {
@@ -192,29 +223,34 @@ fn parse_stage(s: &str) -> Result<RoundStage, String> {
 
 /// Runs a parsed command line.
 pub async fn run(cli: Cli) -> Result<()> {
+    let tls = cli.ca.as_deref().map(Tls::from_ca_file).transpose()?;
     match cli.command {
         Command::Register {
             server,
             enrollment_key,
             name,
-        } => register(&cli.state, &server, &enrollment_key, &name).await,
-        Command::Admin(args) => admin(args).await,
+        } => register(&cli.state, &server, tls.as_ref(), &enrollment_key, &name).await,
+        Command::Admin(args) => admin(args, tls.as_ref()).await,
         // Rendering is CPU-bound: keep it off the async runtime's threads.
         Command::Sim(args) => {
             tokio::task::spawn_blocking(move || crate::sim_cmd::run(args)).await?
         }
-        Command::Run(args) => crate::run_cmd::run(&cli.state, args).await,
-        command => robot_command(&cli.state, command).await,
+        Command::Run(mut args) => {
+            args.tls = tls;
+            crate::run_cmd::run(&cli.state, args).await
+        }
+        command => robot_command(&cli.state, tls.as_ref(), command).await,
     }
 }
 
 async fn register(
     state: &std::path::Path,
     server: &str,
+    tls: Option<&Tls>,
     enrollment_key: &str,
     name: &str,
 ) -> Result<()> {
-    let conn = Connection::connect(server, None).await?;
+    let conn = Connection::connect_with(server, None, tls).await?;
     let response = conn
         .robot()
         .register(pb::RegisterRequest {
@@ -239,10 +275,10 @@ async fn register(
     Ok(())
 }
 
-async fn robot_command(state: &std::path::Path, command: Command) -> Result<()> {
+async fn robot_command(state: &std::path::Path, tls: Option<&Tls>, command: Command) -> Result<()> {
     let robot = RobotState::load(state)
         .with_context(|| "no robot state: run `parl-client register` first")?;
-    let conn = Connection::connect(&robot.server, Some(&robot.token)).await?;
+    let conn = Connection::connect_with(&robot.server, Some(&robot.token), tls).await?;
     let mut client = conn.robot();
     match command {
         Command::Status => {
@@ -347,8 +383,8 @@ async fn robot_command(state: &std::path::Path, command: Command) -> Result<()> 
     Ok(())
 }
 
-async fn admin(args: AdminArgs) -> Result<()> {
-    let conn = Connection::connect(&args.server, Some(&args.admin_token)).await?;
+async fn admin(args: AdminArgs, tls: Option<&Tls>) -> Result<()> {
+    let conn = Connection::connect_with(&args.server, Some(&args.admin_token), tls).await?;
     let mut admin = conn.operator();
     match args.command {
         AdminCommand::StartRound {
@@ -410,7 +446,12 @@ async fn admin(args: AdminArgs) -> Result<()> {
                 .into_inner()
                 .robots
             {
-                println!("{} {}", robot.client_id, robot.name);
+                let revoked = if robot.revoked_at != 0 {
+                    format!(" (revoked at {})", robot.revoked_at)
+                } else {
+                    String::new()
+                };
+                println!("{} {}{revoked}", robot.client_id, robot.name);
             }
         }
         AdminCommand::Work { round } => {
@@ -426,6 +467,81 @@ async fn admin(args: AdminArgs) -> Result<()> {
         AdminCommand::Upload { file, kind, round } => {
             let info = crate::transfer::admin_upload_file(&conn, &file, kind, round).await?;
             println!("{} {} bytes", info.sha256, info.size);
+        }
+        AdminCommand::Revoke { client_id, reason } => {
+            let revoked = admin
+                .revoke_robot(pb::RevokeRobotRequest { client_id, reason })
+                .await?
+                .into_inner();
+            println!(
+                "robot {client_id} revoked: {} work items offered again, {} open streams ended",
+                revoked.released_leases, revoked.ended_streams
+            );
+        }
+        AdminCommand::CreateEnrollmentKey {
+            uses,
+            ttl_seconds,
+            label,
+        } => {
+            let created = admin
+                .create_enrollment_key(pb::CreateEnrollmentKeyRequest {
+                    max_uses: uses,
+                    ttl_seconds,
+                    label,
+                })
+                .await?
+                .into_inner();
+            let info = created.info.context("server sent no key info")?;
+            // The key on stdout alone, so scripts can capture it; the rest on stderr.
+            eprintln!(
+                "enrollment key {} admits {} registration(s){}",
+                info.id,
+                info.max_uses,
+                if info.expires_at != 0 {
+                    format!(" until {}", info.expires_at)
+                } else {
+                    String::new()
+                }
+            );
+            println!("{}", created.key);
+        }
+        AdminCommand::EnrollmentKeys => {
+            for key in admin
+                .list_enrollment_keys(pb::ListEnrollmentKeysRequest {})
+                .await?
+                .into_inner()
+                .keys
+            {
+                let state = if key.revoked_at != 0 {
+                    "revoked"
+                } else if key.uses >= key.max_uses {
+                    "used up"
+                } else {
+                    "live"
+                };
+                println!(
+                    "{} {}/{} uses {state} expires {} {}",
+                    key.id,
+                    key.uses,
+                    key.max_uses,
+                    if key.expires_at == 0 {
+                        "never".to_owned()
+                    } else {
+                        key.expires_at.to_string()
+                    },
+                    key.label
+                );
+            }
+        }
+        AdminCommand::RevokeEnrollmentKey { id } => {
+            let key = admin
+                .revoke_enrollment_key(pb::RevokeEnrollmentKeyRequest { id })
+                .await?
+                .into_inner();
+            println!(
+                "enrollment key {} revoked after {} of {} uses",
+                key.id, key.uses, key.max_uses
+            );
         }
     }
     Ok(())

@@ -1,10 +1,17 @@
-//! A gRPC channel to the server with the robot's bearer token attached.
+//! A gRPC channel to the server with the robot's bearer token attached,
+//! over TLS for `https://` URLs.
+//!
+//! `https://` verifies the server against the CA given with [`Tls`] (e.g. a
+//! fleet's private CA) or, without one, the public web PKI roots. `http://`
+//! is plaintext: meant for loopback, where the server allows it by default.
+
+use std::path::{Path, PathBuf};
 
 use parl_proto::v1::{admin_client::AdminClient, parl_client::ParlClient};
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 use tonic::{Request, Status};
 
 /// Largest gRPC message accepted: a 1 MiB chunk plus framing.
@@ -32,6 +39,68 @@ pub enum ConnectionError {
     /// The token cannot be sent as metadata.
     #[error("token is not valid ASCII metadata")]
     BadToken,
+    /// The CA file could not be read or holds no certificate.
+    #[error("CA certificate {path}: {problem}")]
+    Ca {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
+    /// A CA was given for a plaintext URL: refused rather than ignored, so a
+    /// typo in the scheme cannot silently drop TLS.
+    #[error("a CA certificate was given but {url} is plaintext: use https://")]
+    CaForPlaintext {
+        /// The URL.
+        url: String,
+    },
+}
+
+/// How to verify the server's TLS certificate.
+#[derive(Debug, Clone)]
+pub struct Tls {
+    ca_pem: Vec<u8>,
+    domain: Option<String>,
+}
+
+impl Tls {
+    /// Trust the CA certificate(s) in this PEM file.
+    pub fn from_ca_file(path: &Path) -> Result<Self, ConnectionError> {
+        let ca_pem = std::fs::read(path).map_err(|e| ConnectionError::Ca {
+            path: path.to_owned(),
+            problem: e.to_string(),
+        })?;
+        if !String::from_utf8_lossy(&ca_pem).contains("-----BEGIN CERTIFICATE-----") {
+            return Err(ConnectionError::Ca {
+                path: path.to_owned(),
+                problem: "no PEM CERTIFICATE block".into(),
+            });
+        }
+        Ok(Self::from_ca_pem(ca_pem))
+    }
+
+    /// Trust the CA certificate(s) in these PEM bytes.
+    pub fn from_ca_pem(ca_pem: impl Into<Vec<u8>>) -> Self {
+        Self {
+            ca_pem: ca_pem.into(),
+            domain: None,
+        }
+    }
+
+    /// Verify the certificate against `domain` instead of the URL's host
+    /// (for a server reached by an address its certificate does not name).
+    pub fn with_domain(mut self, domain: impl Into<String>) -> Self {
+        self.domain = Some(domain.into());
+        self
+    }
+
+    fn client_config(&self) -> ClientTlsConfig {
+        let config = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&self.ca_pem));
+        match &self.domain {
+            Some(domain) => config.domain_name(domain.clone()),
+            None => config,
+        }
+    }
 }
 
 /// Adds `authorization: Bearer <token>` to every call.
@@ -63,13 +132,43 @@ pub struct Connection {
 
 impl Connection {
     /// Connects to `url` (e.g. `http://127.0.0.1:50051`); `token` may be
-    /// `None` for `Register`.
+    /// `None` for `Register`. An `https://` URL is verified against the
+    /// public web PKI roots; use [`Connection::connect_with`] for a private CA.
     pub async fn connect(url: &str, token: Option<&str>) -> Result<Self, ConnectionError> {
-        let endpoint = Endpoint::from_shared(url.to_owned())
-            .map_err(|source| ConnectionError::Url {
-                url: url.to_owned(),
-                source,
-            })?
+        Self::connect_with(url, token, None).await
+    }
+
+    /// Connects to `url`, verifying an `https://` server against `tls`'s CA
+    /// when given (the public web PKI roots otherwise). A CA with an
+    /// `http://` URL is an error.
+    pub async fn connect_with(
+        url: &str,
+        token: Option<&str>,
+        tls: Option<&Tls>,
+    ) -> Result<Self, ConnectionError> {
+        let bad_url = |source| ConnectionError::Url {
+            url: url.to_owned(),
+            source,
+        };
+        let mut endpoint = Endpoint::from_shared(url.to_owned()).map_err(bad_url)?;
+        let https = endpoint.uri().scheme_str() == Some("https");
+        match (tls, https) {
+            (Some(tls), true) => {
+                endpoint = endpoint.tls_config(tls.client_config()).map_err(bad_url)?;
+            }
+            (Some(_), false) => {
+                return Err(ConnectionError::CaForPlaintext {
+                    url: url.to_owned(),
+                });
+            }
+            (None, true) => {
+                endpoint = endpoint
+                    .tls_config(ClientTlsConfig::new().with_enabled_roots())
+                    .map_err(bad_url)?;
+            }
+            (None, false) => {}
+        }
+        let endpoint = endpoint
             .initial_stream_window_size(Some(2 << 20))
             .initial_connection_window_size(Some(4 << 20))
             .tcp_nodelay(true);

@@ -10,6 +10,6 @@ pub mod run_cmd;
 pub mod sim_cmd;
 pub mod transfer;
 
-pub use connection::{Connection, ConnectionError};
+pub use connection::{Connection, ConnectionError, Tls};
 pub use robot_state::{RobotState, StateFileError};
 pub use transfer::{TransferError, download_to_file, sha256_file, upload_file, upload_file_hashed};

@@ -48,18 +48,22 @@ pub struct RunArgs {
     /// Seed of training and closed-loop scenarios.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// How to verify an `https://` server (from the global `--ca`).
+    #[arg(skip)]
+    pub tls: Option<crate::connection::Tls>,
 }
 
 async fn robot_connection(state: &Path, args: &RunArgs) -> Result<(RobotState, Connection)> {
     if let Ok(robot) = RobotState::load(state) {
-        let conn = Connection::connect(&robot.server, Some(&robot.token)).await?;
+        let conn =
+            Connection::connect_with(&robot.server, Some(&robot.token), args.tls.as_ref()).await?;
         return Ok((robot, conn));
     }
     let key = args
         .enrollment_key
         .as_deref()
         .context("no robot state file: pass --enrollment-key to register")?;
-    let anonymous = Connection::connect(&args.server, None).await?;
+    let anonymous = Connection::connect_with(&args.server, None, args.tls.as_ref()).await?;
     let registered = anonymous
         .robot()
         .register(pb::RegisterRequest {

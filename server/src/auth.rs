@@ -83,6 +83,43 @@ pub fn check_enrollment_key(expected_hash: &[u8; 32], given: &str) -> Result<()>
     }
 }
 
+/// Longest robot name, characters.
+pub const MAX_ROBOT_NAME_CHARS: usize = 128;
+
+/// Registers a robot admitted by `given_key`: the configured static key, or
+/// a created key with a use left (consumed in the same transaction as the
+/// insert, so a refused registration consumes nothing). Returns the robot
+/// and its new token. The name is checked before any use is consumed.
+pub async fn enroll(
+    store: &Store,
+    static_key_hash: &[u8; 32],
+    given_key: &str,
+    name: &str,
+) -> Result<(RobotId, String)> {
+    let name = name.trim();
+    if name.is_empty() || name.chars().count() > MAX_ROBOT_NAME_CHARS {
+        return Err(Error::InvalidArgument(format!(
+            "robot name must be 1-{MAX_ROBOT_NAME_CHARS} characters"
+        )));
+    }
+    let (token, hash) = new_token();
+    if check_enrollment_key(static_key_hash, given_key).is_ok() {
+        return Ok((store.insert_robot(name, &hash).await?, token));
+    }
+    if given_key.is_empty() {
+        return Err(Error::Unauthenticated("wrong enrollment key"));
+    }
+    match store
+        .insert_robot_with_key(&token_hash(given_key), name, &hash)
+        .await?
+    {
+        Some(robot) => Ok((robot, token)),
+        None => Err(Error::Unauthenticated(
+            "wrong, used up, expired or revoked enrollment key",
+        )),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -32,6 +32,16 @@ pub struct Config {
     pub model_specs: ModelSpecs,
     /// Read connections to SQLite (8); writes go through one connection.
     pub read_connections: u32,
+    /// PEM certificate chain to serve TLS with (with `tls_key`).
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `tls_cert`.
+    pub tls_key: Option<PathBuf>,
+    /// Serve plaintext on a non-loopback address. Without TLS the server
+    /// refuses to listen anywhere but loopback unless this is set, so
+    /// bearer tokens never cross a network in clear by accident.
+    pub allow_plaintext: bool,
+    /// Bounds on what one peer may ask of the server.
+    pub limits: Limits,
 }
 
 impl Default for Config {
@@ -45,6 +55,47 @@ impl Default for Config {
             class_ids: ClassIds::default(),
             model_specs: ModelSpecs::default(),
             read_connections: 8,
+            tls_cert: None,
+            tls_key: None,
+            allow_plaintext: false,
+            limits: Limits::default(),
+        }
+    }
+}
+
+/// Bounds on what a peer controls, each refused with a clear status when
+/// exceeded (see docs/security.md).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Messages (header and chunks, empty ones included) one upload stream
+    /// may carry (65,536: a 2 GiB bundle in 32 KiB chunks); past it the
+    /// upload is RESOURCE_EXHAUSTED and its staged bytes deleted.
+    pub max_chunks_per_upload: u64,
+    /// Streams (Subscribe, uploads, downloads) one robot may hold open at
+    /// once (16); one more is RESOURCE_EXHAUSTED.
+    pub max_streams_per_robot: usize,
+    /// Labels one `SubmitLabels` may carry (10,000); more is
+    /// RESOURCE_EXHAUSTED.
+    pub max_labels_per_request: usize,
+    /// Concurrent HTTP/2 streams (calls) per connection (64).
+    pub max_concurrent_streams_per_connection: u32,
+    /// Bytes of a `result_json`, failure `reason` or other free text a robot
+    /// sends to be stored (64 KiB); more is INVALID_ARGUMENT.
+    pub max_text_bytes: usize,
+    /// Outputs one `CompleteWork` may name (1,024); more is INVALID_ARGUMENT.
+    pub max_outputs_per_completion: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_chunks_per_upload: 65_536,
+            max_streams_per_robot: 16,
+            max_labels_per_request: 10_000,
+            max_concurrent_streams_per_connection: 64,
+            max_text_bytes: 64 << 10,
+            max_outputs_per_completion: 1024,
         }
     }
 }
@@ -96,6 +147,15 @@ pub struct ServeArgs {
     /// Admin bearer token.
     #[arg(long, env = "PARL_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
+    /// PEM certificate chain: serve TLS (needs `--tls-key`).
+    #[arg(long, env = "PARL_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `--tls-cert`.
+    #[arg(long, env = "PARL_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Serve plaintext on a non-loopback address (tokens travel in clear).
+    #[arg(long, env = "PARL_ALLOW_PLAINTEXT")]
+    pub allow_plaintext: bool,
 }
 
 /// Why a config could not be built.
@@ -120,6 +180,9 @@ pub enum ConfigError {
     /// A required setting is missing.
     #[error("{0} is required (flag, PARL_* env var or config file)")]
     Missing(&'static str),
+    /// Settings that do not go together.
+    #[error("{0}")]
+    Inconsistent(&'static str),
 }
 
 impl Config {
@@ -153,6 +216,13 @@ impl Config {
         if let Some(token) = &args.admin_token {
             config.admin_token = token.clone();
         }
+        if let Some(cert) = &args.tls_cert {
+            config.tls_cert = Some(cert.clone());
+        }
+        if let Some(key) = &args.tls_key {
+            config.tls_key = Some(key.clone());
+        }
+        config.allow_plaintext |= args.allow_plaintext;
         config.check()?;
         Ok(config)
     }
@@ -164,6 +234,16 @@ impl Config {
         }
         if self.admin_token.is_empty() {
             return Err(ConfigError::Missing("admin_token"));
+        }
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return Err(ConfigError::Inconsistent(
+                "tls_cert and tls_key go together: give both or neither",
+            ));
+        }
+        if self.admin_token == self.enrollment_key {
+            return Err(ConfigError::Inconsistent(
+                "admin_token and enrollment_key must differ: every robot knows the enrollment key",
+            ));
         }
         Ok(())
     }
@@ -193,6 +273,49 @@ mod tests {
         assert_eq!(config.admin_token, "file-admin");
         assert_eq!(config.size_caps.json, 10);
         assert_eq!(config.size_caps.model, 1 << 30);
+    }
+
+    #[test]
+    fn tls_settings_come_from_the_file_and_flags_and_go_in_pairs() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("parl.toml");
+        std::fs::write(
+            &path,
+            "enrollment_key = \"k\"\nadmin_token = \"a\"\ntls_cert = \"c.pem\"\n[limits]\nmax_streams_per_robot = 3\n",
+        )
+        .expect("write");
+        let args = ServeArgs {
+            config: Some(path.clone()),
+            ..ServeArgs::default()
+        };
+        assert!(matches!(
+            Config::load(&args),
+            Err(ConfigError::Inconsistent(_))
+        ));
+        let args = ServeArgs {
+            config: Some(path),
+            tls_key: Some("k.pem".into()),
+            ..ServeArgs::default()
+        };
+        let config = Config::load(&args).expect("load");
+        assert_eq!(config.tls_cert, Some(PathBuf::from("c.pem")));
+        assert_eq!(config.tls_key, Some(PathBuf::from("k.pem")));
+        assert_eq!(config.limits.max_streams_per_robot, 3);
+        assert_eq!(config.limits.max_labels_per_request, 10_000);
+        assert!(!config.allow_plaintext);
+    }
+
+    #[test]
+    fn admin_token_equal_to_the_enrollment_key_is_refused() {
+        let args = ServeArgs {
+            enrollment_key: Some("same".into()),
+            admin_token: Some("same".into()),
+            ..ServeArgs::default()
+        };
+        assert!(matches!(
+            Config::load(&args),
+            Err(ConfigError::Inconsistent(_))
+        ));
     }
 
     #[test]

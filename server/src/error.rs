@@ -35,6 +35,10 @@ pub enum Error {
         /// The cap, bytes.
         cap: u64,
     },
+    /// A per-peer limit (open streams, chunks per upload, labels per
+    /// request) would be exceeded.
+    #[error("limit exceeded: {0}")]
+    LimitExceeded(String),
     /// The system is not in a state that allows this (illegal round
     /// transition, lease not held, wrong resume offset).
     #[error("failed precondition: {0}")]
@@ -65,6 +69,7 @@ impl From<Error> for Status {
             Error::InvalidArgument(why) => Status::invalid_argument(why),
             Error::InvalidContent(why) => Status::invalid_argument(why.to_string()),
             error @ Error::TooLarge { .. } => Status::resource_exhausted(error.to_string()),
+            Error::LimitExceeded(why) => Status::resource_exhausted(why),
             Error::FailedPrecondition(why) => Status::failed_precondition(why),
             Error::Aborted(why) => Status::aborted(why),
             Error::StreamBroken(why) => Status::new(Code::Cancelled, why),

@@ -10,8 +10,10 @@ pub mod auth;
 pub mod config;
 pub mod error;
 pub mod round;
+pub mod sessions;
 pub mod state;
 pub mod store;
+pub mod tls;
 pub mod validate;
 
 use std::future::Future;
@@ -26,8 +28,12 @@ pub use config::{Config, ServeArgs};
 pub use error::{Error, Result};
 pub use store::{MIGRATOR, Store};
 
-/// Largest gRPC message: a 1 MiB chunk plus framing.
-const MAX_MESSAGE_BYTES: usize = parl_proto::MAX_CHUNK_BYTES + 64 * 1024;
+/// Largest gRPC message: a 1 MiB chunk plus framing. A larger message is
+/// refused by tonic before it is buffered (OUT_OF_RANGE).
+pub const MAX_MESSAGE_BYTES: usize = parl_proto::MAX_CHUNK_BYTES + 64 * 1024;
+
+/// Largest request header block (metadata) a peer may send, bytes.
+const MAX_HEADER_LIST_BYTES: u32 = 16 << 10;
 
 /// Why the server stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -48,6 +54,9 @@ pub enum ServeError {
         /// Why.
         source: Error,
     },
+    /// TLS is misconfigured, or plaintext was refused on a network address.
+    #[error("tls: {0}")]
+    Tls(#[from] tls::TlsError),
     /// Reflection descriptors are broken (a build problem).
     #[error("reflection: {0}")]
     Reflection(#[from] tonic_reflection::server::Error),
@@ -79,16 +88,19 @@ pub async fn serve_on(
     config: Config,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    let local = listener.local_addr().map_err(|source| ServeError::Bind {
+        addr: config.listen,
+        source,
+    })?;
+    // Checked before the database opens: a refused transport changes nothing.
+    let tls = tls::server_tls(&config, local)?;
+    let connection_streams = config.limits.max_concurrent_streams_per_connection;
     let store = Store::open(&config.db, config.read_connections)
         .await
         .map_err(|source| ServeError::Database {
             path: config.db.clone(),
             source,
         })?;
-    let local = listener.local_addr().map_err(|source| ServeError::Bind {
-        addr: config.listen,
-        source,
-    })?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let state = state::ServerState::new(store.clone(), config, stop_rx);
 
@@ -111,18 +123,24 @@ pub async fn serve_on(
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
 
-    tracing::info!(%local, "parl-server listening");
+    tracing::info!(%local, tls = tls.is_some(), "parl-server listening");
     let signal = async move {
         shutdown.await;
         tracing::info!("shutting down: ending streams, draining calls");
         let _ = stop_tx.send(true);
     };
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls)?;
+    }
+    builder
         // Flow-control windows bound what a client can push ahead of SQLite:
         // 2 MiB per stream keeps loopback streams full while 8 robots at
         // once stay well inside the server's memory budget.
         .initial_stream_window_size(Some(2 << 20))
         .initial_connection_window_size(Some(4 << 20))
+        .max_concurrent_streams(Some(connection_streams))
+        .http2_max_header_list_size(Some(MAX_HEADER_LIST_BYTES))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(parl)

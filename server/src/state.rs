@@ -9,6 +9,7 @@ use crate::auth::token_hash;
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::round::RoundConfig;
+use crate::sessions::Sessions;
 use crate::store::{Store, Uploader};
 use crate::validate::ModelSpecs;
 
@@ -41,6 +42,8 @@ pub struct ServerState {
     pub work_changed: Arc<Notify>,
     /// Becomes true when the server shuts down, ending open streams.
     pub shutdown: watch::Receiver<bool>,
+    /// Open streams per robot (limit, revocation).
+    pub sessions: Sessions,
     active_uploads: Arc<Mutex<HashSet<UploadKey>>>,
     /// `Config::model_specs`, for uploads outside any round.
     unrounded_specs: Arc<ModelSpecs>,
@@ -56,6 +59,7 @@ impl ServerState {
             admin_token_hash: token_hash(&config.admin_token),
             enrollment_key_hash: token_hash(&config.enrollment_key),
             unrounded_specs: Arc::new(config.model_specs.clone()),
+            sessions: Sessions::new(config.limits.max_streams_per_robot),
             config: Arc::new(config),
             work_changed: Arc::new(Notify::new()),
             shutdown,

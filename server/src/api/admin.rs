@@ -11,6 +11,9 @@ use crate::round::{self, RoundConfig, Stage};
 use crate::state::{ServerState, round_model_specs};
 use crate::store::{NewWorkItem, Uploader};
 
+/// Most registrations one created enrollment key may admit.
+const MAX_KEY_USES: u32 = 1_000_000;
+
 /// The operator service.
 #[derive(Debug, Clone)]
 pub struct AdminService {
@@ -148,14 +151,7 @@ impl Admin for AdminService {
         self.admin(&request)?;
         let robots = self.state.store.list_robots().await?;
         Ok(Response::new(pb::ListRobotsResponse {
-            robots: robots
-                .into_iter()
-                .map(|(id, name, created_at)| pb::Robot {
-                    client_id: id as u64,
-                    name,
-                    created_at,
-                })
-                .collect(),
+            robots: robots.iter().map(convert::robot).collect(),
         }))
     }
 
@@ -201,5 +197,111 @@ impl Admin for AdminService {
         Ok(Response::new(pb::ListArtifactsResponse {
             artifacts: rows.iter().map(convert::artifact_info).collect(),
         }))
+    }
+
+    async fn revoke_robot(
+        &self,
+        request: Request<pb::RevokeRobotRequest>,
+    ) -> Result<Response<pb::RevokeRobotResponse>, Status> {
+        self.admin(&request)?;
+        let req = request.into_inner();
+        let id = convert::id(req.client_id, "client_id")?;
+        super::guard::bounded_text(&req.reason, "reason", self.state.config.limits.max_text_bytes)?;
+        let revocation = self
+            .state
+            .store
+            .revoke_robot(id, req.reason.trim())
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("robot {id}")))?;
+        // After the commit: from here no call authenticates as the robot, and
+        // its open streams end now.
+        let ended = self.state.sessions.revoke(auth::RobotId(id))?;
+        if revocation.released_leases > 0 {
+            self.state.work_changed.notify_waiters();
+        }
+        tracing::warn!(
+            robot = id,
+            released_leases = revocation.released_leases,
+            ended_streams = ended,
+            reason = req.reason.trim(),
+            "robot revoked"
+        );
+        Ok(Response::new(pb::RevokeRobotResponse {
+            robot: Some(convert::robot(&revocation.robot)),
+            released_leases: revocation.released_leases as u32,
+            ended_streams: ended as u32,
+        }))
+    }
+
+    async fn create_enrollment_key(
+        &self,
+        request: Request<pb::CreateEnrollmentKeyRequest>,
+    ) -> Result<Response<pb::CreateEnrollmentKeyResponse>, Status> {
+        self.admin(&request)?;
+        let req = request.into_inner();
+        let max_uses = if req.max_uses == 0 { 1 } else { req.max_uses };
+        if max_uses > MAX_KEY_USES {
+            return Err(Error::InvalidArgument(format!(
+                "max_uses {max_uses} exceeds {MAX_KEY_USES}"
+            ))
+            .into());
+        }
+        let label = req.label.trim();
+        if label.chars().count() > auth::MAX_ROBOT_NAME_CHARS {
+            return Err(Error::InvalidArgument(format!(
+                "label must be at most {} characters",
+                auth::MAX_ROBOT_NAME_CHARS
+            ))
+            .into());
+        }
+        let expires_at = match req.ttl_seconds {
+            0 => None,
+            ttl => Some(
+                i64::try_from(ttl)
+                    .ok()
+                    .and_then(|ttl| crate::store::now_s().checked_add(ttl))
+                    .ok_or_else(|| {
+                        Error::InvalidArgument(format!("ttl_seconds {ttl} is out of range"))
+                    })?,
+            ),
+        };
+        let (key, hash) = auth::new_token();
+        let row = self
+            .state
+            .store
+            .insert_enrollment_key(&hash, label, max_uses, expires_at)
+            .await?;
+        tracing::info!(key = row.id, max_uses, ?expires_at, label, "enrollment key created");
+        Ok(Response::new(pb::CreateEnrollmentKeyResponse {
+            info: Some(convert::enrollment_key(&row)),
+            key,
+        }))
+    }
+
+    async fn list_enrollment_keys(
+        &self,
+        request: Request<pb::ListEnrollmentKeysRequest>,
+    ) -> Result<Response<pb::ListEnrollmentKeysResponse>, Status> {
+        self.admin(&request)?;
+        let rows = self.state.store.list_enrollment_keys().await?;
+        Ok(Response::new(pb::ListEnrollmentKeysResponse {
+            keys: rows.iter().map(convert::enrollment_key).collect(),
+        }))
+    }
+
+    async fn revoke_enrollment_key(
+        &self,
+        request: Request<pb::RevokeEnrollmentKeyRequest>,
+    ) -> Result<Response<pb::EnrollmentKey>, Status> {
+        self.admin(&request)?;
+        let id = convert::id(request.get_ref().id, "id")?;
+        let row = self
+            .state
+            .store
+            .revoke_enrollment_key(id)
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("enrollment key {id}")))?;
+        tracing::warn!(key = id, "enrollment key revoked");
+        Ok(Response::new(convert::enrollment_key(&row)))
     }
 }

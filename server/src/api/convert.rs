@@ -4,7 +4,31 @@ use parl_proto::v1 as pb;
 
 use crate::error::{Error, Result};
 use crate::round::{LeasedWork, RoundView, Stage};
-use crate::store::ArtifactRow;
+use crate::store::{ArtifactRow, EnrollmentKeyRow, RobotRow};
+
+/// A stored robot as `Robot`.
+pub fn robot(row: &RobotRow) -> pb::Robot {
+    pb::Robot {
+        client_id: row.id as u64,
+        name: row.name.clone(),
+        created_at: row.created_at,
+        revoked_at: row.revoked_at.unwrap_or(0),
+        enrollment_key_id: row.enrollment_key_id.unwrap_or(0) as u64,
+    }
+}
+
+/// A stored enrollment key as `EnrollmentKey` (never the key).
+pub fn enrollment_key(row: &EnrollmentKeyRow) -> pb::EnrollmentKey {
+    pb::EnrollmentKey {
+        id: row.id as u64,
+        label: row.label.clone(),
+        max_uses: row.max_uses as u32,
+        uses: row.uses as u32,
+        expires_at: row.expires_at.unwrap_or(0),
+        revoked_at: row.revoked_at.unwrap_or(0),
+        created_at: row.created_at,
+    }
+}
 
 /// A stored reference as `ArtifactInfo`.
 pub fn artifact_info(row: &ArtifactRow) -> pb::ArtifactInfo {

@@ -3,13 +3,14 @@
 use std::pin::Pin;
 use std::time::Duration;
 
-use futures::Stream;
+use futures::{Stream, StreamExt};
 use parl_proto::v1::{self as pb, parl_server::Parl};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert;
+use super::guard::{self, UntilRevoked};
 use crate::artifacts::{self, DownloadStream};
 use crate::auth::{self, RobotId};
 use crate::error::{Error, Result};
@@ -46,16 +47,14 @@ impl Parl for ParlService {
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterResponse>, Status> {
         let req = request.into_inner();
-        auth::check_enrollment_key(&self.state.enrollment_key_hash, &req.enrollment_key)?;
-        let name = req.name.trim();
-        if name.is_empty() || name.chars().count() > 128 {
-            return Err(
-                Error::InvalidArgument("robot name must be 1-128 characters".into()).into(),
-            );
-        }
-        let (token, hash) = auth::new_token();
-        let robot = self.state.store.insert_robot(name, &hash).await?;
-        tracing::info!(robot = robot.0, name, "robot registered");
+        let (robot, token) = auth::enroll(
+            &self.state.store,
+            &self.state.enrollment_key_hash,
+            &req.enrollment_key,
+            &req.name,
+        )
+        .await?;
+        tracing::info!(robot = robot.0, name = req.name.trim(), "robot registered");
         Ok(Response::new(pb::RegisterResponse {
             client_id: robot.0 as u64,
             token,
@@ -103,9 +102,9 @@ impl Parl for ParlService {
         &self,
         request: Request<pb::GetRoundRequest>,
     ) -> Result<Response<pb::Round>, Status> {
-        self.robot(&request).await?;
+        let robot = self.robot(&request).await?;
         let round_id = convert::id(request.get_ref().round_id, "round_id")?;
-        let view = round::round_view(&self.state, round_id).await?;
+        let view = guard::readable_round(&self.state, robot, round_id).await?;
         Ok(Response::new(convert::round(&view, true)))
     }
 
@@ -117,11 +116,17 @@ impl Parl for ParlService {
     ) -> Result<Response<Self::SubscribeStream>, Status> {
         let robot = self.robot(&request).await?;
         let round_id = convert::id(request.get_ref().round_id, "round_id")?;
+        guard::require_participant(&self.state, robot, round_id).await?;
+        let mut claim = self.state.sessions.claim(robot)?;
         let (tx, rx) = mpsc::channel(1);
         let state = self.state.clone();
         tokio::spawn(async move {
             let mut shutdown = state.shutdown.clone();
             loop {
+                if claim.is_revoked() {
+                    let _ = tx.send(Err(Status::unauthenticated("token revoked"))).await;
+                    return;
+                }
                 // Lease only once the robot can take the item (channel has
                 // room), so items are not leased into a full buffer.
                 let Ok(permit) = tx.reserve().await else {
@@ -143,6 +148,10 @@ impl Parl for ParlService {
                     () = changed => {}
                     () = tokio::time::sleep(SUBSCRIBE_POLL) => {}
                     () = tx.closed() => return,
+                    () = claim.revoked() => {
+                        let _ = tx.send(Err(Status::unauthenticated("token revoked"))).await;
+                        return;
+                    }
                     () = async { let _ = shutdown.wait_for(|down| *down).await; } => {
                         let _ = tx.send(Err(Error::ShuttingDown.into())).await;
                         return;
@@ -159,6 +168,7 @@ impl Parl for ParlService {
     ) -> Result<Response<pb::PollWorkResponse>, Status> {
         let robot = self.robot(&request).await?;
         let round_id = convert::id(request.get_ref().round_id, "round_id")?;
+        guard::require_participant(&self.state, robot, round_id).await?;
         let work = round::lease_work(&self.state, robot, round_id).await?;
         Ok(Response::new(pb::PollWorkResponse {
             item: work.as_ref().map(convert::work_item),
@@ -177,6 +187,16 @@ impl Parl for ParlService {
         let robot = self.robot(&request).await?;
         let req = request.into_inner();
         let work_id = convert::id(req.work_id, "work_id")?;
+        let limits = &self.state.config.limits;
+        guard::bounded_text(&req.result_json, "result_json", limits.max_text_bytes)?;
+        if req.outputs.len() > limits.max_outputs_per_completion {
+            return Err(Error::InvalidArgument(format!(
+                "{} outputs exceed {}",
+                req.outputs.len(),
+                limits.max_outputs_per_completion
+            ))
+            .into());
+        }
         let work =
             round::complete_work(&self.state, robot, work_id, &req.outputs, &req.result_json)
                 .await?;
@@ -192,6 +212,7 @@ impl Parl for ParlService {
         let robot = self.robot(&request).await?;
         let req = request.into_inner();
         let work_id = convert::id(req.work_id, "work_id")?;
+        guard::bounded_text(&req.reason, "reason", self.state.config.limits.max_text_bytes)?;
         let work =
             round::fail_work(&self.state, robot, work_id, &req.reason, req.permanent).await?;
         Ok(Response::new(pb::WorkItemResponse {
@@ -206,6 +227,14 @@ impl Parl for ParlService {
         let robot = self.robot(&request).await?;
         let req = request.into_inner();
         let work_id = convert::id(req.work_id, "work_id")?;
+        let max = self.state.config.limits.max_labels_per_request;
+        if req.labels.len() > max {
+            return Err(Error::LimitExceeded(format!(
+                "{} labels in one request exceed the limit of {max}",
+                req.labels.len()
+            ))
+            .into());
+        }
         let labels: Vec<(u32, f32)> = req
             .labels
             .iter()
@@ -223,9 +252,33 @@ impl Parl for ParlService {
         request: Request<Streaming<pb::UploadRequest>>,
     ) -> Result<Response<pb::UploadResponse>, Status> {
         let robot = self.robot(&request).await?;
+        let claim = self.state.sessions.claim(robot)?;
+        let mut incoming = request.into_inner();
+        // The header names the round: refuse a round the robot did not join
+        // before anything is staged.
+        let first = incoming.next().await;
+        match &first {
+            Some(Ok(pb::UploadRequest {
+                msg: Some(pb::upload_request::Msg::Header(header)),
+            })) => {
+                let round_id = convert::id(header.round_id, "round_id")?;
+                guard::require_participant(&self.state, robot, round_id).await?;
+            }
+            Some(Err(status)) if status.code() == tonic::Code::OutOfRange => {
+                return Err(Error::LimitExceeded(status.message().to_owned()).into());
+            }
+            _ => {}
+        }
+        let stream = UntilRevoked::new(futures::stream::iter(first).chain(incoming), claim);
         let outcome =
-            artifacts::receive_upload(&self.state, Uploader::Robot(robot), request.into_inner())
-                .await?;
+            match artifacts::receive_upload(&self.state, Uploader::Robot(robot), stream).await {
+                Ok(outcome) => outcome,
+                // Revoked mid-stream: say so, not "stream broken".
+                Err(_) if self.state.sessions.is_revoked(robot) => {
+                    return Err(Error::Unauthenticated("token revoked").into());
+                }
+                Err(error) => return Err(error.into()),
+            };
         Ok(Response::new(pb::UploadResponse {
             artifact: Some(convert::artifact_info(&outcome.artifact)),
             deduplicated: outcome.deduplicated,
@@ -240,6 +293,7 @@ impl Parl for ParlService {
         let req = request.into_inner();
         let kind = convert::artifact_kind(req.kind, false)?;
         let round_id = convert::id(req.round_id, "round_id")?;
+        guard::require_participant(&self.state, robot, round_id).await?;
         let (offset, total, committed) = artifacts::upload_status(
             &self.state,
             Uploader::Robot(robot),
@@ -262,6 +316,7 @@ impl Parl for ParlService {
         request: Request<pb::DownloadRequest>,
     ) -> Result<Response<Self::DownloadArtifactStream>, Status> {
         let robot = self.robot(&request).await?;
+        let claim = self.state.sessions.claim(robot)?;
         let req = request.into_inner();
         let stream = artifacts::download(
             &self.state.store,
@@ -270,6 +325,7 @@ impl Parl for ParlService {
             req.offset,
         )
         .await?;
+        let stream: DownloadStream = Box::pin(UntilRevoked::new(stream, claim));
         Ok(Response::new(stream))
     }
 

@@ -254,7 +254,17 @@ where
     S: Stream<Item = Result<UploadRequest, Status>> + Unpin,
 {
     let mut offset = staging.received;
+    let max_messages = state.config.limits.max_chunks_per_upload;
+    let mut messages = 0u64;
     while let Some(message) = stream.next().await {
+        // Counted before anything else, empty chunks included: a peer
+        // cannot keep the server busy with an endless stream of tiny ones.
+        messages += 1;
+        if messages > max_messages {
+            return Err(Error::LimitExceeded(format!(
+                "upload stream carries more than {max_messages} chunks"
+            )));
+        }
         let chunk = match message {
             Ok(UploadRequest {
                 msg: Some(upload_request::Msg::Chunk(chunk)),
@@ -263,6 +273,11 @@ where
                 return Err(Error::InvalidArgument(
                     "only chunks may follow the header".into(),
                 ));
+            }
+            // A message over the size limit is the peer breaking the rules,
+            // not a broken transport: refused, staged bytes deleted.
+            Err(status) if status.code() == tonic::Code::OutOfRange => {
+                return Err(Error::LimitExceeded(status.message().to_owned()));
             }
             Err(status) => return Err(Error::StreamBroken(status.message().to_owned())),
         };

@@ -156,14 +156,16 @@ pub async fn submit_labels(
         .cloned()
         .ok_or_else(|| Error::Internal(format!("labelling task {work_id} has no image set")))?;
     let frames = label_frames(&work.row)?;
-    let mut seen = vec![false; frames as usize];
+    // Sized by what the robot sent (bounded per request), not by the task's
+    // frame count.
+    let mut seen = std::collections::HashSet::with_capacity(labels.len());
     for &(frame, torque) in labels {
         if frame >= frames {
             return Err(Error::InvalidArgument(format!(
                 "frame_index {frame}: the task has {frames} frames"
             )));
         }
-        if std::mem::replace(&mut seen[frame as usize], true) {
+        if !seen.insert(frame) {
             return Err(Error::InvalidArgument(format!(
                 "frame_index {frame} labelled twice"
             )));

@@ -56,6 +56,10 @@ impl Default for RoundConfig {
     }
 }
 
+/// Largest frame a round may use, pixels (512 × 1024, twice the paper's
+/// 256 × 512 per side).
+pub const MAX_ROUND_PIXELS: u64 = 512 * 1024;
+
 fn or<T: PartialEq + Default>(value: T, default: T) -> T {
     if value == T::default() {
         default
@@ -93,6 +97,15 @@ impl RoundConfig {
             return Err(format!(
                 "aggregation_bound {} is outside (0, 1]",
                 config.aggregation_bound
+            ));
+        }
+        // Instantiating the round's networks to learn their tensors allocates
+        // their weights, whose size grows with the resolution: bounded here so
+        // a config cannot exhaust the server's memory.
+        if u64::from(config.image_height) * u64::from(config.image_width) > MAX_ROUND_PIXELS {
+            return Err(format!(
+                "resolution {}x{} exceeds {MAX_ROUND_PIXELS} pixels",
+                config.image_height, config.image_width
             ));
         }
         if !config.image_height.is_multiple_of(16) || !config.image_width.is_multiple_of(16) {
@@ -190,6 +203,14 @@ mod tests {
         assert!(
             RoundConfig::from_proto(&pb::RoundConfig {
                 image_height: 50,
+                ..Default::default()
+            })
+            .is_err()
+        );
+        assert!(
+            RoundConfig::from_proto(&pb::RoundConfig {
+                image_height: 1 << 30,
+                image_width: 1 << 30,
                 ..Default::default()
             })
             .is_err()

@@ -10,6 +10,7 @@
 //! server's memory with the number of connections.
 
 mod artifacts;
+mod enrollment;
 mod robots;
 mod rounds;
 mod work;
@@ -19,6 +20,8 @@ use std::str::FromStr;
 use std::time::Duration;
 
 pub use artifacts::{ArtifactRow, ChunkRow, StagingUpload, Uploader};
+pub use enrollment::EnrollmentKeyRow;
+pub use robots::{Revocation, RobotRow};
 pub use rounds::{RoundRow, TransitionRow};
 pub use work::{NewWorkItem, WorkRow};
 

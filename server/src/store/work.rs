@@ -179,6 +179,7 @@ impl Store {
                    SELECT w.id FROM work_items w
                    JOIN rounds r ON r.id = w.round_id
                    JOIN round_participants p ON p.round_id = w.round_id AND p.robot_id = ?1
+                   JOIN robots b ON b.id = ?1 AND b.revoked_at IS NULL
                    WHERE w.stage = r.stage
                      AND (w.robot_id IS NULL OR w.robot_id = ?1)
                      AND (?4 = 0 OR w.round_id = ?4)

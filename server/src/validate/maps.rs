@@ -9,7 +9,8 @@
 
 use std::io::Cursor;
 
-use image::{DynamicImage, GrayImage, ImageFormat, ImageReader, Limits};
+use image::codecs::png::PngDecoder;
+use image::{ColorType, DynamicImage, GrayImage, ImageDecoder, Limits};
 use parl_proto::bundle::{BundleIndex, BundleSplitter, Layer, Member};
 use serde::Deserialize;
 
@@ -52,6 +53,13 @@ impl ClassIds {
 /// The ignore id: valid in semantic maps, never the class of an instance.
 const IGNORE: u8 = 255;
 
+/// Largest frame a bundle may declare, pixels (4096 × 4096). A PNG of a few
+/// bytes can claim any size, so the index's size bounds what decoding one
+/// member may allocate: at most this many pixels × 3 bytes (RGB8).
+pub const MAX_FRAME_PIXELS: u64 = 4096 * 4096;
+
+
+
 /// Validates a bundle fed in pieces.
 #[derive(Debug)]
 pub struct BundleValidator {
@@ -87,16 +95,24 @@ impl BundleValidator {
     pub fn feed(&mut self, bytes: &[u8]) -> Result<(), ValidationError> {
         let had_index = self.splitter.index().is_some();
         let members = self.splitter.feed(bytes)?;
-        if !had_index
-            && let Some(index) = self.splitter.index()
-            && index.layers != self.expected_layers
-        {
-            return Err(ValidationError::Bundle(
-                parl_proto::bundle::BundleError::BadIndex(format!(
-                    "layers {:?}, this kind needs {:?}",
-                    index.layers, self.expected_layers
-                )),
-            ));
+        if !had_index && let Some(index) = self.splitter.index() {
+            if index.layers != self.expected_layers {
+                return Err(ValidationError::Bundle(
+                    parl_proto::bundle::BundleError::BadIndex(format!(
+                        "layers {:?}, this kind needs {:?}",
+                        index.layers, self.expected_layers
+                    )),
+                ));
+            }
+            let pixels = u64::from(index.height) * u64::from(index.width);
+            if pixels > MAX_FRAME_PIXELS {
+                return Err(ValidationError::Bundle(
+                    parl_proto::bundle::BundleError::BadIndex(format!(
+                        "frames of {}x{} pixels exceed {MAX_FRAME_PIXELS} pixels",
+                        index.height, index.width
+                    )),
+                ));
+            }
         }
         for member in members {
             self.check_member(member)?;
@@ -179,31 +195,53 @@ impl BundleValidator {
     }
 }
 
+/// The PNG colour type each layer must have.
+fn layer_color(layer: Layer) -> (ColorType, &'static str) {
+    match layer {
+        Layer::Semantic => (ColorType::L8, "8-bit grey"),
+        Layer::Instance => (ColorType::L16, "16-bit grey"),
+        Layer::Image => (ColorType::Rgb8, "8-bit RGB"),
+    }
+}
+
+/// Decodes one member after checking, from the PNG header alone, that its
+/// size and colour type are the ones the index and layer call for: the
+/// pixel buffer is allocated only for a PNG of the right shape, and never
+/// larger than the index's frame at the layer's pixel size.
 fn decode(member: &Member, index: &BundleIndex) -> Result<DynamicImage, ValidationError> {
-    let mut reader = ImageReader::with_format(Cursor::new(&member.png), ImageFormat::Png);
-    let mut limits = Limits::default();
-    limits.max_image_width = Some(index.width);
-    limits.max_image_height = Some(index.height);
-    reader.limits(limits);
-    let image = reader.decode().map_err(|e| {
+    let (color, color_name) = layer_color(member.layer);
+    let not_png = |e: image::ImageError| {
         map_error(
             member,
             format!("not a {}x{} PNG: {e}", index.width, index.height),
         )
-    })?;
-    if image.width() != index.width || image.height() != index.height {
+    };
+    let mut limits = Limits::default();
+    limits.max_image_width = Some(index.width);
+    limits.max_image_height = Some(index.height);
+    limits.max_alloc = Some(
+        u64::from(index.width) * u64::from(index.height) * u64::from(color.bytes_per_pixel())
+            + (1 << 20),
+    );
+    let decoder =
+        PngDecoder::with_limits(Cursor::new(member.png.as_slice()), limits).map_err(not_png)?;
+    let (width, height) = decoder.dimensions();
+    if (width, height) != (index.width, index.height) {
         return Err(map_error(
             member,
             format!(
-                "{}x{} PNG, index says {}x{}",
-                image.width(),
-                image.height(),
-                index.width,
-                index.height
+                "{width}x{height} PNG, index says {}x{}",
+                index.width, index.height
             ),
         ));
     }
-    Ok(image)
+    if decoder.color_type() != color {
+        return Err(map_error(
+            member,
+            format!("{:?} PNG, need {color_name}", decoder.color_type()),
+        ));
+    }
+    DynamicImage::from_decoder(decoder).map_err(not_png)
 }
 
 fn pixel(i: usize, width: u32) -> String {
@@ -225,7 +263,7 @@ fn map_error(member: &Member, problem: String) -> ValidationError {
 
 #[cfg(test)]
 mod tests {
-    use image::{ImageBuffer, Luma, Rgb};
+    use image::{ImageBuffer, ImageFormat, Luma, Rgb};
     use parl_proto::bundle::{BundleWriter, VERSION};
 
     use super::*;

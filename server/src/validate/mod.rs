@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use parl_proto::v1::ArtifactKind;
 use serde::Deserialize;
 
-pub use maps::ClassIds;
+pub use maps::{ClassIds, MAX_FRAME_PIXELS};
 pub use safetensors::TensorSpec;
 
 /// Why uploaded content is not a valid artifact of its kind.
