@@ -15,8 +15,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use common::*;
 use parl_proto::v1::{self as pb, UploadHeader, UploadRequest, upload_request};
-use proptest::test_runner::{TestCaseError, TestRunner};
 use proptest::prelude::*;
+use proptest::test_runner::{TestCaseError, TestRunner};
 use tonic::Code;
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 
@@ -119,19 +119,29 @@ fn sha_like() -> impl Strategy<Value = String> {
 
 fn header() -> impl Strategy<Value = UploadHeader> {
     (
-        prop_oneof![Just(0i32), 1i32..=13, Just(14), Just(-1), Just(i32::MAX), Just(i32::MIN), any::<i32>()],
+        prop_oneof![
+            Just(0i32),
+            1i32..=13,
+            Just(14),
+            Just(-1),
+            Just(i32::MAX),
+            Just(i32::MIN),
+            any::<i32>()
+        ],
         prop_oneof![Just(0u64), Just(1), Just(u64::MAX), any::<u64>()],
         wild_u64(),
         sha_like(),
         wild_u64(),
     )
-        .prop_map(|(kind, round_id, total_size, sha256, offset)| UploadHeader {
-            kind,
-            round_id,
-            total_size,
-            sha256,
-            offset,
-        })
+        .prop_map(
+            |(kind, round_id, total_size, sha256, offset)| UploadHeader {
+                kind,
+                round_id,
+                total_size,
+                sha256,
+                offset,
+            },
+        )
 }
 
 /// What follows the header: chunks of random bytes, or messages out of
@@ -152,6 +162,9 @@ fn tail() -> impl Strategy<Value = Vec<UploadRequest>> {
 fn hostile_messages_get_clear_statuses_and_allocate_nothing_they_claim() {
     upload_headers_with_extreme_values_get_clear_statuses();
     raw_protobuf_garbage_on_every_unary_rpc_gets_a_clear_status();
+    // The probe itself sees a large allocation.
+    let big = vec![1u8; ALLOCATION_BOUND];
+    assert!(LARGEST.load(Ordering::Relaxed) >= big.len());
 }
 
 fn upload_headers_with_extreme_values_get_clear_statuses() {
@@ -164,7 +177,9 @@ fn upload_headers_with_extreme_values_get_clear_statuses() {
     let outcome = runner.run(&(prop::option::of(header()), tail()), |(header, tail)| {
         tried.set(tried.get() + 1);
         let mut messages: Vec<UploadRequest> = header
-            .map(|h| UploadRequest { msg: Some(upload_request::Msg::Header(h)) })
+            .map(|h| UploadRequest {
+                msg: Some(upload_request::Msg::Header(h)),
+            })
             .into_iter()
             .collect();
         messages.extend(tail);
@@ -183,13 +198,18 @@ fn upload_headers_with_extreme_values_get_clear_statuses() {
     let tried = tried.get();
     assert_eq!(tried, cases(), "cases tried");
     let largest = LARGEST.load(Ordering::Relaxed);
-    assert!(largest < ALLOCATION_BOUND, "largest allocation {largest} bytes");
+    assert!(
+        largest < ALLOCATION_BOUND,
+        "largest allocation {largest} bytes"
+    );
     // Nothing became visible, and the server still serves.
     assert_eq!(rt.block_on(server.count("artifacts")), 0);
     assert_eq!(rt.block_on(server.count("blobs")), 0);
     rt.block_on(robot.robot().who_am_i(pb::WhoAmIRequest {}))
         .expect("still serving");
-    eprintln!("hostile upload streams: {tried} tried, 0 accepted, 0 panics, largest allocation {largest} bytes");
+    eprintln!(
+        "hostile upload streams: {tried} tried, 0 accepted, 0 panics, largest allocation {largest} bytes"
+    );
     rt.block_on(server.stop());
 }
 
@@ -267,30 +287,41 @@ const UNARY: [(&str, bool); 18] = [
     ("/parl.v1.Admin/ListEnrollmentKeys", true),
 ];
 
-/// Protobuf-shaped garbage: random field tags with varint, fixed and
-/// length-delimited payloads (often lying about their length), or plain
-/// random bytes.
+/// Protobuf-shaped garbage: mostly well-formed fields (low field numbers,
+/// varint or UTF-8 length-delimited, so many bodies decode and reach the
+/// handlers with extreme values), some with other wire types, lying lengths
+/// or random payloads, and plain random bytes.
 fn body() -> impl Strategy<Value = Vec<u8>> {
-    let field = (1u32..12, 0u8..6, wild_u64(), prop::collection::vec(any::<u8>(), 0..24)).prop_map(
-        |(number, wire, value, bytes)| {
-            let mut out = Vec::new();
-            put_varint(&mut out, u64::from(number << 3 | u32::from(wire)));
-            match wire {
-                0 => put_varint(&mut out, value),
-                1 => out.extend_from_slice(&value.to_le_bytes()),
-                2 => {
-                    put_varint(&mut out, if value % 3 == 0 { value } else { bytes.len() as u64 });
-                    out.extend_from_slice(&bytes);
-                }
-                5 => out.extend_from_slice(&(value as u32).to_le_bytes()),
-                _ => out.extend_from_slice(&bytes),
+    let wire = prop_oneof![4 => Just(0u8), 4 => Just(2u8), 1 => 0u8..6];
+    let payload = prop_oneof![
+        3 => "[ -~]{0,24}".prop_map(String::into_bytes),
+        1 => prop::collection::vec(any::<u8>(), 0..24),
+    ];
+    let field = (1u32..7, wire, wild_u64(), payload).prop_map(|(number, wire, value, bytes)| {
+        let mut out = Vec::new();
+        put_varint(&mut out, u64::from(number << 3 | u32::from(wire)));
+        match wire {
+            0 => put_varint(&mut out, value),
+            1 => out.extend_from_slice(&value.to_le_bytes()),
+            2 => {
+                put_varint(
+                    &mut out,
+                    if value % 7 == 0 {
+                        value
+                    } else {
+                        bytes.len() as u64
+                    },
+                );
+                out.extend_from_slice(&bytes);
             }
-            out
-        },
-    );
+            5 => out.extend_from_slice(&(value as u32).to_le_bytes()),
+            _ => out.extend_from_slice(&bytes),
+        }
+        out
+    });
     prop_oneof![
-        prop::collection::vec(field, 0..8).prop_map(|f| f.concat()),
-        prop::collection::vec(any::<u8>(), 0..256),
+        4 => prop::collection::vec(field, 0..8).prop_map(|f| f.concat()),
+        1 => prop::collection::vec(any::<u8>(), 0..256),
     ]
 }
 
@@ -322,7 +353,9 @@ fn raw_protobuf_garbage_on_every_unary_rpc_gets_a_clear_status() {
         tried.set(tried.get() + 1);
         let status = rt.block_on(async {
             let mut grpc = tonic::client::Grpc::new(channel.clone());
-            grpc.ready().await.map_err(|e| tonic::Status::unavailable(e.to_string()))?;
+            grpc.ready()
+                .await
+                .map_err(|e| tonic::Status::unavailable(e.to_string()))?;
             let mut request = tonic::Request::new(body);
             let bearer = format!("Bearer {}", if admin { ADMIN_TOKEN } else { &token });
             request
@@ -351,7 +384,10 @@ fn raw_protobuf_garbage_on_every_unary_rpc_gets_a_clear_status() {
     let (tried, decode_refusals) = (tried.get(), decode_refusals.get());
     assert_eq!(tried, cases(), "cases tried");
     let largest = LARGEST.load(Ordering::Relaxed);
-    assert!(largest < ALLOCATION_BOUND, "largest allocation {largest} bytes");
+    assert!(
+        largest < ALLOCATION_BOUND,
+        "largest allocation {largest} bytes"
+    );
     eprintln!(
         "raw protobuf bodies: {tried} tried ({decode_refusals} undecodable), 0 panics, largest allocation {largest} bytes"
     );

@@ -60,7 +60,11 @@ async fn assert_refused_unchanged<T: std::fmt::Debug>(
 ) {
     let status = result.expect_err(what);
     assert_eq!(status.code(), code, "{what}: {status:?}");
-    assert_eq!(snapshot(server).await, before, "{what} changed the database");
+    assert_eq!(
+        snapshot(server).await,
+        before,
+        "{what} changed the database"
+    );
 }
 
 fn image_set(frames: usize) -> Vec<u8> {
@@ -92,7 +96,10 @@ async fn admin_upload(admin: &Connection, kind: ArtifactKind, round: u64, bytes:
     admin
         .operator()
         .upload_artifact(futures::stream::iter(upload_messages(
-            kind, round, bytes, 1 << 20,
+            kind,
+            round,
+            bytes,
+            1 << 20,
         )))
         .await
         .expect("admin upload")
@@ -143,14 +150,24 @@ const TO_LABELLING: [RoundStage; 4] = [
 
 /// A round in LABELLING with `robots` joined and one LABEL task of `frames`
 /// frames over a cloud image set; returns (round, image set sha).
-async fn labelling_round(server: &TestServer, robots: &[&Connection], frames: usize) -> (u64, String) {
+async fn labelling_round(
+    server: &TestServer,
+    robots: &[&Connection],
+    frames: usize,
+) -> (u64, String) {
     let admin = server.admin().await;
     let round = start_round(&admin).await;
     for robot in robots {
         join(robot, round).await;
     }
     advance_to(&admin, round, &TO_LABELLING).await;
-    let set = admin_upload(&admin, ArtifactKind::GeneratedImageSet, round, &image_set(frames)).await;
+    let set = admin_upload(
+        &admin,
+        ArtifactKind::GeneratedImageSet,
+        round,
+        &image_set(frames),
+    )
+    .await;
     admin
         .operator()
         .create_work_item(pb::CreateWorkItemRequest {
@@ -176,30 +193,85 @@ async fn poll(robot: &Connection, round_id: u64) -> Option<pb::WorkItem> {
 }
 
 /// Calls every `Parl` RPC that needs a token and returns each one's code.
-async fn every_robot_call(conn: &Connection, round_id: u64, work_id: u64, sha: &str) -> Vec<(&'static str, Code)> {
+async fn every_robot_call(
+    conn: &Connection,
+    round_id: u64,
+    work_id: u64,
+    sha: &str,
+) -> Vec<(&'static str, Code)> {
     let mut c = conn.robot();
-    let code = |r: Result<_, tonic::Status>| r.map_or_else(|s: tonic::Status| s.code(), |_: ()| Code::Ok);
+    let code =
+        |r: Result<_, tonic::Status>| r.map_or_else(|s: tonic::Status| s.code(), |_: ()| Code::Ok);
     let sha = sha.to_owned();
     vec![
-        ("WhoAmI", code(c.who_am_i(pb::WhoAmIRequest {}).await.map(drop))),
-        ("JoinRound", code(c.join_round(pb::JoinRoundRequest { round_id }).await.map(drop))),
-        ("GetRound", code(c.get_round(pb::GetRoundRequest { round_id }).await.map(drop))),
-        ("Subscribe", code(c.subscribe(pb::SubscribeRequest { round_id }).await.map(drop))),
-        ("PollWork", code(c.poll_work(pb::PollWorkRequest { round_id }).await.map(drop))),
+        (
+            "WhoAmI",
+            code(c.who_am_i(pb::WhoAmIRequest {}).await.map(drop)),
+        ),
+        (
+            "JoinRound",
+            code(
+                c.join_round(pb::JoinRoundRequest { round_id })
+                    .await
+                    .map(drop),
+            ),
+        ),
+        (
+            "GetRound",
+            code(
+                c.get_round(pb::GetRoundRequest { round_id })
+                    .await
+                    .map(drop),
+            ),
+        ),
+        (
+            "Subscribe",
+            code(
+                c.subscribe(pb::SubscribeRequest { round_id })
+                    .await
+                    .map(drop),
+            ),
+        ),
+        (
+            "PollWork",
+            code(
+                c.poll_work(pb::PollWorkRequest { round_id })
+                    .await
+                    .map(drop),
+            ),
+        ),
         (
             "CompleteWork",
-            code(c.complete_work(pb::CompleteWorkRequest { work_id, ..Default::default() }).await.map(drop)),
+            code(
+                c.complete_work(pb::CompleteWorkRequest {
+                    work_id,
+                    ..Default::default()
+                })
+                .await
+                .map(drop),
+            ),
         ),
         (
             "FailWork",
-            code(c.fail_work(pb::FailWorkRequest { work_id, reason: "x".into(), permanent: false }).await.map(drop)),
+            code(
+                c.fail_work(pb::FailWorkRequest {
+                    work_id,
+                    reason: "x".into(),
+                    permanent: false,
+                })
+                .await
+                .map(drop),
+            ),
         ),
         (
             "SubmitLabels",
             code(
                 c.submit_labels(pb::SubmitLabelsRequest {
                     work_id,
-                    labels: vec![pb::Label { frame_index: 0, torque: 0.5 }],
+                    labels: vec![pb::Label {
+                        frame_index: 0,
+                        torque: 0.5,
+                    }],
                 })
                 .await
                 .map(drop),
@@ -207,7 +279,11 @@ async fn every_robot_call(conn: &Connection, round_id: u64, work_id: u64, sha: &
         ),
         (
             "UploadArtifact",
-            code(upload(conn, ArtifactKind::Metrics, round_id, br#"{"a": 1}"#).await.map(drop)),
+            code(
+                upload(conn, ArtifactKind::Metrics, round_id, br#"{"a": 1}"#)
+                    .await
+                    .map(drop),
+            ),
         ),
         (
             "GetUploadStatus",
@@ -223,21 +299,66 @@ async fn every_robot_call(conn: &Connection, round_id: u64, work_id: u64, sha: &
         ),
         (
             "DownloadArtifact",
-            code(c.download_artifact(pb::DownloadRequest { sha256: sha.clone(), offset: 0 }).await.map(drop)),
+            code(
+                c.download_artifact(pb::DownloadRequest {
+                    sha256: sha.clone(),
+                    offset: 0,
+                })
+                .await
+                .map(drop),
+            ),
         ),
-        ("GetArtifact", code(c.get_artifact(pb::GetArtifactRequest { sha256: sha.clone() }).await.map(drop))),
-        ("ListArtifacts", code(c.list_artifacts(pb::ListArtifactsRequest::default()).await.map(drop))),
+        (
+            "GetArtifact",
+            code(
+                c.get_artifact(pb::GetArtifactRequest {
+                    sha256: sha.clone(),
+                })
+                .await
+                .map(drop),
+            ),
+        ),
+        (
+            "ListArtifacts",
+            code(
+                c.list_artifacts(pb::ListArtifactsRequest::default())
+                    .await
+                    .map(drop),
+            ),
+        ),
     ]
 }
 
 /// Calls every `Admin` RPC and returns each one's code.
-async fn every_admin_call(conn: &Connection, round_id: u64, sha: &str) -> Vec<(&'static str, Code)> {
+async fn every_admin_call(
+    conn: &Connection,
+    round_id: u64,
+    sha: &str,
+) -> Vec<(&'static str, Code)> {
     let mut a = conn.operator();
-    let code = |r: Result<_, tonic::Status>| r.map_or_else(|s: tonic::Status| s.code(), |_: ()| Code::Ok);
+    let code =
+        |r: Result<_, tonic::Status>| r.map_or_else(|s: tonic::Status| s.code(), |_: ()| Code::Ok);
     vec![
-        ("StartRound", code(a.start_round(pb::StartRoundRequest { config: None }).await.map(drop))),
-        ("GetRound", code(a.get_round(pb::GetRoundRequest { round_id }).await.map(drop))),
-        ("ListRounds", code(a.list_rounds(pb::ListRoundsRequest {}).await.map(drop))),
+        (
+            "StartRound",
+            code(
+                a.start_round(pb::StartRoundRequest { config: None })
+                    .await
+                    .map(drop),
+            ),
+        ),
+        (
+            "GetRound",
+            code(
+                a.get_round(pb::GetRoundRequest { round_id })
+                    .await
+                    .map(drop),
+            ),
+        ),
+        (
+            "ListRounds",
+            code(a.list_rounds(pb::ListRoundsRequest {}).await.map(drop)),
+        ),
         (
             "AdvanceRound",
             code(
@@ -264,8 +385,18 @@ async fn every_admin_call(conn: &Connection, round_id: u64, sha: &str) -> Vec<(&
                 .map(drop),
             ),
         ),
-        ("ListWorkItems", code(a.list_work_items(pb::ListWorkItemsRequest { round_id }).await.map(drop))),
-        ("ListRobots", code(a.list_robots(pb::ListRobotsRequest {}).await.map(drop))),
+        (
+            "ListWorkItems",
+            code(
+                a.list_work_items(pb::ListWorkItemsRequest { round_id })
+                    .await
+                    .map(drop),
+            ),
+        ),
+        (
+            "ListRobots",
+            code(a.list_robots(pb::ListRobotsRequest {}).await.map(drop)),
+        ),
         (
             "UploadArtifact",
             code(
@@ -281,21 +412,57 @@ async fn every_admin_call(conn: &Connection, round_id: u64, sha: &str) -> Vec<(&
         ),
         (
             "DownloadArtifact",
-            code(a.download_artifact(pb::DownloadRequest { sha256: sha.to_owned(), offset: 0 }).await.map(drop)),
+            code(
+                a.download_artifact(pb::DownloadRequest {
+                    sha256: sha.to_owned(),
+                    offset: 0,
+                })
+                .await
+                .map(drop),
+            ),
         ),
-        ("ListArtifacts", code(a.list_artifacts(pb::ListArtifactsRequest::default()).await.map(drop))),
+        (
+            "ListArtifacts",
+            code(
+                a.list_artifacts(pb::ListArtifactsRequest::default())
+                    .await
+                    .map(drop),
+            ),
+        ),
         (
             "RevokeRobot",
-            code(a.revoke_robot(pb::RevokeRobotRequest { client_id: 1, reason: "x".into() }).await.map(drop)),
+            code(
+                a.revoke_robot(pb::RevokeRobotRequest {
+                    client_id: 1,
+                    reason: "x".into(),
+                })
+                .await
+                .map(drop),
+            ),
         ),
         (
             "CreateEnrollmentKey",
-            code(a.create_enrollment_key(pb::CreateEnrollmentKeyRequest::default()).await.map(drop)),
+            code(
+                a.create_enrollment_key(pb::CreateEnrollmentKeyRequest::default())
+                    .await
+                    .map(drop),
+            ),
         ),
-        ("ListEnrollmentKeys", code(a.list_enrollment_keys(pb::ListEnrollmentKeysRequest {}).await.map(drop))),
+        (
+            "ListEnrollmentKeys",
+            code(
+                a.list_enrollment_keys(pb::ListEnrollmentKeysRequest {})
+                    .await
+                    .map(drop),
+            ),
+        ),
         (
             "RevokeEnrollmentKey",
-            code(a.revoke_enrollment_key(pb::RevokeEnrollmentKeyRequest { id: 1 }).await.map(drop)),
+            code(
+                a.revoke_enrollment_key(pb::RevokeEnrollmentKeyRequest { id: 1 })
+                    .await
+                    .map(drop),
+            ),
         ),
     ]
 }
@@ -310,14 +477,18 @@ struct Pki {
 }
 
 fn pki() -> Pki {
-    use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair, KeyUsagePurpose};
+    use rcgen::{
+        BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair,
+        KeyUsagePurpose,
+    };
     let mut ca_params = CertificateParams::new(Vec::<String>::new()).expect("ca params");
     ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
     ca_params
         .distinguished_name
         .push(DnType::CommonName, "PARL test fleet CA");
     ca_params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
-    let ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().expect("ca key")).expect("ca");
+    let ca =
+        CertifiedIssuer::self_signed(ca_params, KeyPair::generate().expect("ca key")).expect("ca");
     let key = KeyPair::generate().expect("server key");
     let cert = CertificateParams::new(vec!["localhost".to_owned(), "127.0.0.1".to_owned()])
         .expect("server params")
@@ -386,7 +557,9 @@ async fn tls_round_trip_works_with_the_fleet_ca_and_nothing_else_gets_through() 
     // no call gets through and nothing is stored.
     register_at(&url, None).await.expect_err("no CA");
     let stranger = Tls::from_ca_pem(self::pki().ca_pem);
-    register_at(&url, Some(&stranger)).await.expect_err("wrong CA");
+    register_at(&url, Some(&stranger))
+        .await
+        .expect_err("wrong CA");
     let plaintext = format!("http://127.0.0.1:{}", server.addr.port());
     register_at(&plaintext, None)
         .await
@@ -420,7 +593,9 @@ async fn plaintext_on_a_network_address_is_refused_before_the_database_is_touche
         admin_token: ADMIN_TOKEN.into(),
         ..parl_server::Config::default()
     };
-    let listener = tokio::net::TcpListener::bind("0.0.0.0:0").await.expect("bind");
+    let listener = tokio::net::TcpListener::bind("0.0.0.0:0")
+        .await
+        .expect("bind");
     let error = parl_server::serve_on(listener, config, std::future::pending())
         .await
         .expect_err("refused");
@@ -477,7 +652,14 @@ async fn revocation_takes_effect_at_once_on_calls_streams_and_leases() {
             reason: "bob says".into(),
         })
         .await;
-    assert_refused_unchanged(&server, &before, "robot revokes", refused, Code::Unauthenticated).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "robot revokes",
+        refused,
+        Code::Unauthenticated,
+    )
+    .await;
     let unknown = admin
         .operator()
         .revoke_robot(pb::RevokeRobotRequest {
@@ -522,7 +704,11 @@ async fn revocation_takes_effect_at_once_on_calls_streams_and_leases() {
     for (call, code) in every_robot_call(&alice, round, item.id, &sha).await {
         assert_eq!(code, Code::Unauthenticated, "{call} with a revoked token");
     }
-    assert_eq!(snapshot(&server).await, before, "revoked calls changed the database");
+    assert_eq!(
+        snapshot(&server).await,
+        before,
+        "revoked calls changed the database"
+    );
 
     // Bob is unaffected; revoking twice is a no-op.
     bob.robot()
@@ -546,7 +732,11 @@ async fn revocation_takes_effect_at_once_on_calls_streams_and_leases() {
         .expect("list")
         .into_inner()
         .robots;
-    assert!(robots.iter().any(|r| r.client_id == alice_id && r.revoked_at != 0));
+    assert!(
+        robots
+            .iter()
+            .any(|r| r.client_id == alice_id && r.revoked_at != 0)
+    );
     server.stop().await;
 }
 
@@ -573,14 +763,20 @@ async fn revocation_ends_uploads_and_downloads_in_flight() {
         .expect("download")
         .into_inner();
     let first = download.next().await.expect("info").expect("ok");
-    assert!(matches!(first.msg, Some(pb::download_response::Msg::Info(_))));
+    assert!(matches!(
+        first.msg,
+        Some(pb::download_response::Msg::Info(_))
+    ));
 
     // An upload that has sent its header and one chunk, then waits.
     let other = safetensors(&[("v", &[1 << 16])]);
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    let mut messages = upload_messages(ArtifactKind::EncoderUpdate, 0, &other, 64 << 10).into_iter();
+    let mut messages =
+        upload_messages(ArtifactKind::EncoderUpdate, 0, &other, 64 << 10).into_iter();
     for _ in 0..2 {
-        tx.send(messages.next().expect("message")).await.expect("send");
+        tx.send(messages.next().expect("message"))
+            .await
+            .expect("send");
     }
     let uploading = {
         let alice = alice.clone();
@@ -625,7 +821,10 @@ async fn revocation_ends_uploads_and_downloads_in_flight() {
     drop(tx);
     let mut received = 0usize;
     let end = loop {
-        match tokio::time::timeout(PATIENCE, download.next()).await.expect("download ends") {
+        match tokio::time::timeout(PATIENCE, download.next())
+            .await
+            .expect("download ends")
+        {
             Some(Ok(pb::DownloadResponse {
                 msg: Some(pb::download_response::Msg::Chunk(c)),
             })) => received += c.len(),
@@ -643,7 +842,11 @@ async fn revocation_ends_uploads_and_downloads_in_flight() {
 
 // ---------------------------------------------------------------- enrollment keys
 
-async fn register_with(server: &TestServer, key: &str, name: &str) -> Result<pb::RegisterResponse, tonic::Status> {
+async fn register_with(
+    server: &TestServer,
+    key: &str,
+    name: &str,
+) -> Result<pb::RegisterResponse, tonic::Status> {
     server
         .connect(None)
         .await
@@ -678,33 +881,49 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
     // Single-use (max_uses 0 means 1).
     let (single_id, single) = create_key(&admin, 0).await;
     assert_eq!(single.len(), 64);
-    let first = register_with(&server, &single, "one").await.expect("first use");
+    let first = register_with(&server, &single, "one")
+        .await
+        .expect("first use");
     let before = snapshot(&server).await;
     let second = register_with(&server, &single, "two").await;
-    assert_refused_unchanged(&server, &before, "second use", second, Code::Unauthenticated).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "second use",
+        second,
+        Code::Unauthenticated,
+    )
+    .await;
 
     // N-use: 8 concurrent registrations with a 3-use key admit exactly 3.
     let (multi_id, multi) = create_key(&admin, 3).await;
-    let attempts = futures::future::join_all(
-        (0..8).map(|i| {
-            let server = &server;
-            let key = multi.clone();
-            async move { register_with(server, &key, &format!("fleet-{i}")).await }
-        }),
-    )
+    let attempts = futures::future::join_all((0..8).map(|i| {
+        let server = &server;
+        let key = multi.clone();
+        async move { register_with(server, &key, &format!("fleet-{i}")).await }
+    }))
     .await;
     let admitted = attempts.iter().filter(|r| r.is_ok()).count();
     assert_eq!(admitted, 3);
-    assert!(attempts
-        .iter()
-        .filter_map(|r| r.as_ref().err())
-        .all(|s| s.code() == Code::Unauthenticated));
+    assert!(
+        attempts
+            .iter()
+            .filter_map(|r| r.as_ref().err())
+            .all(|s| s.code() == Code::Unauthenticated)
+    );
 
     // A bad name does not consume a use.
     let (name_id, name_key) = create_key(&admin, 1).await;
     let before = snapshot(&server).await;
     let bad_name = register_with(&server, &name_key, "   ").await;
-    assert_refused_unchanged(&server, &before, "empty name", bad_name, Code::InvalidArgument).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "empty name",
+        bad_name,
+        Code::InvalidArgument,
+    )
+    .await;
     register_with(&server, &name_key, "named")
         .await
         .expect("the use is still there");
@@ -739,10 +958,19 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
         .operator()
         .revoke_enrollment_key(pb::RevokeEnrollmentKeyRequest { id: 999 })
         .await;
-    assert_refused_unchanged(&server, &before, "revoke unknown key", unknown, Code::NotFound).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "revoke unknown key",
+        unknown,
+        Code::NotFound,
+    )
+    .await;
 
     // The static key still works, and the records say who came in how.
-    register_with(&server, ENROLLMENT_KEY, "static").await.expect("static key");
+    register_with(&server, ENROLLMENT_KEY, "static")
+        .await
+        .expect("static key");
     let keys = admin
         .operator()
         .list_enrollment_keys(pb::ListEnrollmentKeysRequest {})
@@ -750,7 +978,11 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
         .expect("list keys")
         .into_inner()
         .keys;
-    let uses = |id: u64| keys.iter().find(|k| k.id == id).map(|k| (k.uses, k.max_uses));
+    let uses = |id: u64| {
+        keys.iter()
+            .find(|k| k.id == id)
+            .map(|k| (k.uses, k.max_uses))
+    };
     assert_eq!(uses(single_id), Some((1, 1)));
     assert_eq!(uses(multi_id), Some((3, 3)));
     assert_eq!(uses(name_id), Some((1, 1)));
@@ -785,7 +1017,14 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
         },
     ] {
         let result = admin.operator().create_enrollment_key(request).await;
-        assert_refused_unchanged(&server, &before, "bad key request", result, Code::InvalidArgument).await;
+        assert_refused_unchanged(
+            &server,
+            &before,
+            "bad key request",
+            result,
+            Code::InvalidArgument,
+        )
+        .await;
     }
     server.stop().await;
 }
@@ -798,7 +1037,13 @@ async fn admin_calls_need_the_admin_token() {
     let admin = server.admin().await;
     let (_, token, robot) = server.robot("robot").await;
     let round = start_round(&admin).await;
-    let sha = admin_upload(&admin, ArtifactKind::SharedEncoder, 0, &safetensors(&[("e", &[4])])).await;
+    let sha = admin_upload(
+        &admin,
+        ArtifactKind::SharedEncoder,
+        0,
+        &safetensors(&[("e", &[4])]),
+    )
+    .await;
     let before = snapshot(&server).await;
     let tokens: [Option<&str>; 4] = [None, Some(&token), Some(ENROLLMENT_KEY), Some("wrong")];
     for token in tokens {
@@ -810,10 +1055,18 @@ async fn admin_calls_need_the_admin_token() {
             assert_eq!(code, Code::Unauthenticated, "Admin.{call} with {token:?}");
         }
     }
-    assert_eq!(snapshot(&server).await, before, "refused admin calls changed the database");
+    assert_eq!(
+        snapshot(&server).await,
+        before,
+        "refused admin calls changed the database"
+    );
     // The same calls with the admin token are not refused for authentication.
     for (call, code) in every_admin_call(&admin, round, &sha).await {
-        assert_ne!(code, Code::Unauthenticated, "Admin.{call} with the admin token");
+        assert_ne!(
+            code,
+            Code::Unauthenticated,
+            "Admin.{call} with the admin token"
+        );
     }
     server.stop().await;
 }
@@ -826,15 +1079,33 @@ async fn a_robot_reads_only_shared_artifacts_its_own_and_inputs_leased_to_it() {
     let (_, _, bob) = server.robot("bob").await;
     let (round, set) = labelling_round(&server, &[&alice, &bob], 2).await;
 
-    let own = upload(&alice, ArtifactKind::StyleHead, 0, &safetensors(&[("h", &[8])]))
-        .await
-        .expect("upload")
-        .artifact
-        .expect("info")
-        .sha256;
-    let shared = admin_upload(&admin, ArtifactKind::SharedEncoder, 0, &safetensors(&[("e", &[8])])).await;
-    let cloud_private = admin_upload(&admin, ArtifactKind::WhereWhat, 0, &safetensors(&[("w", &[8])])).await;
-    let labels_json = admin_upload(&admin, ArtifactKind::LabelSet, round, br#"{"labels": []}"#).await;
+    let own = upload(
+        &alice,
+        ArtifactKind::StyleHead,
+        0,
+        &safetensors(&[("h", &[8])]),
+    )
+    .await
+    .expect("upload")
+    .artifact
+    .expect("info")
+    .sha256;
+    let shared = admin_upload(
+        &admin,
+        ArtifactKind::SharedEncoder,
+        0,
+        &safetensors(&[("e", &[8])]),
+    )
+    .await;
+    let cloud_private = admin_upload(
+        &admin,
+        ArtifactKind::WhereWhat,
+        0,
+        &safetensors(&[("w", &[8])]),
+    )
+    .await;
+    let labels_json =
+        admin_upload(&admin, ArtifactKind::LabelSet, round, br#"{"labels": []}"#).await;
 
     // Own upload and shared kinds: readable.
     download(&alice, &own).await.expect("own");
@@ -851,7 +1122,9 @@ async fn a_robot_reads_only_shared_artifacts_its_own_and_inputs_leased_to_it() {
         assert_refused_unchanged(&server, &before, what, result, Code::PermissionDenied).await;
         let result = reader
             .robot()
-            .get_artifact(pb::GetArtifactRequest { sha256: sha.clone() })
+            .get_artifact(pb::GetArtifactRequest {
+                sha256: sha.clone(),
+            })
             .await;
         assert_refused_unchanged(&server, &before, what, result, Code::PermissionDenied).await;
     }
@@ -862,28 +1135,51 @@ async fn a_robot_reads_only_shared_artifacts_its_own_and_inputs_leased_to_it() {
         .expect("list")
         .into_inner()
         .artifacts;
-    assert!(listed.is_empty(), "bob lists only his own uploads: {listed:?}");
+    assert!(
+        listed.is_empty(),
+        "bob lists only his own uploads: {listed:?}"
+    );
 
     // Leased to alice: readable by her only, and only while she holds it.
     let task = poll(&alice, round).await.expect("task");
     download(&alice, &set).await.expect("leased input");
     let before = snapshot(&server).await;
     let result = download(&bob, &set).await;
-    assert_refused_unchanged(&server, &before, "input leased to another", result, Code::PermissionDenied).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "input leased to another",
+        result,
+        Code::PermissionDenied,
+    )
+    .await;
     alice
         .robot()
         .submit_labels(pb::SubmitLabelsRequest {
             work_id: task.id,
             labels: vec![
-                pb::Label { frame_index: 0, torque: 0.2 },
-                pb::Label { frame_index: 1, torque: 0.3 },
+                pb::Label {
+                    frame_index: 0,
+                    torque: 0.2,
+                },
+                pb::Label {
+                    frame_index: 1,
+                    torque: 0.3,
+                },
             ],
         })
         .await
         .expect("labels");
     let before = snapshot(&server).await;
     let result = download(&alice, &set).await;
-    assert_refused_unchanged(&server, &before, "input after the lease", result, Code::PermissionDenied).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "input after the lease",
+        result,
+        Code::PermissionDenied,
+    )
+    .await;
     server.stop().await;
 }
 
@@ -904,8 +1200,14 @@ async fn a_robot_acts_only_on_its_own_leases() {
     let before = snapshot(&server).await;
     let mut b = bob.robot();
     let labels = vec![
-        pb::Label { frame_index: 0, torque: 0.9 },
-        pb::Label { frame_index: 1, torque: 0.9 },
+        pb::Label {
+            frame_index: 0,
+            torque: 0.9,
+        },
+        pb::Label {
+            frame_index: 1,
+            torque: 0.9,
+        },
     ];
     let result = b
         .submit_labels(pb::SubmitLabelsRequest {
@@ -913,7 +1215,14 @@ async fn a_robot_acts_only_on_its_own_leases() {
             labels: labels.clone(),
         })
         .await;
-    assert_refused_unchanged(&server, &before, "labels on another's lease", result, Code::FailedPrecondition).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "labels on another's lease",
+        result,
+        Code::FailedPrecondition,
+    )
+    .await;
     let result = b
         .complete_work(pb::CompleteWorkRequest {
             work_id: task.id,
@@ -921,7 +1230,14 @@ async fn a_robot_acts_only_on_its_own_leases() {
             result_json: String::new(),
         })
         .await;
-    assert_refused_unchanged(&server, &before, "complete another's lease", result, Code::FailedPrecondition).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "complete another's lease",
+        result,
+        Code::FailedPrecondition,
+    )
+    .await;
     let result = b
         .fail_work(pb::FailWorkRequest {
             work_id: task.id,
@@ -929,14 +1245,28 @@ async fn a_robot_acts_only_on_its_own_leases() {
             permanent: true,
         })
         .await;
-    assert_refused_unchanged(&server, &before, "fail another's lease", result, Code::FailedPrecondition).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "fail another's lease",
+        result,
+        Code::FailedPrecondition,
+    )
+    .await;
     let result = b
         .submit_labels(pb::SubmitLabelsRequest {
             work_id: 10_000,
             labels: labels.clone(),
         })
         .await;
-    assert_refused_unchanged(&server, &before, "unknown work item", result, Code::NotFound).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "unknown work item",
+        result,
+        Code::NotFound,
+    )
+    .await;
     // Alice cannot pass bob's upload off as her output.
     let result = alice
         .robot()
@@ -946,7 +1276,14 @@ async fn a_robot_acts_only_on_its_own_leases() {
             result_json: String::new(),
         })
         .await;
-    assert_refused_unchanged(&server, &before, "another's upload as output", result, Code::InvalidArgument).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "another's upload as output",
+        result,
+        Code::InvalidArgument,
+    )
+    .await;
     server.stop().await;
 }
 
@@ -964,15 +1301,36 @@ async fn a_robot_cannot_act_in_a_round_it_did_not_join() {
     let before = snapshot(&server).await;
     let mut o = outsider.robot();
     let result = o.subscribe(pb::SubscribeRequest { round_id: round }).await;
-    assert_refused_unchanged(&server, &before, "Subscribe", result, Code::PermissionDenied).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "Subscribe",
+        result,
+        Code::PermissionDenied,
+    )
+    .await;
     let result = o.poll_work(pb::PollWorkRequest { round_id: round }).await;
     assert_refused_unchanged(&server, &before, "PollWork", result, Code::PermissionDenied).await;
     let result = o.get_round(pb::GetRoundRequest { round_id: round }).await;
     assert_refused_unchanged(&server, &before, "GetRound", result, Code::PermissionDenied).await;
     let result = o.join_round(pb::JoinRoundRequest { round_id: round }).await;
-    assert_refused_unchanged(&server, &before, "JoinRound past OPEN", result, Code::FailedPrecondition).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "JoinRound past OPEN",
+        result,
+        Code::FailedPrecondition,
+    )
+    .await;
     let result = upload(&outsider, ArtifactKind::Metrics, round, br#"{"x": 1}"#).await;
-    assert_refused_unchanged(&server, &before, "UploadArtifact", result, Code::PermissionDenied).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "UploadArtifact",
+        result,
+        Code::PermissionDenied,
+    )
+    .await;
     let result = o
         .get_upload_status(pb::GetUploadStatusRequest {
             sha256: sha256_hex(b"x"),
@@ -980,10 +1338,21 @@ async fn a_robot_cannot_act_in_a_round_it_did_not_join() {
             round_id: round,
         })
         .await;
-    assert_refused_unchanged(&server, &before, "GetUploadStatus", result, Code::PermissionDenied).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "GetUploadStatus",
+        result,
+        Code::PermissionDenied,
+    )
+    .await;
     for round_id in [9_999u64, u64::MAX] {
         let result = o.poll_work(pb::PollWorkRequest { round_id }).await;
-        let code = if round_id == u64::MAX { Code::InvalidArgument } else { Code::NotFound };
+        let code = if round_id == u64::MAX {
+            Code::InvalidArgument
+        } else {
+            Code::NotFound
+        };
         assert_refused_unchanged(&server, &before, "PollWork unknown round", result, code).await;
     }
     // The member's item was never offered to the outsider (any round).
@@ -991,9 +1360,11 @@ async fn a_robot_cannot_act_in_a_round_it_did_not_join() {
     assert_eq!(snapshot(&server).await, before);
 
     // An OPEN round is readable (to decide to join), and the member reads its own.
-    o.get_round(pb::GetRoundRequest { round_id: open_round })
-        .await
-        .expect("open round");
+    o.get_round(pb::GetRoundRequest {
+        round_id: open_round,
+    })
+    .await
+    .expect("open round");
     member
         .robot()
         .get_round(pb::GetRoundRequest { round_id: round })
@@ -1025,7 +1396,11 @@ async fn a_million_chunk_upload_stops_at_the_chunk_limit_and_stores_nothing() {
             msg: Some(pb::upload_request::Msg::Chunk(Vec::new())),
         })),
     );
-    let status = robot.robot().upload_artifact(messages).await.expect_err("refused");
+    let status = robot
+        .robot()
+        .upload_artifact(messages)
+        .await
+        .expect_err("refused");
     assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
     assert!(status.message().contains("65536"), "{status:?}");
     server.assert_nothing_stored().await;
@@ -1065,15 +1440,42 @@ async fn open_streams_per_robot_are_limited() {
         .expect("info")
         .sha256;
     let mut r = robot.robot();
-    let first = r.subscribe(pb::SubscribeRequest { round_id: 0 }).await.expect("1st");
-    let _second = r.subscribe(pb::SubscribeRequest { round_id: 0 }).await.expect("2nd");
+    let first = r
+        .subscribe(pb::SubscribeRequest { round_id: 0 })
+        .await
+        .expect("1st");
+    let _second = r
+        .subscribe(pb::SubscribeRequest { round_id: 0 })
+        .await
+        .expect("2nd");
     let before = snapshot(&server).await;
     let result = r.subscribe(pb::SubscribeRequest { round_id: 0 }).await;
-    assert_refused_unchanged(&server, &before, "3rd Subscribe", result, Code::ResourceExhausted).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "3rd Subscribe",
+        result,
+        Code::ResourceExhausted,
+    )
+    .await;
     let result = download(&robot, &sha).await;
-    assert_refused_unchanged(&server, &before, "download past the limit", result, Code::ResourceExhausted).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "download past the limit",
+        result,
+        Code::ResourceExhausted,
+    )
+    .await;
     let result = upload(&robot, ArtifactKind::Metrics, 0, br#"{"b": 2}"#).await;
-    assert_refused_unchanged(&server, &before, "upload past the limit", result, Code::ResourceExhausted).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "upload past the limit",
+        result,
+        Code::ResourceExhausted,
+    )
+    .await;
     // Another robot is not affected.
     other
         .robot()
@@ -1084,7 +1486,10 @@ async fn open_streams_per_robot_are_limited() {
     drop(first);
     let mut freed = false;
     for _ in 0..400 {
-        if r.subscribe(pb::SubscribeRequest { round_id: 0 }).await.is_ok() {
+        if r.subscribe(pb::SubscribeRequest { round_id: 0 })
+            .await
+            .is_ok()
+        {
             freed = true;
             break;
         }
@@ -1105,7 +1510,10 @@ async fn labels_per_request_free_text_and_outputs_are_limited() {
     let (_, _, robot) = server.robot("labeller").await;
     let (round, _) = labelling_round(&server, &[&robot], 3).await;
     let task = poll(&robot, round).await.expect("task");
-    let label = |frame_index| pb::Label { frame_index, torque: 0.5 };
+    let label = |frame_index| pb::Label {
+        frame_index,
+        torque: 0.5,
+    };
     let mut c = robot.robot();
     let before = snapshot(&server).await;
     let result = c
@@ -1114,7 +1522,14 @@ async fn labels_per_request_free_text_and_outputs_are_limited() {
             labels: vec![label(0), label(1), label(2)],
         })
         .await;
-    assert_refused_unchanged(&server, &before, "3 labels, limit 2", result, Code::ResourceExhausted).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "3 labels, limit 2",
+        result,
+        Code::ResourceExhausted,
+    )
+    .await;
     let result = c
         .fail_work(pb::FailWorkRequest {
             work_id: task.id,
@@ -1122,7 +1537,14 @@ async fn labels_per_request_free_text_and_outputs_are_limited() {
             permanent: false,
         })
         .await;
-    assert_refused_unchanged(&server, &before, "long reason", result, Code::InvalidArgument).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "long reason",
+        result,
+        Code::InvalidArgument,
+    )
+    .await;
     let result = c
         .complete_work(pb::CompleteWorkRequest {
             work_id: task.id,
@@ -1130,7 +1552,14 @@ async fn labels_per_request_free_text_and_outputs_are_limited() {
             result_json: format!(r#"{{"x": "{}"}}"#, "y".repeat(1024)),
         })
         .await;
-    assert_refused_unchanged(&server, &before, "long result_json", result, Code::InvalidArgument).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "long result_json",
+        result,
+        Code::InvalidArgument,
+    )
+    .await;
     let result = c
         .complete_work(pb::CompleteWorkRequest {
             work_id: task.id,
@@ -1138,7 +1567,14 @@ async fn labels_per_request_free_text_and_outputs_are_limited() {
             result_json: String::new(),
         })
         .await;
-    assert_refused_unchanged(&server, &before, "5 outputs, limit 4", result, Code::InvalidArgument).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "5 outputs, limit 4",
+        result,
+        Code::InvalidArgument,
+    )
+    .await;
     let accepted = c
         .submit_labels(pb::SubmitLabelsRequest {
             work_id: task.id,
@@ -1174,11 +1610,24 @@ async fn oversized_messages_are_refused_before_they_are_buffered() {
     let before = snapshot(&server).await;
 
     // A unary message over the limit: tonic refuses it unread.
-    let labels = vec![pb::Label { frame_index: 1, torque: 0.5 }; 200_000];
+    let labels = vec![
+        pb::Label {
+            frame_index: 1,
+            torque: 0.5
+        };
+        200_000
+    ];
     let result = raw
         .submit_labels(pb::SubmitLabelsRequest { work_id: 1, labels })
         .await;
-    assert_refused_unchanged(&server, &before, "2 MB unary message", result, Code::OutOfRange).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "2 MB unary message",
+        result,
+        Code::OutOfRange,
+    )
+    .await;
 
     // An upload chunk message over the limit: the upload is refused.
     let bytes = vec![b' '; 3 << 20];
@@ -1190,7 +1639,14 @@ async fn oversized_messages_are_refused_before_they_are_buffered() {
             2 << 20,
         )))
         .await;
-    assert_refused_unchanged(&server, &before, "2 MiB chunk message", result, Code::ResourceExhausted).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "2 MiB chunk message",
+        result,
+        Code::ResourceExhausted,
+    )
+    .await;
     // A chunk within the message limit but over 1 MiB: INVALID_ARGUMENT.
     let result = raw
         .upload_artifact(futures::stream::iter(upload_messages(
@@ -1200,7 +1656,14 @@ async fn oversized_messages_are_refused_before_they_are_buffered() {
             (1 << 20) + 1,
         )))
         .await;
-    assert_refused_unchanged(&server, &before, "1 MiB + 1 chunk", result, Code::InvalidArgument).await;
+    assert_refused_unchanged(
+        &server,
+        &before,
+        "1 MiB + 1 chunk",
+        result,
+        Code::InvalidArgument,
+    )
+    .await;
 
     // Metadata past the header-list limit never reaches a handler.
     let mut request = tonic::Request::new(pb::WhoAmIRequest {});

@@ -57,10 +57,13 @@ impl Sessions {
         if registry.revoked.contains(&robot.0) {
             return Err(Error::Unauthenticated("token revoked"));
         }
-        let entry = registry.robots.entry(robot.0).or_insert_with(|| RobotStreams {
-            open: 0,
-            revoked: watch::channel(false).0,
-        });
+        let entry = registry
+            .robots
+            .entry(robot.0)
+            .or_insert_with(|| RobotStreams {
+                open: 0,
+                revoked: watch::channel(false).0,
+            });
         if entry.open >= self.limit {
             return Err(Error::LimitExceeded(format!(
                 "robot {} already holds {} open streams (limit {})",

@@ -112,18 +112,42 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let cert = dir.path().join("cert.pem");
         let key = dir.path().join("key.pem");
-        std::fs::write(&cert, "-----BEGIN PRIVATE KEY-----\nAA==\n-----END PRIVATE KEY-----\n")
-            .expect("write");
+        std::fs::write(
+            &cert,
+            "-----BEGIN PRIVATE KEY-----\nAA==\n-----END PRIVATE KEY-----\n",
+        )
+        .expect("write");
         let config = Config {
             tls_cert: Some(cert.clone()),
             tls_key: Some(key.clone()),
             ..Config::default()
         };
         let error = server_tls(&config, addr("127.0.0.1:1")).expect_err("not a cert");
-        assert!(matches!(error, TlsError::NotPem { what: "tls_cert", .. }), "{error}");
-        std::fs::write(&cert, "-----BEGIN CERTIFICATE-----\nAA==\n-----END CERTIFICATE-----\n")
-            .expect("write");
+        assert!(
+            matches!(
+                error,
+                TlsError::NotPem {
+                    what: "tls_cert",
+                    ..
+                }
+            ),
+            "{error}"
+        );
+        std::fs::write(
+            &cert,
+            "-----BEGIN CERTIFICATE-----\nAA==\n-----END CERTIFICATE-----\n",
+        )
+        .expect("write");
         let error = server_tls(&config, addr("127.0.0.1:1")).expect_err("no key file");
-        assert!(matches!(error, TlsError::Read { what: "tls_key", .. }), "{error}");
+        assert!(
+            matches!(
+                error,
+                TlsError::Read {
+                    what: "tls_key",
+                    ..
+                }
+            ),
+            "{error}"
+        );
     }
 }

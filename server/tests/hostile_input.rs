@@ -72,6 +72,13 @@ fn largest_allocation<T>(f: impl FnOnce() -> T) -> (T, usize) {
     (out, LARGEST.with(Cell::get))
 }
 
+#[test]
+fn the_probe_sees_large_allocations() {
+    let (v, largest) = largest_allocation(|| vec![1u8; 3 * MIB]);
+    assert_eq!(v.len(), 3 * MIB);
+    assert!(largest >= 3 * MIB, "probe saw {largest} bytes");
+}
+
 // ------------------------------------------------------------ helpers
 
 const MIB: usize = 1 << 20;
@@ -89,7 +96,12 @@ fn config() -> ProptestConfig {
 
 /// Feeds `bytes` in `pieces` to a validator of `kind` declared `total_size`
 /// long; `Ok` only if every piece and the end were accepted.
-fn validate(kind: ArtifactKind, total_size: u64, bytes: &[u8], pieces: &[usize]) -> Result<(), String> {
+fn validate(
+    kind: ArtifactKind,
+    total_size: u64,
+    bytes: &[u8],
+    pieces: &[usize],
+) -> Result<(), String> {
     let specs = ModelSpecs::default();
     let class_ids = ClassIds::default();
     let rules = Rules {
@@ -169,13 +181,7 @@ fn safetensors_parts() -> impl Strategy<Value = (u64, Vec<u8>, usize)> {
         "[A-Z0-9_]{1,8}",
     ];
     let shape = prop::collection::vec(wild_u64(), 0..5);
-    let entry = (
-        "[a-z.]{0,12}",
-        dtype,
-        shape,
-        wild_u64(),
-        wild_u64(),
-    );
+    let entry = ("[a-z.]{0,12}", dtype, shape, wild_u64(), wild_u64());
     (
         prop::collection::vec(entry, 0..5),
         prop_oneof![Just(None), Just(Some(u64::MAX)), Just(Some(1u64 << 60)), any::<u64>().prop_map(Some)],
@@ -250,12 +256,14 @@ fn valid_map_bundle() -> Vec<u8> {
         width: w,
         frames: vec!["a".into(), "b".into()],
     };
-    let semantic = png(image::DynamicImage::ImageLuma8(image::ImageBuffer::from_fn(w, h, |x, _| {
-        image::Luma([if x < 4 { 0u8 } else { 13 }])
-    })));
-    let instance = png(image::DynamicImage::ImageLuma16(image::ImageBuffer::from_fn(w, h, |x, _| {
-        image::Luma([if x < 4 { 0u16 } else { 13_001 }])
-    })));
+    let semantic = png(image::DynamicImage::ImageLuma8(
+        image::ImageBuffer::from_fn(w, h, |x, _| image::Luma([if x < 4 { 0u8 } else { 13 }])),
+    ));
+    let instance = png(image::DynamicImage::ImageLuma16(
+        image::ImageBuffer::from_fn(w, h, |x, _| {
+            image::Luma([if x < 4 { 0u16 } else { 13_001 }])
+        }),
+    ));
     let Ok(mut writer) = BundleWriter::new(Vec::new(), index) else {
         return Vec::new();
     };
@@ -281,7 +289,8 @@ fn mutation() -> impl Strategy<Value = Mutation> {
     prop_oneof![
         (any::<usize>(), 1u8..=255).prop_map(|(at, x)| Mutation::Flip(at, x)),
         any::<usize>().prop_map(Mutation::Truncate),
-        (any::<usize>(), prop::collection::vec(any::<u8>(), 1..16)).prop_map(|(at, b)| Mutation::Insert(at, b)),
+        (any::<usize>(), prop::collection::vec(any::<u8>(), 1..16))
+            .prop_map(|(at, b)| Mutation::Insert(at, b)),
         (any::<usize>(), wild_u32()).prop_map(|(at, w)| Mutation::Word(at, w)),
     ]
 }
@@ -335,7 +344,11 @@ fn crc32(bytes: &[u8]) -> u32 {
     for &b in bytes {
         crc ^= u32::from(b);
         for _ in 0..8 {
-            crc = if crc & 1 == 1 { (crc >> 1) ^ 0xedb8_8320 } else { crc >> 1 };
+            crc = if crc & 1 == 1 {
+                (crc >> 1) ^ 0xedb8_8320
+            } else {
+                crc >> 1
+            };
         }
     }
     !crc
@@ -430,7 +443,8 @@ fn json_value() -> impl Strategy<Value = serde_json::Value> {
     let leaf = prop_oneof![
         Just(serde_json::Value::Null),
         any::<bool>().prop_map(serde_json::Value::Bool),
-        any::<f64>().prop_map(|f| serde_json::Number::from_f64(f).map_or(serde_json::Value::Null, serde_json::Value::Number)),
+        any::<f64>().prop_map(|f| serde_json::Number::from_f64(f)
+            .map_or(serde_json::Value::Null, serde_json::Value::Number)),
         any::<i64>().prop_map(|i| serde_json::Value::Number(i.into())),
         ".{0,16}".prop_map(serde_json::Value::String),
     ];

@@ -206,7 +206,11 @@ impl Admin for AdminService {
         self.admin(&request)?;
         let req = request.into_inner();
         let id = convert::id(req.client_id, "client_id")?;
-        super::guard::bounded_text(&req.reason, "reason", self.state.config.limits.max_text_bytes)?;
+        super::guard::bounded_text(
+            &req.reason,
+            "reason",
+            self.state.config.limits.max_text_bytes,
+        )?;
         let revocation = self
             .state
             .store
@@ -271,7 +275,13 @@ impl Admin for AdminService {
             .store
             .insert_enrollment_key(&hash, label, max_uses, expires_at)
             .await?;
-        tracing::info!(key = row.id, max_uses, ?expires_at, label, "enrollment key created");
+        tracing::info!(
+            key = row.id,
+            max_uses,
+            ?expires_at,
+            label,
+            "enrollment key created"
+        );
         Ok(Response::new(pb::CreateEnrollmentKeyResponse {
             info: Some(convert::enrollment_key(&row)),
             key,

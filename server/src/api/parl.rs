@@ -212,7 +212,11 @@ impl Parl for ParlService {
         let robot = self.robot(&request).await?;
         let req = request.into_inner();
         let work_id = convert::id(req.work_id, "work_id")?;
-        guard::bounded_text(&req.reason, "reason", self.state.config.limits.max_text_bytes)?;
+        guard::bounded_text(
+            &req.reason,
+            "reason",
+            self.state.config.limits.max_text_bytes,
+        )?;
         let work =
             round::fail_work(&self.state, robot, work_id, &req.reason, req.permanent).await?;
         Ok(Response::new(pb::WorkItemResponse {

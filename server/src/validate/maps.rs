@@ -58,8 +58,6 @@ const IGNORE: u8 = 255;
 /// member may allocate: at most this many pixels × 3 bytes (RGB8).
 pub const MAX_FRAME_PIXELS: u64 = 4096 * 4096;
 
-
-
 /// Validates a bundle fed in pieces.
 #[derive(Debug)]
 pub struct BundleValidator {
