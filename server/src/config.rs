@@ -40,6 +40,16 @@ pub struct Config {
     /// Seconds between passes over staged uploads (600); one pass also runs
     /// at start, before the server listens.
     pub staged_upload_gc_interval_s: u64,
+    /// PEM certificate chain to serve TLS with (with `tls_key`).
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `tls_cert`.
+    pub tls_key: Option<PathBuf>,
+    /// Serve plaintext on a non-loopback address. Without TLS the server
+    /// refuses to listen anywhere but loopback unless this is set, so
+    /// bearer tokens never cross a network in clear by accident.
+    pub allow_plaintext: bool,
+    /// Bounds on what one peer may ask of the server.
+    pub limits: Limits,
 }
 
 impl Default for Config {
@@ -55,6 +65,47 @@ impl Default for Config {
             read_connections: 8,
             staged_upload_max_age_s: 24 * 60 * 60,
             staged_upload_gc_interval_s: 600,
+            tls_cert: None,
+            tls_key: None,
+            allow_plaintext: false,
+            limits: Limits::default(),
+        }
+    }
+}
+
+/// Bounds on what a peer controls, each refused with a clear status when
+/// exceeded (see docs/security.md).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Messages (header and chunks, empty ones included) one upload stream
+    /// may carry (65,536: a 2 GiB bundle in 32 KiB chunks); past it the
+    /// upload is RESOURCE_EXHAUSTED and its staged bytes deleted.
+    pub max_chunks_per_upload: u64,
+    /// Streams (Subscribe, uploads, downloads) one robot may hold open at
+    /// once (16); one more is RESOURCE_EXHAUSTED.
+    pub max_streams_per_robot: usize,
+    /// Labels one `SubmitLabels` may carry (10,000); more is
+    /// RESOURCE_EXHAUSTED.
+    pub max_labels_per_request: usize,
+    /// Concurrent HTTP/2 streams (calls) per connection (64).
+    pub max_concurrent_streams_per_connection: u32,
+    /// Bytes of a `result_json`, failure `reason` or other free text a robot
+    /// sends to be stored (64 KiB); more is INVALID_ARGUMENT.
+    pub max_text_bytes: usize,
+    /// Outputs one `CompleteWork` may name (1,024); more is INVALID_ARGUMENT.
+    pub max_outputs_per_completion: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_chunks_per_upload: 65_536,
+            max_streams_per_robot: 16,
+            max_labels_per_request: 10_000,
+            max_concurrent_streams_per_connection: 64,
+            max_text_bytes: 64 << 10,
+            max_outputs_per_completion: 1024,
         }
     }
 }
@@ -112,6 +163,15 @@ pub struct ServeArgs {
     /// Seconds between garbage-collection passes over staged uploads.
     #[arg(long, env = "PARL_STAGED_UPLOAD_GC_INTERVAL_S")]
     pub staged_upload_gc_interval_s: Option<u64>,
+    /// PEM certificate chain: serve TLS (needs `--tls-key`).
+    #[arg(long, env = "PARL_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `--tls-cert`.
+    #[arg(long, env = "PARL_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// Serve plaintext on a non-loopback address (tokens travel in clear).
+    #[arg(long, env = "PARL_ALLOW_PLAINTEXT")]
+    pub allow_plaintext: bool,
 }
 
 /// Why a config could not be built.
@@ -144,6 +204,9 @@ pub enum ConfigError {
         /// What is wrong with its value.
         problem: &'static str,
     },
+    /// Settings that do not go together.
+    #[error("{0}")]
+    Inconsistent(&'static str),
 }
 
 impl Config {
@@ -183,6 +246,14 @@ impl Config {
         if let Some(interval) = args.staged_upload_gc_interval_s {
             config.staged_upload_gc_interval_s = interval;
         }
+        }
+        if let Some(cert) = &args.tls_cert {
+            config.tls_cert = Some(cert.clone());
+        }
+        if let Some(key) = &args.tls_key {
+            config.tls_key = Some(key.clone());
+        }
+        config.allow_plaintext |= args.allow_plaintext;
         config.check()?;
         Ok(config)
     }
@@ -200,6 +271,16 @@ impl Config {
                 setting: "staged_upload_gc_interval_s",
                 problem: "must be at least 1 second",
             });
+        }
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return Err(ConfigError::Inconsistent(
+                "tls_cert and tls_key go together: give both or neither",
+            ));
+        }
+        if self.admin_token == self.enrollment_key {
+            return Err(ConfigError::Inconsistent(
+                "admin_token and enrollment_key must differ: every robot knows the enrollment key",
+            ));
         }
         Ok(())
     }
@@ -266,6 +347,49 @@ mod tests {
                 setting: "staged_upload_gc_interval_s",
                 ..
             })
+        ));
+    }
+
+    #[test]
+    fn tls_settings_come_from_the_file_and_flags_and_go_in_pairs() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("parl.toml");
+        std::fs::write(
+            &path,
+            "enrollment_key = \"k\"\nadmin_token = \"a\"\ntls_cert = \"c.pem\"\n[limits]\nmax_streams_per_robot = 3\n",
+        )
+        .expect("write");
+        let args = ServeArgs {
+            config: Some(path.clone()),
+            ..ServeArgs::default()
+        };
+        assert!(matches!(
+            Config::load(&args),
+            Err(ConfigError::Inconsistent(_))
+        ));
+        let args = ServeArgs {
+            config: Some(path),
+            tls_key: Some("k.pem".into()),
+            ..ServeArgs::default()
+        };
+        let config = Config::load(&args).expect("load");
+        assert_eq!(config.tls_cert, Some(PathBuf::from("c.pem")));
+        assert_eq!(config.tls_key, Some(PathBuf::from("k.pem")));
+        assert_eq!(config.limits.max_streams_per_robot, 3);
+        assert_eq!(config.limits.max_labels_per_request, 10_000);
+        assert!(!config.allow_plaintext);
+    }
+
+    #[test]
+    fn admin_token_equal_to_the_enrollment_key_is_refused() {
+        let args = ServeArgs {
+            enrollment_key: Some("same".into()),
+            admin_token: Some("same".into()),
+            ..ServeArgs::default()
+        };
+        assert!(matches!(
+            Config::load(&args),
+            Err(ConfigError::Inconsistent(_))
         ));
     }
 

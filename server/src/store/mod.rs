@@ -13,6 +13,7 @@
 mod artifacts;
 mod checkpoint;
 mod cloud;
+mod enrollment;
 mod robots;
 mod rounds;
 mod work;
@@ -24,6 +25,8 @@ use std::time::Duration;
 
 pub use artifacts::{ArtifactRow, ChunkRow, StagingUpload, StaleUpload, Uploader};
 pub use cloud::{LabelRow, WorkDetail, sha256_hex};
+pub use enrollment::EnrollmentKeyRow;
+pub use robots::{Revocation, RobotRow};
 pub use rounds::{RoundRow, TransitionRow};
 pub use work::{NewWorkItem, WorkRow};
 
