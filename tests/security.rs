@@ -75,6 +75,7 @@ fn image_set(frames: usize) -> Vec<u8> {
         height: 2,
         width: 2,
         frames: (0..frames).map(|i| format!("f{i}")).collect(),
+        source: Vec::new(),
     };
     let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
     let img = image::DynamicImage::ImageRgb8(image::ImageBuffer::from_pixel(

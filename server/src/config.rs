@@ -246,7 +246,6 @@ impl Config {
         if let Some(interval) = args.staged_upload_gc_interval_s {
             config.staged_upload_gc_interval_s = interval;
         }
-        }
         if let Some(cert) = &args.tls_cert {
             config.tls_cert = Some(cert.clone());
         }

@@ -255,6 +255,7 @@ fn valid_map_bundle() -> Vec<u8> {
         height: h,
         width: w,
         frames: vec!["a".into(), "b".into()],
+        source: Vec::new(),
     };
     let semantic = png(image::DynamicImage::ImageLuma8(
         image::ImageBuffer::from_fn(w, h, |x, _| image::Luma([if x < 4 { 0u8 } else { 13 }])),
