@@ -68,10 +68,6 @@ async fn run(state: ServerState) {
 
 /// One pass over every live round; true when any round changed.
 async fn scan(state: &ServerState, cancel: &Cancel) -> bool {
-    if let Err(error) = state.store.fail_exhausted_leases().await {
-        tracing::warn!(%error, "coordinator: failing exhausted leases");
-        return false;
-    }
     let rounds = match state
         .store
         .live_rounds(Stage::Closed.to_db(), Stage::Failed.to_db())
@@ -83,6 +79,13 @@ async fn scan(state: &ServerState, cancel: &Cancel) -> bool {
             return false;
         }
     };
+    if rounds.is_empty() {
+        return false;
+    }
+    if let Err(error) = state.store.fail_exhausted_leases().await {
+        tracing::warn!(%error, "coordinator: failing exhausted leases");
+        return false;
+    }
     let mut acted = false;
     for round_id in rounds {
         match step(state, round_id, cancel).await {

@@ -352,3 +352,65 @@ impl Store {
             .collect())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn cloud_artifacts_are_chunked_content_addressed_and_stored_once() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(&dir.path().join("db"), 2).await.expect("open");
+        let round = store.insert_round(4, "{}").await.expect("round");
+        let big: Vec<u8> = (0..(5 << 19) + 7).map(|i| (i % 251) as u8).collect();
+        let small = br#"{"a": 1}"#.to_vec();
+        let artifacts = [(8, big.as_slice()), (14, small.as_slice())];
+        let rows = store
+            .store_cloud_artifacts(round.id, &artifacts)
+            .await
+            .expect("store");
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[0].sha256, sha256_hex(&big));
+        assert_eq!((rows[0].size, rows[0].robot_id), (big.len() as u64, None));
+        assert_eq!(
+            store.read_blob(&rows[0].sha256).await.expect("read"),
+            Some(big.clone())
+        );
+        // Again, and the same content under a second kind: one blob each.
+        store
+            .store_cloud_artifacts(round.id, &artifacts)
+            .await
+            .expect("store again");
+        store
+            .store_cloud_artifacts(round.id, &[(9, big.as_slice())])
+            .await
+            .expect("other kind");
+        let blobs: i64 = sqlx::query_scalar("SELECT count(*) FROM blobs")
+            .fetch_one(&store.reader)
+            .await
+            .expect("count");
+        let chunks: i64 = sqlx::query_scalar("SELECT count(*) FROM upload_chunks")
+            .fetch_one(&store.reader)
+            .await
+            .expect("count");
+        assert_eq!((blobs, chunks), (2, 3 + 1));
+        assert_eq!(
+            store
+                .cloud_artifacts(round.id, 8)
+                .await
+                .expect("list")
+                .len(),
+            1
+        );
+        assert_eq!(
+            store
+                .cloud_artifacts(round.id, 9)
+                .await
+                .expect("list")
+                .len(),
+            1
+        );
+        assert_eq!(store.read_blob(&"0".repeat(64)).await.expect("read"), None);
+        store.close().await;
+    }
+}
