@@ -343,3 +343,25 @@ async fn a_server_restarted_mid_round_finishes_it() {
     assert_eq!(labels, 12, "label tasks queued once");
     server.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_item_that_fails_fails_the_round() {
+    let (_dir, db) = database();
+    let server = TestServer::start(&db).await;
+    let mut scripts: Vec<Script> = (0..2).map(Script::honest).collect();
+    scripts[1].fail_generator = true;
+    let (round_id, _, tasks) = robots_on_round(&server, scripts, 60).await;
+    let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
+    logs(tasks).await;
+    assert_eq!(round.stage, RoundStage::Failed as i32);
+    assert!(
+        round
+            .failure_reason
+            .starts_with("ROUND_STAGE_GENERATOR_TRAINING: work item")
+            && round.failure_reason.contains("WORK_KIND_TRAIN_GENERATOR")
+            && round.failure_reason.contains("camera unplugged"),
+        "{}",
+        round.failure_reason
+    );
+    server.stop().await;
+}

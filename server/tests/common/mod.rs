@@ -343,6 +343,8 @@ pub struct Script {
     pub abandon_a_label: bool,
     /// Stops once the round reaches this stage.
     pub stop_at: Option<RoundStage>,
+    /// Gives up its first TRAIN_GENERATOR item for good.
+    pub fail_generator: bool,
 }
 
 impl Script {
@@ -353,6 +355,7 @@ impl Script {
             label_offset: 0.01 * index as f32,
             abandon_a_label: false,
             stop_at: None,
+            fail_generator: false,
         }
     }
 }
@@ -468,6 +471,16 @@ pub async fn run_robot(url: String, token: String, round_id: u64, script: Script
             continue;
         };
         match WorkKind::try_from(item.kind).expect("kind") {
+            WorkKind::TrainGenerator if script.fail_generator => {
+                conn.robot()
+                    .fail_work(pb::FailWorkRequest {
+                        work_id: item.id,
+                        reason: "camera unplugged".into(),
+                        permanent: true,
+                    })
+                    .await
+                    .expect("fail work");
+            }
             WorkKind::TrainGenerator => train_generator(&conn, &item, &script, &mut log).await,
             WorkKind::UploadArtifacts => upload_artifacts(&conn, &item, &script).await,
             WorkKind::Label if script.abandon_a_label && log.abandoned.is_none() => {
