@@ -68,6 +68,7 @@ fn seeded<T>(
 }
 
 fn main() -> Result<()> {
+    parl_server::init_tracing(false);
     let args: Vec<String> = std::env::args().collect();
     let arg = |i: usize, default: usize| -> Result<usize> {
         Ok(args

@@ -79,6 +79,9 @@ impl CloudError {
 /// Result of cloud steps.
 pub type CloudResult<T> = Result<T, CloudError>;
 
+/// Cloud-made artifacts to store together: (kind, content).
+pub type Artifacts = Vec<(parl_proto::v1::ArtifactKind, Vec<u8>)>;
+
 /// Set when the server shuts down; long computations poll it between units
 /// of work (a batch, an epoch) so shutdown does not wait for a whole step.
 #[derive(Debug, Clone, Default)]

@@ -13,7 +13,7 @@ use parl_proto::v1::{ArtifactKind, WorkKind};
 use serde::{Deserialize, Serialize};
 
 use super::inputs::{MapFrame, RobotUploads, blob, decode_maps, encode_images};
-use super::{Cancel, CloudError, CloudResult, blocking, model_config, publish};
+use super::{Artifacts, Cancel, CloudError, CloudResult, blocking, model_config, publish};
 use crate::round::{RoundConfig, Stage};
 use crate::state::ServerState;
 use crate::store::{NewWorkItem, sha256_hex};
@@ -228,7 +228,7 @@ pub fn package(
     maps: &[MapFrame],
     styles: &[StyleInputs],
     painted: &[PaintedStyle],
-) -> CloudResult<(Vec<(ArtifactKind, Vec<u8>)>, QualityScores)> {
+) -> CloudResult<(Artifacts, QualityScores)> {
     let chunk = config.label_task_frames.max(1) as usize;
     let mut artifacts = Vec::new();
     let mut scores = QualityScores {

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use parl_proto::v1::ArtifactKind;
 
-use super::{CloudError, CloudResult, blocking};
+use super::{Artifacts, CloudError, CloudResult, blocking};
 use crate::artifacts::size_cap;
 use crate::state::ServerState;
 use crate::validate::{ContentValidator, Rules};
@@ -17,7 +17,7 @@ use crate::validate::{ContentValidator, Rules};
 pub async fn publish(
     state: &ServerState,
     round_id: i64,
-    artifacts: Vec<(ArtifactKind, Vec<u8>)>,
+    artifacts: Artifacts,
 ) -> CloudResult<Vec<String>> {
     let specs = state.model_specs(round_id).await?;
     let config = Arc::clone(&state.config);
