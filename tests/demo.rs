@@ -1,6 +1,8 @@
-//! End to end: `parl demo --tiny` runs a round through real gRPC against an
-//! in-process server, writes its report, and afterwards the SQLite file it
-//! leaves holds no robot frame in any stored artifact.
+//! End to end: `parl demo --tiny` runs a full round (OPEN → CLOSED) through
+//! real gRPC against an in-process server, writes its report, and afterwards
+//! the SQLite file it leaves holds no robot frame in any stored artifact: the
+//! robots' uploads are weights, grey maps, statistics and metrics, and the
+//! colour images the cloud painted are none of the robots' frames.
 
 use std::path::Path;
 use std::process::Command;
@@ -9,7 +11,7 @@ use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::ArtifactKind;
 use sqlx::{Row, SqlitePool};
 
-/// What robots upload up to UPLOADS (the stages this build runs).
+/// What robots upload in a round.
 const FRAME_FREE: [ArtifactKind; 7] = [
     ArtifactKind::EncoderUpdate,
     ArtifactKind::StyleHead,
@@ -18,6 +20,17 @@ const FRAME_FREE: [ArtifactKind; 7] = [
     ArtifactKind::DatasetStats,
     ArtifactKind::LocalPolicy,
     ArtifactKind::Metrics,
+];
+
+/// What the cloud stores in a round.
+const CLOUD_KINDS: [ArtifactKind; 7] = [
+    ArtifactKind::SharedEncoder,
+    ArtifactKind::AugmentedMapSet,
+    ArtifactKind::WhereWhat,
+    ArtifactKind::GeneratedImageSet,
+    ArtifactKind::QualityScores,
+    ArtifactKind::LabelSet,
+    ArtifactKind::AssistedPolicy,
 ];
 
 /// Every stored artifact: (kind, uploader robot id, content).
@@ -90,8 +103,11 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
 
     let report = std::fs::read_to_string(out.join("report.md"))?;
     for needle in [
-        "ROUND_STAGE_GENERATOR_TRAINING",
-        "not implemented yet",
+        "ROUND_STAGE_CLOSED",
+        "the paper's Table IV",
+        "the paper's Table V",
+        "Labelling farm",
+        "augmentation.png",
         "Cross-environment matrix",
         "| robot-suburb | turn |",
         "centralised IL",
@@ -106,16 +122,31 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
         );
     }
 
+    let grid = image::open(out.join("augmentation.png"))?;
+    assert!(
+        grid.width() > 6 * 32,
+        "the grid has a frame, two maps and three styles per row"
+    );
+
     let artifacts = stored_artifacts(&out.join("parl.db")).await?;
-    // The operator's initial shared encoder, then three robots × encoder
-    // update, style head, discriminator, map bundle, dataset stats, local
-    // policy, metrics.
-    assert_eq!(artifacts.len(), 1 + 3 * 7, "stored artifacts");
     let (cloud, artifacts): (Vec<_>, Vec<_>) = artifacts
         .into_iter()
         .partition(|(_, robot, _)| robot.is_none());
-    assert_eq!(cloud.len(), 1);
-    assert_eq!(cloud[0].0, ArtifactKind::SharedEncoder as i64);
+    // Three robots × encoder update (one sub-round per generator sub-round),
+    // style head, discriminator, map bundle, dataset stats, local policy and
+    // metrics twice (local IL, then PARL).
+    assert!(
+        artifacts.len() >= 3 * 9,
+        "{} robot artifacts",
+        artifacts.len()
+    );
+    let cloud_kinds: std::collections::BTreeSet<i64> = cloud.iter().map(|(k, _, _)| *k).collect();
+    for kind in &CLOUD_KINDS {
+        assert!(
+            cloud_kinds.contains(&(*kind as i64)),
+            "the cloud stored no {kind:?}"
+        );
+    }
     let frames = robot_frames(&out)?;
     assert!(frames.len() >= 3 * 40, "{} frames on disk", frames.len());
     let mut bundles = 0;
@@ -144,5 +175,43 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
         }
     }
     assert_eq!(bundles, 3);
+
+    let raw_frames: std::collections::HashSet<Vec<u8>> = robot_frame_pixels(&out)?;
+    let mut painted = 0;
+    for (kind, _, bytes) in &cloud {
+        let kind = ArtifactKind::try_from(*kind as i32)?;
+        assert!(CLOUD_KINDS.contains(&kind), "the cloud stored a {kind:?}");
+        for RobotFrame { name, png, row } in &frames {
+            assert!(!contains(bytes, png), "{kind:?} contains frame file {name}");
+            assert!(!contains(bytes, row), "{kind:?} contains pixels of {name}");
+        }
+        if kind == ArtifactKind::GeneratedImageSet {
+            let mut splitter = BundleSplitter::new();
+            for m in splitter.feed(bytes)? {
+                let rgb = image::load_from_memory(&m.png)?.to_rgb8().into_raw();
+                assert!(
+                    !raw_frames.contains(&rgb),
+                    "a painted image is a robot frame"
+                );
+                painted += 1;
+            }
+            splitter.finish()?;
+        }
+    }
+    assert!(painted > 0, "the cloud painted images");
     Ok(())
+}
+
+/// Every robot frame's raw RGB pixels (training and held-out).
+fn robot_frame_pixels(out: &Path) -> anyhow::Result<std::collections::HashSet<Vec<u8>>> {
+    let mut pixels = std::collections::HashSet::new();
+    for robot in std::fs::read_dir(out.join("robots"))? {
+        let robot = robot?.path();
+        for split in ["train", "heldout"] {
+            for f in std::fs::read_dir(robot.join(split).join("frames"))? {
+                pixels.insert(image::open(f?.path())?.to_rgb8().into_raw());
+            }
+        }
+    }
+    Ok(pixels)
 }

@@ -40,8 +40,11 @@ fn world(root: &Path, i: usize) -> PathBuf {
         ..RecordingConfig::default()
     };
     let seed = 100 + i as u64;
-    ours::write(&dir.join("train"), &Dataset::from_frames(record(&env, seed, 48, cfg)))
-        .expect("train data");
+    ours::write(
+        &dir.join("train"),
+        &Dataset::from_frames(record(&env, seed, 48, cfg)),
+    )
+    .expect("train data");
     ours::write(
         &dir.join("heldout"),
         &Dataset::from_frames(balanced_eval_set(&env, seed + 7, 4, 16, 32)),
@@ -107,16 +110,28 @@ async fn get_round(admin: &Connection, round_id: u64) -> pb::Round {
 }
 
 /// Waits (at most `limit`) until the round is in `stage` or has ended.
-async fn wait_for(admin: &Connection, round_id: u64, stage: RoundStage, limit: Duration) -> pb::Round {
+async fn wait_for(
+    admin: &Connection,
+    round_id: u64,
+    stage: RoundStage,
+    limit: Duration,
+) -> pb::Round {
     let started = Instant::now();
     loop {
-        if let Ok(r) = admin.operator().get_round(pb::GetRoundRequest { round_id }).await {
+        if let Ok(r) = admin
+            .operator()
+            .get_round(pb::GetRoundRequest { round_id })
+            .await
+        {
             let r = r.into_inner();
             if r.stage >= stage as i32 {
                 return r;
             }
         }
-        assert!(started.elapsed() < limit, "round {round_id} did not reach {stage:?}");
+        assert!(
+            started.elapsed() < limit,
+            "round {round_id} did not reach {stage:?}"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }
@@ -128,7 +143,9 @@ async fn start_robots(
     root: &Path,
     labellers: [Labeller; 3],
 ) -> (u64, Vec<tokio::task::JoinHandle<RobotOutcome>>) {
-    let admin = Connection::connect(url, Some(ADMIN_TOKEN)).await.expect("admin");
+    let admin = Connection::connect(url, Some(ADMIN_TOKEN))
+        .await
+        .expect("admin");
     let round_id = admin
         .operator()
         .start_round(pb::StartRoundRequest {
@@ -142,7 +159,12 @@ async fn start_robots(
     for (i, labeller) in labellers.into_iter().enumerate() {
         let data_dir = world(root, i);
         let conn = register(url, ENVIRONMENTS[i]).await;
-        let cfg = pipeline(round_id, root.join("work").join(ENVIRONMENTS[i]), i as u64, labeller);
+        let cfg = pipeline(
+            round_id,
+            root.join("work").join(ENVIRONMENTS[i]),
+            i as u64,
+            labeller,
+        );
         tasks.push(tokio::spawn(async move {
             run_robot_supervised(
                 &conn,
@@ -157,7 +179,10 @@ async fn start_robots(
     }
     let started = Instant::now();
     while get_round(&admin, round_id).await.participants.len() < 3 {
-        assert!(started.elapsed() < Duration::from_secs(120), "robots did not join");
+        assert!(
+            started.elapsed() < Duration::from_secs(120),
+            "robots did not join"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     admin
@@ -221,7 +246,12 @@ async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
     }
     let admin = server.connect(Some(ADMIN_TOKEN)).await;
     let round = get_round(&admin, round_id).await;
-    assert_eq!(round.stage, RoundStage::Closed as i32, "{}", round.failure_reason);
+    assert_eq!(
+        round.stage,
+        RoundStage::Closed as i32,
+        "{}",
+        round.failure_reason
+    );
     let random_robot = outcomes[1].client_id as i64;
 
     let sets = cloud_artifact(&admin, round_id, ArtifactKind::LabelSet).await;
@@ -253,7 +283,8 @@ async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
             })
             .collect();
         let refs: Vec<&Answer> = honest.iter().collect();
-        if let Some(honest_label) = aggregate_map(map.map, map.frame.clone(), &refs, BOUND, 2).label {
+        if let Some(honest_label) = aggregate_map(map.map, map.frame.clone(), &refs, BOUND, 2).label
+        {
             assert!(
                 (label - honest_label).abs() <= BOUND,
                 "map {}: label {label} vs {honest_label} without the random labeller",
@@ -262,7 +293,10 @@ async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
             compared += 1;
         }
     }
-    assert!(compared > 0, "no map kept a label with and without the random labeller");
+    assert!(
+        compared > 0,
+        "no map kept a label with and without the random labeller"
+    );
     server.stop().await;
 }
 
@@ -271,7 +305,12 @@ fn spawn_server(db: &Path, listen: &str) -> (Child, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_parl"))
         .args(["serve", "--listen", listen, "--db"])
         .arg(db)
-        .args(["--enrollment-key", ENROLLMENT_KEY, "--admin-token", ADMIN_TOKEN])
+        .args([
+            "--enrollment-key",
+            ENROLLMENT_KEY,
+            "--admin-token",
+            ADMIN_TOKEN,
+        ])
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
@@ -279,7 +318,9 @@ fn spawn_server(db: &Path, listen: &str) -> (Child, String) {
         .expect("spawn parl serve");
     let stdout = child.stdout.take().expect("stdout");
     let mut line = String::new();
-    BufReader::new(stdout).read_line(&mut line).expect("read port line");
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("read port line");
     let addr = line.trim().rsplit(' ').next().expect("address").to_owned();
     (child, format!("http://{addr}"))
 }
@@ -292,9 +333,20 @@ async fn a_server_killed_mid_round_and_restarted_completes_it() {
     let listen = url.trim_start_matches("http://").to_owned();
     let (round_id, tasks) = start_robots(&url, root.path(), [Labeller::LocalPolicy; 3]).await;
 
-    let admin = Connection::connect(&url, Some(ADMIN_TOKEN)).await.expect("admin");
-    let reached = wait_for(&admin, round_id, RoundStage::Augmenting, Duration::from_secs(300)).await;
-    assert!(reached.stage < RoundStage::Closed as i32, "round ended before the kill");
+    let admin = Connection::connect(&url, Some(ADMIN_TOKEN))
+        .await
+        .expect("admin");
+    let reached = wait_for(
+        &admin,
+        round_id,
+        RoundStage::Augmenting,
+        Duration::from_secs(300),
+    )
+    .await;
+    assert!(
+        reached.stage < RoundStage::Closed as i32,
+        "round ended before the kill"
+    );
     child.kill().expect("SIGKILL");
     child.wait().expect("reap");
 
@@ -305,9 +357,18 @@ async fn a_server_killed_mid_round_and_restarted_completes_it() {
         outcomes.push(t.await.expect("robot task"));
     }
     let round = get_round(&admin, round_id).await;
-    assert_eq!(round.stage, RoundStage::Closed as i32, "{}", round.failure_reason);
+    assert_eq!(
+        round.stage,
+        RoundStage::Closed as i32,
+        "{}",
+        round.failure_reason
+    );
     for o in &outcomes {
-        assert!(o.parl.is_some(), "{} fine-tuned the assisted policy", o.name);
+        assert!(
+            o.parl.is_some(),
+            "{} fine-tuned the assisted policy",
+            o.name
+        );
     }
     for kind in [
         ArtifactKind::AugmentedMapSet,
