@@ -48,6 +48,8 @@ impl Server {
             enrollment_key: ENROLLMENT_KEY.into(),
             admin_token: ADMIN_TOKEN.into(),
             read_connections: 2,
+            // The test plays the cloud through the Admin service.
+            cloud_steps: false,
             ..parl_server::Config::default()
         };
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;

@@ -50,6 +50,12 @@ pub struct Config {
     pub allow_plaintext: bool,
     /// Bounds on what one peer may ask of the server.
     pub limits: Limits,
+    /// Run the cloud's side of every round (the coordinator: initial
+    /// encoder, FedAvg, augmentation, labelling farm, assisted policy) —
+    /// true by default. Off, an operator drives each stage through the Admin
+    /// service (AdvanceRound, CreateWorkItem, artifact uploads), as tests of
+    /// the robot side and external cloud pipelines do.
+    pub cloud_steps: bool,
 }
 
 impl Default for Config {
@@ -68,6 +74,7 @@ impl Default for Config {
             tls_cert: None,
             tls_key: None,
             allow_plaintext: false,
+            cloud_steps: true,
             limits: Limits::default(),
         }
     }

@@ -129,7 +129,10 @@ pub async fn serve_on(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
 
-    let coordinator = cloud::spawn_coordinator(state.clone());
+    let coordinator = state
+        .config
+        .cloud_steps
+        .then(|| cloud::spawn_coordinator(state.clone()));
     let parl = ParlServer::new(api::parl::ParlService::new(state.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -166,7 +169,10 @@ pub async fn serve_on(
     // The shutdown signal (or, on a transport error, the dropped sender)
     // stops the coordinator and the staged-upload collector; their last
     // writes land before the store closes.
-    if let Err(error) = coordinator.await {
+    if let Some(Err(error)) = match coordinator {
+        Some(task) => Some(task.await),
+        None => None,
+    } {
         tracing::error!(%error, "round coordinator panicked");
     }
     let _ = gc.await;

@@ -94,7 +94,13 @@ pub async fn advance_round(
             "failing a round needs a reason".into(),
         ));
     }
-    let shared_input = if to == Stage::GeneratorTraining {
+    let shared_input = if to == Stage::GeneratorTraining && !state.config.cloud_steps {
+        state
+            .store
+            .latest_cloud_artifact(ArtifactKind::SharedEncoder as i32, round_id)
+            .await?
+            .map(|a| a.sha256)
+    } else if to == Stage::GeneratorTraining {
         // Sub-round 0 reads the round's initial encoder, so it must exist
         // before the items that name it are queued.
         Some(
