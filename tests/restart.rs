@@ -4,45 +4,17 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use common::*;
 use futures::StreamExt;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 
-/// Starts `parl serve` on port 0 and reads the port it prints.
-fn spawn_server(db: &Path) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_parl"))
-        .args(["serve", "--listen", "127.0.0.1:0", "--db"])
-        .arg(db)
-        .args([
-            "--enrollment-key",
-            ENROLLMENT_KEY,
-            "--admin-token",
-            ADMIN_TOKEN,
-        ])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn parl serve");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut line = String::new();
-    BufReader::new(stdout)
-        .read_line(&mut line)
-        .expect("read port line");
-    let addr = line.trim().rsplit(' ').next().expect("address").to_owned();
-    (child, format!("http://{addr}"))
-}
-
 #[tokio::test]
 async fn sigkill_after_a_committed_upload_loses_nothing() {
     let dir = tempfile::tempdir().expect("tempdir");
     let db = dir.path().join("parl.db");
-    let (mut child, url) = spawn_server(&db);
+    let (mut child, url) = spawn_server(&db, "127.0.0.1:0");
 
     let anonymous = parl_client::Connection::connect(&url, None)
         .await
@@ -136,7 +108,7 @@ async fn sigkill_after_a_committed_upload_loses_nothing() {
     assert_eq!(integrity, "ok");
     pool.close().await;
 
-    let (mut child, url) = spawn_server(&db);
+    let (mut child, url) = spawn_server(&db, "127.0.0.1:0");
     let robot = parl_client::Connection::connect(&url, Some(&token))
         .await
         .expect("reconnect");

@@ -10,12 +10,10 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{ADMIN_TOKEN, ENROLLMENT_KEY};
+use common::{ADMIN_TOKEN, ENROLLMENT_KEY, spawn_server};
 use futures::StreamExt;
 use parl_client::Connection;
 use parl_client::pipeline::data::RobotData;
@@ -298,31 +296,6 @@ async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
         "no map kept a label with and without the random labeller"
     );
     server.stop().await;
-}
-
-/// `parl serve` on `listen`; the child and its URL.
-fn spawn_server(db: &Path, listen: &str) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_parl"))
-        .args(["serve", "--listen", listen, "--db"])
-        .arg(db)
-        .args([
-            "--enrollment-key",
-            ENROLLMENT_KEY,
-            "--admin-token",
-            ADMIN_TOKEN,
-        ])
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("spawn parl serve");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut line = String::new();
-    BufReader::new(stdout)
-        .read_line(&mut line)
-        .expect("read port line");
-    let addr = line.trim().rsplit(' ').next().expect("address").to_owned();
-    (child, format!("http://{addr}"))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -290,3 +290,28 @@ pub fn map_bundle(frames: usize, bad_class: Option<u8>) -> Vec<u8> {
     }
     writer.finish().expect("finish")
 }
+
+/// Starts the `parl serve` binary on `listen` (e.g. `127.0.0.1:0`) with
+/// `db`, reads the address it prints; the child and its URL.
+pub fn spawn_server(db: &std::path::Path, listen: &str) -> (std::process::Child, String) {
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_parl"))
+        .args(["serve", "--listen", listen, "--db"])
+        .arg(db)
+        .args([
+            "--enrollment-key",
+            ENROLLMENT_KEY,
+            "--admin-token",
+            ADMIN_TOKEN,
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .expect("spawn parl serve");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(stdout), &mut line)
+        .expect("read port line");
+    let addr = line.trim().rsplit(' ').next().expect("address").to_owned();
+    (child, format!("http://{addr}"))
+}

@@ -85,7 +85,7 @@ pub struct ChunkRow {
     pub data: Vec<u8>,
 }
 
-fn artifact_row(row: &sqlx::sqlite::SqliteRow) -> ArtifactRow {
+pub(super) fn artifact_row(row: &sqlx::sqlite::SqliteRow) -> ArtifactRow {
     ArtifactRow {
         sha256: row.get("sha256"),
         kind: row.get("kind"),

@@ -72,17 +72,6 @@ fn detail_row(row: &SqliteRow) -> WorkDetail {
     }
 }
 
-fn cloud_artifact_row(row: &SqliteRow) -> ArtifactRow {
-    ArtifactRow {
-        sha256: row.get("sha256"),
-        kind: row.get("kind"),
-        size: row.get::<i64, _>("size") as u64,
-        round_id: row.get("round_id"),
-        robot_id: row.get("robot_id"),
-        created_at: row.get("created_at"),
-    }
-}
-
 /// Lowercase hex SHA-256 of `bytes`: a cloud artifact's id, as an upload's.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
@@ -169,7 +158,7 @@ impl Store {
             .bind(round_id)
             .fetch_one(&mut *tx)
             .await?;
-            rows.push(cloud_artifact_row(&row));
+            rows.push(super::artifacts::artifact_row(&row));
         }
         tx.commit().await?;
         Ok(rows)
@@ -186,7 +175,7 @@ impl Store {
         .bind(kind)
         .fetch_all(&self.writer)
         .await?;
-        Ok(rows.iter().map(cloud_artifact_row).collect())
+        Ok(rows.iter().map(super::artifacts::artifact_row).collect())
     }
 
     /// The kind under which `robot` uploaded `sha256` to `round_id`, if it did.
