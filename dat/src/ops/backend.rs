@@ -50,9 +50,15 @@ pub fn backend() -> Backend {
 }
 
 /// Whether the fast kernels handle an op on these tensors.
+/// The first `true` also applies the allocator settings the fast path relies on
+/// ([`super::fast::alloc`]).
 pub(crate) fn use_fast(tensors: &[&Tensor]) -> bool {
-    backend() == Backend::Fast
+    let fast = backend() == Backend::Fast
         && tensors
             .iter()
-            .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+            .all(|t| t.device().is_cpu() && t.dtype() == DType::F32);
+    if fast {
+        super::fast::alloc::tune_once();
+    }
+    fast
 }

@@ -1,15 +1,17 @@
 //! Fast CPU kernels for f32, exposed as Candle custom ops with their own backward.
 //!
 //! Every convolution is an im2col/col2im plus one matrix product per batch element
-//! ([`gemm`]); work is split over the batch on Candle's own CPU thread pool. The backward of each op is itself a
+//! ([`gemm`]); work is split over the batch on a pool of blocking workers ([`workers`]). The backward of each op is itself a
 //! custom op, so Candle's `backward()` drives them like any built-in op, and a gradient
 //! nobody needs (the input gradient of a layer fed with data) is never computed.
 
+pub(crate) mod alloc;
 pub mod conv;
 pub mod gemm;
 pub mod plane;
 pub mod pointwise;
 mod storage;
+mod workers;
 
 use candle_core::{Result, Tensor};
 

@@ -1,7 +1,7 @@
 //! Access to Candle's CPU storage, and the thread pool the kernels share with Candle.
 //!
-//! The kernels use as many threads as Candle's CPU backend, on short-lived scoped threads
-//! that block rather than spin (see [`run_on_threads`]).
+//! The kernels use as many threads as Candle's CPU backend, on persistent workers that
+//! block rather than spin (see [`super::workers`]).
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -35,18 +35,10 @@ struct SharedMut(*mut f32);
 unsafe impl Sync for SharedMut {}
 unsafe impl Send for SharedMut {}
 
-/// Runs `work(tid)` on `threads` threads: the caller plus scoped helpers that block (never
-/// spin) when done. Candle's barrier pool spins its waiting threads, which on two shared
-/// cores steals the time of whichever thread still has work; a scoped spawn costs tens of
-/// microseconds against the milliseconds of each kernel call.
+/// Runs `work(tid)` on `threads` threads: the caller plus the pool's blocking workers
+/// ([`super::workers`]).
 fn run_on_threads(threads: usize, work: impl Fn(usize) + Sync) {
-    std::thread::scope(|s| {
-        for tid in 1..threads {
-            let work = &work;
-            s.spawn(move || work(tid));
-        }
-        work(0);
-    });
+    super::workers::run(threads, pool_threads(), &work);
 }
 
 /// Runs `f(i, &mut out[i·per..(i+1)·per])` for every chunk, split over the threads.
