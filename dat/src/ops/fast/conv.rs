@@ -52,6 +52,10 @@ impl ConvGeometry {
 }
 
 /// `col[(c, ky, kx), (oy, ox)] = src[c, oy·s + ky − p, ox·s + kx − p]` (0 outside).
+///
+/// For stride `s > 1` the input is first split into its `s` column phases
+/// ([`Phases`]), so that every column-matrix row is a run of plain copies; gathering every
+/// `s`-th element per row and tap cost ≈ 1 ns per element, a quarter of a PilotNet step.
 #[allow(clippy::too_many_arguments)]
 pub fn im2col(
     src: &[f32],
@@ -65,9 +69,9 @@ pub fn im2col(
     ow: usize,
     col: &mut [f32],
 ) {
+    let phases = Phases::split(&src[..c * hs * ws], c, hs, ws, s);
     let plane = oh * ow;
     for ci in 0..c {
-        let sp = &src[ci * hs * ws..(ci + 1) * hs * ws];
         for ky in 0..k {
             for kx in 0..k {
                 let row = &mut col[((ci * k + ky) * k + kx) * plane..][..plane];
@@ -75,31 +79,73 @@ pub fn im2col(
                 for oy in 0..oh {
                     let out = &mut row[oy * ow..(oy + 1) * ow];
                     let iy = (oy * s + ky) as isize - p as isize;
-                    if iy < 0 || iy >= hs as isize {
+                    if iy < 0 || iy >= hs as isize || hi == lo {
                         out.fill(0.);
                         continue;
                     }
-                    let srow = &sp[iy as usize * ws..][..ws];
                     out[..lo].fill(0.);
                     out[hi..].fill(0.);
-                    if hi == lo {
-                    } else if s == 1 {
-                        let ix0 = lo + kx - p;
-                        out[lo..hi].copy_from_slice(&srow[ix0..ix0 + hi - lo]);
-                    } else {
-                        let src = srow[lo * s + kx - p..].iter().step_by(s);
-                        for (o, &v) in out[lo..hi].iter_mut().zip(src) {
-                            *o = v;
-                        }
-                    }
+                    let run = phases.run(ci, iy as usize, lo * s + kx - p, hi - lo);
+                    out[lo..hi].copy_from_slice(run);
                 }
             }
         }
     }
 }
 
+/// The column phases of an image: `phase q`, row `(c, y)`, element `j` = `src[c, y, j·s + q]`,
+/// stored phase after phase so that a strided run of a source row is a contiguous slice.
+/// Stride 1 borrows the source.
+struct Phases<'a> {
+    data: std::borrow::Cow<'a, [f32]>,
+    c: usize,
+    hs: usize,
+    ws: usize,
+    s: usize,
+}
+
+impl<'a> Phases<'a> {
+    /// Width of phase `q`.
+    fn width(ws: usize, s: usize, q: usize) -> usize {
+        (ws.saturating_sub(q)).div_ceil(s)
+    }
+
+    /// Start of phase `q` in `data` (phases `0..q` before it).
+    fn offset(&self, q: usize) -> usize {
+        (0..q)
+            .map(|r| Self::width(self.ws, self.s, r))
+            .sum::<usize>()
+            * self.c
+            * self.hs
+    }
+
+    fn split(src: &'a [f32], c: usize, hs: usize, ws: usize, s: usize) -> Self {
+        let data = if s == 1 {
+            std::borrow::Cow::Borrowed(src)
+        } else {
+            let mut d = Vec::with_capacity(src.len());
+            for q in 0..s {
+                for r in src.chunks_exact(ws) {
+                    d.extend(r.iter().skip(q).step_by(s));
+                }
+            }
+            std::borrow::Cow::Owned(d)
+        };
+        Self { data, c, hs, ws, s }
+    }
+
+    /// `n` elements `src[c, y, x0 + j·s]`, `j < n`, as one slice.
+    fn run(&self, c: usize, y: usize, x0: usize, n: usize) -> &[f32] {
+        let q = x0 % self.s;
+        let wq = Self::width(self.ws, self.s, q);
+        let start = self.offset(q) + (c * self.hs + y) * wq + x0 / self.s;
+        &self.data[start..start + n]
+    }
+}
+
 /// The adjoint of [`im2col`]: `dst[c, iy, ix] += col[(c, ky, kx), (oy, ox)]` over every
-/// window position reading `(iy, ix)`. `dst` is overwritten.
+/// window position reading `(iy, ix)`. `dst` is overwritten. Strides `> 1` accumulate into
+/// column phases (contiguous runs) and interleave them at the end.
 #[allow(clippy::too_many_arguments)]
 pub fn col2im(
     col: &[f32],
@@ -113,33 +159,56 @@ pub fn col2im(
     ow: usize,
     dst: &mut [f32],
 ) {
-    dst[..c * hs * ws].fill(0.);
+    let dst = &mut dst[..c * hs * ws];
+    let mut owned = Vec::new();
+    let acc: &mut [f32] = if s == 1 {
+        dst.fill(0.);
+        &mut *dst
+    } else {
+        owned.resize(c * hs * ws, 0f32);
+        &mut owned
+    };
+    let layout = Phases {
+        data: std::borrow::Cow::Borrowed(&[]),
+        c,
+        hs,
+        ws,
+        s,
+    };
     let plane = oh * ow;
     for ci in 0..c {
-        let dp = &mut dst[ci * hs * ws..(ci + 1) * hs * ws];
         for ky in 0..k {
             for kx in 0..k {
                 let row = &col[((ci * k + ky) * k + kx) * plane..][..plane];
                 let (lo, hi) = valid_range(kx, p, s, ws, ow);
+                if hi == lo {
+                    continue;
+                }
+                let x0 = lo * s + kx - p;
+                let q = x0 % s;
+                let wq = Phases::width(ws, s, q);
+                let base = layout.offset(q) + x0 / s;
                 for oy in 0..oh {
                     let iy = (oy * s + ky) as isize - p as isize;
                     if iy < 0 || iy >= hs as isize {
                         continue;
                     }
-                    let src = &row[oy * ow..(oy + 1) * ow];
-                    let drow = &mut dp[iy as usize * ws..][..ws];
-                    if hi == lo {
-                    } else if s == 1 {
-                        let ix0 = lo + kx - p;
-                        for (d, v) in drow[ix0..ix0 + hi - lo].iter_mut().zip(&src[lo..hi]) {
-                            *d += v;
-                        }
-                    } else {
-                        let dst = drow[lo * s + kx - p..].iter_mut().step_by(s);
-                        for (d, v) in dst.zip(&src[lo..hi]) {
-                            *d += v;
-                        }
+                    let start = base + (ci * hs + iy as usize) * wq;
+                    let d = &mut acc[start..start + hi - lo];
+                    for (d, v) in d.iter_mut().zip(&row[oy * ow + lo..oy * ow + hi]) {
+                        *d += v;
                     }
+                }
+            }
+        }
+    }
+    if s > 1 {
+        for q in 0..s {
+            let wq = Phases::width(ws, s, q);
+            let ph = &owned[layout.offset(q)..][..c * hs * wq];
+            for (r, src) in dst.chunks_exact_mut(ws).zip(ph.chunks_exact(wq.max(1))) {
+                for (d, v) in r.iter_mut().skip(q).step_by(s).zip(src) {
+                    *d = *v;
                 }
             }
         }
