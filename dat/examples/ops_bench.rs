@@ -125,7 +125,7 @@ impl Generator {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let norm_relu =
-            |t: Tensor| -> Result<Tensor> { Ok(ops::relu(&ops::instance_norm(&t, 1e-5)?)?) };
+            |t: Tensor| -> Result<Tensor> { Ok(ops::instance_norm_act(&t, 1e-5, None)?) };
         let mut h = norm_relu(self.c_in.forward(x)?)?;
         for c in &self.down {
             h = norm_relu(c.forward(&h)?)?;
@@ -219,9 +219,8 @@ impl PatchGan {
         for (i, c) in self.convs.iter().enumerate() {
             h = c.forward(&h)?;
             if i > 0 && i < last {
-                h = ops::instance_norm(&h, 1e-5)?;
-            }
-            if i < last {
+                h = ops::instance_norm_act(&h, 1e-5, Some(0.2))?;
+            } else if i < last {
                 h = ops::leaky_relu(&h, 0.2)?;
             }
             feats.push(h.clone());

@@ -234,7 +234,7 @@ impl Module for StyleHead {
             xs = b.forward(&xs)?;
         }
         for up in &self.ups {
-            xs = ops::relu(&ops::instance_norm(&up.forward(&xs)?, crate::nn::IN_EPS)?)?;
+            xs = ops::instance_norm_act(&up.forward(&xs)?, crate::nn::IN_EPS, None)?;
         }
         let xs = ops::reflection_pad2d(&xs, 3)?;
         ops::tanh(&self.out.forward(&xs)?)

@@ -125,12 +125,15 @@ impl Module for ConvNormAct {
             xs.clone()
         };
         let xs = self.conv.forward(&xs)?;
-        let xs = if self.norm {
-            ops::instance_norm(&xs, IN_EPS)?
-        } else {
-            xs
-        };
-        self.act.apply(&xs)
+        match (self.norm, self.act) {
+            // One fused op: no intermediate activation or gradient.
+            (true, Activation::Relu) => ops::instance_norm_act(&xs, IN_EPS, None),
+            (true, Activation::LeakyRelu(s)) if s >= 0. => {
+                ops::instance_norm_act(&xs, IN_EPS, Some(s))
+            }
+            (true, act) => act.apply(&ops::instance_norm(&xs, IN_EPS)?),
+            (false, act) => act.apply(&xs),
+        }
     }
 }
 

@@ -177,7 +177,7 @@ impl Module for Segmenter {
         }
         let mut xs = skips.pop().unwrap_or_else(|| xs.clone());
         for u in &self.ups {
-            let up = ops::relu(&ops::instance_norm(&u.up.forward(&xs)?, IN_EPS)?)?;
+            let up = ops::instance_norm_act(&u.up.forward(&xs)?, IN_EPS, None)?;
             let skip = skips.pop().unwrap_or_else(|| up.clone());
             xs = u.fuse.forward(&Tensor::cat(&[&up, &skip], 1)?)?;
         }

@@ -52,6 +52,38 @@ fn instance_norm_matches_candle_over_random_shapes() {
 }
 
 #[test]
+fn fused_instance_norm_activation_matches_candle_over_random_shapes() {
+    let mut r = rng(24);
+    for i in 0..40 {
+        let dims = random_dims(&mut r, 2);
+        let x = (randn(&mut r, &dims) * 2.0)
+            .and_then(|t| t - 0.3)
+            .expect("x");
+        let slope = [None, Some(0.2), Some(0.0)][i as usize % 3];
+        compare(
+            &x,
+            i,
+            Box::new(move |t| fast::instance_norm_act(t, 1e-5, slope)),
+            Box::new(move |t| {
+                let y = reference::instance_norm(t, 1e-5)?;
+                match slope {
+                    None => y.relu(),
+                    Some(s) => candle_nn::ops::leaky_relu(&y, s),
+                }
+            }),
+            &format!("instance norm + activation {slope:?}"),
+        );
+    }
+}
+
+#[test]
+fn fused_instance_norm_activation_rejects_negative_slopes() {
+    let x = randn(&mut rng(25), &[1, 2, 3, 3]);
+    let err = parl_dat::ops::instance_norm_act(&x, 1e-5, Some(-0.1)).expect_err("slope");
+    assert!(err.to_string().contains("slope"), "{err}");
+}
+
+#[test]
 fn reflection_pad_matches_candle_over_random_shapes() {
     let mut r = rng(21);
     for i in 0..40 {
@@ -143,6 +175,8 @@ fn plane_op_gradients_match_finite_differences() {
     let mut r = rng(23);
     let x = (randn(&mut r, &[2, 3, 7, 9]) * 2.0).expect("x");
     finite_difference(|t| fast::instance_norm(t, 1e-5), &x, 1e-2, 2e-2);
+    finite_difference(|t| fast::instance_norm_act(t, 1e-5, None), &x, 1e-2, 2e-2);
+    finite_difference(|t| fast::instance_norm_act(t, 1e-5, Some(0.2)), &x, 1e-2, 2e-2);
     finite_difference(|t| fast::reflection_pad2d(t, 3), &x, 0.5, 1e-4);
     finite_difference(|t| fast::avg_pool2d(t, 3, 2, 1), &x, 0.5, 1e-4);
     // A width whose output padding differs from the height's (Candle's reference fails).

@@ -94,6 +94,23 @@ pub fn instance_norm(xs: &Tensor, eps: f64) -> Result<Tensor> {
     reference::instance_norm(xs, eps)
 }
 
+/// Instance norm followed by ReLU (`slope` `None`) or leaky ReLU with `slope ≥ 0`: the
+/// `norm → activation` pair of every Pix2PixHD block, fused on the CPU into one op with a
+/// one-pass backward (no intermediate activation or gradient).
+pub fn instance_norm_act(xs: &Tensor, eps: f64, slope: Option<f64>) -> Result<Tensor> {
+    if slope.is_some_and(|s| !(s >= 0.)) {
+        candle_core::bail!("instance_norm_act: leaky slope {slope:?} must be >= 0")
+    }
+    if backend::use_fast(&[xs]) {
+        return fast::instance_norm_act(xs, eps, slope);
+    }
+    let ys = reference::instance_norm(xs, eps)?;
+    match slope {
+        None => ys.relu(),
+        Some(s) => candle_nn::ops::leaky_relu(&ys, s),
+    }
+}
+
 /// Average pooling with `count_include_pad = false` (padded cells are not counted), as
 /// Pix2PixHD uses between discriminator scales: `AvgPool2d(3, stride 2, padding 1)`.
 pub fn avg_pool2d(xs: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {

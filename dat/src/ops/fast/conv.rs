@@ -51,7 +51,8 @@ impl ConvGeometry {
     }
 }
 
-/// `col[(c, ky, kx), (oy, ox)] = src[c, oy·s + ky − p, ox·s + kx − p]` (0 outside).
+/// `col[(c, ky, kx), (oy, ox)] = src[c, oy·s + ky − p, ox·s + kx − p]` (0 outside); row
+/// `r` of `col` starts at `col[r·ld]` (`ld ≥ oh·ow`, so several samples can share one matrix).
 ///
 /// For stride `s > 1` the input is first split into its `s` column phases
 /// ([`Phases`]), so that every column-matrix row is a run of plain copies; gathering every
@@ -67,6 +68,7 @@ pub fn im2col(
     p: usize,
     oh: usize,
     ow: usize,
+    ld: usize,
     col: &mut [f32],
 ) {
     let phases = Phases::split(&src[..c * hs * ws], c, hs, ws, s);
@@ -74,7 +76,7 @@ pub fn im2col(
     for ci in 0..c {
         for ky in 0..k {
             for kx in 0..k {
-                let row = &mut col[((ci * k + ky) * k + kx) * plane..][..plane];
+                let row = &mut col[((ci * k + ky) * k + kx) * ld..][..plane];
                 let (lo, hi) = valid_range(kx, p, s, ws, ow);
                 for oy in 0..oh {
                     let out = &mut row[oy * ow..(oy + 1) * ow];
@@ -144,7 +146,8 @@ impl<'a> Phases<'a> {
 }
 
 /// The adjoint of [`im2col`]: `dst[c, iy, ix] += col[(c, ky, kx), (oy, ox)]` over every
-/// window position reading `(iy, ix)`. `dst` is overwritten. Strides `> 1` accumulate into
+/// window position reading `(iy, ix)`; row `r` of `col` starts at `col[r·ld]`. `dst` is
+/// overwritten. Strides `> 1` accumulate into
 /// column phases (contiguous runs) and interleave them at the end.
 #[allow(clippy::too_many_arguments)]
 pub fn col2im(
@@ -157,6 +160,7 @@ pub fn col2im(
     p: usize,
     oh: usize,
     ow: usize,
+    ld: usize,
     dst: &mut [f32],
 ) {
     let dst = &mut dst[..c * hs * ws];
@@ -179,7 +183,7 @@ pub fn col2im(
     for ci in 0..c {
         for ky in 0..k {
             for kx in 0..k {
-                let row = &col[((ci * k + ky) * k + kx) * plane..][..plane];
+                let row = &col[((ci * k + ky) * k + kx) * ld..][..plane];
                 let (lo, hi) = valid_range(kx, p, s, ws, ow);
                 if hi == lo {
                     continue;
@@ -241,6 +245,95 @@ where
     par_chunks_mut(out, per, |i, o| {
         with_scratch(scratch_len, |scratch| f(i, o, scratch, 1))
     });
+}
+
+/// Samples that share one column matrix (and so one matrix product) in the im2col paths.
+///
+/// Per-sample products on small planes are narrow (a PatchGAN's 4×4 128→256 layer at 10×18
+/// multiplies 256×2048 by 2048×180: 55 GFLOP/s against 125 for the same work in one
+/// product; PilotNet's last convolutions have planes of 9–65 cells). Samples are grouped
+/// until the product is [`GROUP_COLUMNS`] wide, at most one group per thread's share of the
+/// batch and at most [`GROUP_FLOATS`] of column matrix.
+fn group_size(b: usize, g: &ConvGeometry) -> usize {
+    let plane = g.out_plane().max(1);
+    if plane >= GROUP_COLUMNS || b < 2 {
+        return 1;
+    }
+    let share = b.div_ceil(pool_threads().min(b).max(1));
+    let wanted = GROUP_COLUMNS.div_ceil(plane);
+    let cap = (GROUP_FLOATS / (g.kdim() * plane).max(1)).max(1);
+    share.min(wanted).min(cap).max(1)
+}
+
+/// Output-plane width from which samples get a product of their own.
+const GROUP_COLUMNS: usize = 1024;
+/// Largest grouped column matrix, in floats (16 MiB).
+const GROUP_FLOATS: usize = 4 << 20;
+
+/// Runs `f(first, count, out_chunk, scratch, gemm_threads)` for consecutive groups of `gsz`
+/// samples (the last may be smaller), split over the pool; a single group gets every thread
+/// inside its matrix products instead.
+fn for_each_group<F>(b: usize, gsz: usize, out: &mut [f32], scratch_len: usize, f: F)
+where
+    F: Fn(usize, usize, &mut [f32], &mut [f32], usize) + Sync,
+{
+    let per = out.len() / b.max(1);
+    if per == 0 {
+        return;
+    }
+    let chunks: Vec<std::sync::Mutex<&mut [f32]>> = out
+        .chunks_mut(per * gsz)
+        .map(std::sync::Mutex::new)
+        .collect();
+    let threads = pool_threads();
+    let n = chunks.len();
+    let run = |gi: usize, scratch: &mut [f32], t: usize| {
+        let mut chunk = chunks[gi].lock().unwrap_or_else(|e| e.into_inner());
+        let count = chunk.len() / per;
+        f(gi * gsz, count, &mut chunk, scratch, t);
+    };
+    if n < 2 || threads < 2 {
+        with_scratch(scratch_len, |scratch| (0..n).for_each(|gi| run(gi, scratch, threads)));
+        return;
+    }
+    par_strided(n, |_, items| {
+        with_scratch(scratch_len, |scratch| items.for_each(|gi| run(gi, scratch, 1)))
+    });
+}
+
+/// Samples `first..first + count` of `src` (each `rows × plane`) side by side as one
+/// `rows × (count·plane)` matrix; borrows when `count` is 1.
+fn gather_group<'a>(
+    src: &'a [f32],
+    first: usize,
+    count: usize,
+    rows: usize,
+    plane: usize,
+    buf: &'a mut [f32],
+) -> &'a [f32] {
+    let per = rows * plane;
+    if count == 1 {
+        return &src[first * per..][..per];
+    }
+    let n = count * plane;
+    for si in 0..count {
+        let sample = &src[(first + si) * per..][..per];
+        for r in 0..rows {
+            buf[r * n + si * plane..][..plane].copy_from_slice(&sample[r * plane..][..plane]);
+        }
+    }
+    &buf[..rows * n]
+}
+
+/// The inverse of [`gather_group`]: column block `si` of `m (rows × count·plane)` to sample
+/// `si` of `dst`.
+fn scatter_group(m: &[f32], count: usize, rows: usize, plane: usize, dst: &mut [f32]) {
+    let n = count * plane;
+    for si in 0..count {
+        for r in 0..rows {
+            dst[(si * rows + r) * plane..][..plane].copy_from_slice(&m[r * n + si * plane..][..plane]);
+        }
+    }
 }
 
 /// Whether the forward pass uses shifted products instead of im2col (stride 1 only): with
@@ -330,26 +423,30 @@ pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f3
     }
     let mut y = vec![0f32; b * g.c_out * g.out_plane()];
     let direct = g.k == 1 && g.stride == 1 && g.pad == 0;
-    let scratch = if direct { 0 } else { g.kdim() * g.out_plane() };
-    for_each_sample(b, &mut y, scratch, |i, yb, col, t| {
-        let xb = &x[i * g.c_in * g.in_plane()..][..g.c_in * g.in_plane()];
+    let gsz = if direct { 1 } else { group_size(b, g) };
+    let plane = g.out_plane();
+    let col_len = if direct { 0 } else { g.kdim() * gsz * plane };
+    let tmp_len = if gsz > 1 { g.c_out * gsz * plane } else { 0 };
+    let x_len = g.c_in * g.in_plane();
+    for_each_group(b, gsz, &mut y, col_len + tmp_len, |first, count, yg, buf, t| {
+        let n = count * plane;
+        let (col, tmp) = buf.split_at_mut(col_len);
         let cols: &[f32] = if direct {
-            xb
+            &x[first * x_len..][..x_len]
         } else {
-            im2col(xb, g.c_in, g.h, g.w, g.k, g.stride, g.pad, g.oh, g.ow, col);
-            col
+            for si in 0..count {
+                let xb = &x[(first + si) * x_len..][..x_len];
+                let (h, w, k, st, p) = (g.h, g.w, g.k, g.stride, g.pad);
+                im2col(xb, g.c_in, h, w, k, st, p, g.oh, g.ow, n, &mut col[si * plane..]);
+            }
+            &col[..g.kdim() * n]
         };
-        sgemm_with(
-            engine(),
-            t,
-            g.c_out,
-            g.out_plane(),
-            g.kdim(),
-            Operand::plain(wt),
-            Operand::plain(cols),
-            yb,
-            false,
-        );
+        let out: &mut [f32] = if count == 1 { yg } else { &mut tmp[..g.c_out * n] };
+        let (w_op, c_op) = (Operand::plain(wt), Operand::plain(cols));
+        sgemm_with(engine(), t, g.c_out, n, g.kdim(), w_op, c_op, out, false);
+        if count > 1 {
+            scatter_group(&tmp[..g.c_out * n], count, g.c_out, plane, yg);
+        }
     });
     y
 }
@@ -383,6 +480,7 @@ fn grad_columns(gb: &[f32], g: &ConvGeometry, col: &mut [f32]) {
         g.k - 1 - g.pad,
         g.h,
         g.w,
+        g.in_plane(),
         col,
     );
 }
@@ -409,19 +507,22 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
             );
         });
     } else {
-        for_each_sample(b, &mut dx, g.kdim() * g.out_plane(), |i, dxb, col, t| {
-            sgemm_with(
-                engine(),
-                t,
-                g.kdim(),
-                g.out_plane(),
-                g.c_out,
-                Operand::transposed(wt),
-                Operand::plain(&dy[i * dy_len..][..dy_len]),
-                col,
-                false,
-            );
-            col2im(col, g.c_in, g.h, g.w, g.k, g.stride, g.pad, g.oh, g.ow, dxb);
+        let gsz = group_size(b, g);
+        let plane = g.out_plane();
+        let col_len = g.kdim() * gsz * plane;
+        let dyg_len = if gsz > 1 { g.c_out * gsz * plane } else { 0 };
+        let x_len = g.c_in * g.in_plane();
+        for_each_group(b, gsz, &mut dx, col_len + dyg_len, |first, count, dxg, buf, t| {
+            let n = count * plane;
+            let (col, dyg) = buf.split_at_mut(col_len);
+            let dys = gather_group(dy, first, count, g.c_out, plane, dyg);
+            let (w_op, g_op) = (Operand::transposed(wt), Operand::plain(dys));
+            sgemm_with(engine(), t, g.kdim(), n, g.c_out, w_op, g_op, col, false);
+            for si in 0..count {
+                let dxb = &mut dxg[si * x_len..][..x_len];
+                let (h, w, k, st, p) = (g.h, g.w, g.k, g.stride, g.pad);
+                col2im(&col[si * plane..], g.c_in, h, w, k, st, p, g.oh, g.ow, n, dxb);
+            }
         });
     }
     dx
@@ -449,53 +550,48 @@ pub fn conv_weight_grad(x: &[f32], dy: &[f32], b: usize, g: &ConvGeometry) -> Ve
     let dy_len = g.c_out * g.out_plane();
     let flipped = g.use_flipped();
     let kd_f = g.c_out * g.k * g.k;
+    let gsz = if flipped { 1 } else { group_size(b, g) };
+    let plane = g.out_plane();
+    let groups = b.div_ceil(gsz);
+    let col_len = g.kdim() * gsz * plane;
     let scratch = if flipped {
         kd_f * g.in_plane()
     } else {
-        g.kdim() * g.out_plane()
+        col_len + g.c_out * gsz * plane
     };
-    let accumulate = |i: usize, acc: &mut [f32], col: &mut [f32], t: usize| {
-        let xb = &x[i * x_len..][..x_len];
-        let gb = &dy[i * dy_len..][..dy_len];
+    let accumulate = |gi: usize, acc: &mut [f32], buf: &mut [f32], t: usize| {
+        let first = gi * gsz;
+        let count = gsz.min(b - first);
         if flipped {
-            grad_columns(gb, g, col);
+            let xb = &x[first * x_len..][..x_len];
+            let gb = &dy[first * dy_len..][..dy_len];
+            grad_columns(gb, g, buf);
             // acc = G[ci, (co, a, b)] += x_b · colᵀ.
-            sgemm_with(
-                engine(),
-                t,
-                g.c_in,
-                kd_f,
-                g.in_plane(),
-                Operand::plain(xb),
-                Operand::transposed(col),
-                acc,
-                true,
-            );
+            let (x_op, c_op) = (Operand::plain(xb), Operand::transposed(buf));
+            sgemm_with(engine(), t, g.c_in, kd_f, g.in_plane(), x_op, c_op, acc, true);
         } else {
-            im2col(xb, g.c_in, g.h, g.w, g.k, g.stride, g.pad, g.oh, g.ow, col);
-            sgemm_with(
-                engine(),
-                t,
-                g.c_out,
-                g.kdim(),
-                g.out_plane(),
-                Operand::plain(gb),
-                Operand::transposed(col),
-                acc,
-                true,
-            );
+            let n = count * plane;
+            let (col, dyg) = buf.split_at_mut(col_len);
+            for si in 0..count {
+                let xb = &x[(first + si) * x_len..][..x_len];
+                let (h, w, k, st, p) = (g.h, g.w, g.k, g.stride, g.pad);
+                im2col(xb, g.c_in, h, w, k, st, p, g.oh, g.ow, n, &mut col[si * plane..]);
+            }
+            let dys = gather_group(dy, first, count, g.c_out, plane, dyg);
+            let (g_op, c_op) = (Operand::plain(dys), Operand::transposed(&col[..g.kdim() * n]));
+            sgemm_with(engine(), t, g.c_out, g.kdim(), n, g_op, c_op, acc, true);
         }
     };
     let threads = pool_threads();
-    let gemm_threads = if b < 2 { threads } else { 1 };
+    let gemm_threads = if groups < 2 { threads } else { 1 };
     let partial: Vec<std::sync::Mutex<Vec<f32>>> = (0..threads)
         .map(|_| std::sync::Mutex::new(Vec::new()))
         .collect();
-    par_strided(b, |tid, items| {
+    par_strided(groups, |tid, items| {
         let mut acc = vec![0f32; wlen];
-        with_scratch(scratch, |col| {
-            for i in items {
-                accumulate(i, &mut acc, col, gemm_threads);
+        with_scratch(scratch, |buf| {
+            for gi in items {
+                accumulate(gi, &mut acc, buf, gemm_threads);
             }
         });
         *partial[tid].lock().unwrap_or_else(|e| e.into_inner()) = acc;

@@ -115,6 +115,16 @@ pub fn instance_norm(xs: &Tensor, eps: f64) -> Result<Tensor> {
     xs.contiguous()?.apply_op1(plane::InstanceNorm { eps })
 }
 
+/// Instance norm then ReLU (`slope` `None`) or leaky ReLU, fused; same contract as
+/// [`super::instance_norm_act`].
+pub fn instance_norm_act(xs: &Tensor, eps: f64, slope: Option<f64>) -> Result<Tensor> {
+    let act = match slope {
+        None => pointwise::Activation::Relu,
+        Some(s) => pointwise::Activation::LeakyRelu(s as f32),
+    };
+    xs.contiguous()?.apply_op1(plane::InstanceNormAct { eps, act })
+}
+
 /// Average pooling without padded cells; same contract as [`super::avg_pool2d`].
 pub fn avg_pool2d(xs: &Tensor, kernel: usize, stride: usize, padding: usize) -> Result<Tensor> {
     let op = plane::AvgPool {

@@ -126,6 +126,115 @@ impl CustomOp2 for InstanceNormGrad {
     }
 }
 
+/// Instance norm followed by ReLU or leaky ReLU in one op (Pix2PixHD's `norm → act` pair).
+///
+/// Separately the pair writes two activations, and Candle's backprop adds a gradient
+/// accumulator (zeros + add) for the intermediate one and applies the activation gradient
+/// as a third pass; fused, the backward is one pass per plane from `x` and the incoming
+/// gradient. Valid for activations whose sign test on `x̂` equals the one on the output
+/// (ReLU, leaky ReLU with slope ≥ 0).
+#[derive(Debug, Clone, Copy)]
+pub struct InstanceNormAct {
+    pub eps: f64,
+    pub act: super::pointwise::Activation,
+}
+
+impl CustomOp1 for InstanceNormAct {
+    fn name(&self) -> &'static str {
+        "parl-instance-norm-act"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (_, _, h, w) = dims4(l, "instance norm + activation")?;
+        let x = contiguous_f32(s, l)?;
+        let plane = (h * w).max(1);
+        let act = self.act;
+        let mut y = vec![0f32; x.len()];
+        par_chunks_mut(&mut y, plane, |i, yp| {
+            let xp = &x[i * plane..][..plane];
+            let (mean, rstd) = plane_stats(xp, self.eps);
+            for (o, &v) in yp.iter_mut().zip(xp) {
+                *o = act.apply((v - mean) * rstd);
+            }
+        });
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let op = InstanceNormActGrad {
+            eps: self.eps,
+            act: self.act,
+        };
+        Ok(Some(x.apply_op2_no_bwd(&g.contiguous()?, &op)?))
+    }
+}
+
+/// Gradient of [`InstanceNormAct`]: the instance-norm gradient of `g · act'(x̂)`, with
+/// `act'` recomputed from `x̂` on each pass instead of stored.
+#[derive(Debug, Clone, Copy)]
+pub struct InstanceNormActGrad {
+    pub eps: f64,
+    pub act: super::pointwise::Activation,
+}
+
+impl CustomOp2 for InstanceNormActGrad {
+    fn name(&self) -> &'static str {
+        "parl-instance-norm-act-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, _, h, w) = dims4(l1, "instance norm + activation grad")?;
+        if l1.dims() != l2.dims() {
+            candle_core::bail!(
+                "instance norm + activation grad: {:?} vs {:?}",
+                l1.dims(),
+                l2.dims()
+            )
+        }
+        let x = contiguous_f32(s1, l1)?;
+        let g = contiguous_f32(s2, l2)?;
+        let plane = (h * w).max(1);
+        let act = self.act;
+        let mut dx = vec![0f32; x.len()];
+        par_chunks_mut(&mut dx, plane, |i, dp| {
+            let (xp, gp) = (&x[i * plane..][..plane], &g[i * plane..][..plane]);
+            let (mean, rstd) = plane_stats(xp, self.eps);
+            let n = xp.len() as f32;
+            // Σ g', Σ g'·(x − mean) in eight lanes, g' = g · act'(x̂).
+            let (mut sg, mut sgx) = ([0f32; 8], [0f32; 8]);
+            let mut add = |l: usize, xv: f32, gv: f32| {
+                let d = xv - mean;
+                let gd = gv * act.derivative(d, 0.);
+                sg[l] += gd;
+                sgx[l] += gd * d;
+            };
+            let tail = xp.len() / 8 * 8;
+            for (xc, gc) in xp[..tail].chunks_exact(8).zip(gp[..tail].chunks_exact(8)) {
+                for l in 0..8 {
+                    add(l, xc[l], gc[l]);
+                }
+            }
+            for (&xv, &gv) in xp[tail..].iter().zip(&gp[tail..]) {
+                add(0, xv, gv);
+            }
+            let mg = sg.iter().sum::<f32>() / n;
+            let mgx = sgx.iter().sum::<f32>() * rstd / n;
+            for ((o, &xv), &gv) in dp.iter_mut().zip(xp).zip(gp) {
+                let d = xv - mean;
+                let xh = d * rstd;
+                *o = rstd * (gv * act.derivative(d, 0.) - mg - xh * mgx);
+            }
+        });
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
 /// Source index of padded position `i` in `[-pad, n + pad)`: `-1 → 1`, `n → n − 2`.
 fn reflect(i: isize, n: usize) -> usize {
     let last = n as isize - 1;

@@ -115,7 +115,7 @@ pub enum Activation {
 }
 
 impl Activation {
-    fn apply(self, v: f32) -> f32 {
+    pub(crate) fn apply(self, v: f32) -> f32 {
         match self {
             Activation::Relu => v.max(0.),
             Activation::LeakyRelu(s) => {
@@ -130,7 +130,7 @@ impl Activation {
     }
 
     /// Derivative from the input `x` (ReLU family) or the output `y` (tanh).
-    fn derivative(self, x: f32, y: f32) -> f32 {
+    pub(crate) fn derivative(self, x: f32, y: f32) -> f32 {
         match self {
             Activation::Relu => {
                 if x > 0. {
