@@ -125,10 +125,13 @@ impl<'a> Phases<'a> {
         let data = if s == 1 {
             std::borrow::Cow::Borrowed(src)
         } else {
-            let mut d = Vec::with_capacity(src.len());
+            let mut d = vec![0f32; src.len()];
+            let mut at = 0;
             for q in 0..s {
+                let wq = Self::width(ws, s, q);
                 for r in src.chunks_exact(ws) {
-                    d.extend(r.iter().skip(q).step_by(s));
+                    deinterleave(&r[q.min(ws)..], s, &mut d[at..at + wq]);
+                    at += wq;
                 }
             }
             std::borrow::Cow::Owned(d)
@@ -142,6 +145,43 @@ impl<'a> Phases<'a> {
         let wq = Self::width(self.ws, self.s, q);
         let start = self.offset(q) + (c * self.hs + y) * wq + x0 / self.s;
         &self.data[start..start + n]
+    }
+}
+
+/// `out[j] = src[j·s]` for every `j < out.len()`; stride 2 (every strided PARL layer) as
+/// pairs, which the compiler turns into vector shuffles.
+fn deinterleave(src: &[f32], s: usize, out: &mut [f32]) {
+    if s == 2 {
+        let pairs = src.len() / 2;
+        let full = out.len().min(pairs);
+        for (o, p) in out[..full].iter_mut().zip(src.chunks_exact(2)) {
+            *o = p[0];
+        }
+        for (j, o) in out.iter_mut().enumerate().skip(full) {
+            *o = src[j * 2];
+        }
+    } else {
+        for (j, o) in out.iter_mut().enumerate() {
+            *o = src[j * s];
+        }
+    }
+}
+
+/// The inverse of [`deinterleave`]: `dst[j·s] = src[j]`.
+fn interleave(src: &[f32], s: usize, dst: &mut [f32]) {
+    if s == 2 {
+        let pairs = dst.len() / 2;
+        let full = src.len().min(pairs);
+        for (p, v) in dst.chunks_exact_mut(2).zip(&src[..full]) {
+            p[0] = *v;
+        }
+        for (j, v) in src.iter().enumerate().skip(full) {
+            dst[j * 2] = *v;
+        }
+    } else {
+        for (j, v) in src.iter().enumerate() {
+            dst[j * s] = *v;
+        }
     }
 }
 
@@ -210,10 +250,11 @@ pub fn col2im(
         for q in 0..s {
             let wq = Phases::width(ws, s, q);
             let ph = &owned[layout.offset(q)..][..c * hs * wq];
-            for (r, src) in dst.chunks_exact_mut(ws).zip(ph.chunks_exact(wq.max(1))) {
-                for (d, v) in r.iter_mut().skip(q).step_by(s).zip(src) {
-                    *d = *v;
-                }
+            if wq == 0 {
+                continue;
+            }
+            for (r, src) in dst.chunks_exact_mut(ws).zip(ph.chunks_exact(wq)) {
+                interleave(src, s, &mut r[q..]);
             }
         }
     }
