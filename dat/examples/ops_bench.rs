@@ -15,8 +15,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use candle_core::{DType, Device, Module, Tensor, Var};
-use candle_nn::{AdamW, Init, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{Init, VarBuilder, VarMap};
+use parl_dat::optim::{Adam, AdamConfig};
 use parl_dat::ops::{self, Backend, ConvParams};
 
 /// Forward convolution FLOPs executed (2·MACs), counted by [`Conv`] as it runs.
@@ -267,16 +268,16 @@ fn time<T>(f: impl FnOnce() -> Result<T>) -> Result<(T, f64)> {
 /// One network's step function; returns forward / backward / optimiser seconds.
 type Step = Box<dyn FnMut() -> Result<Timing>>;
 
-fn adam(vars: Vec<Var>, lr: f64, beta1: f64, weight_decay: f64) -> Result<AdamW> {
-    Ok(AdamW::new(
-        vars,
-        ParamsAdamW {
-            lr,
-            beta1,
-            weight_decay,
-            ..Default::default()
-        },
-    )?)
+/// PARL's Adam (fused in-place update with the fast ops), as the models train with.
+fn adam(vm: &VarMap, lr: f64, beta1: f64, weight_decay: f64) -> Result<Adam> {
+    let cfg = AdamConfig {
+        lr,
+        beta1,
+        beta2: 0.999,
+        eps: 1e-8,
+        weight_decay,
+    };
+    Ok(Adam::new(&[("p", vm)], cfg)?)
 }
 
 fn rand_uniform(dims: &[usize], lo: f32, hi: f32) -> Result<Tensor> {
@@ -298,7 +299,7 @@ fn gen_step() -> Result<Step> {
         32,
         4,
     )?;
-    let mut opt = adam(vm.all_vars(), 1e-4, 0.9, 0.01)?;
+    let mut opt = adam(&vm, 1e-4, 0.9, 0.01)?;
     let x = one_hot_labels(8, 12, 64, 128)?;
     let target = rand_uniform(&[8, 3, 64, 128], -1., 1.)?;
     Ok(Box::new(move || {
@@ -320,7 +321,7 @@ fn gen_step() -> Result<Step> {
 fn pilot_step() -> Result<Step> {
     let vm = VarMap::new();
     let net = PilotNet::new(VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
-    let mut opt = adam(vm.all_vars(), 1e-4, 0.9, 0.01)?;
+    let mut opt = adam(&vm, 1e-4, 0.9, 0.01)?;
     let x = rand_uniform(&[32, 3, 64, 128], 0., 1.)?;
     let target = rand_uniform(&[32, 1], -1., 1.)?;
     Ok(Box::new(move || {
@@ -355,8 +356,8 @@ fn gen_d_step() -> Result<Step> {
             .map(|i| PatchGan::new(vb_d.pp(format!("d{i}")), 15, 32))
             .collect::<Result<_>>()?,
     };
-    let mut opt_g = adam(vm_g.all_vars(), 2e-4, 0.5, 0.)?;
-    let mut opt_d = adam(vm_d.all_vars(), 2e-4, 0.5, 0.)?;
+    let mut opt_g = adam(&vm_g, 2e-4, 0.5, 0.)?;
+    let mut opt_d = adam(&vm_d, 2e-4, 0.5, 0.)?;
     let label = one_hot_labels(8, 12, 64, 128)?;
     let real = rand_uniform(&[8, 3, 64, 128], -1., 1.)?;
     let real_in = Tensor::cat(&[&label, &real], 1)?;

@@ -63,6 +63,34 @@ pub struct Adam {
     slots: Vec<Slot>,
     step: u64,
     cfg: AdamConfig,
+    fused: bool,
+}
+
+/// The fused kernels need CPU f32 tensors, contiguous (moments, variable, gradient).
+fn fused_applies(slot: &Slot, g: &Tensor) -> bool {
+    let ok = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous();
+    ok(slot.var.as_tensor()) && ok(&slot.m) && ok(&slot.v) && ok(g)
+}
+
+/// One Adam step of `slot` in place: both moments, then the variable (three passes, no
+/// temporaries). The moments are private to the slot (never shared: [`Adam::state`] and
+/// [`Adam::load_state`] copy), so updating them in place is safe.
+fn fused_update(slot: &Slot, g: &Tensor, cfg: &AdamConfig, bias1: f64, bias2: f64) -> Result<()> {
+    use crate::ops::fast::adam::{MomentUpdate, ParamUpdate};
+    let moment = |beta: f64, square: bool| MomentUpdate {
+        beta: beta as f32,
+        square,
+    };
+    slot.m.inplace_op2(g, &moment(cfg.beta1, false))?;
+    slot.v.inplace_op2(g, &moment(cfg.beta2, true))?;
+    let update = ParamUpdate {
+        lr: cfg.lr as f32,
+        bias1: bias1 as f32,
+        bias2: bias2 as f32,
+        eps: cfg.eps as f32,
+        weight_decay: cfg.weight_decay as f32,
+    };
+    slot.var.as_tensor().inplace_op3(&slot.m, &slot.v, &update)
 }
 
 impl Adam {
@@ -89,6 +117,7 @@ impl Adam {
             slots,
             step: 0,
             cfg,
+            fused: crate::ops::backend() == crate::ops::Backend::Fast,
         })
     }
 
@@ -116,10 +145,15 @@ impl Adam {
         } = self.cfg;
         let bias1 = 1. - beta1.powi(self.step as i32);
         let bias2 = 1. - beta2.powi(self.step as i32);
+        let fused = self.fused;
         for slot in &mut self.slots {
             let Some(g) = grads.get(slot.var.as_tensor()) else {
                 continue;
             };
+            if fused && fused_applies(slot, g) {
+                fused_update(slot, g, &self.cfg, bias1, bias2)?;
+                continue;
+            }
             slot.m = ((&slot.m * beta1)? + (g * (1. - beta1))?)?;
             slot.v = ((&slot.v * beta2)? + (g.sqr()? * (1. - beta2))?)?;
             let m_hat = (&slot.m / bias1)?;
@@ -134,6 +168,12 @@ impl Adam {
         Ok(())
     }
 
+    /// Whether CPU f32 variables are updated by the fused in-place kernels
+    /// ([`crate::ops::fast::adam`]; default: with the fast ops backend) or by Candle ops.
+    pub fn set_fused(&mut self, fused: bool) {
+        self.fused = fused;
+    }
+
     /// `loss.backward()` then [`Self::step`].
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
         let grads = loss.backward()?;
@@ -144,8 +184,9 @@ impl Adam {
     pub fn state(&self) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
         for s in &self.slots {
-            out.insert(format!("m.{}", s.name), s.m.clone());
-            out.insert(format!("v.{}", s.name), s.v.clone());
+            // Copies: the fused step updates the moments in place.
+            out.insert(format!("m.{}", s.name), s.m.copy()?);
+            out.insert(format!("v.{}", s.name), s.v.copy()?);
         }
         let dev = self
             .slots
@@ -172,7 +213,8 @@ impl Adam {
                     like.shape()
                 )
             }
-            t.to_dtype(like.dtype())?.to_device(like.device())
+            // A copy, never the caller's storage: the fused step updates moments in place.
+            t.to_dtype(like.dtype())?.to_device(like.device())?.copy()
         };
         for s in &mut self.slots {
             s.m = get(&format!("m.{}", s.name), s.var.as_tensor())?;
@@ -195,6 +237,69 @@ impl Adam {
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    /// Runs `steps` Adam steps on a fixed quadratic with the fused kernels or Candle ops.
+    fn run_adam(fused: bool, cfg: AdamConfig, steps: usize) -> anyhow::Result<(Vec<f32>, Adam)> {
+        let mut map = VarMap::new();
+        let init = candle_nn::Init::Uniform { lo: -1., up: 1. };
+        let x = map.get((3, 5), "x", init, DType::F32, &Device::Cpu)?;
+        // Deterministic values (VarMap's init is random): overwrite.
+        let start: Vec<f32> = (0..15).map(|i| ((i as f32) * 0.7).sin()).collect();
+        map.set_one("x", Tensor::from_vec(start, (3, 5), &Device::Cpu)?)?;
+        let target = Tensor::arange(0f32, 15., &Device::Cpu)?.reshape((3, 5))?;
+        let mut opt = Adam::new(&[("p", &map)], cfg)?;
+        opt.set_fused(fused);
+        for _ in 0..steps {
+            let loss = (&x - &target)?.sqr()?.sum_all()?;
+            opt.backward_step(&loss)?;
+        }
+        Ok((x.flatten_all()?.to_vec1()?, opt))
+    }
+
+    #[test]
+    fn fused_adam_matches_the_candle_op_composition() -> anyhow::Result<()> {
+        let cfgs = [
+            AdamConfig::default().with_lr(0.05),
+            AdamConfig::pix2pix(),
+            AdamConfig {
+                weight_decay: 0.01,
+                ..AdamConfig::default()
+            },
+        ];
+        for cfg in cfgs {
+            let (fused, fo) = run_adam(true, cfg, 7)?;
+            let (plain, po) = run_adam(false, cfg, 7)?;
+            for (a, b) in fused.iter().zip(&plain) {
+                assert!((a - b).abs() <= 1e-4 * (1. + b.abs()), "{cfg:?}: {a} vs {b}");
+            }
+            let (fs, ps) = (fo.state()?, po.state()?);
+            for key in ["m.p.x", "v.p.x"] {
+                let a: Vec<f32> = fs[key].flatten_all()?.to_vec1()?;
+                let b: Vec<f32> = ps[key].flatten_all()?.to_vec1()?;
+                for (a, b) in a.iter().zip(&b) {
+                    assert!((a - b).abs() <= 1e-4 * b.abs().max(1e-3), "{key}: {a} vs {b}");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn fused_adam_state_is_a_snapshot() -> anyhow::Result<()> {
+        let (_, mut opt) = run_adam(true, AdamConfig::default(), 2)?;
+        let state = opt.state()?;
+        let before: Vec<f32> = state["m.p.x"].flatten_all()?.to_vec1()?;
+        let grads = {
+            let x = opt.slots[0].var.as_tensor().clone();
+            x.sqr()?.sum_all()?.backward()?
+        };
+        opt.step(&grads)?;
+        let after: Vec<f32> = state["m.p.x"].flatten_all()?.to_vec1()?;
+        assert_eq!(before, after, "a step changed an exported moment");
+        let now: Vec<f32> = opt.state()?["m.p.x"].flatten_all()?.to_vec1()?;
+        assert_ne!(before, now, "the step did not move the moment");
+        Ok(())
+    }
 
     #[test]
     fn adam_minimises_a_quadratic_and_matches_the_closed_form_first_step() -> anyhow::Result<()> {

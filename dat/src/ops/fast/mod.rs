@@ -5,6 +5,7 @@
 //! custom op, so Candle's `backward()` drives them like any built-in op, and a gradient
 //! nobody needs (the input gradient of a layer fed with data) is never computed.
 
+pub mod adam;
 pub(crate) mod alloc;
 pub mod conv;
 pub mod gemm;
