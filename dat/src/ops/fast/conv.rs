@@ -16,7 +16,7 @@
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
 use super::gemm::{Operand, engine, sgemm_with};
-use super::storage::{contiguous_f32, par_chunks_mut, par_strided, pool_threads, with_scratch};
+use super::storage::{contiguous_f32, par_collect, par_strided, pool_threads, with_scratch};
 
 /// Spatial geometry of the convolution `A` (input side `h × w`, output side `oh × ow`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -267,27 +267,6 @@ fn valid_range(kx: usize, p: usize, s: usize, ws: usize, ow: usize) -> (usize, u
     (lo, hi)
 }
 
-/// Runs `f(sample, out_chunk, scratch, gemm_threads)` for every batch element, split over
-/// the pool; a batch of one gets every thread inside its matrix products instead.
-fn for_each_sample<F>(b: usize, out: &mut [f32], scratch_len: usize, f: F)
-where
-    F: Fn(usize, &mut [f32], &mut [f32], usize) + Sync,
-{
-    let per = out.len() / b.max(1);
-    let threads = pool_threads();
-    if b < 2 || threads < 2 {
-        with_scratch(scratch_len, |scratch| {
-            for (i, o) in out.chunks_mut(per.max(1)).enumerate() {
-                f(i, o, scratch, threads);
-            }
-        });
-        return;
-    }
-    par_chunks_mut(out, per, |i, o| {
-        with_scratch(scratch_len, |scratch| f(i, o, scratch, 1))
-    });
-}
-
 /// Samples that share one column matrix (and so one matrix product) in the im2col paths.
 ///
 /// Per-sample products on small planes are narrow (a PatchGAN's 4×4 128→256 layer at 10×18
@@ -311,35 +290,33 @@ const GROUP_COLUMNS: usize = 1024;
 /// Largest grouped column matrix, in floats (16 MiB).
 const GROUP_FLOATS: usize = 4 << 20;
 
-/// Runs `f(first, count, out_chunk, scratch, gemm_threads)` for consecutive groups of `gsz`
-/// samples (the last may be smaller), split over the pool; a single group gets every thread
-/// inside its matrix products instead.
-fn for_each_group<F>(b: usize, gsz: usize, out: &mut [f32], scratch_len: usize, f: F)
+/// A new `len`-element output of `b` samples, built by `f(first, count, out_chunk, scratch,
+/// gemm_threads)` for consecutive groups of `gsz` samples (the last may be smaller), split
+/// over the pool (each chunk zeroed by its own thread, [`par_collect`]); a single group gets
+/// every thread inside its matrix products instead.
+fn collect_groups<F>(b: usize, gsz: usize, len: usize, scratch_len: usize, f: F) -> Vec<f32>
 where
     F: Fn(usize, usize, &mut [f32], &mut [f32], usize) + Sync,
 {
-    let per = out.len() / b.max(1);
-    if per == 0 {
-        return;
-    }
-    let chunks: Vec<std::sync::Mutex<&mut [f32]>> = out
-        .chunks_mut(per * gsz)
-        .map(std::sync::Mutex::new)
-        .collect();
+    let per = len / b.max(1);
+    let gsz = gsz.max(1);
     let threads = pool_threads();
-    let n = chunks.len();
-    let run = |gi: usize, scratch: &mut [f32], t: usize| {
-        let mut chunk = chunks[gi].lock().unwrap_or_else(|e| e.into_inner());
-        let count = chunk.len() / per;
-        f(gi * gsz, count, &mut chunk, scratch, t);
-    };
-    if n < 2 || threads < 2 {
-        with_scratch(scratch_len, |scratch| (0..n).for_each(|gi| run(gi, scratch, threads)));
-        return;
+    if b.div_ceil(gsz) < 2 || threads < 2 || per == 0 {
+        let mut out = vec![0f32; len];
+        if per > 0 {
+            with_scratch(scratch_len, |scratch| {
+                for (gi, chunk) in out.chunks_mut(per * gsz).enumerate() {
+                    f(gi * gsz, chunk.len() / per, chunk, scratch, threads);
+                }
+            });
+        }
+        return out;
     }
-    par_strided(n, |_, items| {
-        with_scratch(scratch_len, |scratch| items.for_each(|gi| run(gi, scratch, 1)))
-    });
+    par_collect(len, per * gsz, |gi, chunk| {
+        with_scratch(scratch_len, |scratch| {
+            f(gi * gsz, chunk.len() / per, chunk, scratch, 1)
+        })
+    })
 }
 
 /// Samples `first..first + count` of `src` (each `rows × plane`) side by side as one
@@ -404,10 +381,10 @@ fn conv_forward_shifted(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
             }
         }
     }
-    let mut y = vec![0f32; b * g.c_out * g.out_plane()];
     let xp_len = g.c_in * hp * wp;
     let scratch = xp_len + g.c_out * np;
-    for_each_sample(b, &mut y, scratch, |i, yb, buf, t| {
+    let len = b * g.c_out * g.out_plane();
+    collect_groups(b, 1, len, scratch, |i, _, yb, buf, t| {
         let (xp, yp) = buf.split_at_mut(xp_len);
         pad_into(
             &x[i * g.c_in * g.in_plane()..][..g.c_in * g.in_plane()],
@@ -437,8 +414,7 @@ fn conv_forward_shifted(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
                     .copy_from_slice(&yp[co * np + oy * wp..][..g.ow]);
             }
         }
-    });
-    y
+    })
 }
 
 /// `c (m×n) (+)= a (m×k) · b` where row `r` of `b` starts at `b[r·ldb]`.
@@ -462,14 +438,14 @@ pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f3
     if use_shifted(g) {
         return conv_forward_shifted(x, wt, b, g);
     }
-    let mut y = vec![0f32; b * g.c_out * g.out_plane()];
     let direct = g.k == 1 && g.stride == 1 && g.pad == 0;
     let gsz = if direct { 1 } else { group_size(b, g) };
     let plane = g.out_plane();
     let col_len = if direct { 0 } else { g.kdim() * gsz * plane };
     let tmp_len = if gsz > 1 { g.c_out * gsz * plane } else { 0 };
     let x_len = g.c_in * g.in_plane();
-    for_each_group(b, gsz, &mut y, col_len + tmp_len, |first, count, yg, buf, t| {
+    let len = b * g.c_out * plane;
+    collect_groups(b, gsz, len, col_len + tmp_len, |first, count, yg, buf, t| {
         let n = count * plane;
         let (col, tmp) = buf.split_at_mut(col_len);
         let cols: &[f32] = if direct {
@@ -488,8 +464,7 @@ pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f3
         if count > 1 {
             scatter_group(&tmp[..g.c_out * n], count, g.c_out, plane, yg);
         }
-    });
-    y
+    })
 }
 
 /// `Wf[ci, (co, a, b)] = W[co, ci, k−1−a, k−1−b]`: the flipped, transposed kernel.
@@ -528,12 +503,12 @@ fn grad_columns(gb: &[f32], g: &ConvGeometry, col: &mut [f32]) {
 
 /// `dx = Aᵀ dy`.
 pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
-    let mut dx = vec![0f32; b * g.c_in * g.in_plane()];
+    let len = b * g.c_in * g.in_plane();
     let dy_len = g.c_out * g.out_plane();
     if g.use_flipped() {
         let wf = flipped_weight(wt, g);
         let kd = g.c_out * g.k * g.k;
-        for_each_sample(b, &mut dx, kd * g.in_plane(), |i, dxb, col, t| {
+        collect_groups(b, 1, len, kd * g.in_plane(), |i, _, dxb, col, t| {
             grad_columns(&dy[i * dy_len..][..dy_len], g, col);
             sgemm_with(
                 engine(),
@@ -546,14 +521,14 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
                 dxb,
                 false,
             );
-        });
+        })
     } else {
         let gsz = group_size(b, g);
         let plane = g.out_plane();
         let col_len = g.kdim() * gsz * plane;
         let dyg_len = if gsz > 1 { g.c_out * gsz * plane } else { 0 };
         let x_len = g.c_in * g.in_plane();
-        for_each_group(b, gsz, &mut dx, col_len + dyg_len, |first, count, dxg, buf, t| {
+        collect_groups(b, gsz, len, col_len + dyg_len, |first, count, dxg, buf, t| {
             let n = count * plane;
             let (col, dyg) = buf.split_at_mut(col_len);
             let dys = gather_group(dy, first, count, g.c_out, plane, dyg);
@@ -564,9 +539,8 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
                 let (h, w, k, st, p) = (g.h, g.w, g.k, g.stride, g.pad);
                 col2im(&col[si * plane..], g.c_in, h, w, k, st, p, g.oh, g.ow, n, dxb);
             }
-        });
+        })
     }
-    dx
 }
 
 /// Copies sample `xb` (c × h × w) into `xp` zero-padded to `c × hp × wp`.

@@ -4,7 +4,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
 use super::pointwise::lane_sum;
-use super::storage::{contiguous_f32, par_chunks_mut};
+use super::storage::{contiguous_f32, par_collect};
 
 fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
     match l.shape().dims() {
@@ -49,8 +49,7 @@ impl CustomOp1 for InstanceNorm {
         let (_, _, h, w) = dims4(l, "instance norm")?;
         let x = contiguous_f32(s, l)?;
         let plane = (h * w).max(1);
-        let mut y = vec![0f32; x.len()];
-        par_chunks_mut(&mut y, plane, |i, yp| {
+        let y = par_collect(x.len(), plane, |i, yp| {
             let xp = &x[i * plane..][..plane];
             {
                 let (mean, rstd) = plane_stats(xp, self.eps);
@@ -95,8 +94,7 @@ impl CustomOp2 for InstanceNormGrad {
         let x = contiguous_f32(s1, l1)?;
         let g = contiguous_f32(s2, l2)?;
         let plane = (h * w).max(1);
-        let mut dx = vec![0f32; x.len()];
-        par_chunks_mut(&mut dx, plane, |i, dp| {
+        let dx = par_collect(x.len(), plane, |i, dp| {
             let (xp, gp) = (&x[i * plane..][..plane], &g[i * plane..][..plane]);
             {
                 let (mean, rstd) = plane_stats(xp, self.eps);
@@ -149,8 +147,7 @@ impl CustomOp1 for InstanceNormAct {
         let x = contiguous_f32(s, l)?;
         let plane = (h * w).max(1);
         let act = self.act;
-        let mut y = vec![0f32; x.len()];
-        par_chunks_mut(&mut y, plane, |i, yp| {
+        let y = par_collect(x.len(), plane, |i, yp| {
             let xp = &x[i * plane..][..plane];
             let (mean, rstd) = plane_stats(xp, self.eps);
             for (o, &v) in yp.iter_mut().zip(xp) {
@@ -201,8 +198,7 @@ impl CustomOp2 for InstanceNormActGrad {
         let g = contiguous_f32(s2, l2)?;
         let plane = (h * w).max(1);
         let act = self.act;
-        let mut dx = vec![0f32; x.len()];
-        par_chunks_mut(&mut dx, plane, |i, dp| {
+        let dx = par_collect(x.len(), plane, |i, dp| {
             let (xp, gp) = (&x[i * plane..][..plane], &g[i * plane..][..plane]);
             let (mean, rstd) = plane_stats(xp, self.eps);
             let n = xp.len() as f32;
@@ -267,8 +263,7 @@ impl CustomOp1 for ReflectionPad {
         }
         let x = contiguous_f32(s, l)?;
         let (ph, pw) = (h + 2 * p, w + 2 * p);
-        let mut y = vec![0f32; b * c * ph * pw];
-        par_chunks_mut(&mut y, ph * pw, |i, yp| {
+        let y = par_collect(b * c * ph * pw, ph * pw, |i, yp| {
             let xp = &x[i * h * w..][..h * w];
             {
                 for oy in 0..ph {
@@ -312,8 +307,7 @@ impl CustomOp1 for ReflectionPadGrad {
         }
         let (h, w) = (ph - 2 * p, pw - 2 * p);
         let g = contiguous_f32(s, l)?;
-        let mut dx = vec![0f32; b * c * h * w];
-        par_chunks_mut(&mut dx, h * w, |i, dp| {
+        let dx = par_collect(b * c * h * w, h * w, |i, dp| {
             let gp = &g[i * ph * pw..][..ph * pw];
             {
                 for oy in 0..ph {
@@ -373,8 +367,7 @@ impl CustomOp1 for AvgPool {
         let (oh, ow) = (self.out_side(h)?, self.out_side(w)?);
         let x = contiguous_f32(s, l)?;
         let &AvgPool { k, stride, pad } = self;
-        let mut y = vec![0f32; b * c * oh * ow];
-        par_chunks_mut(&mut y, oh * ow, |i, yp| {
+        let y = par_collect(b * c * oh * ow, oh * ow, |i, yp| {
             let xp = &x[i * h * w..][..h * w];
             {
                 for oy in 0..oh {
@@ -422,8 +415,7 @@ impl CustomOp1 for AvgPoolGrad {
         }
         let g = contiguous_f32(s, l)?;
         let AvgPool { k, stride, pad } = pool;
-        let mut dx = vec![0f32; b * c * h * w];
-        par_chunks_mut(&mut dx, h * w, |i, dp| {
+        let dx = par_collect(b * c * h * w, h * w, |i, dp| {
             let gp = &g[i * oh * ow..][..oh * ow];
             {
                 for oy in 0..oh {

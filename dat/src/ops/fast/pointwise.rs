@@ -6,7 +6,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::storage::{contiguous_f32, par_chunks_mut};
+use super::storage::{contiguous_f32, par_chunks_mut, par_collect};
 
 /// Elements per parallel work item of the elementwise kernels.
 const CHUNK: usize = 1 << 14;
@@ -82,8 +82,7 @@ impl CustomOp1 for ChannelSum {
         };
         let g = contiguous_f32(s, l)?;
         let plane = h * w;
-        let mut sums = vec![0f32; c];
-        par_chunks_mut(&mut sums, 1, |ci, out| {
+        let sums = par_collect(c, 1, |ci, out| {
             let mut acc = 0f64;
             for bi in 0..b {
                 acc += lane_sum(&g[(bi * c + ci) * plane..][..plane]) as f64;
@@ -152,12 +151,7 @@ impl Activation {
 }
 
 fn map_chunks(src: &[f32], f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
-    let mut out = vec![0f32; src.len()];
-    let full = src.len() / CHUNK * CHUNK;
-    let (head, tail) = out.split_at_mut(full);
-    par_chunks_mut(head, CHUNK, |i, o| f(&src[i * CHUNK..][..CHUNK], o));
-    f(&src[full..], tail);
-    out
+    par_collect(src.len(), CHUNK, |i, o| f(&src[i * CHUNK..][..o.len()], o))
 }
 
 impl CustomOp1 for Activation {
@@ -219,16 +213,13 @@ impl CustomOp3 for ActivationGrad {
             contiguous_f32(s3, l3)?,
         );
         let act = self.0;
-        let mut dx = vec![0f32; x.len()];
-        let run = |off: usize, d: &mut [f32]| {
-            for (j, o) in d.iter_mut().enumerate() {
-                *o = g[off + j] * act.derivative(x[off + j], y[off + j]);
+        let dx = par_collect(x.len(), CHUNK, |i, d| {
+            let (off, n) = (i * CHUNK, d.len());
+            let (xs, ys, gs) = (&x[off..off + n], &y[off..off + n], &g[off..off + n]);
+            for (((o, &xv), &yv), &gv) in d.iter_mut().zip(xs).zip(ys).zip(gs) {
+                *o = gv * act.derivative(xv, yv);
             }
-        };
-        let full = x.len() / CHUNK * CHUNK;
-        let (head, tail) = dx.split_at_mut(full);
-        par_chunks_mut(head, CHUNK, |i, d| run(i * CHUNK, d));
-        run(full, tail);
+        });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }

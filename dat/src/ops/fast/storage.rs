@@ -72,6 +72,55 @@ pub fn par_chunks_mut(out: &mut [f32], per: usize, f: impl Fn(usize, &mut [f32])
     });
 }
 
+/// A new vector of `len` elements built chunk by chunk on the pool: chunk `i` (`chunk`
+/// elements, the last possibly fewer) is zeroed and then passed to `f(i, chunk)`.
+///
+/// `vec![0; len]` followed by a parallel fill zeroes the whole output on the calling thread
+/// first (the heap reuses freed tensors, so `calloc` cannot skip the memset): with two
+/// threads that serial memset was ≈ 6 % of a PilotNet step. Here each thread zeroes the
+/// chunk it is about to write, while it is cache-hot.
+pub fn par_collect(len: usize, chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync) -> Vec<f32> {
+    let mut v: Vec<f32> = Vec::with_capacity(len);
+    if len == 0 {
+        return v;
+    }
+    let chunk = chunk.clamp(1, len);
+    let n = len.div_ceil(chunk);
+    let base = SharedMut(v.as_mut_ptr());
+    let fill = |i: usize| {
+        #[allow(clippy::redundant_locals)]
+        let base = base;
+        let start = i * chunk;
+        let l = chunk.min(len - start);
+        // SAFETY: `start + l ≤ len ≤ capacity`; each index `i` is handed out once, so the
+        // chunks are disjoint; the chunk is zeroed (initialised) before the slice is made.
+        let part = unsafe {
+            let p = base.0.add(start);
+            std::ptr::write_bytes(p, 0, l);
+            std::slice::from_raw_parts_mut(p, l)
+        };
+        f(i, part);
+    };
+    let threads = pool_threads().min(n);
+    if threads < 2 {
+        (0..n).for_each(fill);
+    } else {
+        let cursor = AtomicUsize::new(0);
+        run_on_threads(threads, |_| {
+            loop {
+                let i = cursor.fetch_add(1, Ordering::Relaxed);
+                if i >= n {
+                    break;
+                }
+                fill(i);
+            }
+        });
+    }
+    // SAFETY: every chunk of `0..len` was zeroed above (the loops cover `0..n`).
+    unsafe { v.set_len(len) };
+    v
+}
+
 /// Runs `f(tid, items)` once per thread with the items `tid, tid + T, …` of `0..n`
 /// (T = thread count); used where each thread keeps its own accumulator.
 pub fn par_strided(n: usize, f: impl Fn(usize, &mut dyn Iterator<Item = usize>) + Sync) {
