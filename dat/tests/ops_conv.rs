@@ -196,6 +196,35 @@ fn conv2d_matches_candle_on_the_benchmark_networks_worst_layers() {
 }
 
 #[test]
+fn grouped_sample_products_match_candle_for_even_and_odd_batches() {
+    // Planes under 1024 cells: samples share one column matrix (the last group smaller for
+    // odd batches): PatchGAN-like stride 2 and stride 1, PilotNet-like 5×5 stride 2.
+    let cases = [
+        (8, 16, 24, 9, 17, 4, 2, 2),
+        (7, 12, 20, 10, 18, 4, 1, 2),
+        (5, 6, 10, 13, 29, 5, 2, 0),
+        (9, 4, 12, 3, 11, 3, 1, 0),
+    ];
+    for (i, (b, c_in, c_out, h, w, k, stride, pad)) in cases.into_iter().enumerate() {
+        for transposed in [false, true] {
+            let c = Case {
+                b,
+                c_in,
+                c_out,
+                h,
+                w,
+                k,
+                stride,
+                pad,
+                out_pad: 0,
+                bias: true,
+            };
+            compare(c, 4000 + i as u64, transposed, false);
+        }
+    }
+}
+
+#[test]
 fn pix2pix_upsampling_conv_transpose_matches_candle() {
     let c = Case {
         b: 3,

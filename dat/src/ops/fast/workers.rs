@@ -160,3 +160,50 @@ fn run_scoped(threads: usize, work: &(dyn Fn(usize) + Sync)) {
         work(0);
     });
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicU64;
+
+    /// Sums `1 << tid` over the tids `run` hands out.
+    fn tids(threads: usize) -> u64 {
+        let seen = AtomicU64::new(0);
+        run(threads, 3, &|tid| {
+            seen.fetch_add(1 << tid, Ordering::Relaxed);
+        });
+        seen.into_inner()
+    }
+
+    #[test]
+    fn every_tid_runs_once_with_nesting_and_concurrent_callers() {
+        assert_eq!(tids(1), 1);
+        assert_eq!(tids(3), 0b111);
+        // Nested: the inner call finds the pool busy and uses scoped threads.
+        let inner = AtomicU64::new(0);
+        run(2, 3, &|_| {
+            inner.fetch_add(tids(2), Ordering::Relaxed);
+        });
+        assert_eq!(inner.into_inner(), 2 * 0b11);
+        // Concurrent callers: one gets the pool, the others fall back; all complete.
+        std::thread::scope(|s| {
+            let hs: Vec<_> = (0..4).map(|_| s.spawn(|| (0..50).map(|_| tids(3)).sum::<u64>())).collect();
+            for h in hs {
+                assert_eq!(h.join().expect("caller"), 50 * 0b111);
+            }
+        });
+    }
+
+    #[test]
+    fn a_panicking_job_reaches_the_caller_and_the_pool_keeps_working() {
+        let r = std::panic::catch_unwind(|| {
+            run(2, 3, &|tid| {
+                if tid == 1 {
+                    panic!("worker job fails");
+                }
+            })
+        });
+        assert!(r.is_err());
+        assert_eq!(tids(2), 0b11);
+    }
+}
