@@ -17,8 +17,8 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{Init, VarBuilder, VarMap};
-use parl_dat::optim::{Adam, AdamConfig};
 use parl_dat::ops::{self, Backend, ConvParams};
+use parl_dat::optim::{Adam, AdamConfig};
 
 /// Forward convolution FLOPs executed (2·MACs), counted by [`Conv`] as it runs.
 static FWD_FLOPS: AtomicU64 = AtomicU64::new(0);

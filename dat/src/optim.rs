@@ -270,14 +270,20 @@ mod tests {
             let (fused, fo) = run_adam(true, cfg, 7)?;
             let (plain, po) = run_adam(false, cfg, 7)?;
             for (a, b) in fused.iter().zip(&plain) {
-                assert!((a - b).abs() <= 1e-4 * (1. + b.abs()), "{cfg:?}: {a} vs {b}");
+                assert!(
+                    (a - b).abs() <= 1e-4 * (1. + b.abs()),
+                    "{cfg:?}: {a} vs {b}"
+                );
             }
             let (fs, ps) = (fo.state()?, po.state()?);
             for key in ["m.p.x", "v.p.x"] {
                 let a: Vec<f32> = fs[key].flatten_all()?.to_vec1()?;
                 let b: Vec<f32> = ps[key].flatten_all()?.to_vec1()?;
                 for (a, b) in a.iter().zip(&b) {
-                    assert!((a - b).abs() <= 1e-4 * b.abs().max(1e-3), "{key}: {a} vs {b}");
+                    assert!(
+                        (a - b).abs() <= 1e-4 * b.abs().max(1e-3),
+                        "{key}: {a} vs {b}"
+                    );
                 }
             }
         }

@@ -176,7 +176,12 @@ fn plane_op_gradients_match_finite_differences() {
     let x = (randn(&mut r, &[2, 3, 7, 9]) * 2.0).expect("x");
     finite_difference(|t| fast::instance_norm(t, 1e-5), &x, 1e-2, 2e-2);
     finite_difference(|t| fast::instance_norm_act(t, 1e-5, None), &x, 1e-2, 2e-2);
-    finite_difference(|t| fast::instance_norm_act(t, 1e-5, Some(0.2)), &x, 1e-2, 2e-2);
+    finite_difference(
+        |t| fast::instance_norm_act(t, 1e-5, Some(0.2)),
+        &x,
+        1e-2,
+        2e-2,
+    );
     finite_difference(|t| fast::reflection_pad2d(t, 3), &x, 0.5, 1e-4);
     finite_difference(|t| fast::avg_pool2d(t, 3, 2, 1), &x, 0.5, 1e-4);
     // A width whose output padding differs from the height's (Candle's reference fails).

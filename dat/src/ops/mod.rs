@@ -98,7 +98,7 @@ pub fn instance_norm(xs: &Tensor, eps: f64) -> Result<Tensor> {
 /// `norm → activation` pair of every Pix2PixHD block, fused on the CPU into one op with a
 /// one-pass backward (no intermediate activation or gradient).
 pub fn instance_norm_act(xs: &Tensor, eps: f64, slope: Option<f64>) -> Result<Tensor> {
-    if slope.is_some_and(|s| !(s >= 0.)) {
+    if slope.is_some_and(|s| s.is_nan() || s < 0.) {
         candle_core::bail!("instance_norm_act: leaky slope {slope:?} must be >= 0")
     }
     if backend::use_fast(&[xs]) {

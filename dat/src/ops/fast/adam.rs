@@ -33,7 +33,13 @@ impl InplaceOp2 for MomentUpdate {
         "parl-adam-moment"
     }
 
-    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
         let g = contiguous_f32(s2, l2)?;
         let s = contiguous_f32_mut(s1, l1)?;
         if s.len() != g.len() {
@@ -41,7 +47,9 @@ impl InplaceOp2 for MomentUpdate {
         }
         let (b, c) = (self.beta, 1. - self.beta);
         if self.square {
-            s.iter_mut().zip(g).for_each(|(s, g)| *s = b * *s + c * g * g);
+            s.iter_mut()
+                .zip(g)
+                .for_each(|(s, g)| *s = b * *s + c * g * g);
         } else {
             s.iter_mut().zip(g).for_each(|(s, g)| *s = b * *s + c * g);
         }

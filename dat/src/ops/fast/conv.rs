@@ -349,7 +349,8 @@ fn scatter_group(m: &[f32], count: usize, rows: usize, plane: usize, dst: &mut [
     let n = count * plane;
     for si in 0..count {
         for r in 0..rows {
-            dst[(si * rows + r) * plane..][..plane].copy_from_slice(&m[r * n + si * plane..][..plane]);
+            dst[(si * rows + r) * plane..][..plane]
+                .copy_from_slice(&m[r * n + si * plane..][..plane]);
         }
     }
 }
@@ -445,26 +446,48 @@ pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f3
     let tmp_len = if gsz > 1 { g.c_out * gsz * plane } else { 0 };
     let x_len = g.c_in * g.in_plane();
     let len = b * g.c_out * plane;
-    collect_groups(b, gsz, len, col_len + tmp_len, |first, count, yg, buf, t| {
-        let n = count * plane;
-        let (col, tmp) = buf.split_at_mut(col_len);
-        let cols: &[f32] = if direct {
-            &x[first * x_len..][..x_len]
-        } else {
-            for si in 0..count {
-                let xb = &x[(first + si) * x_len..][..x_len];
-                let (h, w, k, st, p) = (g.h, g.w, g.k, g.stride, g.pad);
-                im2col(xb, g.c_in, h, w, k, st, p, g.oh, g.ow, n, &mut col[si * plane..]);
+    collect_groups(
+        b,
+        gsz,
+        len,
+        col_len + tmp_len,
+        |first, count, yg, buf, t| {
+            let n = count * plane;
+            let (col, tmp) = buf.split_at_mut(col_len);
+            let cols: &[f32] = if direct {
+                &x[first * x_len..][..x_len]
+            } else {
+                for si in 0..count {
+                    let xb = &x[(first + si) * x_len..][..x_len];
+                    let (h, w, k, st, p) = (g.h, g.w, g.k, g.stride, g.pad);
+                    im2col(
+                        xb,
+                        g.c_in,
+                        h,
+                        w,
+                        k,
+                        st,
+                        p,
+                        g.oh,
+                        g.ow,
+                        n,
+                        &mut col[si * plane..],
+                    );
+                }
+                &col[..g.kdim() * n]
+            };
+            let out: &mut [f32] = if count == 1 {
+                yg
+            } else {
+                &mut tmp[..g.c_out * n]
+            };
+            let (w_op, c_op) = (Operand::plain(wt), Operand::plain(cols));
+            sgemm_with(engine(), t, g.c_out, n, g.kdim(), w_op, c_op, out, false);
+            if count > 1 {
+                scatter_group(&tmp[..g.c_out * n], count, g.c_out, plane, yg);
             }
-            &col[..g.kdim() * n]
-        };
-        let out: &mut [f32] = if count == 1 { yg } else { &mut tmp[..g.c_out * n] };
-        let (w_op, c_op) = (Operand::plain(wt), Operand::plain(cols));
-        sgemm_with(engine(), t, g.c_out, n, g.kdim(), w_op, c_op, out, false);
-        if count > 1 {
-            scatter_group(&tmp[..g.c_out * n], count, g.c_out, plane, yg);
-        }
-    })
+        },
+    )
 }
 
 /// `Wf[ci, (co, a, b)] = W[co, ci, k−1−a, k−1−b]`: the flipped, transposed kernel.
@@ -528,18 +551,36 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
         let col_len = g.kdim() * gsz * plane;
         let dyg_len = if gsz > 1 { g.c_out * gsz * plane } else { 0 };
         let x_len = g.c_in * g.in_plane();
-        collect_groups(b, gsz, len, col_len + dyg_len, |first, count, dxg, buf, t| {
-            let n = count * plane;
-            let (col, dyg) = buf.split_at_mut(col_len);
-            let dys = gather_group(dy, first, count, g.c_out, plane, dyg);
-            let (w_op, g_op) = (Operand::transposed(wt), Operand::plain(dys));
-            sgemm_with(engine(), t, g.kdim(), n, g.c_out, w_op, g_op, col, false);
-            for si in 0..count {
-                let dxb = &mut dxg[si * x_len..][..x_len];
-                let (h, w, k, st, p) = (g.h, g.w, g.k, g.stride, g.pad);
-                col2im(&col[si * plane..], g.c_in, h, w, k, st, p, g.oh, g.ow, n, dxb);
-            }
-        })
+        collect_groups(
+            b,
+            gsz,
+            len,
+            col_len + dyg_len,
+            |first, count, dxg, buf, t| {
+                let n = count * plane;
+                let (col, dyg) = buf.split_at_mut(col_len);
+                let dys = gather_group(dy, first, count, g.c_out, plane, dyg);
+                let (w_op, g_op) = (Operand::transposed(wt), Operand::plain(dys));
+                sgemm_with(engine(), t, g.kdim(), n, g.c_out, w_op, g_op, col, false);
+                for si in 0..count {
+                    let dxb = &mut dxg[si * x_len..][..x_len];
+                    let (h, w, k, st, p) = (g.h, g.w, g.k, g.stride, g.pad);
+                    col2im(
+                        &col[si * plane..],
+                        g.c_in,
+                        h,
+                        w,
+                        k,
+                        st,
+                        p,
+                        g.oh,
+                        g.ow,
+                        n,
+                        dxb,
+                    );
+                }
+            },
+        )
     }
 }
 
@@ -583,17 +624,42 @@ pub fn conv_weight_grad(x: &[f32], dy: &[f32], b: usize, g: &ConvGeometry) -> Ve
             grad_columns(gb, g, buf);
             // acc = G[ci, (co, a, b)] += x_b · colᵀ.
             let (x_op, c_op) = (Operand::plain(xb), Operand::transposed(buf));
-            sgemm_with(engine(), t, g.c_in, kd_f, g.in_plane(), x_op, c_op, acc, true);
+            sgemm_with(
+                engine(),
+                t,
+                g.c_in,
+                kd_f,
+                g.in_plane(),
+                x_op,
+                c_op,
+                acc,
+                true,
+            );
         } else {
             let n = count * plane;
             let (col, dyg) = buf.split_at_mut(col_len);
             for si in 0..count {
                 let xb = &x[(first + si) * x_len..][..x_len];
                 let (h, w, k, st, p) = (g.h, g.w, g.k, g.stride, g.pad);
-                im2col(xb, g.c_in, h, w, k, st, p, g.oh, g.ow, n, &mut col[si * plane..]);
+                im2col(
+                    xb,
+                    g.c_in,
+                    h,
+                    w,
+                    k,
+                    st,
+                    p,
+                    g.oh,
+                    g.ow,
+                    n,
+                    &mut col[si * plane..],
+                );
             }
             let dys = gather_group(dy, first, count, g.c_out, plane, dyg);
-            let (g_op, c_op) = (Operand::plain(dys), Operand::transposed(&col[..g.kdim() * n]));
+            let (g_op, c_op) = (
+                Operand::plain(dys),
+                Operand::transposed(&col[..g.kdim() * n]),
+            );
             sgemm_with(engine(), t, g.c_out, g.kdim(), n, g_op, c_op, acc, true);
         }
     };
@@ -909,8 +975,8 @@ mod tests {
                             for ox in 0..ow {
                                 let iy = (oy * s + ky) as isize - p as isize;
                                 let ix = (ox * s + kx) as isize - p as isize;
-                                let inside = (0..h as isize).contains(&iy)
-                                    && (0..w as isize).contains(&ix);
+                                let inside =
+                                    (0..h as isize).contains(&iy) && (0..w as isize).contains(&ix);
                                 let want = if inside {
                                     x[(ci * h + iy as usize) * w + ix as usize]
                                 } else {
@@ -930,8 +996,15 @@ mod tests {
                 .flat_map(|r| (0..plane).map(move |j| r * ld + j))
                 .map(|i| col[i] as f64 * probe[i] as f64)
                 .sum();
-            let rhs: f64 = x.iter().zip(&back).map(|(a, b)| *a as f64 * *b as f64).sum();
-            assert!((lhs - rhs).abs() < 1e-4 * (1. + lhs.abs()), "case {case}: {lhs} vs {rhs}");
+            let rhs: f64 = x
+                .iter()
+                .zip(&back)
+                .map(|(a, b)| *a as f64 * *b as f64)
+                .sum();
+            assert!(
+                (lhs - rhs).abs() < 1e-4 * (1. + lhs.abs()),
+                "case {case}: {lhs} vs {rhs}"
+            );
         }
     }
 
@@ -952,7 +1025,7 @@ mod tests {
         assert_eq!(group_size(1, &geom(4, 3, 3, 3)), 1);
         let small = geom(128, 10, 18, 4);
         let gs = group_size(8, &small);
-        assert!(gs >= 2 && gs <= 8, "{gs}");
+        assert!((2..=8).contains(&gs), "{gs}");
         assert!(gs * small.kdim() * small.out_plane() <= GROUP_FLOATS);
         // A huge column matrix per sample stays ungrouped.
         assert_eq!(group_size(8, &geom(4096, 30, 30, 3)), 1);

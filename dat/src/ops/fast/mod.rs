@@ -123,7 +123,8 @@ pub fn instance_norm_act(xs: &Tensor, eps: f64, slope: Option<f64>) -> Result<Te
         None => pointwise::Activation::Relu,
         Some(s) => pointwise::Activation::LeakyRelu(s as f32),
     };
-    xs.contiguous()?.apply_op1(plane::InstanceNormAct { eps, act })
+    xs.contiguous()?
+        .apply_op1(plane::InstanceNormAct { eps, act })
 }
 
 /// Average pooling without padded cells; same contract as [`super::avg_pool2d`].

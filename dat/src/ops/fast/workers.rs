@@ -187,7 +187,9 @@ mod tests {
         assert_eq!(inner.into_inner(), 2 * 0b11);
         // Concurrent callers: one gets the pool, the others fall back; all complete.
         std::thread::scope(|s| {
-            let hs: Vec<_> = (0..4).map(|_| s.spawn(|| (0..50).map(|_| tids(3)).sum::<u64>())).collect();
+            let hs: Vec<_> = (0..4)
+                .map(|_| s.spawn(|| (0..50).map(|_| tids(3)).sum::<u64>()))
+                .collect();
             for h in hs {
                 assert_eq!(h.join().expect("caller"), 50 * 0b111);
             }
