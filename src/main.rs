@@ -1,8 +1,10 @@
-//! `parl`: runs PARL's server and robots together over loopback gRPC.
+//! `parl`: runs PARL's server and robots together over loopback gRPC
+//! (`parl demo`: one round; `parl experiment`: the paper's comparisons).
 
 use clap::{Parser, Subcommand};
 
 mod demo;
+mod experiment;
 
 /// Peer-Assisted Robotic Learning.
 #[derive(Debug, Parser)]
@@ -18,6 +20,8 @@ enum Command {
     Serve(parl_server::ServeArgs),
     /// One PARL round on loopback with 3 simulated robots, and a report.
     Demo(demo::DemoArgs),
+    /// The paper's comparisons over many rounds and seeds, with a report.
+    Experiment(experiment::ExperimentArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -37,6 +41,7 @@ async fn run() -> anyhow::Result<()> {
             parl_server::serve_on(listener, config, parl_server::shutdown_signal()).await?;
         }
         Command::Demo(args) => demo::run(args).await?,
+        Command::Experiment(args) => experiment::run(args).await?,
     }
     Ok(())
 }

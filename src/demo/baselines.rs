@@ -16,9 +16,10 @@ use parl_dat::checkpoint::{ParameterSet, var_builder_from};
 use parl_dat::policy::{PilotNet, PolicyConfig};
 use serde::Serialize;
 
-/// Centralised IL, scored on one robot's held-out split.
+/// A reference policy (centralised IL, FedAvg), scored on one robot's
+/// held-out split.
 #[derive(Debug, Clone, Serialize)]
-pub struct CentralisedScore {
+pub struct RobotScore {
     /// The robot whose held-out split it is.
     pub robot: String,
     /// Offline scores.
@@ -35,7 +36,7 @@ pub struct Centralised {
     /// Mean MSE per epoch.
     pub epoch_losses: Vec<f32>,
     /// Per robot.
-    pub scores: Vec<CentralisedScore>,
+    pub scores: Vec<RobotScore>,
 }
 
 /// Trains centralised IL on all robots' training frames (same recipe as
@@ -52,10 +53,27 @@ pub fn centralised(
         tracing::info!(epoch, of = cfg.training.epochs, mse, "centralised IL epoch");
     };
     let trained = TrainedPolicy::train(pooled, policy, &cfg.training, checkpoint, &mut on_epoch)?;
+    let scores = score_on_robots(trained.net(), robots, cfg, policy)?;
+    Ok(Centralised {
+        train_frames,
+        epoch_losses: trained.epoch_losses,
+        scores,
+    })
+}
+
+/// Scores `net` on every robot's held-out split (offline with
+/// `cfg.error_threshold`) and, for world data with `cfg.closed_loop_episodes`
+/// > 0, in closed loop in the robot's environment: the same measurements the
+/// robots take of local IL and PARL.
+pub fn score_on_robots(
+    net: &PilotNet,
+    robots: &[(String, RobotData)],
+    cfg: &PipelineConfig,
+    policy: &PolicyConfig,
+) -> Result<Vec<RobotScore>> {
     let mut scores = Vec::new();
     for (name, data) in robots {
-        let offline =
-            evaluation::offline(trained.net(), policy, &data.heldout, cfg.error_threshold)?;
+        let offline = evaluation::offline(net, policy, &data.heldout, cfg.error_threshold)?;
         let closed_loop = data
             .world_environment
             .as_deref()
@@ -63,24 +81,20 @@ pub fn centralised(
             .filter(|_| cfg.closed_loop_episodes > 0)
             .map(|env| {
                 evaluation::closed_loop(
-                    trained.net(),
+                    net,
                     policy,
                     &env,
                     cfg.closed_loop_seed,
                     cfg.closed_loop_episodes,
                 )
             });
-        scores.push(CentralisedScore {
+        scores.push(RobotScore {
             robot: name.clone(),
             offline,
             closed_loop,
         });
     }
-    Ok(Centralised {
-        train_frames,
-        epoch_losses: trained.epoch_losses,
-        scores,
-    })
+    Ok(scores)
 }
 
 /// Loads a local policy file the way the cloud would read the uploaded

@@ -1,5 +1,7 @@
-//! PNG charts of the report: training-loss curves (local IL per robot and
-//! centralised IL) and held-out MAE per robot and task type.
+//! PNG charts of the demo's and the experiment's reports: training-loss
+//! curves, grouped bars (held-out MAE per robot and task type, per method)
+//! and lines with ± std error bars over a numeric axis (data set size,
+//! fleet size).
 
 use std::path::Path;
 
@@ -129,6 +131,81 @@ pub fn grouped_bars(
             .map_err(err)?
             .label(label.as_str())
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// One line per series over numeric `xs`, each point its mean with a
+/// vertical bar of ± one standard deviation; `series[k] = (label, per x:
+/// (mean, std) or None when not measured)`.
+pub fn lines_with_error_bars(
+    path: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    xs: &[f64],
+    series: &[(String, Vec<Option<(f64, f64)>>)],
+) -> Result<()> {
+    let root = BitMapBackend::new(path, (900, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let x_lo = xs.iter().copied().fold(f64::INFINITY, f64::min);
+    let x_hi = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let (x_lo, x_hi) = if x_lo.is_finite() && x_hi > x_lo {
+        let pad = 0.05 * (x_hi - x_lo);
+        (x_lo - pad, x_hi + pad)
+    } else {
+        (0.0, 1.0)
+    };
+    let y_max = series
+        .iter()
+        .flat_map(|(_, v)| v.iter().flatten().map(|(m, s)| m + s))
+        .filter(|v| v.is_finite())
+        .fold(0f64, f64::max)
+        .max(1e-4)
+        * 1.2;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x_lo..x_hi, 0f64..y_max)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .draw()
+        .map_err(err)?;
+    for (k, (label, values)) in series.iter().enumerate() {
+        let colour = COLOURS[k % COLOURS.len()];
+        let points: Vec<(f64, f64, f64)> = xs
+            .iter()
+            .zip(values)
+            .filter_map(|(&x, v)| v.map(|(m, s)| (x, m, s)))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(
+                points.iter().map(|&(x, m, _)| (x, m)),
+                colour.stroke_width(2),
+            ))
+            .map_err(err)?
+            .label(label.as_str())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+            });
+        chart
+            .draw_series(points.iter().map(|&(x, m, s)| {
+                ErrorBar::new_vertical(x, (m - s).max(0.0), m, m + s, colour.filled(), 8)
+            }))
+            .map_err(err)?;
     }
     chart
         .configure_series_labels()

@@ -6,6 +6,7 @@
 //! * [`settings`] — run sizes (`--tiny`, `--quick`, default);
 //! * [`worlds`] — each robot's own data and held-out set from the world;
 //! * [`server`] — the in-process `parl-server` and the operator's round control;
+//! * [`round`] — one round on loopback (shared with `parl experiment`);
 //! * `parl_client::pipeline` — what each robot does, over gRPC;
 //! * [`baselines`] — centralised IL and the cross-environment matrix;
 //! * [`privacy`] — the audit that no stored artifact holds a frame;
@@ -17,6 +18,7 @@ pub mod cloud;
 pub mod grid;
 pub mod privacy;
 pub mod report;
+pub mod round;
 pub mod server;
 pub mod settings;
 pub mod worlds;
@@ -25,9 +27,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use parl_client::pipeline::RobotOutcome;
 use parl_client::pipeline::data::RobotData;
-use parl_client::pipeline::training::TrainingConfig;
-use parl_client::pipeline::{PipelineConfig, RobotOutcome, round_model, run_robot};
 use parl_proto::v1::RoundStage;
 
 use settings::{DemoSettings, ROBOT_ENVIRONMENTS};
@@ -86,51 +87,10 @@ fn settings_for(args: &DemoArgs) -> DemoSettings {
     }
 }
 
-fn pipeline_config(
-    s: &DemoSettings,
-    round_id: u64,
-    work_dir: PathBuf,
-    seed: u64,
-) -> PipelineConfig {
-    PipelineConfig {
-        training: TrainingConfig {
-            epochs: s.epochs,
-            batch_size: s.batch_size,
-            learning_rate: s.learning_rate,
-            seed,
-            progress: false,
-        },
-        closed_loop_episodes: s.closed_loop_episodes,
-        closed_loop_seed: s.seed,
-        ..PipelineConfig::new(round_id, work_dir)
-    }
-}
-
 fn phase(seconds: &mut Vec<(String, f64)>, name: &str, started: Instant) {
     let s = started.elapsed().as_secs_f64();
     tracing::info!(phase = name, seconds = format!("{s:.1}"), "phase done");
     seconds.push((name.to_owned(), s));
-}
-
-/// The operator's part: wait for every robot to join, then open generator
-/// training. From there the server's coordinator runs the round; the robots
-/// return when it is CLOSED (or FAILED).
-async fn drive_round(
-    operator: &parl_client::Connection,
-    round_id: u64,
-    robots: usize,
-    alive: impl Fn() -> bool,
-) -> Result<()> {
-    server::wait_joined(operator, round_id, robots, &alive).await?;
-    tracing::info!(round = round_id, "all robots joined");
-    server::advance(
-        operator,
-        round_id,
-        RoundStage::GeneratorTraining,
-        "all robots joined",
-    )
-    .await?;
-    Ok(())
 }
 
 /// Pixel identities of every robot's frames (training and held-out), for the
@@ -168,59 +128,32 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         "stage 1/6: generating the robots' worlds"
     );
     let started = Instant::now();
-    let mut worlds_made = Vec::new();
-    for (i, env) in ROBOT_ENVIRONMENTS.iter().enumerate() {
-        let world = worlds::generate(&settings, i, env, &out.join("robots"))?;
-        tracing::info!(robot = %world.name, frames = settings.train_frames, "recorded");
-        worlds_made.push(world);
-    }
+    let worlds_made = worlds::fleet(&settings, ROBOT_ENVIRONMENTS.len(), &out.join("robots"))?;
     phase(&mut seconds, "worlds", started);
 
-    tracing::info!("stage 2/6: starting parl-server on loopback and a round");
-    let server = server::DemoServer::start(&out, &parl_dat::Config::tiny().policy).await?;
-    let operator = server.operator().await?;
-    let round = server::start_round(&operator, ROBOT_ENVIRONMENTS.len() as u32, &settings).await?;
-    let model = round_model(round.id, &round.config.clone().unwrap_or_default())?;
-    tracing::info!(url = %server.url, db = %server.db.display(), round = round.id, "round OPEN");
-
     tracing::info!(
-        "stage 3/6: robots join, train local IL, evaluate; then generator training and uploads"
+        "stage 2/6: parl-server on loopback and a round; stage 3/6: robots join, train local IL, evaluate; then generator training and uploads"
     );
     let started = Instant::now();
-    let mut tasks = Vec::new();
-    for (i, world) in worlds_made.iter().enumerate() {
-        let conn = server.register(&world.name).await?;
-        let cfg = pipeline_config(
-            &settings,
-            round.id,
-            out.join("work").join(&world.name),
-            settings.robot_seed(i),
-        );
-        let world = world.clone();
-        tasks.push(tokio::spawn(async move {
-            let data = RobotData::load(&world.data_dir)?;
-            let outcome = run_robot(&conn, &world.name, data, &cfg).await?;
-            anyhow::Ok((world, outcome))
-        }));
-    }
-    let alive = || tasks.iter().all(|t| !t.is_finished());
-    let driven = drive_round(&operator, round.id, tasks.len(), alive).await;
-    if let Err(e) = &driven {
-        // Robots wait for work until the round ends: end it, so they stop.
-        let reason = format!("demo operator: {e:#}");
-        if let Err(failed) = server::advance(&operator, round.id, RoundStage::Failed, &reason).await
-        {
-            tracing::warn!(%failed, "could not fail the round");
-        }
-    }
-    let mut robots = Vec::new();
-    for t in tasks {
-        robots.push(t.await.context("robot task")??);
-    }
-    driven?;
+    let inputs = worlds_made
+        .into_iter()
+        .map(|w| {
+            let data = RobotData::load(&w.data_dir)?;
+            Ok((w, data))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let finished = round::run(&settings, inputs, &out).await?;
     phase(&mut seconds, "robots", started);
+    let round::FinishedRound {
+        server,
+        operator,
+        round_id,
+        model,
+        robots,
+        ..
+    } = finished;
 
-    let round = server::round(&operator, round.id).await?;
+    let round = server::round(&operator, round_id).await?;
     let mut stages: Vec<String> = round
         .history
         .iter()
@@ -257,7 +190,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         .iter()
         .map(|(w, _)| Ok((w.name.clone(), RobotData::load(&w.data_dir)?)))
         .collect::<Result<_>>()?;
-    let cfg = pipeline_config(&settings, round.id, out.join("work"), settings.seed);
+    let cfg = round::pipeline_config(&settings, round.id, out.join("work"), settings.seed);
     let policy = model.policy.clone();
     let checkpoint = out.join("centralised_checkpoint");
     let policies = robots

@@ -1,0 +1,386 @@
+//! `parl experiment`: the paper's comparisons, many real PARL rounds on
+//! loopback (each one like `parl demo`'s: a fresh in-process server, every
+//! robot's full work loop over gRPC), several seeds, and a report with
+//! mean ± std tables and PNG charts.
+//!
+//! Per seed it runs the main round (comparisons 2 and 3: local IL vs PARL
+//! per environment and task type, offline and in closed loop; centralised
+//! IL, FedAvg and PARL by overall MAE), then the rounds of the data-scarcity
+//! curve (comparison 4, other sizes at the main fleet) and of the fleet
+//! study (comparison 5, other fleets at the main size). Every method of a
+//! round sees the same frames and held-out split.
+//!
+//! * [`settings`] — presets (`--tiny`, `--quick`, full) and the round plan;
+//! * [`fedavg`] — the FedAvg baseline;
+//! * [`results`] — every method's scores per robot and round;
+//! * [`stats`] — mean ± std over seeds;
+//! * [`tables`], [`report`] — `report.md` and its charts.
+
+pub mod fedavg;
+pub mod report;
+pub mod results;
+pub mod settings;
+pub mod stats;
+pub mod tables;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use parl_client::pipeline::data::RobotData;
+
+use crate::demo::baselines;
+use crate::demo::round::{self, FinishedRound};
+use crate::demo::settings::DemoSettings;
+use crate::demo::worlds::{self, RobotWorld};
+use results::{RoundResult, RoundSeconds};
+use settings::{ExperimentSettings, RoundPlan};
+
+/// `parl experiment` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExperimentArgs {
+    /// CI size: ≤ 5 minutes on 2 cores (release), 2 seeds, tiny sizes.
+    #[arg(long, conflicts_with = "tiny")]
+    pub quick: bool,
+    /// Test size: 16×32 frames, a few dozen per robot (seconds per round).
+    #[arg(long)]
+    pub tiny: bool,
+    /// Report directory (replaced files inside; other files kept).
+    #[arg(long, default_value = "experiment-out")]
+    pub out: PathBuf,
+    /// The robots' own datasets instead of the built-in world: one directory
+    /// per robot, in the layout `parl-client run --data` reads (`train/` +
+    /// `heldout/`, or one dataset whose last fifth is held out). At least 2.
+    #[arg(long, num_args = 1.., value_name = "DIR")]
+    pub data: Vec<PathBuf>,
+    /// Master seeds (comma-separated) instead of the preset's.
+    #[arg(long, value_delimiter = ',')]
+    pub seeds: Option<Vec<u64>>,
+}
+
+/// Where the robots' data comes from.
+#[derive(Debug)]
+pub enum Source {
+    /// The built-in world: robot `i` drives in `ROBOT_ENVIRONMENTS[i % 3]`
+    /// with world seed `seed · 1000 + i + 1`.
+    World,
+    /// The user's datasets, one per robot, loaded once.
+    Datasets(Vec<(RobotWorld, RobotData)>),
+}
+
+/// Everything an experiment produced so far.
+#[derive(Debug)]
+pub struct Experiment {
+    /// Its sizes.
+    pub settings: ExperimentSettings,
+    /// Where the data came from, in words.
+    pub source: String,
+    /// The command line.
+    pub command: String,
+    /// The git commit the binary ran from.
+    pub commit: String,
+    /// Every finished round, in run order.
+    pub rounds: Vec<RoundResult>,
+    /// Whether every planned round finished.
+    pub complete: bool,
+    /// Wall time so far, seconds.
+    pub seconds: f64,
+    /// Things the reader must know about the settings (capped sizes,
+    /// skipped fleets).
+    pub notes: Vec<String>,
+}
+
+fn settings_for(args: &ExperimentArgs) -> ExperimentSettings {
+    let mut s = if args.tiny {
+        ExperimentSettings::tiny()
+    } else if args.quick {
+        ExperimentSettings::quick()
+    } else {
+        ExperimentSettings::full()
+    };
+    if let Some(seeds) = &args.seeds {
+        s.seeds = seeds.clone();
+    }
+    s
+}
+
+/// The commit of the working tree the experiment runs in, `-dirty` when it
+/// has uncommitted changes; "unknown" outside a git checkout.
+fn git_commit() -> String {
+    let run = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned())
+    };
+    match run(&["rev-parse", "HEAD"]) {
+        Some(head) => match run(&["status", "--porcelain", "--untracked-files=no"]) {
+            Some(changes) if !changes.is_empty() => format!("{head}-dirty"),
+            _ => head,
+        },
+        None => "unknown (not run from a git checkout)".into(),
+    }
+}
+
+/// Loads the user's datasets (each must load as `parl-client run --data`
+/// would load it) and fits the plan to them: the main fleet is all of them,
+/// fleets larger than that are dropped.
+fn load_datasets(
+    dirs: &[PathBuf],
+    s: &mut ExperimentSettings,
+    notes: &mut Vec<String>,
+) -> Result<Source> {
+    if dirs.len() < 2 {
+        bail!(
+            "--data needs at least 2 dataset directories (one per robot), got {}",
+            dirs.len()
+        );
+    }
+    let mut robots = Vec::new();
+    for (i, dir) in dirs.iter().enumerate() {
+        let data =
+            RobotData::load(dir).with_context(|| format!("loading --data {}", dir.display()))?;
+        let stem = dir.file_name().map_or_else(
+            || format!("dataset-{i}"),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        let world = RobotWorld {
+            name: format!("robot-{}-{stem}", i + 1),
+            environment: data.world_environment.clone().unwrap_or(stem),
+            seed: 0,
+            data_dir: dir.clone(),
+        };
+        robots.push((world, data));
+    }
+    let n = robots.len();
+    let dropped: Vec<usize> = s.fleets.iter().copied().filter(|&f| f > n).collect();
+    s.fleets.retain(|&f| f <= n);
+    if !s.fleets.contains(&n) {
+        s.fleets.push(n);
+    }
+    s.fleets.sort_unstable();
+    s.main_fleet = n;
+    if !dropped.is_empty() {
+        notes.push(format!(
+            "Fleet sizes {dropped:?} need more than the {n} datasets given; not run."
+        ));
+    }
+    let smallest = robots.iter().map(|(_, d)| d.train.len()).min().unwrap_or(0);
+    if s.scarcity_frames.iter().any(|&f| f > smallest) {
+        notes.push(format!(
+            "The smallest dataset has {smallest} training frames: a size above a dataset's own count uses all of its frames."
+        ));
+    }
+    notes.push(
+        "User datasets: the scarcity sizes are evenly spaced subsets of each robot's training split; the held-out split is always the whole one. Seeds vary initialisation and shuffling, not the data.".into(),
+    );
+    Ok(Source::Datasets(robots))
+}
+
+/// `n` evenly spaced samples of `train` (all of them when it has ≤ n).
+fn evenly_spaced<T: Clone>(train: &[T], n: usize) -> Vec<T> {
+    if n >= train.len() {
+        return train.to_vec();
+    }
+    (0..n).map(|k| train[k * train.len() / n].clone()).collect()
+}
+
+/// The robots of one round and their data.
+fn round_inputs(
+    source: &Source,
+    settings: &DemoSettings,
+    plan: RoundPlan,
+    dir: &Path,
+) -> Result<Vec<(RobotWorld, RobotData)>> {
+    match source {
+        Source::World => worlds::fleet(settings, plan.fleet, &dir.join("robots"))?
+            .into_iter()
+            .map(|w| {
+                let data = RobotData::load(&w.data_dir)?;
+                Ok((w, data))
+            })
+            .collect(),
+        Source::Datasets(robots) => Ok(robots
+            .iter()
+            .take(plan.fleet)
+            .map(|(w, d)| {
+                let mut data = d.clone();
+                data.train = evenly_spaced(&d.train, plan.frames);
+                (w.clone(), data)
+            })
+            .collect()),
+    }
+}
+
+/// Centralised IL and FedAvg on the round's frames (offline scores; closed
+/// loop is measured for local IL and PARL, the robots' own policies).
+async fn run_baselines(
+    round_settings: &DemoSettings,
+    finished: &FinishedRound,
+    data: Vec<(String, RobotData)>,
+    dir: &Path,
+) -> Result<(baselines::Centralised, fedavg::FedAvgOutcome)> {
+    let mut cfg = round::pipeline_config(
+        round_settings,
+        finished.round_id,
+        dir.join("work"),
+        round_settings.seed,
+    );
+    cfg.closed_loop_episodes = 0;
+    cfg.error_threshold = settings::ERROR_THRESHOLD;
+    let policy = finished.model.policy.clone();
+    let (central_dir, fedavg_dir) = (dir.join("centralised_checkpoint"), dir.join("fedavg"));
+    tokio::task::spawn_blocking(move || -> Result<_> {
+        let centralised = baselines::centralised(&data, &cfg, &policy, &central_dir)?;
+        let fedavg = fedavg::train(&data, &cfg, &policy, &fedavg_dir)?;
+        Ok((centralised, fedavg))
+    })
+    .await
+    .context("baseline thread")?
+}
+
+/// Runs one round of the plan and its baselines; returns its results.
+async fn run_round(
+    exp: &ExperimentSettings,
+    source: &Source,
+    seed: u64,
+    plan: RoundPlan,
+    dir: &Path,
+) -> Result<RoundResult> {
+    let main = plan.fleet == exp.main_fleet && plan.frames == exp.main_frames;
+    let settings = exp.round(seed, plan.frames, main);
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("removing {}", dir.display()))?;
+    }
+    tracing::info!(
+        seed,
+        fleet = plan.fleet,
+        frames = plan.frames,
+        main,
+        "experiment round"
+    );
+    let started = Instant::now();
+    let inputs = round_inputs(source, &settings, plan, dir)?;
+    let data_seconds = started.elapsed().as_secs_f64();
+    let data: Vec<(String, RobotData)> = inputs
+        .iter()
+        .map(|(w, d)| (w.name.clone(), d.clone()))
+        .collect();
+    let finished = round::run(&settings, inputs, dir).await?;
+    let round_seconds = finished.seconds;
+
+    // Comparison 1 (the augmentation study, src/experiment/augmentation.rs)
+    // runs here on the main round, while its server, database
+    // (`finished.server.db`), operator connection (`finished.operator`) and
+    // round id (`finished.round_id`) are still up and the robots' worlds
+    // (`finished.robots[..].0`) are still on disk.
+
+    let started = Instant::now();
+    let (centralised, fedavg) = run_baselines(&settings, &finished, data, dir).await?;
+    let baseline_seconds = started.elapsed().as_secs_f64();
+    let robots = results::collect(&finished.robots, &centralised, &fedavg);
+    finished.stop().await?;
+    // The report needs none of the round's files; keep the database only.
+    for bulky in ["work", "robots", "centralised_checkpoint", "fedavg"] {
+        let p = dir.join(bulky);
+        if p.exists() {
+            std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
+        }
+    }
+    Ok(RoundResult {
+        seed,
+        plan,
+        robots,
+        seconds: RoundSeconds {
+            data: data_seconds,
+            round: round_seconds,
+            baselines: baseline_seconds,
+        },
+    })
+}
+
+/// Runs the experiment and writes the report (after every seed, so an
+/// interrupted run leaves the report of the seeds it finished).
+pub async fn run(args: ExperimentArgs) -> Result<()> {
+    let wall = Instant::now();
+    let mut settings = settings_for(&args);
+    let mut notes = Vec::new();
+    let (source, source_words) = if args.data.is_empty() {
+        (
+            Source::World,
+            format!(
+                "built-in world; robot i drives in {} (cycled) with world seed seed·1000 + i + 1, so a fleet of 5 repeats suburb and downtown in differently seeded worlds",
+                crate::demo::settings::ROBOT_ENVIRONMENTS.join(", ")
+            ),
+        )
+    } else {
+        let source = load_datasets(&args.data, &mut settings, &mut notes)?;
+        let dirs = args
+            .data
+            .iter()
+            .map(|d| d.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ");
+        (source, format!("user datasets: {dirs}"))
+    };
+    let out = args.out.clone();
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let mut experiment = Experiment {
+        settings: settings.clone(),
+        source: source_words,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        commit: git_commit(),
+        rounds: Vec::new(),
+        complete: false,
+        seconds: 0.0,
+        notes,
+    };
+    let plans = settings.rounds();
+    for &seed in &settings.seeds {
+        for &plan in &plans {
+            let dir = out
+                .join("rounds")
+                .join(format!("seed-{seed}"))
+                .join(format!("robots-{}-frames-{}", plan.fleet, plan.frames));
+            let result = run_round(&settings, &source, seed, plan, &dir)
+                .await
+                .with_context(|| {
+                    format!(
+                        "seed {seed}, {} robots × {} frames",
+                        plan.fleet, plan.frames
+                    )
+                })?;
+            tracing::info!(
+                seed,
+                fleet = plan.fleet,
+                frames = plan.frames,
+                seconds = format!("{:.1}", result.seconds.round + result.seconds.baselines),
+                "round done"
+            );
+            experiment.rounds.push(result);
+        }
+        experiment.seconds = wall.elapsed().as_secs_f64();
+        report::write(&out, &experiment)?;
+    }
+    experiment.complete = true;
+    experiment.seconds = wall.elapsed().as_secs_f64();
+    report::write(&out, &experiment)?;
+    println!("{}", report::summary(&experiment));
+    println!("report: {}", out.join("report.md").display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn evenly_spaced_subsets_span_the_set() {
+        let v: Vec<usize> = (0..10).collect();
+        assert_eq!(evenly_spaced(&v, 5), vec![0, 2, 4, 6, 8]);
+        assert_eq!(evenly_spaced(&v, 3), vec![0, 3, 6]);
+        assert_eq!(evenly_spaced(&v, 20), v);
+    }
+}

@@ -1,0 +1,476 @@
+//! The experiment's report directory: `report.md` (settings, seeds, the
+//! command, the commit, every comparison's tables, where PARL loses, wall
+//! times), its PNG charts, and `results.json` with every measurement.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use parl_sim::world::Task;
+
+use super::Experiment;
+use super::results::Method;
+use super::tables::{self, MethodTable};
+use crate::demo::charts;
+
+/// The charts `write` draws.
+pub const CHARTS: [&str; 5] = [
+    "error_rate.png",
+    "closed_loop.png",
+    "mae_per_environment.png",
+    "scarcity.png",
+    "fleet.png",
+];
+
+/// All result tables, built once per write.
+struct Tables {
+    offline: MethodTable,
+    closed_loop: MethodTable,
+    mae: MethodTable,
+    scarcity: MethodTable,
+    scarcity_error: MethodTable,
+    fleet: MethodTable,
+}
+
+impl Tables {
+    fn of(exp: &Experiment) -> Self {
+        Self {
+            offline: tables::offline_error(exp),
+            closed_loop: tables::closed_loop(exp),
+            mae: tables::mae_per_environment(exp),
+            scarcity: tables::scarcity(exp),
+            scarcity_error: tables::scarcity_error(exp),
+            fleet: tables::fleet(exp),
+        }
+    }
+}
+
+fn seconds_where(exp: &Experiment, pick: impl Fn(usize, usize) -> bool) -> f64 {
+    exp.rounds
+        .iter()
+        .filter(|r| pick(r.plan.fleet, r.plan.frames))
+        .map(|r| r.seconds.data + r.seconds.round + r.seconds.baselines)
+        .sum()
+}
+
+/// The error threshold the robots and baselines scored with (from the
+/// measurements themselves).
+fn threshold(exp: &Experiment) -> Option<f32> {
+    exp.rounds
+        .iter()
+        .flat_map(|r| &r.robots)
+        .flat_map(|r| r.offline.values())
+        .map(|o| o.threshold)
+        .next()
+}
+
+fn settings_section(exp: &Experiment) -> String {
+    let s = &exp.settings;
+    let b = &s.base;
+    let k = &b.round;
+    let list = |v: &[usize]| {
+        v.iter()
+            .map(|x| x.to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let rows = [
+        ("preset", s.preset.to_string()),
+        (
+            "seeds",
+            s.seeds
+                .iter()
+                .map(|x| x.to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+        ),
+        ("data", exp.source.clone()),
+        ("frame size", format!("{}×{}", b.height, b.width)),
+        (
+            "main rounds (comparisons 2, 3)",
+            format!(
+                "{} robots × {} training frames each",
+                s.main_fleet, s.main_frames
+            ),
+        ),
+        (
+            "data scarcity (comparison 4)",
+            format!(
+                "{} training frames per robot, {} robots",
+                list(&s.scarcity_frames),
+                s.main_fleet
+            ),
+        ),
+        (
+            "fleet sizes (comparison 5)",
+            format!(
+                "{} robots, {} training frames each",
+                list(&s.fleets),
+                s.main_frames
+            ),
+        ),
+        (
+            "held-out frames per robot",
+            format!(
+                "{} (balanced: {} per task type; the same for every size and method)",
+                3 * b.heldout_per_task,
+                b.heldout_per_task
+            ),
+        ),
+        (
+            "policy training (local IL, centralised IL, fine-tuning)",
+            format!(
+                "{} epochs, batch {}, Adam lr {}",
+                b.epochs, b.batch_size, b.learning_rate
+            ),
+        ),
+        (
+            "FedAvg",
+            format!(
+                "{} rounds × 1 local epoch per robot from one common initialisation, sample-weighted average",
+                b.epochs
+            ),
+        ),
+        (
+            "closed loop",
+            format!(
+                "{} episodes per task type in the main rounds (local IL and PARL)",
+                s.closed_loop_episodes
+            ),
+        ),
+        (
+            "offline error",
+            threshold(exp).map_or("–".into(), |t| format!("\\|torque error\\| > {t}")),
+        ),
+        (
+            "round",
+            format!(
+                "model preset `{}`, {} generator sub-rounds × {} local epochs, {} maps per robot augmented with {} instances each, filter threshold {}, aggregation bound {}, assisted policy {} epochs, fine-tuning {} epochs",
+                k.model_preset,
+                k.generator_sub_rounds,
+                k.generator_local_epochs,
+                k.augment_maps_per_robot,
+                k.instances_per_map,
+                k.filter_threshold,
+                k.aggregation_bound,
+                k.assisted_policy_epochs,
+                k.fine_tune_epochs
+            ),
+        ),
+    ];
+    let mut md = String::from("| setting | value |\n|---|---|\n");
+    for (k, v) in rows {
+        let _ = writeln!(md, "| {k} | {v} |");
+    }
+    for note in &exp.notes {
+        let _ = writeln!(md, "\n{note}");
+    }
+    md
+}
+
+fn losses_section(t: &Tables) -> String {
+    let checks: [(&str, &MethodTable, Method); 9] = [
+        (
+            "offline error rate (comparison 2)",
+            &t.offline,
+            Method::LocalIl,
+        ),
+        (
+            "closed-loop failure rate (comparison 2)",
+            &t.closed_loop,
+            Method::LocalIl,
+        ),
+        (
+            "MAE per environment (comparison 3)",
+            &t.mae,
+            Method::LocalIl,
+        ),
+        ("MAE per environment (comparison 3)", &t.mae, Method::FedAvg),
+        (
+            "MAE per environment (comparison 3)",
+            &t.mae,
+            Method::Centralised,
+        ),
+        (
+            "MAE per data set size (comparison 4)",
+            &t.scarcity,
+            Method::LocalIl,
+        ),
+        (
+            "MAE per data set size (comparison 4)",
+            &t.scarcity,
+            Method::FedAvg,
+        ),
+        (
+            "MAE per fleet size (comparison 5)",
+            &t.fleet,
+            Method::LocalIl,
+        ),
+        (
+            "MAE per fleet size (comparison 5)",
+            &t.fleet,
+            Method::FedAvg,
+        ),
+    ];
+    let mut md = String::from(
+        "Every column where PARL's mean is worse (higher) than a rival's, computed from the tables above. \"within noise\": the gap is at most one standard deviation over seeds.\n\n",
+    );
+    for (what, table, rival) in checks {
+        let lost = table.worse(Method::Parl, rival);
+        let n = table.compared(Method::Parl, rival);
+        if lost.is_empty() {
+            let _ = writeln!(
+                md,
+                "- {what}, PARL vs {}: PARL is worse in none of {n} columns.",
+                rival.label()
+            );
+            continue;
+        }
+        let cells = lost
+            .iter()
+            .map(|l| {
+                format!(
+                    "{} ({} vs {}{})",
+                    l.column,
+                    l.ours,
+                    l.theirs,
+                    if l.within_noise { ", within noise" } else { "" }
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("; ");
+        let _ = writeln!(
+            md,
+            "- {what}, PARL vs {}: **PARL is worse in {} of {n} columns**: {cells}.",
+            rival.label(),
+            lost.len()
+        );
+    }
+    md
+}
+
+fn wall_time_section(exp: &Experiment) -> String {
+    let s = &exp.settings;
+    let (main_fleet, main_frames) = (s.main_fleet, s.main_frames);
+    let parts = [
+        (
+            "comparisons 2 and 3 (main rounds; also the main points of 4 and 5)",
+            seconds_where(exp, |f, n| f == main_fleet && n == main_frames),
+        ),
+        (
+            "comparison 4 (other data set sizes)",
+            seconds_where(exp, |f, n| f == main_fleet && n != main_frames),
+        ),
+        (
+            "comparison 5 (other fleet sizes)",
+            seconds_where(exp, |f, n| f != main_fleet && n == main_frames),
+        ),
+        ("whole run", exp.seconds),
+    ];
+    let mut md = String::from("| part | seconds |\n|---|---:|\n");
+    for (k, v) in parts {
+        let _ = writeln!(md, "| {k} | {v:.1} |");
+    }
+    md.push_str(
+        "\n| seed | robots | frames per robot | data s | PARL round s (incl. local IL) | centralised IL + FedAvg s |\n|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in &exp.rounds {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} |",
+            r.seed,
+            r.plan.fleet,
+            r.plan.frames,
+            r.seconds.data,
+            r.seconds.round,
+            r.seconds.baselines
+        );
+    }
+    md
+}
+
+fn markdown(exp: &Experiment, t: &Tables) -> String {
+    let mut md = String::from("# PARL experiment report\n\n");
+    let done = tables::seeds(exp);
+    if exp.complete {
+        let _ = writeln!(md, "Complete run: {} rounds.\n", exp.rounds.len());
+    } else {
+        let _ = writeln!(
+            md,
+            "**Partial run**: {} rounds so far, seeds {:?} finished of {:?}.\n",
+            exp.rounds.len(),
+            done,
+            exp.settings.seeds
+        );
+    }
+    let _ = writeln!(
+        md,
+        "Command: `{}`\n\nCommit: `{}`\n",
+        exp.command, exp.commit
+    );
+    let _ = writeln!(md, "## Settings\n\n{}", settings_section(exp));
+    md.push_str(
+        "## Methods\n\nEvery round is a real PARL round on loopback: a fresh `parl-server` (SQLite), each robot running `parl_client::pipeline::run_robot` over gRPC, the server's cloud coordinator running every cloud step to CLOSED. On the same frames and held-out splits:\n\n\
+- **local IL**: each robot's own PilotNet on its own frames (measured by the robot in the round);\n\
+- **assisted (before fine-tuning)**: the cloud's assisted policy, trained on the labelled augmented set;\n\
+- **PARL**: the assisted policy fine-tuned by each robot on its own frames (measured by the robot);\n\
+- **FedAvg**: the standard federated baseline — robots share weights, not frames (see Settings);\n\
+- **centralised IL**: one PilotNet on all robots' raw frames pooled — what PARL must not do; the upper reference.\n\n\
+Rows per seed are single runs; the **mean ± std** row is over seeds (sample standard deviation). Lower is better everywhere.\n\n",
+    );
+    md.push_str("## Comparison 2: local IL vs PARL (paper Tables II and IV)\n\n### Offline error % (share of held-out frames over the threshold)\n\n");
+    md.push_str(&t.offline.markdown());
+    md.push_str("\n![offline error rate](error_rate.png)\n\n### Closed-loop failure % (lane departure, collision or timeout in forced scenarios)\n\n");
+    md.push_str(&t.closed_loop.markdown());
+    md.push_str("\n![closed-loop failure rate](closed_loop.png)\n\n## Comparison 3: centralised IL, FedAvg and PARL (paper Table V)\n\nOverall torque MAE on each robot's held-out split; `mean` is over the robots.\n\n");
+    md.push_str(&t.mae.markdown());
+    md.push_str("\n![MAE per environment](mae_per_environment.png)\n\n## Comparison 4: data scarcity\n\nMean over the robots of the overall held-out MAE, per training-set size of each robot (every method at the same sizes).\n\n");
+    md.push_str(&t.scarcity.markdown());
+    md.push_str("\nMean overall error %:\n\n");
+    md.push_str(&t.scarcity_error.markdown());
+    md.push_str("\n![data scarcity](scarcity.png)\n\n## Comparison 5: fleet size\n\nMean over the robots of the overall held-out MAE, per number of robots in the round.\n\n");
+    md.push_str(&t.fleet.markdown());
+    md.push_str("\n![fleet size](fleet.png)\n\n## Where PARL loses\n\n");
+    md.push_str(&losses_section(t));
+    let _ = writeln!(md, "\n## Wall time\n\n{}", wall_time_section(exp));
+    md.push_str("\nEvery measurement is also in `results.json`.\n");
+    md
+}
+
+/// Mean over seeds and robots of `method`'s rate per task type (and "all")
+/// in the main rounds, for the bar charts.
+fn task_means(table: &MethodTable, method: Method) -> Vec<f32> {
+    let tasks: Vec<&str> = Task::ALL
+        .iter()
+        .map(|t| t.as_str())
+        .chain(["all"])
+        .collect();
+    tasks
+        .iter()
+        .map(|task| {
+            let cells: Vec<f64> = table
+                .columns
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| c.ends_with(&format!(" {task}")))
+                .filter_map(|(c, _)| table.summary(method, c).map(|m| m.mean))
+                .collect();
+            if cells.is_empty() {
+                0.0
+            } else {
+                (100.0 * cells.iter().sum::<f64>() / cells.len() as f64) as f32
+            }
+        })
+        .collect()
+}
+
+fn draw(out: &Path, exp: &Experiment, t: &Tables) -> Result<()> {
+    let task_groups: Vec<String> = Task::ALL
+        .iter()
+        .map(|t| t.as_str().to_owned())
+        .chain(["all".to_owned()])
+        .collect();
+    for (file, title, table) in [
+        (
+            CHARTS[0],
+            "Offline error % per task type (mean over robots and seeds)",
+            &t.offline,
+        ),
+        (
+            CHARTS[1],
+            "Closed-loop failure % per task type (mean over robots and seeds)",
+            &t.closed_loop,
+        ),
+    ] {
+        let series: Vec<(String, Vec<f32>)> = [Method::LocalIl, Method::Parl]
+            .iter()
+            .map(|&m| (m.label().to_owned(), task_means(table, m)))
+            .collect();
+        charts::grouped_bars(&out.join(file), title, "%", &task_groups, &series)?;
+    }
+    let series: Vec<(String, Vec<f32>)> = t
+        .mae
+        .methods
+        .iter()
+        .map(|&m| {
+            let values = (0..t.mae.columns.len())
+                .map(|c| t.mae.summary(m, c).map_or(0.0, |s| s.mean as f32))
+                .collect();
+            (m.label().to_owned(), values)
+        })
+        .collect();
+    charts::grouped_bars(
+        &out.join(CHARTS[2]),
+        "Held-out torque MAE per environment (mean over seeds)",
+        "MAE",
+        &t.mae.columns,
+        &series,
+    )?;
+    let s = &exp.settings;
+    for (file, title, x_desc, table, xs) in [
+        (
+            CHARTS[3],
+            "Data scarcity: held-out MAE (± std over seeds)",
+            "training frames per robot",
+            &t.scarcity,
+            s.scarcity_frames
+                .iter()
+                .map(|&f| f as f64)
+                .collect::<Vec<_>>(),
+        ),
+        (
+            CHARTS[4],
+            "Fleet size: held-out MAE (± std over seeds)",
+            "robots in the round",
+            &t.fleet,
+            s.fleets.iter().map(|&f| f as f64).collect(),
+        ),
+    ] {
+        let series: Vec<(String, Vec<Option<(f64, f64)>>)> = table
+            .methods
+            .iter()
+            .map(|&m| {
+                let points = (0..table.columns.len())
+                    .map(|c| table.summary(m, c).map(|s| (s.mean, s.std)))
+                    .collect();
+                (m.label().to_owned(), points)
+            })
+            .collect();
+        charts::lines_with_error_bars(&out.join(file), title, x_desc, "MAE", &xs, &series)?;
+    }
+    Ok(())
+}
+
+/// Writes `report.md`, the charts and `results.json` into `out`.
+pub fn write(out: &Path, exp: &Experiment) -> Result<()> {
+    let t = Tables::of(exp);
+    draw(out, exp, &t)?;
+    let json = out.join("results.json");
+    let body = serde_json::to_vec_pretty(&serde_json::json!({
+        "settings": exp.settings,
+        "command": exp.command,
+        "commit": exp.commit,
+        "complete": exp.complete,
+        "seconds": exp.seconds,
+        "rounds": exp.rounds,
+    }))?;
+    std::fs::write(&json, body).with_context(|| format!("writing {}", json.display()))?;
+    let path = out.join("report.md");
+    std::fs::write(&path, markdown(exp, &t))
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// What is printed at the end of a run.
+pub fn summary(exp: &Experiment) -> String {
+    let t = Tables::of(exp);
+    format!(
+        "\nPARL experiment ({} preset, seeds {:?}), {} rounds in {:.1} s\n\nOverall held-out MAE per environment:\n\n{}\nWhere PARL loses:\n\n{}",
+        exp.settings.preset,
+        tables::seeds(exp),
+        exp.rounds.len(),
+        exp.seconds,
+        t.mae.markdown(),
+        losses_section(&t)
+    )
+}

@@ -1,0 +1,157 @@
+//! What one round of an experiment measured: every method's scores on every
+//! robot's held-out split. Local IL and PARL are the robots' own
+//! measurements (taken in the round, reported by `run_robot`); centralised
+//! IL and FedAvg are trained in the experiment process on the same frames.
+
+use std::collections::BTreeMap;
+
+use parl_client::pipeline::RobotOutcome;
+use parl_client::pipeline::evaluation::{ClosedLoopScores, OfflineReport};
+use serde::Serialize;
+
+use super::fedavg::FedAvgOutcome;
+use super::settings::RoundPlan;
+use crate::demo::baselines::{Centralised, RobotScore};
+use crate::demo::worlds::RobotWorld;
+
+/// The methods every comparison runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+pub enum Method {
+    /// The robot's own PilotNet on its own frames.
+    LocalIl,
+    /// The cloud's assisted policy before the robot fine-tunes it.
+    Assisted,
+    /// PARL: the assisted policy fine-tuned on the robot's frames.
+    Parl,
+    /// FedAvg of the robots' policies (the standard federated baseline).
+    FedAvg,
+    /// One PilotNet on every robot's raw frames pooled (privacy-violating
+    /// upper reference).
+    Centralised,
+}
+
+impl Method {
+    /// Every method, in table order.
+    pub const ALL: [Method; 5] = [
+        Method::LocalIl,
+        Method::Assisted,
+        Method::Parl,
+        Method::FedAvg,
+        Method::Centralised,
+    ];
+
+    /// Its name in the report.
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::LocalIl => "local IL",
+            Method::Assisted => "assisted (before fine-tuning)",
+            Method::Parl => "PARL",
+            Method::FedAvg => "FedAvg",
+            Method::Centralised => "centralised IL",
+        }
+    }
+}
+
+/// One robot's scores under every method.
+#[derive(Debug, Clone, Serialize)]
+pub struct RobotResult {
+    /// Robot name.
+    pub robot: String,
+    /// Its environment (or dataset directory name).
+    pub environment: String,
+    /// Training frames it had.
+    pub train_frames: usize,
+    /// Offline scores per method.
+    pub offline: BTreeMap<Method, OfflineReport>,
+    /// Closed-loop scores per method (main rounds, world data).
+    pub closed_loop: BTreeMap<Method, ClosedLoopScores>,
+}
+
+impl RobotResult {
+    /// The overall held-out MAE of `method`.
+    pub fn mae(&self, method: Method) -> Option<f64> {
+        self.offline.get(&method).map(|o| f64::from(o.overall.mae))
+    }
+}
+
+/// Wall time of one round, seconds.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct RoundSeconds {
+    /// Worlds recorded (or data loaded).
+    pub data: f64,
+    /// The PARL round, OPEN to CLOSED (local IL and PARL included).
+    pub round: f64,
+    /// Centralised IL and FedAvg.
+    pub baselines: f64,
+}
+
+/// One round of the experiment.
+#[derive(Debug, Clone, Serialize)]
+pub struct RoundResult {
+    /// The master seed.
+    pub seed: u64,
+    /// Its fleet and size.
+    pub plan: RoundPlan,
+    /// Per robot, in fleet order.
+    pub robots: Vec<RobotResult>,
+    /// Wall time.
+    pub seconds: RoundSeconds,
+}
+
+impl RoundResult {
+    /// Mean over the robots of the overall MAE of `method` (`None` when a
+    /// robot lacks it).
+    pub fn fleet_mae(&self, method: Method) -> Option<f64> {
+        let v: Option<Vec<f64>> = self.robots.iter().map(|r| r.mae(method)).collect();
+        let v = v?;
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    }
+}
+
+fn score_of<'a>(scores: &'a [RobotScore], robot: &str) -> Option<&'a RobotScore> {
+    scores.iter().find(|s| s.robot == robot)
+}
+
+/// Gathers every method's scores of a finished round.
+pub fn collect(
+    robots: &[(RobotWorld, RobotOutcome)],
+    centralised: &Centralised,
+    fedavg: &FedAvgOutcome,
+) -> Vec<RobotResult> {
+    robots
+        .iter()
+        .map(|(world, o)| {
+            let mut offline = BTreeMap::new();
+            let mut closed_loop = BTreeMap::new();
+            offline.insert(Method::LocalIl, o.offline.clone());
+            if let Some(cl) = &o.closed_loop {
+                closed_loop.insert(Method::LocalIl, cl.clone());
+            }
+            if let Some(p) = &o.parl {
+                offline.insert(Method::Assisted, p.assisted_before_fine_tune.clone());
+                offline.insert(Method::Parl, p.offline.clone());
+                if let Some(cl) = &p.closed_loop {
+                    closed_loop.insert(Method::Parl, cl.clone());
+                }
+            }
+            for (method, scores) in [
+                (Method::FedAvg, &fedavg.scores),
+                (Method::Centralised, &centralised.scores),
+            ] {
+                if let Some(s) = score_of(scores, &world.name) {
+                    offline.insert(method, s.offline.clone());
+                    if let Some(cl) = &s.closed_loop {
+                        closed_loop.insert(method, cl.clone());
+                    }
+                }
+            }
+            RobotResult {
+                robot: world.name.clone(),
+                environment: world.environment.clone(),
+                train_frames: o.train_frames,
+                offline,
+                closed_loop,
+            }
+        })
+        .collect()
+}

@@ -1,0 +1,192 @@
+//! End to end: `parl experiment --tiny` runs every planned round (real
+//! server, robots over gRPC) for two seeds and writes a report whose every
+//! result table has a row per method and seed plus a mean ± std row, with
+//! every cell measured; the charts and `results.json` exist. With
+//! `--data`, the robots' own dataset directories replace the world.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::process::Command;
+
+use parl_sim::dataset::{Dataset, ours};
+use parl_sim::environments;
+use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
+
+/// Markdown tables of `md` whose header starts `| method | seed |`: per
+/// table, its rows' cells (header and separator left out).
+fn method_tables(md: &str) -> Vec<Vec<Vec<String>>> {
+    let mut tables = Vec::new();
+    let mut current: Vec<Vec<String>> = Vec::new();
+    for line in md.lines().chain([""]) {
+        if line.starts_with('|') {
+            let cells = line
+                .trim()
+                .trim_matches('|')
+                .split('|')
+                .map(|c| c.trim().trim_matches('*').to_owned())
+                .collect();
+            current.push(cells);
+        } else if !current.is_empty() {
+            let table = std::mem::take(&mut current);
+            if table[0].len() > 2 && table[0][0] == "method" && table[0][1] == "seed" {
+                tables.push(table.into_iter().skip(2).collect());
+            }
+        }
+    }
+    tables
+}
+
+fn run(args: &[&str], out: &Path) -> anyhow::Result<std::process::Output> {
+    Ok(Command::new(env!("CARGO_BIN_EXE_parl"))
+        .arg("experiment")
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .output()?)
+}
+
+/// Asserts every method table has, for each of its methods, one row per
+/// seed and a mean row, and that no cell is unmeasured.
+fn assert_tables(report: &str, seeds: &[&str], tables_expected: usize) {
+    let tables = method_tables(report);
+    assert_eq!(tables.len(), tables_expected, "result tables in report.md");
+    for table in &tables {
+        let methods: BTreeSet<&str> = table.iter().map(|r| r[0].as_str()).collect();
+        assert!(methods.contains("local IL") && methods.contains("PARL"));
+        for method in &methods {
+            for seed in seeds.iter().copied().chain(["mean ± std"]) {
+                let rows = table
+                    .iter()
+                    .filter(|r| r[0] == *method && r[1] == seed)
+                    .count();
+                assert_eq!(rows, 1, "{method} / seed {seed} in {:?}", table[0]);
+            }
+        }
+        for row in table {
+            for cell in &row[2..] {
+                assert!(
+                    cell.split(" ± ").all(|v| v.parse::<f64>().is_ok()),
+                    "unmeasured cell {cell:?} in row {row:?}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("experiment-out");
+    let done = run(&["--tiny"], &out)?;
+    assert!(
+        done.status.success(),
+        "parl experiment --tiny failed: {}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let report = std::fs::read_to_string(out.join("report.md"))?;
+    for needle in [
+        "Complete run: 8 rounds",
+        "Command: `",
+        "Commit: `",
+        "## Comparison 2",
+        "## Comparison 3",
+        "## Comparison 4",
+        "## Comparison 5",
+        "## Where PARL loses",
+        "| comparison 5 (other fleet sizes) |",
+        "\\|torque error\\| > 0.1",
+        "suburb turn",
+    ] {
+        assert!(report.contains(needle), "report.md lacks {needle:?}");
+    }
+    // 2a, 2b, 3, 4 (MAE and error rate), 5.
+    assert_tables(&report, &["0", "1"], 6);
+    for png in [
+        "error_rate.png",
+        "closed_loop.png",
+        "mae_per_environment.png",
+        "scarcity.png",
+        "fleet.png",
+    ] {
+        let img = image::open(out.join(png))?;
+        assert!(img.width() > 100 && img.height() > 100, "{png} too small");
+    }
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("results.json"))?)?;
+    let rounds = json["rounds"].as_array().map_or(0, Vec::len);
+    assert_eq!(rounds, 8, "2 seeds × (main, 1 other size, 2 other fleets)");
+    // Five robots: environments repeat under distinct names.
+    let five = json["rounds"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .find(|r| r["plan"]["fleet"] == 5)
+        .map(|r| r["robots"].as_array().map_or(0, Vec::len));
+    assert_eq!(five, Some(5));
+    assert!(json.to_string().contains("robot-suburb-2"));
+    Ok(())
+}
+
+fn write_dataset(dir: &Path, env: &str, seed: u64, frames: usize) -> anyhow::Result<()> {
+    let env = environments::by_name(env).ok_or_else(|| anyhow::anyhow!("no {env}"))?;
+    let cfg = RecordingConfig {
+        height: 16,
+        width: 32,
+        ..RecordingConfig::default()
+    };
+    ours::write(
+        &dir.join("train"),
+        &Dataset::from_frames(record(&env, seed, frames, cfg)),
+    )?;
+    ours::write(
+        &dir.join("heldout"),
+        &Dataset::from_frames(balanced_eval_set(&env, seed + 100, 4, 16, 32)),
+    )?;
+    Ok(())
+}
+
+#[test]
+fn user_datasets_replace_the_world() -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let (a, b) = (dir.path().join("lab-a"), dir.path().join("lab-b"));
+    write_dataset(&a, "suburb", 11, 50)?;
+    write_dataset(&b, "mountain", 12, 50)?;
+    let out = dir.path().join("out");
+    let args = [
+        "--tiny",
+        "--seeds",
+        "4",
+        "--data",
+        &a.display().to_string(),
+        &b.display().to_string(),
+    ];
+    let done = run(&args, &out)?;
+    assert!(
+        done.status.success(),
+        "parl experiment --data failed: {}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let report = std::fs::read_to_string(out.join("report.md"))?;
+    assert!(report.contains("user datasets:"), "report names the data");
+    assert!(report.contains("Fleet sizes [3, 5] need more than the 2 datasets given"));
+    assert_tables(&report, &["4"], 6);
+    Ok(())
+}
+
+#[test]
+fn one_dataset_is_refused_with_a_clear_message() -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let a = dir.path().join("only");
+    write_dataset(&a, "suburb", 1, 10)?;
+    let done = run(
+        &["--tiny", "--data", &a.display().to_string()],
+        &dir.path().join("out"),
+    )?;
+    assert!(!done.status.success());
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert!(
+        stderr.contains("--data needs at least 2 dataset directories"),
+        "{stderr}"
+    );
+    Ok(())
+}
