@@ -85,7 +85,7 @@ fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
     );
     let report = std::fs::read_to_string(out.join("report.md"))?;
     for needle in [
-        "Complete run: 8 rounds",
+        "All 8 planned rounds ran: 8 finished, 0 failed.",
         "Command: `",
         "Commit: `",
         "## Comparison 2",

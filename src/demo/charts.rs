@@ -201,11 +201,27 @@ pub fn lines_with_error_bars(
             .legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
             });
-        chart
-            .draw_series(points.iter().map(|&(x, m, s)| {
-                ErrorBar::new_vertical(x, (m - s).max(0.0), m, m + s, colour.filled(), 8)
-            }))
-            .map_err(err)?;
+        // ± std whiskers with caps (plotters' ErrorBar needs a feature
+        // that would rebuild plotters for every crate using it).
+        let cap = 0.01 * (x_hi - x_lo);
+        for &(x, m, s) in &points {
+            let (lo, hi) = ((m - s).max(0.0), m + s);
+            let whisker = [
+                vec![(x, lo), (x, hi)],
+                vec![(x - cap, lo), (x + cap, lo)],
+                vec![(x - cap, hi), (x + cap, hi)],
+            ];
+            chart
+                .draw_series(
+                    whisker
+                        .into_iter()
+                        .map(|p| PathElement::new(p, colour.stroke_width(1))),
+                )
+                .map_err(err)?;
+            chart
+                .draw_series([Circle::new((x, m), 3, colour.filled())])
+                .map_err(err)?;
+        }
     }
     chart
         .configure_series_labels()

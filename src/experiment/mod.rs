@@ -344,14 +344,20 @@ pub async fn run(args: ExperimentArgs) -> Result<()> {
                 .join("rounds")
                 .join(format!("seed-{seed}"))
                 .join(format!("robots-{}-frames-{}", plan.fleet, plan.frames));
-            let result = run_round(&settings, &source, seed, plan, &dir)
-                .await
-                .with_context(|| {
-                    format!(
-                        "seed {seed}, {} robots × {} frames",
+            let result = match run_round(&settings, &source, seed, plan, &dir).await {
+                Ok(result) => result,
+                // One failed round (e.g. a farm that kept no label) must not
+                // discard the others: the report names it and its cells stay
+                // unmeasured.
+                Err(e) => {
+                    tracing::warn!(seed, fleet = plan.fleet, frames = plan.frames, error = %format!("{e:#}"), "round failed");
+                    experiment.notes.push(format!(
+                        "**Round failed**: seed {seed}, {} robots × {} frames: {e:#}. Its cells are –.",
                         plan.fleet, plan.frames
-                    )
-                })?;
+                    ));
+                    continue;
+                }
+            };
             tracing::info!(
                 seed,
                 fleet = plan.fleet,

@@ -293,7 +293,13 @@ fn markdown(exp: &Experiment, t: &Tables) -> String {
     let mut md = String::from("# PARL experiment report\n\n");
     let done = tables::seeds(exp);
     if exp.complete {
-        let _ = writeln!(md, "Complete run: {} rounds.\n", exp.rounds.len());
+        let planned = exp.settings.rounds().len() * exp.settings.seeds.len();
+        let _ = writeln!(
+            md,
+            "All {planned} planned rounds ran: {} finished, {} failed.\n",
+            exp.rounds.len(),
+            planned - exp.rounds.len().min(planned)
+        );
     } else {
         let _ = writeln!(
             md,
