@@ -85,24 +85,26 @@ impl ExperimentSettings {
         }
     }
 
-    /// The committed run: ≤ 1 hour on 2 cores (release), the demo's
-    /// 64×128 round geometry with the quick demo's recipe.
+    /// The committed run: ≤ 1 hour on 2 cores (release). 32×64 frames (a
+    /// quarter of the demo's pixels) buy an 8× range of data set sizes and
+    /// three seeds within the hour: `--quick` measured 22 s for a 3 × 60-frame
+    /// round at 32×64, the quick demo 131 s for 3 × 200 frames at 64×128.
     pub fn full() -> Self {
         Self {
             preset: "full",
             seeds: vec![0, 1, 2],
-            main_frames: 200,
+            main_frames: 150,
             main_fleet: 3,
-            scarcity_frames: vec![50, 100, 200],
+            scarcity_frames: vec![50, 150, 400],
             fleets: vec![2, 3, 5],
             closed_loop_episodes: 2,
             base: DemoSettings {
                 preset: "experiment-full",
-                height: 64,
-                width: 128,
-                train_frames: 200,
+                height: 32,
+                width: 64,
+                train_frames: 150,
                 heldout_per_task: 20,
-                epochs: 4,
+                epochs: 5,
                 batch_size: 16,
                 learning_rate: 1e-3,
                 closed_loop_episodes: 2,
@@ -115,8 +117,8 @@ impl ExperimentSettings {
                     instances_per_map: 2,
                     filter_threshold: 0.05,
                     aggregation_bound: 0.15,
-                    assisted_policy_epochs: 4,
-                    fine_tune_epochs: 4,
+                    assisted_policy_epochs: 5,
+                    fine_tune_epochs: 5,
                 },
             },
         }
