@@ -62,9 +62,9 @@ pub fn centralised(
 }
 
 /// Scores `net` on every robot's held-out split (offline with
-/// `cfg.error_threshold`) and, for world data with `cfg.closed_loop_episodes`
-/// > 0, in closed loop in the robot's environment: the same measurements the
-/// robots take of local IL and PARL.
+/// `cfg.error_threshold`) and, for world data when closed-loop episodes are
+/// configured, in closed loop in the robot's environment: the same
+/// measurements the robots take of local IL and PARL.
 pub fn score_on_robots(
     net: &PilotNet,
     robots: &[(String, RobotData)],

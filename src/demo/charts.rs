@@ -143,6 +143,9 @@ pub fn grouped_bars(
     Ok(())
 }
 
+/// Per x: (mean, std), or `None` where nothing was measured.
+pub type MeanStdPoints = Vec<Option<(f64, f64)>>;
+
 /// One line per series over numeric `xs`, each point its mean with a
 /// vertical bar of ± one standard deviation; `series[k] = (label, per x:
 /// (mean, std) or None when not measured)`.
@@ -152,7 +155,7 @@ pub fn lines_with_error_bars(
     x_desc: &str,
     y_desc: &str,
     xs: &[f64],
-    series: &[(String, Vec<Option<(f64, f64)>>)],
+    series: &[(String, MeanStdPoints)],
 ) -> Result<()> {
     let root = BitMapBackend::new(path, (900, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(err)?;

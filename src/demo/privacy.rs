@@ -204,7 +204,8 @@ mod tests {
         let painted = image::RgbImage::from_fn(8, 4, |x, _| image::Rgb([x as u8 * 20, 0, 0]));
         let frames = frame_digests([&frame]);
         assert_eq!(
-            audit_generated("set", &image_set(&[painted.clone()]), &frames).expect("clean"),
+            audit_generated("set", &image_set(std::slice::from_ref(&painted)), &frames)
+                .expect("clean"),
             1
         );
         let err = audit_generated("set", &image_set(&[painted, frame]), &frames)

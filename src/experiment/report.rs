@@ -134,7 +134,7 @@ fn settings_section(exp: &Experiment) -> String {
         (
             "closed loop",
             format!(
-                "{} episodes per task type in the main rounds (local IL and PARL)",
+                "episodes per task type: {}, in the main rounds (local IL and PARL)",
                 s.closed_loop_episodes
             ),
         ),
@@ -432,7 +432,7 @@ fn draw(out: &Path, exp: &Experiment, t: &Tables) -> Result<()> {
             s.fleets.iter().map(|&f| f as f64).collect(),
         ),
     ] {
-        let series: Vec<(String, Vec<Option<(f64, f64)>>)> = table
+        let series: Vec<(String, charts::MeanStdPoints)> = table
             .methods
             .iter()
             .map(|&m| {

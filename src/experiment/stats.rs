@@ -62,7 +62,7 @@ mod tests {
 
     #[test]
     fn mean_and_sample_std() {
-        let m = MeanStd::of([2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]).unwrap();
+        let m = MeanStd::of([2.0, 4.0, 4.0, 4.0, 5.0, 5.0, 7.0, 9.0]).expect("finite values");
         assert!((m.mean - 5.0).abs() < 1e-12);
         // Σ(x − 5)² = 32, n − 1 = 7.
         assert!((m.std - (32.0f64 / 7.0).sqrt()).abs() < 1e-12);
@@ -72,7 +72,7 @@ mod tests {
 
     #[test]
     fn one_value_has_zero_spread_and_none_is_a_dash() {
-        let m = MeanStd::of([0.125]).unwrap();
+        let m = MeanStd::of([0.125]).expect("one value");
         assert_eq!((m.mean, m.std, m.n), (0.125, 0.0, 1));
         assert_eq!(m.format(100.0, 1), "12.5 ± 0.0");
         assert_eq!(MeanStd::of([]), None);
@@ -83,7 +83,7 @@ mod tests {
 
     #[test]
     fn non_finite_values_are_left_out() {
-        let m = MeanStd::of([1.0, f64::NAN, 3.0, f64::INFINITY]).unwrap();
+        let m = MeanStd::of([1.0, f64::NAN, 3.0, f64::INFINITY]).expect("two finite values");
         assert_eq!((m.mean, m.n), (2.0, 2));
     }
 }
