@@ -3,6 +3,10 @@
 use clap::{Parser, Subcommand};
 
 mod demo;
+// Wired into `parl experiment` by the experiment branch; until then only
+// its tests use it.
+#[allow(dead_code)]
+pub mod experiment;
 
 /// Peer-Assisted Robotic Learning.
 #[derive(Debug, Parser)]

@@ -1,0 +1,3 @@
+//! `parl experiment`: the paper's comparisons, measured.
+
+pub mod augmentation;
