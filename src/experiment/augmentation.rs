@@ -78,7 +78,9 @@ pub enum StudyError {
         robot: String,
     },
     /// Not exactly one artifact of a kind.
-    #[error("round {round} has {found} {kind} artifacts of owner {owner} (0 = cloud), expected one")]
+    #[error(
+        "round {round} has {found} {kind} artifacts of owner {owner} (0 = cloud), expected one"
+    )]
     Artifacts {
         /// The round.
         round: u64,
@@ -176,13 +178,17 @@ pub struct MethodRow {
     pub samples: usize,
     /// `samples` per input.
     pub samples_per_input: f32,
-    /// New instances over the input maps, summed over its samples.
+    /// New instances over the input maps, each augmented map counted once
+    /// (DAT both paints one augmented map in several styles).
     pub inserted: usize,
     /// `inserted` per input.
     pub inserted_per_input: f32,
     /// Share of samples the intended style's D scores at least the round's
     /// threshold; for "no augmentation", of the real input frames.
     pub pass_rate: Option<f32>,
+    /// Mean score of that discriminator (clamped to [0, 1]): shows what a
+    /// loose threshold hides.
+    pub mean_score: Option<f32>,
     /// Share of samples the style classifier assigns to the intended robot;
     /// for "no augmentation", its accuracy on the target's held-out frames.
     pub fidelity: Option<f32>,
@@ -531,12 +537,16 @@ fn method_row(
 ) -> Result<MethodRow> {
     let n_in = inputs.len().max(1) as f32;
     let passed = |s: &Generated| s.score >= threshold;
-    let (pass_rate, fidelity) = if method == Method::NoAugmentation {
+    let mean = |scores: &[f32]| {
+        (!scores.is_empty()).then(|| scores.iter().sum::<f32>() / scores.len() as f32)
+    };
+    let (pass_rate, mean_score, fidelity) = if method == Method::NoAugmentation {
         (
             share(
                 real_scores.iter().filter(|&&s| s >= threshold).count(),
                 real_scores.len(),
             ),
+            mean(real_scores),
             Some(heldout_accuracy),
         )
     } else {
@@ -544,6 +554,7 @@ fn method_row(
         let intended: Vec<usize> = samples.iter().map(|s| s.style).collect();
         (
             share(samples.iter().filter(|s| passed(s)).count(), samples.len()),
+            mean(&samples.iter().map(|s| s.score).collect::<Vec<_>>()),
             classifier.accuracy(&frames, &intended)?,
         )
     };
@@ -573,7 +584,13 @@ fn method_row(
         .filter(|s| s.inserted > 0)
         .filter_map(|s| Some((s.label? - inputs[s.input].sample.torque?).abs()))
         .collect();
-    let inserted: usize = samples.iter().map(|s| s.inserted).sum();
+    // One augmented map per input at most: count each input's insertions once.
+    let inserted: usize = samples
+        .iter()
+        .map(|s| (s.input, s.inserted))
+        .collect::<HashMap<usize, usize>>()
+        .values()
+        .sum();
     Ok(MethodRow {
         method,
         samples: samples.len(),
@@ -581,6 +598,7 @@ fn method_row(
         inserted,
         inserted_per_input: inserted as f32 / n_in,
         pass_rate,
+        mean_score,
         fidelity,
         unlabelled: samples.iter().filter(|s| s.label.is_none()).count(),
         trained_samples,

@@ -53,7 +53,12 @@ impl Net {
         }
         let mut fcs = Vec::new();
         let mut d_in = c * h * w;
-        for (i, &d) in cfg.hidden.iter().chain(std::iter::once(&classes)).enumerate() {
+        for (i, &d) in cfg
+            .hidden
+            .iter()
+            .chain(std::iter::once(&classes))
+            .enumerate()
+        {
             fcs.push(Linear::new(d_in, d, vb.pp(format!("fc.{i}")))?);
             d_in = d;
         }

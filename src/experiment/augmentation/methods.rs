@@ -90,7 +90,10 @@ impl Method {
 
     /// Whether its images must pass the discriminator filter to be trained on.
     pub fn filtered(self) -> bool {
-        matches!(self, Method::DatSemantic | Method::DatStyle | Method::DatBoth)
+        matches!(
+            self,
+            Method::DatSemantic | Method::DatStyle | Method::DatBoth
+        )
     }
 }
 
@@ -142,7 +145,12 @@ pub fn colour_jitter(
     let mut maps = Vec::new();
     for (i, input) in inputs.iter().enumerate() {
         let (w, h) = input.sample.rgb.dimensions();
-        let frame = image_from_rgb8(input.sample.rgb.as_raw(), h as usize, w as usize, &Device::Cpu)?;
+        let frame = image_from_rgb8(
+            input.sample.rgb.as_raw(),
+            h as usize,
+            w as usize,
+            &Device::Cpu,
+        )?;
         for _ in 0..copies {
             let rgb = image(image_to_rgb8(&jitter.apply(&frame, &mut rng)?)?, h, w)?;
             out.push(baseline_sample(rgb, input, i, target));
@@ -168,14 +176,24 @@ pub fn random_resized_crop(
     let mut maps = Vec::new();
     for (i, input) in inputs.iter().enumerate() {
         let (w, h) = input.sample.rgb.dimensions();
-        let frame = image_from_rgb8(input.sample.rgb.as_raw(), h as usize, w as usize, &Device::Cpu)?;
+        let frame = image_from_rgb8(
+            input.sample.rgb.as_raw(),
+            h as usize,
+            w as usize,
+            &Device::Cpu,
+        )?;
         for _ in 0..copies {
             // `apply` draws its box with `sample_crop` first: the same seed
             // gives the same box for the map.
             let s = seeds.next_u64();
             let cropped = crop.apply(&frame, &mut ChaCha8Rng::seed_from_u64(s))?;
             let boxed = crop.sample_crop(h as usize, w as usize, &mut ChaCha8Rng::seed_from_u64(s));
-            out.push(baseline_sample(image(image_to_rgb8(&cropped)?, h, w)?, input, i, target));
+            out.push(baseline_sample(
+                image(image_to_rgb8(&cropped)?, h, w)?,
+                input,
+                i,
+                target,
+            ));
             maps.push((
                 crop_map(&input.map.semantic, h as usize, w as usize, boxed),
                 crop_map(&input.map.instances, h as usize, w as usize, boxed),
@@ -278,7 +296,11 @@ fn stored_painting(
 }
 
 /// DAT semantic only: each input's augmented map in the target's own style.
-pub fn dat_semantic(art: &RoundArtifacts, inputs: &[Input], target: usize) -> Result<Vec<Generated>> {
+pub fn dat_semantic(
+    art: &RoundArtifacts,
+    inputs: &[Input],
+    target: usize,
+) -> Result<Vec<Generated>> {
     let mut out = Vec::new();
     for (i, input) in inputs.iter().enumerate() {
         out.extend(stored_painting(art, input, i, target)?);
@@ -296,8 +318,14 @@ pub fn dat_style(art: &RoundArtifacts, inputs: &[Input], target: usize) -> Resul
         if j == target {
             continue;
         }
-        let painted = paint_style(&art.config, &maps, &art.encoder, &robot.style, &Cancel::new())
-            .map_err(|e| anyhow::anyhow!("painting in robot {}'s style: {e}", robot.client_id))?;
+        let painted = paint_style(
+            &art.config,
+            &maps,
+            &art.encoder,
+            &robot.style,
+            &Cancel::new(),
+        )
+        .map_err(|e| anyhow::anyhow!("painting in robot {}'s style: {e}", robot.client_id))?;
         for (i, (rgb, score)) in painted.frames.into_iter().zip(painted.scores).enumerate() {
             out.push(Generated {
                 rgb: image(rgb, h, w)?,

@@ -41,9 +41,10 @@ fn target_table(out: &mut String, t: &TargetStudy) {
         t.inputs_augmented, t.inputs
     );
     out.push_str(
-        "| method | samples / input | new instances / input | D pass rate | style fidelity \
-         | samples trained on | torque MAE | error rate | turn | obstacle | straight | labels |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| method | samples / input | new instances / input | D pass rate | mean D score \
+         | style fidelity | samples trained on | torque MAE | error rate | turn | obstacle \
+         | straight | labels |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in &t.rows {
         let d = &r.downstream;
@@ -57,11 +58,12 @@ fn target_table(out: &mut String, t: &TargetStudy) {
         };
         let _ = writeln!(
             out,
-            "| {} | {:.2} | {:.2} | {} | {} | {} + {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {:.2} | {:.2} | {} | {} | {} | {} + {} | {} | {} | {} | {} | {} | {} |",
             r.method.name(),
             r.samples_per_input,
             r.inserted_per_input,
             quality(r.pass_rate),
+            quality(r.mean_score),
             quality(r.fidelity),
             t.inputs,
             r.trained_samples,
@@ -147,8 +149,8 @@ pub fn markdown(study: &AugmentationStudy) -> String {
          training frames per robot): accuracy on held-out real frames {:.2} ({}); chance is \
          {:.2}. *Style fidelity* is its accuracy at recognising the intended robot in a \
          method's samples; *D pass rate* the share of samples the intended robot's \
-         discriminator scores ≥ {}. In the reference row both are of real frames (pass rate \
-         of the inputs, fidelity on held-out frames).\n",
+         discriminator scores ≥ {} (and its mean score). In the reference row they are of \
+         real frames (D of the inputs, fidelity on held-out frames).\n",
         study.robots.len(),
         c.epochs,
         c.train_frames,
@@ -173,7 +175,10 @@ pub fn markdown(study: &AugmentationStudy) -> String {
 }
 
 /// Mean over targets of `pick` per method, in [`Method::ALL`] order.
-fn per_method(study: &AugmentationStudy, pick: impl Fn(&super::MethodRow) -> Option<f32>) -> Vec<f32> {
+fn per_method(
+    study: &AugmentationStudy,
+    pick: impl Fn(&super::MethodRow) -> Option<f32>,
+) -> Vec<f32> {
     Method::ALL
         .iter()
         .map(|m| {
@@ -273,11 +278,18 @@ pub fn charts(study: &AugmentationStudy, dir: &Path) -> Result<Vec<PathBuf>> {
     let path = dir.join("augmentation_quality.png");
     let series = vec![
         ("D pass rate".to_owned(), per_method(study, |r| r.pass_rate)),
-        ("style fidelity".to_owned(), per_method(study, |r| r.fidelity)),
+        (
+            "mean D score".to_owned(),
+            per_method(study, |r| r.mean_score),
+        ),
+        (
+            "style fidelity".to_owned(),
+            per_method(study, |r| r.fidelity),
+        ),
     ];
     grouped_bars(
         &path,
-        "Samples: discriminator pass rate and style fidelity",
+        "Samples: discriminator pass rate and score, style fidelity",
         "share",
         &methods,
         &series,

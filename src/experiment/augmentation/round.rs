@@ -173,16 +173,14 @@ pub async fn read(
     let (h, w) = (config.image_height, config.image_width);
     let ids = client_ids(operator, &round, worlds).await?;
 
-    let quality: QualityScores = serde_json::from_slice(
-        &only(operator, round_id, ArtifactKind::QualityScores, 0).await?,
-    )
-    .context("QUALITY_SCORES")?;
+    let quality: QualityScores =
+        serde_json::from_slice(&only(operator, round_id, ArtifactKind::QualityScores, 0).await?)
+            .context("QUALITY_SCORES")?;
     let labels: LabelSet =
         serde_json::from_slice(&only(operator, round_id, ArtifactKind::LabelSet, 0).await?)
             .context("LABEL_SET")?;
     let set = download(operator, &quality.map_set).await?;
-    let (index, augmented) =
-        decode_maps(&set, h, w, "AUGMENTED_MAP_SET").map_err(cloud_error)?;
+    let (index, augmented) = decode_maps(&set, h, w, "AUGMENTED_MAP_SET").map_err(cloud_error)?;
     let encoder = download(operator, &quality.encoder).await?;
 
     let mut robots = Vec::with_capacity(ids.len());
@@ -216,10 +214,7 @@ pub async fn read(
             client_id: id,
             style: StyleInputs {
                 robot: id as i64,
-                head: (
-                    style.head.clone(),
-                    download(operator, &style.head).await?,
-                ),
+                head: (style.head.clone(), download(operator, &style.head).await?),
                 discriminator: (
                     style.discriminator.clone(),
                     download(operator, &style.discriminator).await?,

@@ -107,12 +107,19 @@ async fn tiny_round_gives_a_row_per_method() -> Result<()> {
     );
     assert_eq!(study.targets.len(), 1, "quick studies one target robot");
     let t = &study.targets[0];
-    assert!(t.inputs > 0 && t.inputs < t.train_frames, "{} inputs", t.inputs);
+    assert!(
+        t.inputs > 0 && t.inputs < t.train_frames,
+        "{} inputs",
+        t.inputs
+    );
     let methods: Vec<Method> = t.rows.iter().map(|r| r.method).collect();
     assert_eq!(methods, Method::ALL.to_vec());
     for r in &t.rows {
         let name = r.method.name();
-        for v in [r.pass_rate, r.fidelity].into_iter().flatten() {
+        for v in [r.pass_rate, r.mean_score, r.fidelity]
+            .into_iter()
+            .flatten()
+        {
             in_unit(v, name);
         }
         let d = &r.downstream;
@@ -120,7 +127,11 @@ async fn tiny_round_gives_a_row_per_method() -> Result<()> {
         for (task, rate) in &d.task_error_rate {
             in_unit(rate.mean, &format!("{name} {task}"));
         }
-        assert!(d.mae.mean.is_finite() && d.mae.mean >= 0., "{name} MAE {:?}", d.mae);
+        assert!(
+            d.mae.mean.is_finite() && d.mae.mean >= 0.,
+            "{name} MAE {:?}",
+            d.mae
+        );
         assert_eq!(d.train_samples, t.inputs + r.trained_samples, "{name}");
         assert!(r.trained_samples <= r.samples, "{name}");
     }
@@ -130,8 +141,19 @@ async fn tiny_round_gives_a_row_per_method() -> Result<()> {
     // Two other robots paint each input's map.
     assert_eq!(row(Method::DatStyle).samples, 2 * t.inputs);
     assert_eq!(row(Method::DatSemantic).samples, t.inputs_augmented);
-    assert!(t.inputs_augmented > 0, "the round augmented none of the inputs' maps");
-    assert!(row(Method::DatSemantic).inserted > 0, "Where/What inserted nothing");
+    assert!(
+        t.inputs_augmented > 0,
+        "the round augmented none of the inputs' maps"
+    );
+    assert!(
+        row(Method::DatSemantic).inserted > 0,
+        "Where/What inserted nothing"
+    );
+    assert_eq!(
+        row(Method::DatBoth).inserted,
+        row(Method::DatSemantic).inserted,
+        "an augmented map painted in three styles holds its insertions once"
+    );
     assert_eq!(
         row(Method::DatBoth).samples,
         3 * t.inputs_augmented + 2 * t.inputs
@@ -150,7 +172,11 @@ async fn tiny_round_gives_a_row_per_method() -> Result<()> {
     assert_eq!(written.len(), 4);
     for p in &written {
         let img = image::open(p)?;
-        assert!(img.width() > 32 && img.height() > 16, "{} is empty", p.display());
+        assert!(
+            img.width() > 32 && img.height() > 16,
+            "{} is empty",
+            p.display()
+        );
     }
     Ok(())
 }
