@@ -50,6 +50,14 @@ use round::RoundArtifacts;
 
 pub use report::{charts, markdown};
 
+/// Mixed into the master seed so the classifier's and the augmentations'
+/// random streams differ from the policies' (which use the seed itself).
+const CLASSIFIER_STREAM: u64 = 0x5717_e000;
+/// The colour jitter's stream.
+const JITTER_STREAM: u64 = 0xc010_0000;
+/// The random crop's stream.
+const CROP_STREAM: u64 = 0xc209_0000;
+
 /// Why the study cannot run on a round.
 #[derive(Debug, thiserror::Error)]
 pub enum StudyError {
@@ -139,7 +147,7 @@ impl StudySizes {
             copies: 2,
             scarce_fraction: 0.25,
             targets: if quick { 1 } else { usize::MAX },
-            classifier_steps: if quick { 150 } else { 300 },
+            classifier_steps: if quick { 300 } else { 600 },
             classifier_batch: 32,
             policy: PolicyTraining {
                 steps: if quick { 120 } else { 400 },
@@ -347,7 +355,7 @@ fn style_classifier(
         ClassifierTraining {
             epochs,
             batch_size: sizes.classifier_batch,
-            seed: seed ^ 0x5717_1e,
+            seed: seed ^ CLASSIFIER_STREAM,
         },
     )?;
     let mut per_robot = Vec::new();
@@ -444,11 +452,11 @@ fn generate(
         (Method::NoAugmentation, Vec::new()),
         (
             Method::ColourJitter,
-            methods::colour_jitter(inputs, target, judge, sizes.copies, seed ^ 0xc0_1005)?,
+            methods::colour_jitter(inputs, target, judge, sizes.copies, seed ^ JITTER_STREAM)?,
         ),
         (
             Method::RandomResizedCrop,
-            methods::random_resized_crop(inputs, target, judge, sizes.copies, seed ^ 0xc209)?,
+            methods::random_resized_crop(inputs, target, judge, sizes.copies, seed ^ CROP_STREAM)?,
         ),
         (Method::DatSemantic, semantic),
         (Method::DatStyle, style),
