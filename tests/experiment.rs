@@ -88,6 +88,10 @@ fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
         "All 8 planned rounds ran: 8 finished, 0 failed.",
         "Command: `",
         "Commit: `",
+        "## Comparison 1",
+        "### Seed 0: Augmentation",
+        "### Seed 1: Augmentation",
+        "| DAT both |",
         "## Comparison 2",
         "## Comparison 3",
         "## Comparison 4",
@@ -107,6 +111,8 @@ fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
         "mae_per_environment.png",
         "scarcity.png",
         "fleet.png",
+        "augmentation-seed-0/augmentation_mae.png",
+        "augmentation-seed-1/augmentation_samples.png",
     ] {
         let img = image::open(out.join(png))?;
         assert!(img.width() > 100 && img.height() > 100, "{png} too small");

@@ -16,6 +16,7 @@
 //! * [`stats`] — mean ± std over seeds;
 //! * [`tables`], [`report`] — `report.md` and its charts.
 
+pub mod augmentation;
 pub mod fedavg;
 pub mod report;
 pub mod results;
@@ -241,6 +242,28 @@ async fn run_baselines(
     .context("baseline thread")?
 }
 
+/// Comparison 1 on a finished main round: the augmentation study, reading
+/// the round's networks and labels through its operator connection.
+async fn augmentation_study(
+    exp: &ExperimentSettings,
+    finished: &FinishedRound,
+    seed: u64,
+    dir: &Path,
+) -> Result<augmentation::AugmentationStudy> {
+    let worlds: Vec<RobotWorld> = finished.robots.iter().map(|(w, _)| w.clone()).collect();
+    let work_dir = dir.join("augmentation");
+    augmentation::run(&augmentation::AugmentationInputs {
+        operator: &finished.operator,
+        round_id: finished.round_id,
+        robots: &worlds,
+        seed,
+        quick: exp.preset != "full",
+        work_dir: &work_dir,
+    })
+    .await
+    .context("comparison 1 (augmentation study)")
+}
+
 /// Runs one round of the plan and its baselines; returns its results.
 async fn run_round(
     exp: &ExperimentSettings,
@@ -271,11 +294,15 @@ async fn run_round(
     let finished = round::run(&settings, inputs, dir).await?;
     let round_seconds = finished.seconds;
 
-    // Comparison 1 (the augmentation study, src/experiment/augmentation.rs)
-    // runs here on the main round, while its server, database
-    // (`finished.server.db`), operator connection (`finished.operator`) and
-    // round id (`finished.round_id`) are still up and the robots' worlds
-    // (`finished.robots[..].0`) are still on disk.
+    // Comparison 1 runs on the main round while its server, operator
+    // connection and the robots' data are still up.
+    let started = Instant::now();
+    let augmentation = if main {
+        Some(augmentation_study(exp, &finished, seed, dir).await?)
+    } else {
+        None
+    };
+    let augmentation_seconds = started.elapsed().as_secs_f64();
 
     let started = Instant::now();
     let (centralised, fedavg) = run_baselines(&settings, &finished, data, dir).await?;
@@ -283,7 +310,13 @@ async fn run_round(
     let robots = results::collect(&finished.robots, &centralised, &fedavg);
     finished.stop().await?;
     // The report needs none of the round's files; keep the database only.
-    for bulky in ["work", "robots", "centralised_checkpoint", "fedavg"] {
+    for bulky in [
+        "work",
+        "robots",
+        "centralised_checkpoint",
+        "fedavg",
+        "augmentation",
+    ] {
         let p = dir.join(bulky);
         if p.exists() {
             std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
@@ -297,7 +330,9 @@ async fn run_round(
             data: data_seconds,
             round: round_seconds,
             baselines: baseline_seconds,
+            augmentation: augmentation_seconds,
         },
+        augmentation,
     })
 }
 

@@ -9,6 +9,7 @@ use anyhow::{Context, Result};
 use parl_sim::world::Task;
 
 use super::Experiment;
+use super::augmentation;
 use super::results::Method;
 use super::tables::{self, MethodTable};
 use crate::demo::charts;
@@ -272,18 +273,19 @@ fn wall_time_section(exp: &Experiment) -> String {
         let _ = writeln!(md, "| {k} | {v:.1} |");
     }
     md.push_str(
-        "\n| seed | robots | frames per robot | data s | PARL round s (incl. local IL) | centralised IL + FedAvg s |\n|---:|---:|---:|---:|---:|---:|\n",
+        "\n| seed | robots | frames per robot | data s | PARL round s (incl. local IL) | centralised IL + FedAvg s | augmentation study s |\n|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in &exp.rounds {
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {:.1} | {:.1} | {:.1} |",
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} |",
             r.seed,
             r.plan.fleet,
             r.plan.frames,
             r.seconds.data,
             r.seconds.round,
-            r.seconds.baselines
+            r.seconds.baselines,
+            r.seconds.augmentation
         );
     }
     md
@@ -324,6 +326,7 @@ fn markdown(exp: &Experiment, t: &Tables) -> String {
 - **centralised IL**: one PilotNet on all robots' raw frames pooled — what PARL must not do; the upper reference.\n\n\
 Rows per seed are single runs; the **mean ± std** row is over seeds (sample standard deviation). Lower is better everywhere.\n\n",
     );
+    md.push_str(&augmentation_section(exp));
     md.push_str("## Comparison 2: local IL vs PARL (paper Tables II and IV)\n\n### Offline error % (share of held-out frames over the threshold)\n\n");
     md.push_str(&t.offline.markdown());
     md.push_str("\n![offline error rate](error_rate.png)\n\n### Closed-loop failure % (lane departure, collision or timeout in forced scenarios)\n\n");
@@ -447,10 +450,49 @@ fn draw(out: &Path, exp: &Experiment, t: &Tables) -> Result<()> {
     Ok(())
 }
 
+/// The directory of one seed's augmentation charts, relative to the report.
+fn augmentation_dir(seed: u64) -> String {
+    format!("augmentation-seed-{seed}")
+}
+
+/// Comparison 1: the augmentation study of every seed's main round, each
+/// with its charts (drawn by [`write`]).
+fn augmentation_section(exp: &Experiment) -> String {
+    let mut md = String::from(
+        "## Comparison 1: augmentation (paper Tables I and III, made quantitative)\n\n\
+         Measured on each seed's main round, from the networks and labels that round stored.\n\n",
+    );
+    let studies: Vec<_> = exp
+        .rounds
+        .iter()
+        .filter_map(|r| r.augmentation.as_ref().map(|a| (r.seed, a)))
+        .collect();
+    if studies.is_empty() {
+        md.push_str("No main round finished, so no study ran.\n\n");
+    }
+    for (seed, study) in studies {
+        let dir = augmentation_dir(seed);
+        let body = augmentation::markdown(study).replacen("## ", &format!("### Seed {seed}: "), 1);
+        let _ = writeln!(
+            md,
+            "{}\n![augmentation MAE]({dir}/augmentation_mae.png) ![augmentation error rate]({dir}/augmentation_error_rate.png)\n\n![augmentation quality]({dir}/augmentation_quality.png)\n\n![augmentation samples]({dir}/augmentation_samples.png)\n",
+            body.replace("\n### ", "\n#### ")
+        );
+    }
+    md
+}
+
 /// Writes `report.md`, the charts and `results.json` into `out`.
 pub fn write(out: &Path, exp: &Experiment) -> Result<()> {
     let t = Tables::of(exp);
     draw(out, exp, &t)?;
+    for r in &exp.rounds {
+        if let Some(study) = &r.augmentation {
+            let dir = out.join(augmentation_dir(r.seed));
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            augmentation::charts(study, &dir)?;
+        }
+    }
     let json = out.join("results.json");
     let body = serde_json::to_vec_pretty(&serde_json::json!({
         "settings": exp.settings,

@@ -83,6 +83,8 @@ pub struct RoundSeconds {
     pub round: f64,
     /// Centralised IL and FedAvg.
     pub baselines: f64,
+    /// The augmentation study (comparison 1; main rounds only, else 0).
+    pub augmentation: f64,
 }
 
 /// One round of the experiment.
@@ -96,6 +98,9 @@ pub struct RoundResult {
     pub robots: Vec<RobotResult>,
     /// Wall time.
     pub seconds: RoundSeconds,
+    /// Comparison 1, measured on this round's artifacts (main rounds only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub augmentation: Option<super::augmentation::AugmentationStudy>,
 }
 
 impl RoundResult {
