@@ -14,108 +14,20 @@
 //! that took ("busy after upload"): work the server defers past its answer
 //! (WAL checkpoints) shows there instead of slowing the downloads.
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
 use parl_client::Connection;
 use parl_proto::v1::{ArtifactKind, RegisterRequest};
 
-const KEY: &str = "bench-enrollment-key";
-const ADMIN: &str = "bench-admin-token";
+#[path = "server_process.rs"]
+mod server_process;
+
+use server_process::{KEY, Server};
+
 const MIB: u64 = 1 << 20;
-
-struct Server {
-    child: Child,
-    url: String,
-}
-
-impl Server {
-    fn start(db: &Path) -> Result<Self> {
-        // PARL_BENCH_SERVER runs another build's server (to compare versions
-        // side by side on one machine); default: this build's.
-        let binary = std::env::var_os("PARL_BENCH_SERVER").map_or_else(
-            || PathBuf::from(env!("CARGO_BIN_EXE_parl-server")),
-            PathBuf::from,
-        );
-        let mut child = Command::new(binary)
-            .args(["serve", "--listen", "127.0.0.1:0", "--db"])
-            .arg(db)
-            .args(["--enrollment-key", KEY, "--admin-token", ADMIN])
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::piped())
-            .spawn()
-            .context("spawn parl-server")?;
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().context("stdout")?).read_line(&mut line)?;
-        let addr = line
-            .trim()
-            .rsplit(' ')
-            .next()
-            .context("no address")?
-            .to_owned();
-        Ok(Self {
-            child,
-            url: format!("http://{addr}"),
-        })
-    }
-
-    /// (VmRSS, VmHWM) in KiB.
-    fn memory(&self) -> Result<(u64, u64)> {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))?;
-        let field = |name: &str| {
-            status
-                .lines()
-                .find(|l| l.starts_with(name))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0)
-        };
-        Ok((field("VmRSS:"), field("VmHWM:")))
-    }
-
-    /// CPU time the server has used, in clock ticks (utime + stime).
-    fn cpu_ticks(&self) -> Result<u64> {
-        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id()))?;
-        // Fields after the parenthesised command name; utime and stime are 14 and 15.
-        let rest = stat.rsplit_once(')').context("malformed stat")?.1;
-        let fields: Vec<&str> = rest.split_whitespace().collect();
-        let ticks = |i: usize| -> Result<u64> { Ok(fields.get(i).context("short stat")?.parse()?) };
-        Ok(ticks(11)? + ticks(12)?)
-    }
-
-    /// Waits until the server is idle (no CPU used over 200 ms, at most
-    /// 30 s), so work it does after answering (copying the WAL into the
-    /// database) is not charged to the next phase; returns the seconds waited.
-    async fn settle(&self) -> Result<f64> {
-        let start = Instant::now();
-        let mut last = self.cpu_ticks()?;
-        while start.elapsed().as_secs() < 30 {
-            tokio::time::sleep(std::time::Duration::from_millis(200)).await;
-            let now = self.cpu_ticks()?;
-            if now == last {
-                break;
-            }
-            last = now;
-        }
-        Ok(start.elapsed().as_secs_f64())
-    }
-
-    /// Resets the server's peak RSS (VmHWM) to its current RSS, so each
-    /// phase's peak is its own; false where the kernel does not allow it.
-    fn reset_peak(&self) -> bool {
-        std::fs::write(format!("/proc/{}/clear_refs", self.child.id()), "5").is_ok()
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 /// A valid safetensors file of exactly `size` bytes (one U8 tensor), whose
 /// data is pseudo-random from `seed` so every robot's content differs.

@@ -56,6 +56,16 @@ pub struct Config {
     /// service (AdvanceRound, CreateWorkItem, artifact uploads), as tests of
     /// the robot side and external cloud pipelines do.
     pub cloud_steps: bool,
+    /// Largest size of the database file, bytes (0, the default: whatever
+    /// the disk holds). A write past it is refused as if the disk were full:
+    /// the caller gets RESOURCE_EXHAUSTED, the server logs it, nothing
+    /// partial is kept (docs/faults.md).
+    pub max_db_bytes: u64,
+    /// Open the database read-only (inspecting a copy or a backup, a volume
+    /// mounted read-only): reads are served, every write answers UNAVAILABLE
+    /// "database is read-only", and neither the round coordinator nor the
+    /// staged-upload collector runs. The database must exist and be migrated.
+    pub read_only: bool,
 }
 
 impl Default for Config {
@@ -76,6 +86,8 @@ impl Default for Config {
             allow_plaintext: false,
             cloud_steps: true,
             limits: Limits::default(),
+            max_db_bytes: 0,
+            read_only: false,
         }
     }
 }
@@ -179,6 +191,12 @@ pub struct ServeArgs {
     /// Serve plaintext on a non-loopback address (tokens travel in clear).
     #[arg(long, env = "PARL_ALLOW_PLAINTEXT")]
     pub allow_plaintext: bool,
+    /// Largest database size in bytes (0 = no cap).
+    #[arg(long, env = "PARL_MAX_DB_BYTES")]
+    pub max_db_bytes: Option<u64>,
+    /// Open the database read-only: serve reads, refuse writes.
+    #[arg(long, env = "PARL_READ_ONLY")]
+    pub read_only: bool,
 }
 
 /// Why a config could not be built.
@@ -260,6 +278,10 @@ impl Config {
             config.tls_key = Some(key.clone());
         }
         config.allow_plaintext |= args.allow_plaintext;
+        if let Some(bytes) = args.max_db_bytes {
+            config.max_db_bytes = bytes;
+        }
+        config.read_only |= args.read_only;
         config.check()?;
         Ok(config)
     }

@@ -74,14 +74,76 @@ impl From<Error> for Status {
             Error::Aborted(why) => Status::aborted(why),
             Error::StreamBroken(why) => Status::new(Code::Cancelled, why),
             Error::ShuttingDown => Status::unavailable("server shutting down"),
-            Error::Database(error) => {
-                tracing::error!(%error, "database error");
-                Status::internal("internal error")
-            }
+            Error::Database(error) => match StorageFault::of(&error) {
+                // The operator must act (free space, remount): said plainly
+                // on both sides, and the call may be retried once they did.
+                Some(fault) => {
+                    tracing::error!(%error, fault = fault.as_str(), "database cannot be written");
+                    fault.status()
+                }
+                None => {
+                    tracing::error!(%error, "database error");
+                    Status::internal("internal error")
+                }
+            },
             Error::Internal(error) => {
                 tracing::error!(%error, "internal error");
                 Status::internal("internal error")
             }
+        }
+    }
+}
+
+/// Why the database refused a write for reasons outside the request: the
+/// disk (or the configured `max_db_bytes`) is full, or the database or its
+/// volume is read-only. SQLite rolls the transaction back, so nothing
+/// partial is left; the call can be retried once the operator fixed it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StorageFault {
+    /// `SQLITE_FULL`: no room for the pages the write needs.
+    Full,
+    /// `SQLITE_READONLY`: the database, its journal or its volume cannot be
+    /// written.
+    ReadOnly,
+}
+
+/// SQLite primary result codes (the low byte of an extended code).
+const SQLITE_READONLY: i32 = 8;
+const SQLITE_FULL: i32 = 13;
+
+impl StorageFault {
+    /// The fault behind a database error, if it is one.
+    pub fn of(error: &sqlx::Error) -> Option<Self> {
+        let sqlx::Error::Database(db) = error else {
+            return None;
+        };
+        let code: i32 = db.code()?.parse().ok()?;
+        match code & 0xff {
+            SQLITE_FULL => Some(Self::Full),
+            SQLITE_READONLY => Some(Self::ReadOnly),
+            _ => None,
+        }
+    }
+
+    /// Short name for logs.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Full => "storage full",
+            Self::ReadOnly => "read-only",
+        }
+    }
+
+    /// What a peer is told: RESOURCE_EXHAUSTED for a full store (like any
+    /// other exhausted quota), UNAVAILABLE for a read-only one (the server
+    /// cannot take writes until it is fixed).
+    pub fn status(self) -> Status {
+        match self {
+            Self::Full => Status::resource_exhausted(
+                "server storage is full: nothing was stored; try again once the operator freed space",
+            ),
+            Self::ReadOnly => Status::unavailable(
+                "server database is read-only: nothing was stored; try again once the operator made it writable",
+            ),
         }
     }
 }

@@ -27,7 +27,7 @@ use tokio_stream::wrappers::TcpListenerStream;
 
 pub use config::{Config, ServeArgs};
 pub use error::{Error, Result};
-pub use store::{MIGRATOR, Store};
+pub use store::{MIGRATOR, Store, StoreOptions};
 
 /// Largest gRPC message: a 1 MiB chunk plus framing. A larger message is
 /// refused by tonic before it is buffered (OUT_OF_RANGE).
@@ -97,25 +97,39 @@ pub async fn serve_on(
     // Checked before the database opens: a refused transport changes nothing.
     let tls = tls::server_tls(&config, local)?;
     let connection_streams = config.limits.max_concurrent_streams_per_connection;
-    let store = Store::open(&config.db, config.read_connections)
-        .await
+    let store = Store::open_with(
+        &config.db,
+        store::StoreOptions {
+            read_connections: config.read_connections,
+            max_db_bytes: config.max_db_bytes,
+            read_only: config.read_only,
+        },
+    )
+    .await
         .map_err(|source| ServeError::Database {
             path: config.db.clone(),
             source,
         })?;
     let (stop_tx, stop_rx) = watch::channel(false);
+    let read_only = config.read_only;
     let state = state::ServerState::new(store.clone(), config, stop_rx);
-    // Abandoned staged uploads: one pass before listening, then periodically.
-    if let Err(error) = artifacts::collect_stale_uploads(
-        &state,
-        state.config.staged_upload_max_age_s,
-        store::now_s(),
-    )
-    .await
-    {
-        tracing::warn!(%error, "garbage collection of staged uploads at start failed");
-    }
-    let gc = tokio::spawn(artifacts::run_staged_upload_gc(state.clone()));
+    // Abandoned staged uploads: one pass before listening, then periodically
+    // (not on a read-only database: there is nothing it could delete).
+    let gc = if read_only {
+        tracing::warn!("database opened read-only: reads are served, writes answer UNAVAILABLE");
+        None
+    } else {
+        if let Err(error) = artifacts::collect_stale_uploads(
+            &state,
+            state.config.staged_upload_max_age_s,
+            store::now_s(),
+        )
+        .await
+        {
+            tracing::warn!(%error, "garbage collection of staged uploads at start failed");
+        }
+        Some(tokio::spawn(artifacts::run_staged_upload_gc(state.clone())))
+    };
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter
@@ -129,9 +143,7 @@ pub async fn serve_on(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
 
-    let coordinator = state
-        .config
-        .cloud_steps
+    let coordinator = (state.config.cloud_steps && !read_only)
         .then(|| cloud::spawn_coordinator(state.clone()));
     let parl = ParlServer::new(api::parl::ParlService::new(state.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -175,7 +187,9 @@ pub async fn serve_on(
     } {
         tracing::error!(%error, "round coordinator panicked");
     }
-    let _ = gc.await;
+    if let Some(gc) = gc {
+        let _ = gc.await;
+    }
     store.close().await;
     served?;
     tracing::info!("parl-server stopped");

@@ -150,6 +150,18 @@ fn all_done(work: &[WorkDetail], kind: WorkKind) -> bool {
 /// Does the next thing a round's stage needs; true when the round changed.
 async fn step(state: &ServerState, round_id: i64, cancel: &Cancel) -> CloudResult<bool> {
     let view = round_view(state, round_id).await?;
+    let overdue = state
+        .store
+        .fail_overdue_work(round_id, view.config.robot_timeout_ms())
+        .await?;
+    if overdue > 0 {
+        tracing::warn!(
+            round = round_id,
+            items = overdue,
+            robot_timeout_s = view.config.robot_timeout_s,
+            "work items unanswered past robot_timeout_s failed"
+        );
+    }
     let work = state.store.round_work(round_id).await?;
     if let Some(reason) = failed_item(&work) {
         return Ok(fail_round(state, round_id, &reason).await);

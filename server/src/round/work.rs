@@ -51,6 +51,15 @@ pub struct RoundConfig {
     /// cannot be told from a wrong one.
     #[serde(default = "defaults::min_labellers")]
     pub min_labellers: u32,
+    /// How long, seconds, a robot item may stay unanswered past its lease's
+    /// end (or, never leased, past one lease length after it was queued)
+    /// before the round stops waiting for its robot: a LABEL item is failed
+    /// (its maps have one labeller fewer; it was already offered to every
+    /// participant), any other item is failed and with it the round, the
+    /// reason naming the robot. Without it a robot that never comes back
+    /// would hold its round forever.
+    #[serde(default = "defaults::robot_timeout_s")]
+    pub robot_timeout_s: u32,
 }
 
 /// Defaults of the fields added after the first stored rounds (serde needs
@@ -67,6 +76,9 @@ mod defaults {
     }
     pub fn min_labellers() -> u32 {
         2
+    }
+    pub fn robot_timeout_s() -> u32 {
+        3600
     }
 }
 
@@ -89,6 +101,7 @@ impl Default for RoundConfig {
             label_task_frames: defaults::label_task_frames(),
             assisted_policy_epochs: defaults::assisted_policy_epochs(),
             min_labellers: defaults::min_labellers(),
+            robot_timeout_s: defaults::robot_timeout_s(),
         }
     }
 }
@@ -127,6 +140,7 @@ impl RoundConfig {
             label_task_frames: or(config.label_task_frames, d.label_task_frames),
             assisted_policy_epochs: or(config.assisted_policy_epochs, d.assisted_policy_epochs),
             min_labellers: or(config.min_labellers, d.min_labellers),
+            robot_timeout_s: or(config.robot_timeout_s, d.robot_timeout_s),
         };
         if !(0.0..=1.0).contains(&config.filter_threshold) {
             return Err(format!(
@@ -177,12 +191,18 @@ impl RoundConfig {
             label_task_frames: self.label_task_frames,
             assisted_policy_epochs: self.assisted_policy_epochs,
             min_labellers: self.min_labellers,
+            robot_timeout_s: self.robot_timeout_s,
         }
     }
 
     /// Lease length, milliseconds.
     pub fn lease_ms(&self) -> i64 {
         i64::from(self.lease_seconds) * 1000
+    }
+
+    /// [`Self::robot_timeout_s`], milliseconds.
+    pub fn robot_timeout_ms(&self) -> i64 {
+        i64::from(self.robot_timeout_s) * 1000
     }
 }
 

@@ -266,6 +266,39 @@ impl Store {
         Ok(done.rows_affected())
     }
 
+    /// Fails the items of a round's current stage that nobody answered in
+    /// time (docs/round.md, "Deadlines"): leased, and `timeout_ms` past the
+    /// lease's end; or pending, and `timeout_ms` past one lease length after
+    /// it was queued or last given back. The reason names the robot that
+    /// held or was to take the item. Returns how many were failed.
+    pub async fn fail_overdue_work(&self, round_id: i64, timeout_ms: i64) -> Result<u64> {
+        let now = now_ms();
+        let timeout_s = timeout_ms / 1000;
+        let done = sqlx::query(
+            r#"UPDATE work_items
+               SET failure_reason = CASE
+                       WHEN state = 'leased' THEN 'robot ' || lease_owner || ' went silent: no answer '
+                            || ?4 || ' s (robot_timeout_s) after its lease ended'
+                       WHEN robot_id IS NOT NULL THEN 'robot ' || robot_id || ' never came for it: not leased '
+                            || ?4 || ' s (robot_timeout_s) after one lease length'
+                       ELSE 'no participant took it within ' || ?4 || ' s (robot_timeout_s) after one lease length'
+                   END,
+                   state = 'failed', updated_at = ?5
+               WHERE round_id = ?1
+                 AND stage = (SELECT stage FROM rounds WHERE id = ?1)
+                 AND ((state = 'leased' AND lease_expires_at + ?2 < ?3)
+                      OR (state = 'pending' AND updated_at * 1000 + lease_ms + ?2 < ?3))"#,
+        )
+        .bind(round_id)
+        .bind(timeout_ms)
+        .bind(now)
+        .bind(timeout_s)
+        .bind(now / 1000)
+        .execute(&self.writer)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
     /// Offers a round's unanswered items of `kind` to any participant: those
     /// leased past their lease end, and those never leased within one lease
     /// length of being queued (their addressee is gone). Returns how many.

@@ -30,6 +30,7 @@ pub use robots::{Revocation, RobotRow};
 pub use rounds::{RoundRow, TransitionRow};
 pub use work::{NewWorkItem, WorkRow};
 
+
 use sqlx::ConnectOptions;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
@@ -69,13 +70,47 @@ const CHUNK_BUFFERS: usize = 8;
 /// and more only add memory.
 const CHUNK_READS: usize = 2;
 
+/// How the database is opened, besides its path.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StoreOptions {
+    /// Read connections (at least 1).
+    pub read_connections: u32,
+    /// Largest size the database file may grow to, bytes (0 = as large as
+    /// the disk allows): a write past it fails as if the disk were full
+    /// (SQLite `max_page_count`), rolled back, so an operator can keep the
+    /// store from filling a shared volume.
+    pub max_db_bytes: u64,
+    /// Open the database read-only (a copy under inspection, a volume
+    /// mounted read-only): nothing is created or migrated, every write fails
+    /// with `SQLITE_READONLY`.
+    pub read_only: bool,
+}
+
+/// SQLite page size of the store (see the module docs).
+pub const PAGE_BYTES: u64 = 65536;
+
 impl Store {
     /// Opens (creating if needed) the database at `path` and migrates it.
     pub async fn open(path: &Path, read_connections: u32) -> Result<Self> {
-        let options = SqliteConnectOptions::from_str("sqlite:")?
+        Self::open_with(
+            path,
+            StoreOptions {
+                read_connections,
+                ..StoreOptions::default()
+            },
+        )
+        .await
+    }
+
+    /// Opens the database at `path` as `opts` say: read-write (created if
+    /// needed, migrated), or read-only (it must exist and be migrated).
+    pub async fn open_with(path: &Path, opts: StoreOptions) -> Result<Self> {
+        let read_connections = opts.read_connections;
+        let mut options = SqliteConnectOptions::from_str("sqlite:")?
             .filename(path)
-            .create_if_missing(true)
-            .page_size(65536)
+            .create_if_missing(!opts.read_only)
+            .read_only(opts.read_only)
+            .page_size(PAGE_BYTES as u32)
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Normal)
             .foreign_keys(true)
@@ -87,12 +122,20 @@ impl Store {
             // After a burst the WAL file is cut back to 64 MiB once copied.
             .pragma("journal_size_limit", "67108864")
             .statement_cache_capacity(64);
+        if opts.max_db_bytes > 0 {
+            let pages = opts.max_db_bytes.div_ceil(PAGE_BYTES);
+            options = options.pragma("max_page_count", pages.to_string());
+        }
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
             .min_connections(1)
             .connect_with(options.clone())
             .await?;
-        MIGRATOR.run(&writer).await.map_err(sqlx::Error::from)?;
+        if opts.read_only {
+            check_migrated(&writer).await?;
+        } else {
+            MIGRATOR.run(&writer).await.map_err(sqlx::Error::from)?;
+        }
         // Readers look up a chunk through a few b-tree pages and stream its
         // overflow pages once: 512 KiB of cache each keeps the lookups cached
         // and eight of them small.
@@ -112,12 +155,21 @@ impl Store {
             )
             .await?;
         let wal = Arc::new(checkpoint::WalPressure::default());
-        let checkpointer = checkpoint::Checkpointer::start(checkpoints, Arc::clone(&wal));
+        // A read-only database has no WAL of ours to copy back.
+        let checkpointer = if opts.read_only {
+            checkpoints.close().await;
+            None
+        } else {
+            Some(checkpoint::Checkpointer::start(
+                checkpoints,
+                Arc::clone(&wal),
+            ))
+        };
         Ok(Self {
             writer,
             reader,
             wal,
-            checkpointer: Arc::new(Mutex::new(Some(checkpointer))),
+            checkpointer: Arc::new(Mutex::new(checkpointer)),
             chunk_buffers: Arc::new(Semaphore::new(CHUNK_BUFFERS)),
             chunk_reads: Arc::new(Semaphore::new(CHUNK_READS)),
         })
@@ -141,6 +193,33 @@ impl Store {
         }
         self.reader.close().await;
         self.writer.close().await;
+    }
+}
+
+/// Refuses a database this server's migrations were not (all) applied to:
+/// read-only, it cannot be migrated, and the queries would fail later with
+/// less clear errors.
+async fn check_migrated(pool: &SqlitePool) -> Result<()> {
+    let applied: Vec<i64> =
+        sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success = 1")
+            .fetch_all(pool)
+            .await
+            .map_err(|e| {
+                Error::FailedPrecondition(format!(
+                    "read-only database has no migration table ({e}): open it read-write once"
+                ))
+            })?;
+    let missing: Vec<i64> = MIGRATOR
+        .iter()
+        .map(|m| m.version)
+        .filter(|v| !applied.contains(v))
+        .collect();
+    if missing.is_empty() {
+        Ok(())
+    } else {
+        Err(Error::FailedPrecondition(format!(
+            "read-only database lacks migrations {missing:?}: open it read-write once"
+        )))
     }
 }
 

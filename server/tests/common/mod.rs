@@ -41,23 +41,31 @@ pub const W: u32 = parl_dat::street_layout::W as u32;
 /// instead of hanging it (not a timing assertion: generous on purpose).
 pub const HANG_GUARD: Duration = Duration::from_secs(600);
 
-/// A running server.
+/// A running server: in this process, or the `parl-server` binary as a
+/// child process (which a test can SIGKILL).
 pub struct TestServer {
     pub url: String,
     stop: Option<oneshot::Sender<()>>,
     task: Option<JoinHandle<Result<(), parl_server::ServeError>>>,
+    process: Option<std::process::Child>,
 }
 
 impl TestServer {
     /// Serves the database at `db` (created if needed).
     pub async fn start(db: &Path) -> Self {
-        let config = Config {
+        Self::start_with(db, |_| {}).await
+    }
+
+    /// Serves the database at `db` with a config `tweak` adjusts.
+    pub async fn start_with(db: &Path, tweak: impl FnOnce(&mut Config)) -> Self {
+        let mut config = Config {
             db: db.to_path_buf(),
             enrollment_key: ENROLLMENT_KEY.into(),
             admin_token: ADMIN_TOKEN.into(),
             read_connections: 4,
             ..Config::default()
         };
+        tweak(&mut config);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
             .await
             .expect("bind");
@@ -70,7 +78,48 @@ impl TestServer {
             url: format!("http://{addr}"),
             stop: Some(stop),
             task: Some(task),
+            process: None,
         }
+    }
+
+    /// Starts the `parl-server` binary on `listen` (`127.0.0.1:0`, or the
+    /// address of a server it replaces) over the database at `db`, with
+    /// `extra` flags; reads the address it prints.
+    pub fn spawn_binary(db: &Path, listen: &str, extra: &[&str]) -> Self {
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_parl-server"))
+            .args(["serve", "--listen", listen, "--db"])
+            .arg(db)
+            .args(["--enrollment-key", ENROLLMENT_KEY, "--admin-token", ADMIN_TOKEN])
+            .args(extra)
+            .env("RUST_LOG", "warn")
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::inherit())
+            .spawn()
+            .expect("spawn parl-server");
+        let stdout = child.stdout.take().expect("stdout");
+        let mut line = String::new();
+        std::io::BufRead::read_line(&mut std::io::BufReader::new(stdout), &mut line)
+            .expect("read the listening line");
+        let addr = line.trim().rsplit(' ').next().expect("address").to_owned();
+        assert!(!addr.is_empty(), "parl-server printed no address");
+        Self {
+            url: format!("http://{addr}"),
+            stop: None,
+            task: None,
+            process: Some(child),
+        }
+    }
+
+    /// `host:port` it listens on.
+    pub fn listen_addr(&self) -> String {
+        self.url.trim_start_matches("http://").to_owned()
+    }
+
+    /// SIGKILLs the child process (no shutdown, no last writes) and reaps it.
+    pub fn kill(mut self) {
+        let mut child = self.process.take().expect("a server binary to kill");
+        child.kill().expect("SIGKILL");
+        child.wait().expect("reap");
     }
 
     pub async fn connect(&self, token: Option<&str>) -> Connection {
@@ -99,13 +148,32 @@ impl TestServer {
         (response.client_id, response.token)
     }
 
-    /// Stops gracefully (the coordinator too) and waits.
+    /// Stops gracefully (the coordinator too) and waits; a child process
+    /// gets SIGTERM.
     pub async fn stop(mut self) {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
         }
         if let Some(task) = self.task.take() {
             task.await.expect("join").expect("serve");
+        }
+        if let Some(mut child) = self.process.take() {
+            // SAFETY: kill(2) on our own child's pid, which is not reaped yet.
+            unsafe {
+                libc::kill(child.id() as i32, libc::SIGTERM);
+            }
+            let status = child.wait().expect("reap");
+            assert!(status.success(), "parl-server exited with {status}");
+        }
+    }
+}
+
+impl Drop for TestServer {
+    /// A test that panics still leaves no server process behind.
+    fn drop(&mut self) {
+        if let Some(mut child) = self.process.take() {
+            let _ = child.kill();
+            let _ = child.wait();
         }
     }
 }
@@ -325,8 +393,94 @@ pub fn map_bundle(frames: usize, seed: u64) -> Vec<u8> {
 
 /// The labelling rule every scripted robot follows, up to its own small
 /// offset: the label belongs to the scene (the map index), not the style.
+///
+/// Rounded to 1/64, so means of equal answers are exact whatever their
+/// number: a map's label does not depend on which robots answered it.
 pub fn rule_torque(map: u32) -> f32 {
-    0.5 + 0.3 * (map as f32 * 0.7).sin()
+    ((0.5 + 0.3 * (map as f32 * 0.7).sin()) * 64.0).round() / 64.0
+}
+
+/// Transient failures of a call whose server died or is restarting: the
+/// scripted robots make such a call again, as real ones do.
+fn transient(status: &tonic::Status) -> bool {
+    match status.code() {
+        Code::Unavailable | Code::Unknown | Code::Cancelled | Code::Aborted => true,
+        // The server's own internal errors say exactly this; anything else
+        // under INTERNAL is the transport (h2) reporting a dropped connection.
+        Code::Internal => status.message() != "internal error",
+        _ => false,
+    }
+}
+
+/// Makes `call` until it gets an answer that is not a transient failure
+/// (bounded by [`HANG_GUARD`]).
+async fn retry<T, F, Fut>(mut call: F) -> Result<T, tonic::Status>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, tonic::Status>>,
+{
+    let started = std::time::Instant::now();
+    loop {
+        match call().await {
+            Err(status) if transient(&status) && started.elapsed() < HANG_GUARD => {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+            answer => return answer,
+        }
+    }
+}
+
+/// Makes scripted robots wait, holding the item they just leased, when it is
+/// of `kind`, until the test releases them: the round stays in that stage
+/// with leases out for as long as the test needs (to kill the server).
+#[derive(Debug, Clone)]
+pub struct Hold {
+    pub kind: WorkKind,
+    released: tokio::sync::watch::Receiver<bool>,
+    holding: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+}
+
+/// The test's end of a [`Hold`].
+#[derive(Debug)]
+pub struct HoldHandle {
+    release: tokio::sync::watch::Sender<bool>,
+    holding: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl Hold {
+    pub fn new(kind: WorkKind) -> (Self, HoldHandle) {
+        let (release, released) = tokio::sync::watch::channel(false);
+        let holding = std::sync::Arc::default();
+        (
+            Self {
+                kind,
+                released,
+                holding: std::sync::Arc::clone(&holding),
+            },
+            HoldHandle { release, holding },
+        )
+    }
+
+    async fn wait(&self, item: &pb::WorkItem) {
+        if item.kind != self.kind as i32 || *self.released.borrow() {
+            return;
+        }
+        self.holding
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        let mut released = self.released.clone();
+        let _ = released.wait_for(|r| *r).await;
+    }
+}
+
+impl HoldHandle {
+    /// Robots holding an item now.
+    pub fn holding(&self) -> usize {
+        self.holding.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    pub fn release(&self) {
+        let _ = self.release.send(true);
+    }
 }
 
 /// How one scripted robot behaves.
@@ -345,6 +499,10 @@ pub struct Script {
     pub stop_at: Option<RoundStage>,
     /// Gives up its first TRAIN_GENERATOR item for good.
     pub fail_generator: bool,
+    /// Leases one item of this kind and is never heard of again.
+    pub vanish_with: Option<WorkKind>,
+    /// Holds items of a kind until the test releases it.
+    pub hold: Option<Hold>,
 }
 
 impl Script {
@@ -356,6 +514,8 @@ impl Script {
             abandon_a_label: false,
             stop_at: None,
             fail_generator: false,
+            vanish_with: None,
+            hold: None,
         }
     }
 }
@@ -391,24 +551,29 @@ async fn upload(conn: &Connection, kind: ArtifactKind, round_id: u64, bytes: &[u
                 msg: Some(pb::upload_request::Msg::Chunk(c.to_vec())),
             }),
     );
-    conn.robot()
-        .upload_artifact(futures::stream::iter(messages))
-        .await
-        .unwrap_or_else(|e| panic!("upload {}: {e}", kind.as_str_name()));
+    // Again from offset 0 after a failure: the server starts the staged
+    // upload over, or finds the content already committed.
+    retry(|| {
+        let mut robot = conn.robot();
+        let messages = futures::stream::iter(messages.clone());
+        async move { robot.upload_artifact(messages).await }
+    })
+    .await
+    .unwrap_or_else(|e| panic!("upload {}: {e}", kind.as_str_name()));
     sha
 }
 
 async fn download(conn: &Connection, sha256: &str) -> Vec<u8> {
-    let stream = conn
-        .robot()
-        .download_artifact(pb::DownloadRequest {
+    retry(|| {
+        let mut robot = conn.robot();
+        let request = pb::DownloadRequest {
             sha256: sha256.into(),
             offset: 0,
-        })
-        .await
-        .expect("download")
-        .into_inner();
-    collect(stream).await.expect("download stream")
+        };
+        async move { collect(robot.download_artifact(request).await?.into_inner()).await }
+    })
+    .await
+    .unwrap_or_else(|e| panic!("download {sha256}: {e}"))
 }
 
 fn safetensors(params: &ParameterSet) -> Vec<u8> {
@@ -423,14 +588,18 @@ async fn complete(
     outputs: Vec<String>,
     result: serde_json::Value,
 ) {
-    let done = conn
-        .robot()
-        .complete_work(pb::CompleteWorkRequest {
+    // An answer lost with a dying server is asked again; if the first
+    // attempt was stored, the item is done and the retry FAILED_PRECONDITION.
+    let done = retry(|| {
+        let mut robot = conn.robot();
+        let request = pb::CompleteWorkRequest {
             work_id: item.id,
-            outputs,
+            outputs: outputs.clone(),
             result_json: result.to_string(),
-        })
-        .await;
+        };
+        async move { robot.complete_work(request).await }
+    })
+    .await;
     match done {
         Ok(_) => {}
         Err(status) if status.code() == Code::FailedPrecondition => {}
@@ -446,9 +615,10 @@ pub async fn run_robot(url: String, token: String, round_id: u64, script: Script
     let mut log = Log::default();
     let mut sitting_out = false;
     loop {
-        let round = conn
-            .robot()
-            .get_round(pb::GetRoundRequest { round_id })
+        let round = retry(|| {
+            let mut robot = conn.robot();
+            async move { robot.get_round(pb::GetRoundRequest { round_id }).await }
+        })
             .await
             .expect("get round")
             .into_inner();
@@ -460,9 +630,10 @@ pub async fn run_robot(url: String, token: String, round_id: u64, script: Script
             tokio::time::sleep(Duration::from_millis(50)).await;
             continue;
         }
-        let polled = conn
-            .robot()
-            .poll_work(pb::PollWorkRequest { round_id })
+        let polled = retry(|| {
+            let mut robot = conn.robot();
+            async move { robot.poll_work(pb::PollWorkRequest { round_id }).await }
+        })
             .await
             .expect("poll")
             .into_inner();
@@ -470,16 +641,26 @@ pub async fn run_robot(url: String, token: String, round_id: u64, script: Script
             tokio::time::sleep(Duration::from_millis(50)).await;
             continue;
         };
+        if let Some(hold) = &script.hold {
+            hold.wait(&item).await;
+        }
+        if script.vanish_with.is_some_and(|k| item.kind == k as i32) {
+            log.abandoned = Some(item.id);
+            return log;
+        }
         match WorkKind::try_from(item.kind).expect("kind") {
             WorkKind::TrainGenerator if script.fail_generator => {
-                conn.robot()
-                    .fail_work(pb::FailWorkRequest {
+                retry(|| {
+                    let mut robot = conn.robot();
+                    let request = pb::FailWorkRequest {
                         work_id: item.id,
                         reason: "camera unplugged".into(),
                         permanent: true,
-                    })
-                    .await
-                    .expect("fail work");
+                    };
+                    async move { robot.fail_work(request).await }
+                })
+                .await
+                .expect("fail work");
             }
             WorkKind::TrainGenerator => train_generator(&conn, &item, &script, &mut log).await,
             WorkKind::UploadArtifacts => upload_artifacts(&conn, &item, &script).await,
@@ -576,19 +757,21 @@ async fn label(conn: &Connection, item: &pb::WorkItem, script: &Script, log: &mu
         (members.len() as u32, index.frames.len() as u32),
         (frames, frames)
     );
-    let labels = (0..frames)
+    let labels: Vec<pb::Label> = (0..frames)
         .map(|f| pb::Label {
             frame_index: f,
             torque: (rule_torque(first_map + f) + script.label_offset).clamp(0., 1.),
         })
         .collect();
-    let answered = conn
-        .robot()
-        .submit_labels(pb::SubmitLabelsRequest {
+    let answered = retry(|| {
+        let mut robot = conn.robot();
+        let request = pb::SubmitLabelsRequest {
             work_id: item.id,
-            labels,
-        })
-        .await;
+            labels: labels.clone(),
+        };
+        async move { robot.submit_labels(request).await }
+    })
+    .await;
     match answered {
         Ok(_) => log.labelled.push(item.id),
         Err(status) if status.code() == Code::FailedPrecondition => {}
