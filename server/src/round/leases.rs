@@ -31,6 +31,9 @@ pub async fn lease_work(
     robot: RobotId,
     round_id: i64,
 ) -> Result<Option<LeasedWork>> {
+    if !state.store.has_offerable_work(robot, round_id).await? {
+        return Ok(None);
+    }
     let row = state.store.lease_next_work(robot, round_id).await?;
     if let Some(row) = &row {
         tracing::info!(

@@ -156,6 +156,29 @@ impl Store {
         Ok(rows.iter().map(work_row).collect())
     }
 
+    /// Whether [`Self::lease_next_work`] could lease the robot anything now,
+    /// asked on a read connection: idle robots (every open `Subscribe`
+    /// wakes on each change and every half second) then cost a read each,
+    /// in parallel, not a turn of the one writer.
+    pub async fn has_offerable_work(&self, robot: RobotId, round_id: i64) -> Result<bool> {
+        let found: Option<i64> = sqlx::query_scalar(
+            r#"SELECT 1 FROM work_items w
+               JOIN rounds r ON r.id = w.round_id
+               JOIN round_participants p ON p.round_id = w.round_id AND p.robot_id = ?1
+               WHERE w.stage = r.stage
+                 AND (w.robot_id IS NULL OR w.robot_id = ?1)
+                 AND (?3 = 0 OR w.round_id = ?3)
+                 AND (w.state = 'pending' OR (w.state = 'leased' AND w.lease_expires_at < ?2))
+               LIMIT 1"#,
+        )
+        .bind(robot.0)
+        .bind(now_ms())
+        .bind(round_id)
+        .fetch_optional(&self.reader)
+        .await?;
+        Ok(found.is_some())
+    }
+
     /// Leases the oldest item the robot may take now: pending, or leased with
     /// an expired lease, of the stage its round is in, addressed to the robot
     /// or to any participant. Items whose expired lease was their last
