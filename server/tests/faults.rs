@@ -337,6 +337,7 @@ async fn a_robot_that_never_takes_its_item_fails_the_round_naming_it() {
         "{}",
         round.failure_reason
     );
+    println!("{}", round.failure_reason);
     server.stop().await;
 }
 
@@ -366,6 +367,7 @@ async fn a_robot_silent_with_a_lease_fails_the_round_naming_it() {
         .collect();
     assert_eq!(failed.len(), 1, "only the silent robot's item failed");
     assert_eq!(failed[0].id, item);
+    println!("{}", round.failure_reason);
     server.stop().await;
 }
 
@@ -417,6 +419,7 @@ async fn a_robot_gone_in_labelling_has_its_tasks_answered_by_others() {
         "{}",
         round.failure_reason
     );
+    println!("{}", round.failure_reason);
     server.stop().await;
 }
 
@@ -626,6 +629,7 @@ async fn a_read_only_database_serves_reads_and_refuses_writes_clearly() {
 struct Forwarded {
     up: std::sync::atomic::AtomicU64,
     down: std::sync::atomic::AtomicU64,
+    connections: std::sync::atomic::AtomicU64,
 }
 
 /// A TCP proxy in front of a server that cuts its first connection once it
@@ -653,6 +657,9 @@ impl CuttingProxy {
                 let Ok(server) = tokio::net::TcpStream::connect(&target).await else {
                     return;
                 };
+                counts
+                    .connections
+                    .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                 let limits = if first { (cut_up, cut_down) } else { (None, None) };
                 first = false;
                 tokio::spawn(pipe(robot, server, limits, std::sync::Arc::clone(&counts)));
@@ -671,6 +678,13 @@ impl CuttingProxy {
 
     fn down(&self) -> u64 {
         self.forwarded.down.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// Connections it accepted: more than one once the first was cut.
+    fn connections(&self) -> u64 {
+        self.forwarded
+            .connections
+            .load(std::sync::atomic::Ordering::SeqCst)
     }
 }
 
@@ -749,6 +763,7 @@ async fn a_robot_whose_link_drops_mid_upload_resumes_it() {
     let sha = done.artifact.expect("artifact").sha256;
     assert_eq!(sha, parl_server::store::sha256_hex(&bytes));
     assert_eq!(admin_download(&server, &sha).await, bytes);
+    assert!(proxy.connections() >= 2, "the first link was cut, the robot reconnected");
     // Started over, it would have sent CUT + TRANSFER bytes.
     assert!(
         proxy.up() < CUT + TRANSFER as u64,
@@ -781,6 +796,7 @@ async fn a_robot_whose_link_drops_mid_download_resumes_it() {
         .await
         .expect("the download resumes after the drop");
     assert!(std::fs::read(&out).expect("read") == bytes);
+    assert!(proxy.connections() >= 2, "the first link was cut, the robot reconnected");
     assert!(
         proxy.down() < CUT + TRANSFER as u64,
         "{} bytes received: the download resumed from its partial file, not from 0",
