@@ -266,6 +266,8 @@ mod tests {
         .expect("ok");
         assert_eq!(config.lease_seconds, 7);
         assert_eq!(config.generator_sub_rounds, 3);
+        assert_eq!(config.robot_timeout_s, 3600);
+        assert_eq!(config.to_proto().robot_timeout_s, 3600);
         assert!(
             RoundConfig::from_proto(&pb::RoundConfig {
                 filter_threshold: 2.0,
