@@ -119,7 +119,11 @@ fn args() -> Result<(usize, usize, usize)> {
             None => Ok(default),
         }
     };
-    Ok((get("--robots", 200)?, get("--tasks", 2)?, get("--idle", 1000)?))
+    Ok((
+        get("--robots", 200)?,
+        get("--tasks", 2)?,
+        get("--idle", 1000)?,
+    ))
 }
 
 /// A 1 MiB safetensors file (one U8 tensor), its bytes differing per `seed`.
@@ -174,7 +178,9 @@ fn image_set() -> Result<Vec<u8>> {
     };
     let mut writer = BundleWriter::new(Vec::new(), index)?;
     for f in 0..FRAMES {
-        let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8 * 8, y as u8 * 16, f as u8]));
+        let img = image::RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([x as u8 * 8, y as u8 * 16, f as u8])
+        });
         let mut png = std::io::Cursor::new(Vec::new());
         image::DynamicImage::ImageRgb8(img).write_to(&mut png, image::ImageFormat::Png)?;
         writer.push_frame(&[&png.into_inner()])?;
@@ -183,7 +189,12 @@ fn image_set() -> Result<Vec<u8>> {
 }
 
 /// Registers and joins `round_id`: the robot's connection and id.
-async fn enroll(url: &str, name: String, round_id: u64, stats: &Stats) -> Result<(Connection, u64)> {
+async fn enroll(
+    url: &str,
+    name: String,
+    round_id: u64,
+    stats: &Stats,
+) -> Result<(Connection, u64)> {
     let anonymous = Connection::connect(url, None).await?;
     let reg = stats
         .call(
@@ -255,7 +266,10 @@ async fn busy_robot(
             }
         };
         if let Some(at) = queued.lock().ok().and_then(|q| q.get(&item.id).copied()) {
-            stats.record("Subscribe (item delivered)", at.elapsed().as_secs_f64() * 1e3);
+            stats.record(
+                "Subscribe (item delivered)",
+                at.elapsed().as_secs_f64() * 1e3,
+            );
         }
         if item.kind != WorkKind::Label as i32 {
             continue;
@@ -343,7 +357,12 @@ struct Busy {
     peak_rss_mib: f64,
 }
 
-async fn busy_fleet(server: &Server, robots: usize, tasks: usize, stats: &Arc<Stats>) -> Result<Busy> {
+async fn busy_fleet(
+    server: &Server,
+    robots: usize,
+    tasks: usize,
+    stats: &Arc<Stats>,
+) -> Result<Busy> {
     let admin = Connection::connect(&server.url, Some(ADMIN)).await?;
     let round_id = start_round(&admin, robots).await?;
     server.reset_peak();
@@ -394,7 +413,10 @@ async fn busy_fleet(server: &Server, robots: usize, tasks: usize, stats: &Arc<St
     }
     drop(uploaded_tx);
     for _ in 0..robots {
-        uploaded.recv().await.context("a robot failed before uploading")?;
+        uploaded
+            .recv()
+            .await
+            .context("a robot failed before uploading")?;
     }
     let upload_s = upload_start.elapsed().as_secs_f64();
 
@@ -405,14 +427,16 @@ async fn busy_fleet(server: &Server, robots: usize, tasks: usize, stats: &Arc<St
             let item = stats
                 .call(
                     "CreateWorkItem (operator)",
-                    admin.operator().create_work_item(pb::CreateWorkItemRequest {
-                        round_id,
-                        kind: WorkKind::Label as i32,
-                        client_id: *id,
-                        inputs: vec![set_sha.clone()],
-                        params_json: format!(r#"{{"frames": {FRAMES}}}"#),
-                        sub_round: 0,
-                    }),
+                    admin
+                        .operator()
+                        .create_work_item(pb::CreateWorkItemRequest {
+                            round_id,
+                            kind: WorkKind::Label as i32,
+                            client_id: *id,
+                            inputs: vec![set_sha.clone()],
+                            params_json: format!(r#"{{"frames": {FRAMES}}}"#),
+                            sub_round: 0,
+                        }),
                 )
                 .await?
                 .into_inner();
@@ -548,18 +572,26 @@ async fn main() -> Result<()> {
         (robots * tasks) as f64 * f64::from(FRAMES) / busy.label_s
     );
     println!("| server CPU time, busy phase | {:.1} s |", busy.cpu_s);
-    println!("| server peak RSS, busy phase | {:.1} MiB |", busy.peak_rss_mib);
+    println!(
+        "| server peak RSS, busy phase | {:.1} MiB |",
+        busy.peak_rss_mib
+    );
     println!(
         "| idle: server RSS before → after {idle_robots} subscribed robots | {:.1} → {:.1} MiB |",
-        idle.rss_before_mib,
-        idle.rss_after_mib
+        idle.rss_before_mib, idle.rss_after_mib
     );
-    println!("| idle: server RSS per subscribed robot | {:.1} KiB |", idle.per_robot_kib);
+    println!(
+        "| idle: server RSS per subscribed robot | {:.1} KiB |",
+        idle.per_robot_kib
+    );
     println!(
         "| idle: server CPU over 10 s with every robot subscribed | {:.2} s |",
         idle.idle_cpu_s
     );
-    println!("| idle: enrolling and subscribing them | {:.1} s |", idle.enroll_s);
+    println!(
+        "| idle: enrolling and subscribing them | {:.1} s |",
+        idle.enroll_s
+    );
     let failed = stats.failed();
     println!("| failed calls | {failed} |");
     if failed > 0 {

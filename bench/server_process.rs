@@ -108,4 +108,3 @@ impl Drop for Server {
         let _ = self.child.wait();
     }
 }
-

@@ -106,10 +106,10 @@ pub async fn serve_on(
         },
     )
     .await
-        .map_err(|source| ServeError::Database {
-            path: config.db.clone(),
-            source,
-        })?;
+    .map_err(|source| ServeError::Database {
+        path: config.db.clone(),
+        source,
+    })?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let read_only = config.read_only;
     let state = state::ServerState::new(store.clone(), config, stop_rx);
@@ -143,8 +143,8 @@ pub async fn serve_on(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
 
-    let coordinator = (state.config.cloud_steps && !read_only)
-        .then(|| cloud::spawn_coordinator(state.clone()));
+    let coordinator =
+        (state.config.cloud_steps && !read_only).then(|| cloud::spawn_coordinator(state.clone()));
     let parl = ParlServer::new(api::parl::ParlService::new(state.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);

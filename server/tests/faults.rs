@@ -24,7 +24,10 @@ use tonic::Code;
 /// robot work the scripted robots hold while the server is killed (none for
 /// the cloud's stages: the kill lands in the middle of the cloud's step).
 const STAGES: [(RoundStage, Option<WorkKind>); 6] = [
-    (RoundStage::GeneratorTraining, Some(WorkKind::TrainGenerator)),
+    (
+        RoundStage::GeneratorTraining,
+        Some(WorkKind::TrainGenerator),
+    ),
     (RoundStage::Uploads, Some(WorkKind::UploadArtifacts)),
     (RoundStage::Augmenting, None),
     (RoundStage::Labelling, Some(WorkKind::Label)),
@@ -176,7 +179,10 @@ async fn record(server: &TestServer, db: &Path, round_id: u64) -> Record {
         .count();
     assert!(labels > 0, "labels stored");
     assert_eq!(labels, distinct, "no frame of a task labelled twice");
-    assert_eq!(tasks as usize, label_items, "every LABEL item answered once");
+    assert_eq!(
+        tasks as usize, label_items,
+        "every LABEL item answered once"
+    );
     Record {
         artifacts,
         label_set,
@@ -246,7 +252,10 @@ async fn round_killed_in(kill_in: Option<(RoundStage, Option<WorkKind>)>) -> Rec
             .await
             .expect("stage");
         pool.close().await;
-        assert_eq!(stored, stage as i32, "killed while the round was in {stage:?}");
+        assert_eq!(
+            stored, stage as i32,
+            "killed while the round was in {stage:?}"
+        );
         assert_eq!(integrity(&db).await, "ok", "the killed server's database");
         server = TestServer::spawn_binary(&db, &listen, &[]);
         assert_eq!(server.listen_addr(), listen, "restarted on the same port");
@@ -277,7 +286,10 @@ async fn round_killed_in(kill_in: Option<(RoundStage, Option<WorkKind>)>) -> Rec
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_killed_in_any_stage_finishes_the_round_with_the_same_artifacts() {
     let reference = round_killed_in(None).await;
-    assert!(!reference.reassigned, "the uninterrupted run keeps every task with its robot");
+    assert!(
+        !reference.reassigned,
+        "the uninterrupted run keeps every task with its robot"
+    );
     for (stage, hold) in STAGES {
         let run = round_killed_in(Some((stage, hold))).await;
         let (mut got, mut expected) = (run.artifacts.clone(), reference.artifacts.clone());
@@ -286,7 +298,11 @@ async fn a_server_killed_in_any_stage_finishes_the_round_with_the_same_artifacts
             // been answered by another robot: the LABEL_SET then records
             // other provenance (robot, votes per map), but the labels, and
             // so the assisted policy trained on them, are the same.
-            assert_eq!(run.labels(), reference.labels(), "killed in {stage:?}: labels");
+            assert_eq!(
+                run.labels(),
+                reference.labels(),
+                "killed in {stage:?}: labels"
+            );
             let label_set = ArtifactKind::LabelSet as i32;
             got.retain(|a| a.0 != label_set);
             expected.retain(|a| a.0 != label_set);
@@ -300,7 +316,11 @@ async fn a_server_killed_in_any_stage_finishes_the_round_with_the_same_artifacts
         println!(
             "killed in {stage:?}: {} artifacts identical to the uninterrupted run{}",
             got.len(),
-            if run.reassigned { " (LABEL_SET compared by its labels)" } else { "" }
+            if run.reassigned {
+                " (LABEL_SET compared by its labels)"
+            } else {
+                ""
+            }
         );
     }
 }
@@ -325,7 +345,12 @@ async fn a_robot_that_never_takes_its_item_fails_the_round_naming_it() {
     let (round_id, ids, tasks) = run_scripts(&server, deadline_config(), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     logs(tasks).await;
-    assert_eq!(round.stage, RoundStage::Failed as i32, "{}", round.failure_reason);
+    assert_eq!(
+        round.stage,
+        RoundStage::Failed as i32,
+        "{}",
+        round.failure_reason
+    );
     let gone = ids[2];
     assert!(
         round
@@ -350,7 +375,12 @@ async fn a_robot_silent_with_a_lease_fails_the_round_naming_it() {
     let (round_id, ids, tasks) = run_scripts(&server, deadline_config(), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     let logs = logs(tasks).await;
-    assert_eq!(round.stage, RoundStage::Failed as i32, "{}", round.failure_reason);
+    assert_eq!(
+        round.stage,
+        RoundStage::Failed as i32,
+        "{}",
+        round.failure_reason
+    );
     let item = logs[1].abandoned.expect("robot 1 leased its upload item");
     let gone = ids[1];
     assert!(
@@ -394,7 +424,10 @@ async fn a_robot_gone_in_labelling_has_its_tasks_answered_by_others() {
         .iter()
         .flat_map(|l| l.labelled.iter().copied())
         .collect();
-    assert!(answered_by.contains(&leased), "its leased task answered by another robot");
+    assert!(
+        answered_by.contains(&leased),
+        "its leased task answered by another robot"
+    );
     assert_eq!(
         answered_by.len(),
         labels.len(),
@@ -410,9 +443,16 @@ async fn a_robot_gone_in_labelling_has_its_tasks_answered_by_others() {
     .expect("LABEL_SET");
     assert_eq!(label_set["dropped"], 0, "two votes per map are enough");
     // It cannot fine-tune: the round fails there, naming it.
-    assert_eq!(round.stage, RoundStage::Failed as i32, "{}", round.failure_reason);
+    assert_eq!(
+        round.stage,
+        RoundStage::Failed as i32,
+        "{}",
+        round.failure_reason
+    );
     assert!(
-        round.failure_reason.starts_with("ROUND_STAGE_FINE_TUNING: work item")
+        round
+            .failure_reason
+            .starts_with("ROUND_STAGE_FINE_TUNING: work item")
             && round
                 .failure_reason
                 .contains(&format!("robot {gone} never came for it")),
@@ -496,9 +536,10 @@ fn safetensors_of(size: usize, seed: u64) -> Vec<u8> {
     let header = format!("{header:<128}");
     let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
     bytes.extend_from_slice(header.as_bytes());
-    bytes.extend((0..floats as u64).flat_map(|i| {
-        ((i.wrapping_mul(seed | 1) >> 3) as u32 as f32 * 1e-9).to_le_bytes()
-    }));
+    bytes.extend(
+        (0..floats as u64)
+            .flat_map(|i| ((i.wrapping_mul(seed | 1) >> 3) as u32 as f32 * 1e-9).to_le_bytes()),
+    );
     assert_eq!(bytes.len(), size);
     bytes
 }
@@ -509,7 +550,11 @@ async fn a_full_database_refuses_the_upload_clearly_and_keeps_nothing_of_it() {
     let update = big_update(7);
     // Room for the schema and a robot, not for the update.
     let cap = 3 << 20;
-    assert!(update.len() > cap as usize, "the update ({} bytes) overflows the cap", update.len());
+    assert!(
+        update.len() > cap as usize,
+        "the update ({} bytes) overflows the cap",
+        update.len()
+    );
     let server = TestServer::start_with(&db, |c| c.max_db_bytes = cap).await;
     let (_, token) = server.register("filler").await;
     let before = row_counts(&db).await;
@@ -518,7 +563,10 @@ async fn a_full_database_refuses_the_upload_clearly_and_keeps_nothing_of_it() {
         .await
         .expect_err("the database is full");
     assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
-    assert!(status.message().contains("server storage is full"), "{status:?}");
+    assert!(
+        status.message().contains("server storage is full"),
+        "{status:?}"
+    );
     // The server still answers, and reads work.
     server
         .connect(Some(&token))
@@ -529,7 +577,11 @@ async fn a_full_database_refuses_the_upload_clearly_and_keeps_nothing_of_it() {
         .expect("reads after the fault");
     server.stop().await;
     assert_eq!(integrity(&db).await, "ok");
-    assert_eq!(row_counts(&db).await, before, "nothing of the refused upload is kept");
+    assert_eq!(
+        row_counts(&db).await,
+        before,
+        "nothing of the refused upload is kept"
+    );
 
     // Room again: the same upload goes through on the same database.
     let server = TestServer::start(&db).await;
@@ -660,7 +712,11 @@ impl CuttingProxy {
                 counts
                     .connections
                     .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                let limits = if first { (cut_up, cut_down) } else { (None, None) };
+                let limits = if first {
+                    (cut_up, cut_down)
+                } else {
+                    (None, None)
+                };
                 first = false;
                 tokio::spawn(pipe(robot, server, limits, std::sync::Arc::clone(&counts)));
             }
@@ -677,7 +733,9 @@ impl CuttingProxy {
     }
 
     fn down(&self) -> u64 {
-        self.forwarded.down.load(std::sync::atomic::Ordering::SeqCst)
+        self.forwarded
+            .down
+            .load(std::sync::atomic::Ordering::SeqCst)
     }
 
     /// Connections it accepted: more than one once the first was cut.
@@ -720,7 +778,9 @@ async fn copy_until(
     let mut buf = vec![0u8; 64 << 10];
     let mut sent = 0u64;
     loop {
-        let Ok(n) = from.read(&mut buf).await else { return };
+        let Ok(n) = from.read(&mut buf).await else {
+            return;
+        };
         if n == 0 {
             return;
         }
@@ -763,7 +823,10 @@ async fn a_robot_whose_link_drops_mid_upload_resumes_it() {
     let sha = done.artifact.expect("artifact").sha256;
     assert_eq!(sha, parl_server::store::sha256_hex(&bytes));
     assert_eq!(admin_download(&server, &sha).await, bytes);
-    assert!(proxy.connections() >= 2, "the first link was cut, the robot reconnected");
+    assert!(
+        proxy.connections() >= 2,
+        "the first link was cut, the robot reconnected"
+    );
     // Started over, it would have sent CUT + TRANSFER bytes.
     assert!(
         proxy.up() < CUT + TRANSFER as u64,
@@ -796,7 +859,10 @@ async fn a_robot_whose_link_drops_mid_download_resumes_it() {
         .await
         .expect("the download resumes after the drop");
     assert!(std::fs::read(&out).expect("read") == bytes);
-    assert!(proxy.connections() >= 2, "the first link was cut, the robot reconnected");
+    assert!(
+        proxy.connections() >= 2,
+        "the first link was cut, the robot reconnected"
+    );
     assert!(
         proxy.down() < CUT + TRANSFER as u64,
         "{} bytes received: the download resumed from its partial file, not from 0",

@@ -30,7 +30,6 @@ pub use robots::{Revocation, RobotRow};
 pub use rounds::{RoundRow, TransitionRow};
 pub use work::{NewWorkItem, WorkRow};
 
-
 use sqlx::ConnectOptions;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,

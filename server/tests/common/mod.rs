@@ -89,7 +89,12 @@ impl TestServer {
         let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_parl-server"))
             .args(["serve", "--listen", listen, "--db"])
             .arg(db)
-            .args(["--enrollment-key", ENROLLMENT_KEY, "--admin-token", ADMIN_TOKEN])
+            .args([
+                "--enrollment-key",
+                ENROLLMENT_KEY,
+                "--admin-token",
+                ADMIN_TOKEN,
+            ])
             .args(extra)
             .env("RUST_LOG", "warn")
             .stdout(std::process::Stdio::piped())
@@ -619,9 +624,9 @@ pub async fn run_robot(url: String, token: String, round_id: u64, script: Script
             let mut robot = conn.robot();
             async move { robot.get_round(pb::GetRoundRequest { round_id }).await }
         })
-            .await
-            .expect("get round")
-            .into_inner();
+        .await
+        .expect("get round")
+        .into_inner();
         let over = [RoundStage::Closed as i32, RoundStage::Failed as i32];
         if over.contains(&round.stage) || script.stop_at.is_some_and(|s| round.stage >= s as i32) {
             return log;
@@ -634,9 +639,9 @@ pub async fn run_robot(url: String, token: String, round_id: u64, script: Script
             let mut robot = conn.robot();
             async move { robot.poll_work(pb::PollWorkRequest { round_id }).await }
         })
-            .await
-            .expect("poll")
-            .into_inner();
+        .await
+        .expect("poll")
+        .into_inner();
         let Some(item) = polled.item else {
             tokio::time::sleep(Duration::from_millis(50)).await;
             continue;
