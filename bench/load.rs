@@ -115,7 +115,7 @@ fn args() -> Result<(usize, usize, usize)> {
                 .get(i + 1)
                 .with_context(|| format!("{flag} needs a number"))?
                 .parse()
-                .with_context(|| format!("{flag}")),
+                .with_context(|| format!("{flag}: not a number")),
             None => Ok(default),
         }
     };
