@@ -111,6 +111,8 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
         "Cross-environment matrix",
         "| robot-suburb | turn |",
         "centralised IL",
+        "Label quality against the source frames' recorded torques",
+        "labeller adaptation epochs",
     ] {
         assert!(report.contains(needle), "report.md lacks {needle:?}");
     }

@@ -56,6 +56,10 @@ pub struct RunArgs {
     /// Segmenter epochs (only when some frames lack semantic maps).
     #[arg(long, default_value_t = 8)]
     pub segmenter_epochs: usize,
+    /// Epochs adapting a copy of the local policy to this robot's painted
+    /// style before it labels (0: label with the local policy as it is).
+    #[arg(long, default_value_t = 2)]
+    pub labeller_epochs: usize,
     /// Draw progress bars on stderr.
     #[arg(long)]
     pub progress: bool,
@@ -113,6 +117,7 @@ pub async fn run(state: &Path, args: RunArgs) -> Result<()> {
         },
         generator_batch_size: args.generator_batch_size,
         segmenter_epochs: args.segmenter_epochs,
+        labeller_epochs: args.labeller_epochs,
         closed_loop_episodes: args.closed_loop_episodes,
         closed_loop_seed: args.seed,
         ..PipelineConfig::new(args.round, work_dir)

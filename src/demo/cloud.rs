@@ -48,6 +48,58 @@ pub struct FarmSummary {
     pub answers_per_robot: BTreeMap<i64, usize>,
 }
 
+/// How close the farm's answers are to the truth the demo knows: the
+/// recorded torque of each augmented map's source frame (the inserted
+/// instances are small and seldom change the expert's steering, so this is
+/// the nearest truth there is for an augmented scene).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LabelQuality {
+    /// Kept maps compared.
+    pub maps: usize,
+    /// Mean |aggregated label − source torque| over kept maps.
+    pub label_mae: f32,
+    /// Share of kept maps whose label is off by more than 0.1.
+    pub label_error_rate: f32,
+    /// Mean |vote − source torque| per labelling robot, over every map it voted on.
+    pub vote_mae: BTreeMap<i64, f32>,
+    /// The same for answering 0.5 (straight) everywhere: the floor to beat.
+    pub constant_mae: f32,
+}
+
+/// [`LabelQuality`] of `labels` against the `sources`' torques.
+pub fn label_quality(labels: &LabelSet, torque_of: &dyn Fn(&str) -> Option<f32>) -> LabelQuality {
+    let (mut n, mut sum, mut wrong, mut constant) = (0usize, 0f32, 0usize, 0f32);
+    let mut votes: BTreeMap<i64, (f32, usize)> = BTreeMap::new();
+    for map in &labels.maps {
+        let Some(truth) = torque_of(&map.frame) else {
+            continue;
+        };
+        for v in &map.votes {
+            let e = votes.entry(v.robot).or_default();
+            e.0 += (v.torque - truth).abs();
+            e.1 += 1;
+        }
+        if let Some(label) = map.label {
+            let err = (label - truth).abs();
+            n += 1;
+            sum += err;
+            wrong += usize::from(err > 0.1);
+            constant += (0.5 - truth).abs();
+        }
+    }
+    let per = |x: f32, k: usize| if k == 0 { 0.0 } else { x / k as f32 };
+    LabelQuality {
+        maps: n,
+        label_mae: per(sum, n),
+        label_error_rate: per(wrong as f32, n),
+        vote_mae: votes
+            .into_iter()
+            .map(|(r, (s, k))| (r, per(s, k)))
+            .collect(),
+        constant_mae: per(constant, n),
+    }
+}
+
 /// The cloud's side of the round.
 #[derive(Debug, Clone)]
 pub struct CloudOutcome {
@@ -63,6 +115,8 @@ pub struct CloudOutcome {
     pub labels: LabelSet,
     /// The farm in numbers.
     pub farm: FarmSummary,
+    /// The farm's labels against the source frames' torques.
+    pub label_quality: LabelQuality,
     /// Rows of the augmentation grid (one per source robot).
     pub grid: Vec<GridRow>,
 }
@@ -255,8 +309,10 @@ pub async fn read(
             painted,
         });
     }
+    let label_quality = label_quality(&labels, &|name| sources.get(name).and_then(|s| s.torque));
     Ok(CloudOutcome {
         farm: farm_summary(&labels),
+        label_quality,
         maps,
         inserted_instances: inserted,
         maps_with_insertions: with_insertions,
@@ -269,6 +325,54 @@ pub async fn read(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn label_quality_compares_labels_and_votes_with_the_source_torque() {
+        use parl_server::cloud::aggregate::{MapLabel, RobotVote};
+        let vote = |robot, torque| RobotVote {
+            robot,
+            torque,
+            inlier: true,
+            answers: Vec::new(),
+        };
+        let map = |frame: &str, label, votes| MapLabel {
+            map: 0,
+            frame: frame.into(),
+            label,
+            median: label,
+            kept: label.is_some(),
+            reason: None,
+            votes,
+        };
+        let labels = LabelSet {
+            version: 1,
+            round: 1,
+            map_set: "m".into(),
+            bound: 0.1,
+            min_labellers: 2,
+            kept: 2,
+            dropped: 1,
+            maps: vec![
+                map("r1/a", Some(0.5), vec![vote(1, 0.5), vote(2, 0.7)]),
+                map("r1/b", Some(0.2), vec![vote(1, 0.2), vote(2, 0.4)]),
+                map("r1/c", None, vec![vote(1, 0.9)]),
+                map("r9/unknown", Some(0.5), vec![vote(1, 0.0)]),
+            ],
+        };
+        let truth = |name: &str| match name {
+            "r1/a" => Some(0.4),
+            "r1/b" => Some(0.4),
+            "r1/c" => Some(0.5),
+            _ => None,
+        };
+        let q = label_quality(&labels, &truth);
+        assert_eq!(q.maps, 2);
+        assert!((q.label_mae - 0.15).abs() < 1e-6, "{q:?}");
+        assert!((q.label_error_rate - 0.5).abs() < 1e-6);
+        assert!((q.vote_mae[&1] - (0.1 + 0.2 + 0.4) / 3.0).abs() < 1e-6);
+        assert!((q.vote_mae[&2] - 0.3 / 2.0).abs() < 1e-5);
+        assert!((q.constant_mae - 0.1).abs() < 1e-6);
+    }
 
     #[test]
     fn drop_reasons_group_without_their_numbers() {

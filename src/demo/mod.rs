@@ -47,6 +47,10 @@ pub struct DemoArgs {
     /// Master seed (worlds, initialisation, shuffling, scenarios).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Override the preset's labeller epochs (0: robots label with their
+    /// local policy unadapted), for ablations.
+    #[arg(long)]
+    pub labeller_epochs: Option<usize>,
 }
 
 /// Everything a demo run produced, for the report.
@@ -77,13 +81,17 @@ pub struct DemoRun {
 }
 
 fn settings_for(args: &DemoArgs) -> DemoSettings {
-    if args.tiny {
+    let mut settings = if args.tiny {
         DemoSettings::tiny(args.seed)
     } else if args.quick {
         DemoSettings::quick(args.seed)
     } else {
         DemoSettings::full(args.seed)
+    };
+    if let Some(epochs) = args.labeller_epochs {
+        settings.labeller_epochs = epochs;
     }
+    settings
 }
 
 fn pipeline_config(
@@ -102,6 +110,7 @@ fn pipeline_config(
         },
         closed_loop_episodes: s.closed_loop_episodes,
         closed_loop_seed: s.seed,
+        labeller_epochs: s.labeller_epochs,
         ..PipelineConfig::new(round_id, work_dir)
     }
 }

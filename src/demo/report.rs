@@ -21,7 +21,7 @@ const STAGES: [&str; 9] = [
     "Federated generator training: each robot trains E ∘ H_i against its multi-scale discriminators and uploads its E; the cloud averages E (FedAvg by sample count) every sub-round",
     "Robots upload style head, discriminator, semantic + instance map bundle, dataset stats, local policy and metrics — never frames",
     "Cloud: Where/What trained on the pooled maps inserts new instances; every augmented map is painted in every robot's style and scored by that robot's discriminator",
-    "Labelling farm: each robot labels the maps painted in its own style with its local policy; labels are aggregated robustly per map (median, inliers within the bound, strict majority)",
+    "Labelling farm: each robot labels the maps painted in its own style with its local policy, first adapted to that painted style on its own maps and torques; labels are aggregated robustly per map (median, inliers within the bound, strict majority)",
     "Cloud trains the assisted policy on the labelled painted images that passed the filter and publishes it",
     "Robots fine-tune the assisted policy on their own frames and evaluate it (offline per task type, closed loop)",
     "Round CLOSED; every intermediate set is a stored artifact of the round",
@@ -197,9 +197,22 @@ fn cloud_section(run: &DemoRun) -> String {
         }
         md.push('\n');
     }
-    md.push_str("| labeller | answers |\n|---|---:|\n");
+    let q = &c.label_quality;
+    let _ = writeln!(
+        md,
+        "Label quality against the source frames' recorded torques (the demo knows them; the cloud does not): {} kept maps, label MAE {:.4} ({} off by more than 0.1; answering 0.5 everywhere: {:.4}).\n",
+        q.maps,
+        q.label_mae,
+        pct(q.label_error_rate) + " %",
+        q.constant_mae
+    );
+    md.push_str("| labeller | answers | vote MAE vs source torque |\n|---|---:|---:|\n");
     for (robot, n) in &f.answers_per_robot {
-        let _ = writeln!(md, "| {} | {n} |", robot_name(run, *robot));
+        let mae = q
+            .vote_mae
+            .get(robot)
+            .map_or_else(|| "–".to_owned(), |m| format!("{m:.4}"));
+        let _ = writeln!(md, "| {} | {n} | {mae} |", robot_name(run, *robot));
     }
     md
 }
@@ -293,6 +306,10 @@ fn markdown(run: &DemoRun) -> String {
         (
             "closed-loop episodes per task type",
             s.closed_loop_episodes.to_string(),
+        ),
+        (
+            "labeller adaptation epochs (painted own maps)",
+            s.labeller_epochs.to_string(),
         ),
         ("error threshold", "\\|torque error\\| > 0.1".into()),
     ];

@@ -28,6 +28,9 @@ pub struct DemoSettings {
     pub learning_rate: f64,
     /// Closed-loop episodes per task type.
     pub closed_loop_episodes: usize,
+    /// Epochs adapting each robot's labelling policy to its painted style
+    /// (0: robots label with their local policy as it is).
+    pub labeller_epochs: usize,
     /// Master seed.
     pub seed: u64,
     /// How the round runs (the fields the demo sets; zero = server default).
@@ -70,6 +73,7 @@ impl DemoSettings {
             batch_size: 8,
             learning_rate: 1e-3,
             closed_loop_episodes: 1,
+            labeller_epochs: 1,
             seed,
             // Untrained policies disagree widely: a loose bound keeps labels,
             // and the barely trained discriminators score everything low.
@@ -99,6 +103,7 @@ impl DemoSettings {
             batch_size: 16,
             learning_rate: 1e-3,
             closed_loop_episodes: 2,
+            labeller_epochs: 2,
             seed,
             round: RoundKnobs {
                 model_preset: "tiny",
@@ -128,6 +133,7 @@ impl DemoSettings {
             batch_size: 16,
             learning_rate: 1e-3,
             closed_loop_episodes: 5,
+            labeller_epochs: 2,
             seed,
             round: RoundKnobs {
                 model_preset: "tiny",

@@ -20,6 +20,7 @@ pub mod data;
 pub mod evaluation;
 pub mod fine_tune;
 pub mod generator;
+pub mod labeller;
 pub mod labelling;
 pub mod local;
 pub mod map_bundle;
@@ -177,12 +178,17 @@ pub struct PipelineConfig {
     /// What the robot answers to labelling tasks: its local policy, or (to
     /// test the farm's robustness) uniform random torques.
     pub labeller: Labeller,
+    /// Epochs adapting a copy of the local policy to the robot's painted
+    /// style before it labels ([`labeller`]); 0 labels with the local
+    /// policy as it is.
+    pub labeller_epochs: usize,
 }
 
 /// Where a robot's labels come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Labeller {
-    /// The local IL policy, as PARL prescribes.
+    /// The local IL policy, as PARL prescribes (adapted to the robot's
+    /// painted style when `labeller_epochs` > 0, see [`labeller`]).
     #[default]
     LocalPolicy,
     /// Uniform random torques in [0, 1] from this seed: a faulty or hostile
@@ -207,6 +213,7 @@ impl PipelineConfig {
             work_dir,
             leave_at: None,
             labeller: Labeller::LocalPolicy,
+            labeller_epochs: 2,
         }
     }
 

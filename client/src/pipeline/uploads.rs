@@ -10,10 +10,16 @@ use parl_proto::v1::{self as pb, ArtifactKind};
 use parl_sim::dataset::Sample;
 use serde_json::json;
 
+use super::data::RobotData;
+use super::evaluation;
 use super::generator::{load_sub_round, parameter_files};
+use super::labeller::{LABELLER_FILE, paint_own, train_labeller};
 use super::map_bundle;
+use super::training::{TrainedPolicy, TrainingConfig};
 use super::work::{Finish, Worker};
-use super::{PipelineError, blocking};
+use super::{PipelineError, blocking, io};
+use parl_dat::checkpoint::parameters_of;
+use parl_dat::train::gan::GanTrainer;
 
 /// Training frames per task type.
 pub fn task_counts(samples: &[Sample]) -> BTreeMap<String, usize> {
@@ -24,6 +30,63 @@ pub fn task_counts(samples: &[Sample]) -> BTreeMap<String, usize> {
         }
     }
     counts
+}
+
+/// The labeller's measurements in the round directory (local file, not
+/// uploaded).
+pub const LABELLER_REPORT: &str = "labeller.json";
+
+/// Paints the robot's own maps with E_final ∘ H_i, trains the labelling
+/// policy on real + painted frames and writes it to [`LABELLER_FILE`];
+/// returns how the local and the labelling policy do on the painted
+/// held-out maps (what labelling looks like), as JSON.
+fn adapt_labeller(
+    trainer: &GanTrainer,
+    model: &parl_dat::Config,
+    data: &RobotData,
+    local: &TrainedPolicy,
+    training: &TrainingConfig,
+    round_dir: &std::path::Path,
+    name: &str,
+) -> Result<serde_json::Value, PipelineError> {
+    let (h, w) = (model.height, model.width);
+    let painted = paint_own(trainer.generator(), &data.train, model.num_classes, h, w)?;
+    let labeller = train_labeller(
+        &parameters_of(local.trainer.vars())?,
+        &model.policy,
+        &data.train,
+        &painted,
+        training,
+        &round_dir.join("labeller_checkpoint"),
+    )?;
+    let path = round_dir.join(LABELLER_FILE);
+    std::fs::write(&path, labeller.safetensors()?).map_err(io(&path))?;
+    let at_size: Vec<Sample> = data
+        .heldout
+        .iter()
+        .filter(|s| s.size() == (h as u32, w as u32))
+        .cloned()
+        .collect();
+    let painted_heldout = paint_own(trainer.generator(), &at_size, model.num_classes, h, w)?;
+    let score = |policy: &TrainedPolicy| {
+        evaluation::offline(policy.net(), &model.policy, &painted_heldout, 0.1)
+            .map(|r| r.overall.mae)
+    };
+    let (local_mae, labeller_mae) = (score(local)?, score(&labeller)?);
+    tracing::info!(
+        robot = name,
+        painted = painted.len(),
+        local_mae_on_painted_heldout = local_mae,
+        labeller_mae_on_painted_heldout = labeller_mae,
+        "labelling policy adapted to the robot's painted style"
+    );
+    Ok(json!({
+        "painted_training_frames": painted.len(),
+        "epochs": training.epochs,
+        "painted_heldout_frames": painted_heldout.len(),
+        "local_mae_on_painted_heldout": local_mae,
+        "labeller_mae_on_painted_heldout": labeller_mae,
+    }))
 }
 
 impl Worker<'_> {
@@ -56,11 +119,41 @@ impl Worker<'_> {
             self.dir.join("generator"),
             self.cfg.training.seed,
         );
-        let [_, head, discriminator] = blocking(move || {
+        let (data, policy, round_dir, name) = (
+            std::sync::Arc::clone(&self.local.data),
+            std::sync::Arc::clone(&self.local.policy),
+            self.dir.clone(),
+            self.name.clone(),
+        );
+        let labeller_training = TrainingConfig {
+            epochs: self.cfg.labeller_epochs,
+            ..self.cfg.training.clone()
+        };
+        let started = std::time::Instant::now();
+        let ([_, head, discriminator], labeller) = blocking(move || {
             let trainer = load_sub_round(&model, &dir, last, encoder.as_ref(), seed)?;
-            Ok(parameter_files(&trainer)?)
+            let files = parameter_files(&trainer)?;
+            let labeller = if labeller_training.epochs > 0 {
+                Some(adapt_labeller(
+                    &trainer,
+                    &model,
+                    &data,
+                    &policy,
+                    &labeller_training,
+                    &round_dir,
+                    &name,
+                )?)
+            } else {
+                None
+            };
+            Ok((files, labeller))
         })
         .await?;
+        if let Some(report) = labeller {
+            self.progress
+                .add_seconds("labeller", started.elapsed().as_secs_f64());
+            self.write(LABELLER_REPORT, &serde_json::to_vec_pretty(&report)?)?;
+        }
         let data = std::sync::Arc::clone(&self.local.data);
         let (bundle, bundle_frames) =
             blocking(move || Ok(map_bundle::build(data.train_with_maps())?)).await?;

@@ -14,8 +14,11 @@ use serde_json::json;
 use tonic::Code;
 
 use super::generator::{GeneratorTraining, PairSource, parameter_files, train_sub_round};
+use super::labeller::LABELLER_FILE;
 use super::labelling::{label_frames, random_labels, read_image_set};
+use super::local::read_policy;
 use super::progress::{HeldItem, LabelsDone, Progress, SubRoundDone};
+use super::training::TrainedPolicy;
 use super::{
     Labeller, ParlScores, PipelineConfig, PipelineError, Prepared, RobotOutcome, Uploaded,
     blocking, io,
@@ -234,8 +237,25 @@ impl Worker<'_> {
         }
     }
 
+    /// The policy that answers LABEL items: the labelling policy adapted to
+    /// the robot's painted style when UPLOAD_ARTIFACTS made one (its file
+    /// survives a restart), else the local IL policy.
+    fn labelling_policy(&self) -> Result<Arc<TrainedPolicy>, PipelineError> {
+        let path = self.dir.join(LABELLER_FILE);
+        if self.cfg.labeller_epochs == 0 || !path.exists() {
+            return Ok(Arc::clone(&self.local.policy));
+        }
+        let config = &self.local.policy.config;
+        let params = read_policy(&path, config)?;
+        Ok(Arc::new(TrainedPolicy::from_parameters(
+            config,
+            &params,
+            Vec::new(),
+        )?))
+    }
+
     /// Downloads an input artifact into the round's `downloads/`.
-    async fn download(&self, sha256: &str, ext: &str) -> Result<PathBuf, PipelineError> {
+    pub(super) async fn download(&self, sha256: &str, ext: &str) -> Result<PathBuf, PipelineError> {
         let dir = self.dir.join("downloads");
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let path = dir.join(format!("{sha256}.{ext}"));
@@ -371,7 +391,7 @@ impl Worker<'_> {
         let set = Self::first_input(item, "the GENERATED_IMAGE_SET to label")?;
         let path = self.download(&set, "parlbndl").await?;
         let expected = Self::u64_param(item, "frames", 0)? as usize;
-        let policy = Arc::clone(&self.local.policy);
+        let policy = self.labelling_policy()?;
         let (name, progress, work_id) = (self.name.clone(), self.cfg.training.progress, item.id);
         let labeller = self.cfg.labeller;
         let labels = blocking(move || {
