@@ -112,6 +112,7 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
         "| robot-suburb | turn |",
         "centralised IL",
         "Label quality against the source frames' recorded torques",
+        "Fine-tuning rehearsed the labelled maps painted in the robot's own style",
         "labeller adaptation epochs",
     ] {
         assert!(report.contains(needle), "report.md lacks {needle:?}");

@@ -453,7 +453,7 @@ async fn a_robot_does_every_item_of_a_round() -> anyhow::Result<()> {
             kind: WorkKind::Label as i32,
             client_id,
             sub_round: 0,
-            inputs: vec![set_sha],
+            inputs: vec![set_sha.clone()],
             params_json: r#"{"frames": 5, "style_robot": 1, "first_map": 0}"#.into(),
         })
         .await?
@@ -496,11 +496,45 @@ async fn a_robot_does_every_item_of_a_round() -> anyhow::Result<()> {
         settled(&admin, &robot, round_id, tune.id).await?.state,
         WorkState::Done as i32
     );
+    // The cloud's FINE_TUNE with a rehearsal set: frames with a label are
+    // mixed in, a null one is not; a set whose labels do not line up with
+    // its frames fails the item instead of guessing.
+    let assisted_sha = tune.inputs[0].clone();
+    let rehearse = |labels: &str| pb::CreateWorkItemRequest {
+        round_id,
+        kind: WorkKind::FineTune as i32,
+        client_id,
+        sub_round: 0,
+        inputs: vec![assisted_sha.clone(), set_sha.clone()],
+        params_json: format!(
+            r#"{{"epochs": 2, "rehearsal": {{"sets": [{{"sha256": "{set_sha}", "labels": {labels}}}]}}}}"#
+        ),
+    };
+    let short = admin
+        .operator()
+        .create_work_item(rehearse("[0.5, 0.5]"))
+        .await?
+        .into_inner();
+    assert_eq!(
+        settled(&admin, &robot, round_id, short.id).await?.state,
+        WorkState::Failed as i32
+    );
+    let rehearsed = admin
+        .operator()
+        .create_work_item(rehearse("[0.5, null, 0.4, 0.6, 0.55]"))
+        .await?
+        .into_inner();
+    assert_eq!(
+        settled(&admin, &robot, round_id, rehearsed.id).await?.state,
+        WorkState::Done as i32
+    );
     let mut policies = Vec::new();
+    let mut rehearsal_frames = Vec::new();
     for m in artifacts(&admin, round_id, ArtifactKind::Metrics).await? {
         let v: serde_json::Value = serde_json::from_slice(&download(&admin, &m.sha256).await?)?;
         policies.push(v["policy"].as_str().unwrap_or_default().to_owned());
         if v["policy"] == "parl" {
+            rehearsal_frames.push(v["rehearsal_frames"].as_u64());
             assert!(v["offline"]["overall"]["mae"].is_number(), "{v}");
             assert!(
                 v["assisted_before_fine_tune"]["offline"]["overall"]["mae"].is_number(),
@@ -510,12 +544,14 @@ async fn a_robot_does_every_item_of_a_round() -> anyhow::Result<()> {
         }
     }
     policies.sort();
-    assert_eq!(policies, vec!["local_il", "parl"]);
+    assert_eq!(policies, vec!["local_il", "parl", "parl"]);
+    rehearsal_frames.sort();
+    assert_eq!(rehearsal_frames, vec![Some(0), Some(4)]);
     assert_eq!(
         artifacts(&admin, round_id, ArtifactKind::LocalPolicy)
             .await?
             .len(),
-        2
+        3
     );
 
     advance(&admin, round_id, RoundStage::Closed).await?;
@@ -530,8 +566,8 @@ async fn a_robot_does_every_item_of_a_round() -> anyhow::Result<()> {
     assert_eq!(parl.fine_tune_losses.len(), 2);
     assert!(outcome.closed_loop.is_some() && parl.closed_loop.is_some());
     assert!(outcome.resumed.is_empty());
-    // ENCODER_UPDATE, 6 uploads, LOCAL_POLICY + METRICS of PARL.
-    assert_eq!(outcome.uploads.len(), 9);
+    // ENCODER_UPDATE, 6 uploads, LOCAL_POLICY + METRICS of PARL twice.
+    assert_eq!(outcome.uploads.len(), 11);
     for stage in [
         "local_il",
         "train_generator",

@@ -232,12 +232,47 @@ async fn a_round_runs_from_open_to_closed() {
         .filter(|w| w.kind == WorkKind::FineTune as i32)
         .collect();
     assert_eq!(fine_tunes.len(), 3);
-    assert!(
-        fine_tunes
+    // Each robot rehearses the labelled maps painted in its own style: its
+    // style's image sets are inputs, with the maps' labels where the
+    // painting passed its filter (robot 2's style passed none).
+    for tune in &fine_tunes {
+        let style = styles
             .iter()
-            .all(|w| w.inputs == vec![policy[0].sha256.clone()])
-    );
-    assert_eq!(fine_tunes[0].params_json, r#"{"epochs":2}"#);
+            .find(|s| s["style_robot"].as_u64() == Some(tune.client_id))
+            .expect("a style per robot");
+        let sets: Vec<&str> = style["image_sets"]
+            .as_array()
+            .expect("sets")
+            .iter()
+            .map(|s| s["sha256"].as_str().expect("sha"))
+            .collect();
+        assert_eq!(tune.inputs[0], policy[0].sha256);
+        assert_eq!(tune.inputs[1..], sets[..]);
+        let params: serde_json::Value = serde_json::from_str(&tune.params_json).expect("params");
+        assert_eq!(params["epochs"], 2);
+        let rehearsed: Vec<serde_json::Value> = params["rehearsal"]["sets"]
+            .as_array()
+            .expect("rehearsal sets")
+            .iter()
+            .flat_map(|s| s["labels"].as_array().expect("labels").clone())
+            .collect();
+        assert_eq!(rehearsed.len(), 15, "one slot per map");
+        let passed = style["passed"].as_array().expect("passed");
+        let own = format!("r{}/", tune.client_id);
+        for (m, slot) in rehearsed.iter().enumerate() {
+            let map = &label_set["maps"][m];
+            let from_peer = !map["frame"].as_str().expect("frame").starts_with(&own);
+            if passed[m] == true && from_peer {
+                assert_eq!(*slot, map["label"], "map {m}");
+            } else {
+                assert!(slot.is_null(), "map {m}: failed the filter or own scene");
+            }
+        }
+        assert!(
+            rehearsed.iter().any(|s| !s.is_null()) || style["pass_rate"] == 0.0,
+            "a robot whose style passed rehearses its peers' maps"
+        );
+    }
     server.stop().await;
 }
 

@@ -23,7 +23,7 @@ const STAGES: [&str; 9] = [
     "Cloud: Where/What trained on the pooled maps inserts new instances; every augmented map is painted in every robot's style and scored by that robot's discriminator",
     "Labelling farm: each robot labels the maps painted in its own style with its local policy, first adapted to that painted style on its own maps and torques; labels are aggregated robustly per map (median, inliers within the bound, strict majority)",
     "Cloud trains the assisted policy on the labelled painted images that passed the filter and publishes it",
-    "Robots fine-tune the assisted policy on their own frames and evaluate it (offline per task type, closed loop)",
+    "Robots fine-tune the assisted policy on their own frames mixed with the labelled maps painted in their style (rehearsal) and evaluate it (offline per task type, closed loop)",
     "Round CLOSED; every intermediate set is a stored artifact of the round",
 ];
 
@@ -388,6 +388,16 @@ fn markdown(run: &DemoRun) -> String {
         run.centralised.train_frames
     );
     md.push_str(&overall_table(run));
+    let rehearsed: Vec<String> = run
+        .robots
+        .iter()
+        .filter_map(|(w, o)| Some(format!("{} {}", w.name, o.parl.as_ref()?.rehearsal_frames)))
+        .collect();
+    let _ = writeln!(
+        md,
+        "\nFine-tuning rehearsed the labelled maps painted in the robot's own style beside its own frames: {}.",
+        rehearsed.join(", ")
+    );
     md.push_str("\n### Per task type (the paper's Table IV)\n\n");
     md.push_str(&results_table(run));
     let _ = writeln!(

@@ -144,7 +144,9 @@ impl DemoSettings {
                 filter_threshold: 0.05,
                 aggregation_bound: 0.1,
                 assisted_policy_epochs: 5,
-                fine_tune_epochs: 5,
+                // With rehearsal, 8 epochs: replaying seed 0's fine-tuning,
+                // mean PARL MAE 0.0358 at 5 epochs, 0.0318 at 8.
+                fine_tune_epochs: 8,
             },
         }
     }

@@ -10,11 +10,14 @@ use parl_dat::ParameterSetKind;
 use parl_proto::v1::{self as pb, ArtifactKind};
 use serde_json::json;
 
+use super::labelling::read_image_set;
 use super::local::evaluate;
 use super::progress::FineTuneDone;
+use super::rehearsal::{RehearsalParams, samples_of};
 use super::training::{TrainedPolicy, TrainingConfig};
 use super::work::{Finish, Worker};
 use super::{PipelineError, blocking, evaluation};
+use parl_sim::dataset::Sample;
 
 /// The fine-tuned policy's file in the round directory.
 pub const PARL_POLICY_FILE: &str = "parl_policy.safetensors";
@@ -28,6 +31,8 @@ impl Worker<'_> {
         let assisted = self
             .download_parameters_for(item, &sha, ParameterSetKind::Policy)
             .await?;
+        let rehearsal = self.rehearsal_samples(item).await?;
+        let rehearsed = rehearsal.len();
         let training = TrainingConfig {
             epochs,
             ..self.cfg.training.clone()
@@ -38,10 +43,9 @@ impl Worker<'_> {
             Arc::clone(&self.model),
             self.name.clone(),
         );
-        let checkpoint = self.dir.join(format!(
-            "fine_tune_checkpoint-{}",
-            &sha[..16.min(sha.len())]
-        ));
+        // Per item, not per policy: two items fine-tuning the same policy on
+        // different rehearsal sets must not resume from each other.
+        let checkpoint = self.dir.join(format!("fine_tune_checkpoint-{}", item.id));
         let started = Instant::now();
         let (tuned, before, offline, closed_loop) = blocking(move || {
             let initial = TrainedPolicy::from_parameters(&model.policy, &assisted, Vec::new())?;
@@ -55,8 +59,9 @@ impl Worker<'_> {
             let mut on_epoch = |epoch: usize, mse: f32| {
                 tracing::info!(robot = %name, epoch, of = epochs, mse, "fine-tuning epoch");
             };
+            tracing::info!(robot = %name, own = data.train.len(), rehearsed, "fine-tuning on own frames and the rehearsal set");
             let tuned = TrainedPolicy::fine_tune(
-                &data.train,
+                data.train.iter().chain(&rehearsal),
                 &model.policy,
                 &training,
                 &assisted,
@@ -81,6 +86,7 @@ impl Worker<'_> {
             "policy": "parl",
             "robot": self.name,
             "epochs": epochs,
+            "rehearsal_frames": rehearsed,
             "final_train_mse": tuned.epoch_losses.last().copied().unwrap_or(0.0),
             "offline": offline,
             "assisted_before_fine_tune": { "offline": before },
@@ -98,13 +104,46 @@ impl Worker<'_> {
             work_id: item.id,
             assisted_policy: sha,
             epoch_losses: tuned.epoch_losses.clone(),
+            rehearsal_frames: rehearsed,
             assisted_before_fine_tune: before,
             offline,
             closed_loop,
         });
         Ok(Finish::Complete {
             outputs,
-            result: json!({ "epochs": epochs }),
+            result: json!({ "epochs": epochs, "rehearsal_frames": rehearsed }),
         })
+    }
+
+    /// The item's rehearsal samples (none when `params_json` names no
+    /// `rehearsal`): every set downloaded, decoded and paired with its labels.
+    async fn rehearsal_samples(&self, item: &pb::WorkItem) -> Result<Vec<Sample>, PipelineError> {
+        let bad = |problem: String| PipelineError::BadItem {
+            work_id: item.id,
+            problem,
+        };
+        let params: serde_json::Value = if item.params_json.trim().is_empty() {
+            serde_json::Value::Null
+        } else {
+            serde_json::from_str(&item.params_json).map_err(|e| bad(format!("params_json: {e}")))?
+        };
+        let Some(value) = params.get("rehearsal") else {
+            return Ok(Vec::new());
+        };
+        let params: RehearsalParams = serde_json::from_value(value.clone())
+            .map_err(|e| bad(format!("params_json.rehearsal: {e}")))?;
+        let mut samples = Vec::new();
+        for set in params.sets {
+            if !item.inputs.contains(&set.sha256) {
+                return Err(bad(format!(
+                    "params_json.rehearsal names {}, which is not an input of the item",
+                    set.sha256
+                )));
+            }
+            let path = self.download(&set.sha256, "parlbndl").await?;
+            let frames = blocking(move || Ok(read_image_set(&path)?)).await?;
+            samples.extend(samples_of(&set, frames)?);
+        }
+        Ok(samples)
     }
 }

@@ -25,6 +25,7 @@ pub mod labelling;
 pub mod local;
 pub mod map_bundle;
 pub mod progress;
+pub mod rehearsal;
 pub mod segmentation;
 pub mod supervise;
 pub mod training;
@@ -65,6 +66,9 @@ pub enum PipelineError {
     /// A labelling task's images.
     #[error("labelling: {0}")]
     Label(#[from] labelling::LabelError),
+    /// A FINE_TUNE item's rehearsal set.
+    #[error("rehearsal: {0}")]
+    Rehearsal(#[from] rehearsal::RehearsalError),
     /// A transfer.
     #[error("transfer: {0}")]
     Transfer(#[from] TransferError),
@@ -139,6 +143,7 @@ impl PipelineError {
             | Self::MapBundle(_)
             | Self::Model(_)
             | Self::Label(_)
+            | Self::Rehearsal(_)
             | Self::Round { .. }
             | Self::RoundFailed { .. }
             | Self::BadItem { .. }
@@ -260,6 +265,8 @@ pub struct Uploaded {
 pub struct ParlScores {
     /// Mean MSE per fine-tuning epoch.
     pub fine_tune_losses: Vec<f32>,
+    /// Painted frames rehearsed beside the robot's own while fine-tuning.
+    pub rehearsal_frames: usize,
     /// The assisted policy before fine-tuning, on the held-out split.
     pub assisted_before_fine_tune: OfflineReport,
     /// The fine-tuned policy on the held-out split.

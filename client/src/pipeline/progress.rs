@@ -111,6 +111,9 @@ pub struct FineTuneDone {
     pub assisted_policy: String,
     /// Mean MSE per fine-tuning epoch.
     pub epoch_losses: Vec<f32>,
+    /// Painted frames rehearsed beside the robot's own.
+    #[serde(default)]
+    pub rehearsal_frames: usize,
     /// The assisted policy before fine-tuning, on the held-out split.
     pub assisted_before_fine_tune: OfflineReport,
     /// The fine-tuned (PARL) policy on the held-out split.

@@ -504,6 +504,7 @@ impl Worker<'_> {
             labels_answered: p.labels.iter().map(|l| l.frames).sum(),
             parl: p.fine_tune.as_ref().map(|f| ParlScores {
                 fine_tune_losses: f.epoch_losses.clone(),
+                rehearsal_frames: f.rehearsal_frames,
                 assisted_before_fine_tune: f.assisted_before_fine_tune.clone(),
                 offline: f.offline.clone(),
                 closed_loop: f.closed_loop.clone(),

@@ -18,9 +18,10 @@ use tokio::task::JoinHandle;
 use super::inputs::{blob, robot_uploads, shas_of};
 use super::paint::{QualityScores, ensure_painted, label_tasks};
 use super::policy::{ensure_assisted_policy, ensure_label_set};
+use super::rehearsal::fine_tune_work;
 use super::semantic::ensure_augmented_maps;
 use super::{Cancel, CloudError, CloudResult, encoder};
-use crate::round::{RoundView, Stage, advance_round_with_work, round_view, stage_work};
+use crate::round::{RoundView, Stage, advance_round_with_work, round_view};
 use crate::state::ServerState;
 use crate::store::WorkDetail;
 
@@ -321,12 +322,7 @@ async fn policy_training(
     let labels = ensure_label_set(state, round_id, &view.config, work, &scores).await?;
     let policy =
         ensure_assisted_policy(state, round_id, &view.config, &scores, &labels, cancel).await?;
-    let work = stage_work(
-        Stage::FineTuning,
-        &view.config,
-        &view.participants,
-        Some(&policy),
-    );
+    let work = fine_tune_work(&view.config, &view.participants, &policy, &scores, &labels);
     advance(
         state,
         view,

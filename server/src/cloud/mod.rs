@@ -11,6 +11,8 @@
 //!   QUALITY_SCORES), and the LABEL items;
 //! * [`aggregate`] — robust label aggregation (LABEL_SET);
 //! * [`policy`] — the assisted policy trained on the labelled painted images;
+//! * [`rehearsal`] — the FINE_TUNE items, each with the labelled images of
+//!   its robot's style to rehearse while fine-tuning;
 //! * [`inputs`] — the robots' artifacts read back and bundles decoded.
 //!
 //! Every step first looks for its outputs in the store and recomputes only
@@ -26,6 +28,7 @@ pub mod inputs;
 pub mod paint;
 pub mod policy;
 mod publish;
+pub mod rehearsal;
 pub mod semantic;
 
 use std::sync::Arc;

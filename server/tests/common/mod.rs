@@ -603,6 +603,12 @@ async fn fine_tune(conn: &Connection, item: &pb::WorkItem) {
         "FINE_TUNE params name epochs"
     );
     let policy = download(conn, item.inputs.first().expect("assisted policy")).await;
+    // The rehearsal sets are inputs, so the robot may read them.
+    for set in params["rehearsal"]["sets"].as_array().into_iter().flatten() {
+        let sha = set["sha256"].as_str().expect("rehearsal set sha");
+        assert!(item.inputs.iter().any(|i| i == sha), "{sha} is an input");
+        assert!(!download(conn, sha).await.is_empty(), "rehearsal set {sha}");
+    }
     let specs = PilotNet::tensor_specs(&model().policy).expect("specs");
     let params = validate_safetensors(&specs, &policy).expect("a PilotNet of the round's shape");
     let round = item.round_id;
