@@ -61,6 +61,7 @@ pub fn pipeline_config(
         },
         closed_loop_episodes: s.closed_loop_episodes,
         closed_loop_seed: s.seed,
+        labeller_epochs: s.labeller_epochs,
         ..PipelineConfig::new(round_id, work_dir)
     }
 }

@@ -69,6 +69,7 @@ impl ExperimentSettings {
                 batch_size: 16,
                 learning_rate: 1e-3,
                 closed_loop_episodes: 1,
+                labeller_epochs: 2,
                 seed: 0,
                 round: RoundKnobs {
                     model_preset: "tiny",
@@ -108,6 +109,7 @@ impl ExperimentSettings {
                 batch_size: 16,
                 learning_rate: 1e-3,
                 closed_loop_episodes: 2,
+                labeller_epochs: 2,
                 seed: 0,
                 round: RoundKnobs {
                     model_preset: "tiny",

@@ -20,10 +20,12 @@ pub mod data;
 pub mod evaluation;
 pub mod fine_tune;
 pub mod generator;
+pub mod labeller;
 pub mod labelling;
 pub mod local;
 pub mod map_bundle;
 pub mod progress;
+pub mod rehearsal;
 pub mod segmentation;
 pub mod supervise;
 pub mod training;
@@ -64,6 +66,9 @@ pub enum PipelineError {
     /// A labelling task's images.
     #[error("labelling: {0}")]
     Label(#[from] labelling::LabelError),
+    /// A FINE_TUNE item's rehearsal set.
+    #[error("rehearsal: {0}")]
+    Rehearsal(#[from] rehearsal::RehearsalError),
     /// A transfer.
     #[error("transfer: {0}")]
     Transfer(#[from] TransferError),
@@ -138,6 +143,7 @@ impl PipelineError {
             | Self::MapBundle(_)
             | Self::Model(_)
             | Self::Label(_)
+            | Self::Rehearsal(_)
             | Self::Round { .. }
             | Self::RoundFailed { .. }
             | Self::BadItem { .. }
@@ -177,12 +183,17 @@ pub struct PipelineConfig {
     /// What the robot answers to labelling tasks: its local policy, or (to
     /// test the farm's robustness) uniform random torques.
     pub labeller: Labeller,
+    /// Epochs adapting a copy of the local policy to the robot's painted
+    /// style before it labels ([`labeller`]); 0 labels with the local
+    /// policy as it is.
+    pub labeller_epochs: usize,
 }
 
 /// Where a robot's labels come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Labeller {
-    /// The local IL policy, as PARL prescribes.
+    /// The local IL policy, as PARL prescribes (adapted to the robot's
+    /// painted style when `labeller_epochs` > 0, see [`labeller`]).
     #[default]
     LocalPolicy,
     /// Uniform random torques in [0, 1] from this seed: a faulty or hostile
@@ -207,6 +218,7 @@ impl PipelineConfig {
             work_dir,
             leave_at: None,
             labeller: Labeller::LocalPolicy,
+            labeller_epochs: 2,
         }
     }
 
@@ -253,6 +265,8 @@ pub struct Uploaded {
 pub struct ParlScores {
     /// Mean MSE per fine-tuning epoch.
     pub fine_tune_losses: Vec<f32>,
+    /// Painted frames rehearsed beside the robot's own while fine-tuning.
+    pub rehearsal_frames: usize,
     /// The assisted policy before fine-tuning, on the held-out split.
     pub assisted_before_fine_tune: OfflineReport,
     /// The fine-tuned policy on the held-out split.

@@ -42,8 +42,6 @@ pub struct RoundArtifacts {
     pub encoder: Vec<u8>,
     /// Per robot, in study order.
     pub robots: Vec<RoundRobot>,
-    /// The AUGMENTED_MAP_SET's maps, by map index.
-    pub augmented: Vec<MapFrame>,
     /// Where each augmented map came from and what was inserted, by map index.
     pub sources: Vec<FrameSource>,
     /// The images the cloud painted: `painted[style][map]`, RGB8, styles in
@@ -53,13 +51,6 @@ pub struct RoundArtifacts {
     pub scores: Vec<Vec<f32>>,
     /// The aggregated labels.
     pub labels: LabelSet,
-}
-
-impl RoundArtifacts {
-    /// Study index of the robot with client id `id`.
-    pub fn robot_index(&self, id: u64) -> Option<usize> {
-        self.robots.iter().position(|r| r.client_id == id)
-    }
 }
 
 async fn artifacts(
@@ -231,7 +222,6 @@ pub async fn read(
         encoder,
         robots,
         sources: index.source,
-        augmented,
         painted,
         scores,
         labels,

@@ -94,6 +94,7 @@ async fn tiny_round_gives_a_row_per_method() -> Result<()> {
             tiny: true,
             out: out.clone(),
             seed: 5,
+            labeller_epochs: None,
         },
         true,
     )
@@ -196,6 +197,7 @@ async fn quick_round_study() -> Result<()> {
             tiny: false,
             out: out.join("demo"),
             seed: 0,
+            labeller_epochs: None,
         },
         true,
     )
