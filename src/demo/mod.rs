@@ -1,7 +1,7 @@
-//! `parl demo`: one PARL round on loopback, as far as the implemented
-//! stages go, with a report. The robots run their full work loop
-//! (`parl_client::pipeline::run_robot`) and leave when the round reaches
-//! AUGMENTING, the first cloud step this build lacks.
+//! `parl demo`: one whole PARL round on loopback, OPEN to CLOSED, with a
+//! report. The robots run their full work loop
+//! (`parl_client::pipeline::run_robot`); the server's coordinator runs the
+//! cloud steps; the operator only opens generator training.
 //!
 //! * [`settings`] — run sizes (`--tiny`, `--quick`, default);
 //! * [`worlds`] — each robot's own data and held-out set from the world;
