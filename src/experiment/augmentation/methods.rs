@@ -20,7 +20,7 @@
 //! measured only.
 
 use anyhow::{Context, Result};
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use image::RgbImage;
 use parl_dat::augment::{ColorJitter, RandomResizedCrop};
 use parl_dat::encoding::{image_from_rgb8, image_to_rgb8};
@@ -131,6 +131,17 @@ fn image(rgb: Vec<u8>, height: u32, width: u32) -> Result<RgbImage> {
     RgbImage::from_raw(width, height, rgb).context("an image of the wrong size")
 }
 
+/// An input's real frame as the baselines' CHW tensor on the CPU.
+fn input_frame(input: &Input) -> Result<Tensor> {
+    let (w, h) = input.sample.rgb.dimensions();
+    Ok(image_from_rgb8(
+        input.sample.rgb.as_raw(),
+        h as usize,
+        w as usize,
+        &Device::Cpu,
+    )?)
+}
+
 /// `copies` colour-jittered copies of every input, scored by D of `target`.
 pub fn colour_jitter(
     inputs: &[Input],
@@ -145,12 +156,7 @@ pub fn colour_jitter(
     let mut maps = Vec::new();
     for (i, input) in inputs.iter().enumerate() {
         let (w, h) = input.sample.rgb.dimensions();
-        let frame = image_from_rgb8(
-            input.sample.rgb.as_raw(),
-            h as usize,
-            w as usize,
-            &Device::Cpu,
-        )?;
+        let frame = input_frame(input)?;
         for _ in 0..copies {
             let rgb = image(image_to_rgb8(&jitter.apply(&frame, &mut rng)?)?, h, w)?;
             out.push(baseline_sample(rgb, input, i, target));
@@ -176,12 +182,7 @@ pub fn random_resized_crop(
     let mut maps = Vec::new();
     for (i, input) in inputs.iter().enumerate() {
         let (w, h) = input.sample.rgb.dimensions();
-        let frame = image_from_rgb8(
-            input.sample.rgb.as_raw(),
-            h as usize,
-            w as usize,
-            &Device::Cpu,
-        )?;
+        let frame = input_frame(input)?;
         for _ in 0..copies {
             // `apply` draws its box with `sample_crop` first: the same seed
             // gives the same box for the map.
