@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use parl_sim::world::Task;
 
 use super::Experiment;
-use super::results::{Method, RoundResult};
+use super::results::{Method, RobotResult, RoundResult};
 use super::stats::{self, MeanStd};
 
 /// The seed column's text of the summary rows.
@@ -208,9 +208,13 @@ fn per_task_columns(exp: &Experiment) -> Vec<(Option<usize>, &'static str, Strin
     cols
 }
 
-/// Comparison 2a: offline error rate (|torque error| > threshold) per
-/// environment and task type, local IL vs PARL.
-pub fn offline_error(exp: &Experiment) -> MethodTable {
+/// A local IL vs PARL table over the main rounds' per-task columns: `rate`
+/// gives robot `k`'s rate for a task (or "all") under a method, if measured;
+/// the last column is the mean of the robots' "all".
+fn per_task_table(
+    exp: &Experiment,
+    rate: impl Fn(&RobotResult, Method, &str) -> Option<f64>,
+) -> MethodTable {
     let cols = per_task_columns(exp);
     MethodTable::build(
         cols.iter().map(|c| c.2.clone()).collect(),
@@ -219,47 +223,39 @@ pub fn offline_error(exp: &Experiment) -> MethodTable {
         PERCENT,
         |m, s, c| {
             let round = main_round(exp, s)?;
-            let rate = |k: usize, task: &str| {
-                let o = round.robots.get(k)?.offline.get(&m)?;
-                let score = if task == "all" {
-                    Some(&o.overall)
-                } else {
-                    o.per_task.get(task)
-                };
-                score.map(|x| f64::from(x.error_rate))
-            };
+            let robot_rate = |k: usize, task: &str| rate(round.robots.get(k)?, m, task);
             match cols[c] {
-                (Some(k), task, _) => rate(k, task),
-                (None, _, _) => mean((0..round.robots.len()).map(|k| rate(k, "all"))),
+                (Some(k), task, _) => robot_rate(k, task),
+                (None, _, _) => mean((0..round.robots.len()).map(|k| robot_rate(k, "all"))),
             }
         },
     )
 }
 
+/// Comparison 2a: offline error rate (|torque error| > threshold) per
+/// environment and task type, local IL vs PARL.
+pub fn offline_error(exp: &Experiment) -> MethodTable {
+    per_task_table(exp, |robot, m, task| {
+        let o = robot.offline.get(&m)?;
+        let score = if task == "all" {
+            Some(&o.overall)
+        } else {
+            o.per_task.get(task)
+        };
+        score.map(|x| f64::from(x.error_rate))
+    })
+}
+
 /// Comparison 2b: closed-loop failure rate per environment and task type.
 pub fn closed_loop(exp: &Experiment) -> MethodTable {
-    let cols = per_task_columns(exp);
-    MethodTable::build(
-        cols.iter().map(|c| c.2.clone()).collect(),
-        &[Method::LocalIl, Method::Parl],
-        &seeds(exp),
-        PERCENT,
-        |m, s, c| {
-            let round = main_round(exp, s)?;
-            let rate = |k: usize, task: &str| {
-                let cl = round.robots.get(k)?.closed_loop.get(&m)?;
-                if task == "all" {
-                    Some(f64::from(cl.overall_failure_rate))
-                } else {
-                    cl.failure_rate.get(task).map(|v| f64::from(*v))
-                }
-            };
-            match cols[c] {
-                (Some(k), task, _) => rate(k, task),
-                (None, _, _) => mean((0..round.robots.len()).map(|k| rate(k, "all"))),
-            }
-        },
-    )
+    per_task_table(exp, |robot, m, task| {
+        let cl = robot.closed_loop.get(&m)?;
+        if task == "all" {
+            Some(f64::from(cl.overall_failure_rate))
+        } else {
+            cl.failure_rate.get(task).map(|v| f64::from(*v))
+        }
+    })
 }
 
 /// Comparison 3: overall torque MAE per environment, every method.
