@@ -32,8 +32,8 @@ use futures::StreamExt;
 use parl_client::Connection;
 use parl_proto::bundle::{BundleIndex, BundleWriter, Layer, VERSION};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
+use parl_test_support::upload_messages;
 use server_process::{ADMIN, KEY, Server};
-use sha2::{Digest, Sha256};
 use tokio::sync::Semaphore;
 
 const MIB: usize = 1 << 20;
@@ -145,26 +145,6 @@ fn artifact(seed: u64) -> Vec<u8> {
     bytes
 }
 
-fn upload_messages(kind: ArtifactKind, round_id: u64, bytes: &[u8]) -> Vec<pb::UploadRequest> {
-    let mut messages = vec![pb::UploadRequest {
-        msg: Some(pb::upload_request::Msg::Header(pb::UploadHeader {
-            kind: kind as i32,
-            round_id,
-            total_size: bytes.len() as u64,
-            sha256: hex::encode(Sha256::digest(bytes)),
-            offset: 0,
-        })),
-    }];
-    messages.extend(
-        bytes
-            .chunks(parl_proto::MAX_CHUNK_BYTES)
-            .map(|c| pb::UploadRequest {
-                msg: Some(pb::upload_request::Msg::Chunk(c.to_vec())),
-            }),
-    );
-    messages
-}
-
 /// The labelling tasks' GENERATED_IMAGE_SET: `FRAMES` 16 × 32 RGB frames.
 fn image_set() -> Result<Vec<u8>> {
     let (h, w) = (16u32, 32u32);
@@ -248,6 +228,7 @@ async fn busy_robot(
                     ArtifactKind::EncoderUpdate,
                     0,
                     &bytes,
+                    parl_proto::MAX_CHUNK_BYTES,
                 ))),
         )
         .await?;
@@ -388,6 +369,7 @@ async fn busy_fleet(
                     ArtifactKind::GeneratedImageSet,
                     round_id,
                     &set,
+                    parl_proto::MAX_CHUNK_BYTES,
                 ))),
         )
         .await?

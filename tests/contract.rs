@@ -857,71 +857,15 @@ async fn labelling_tasks_expose_their_images_and_take_valid_labels() {
     let server = TestServer::start().await;
     let admin = server.admin().await;
     let mut ops = admin.operator();
-    let round = ops
-        .start_round(pb::StartRoundRequest { config: None })
-        .await
-        .expect("start")
-        .into_inner();
+    let round = start_round(&admin).await;
     let (_, _, robot) = server.robot("labeller").await;
     let (_, _, other) = server.robot("other").await;
     let mut client = robot.robot();
-    client
-        .join_round(pb::JoinRoundRequest { round_id: round.id })
-        .await
-        .expect("join");
-    for to in [
-        RoundStage::GeneratorTraining,
-        RoundStage::Uploads,
-        RoundStage::Augmenting,
-        RoundStage::Labelling,
-    ] {
-        ops.advance_round(pb::AdvanceRoundRequest {
-            round_id: round.id,
-            to: to as i32,
-            reason: String::new(),
-        })
-        .await
-        .expect("advance");
-    }
+    join(&robot, round).await;
+    advance_to(&admin, round, &TO_LABELLING).await;
     // A cloud-made image set (layer "image") for a 2-frame task.
-    let images = {
-        use parl_proto::bundle::*;
-        let index = BundleIndex {
-            version: VERSION,
-            layers: vec![Layer::Image],
-            height: 2,
-            width: 2,
-            frames: vec!["a".into(), "b".into()],
-            source: Vec::new(),
-        };
-        let mut w = BundleWriter::new(Vec::new(), index).expect("w");
-        let img = image::DynamicImage::ImageRgb8(image::ImageBuffer::from_pixel(
-            2,
-            2,
-            image::Rgb([1u8, 2, 3]),
-        ));
-        let mut png = std::io::Cursor::new(Vec::new());
-        img.write_to(&mut png, image::ImageFormat::Png)
-            .expect("png");
-        let png = png.into_inner();
-        w.push_frame(&[&png]).expect("f");
-        w.push_frame(&[&png]).expect("f");
-        w.finish().expect("finish")
-    };
-    let set = admin
-        .operator()
-        .upload_artifact(futures::stream::iter(upload_messages(
-            ArtifactKind::GeneratedImageSet,
-            round.id,
-            &images,
-            1 << 20,
-        )))
-        .await
-        .expect("image set")
-        .into_inner()
-        .artifact
-        .expect("info")
-        .sha256;
+    let images = image_set(2);
+    let set = admin_upload(&admin, ArtifactKind::GeneratedImageSet, round, &images).await;
     assert_eq!(
         download(&robot, &set)
             .await
@@ -930,7 +874,7 @@ async fn labelling_tasks_expose_their_images_and_take_valid_labels() {
         Code::PermissionDenied
     );
     ops.create_work_item(pb::CreateWorkItemRequest {
-        round_id: round.id,
+        round_id: round,
         kind: pb::WorkKind::Label as i32,
         inputs: vec![set.clone()],
         params_json: r#"{"frames": 2}"#.into(),
@@ -939,7 +883,7 @@ async fn labelling_tasks_expose_their_images_and_take_valid_labels() {
     .await
     .expect("task");
     let task = client
-        .poll_work(pb::PollWorkRequest { round_id: round.id })
+        .poll_work(pb::PollWorkRequest { round_id: round })
         .await
         .expect("poll")
         .into_inner()

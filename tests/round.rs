@@ -14,16 +14,16 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use common::{ADMIN_TOKEN, ENROLLMENT_KEY, spawn_server};
-use futures::StreamExt;
 use parl_client::Connection;
 use parl_client::pipeline::data::RobotData;
 use parl_client::pipeline::supervise::{RetryPolicy, run_robot_supervised};
 use parl_client::pipeline::training::TrainingConfig;
 use parl_client::pipeline::{Labeller, PipelineConfig, RobotOutcome};
-use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, download_response};
+use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 use parl_server::cloud::aggregate::{Answer, LabelSet, aggregate_map};
 use parl_sim::dataset::{Dataset, ours};
 use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
+use parl_test_support::collect_download;
 
 const ENVIRONMENTS: [&str; 3] = ["suburb", "downtown", "mountain"];
 const BOUND: f32 = 0.3;
@@ -208,7 +208,7 @@ async fn cloud_artifact(admin: &Connection, round_id: u64, kind: ArtifactKind) -
         .artifacts;
     let mut out = Vec::new();
     for a in listed.iter().filter(|a| a.owner_client_id == 0) {
-        let mut stream = admin
+        let stream = admin
             .operator()
             .download_artifact(pb::DownloadRequest {
                 sha256: a.sha256.clone(),
@@ -217,13 +217,7 @@ async fn cloud_artifact(admin: &Connection, round_id: u64, kind: ArtifactKind) -
             .await
             .expect("download")
             .into_inner();
-        let mut bytes = Vec::new();
-        while let Some(msg) = stream.next().await {
-            if let Some(download_response::Msg::Chunk(c)) = msg.expect("chunk").msg {
-                bytes.extend_from_slice(&c);
-            }
-        }
-        out.push(bytes);
+        out.push(collect_download(stream).await.expect("chunk").1);
     }
     out
 }

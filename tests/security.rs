@@ -18,17 +18,47 @@ const PATIENCE: Duration = Duration::from_secs(20);
 
 // ---------------------------------------------------------------- helpers
 
-/// Every row of every table, as text: equal snapshots mean nothing changed.
-async fn snapshot(server: &TestServer) -> Vec<String> {
+/// Every row of every table, as text, taken before calls that must not
+/// change the database: equal snapshots mean nothing changed.
+struct Snapshot<'a> {
+    server: &'a TestServer,
+    rows: Vec<String>,
+}
+
+impl<'a> Snapshot<'a> {
+    async fn take(server: &'a TestServer) -> Self {
+        Self {
+            server,
+            rows: rows_of_every_table(server).await,
+        }
+    }
+
+    /// Asserts the database is still as it was.
+    async fn assert_unchanged(&self, what: &str) {
+        assert_eq!(
+            rows_of_every_table(self.server).await,
+            self.rows,
+            "{what} changed the database"
+        );
+    }
+
+    /// Asserts a call was refused with `code` and left the database as it was.
+    async fn assert_refused<T: std::fmt::Debug>(
+        &self,
+        what: &str,
+        result: Result<T, tonic::Status>,
+        code: Code,
+    ) {
+        let status = result.expect_err(what);
+        assert_eq!(status.code(), code, "{what}: {status:?}");
+        self.assert_unchanged(what).await;
+    }
+}
+
+async fn rows_of_every_table(server: &TestServer) -> Vec<String> {
     let pool = server.db().await;
-    let tables: Vec<String> = sqlx::query_scalar(
-        "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%' ORDER BY name",
-    )
-    .fetch_all(&pool)
-    .await
-    .expect("tables");
     let mut rows = Vec::new();
-    for table in tables {
+    for table in table_names(&pool).await {
         let columns: Vec<String> =
             sqlx::query_scalar(&format!("SELECT name FROM pragma_table_info('{table}')"))
                 .fetch_all(&pool)
@@ -49,105 +79,6 @@ async fn snapshot(server: &TestServer) -> Vec<String> {
     pool.close().await;
     rows
 }
-
-/// Asserts a call was refused with `code` and left the database as `before`.
-async fn assert_refused_unchanged<T: std::fmt::Debug>(
-    server: &TestServer,
-    before: &[String],
-    what: &str,
-    result: Result<T, tonic::Status>,
-    code: Code,
-) {
-    let status = result.expect_err(what);
-    assert_eq!(status.code(), code, "{what}: {status:?}");
-    assert_eq!(
-        snapshot(server).await,
-        before,
-        "{what} changed the database"
-    );
-}
-
-fn image_set(frames: usize) -> Vec<u8> {
-    use parl_proto::bundle::*;
-    let index = BundleIndex {
-        version: VERSION,
-        layers: vec![Layer::Image],
-        height: 2,
-        width: 2,
-        frames: (0..frames).map(|i| format!("f{i}")).collect(),
-        source: Vec::new(),
-    };
-    let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
-    let img = image::DynamicImage::ImageRgb8(image::ImageBuffer::from_pixel(
-        2,
-        2,
-        image::Rgb([1u8, 2, 3]),
-    ));
-    let mut png = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut png, image::ImageFormat::Png)
-        .expect("png");
-    let png = png.into_inner();
-    for _ in 0..frames {
-        writer.push_frame(&[&png]).expect("frame");
-    }
-    writer.finish().expect("finish")
-}
-
-async fn admin_upload(admin: &Connection, kind: ArtifactKind, round: u64, bytes: &[u8]) -> String {
-    admin
-        .operator()
-        .upload_artifact(futures::stream::iter(upload_messages(
-            kind,
-            round,
-            bytes,
-            1 << 20,
-        )))
-        .await
-        .expect("admin upload")
-        .into_inner()
-        .artifact
-        .expect("info")
-        .sha256
-}
-
-async fn start_round(admin: &Connection) -> u64 {
-    admin
-        .operator()
-        .start_round(pb::StartRoundRequest { config: None })
-        .await
-        .expect("start")
-        .into_inner()
-        .id
-}
-
-async fn join(robot: &Connection, round_id: u64) {
-    robot
-        .robot()
-        .join_round(pb::JoinRoundRequest { round_id })
-        .await
-        .expect("join");
-}
-
-async fn advance_to(admin: &Connection, round_id: u64, stages: &[RoundStage]) {
-    for to in stages {
-        admin
-            .operator()
-            .advance_round(pb::AdvanceRoundRequest {
-                round_id,
-                to: *to as i32,
-                reason: String::new(),
-            })
-            .await
-            .expect("advance");
-    }
-}
-
-const TO_LABELLING: [RoundStage; 4] = [
-    RoundStage::GeneratorTraining,
-    RoundStage::Uploads,
-    RoundStage::Augmenting,
-    RoundStage::Labelling,
-];
 
 /// A round in LABELLING with `robots` joined and one LABEL task of `frames`
 /// frames over a cloud image set; returns (round, image set sha).
@@ -193,6 +124,11 @@ async fn poll(robot: &Connection, round_id: u64) -> Option<pb::WorkItem> {
         .item
 }
 
+/// The code a call was answered with: OK for any answer.
+async fn code_of<T>(call: impl std::future::Future<Output = Result<T, tonic::Status>>) -> Code {
+    call.await.map_or_else(|status| status.code(), |_| Code::Ok)
+}
+
 /// Calls every `Parl` RPC that needs a token and returns each one's code.
 async fn every_robot_call(
     conn: &Connection,
@@ -201,131 +137,90 @@ async fn every_robot_call(
     sha: &str,
 ) -> Vec<(&'static str, Code)> {
     let mut c = conn.robot();
-    let code =
-        |r: Result<_, tonic::Status>| r.map_or_else(|s: tonic::Status| s.code(), |_: ()| Code::Ok);
     let sha = sha.to_owned();
     vec![
-        (
-            "WhoAmI",
-            code(c.who_am_i(pb::WhoAmIRequest {}).await.map(drop)),
-        ),
+        ("WhoAmI", code_of(c.who_am_i(pb::WhoAmIRequest {})).await),
         (
             "JoinRound",
-            code(
-                c.join_round(pb::JoinRoundRequest { round_id })
-                    .await
-                    .map(drop),
-            ),
+            code_of(c.join_round(pb::JoinRoundRequest { round_id })).await,
         ),
         (
             "GetRound",
-            code(
-                c.get_round(pb::GetRoundRequest { round_id })
-                    .await
-                    .map(drop),
-            ),
+            code_of(c.get_round(pb::GetRoundRequest { round_id })).await,
         ),
         (
             "Subscribe",
-            code(
-                c.subscribe(pb::SubscribeRequest { round_id })
-                    .await
-                    .map(drop),
-            ),
+            code_of(c.subscribe(pb::SubscribeRequest { round_id })).await,
         ),
         (
             "PollWork",
-            code(
-                c.poll_work(pb::PollWorkRequest { round_id })
-                    .await
-                    .map(drop),
-            ),
+            code_of(c.poll_work(pb::PollWorkRequest { round_id })).await,
         ),
         (
             "CompleteWork",
-            code(
-                c.complete_work(pb::CompleteWorkRequest {
-                    work_id,
-                    ..Default::default()
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(c.complete_work(pb::CompleteWorkRequest {
+                work_id,
+                ..Default::default()
+            }))
+            .await,
         ),
         (
             "FailWork",
-            code(
-                c.fail_work(pb::FailWorkRequest {
-                    work_id,
-                    reason: "x".into(),
-                    permanent: false,
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(c.fail_work(pb::FailWorkRequest {
+                work_id,
+                reason: "x".into(),
+                permanent: false,
+            }))
+            .await,
         ),
         (
             "SubmitLabels",
-            code(
-                c.submit_labels(pb::SubmitLabelsRequest {
-                    work_id,
-                    labels: vec![pb::Label {
-                        frame_index: 0,
-                        torque: 0.5,
-                    }],
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(c.submit_labels(pb::SubmitLabelsRequest {
+                work_id,
+                labels: vec![pb::Label {
+                    frame_index: 0,
+                    torque: 0.5,
+                }],
+            }))
+            .await,
         ),
         (
             "UploadArtifact",
-            code(
-                upload(conn, ArtifactKind::Metrics, round_id, br#"{"a": 1}"#)
-                    .await
-                    .map(drop),
-            ),
+            code_of(upload(
+                conn,
+                ArtifactKind::Metrics,
+                round_id,
+                br#"{"a": 1}"#,
+            ))
+            .await,
         ),
         (
             "GetUploadStatus",
-            code(
-                c.get_upload_status(pb::GetUploadStatusRequest {
-                    sha256: sha.clone(),
-                    kind: ArtifactKind::Metrics as i32,
-                    round_id,
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(c.get_upload_status(pb::GetUploadStatusRequest {
+                sha256: sha.clone(),
+                kind: ArtifactKind::Metrics as i32,
+                round_id,
+            }))
+            .await,
         ),
         (
             "DownloadArtifact",
-            code(
-                c.download_artifact(pb::DownloadRequest {
-                    sha256: sha.clone(),
-                    offset: 0,
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(c.download_artifact(pb::DownloadRequest {
+                sha256: sha.clone(),
+                offset: 0,
+            }))
+            .await,
         ),
         (
             "GetArtifact",
-            code(
-                c.get_artifact(pb::GetArtifactRequest {
-                    sha256: sha.clone(),
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(c.get_artifact(pb::GetArtifactRequest {
+                sha256: sha.clone(),
+            }))
+            .await,
         ),
         (
             "ListArtifacts",
-            code(
-                c.list_artifacts(pb::ListArtifactsRequest::default())
-                    .await
-                    .map(drop),
-            ),
+            code_of(c.list_artifacts(pb::ListArtifactsRequest::default())).await,
         ),
     ]
 }
@@ -337,133 +232,88 @@ async fn every_admin_call(
     sha: &str,
 ) -> Vec<(&'static str, Code)> {
     let mut a = conn.operator();
-    let code =
-        |r: Result<_, tonic::Status>| r.map_or_else(|s: tonic::Status| s.code(), |_: ()| Code::Ok);
     vec![
         (
             "StartRound",
-            code(
-                a.start_round(pb::StartRoundRequest { config: None })
-                    .await
-                    .map(drop),
-            ),
+            code_of(a.start_round(pb::StartRoundRequest { config: None })).await,
         ),
         (
             "GetRound",
-            code(
-                a.get_round(pb::GetRoundRequest { round_id })
-                    .await
-                    .map(drop),
-            ),
+            code_of(a.get_round(pb::GetRoundRequest { round_id })).await,
         ),
         (
             "ListRounds",
-            code(a.list_rounds(pb::ListRoundsRequest {}).await.map(drop)),
+            code_of(a.list_rounds(pb::ListRoundsRequest {})).await,
         ),
         (
             "AdvanceRound",
-            code(
-                a.advance_round(pb::AdvanceRoundRequest {
-                    round_id,
-                    to: RoundStage::Failed as i32,
-                    reason: "x".into(),
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(a.advance_round(pb::AdvanceRoundRequest {
+                round_id,
+                to: RoundStage::Failed as i32,
+                reason: "x".into(),
+            }))
+            .await,
         ),
         (
             "CreateWorkItem",
-            code(
-                a.create_work_item(pb::CreateWorkItemRequest {
-                    round_id,
-                    kind: pb::WorkKind::Label as i32,
-                    inputs: vec![sha.to_owned()],
-                    params_json: r#"{"frames": 1}"#.into(),
-                    ..Default::default()
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(a.create_work_item(pb::CreateWorkItemRequest {
+                round_id,
+                kind: pb::WorkKind::Label as i32,
+                inputs: vec![sha.to_owned()],
+                params_json: r#"{"frames": 1}"#.into(),
+                ..Default::default()
+            }))
+            .await,
         ),
         (
             "ListWorkItems",
-            code(
-                a.list_work_items(pb::ListWorkItemsRequest { round_id })
-                    .await
-                    .map(drop),
-            ),
+            code_of(a.list_work_items(pb::ListWorkItemsRequest { round_id })).await,
         ),
         (
             "ListRobots",
-            code(a.list_robots(pb::ListRobotsRequest {}).await.map(drop)),
+            code_of(a.list_robots(pb::ListRobotsRequest {})).await,
         ),
         (
             "UploadArtifact",
-            code(
-                a.upload_artifact(futures::stream::iter(upload_messages(
-                    ArtifactKind::LabelSet,
-                    0,
-                    br#"{"x": 1}"#,
-                    1024,
-                )))
-                .await
-                .map(drop),
-            ),
+            code_of(a.upload_artifact(futures::stream::iter(upload_messages(
+                ArtifactKind::LabelSet,
+                0,
+                br#"{"x": 1}"#,
+                1024,
+            ))))
+            .await,
         ),
         (
             "DownloadArtifact",
-            code(
-                a.download_artifact(pb::DownloadRequest {
-                    sha256: sha.to_owned(),
-                    offset: 0,
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(a.download_artifact(pb::DownloadRequest {
+                sha256: sha.to_owned(),
+                offset: 0,
+            }))
+            .await,
         ),
         (
             "ListArtifacts",
-            code(
-                a.list_artifacts(pb::ListArtifactsRequest::default())
-                    .await
-                    .map(drop),
-            ),
+            code_of(a.list_artifacts(pb::ListArtifactsRequest::default())).await,
         ),
         (
             "RevokeRobot",
-            code(
-                a.revoke_robot(pb::RevokeRobotRequest {
-                    client_id: 1,
-                    reason: "x".into(),
-                })
-                .await
-                .map(drop),
-            ),
+            code_of(a.revoke_robot(pb::RevokeRobotRequest {
+                client_id: 1,
+                reason: "x".into(),
+            }))
+            .await,
         ),
         (
             "CreateEnrollmentKey",
-            code(
-                a.create_enrollment_key(pb::CreateEnrollmentKeyRequest::default())
-                    .await
-                    .map(drop),
-            ),
+            code_of(a.create_enrollment_key(pb::CreateEnrollmentKeyRequest::default())).await,
         ),
         (
             "ListEnrollmentKeys",
-            code(
-                a.list_enrollment_keys(pb::ListEnrollmentKeysRequest {})
-                    .await
-                    .map(drop),
-            ),
+            code_of(a.list_enrollment_keys(pb::ListEnrollmentKeysRequest {})).await,
         ),
         (
             "RevokeEnrollmentKey",
-            code(
-                a.revoke_enrollment_key(pb::RevokeEnrollmentKeyRequest { id: 1 })
-                    .await
-                    .map(drop),
-            ),
+            code_of(a.revoke_enrollment_key(pb::RevokeEnrollmentKeyRequest { id: 1 })).await,
         ),
     ]
 }
@@ -552,7 +402,7 @@ async fn tls_round_trip_works_with_the_fleet_ca_and_nothing_else_gets_through() 
         .sha256;
     let (_, got) = download(&robot, &sha).await.expect("tls download");
     assert_eq!(got, bytes);
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
 
     // Without the CA (public roots only), with another CA, and in plaintext:
     // no call gets through and nothing is stored.
@@ -565,7 +415,7 @@ async fn tls_round_trip_works_with_the_fleet_ca_and_nothing_else_gets_through() 
     register_at(&plaintext, None)
         .await
         .expect_err("plaintext client to a TLS server");
-    assert_eq!(snapshot(&server).await, before);
+    before.assert_unchanged("calls without the fleet CA").await;
 
     // A CA with an http:// URL is refused locally, not silently ignored.
     assert!(matches!(
@@ -645,7 +495,7 @@ async fn revocation_takes_effect_at_once_on_calls_streams_and_leases() {
     assert_eq!(item.client_id, alice_id);
 
     // Robots cannot revoke; nothing changes.
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let refused = bob
         .operator()
         .revoke_robot(pb::RevokeRobotRequest {
@@ -653,14 +503,9 @@ async fn revocation_takes_effect_at_once_on_calls_streams_and_leases() {
             reason: "bob says".into(),
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "robot revokes",
-        refused,
-        Code::Unauthenticated,
-    )
-    .await;
+    before
+        .assert_refused("robot revokes", refused, Code::Unauthenticated)
+        .await;
     let unknown = admin
         .operator()
         .revoke_robot(pb::RevokeRobotRequest {
@@ -668,7 +513,9 @@ async fn revocation_takes_effect_at_once_on_calls_streams_and_leases() {
             reason: "?".into(),
         })
         .await;
-    assert_refused_unchanged(&server, &before, "unknown robot", unknown, Code::NotFound).await;
+    before
+        .assert_refused("unknown robot", unknown, Code::NotFound)
+        .await;
 
     let revoked = admin
         .operator()
@@ -701,15 +548,11 @@ async fn revocation_takes_effect_at_once_on_calls_streams_and_leases() {
             .expect("item");
     pool.close().await;
     assert_eq!((state.as_str(), owner), ("pending", None));
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     for (call, code) in every_robot_call(&alice, round, item.id, &sha).await {
         assert_eq!(code, Code::Unauthenticated, "{call} with a revoked token");
     }
-    assert_eq!(
-        snapshot(&server).await,
-        before,
-        "revoked calls changed the database"
-    );
+    before.assert_unchanged("revoked calls").await;
 
     // Bob is unaffected; revoking twice is a no-op.
     bob.robot()
@@ -885,16 +728,11 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
     let first = register_with(&server, &single, "one")
         .await
         .expect("first use");
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let second = register_with(&server, &single, "two").await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "second use",
-        second,
-        Code::Unauthenticated,
-    )
-    .await;
+    before
+        .assert_refused("second use", second, Code::Unauthenticated)
+        .await;
 
     // N-use: 8 concurrent registrations with a 3-use key admit exactly 3.
     let (multi_id, multi) = create_key(&admin, 3).await;
@@ -915,16 +753,11 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
 
     // A bad name does not consume a use.
     let (name_id, name_key) = create_key(&admin, 1).await;
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let bad_name = register_with(&server, &name_key, "   ").await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "empty name",
-        bad_name,
-        Code::InvalidArgument,
-    )
-    .await;
+    before
+        .assert_refused("empty name", bad_name, Code::InvalidArgument)
+        .await;
     register_with(&server, &name_key, "named")
         .await
         .expect("the use is still there");
@@ -944,7 +777,7 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
         .await
         .expect("expire");
     pool.close().await;
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let unknown_key = "ab".repeat(32);
     for (what, key) in [
         ("revoked key", revoked_key.as_str()),
@@ -953,20 +786,17 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
         ("empty key", ""),
     ] {
         let result = register_with(&server, key, "late").await;
-        assert_refused_unchanged(&server, &before, what, result, Code::Unauthenticated).await;
+        before
+            .assert_refused(what, result, Code::Unauthenticated)
+            .await;
     }
     let unknown = admin
         .operator()
         .revoke_enrollment_key(pb::RevokeEnrollmentKeyRequest { id: 999 })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "revoke unknown key",
-        unknown,
-        Code::NotFound,
-    )
-    .await;
+    before
+        .assert_refused("revoke unknown key", unknown, Code::NotFound)
+        .await;
 
     // The static key still works, and the records say who came in how.
     register_with(&server, ENROLLMENT_KEY, "static")
@@ -1002,7 +832,7 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
     assert!(robots.iter().any(|r| r.client_id == first.client_id));
 
     // Out-of-range requests are refused and create nothing.
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     for request in [
         pb::CreateEnrollmentKeyRequest {
             max_uses: 2_000_000,
@@ -1018,14 +848,9 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
         },
     ] {
         let result = admin.operator().create_enrollment_key(request).await;
-        assert_refused_unchanged(
-            &server,
-            &before,
-            "bad key request",
-            result,
-            Code::InvalidArgument,
-        )
-        .await;
+        before
+            .assert_refused("bad key request", result, Code::InvalidArgument)
+            .await;
     }
     server.stop().await;
 }
@@ -1045,7 +870,7 @@ async fn admin_calls_need_the_admin_token() {
         &safetensors(&[("e", &[4])]),
     )
     .await;
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let tokens: [Option<&str>; 4] = [None, Some(&token), Some(ENROLLMENT_KEY), Some("wrong")];
     for token in tokens {
         let conn = match token {
@@ -1056,11 +881,7 @@ async fn admin_calls_need_the_admin_token() {
             assert_eq!(code, Code::Unauthenticated, "Admin.{call} with {token:?}");
         }
     }
-    assert_eq!(
-        snapshot(&server).await,
-        before,
-        "refused admin calls changed the database"
-    );
+    before.assert_unchanged("refused admin calls").await;
     // The same calls with the admin token are not refused for authentication.
     for (call, code) in every_admin_call(&admin, round, &sha).await {
         assert_ne!(
@@ -1112,7 +933,7 @@ async fn a_robot_reads_only_shared_artifacts_its_own_and_inputs_leased_to_it() {
     download(&alice, &own).await.expect("own");
     download(&bob, &shared).await.expect("shared");
     // Another robot's upload, cloud-private kinds, an unleased input: refused.
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     for (what, reader, sha) in [
         ("another robot's upload", &bob, &own),
         ("cloud WHERE_WHAT", &alice, &cloud_private),
@@ -1120,14 +941,18 @@ async fn a_robot_reads_only_shared_artifacts_its_own_and_inputs_leased_to_it() {
         ("image set not leased", &alice, &set),
     ] {
         let result = download(reader, sha).await;
-        assert_refused_unchanged(&server, &before, what, result, Code::PermissionDenied).await;
+        before
+            .assert_refused(what, result, Code::PermissionDenied)
+            .await;
         let result = reader
             .robot()
             .get_artifact(pb::GetArtifactRequest {
                 sha256: sha.clone(),
             })
             .await;
-        assert_refused_unchanged(&server, &before, what, result, Code::PermissionDenied).await;
+        before
+            .assert_refused(what, result, Code::PermissionDenied)
+            .await;
     }
     let listed = bob
         .robot()
@@ -1144,16 +969,11 @@ async fn a_robot_reads_only_shared_artifacts_its_own_and_inputs_leased_to_it() {
     // Leased to alice: readable by her only, and only while she holds it.
     let task = poll(&alice, round).await.expect("task");
     download(&alice, &set).await.expect("leased input");
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let result = download(&bob, &set).await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "input leased to another",
-        result,
-        Code::PermissionDenied,
-    )
-    .await;
+    before
+        .assert_refused("input leased to another", result, Code::PermissionDenied)
+        .await;
     alice
         .robot()
         .submit_labels(pb::SubmitLabelsRequest {
@@ -1171,16 +991,11 @@ async fn a_robot_reads_only_shared_artifacts_its_own_and_inputs_leased_to_it() {
         })
         .await
         .expect("labels");
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let result = download(&alice, &set).await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "input after the lease",
-        result,
-        Code::PermissionDenied,
-    )
-    .await;
+    before
+        .assert_refused("input after the lease", result, Code::PermissionDenied)
+        .await;
     server.stop().await;
 }
 
@@ -1198,7 +1013,7 @@ async fn a_robot_acts_only_on_its_own_leases() {
         .expect("info")
         .sha256;
 
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let mut b = bob.robot();
     let labels = vec![
         pb::Label {
@@ -1216,14 +1031,13 @@ async fn a_robot_acts_only_on_its_own_leases() {
             labels: labels.clone(),
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "labels on another's lease",
-        result,
-        Code::FailedPrecondition,
-    )
-    .await;
+    before
+        .assert_refused(
+            "labels on another's lease",
+            result,
+            Code::FailedPrecondition,
+        )
+        .await;
     let result = b
         .complete_work(pb::CompleteWorkRequest {
             work_id: task.id,
@@ -1231,14 +1045,9 @@ async fn a_robot_acts_only_on_its_own_leases() {
             result_json: String::new(),
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "complete another's lease",
-        result,
-        Code::FailedPrecondition,
-    )
-    .await;
+    before
+        .assert_refused("complete another's lease", result, Code::FailedPrecondition)
+        .await;
     let result = b
         .fail_work(pb::FailWorkRequest {
             work_id: task.id,
@@ -1246,28 +1055,18 @@ async fn a_robot_acts_only_on_its_own_leases() {
             permanent: true,
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "fail another's lease",
-        result,
-        Code::FailedPrecondition,
-    )
-    .await;
+    before
+        .assert_refused("fail another's lease", result, Code::FailedPrecondition)
+        .await;
     let result = b
         .submit_labels(pb::SubmitLabelsRequest {
             work_id: 10_000,
             labels: labels.clone(),
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "unknown work item",
-        result,
-        Code::NotFound,
-    )
-    .await;
+    before
+        .assert_refused("unknown work item", result, Code::NotFound)
+        .await;
     // Alice cannot pass bob's upload off as her output.
     let result = alice
         .robot()
@@ -1277,14 +1076,9 @@ async fn a_robot_acts_only_on_its_own_leases() {
             result_json: String::new(),
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "another's upload as output",
-        result,
-        Code::InvalidArgument,
-    )
-    .await;
+    before
+        .assert_refused("another's upload as output", result, Code::InvalidArgument)
+        .await;
     server.stop().await;
 }
 
@@ -1299,39 +1093,28 @@ async fn a_robot_cannot_act_in_a_round_it_did_not_join() {
     advance_to(&admin, round, &[RoundStage::GeneratorTraining]).await;
     let open_round = start_round(&admin).await;
 
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let mut o = outsider.robot();
     let result = o.subscribe(pb::SubscribeRequest { round_id: round }).await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "Subscribe",
-        result,
-        Code::PermissionDenied,
-    )
-    .await;
+    before
+        .assert_refused("Subscribe", result, Code::PermissionDenied)
+        .await;
     let result = o.poll_work(pb::PollWorkRequest { round_id: round }).await;
-    assert_refused_unchanged(&server, &before, "PollWork", result, Code::PermissionDenied).await;
+    before
+        .assert_refused("PollWork", result, Code::PermissionDenied)
+        .await;
     let result = o.get_round(pb::GetRoundRequest { round_id: round }).await;
-    assert_refused_unchanged(&server, &before, "GetRound", result, Code::PermissionDenied).await;
+    before
+        .assert_refused("GetRound", result, Code::PermissionDenied)
+        .await;
     let result = o.join_round(pb::JoinRoundRequest { round_id: round }).await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "JoinRound past OPEN",
-        result,
-        Code::FailedPrecondition,
-    )
-    .await;
+    before
+        .assert_refused("JoinRound past OPEN", result, Code::FailedPrecondition)
+        .await;
     let result = upload(&outsider, ArtifactKind::Metrics, round, br#"{"x": 1}"#).await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "UploadArtifact",
-        result,
-        Code::PermissionDenied,
-    )
-    .await;
+    before
+        .assert_refused("UploadArtifact", result, Code::PermissionDenied)
+        .await;
     let result = o
         .get_upload_status(pb::GetUploadStatusRequest {
             sha256: sha256_hex(b"x"),
@@ -1339,14 +1122,9 @@ async fn a_robot_cannot_act_in_a_round_it_did_not_join() {
             round_id: round,
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "GetUploadStatus",
-        result,
-        Code::PermissionDenied,
-    )
-    .await;
+    before
+        .assert_refused("GetUploadStatus", result, Code::PermissionDenied)
+        .await;
     for round_id in [9_999u64, u64::MAX] {
         let result = o.poll_work(pb::PollWorkRequest { round_id }).await;
         let code = if round_id == u64::MAX {
@@ -1354,11 +1132,13 @@ async fn a_robot_cannot_act_in_a_round_it_did_not_join() {
         } else {
             Code::NotFound
         };
-        assert_refused_unchanged(&server, &before, "PollWork unknown round", result, code).await;
+        before
+            .assert_refused("PollWork unknown round", result, code)
+            .await;
     }
     // The member's item was never offered to the outsider (any round).
     assert!(poll(&outsider, 0).await.is_none());
-    assert_eq!(snapshot(&server).await, before);
+    before.assert_unchanged("an outsider's calls").await;
 
     // An OPEN round is readable (to decide to join), and the member reads its own.
     o.get_round(pb::GetRoundRequest {
@@ -1449,34 +1229,19 @@ async fn open_streams_per_robot_are_limited() {
         .subscribe(pb::SubscribeRequest { round_id: 0 })
         .await
         .expect("2nd");
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let result = r.subscribe(pb::SubscribeRequest { round_id: 0 }).await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "3rd Subscribe",
-        result,
-        Code::ResourceExhausted,
-    )
-    .await;
+    before
+        .assert_refused("3rd Subscribe", result, Code::ResourceExhausted)
+        .await;
     let result = download(&robot, &sha).await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "download past the limit",
-        result,
-        Code::ResourceExhausted,
-    )
-    .await;
+    before
+        .assert_refused("download past the limit", result, Code::ResourceExhausted)
+        .await;
     let result = upload(&robot, ArtifactKind::Metrics, 0, br#"{"b": 2}"#).await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "upload past the limit",
-        result,
-        Code::ResourceExhausted,
-    )
-    .await;
+    before
+        .assert_refused("upload past the limit", result, Code::ResourceExhausted)
+        .await;
     // Another robot is not affected.
     other
         .robot()
@@ -1516,21 +1281,16 @@ async fn labels_per_request_free_text_and_outputs_are_limited() {
         torque: 0.5,
     };
     let mut c = robot.robot();
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
     let result = c
         .submit_labels(pb::SubmitLabelsRequest {
             work_id: task.id,
             labels: vec![label(0), label(1), label(2)],
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "3 labels, limit 2",
-        result,
-        Code::ResourceExhausted,
-    )
-    .await;
+    before
+        .assert_refused("3 labels, limit 2", result, Code::ResourceExhausted)
+        .await;
     let result = c
         .fail_work(pb::FailWorkRequest {
             work_id: task.id,
@@ -1538,14 +1298,9 @@ async fn labels_per_request_free_text_and_outputs_are_limited() {
             permanent: false,
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "long reason",
-        result,
-        Code::InvalidArgument,
-    )
-    .await;
+    before
+        .assert_refused("long reason", result, Code::InvalidArgument)
+        .await;
     let result = c
         .complete_work(pb::CompleteWorkRequest {
             work_id: task.id,
@@ -1553,14 +1308,9 @@ async fn labels_per_request_free_text_and_outputs_are_limited() {
             result_json: format!(r#"{{"x": "{}"}}"#, "y".repeat(1024)),
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "long result_json",
-        result,
-        Code::InvalidArgument,
-    )
-    .await;
+    before
+        .assert_refused("long result_json", result, Code::InvalidArgument)
+        .await;
     let result = c
         .complete_work(pb::CompleteWorkRequest {
             work_id: task.id,
@@ -1568,14 +1318,9 @@ async fn labels_per_request_free_text_and_outputs_are_limited() {
             result_json: String::new(),
         })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "5 outputs, limit 4",
-        result,
-        Code::InvalidArgument,
-    )
-    .await;
+    before
+        .assert_refused("5 outputs, limit 4", result, Code::InvalidArgument)
+        .await;
     let accepted = c
         .submit_labels(pb::SubmitLabelsRequest {
             work_id: task.id,
@@ -1608,7 +1353,7 @@ async fn oversized_messages_are_refused_before_they_are_buffered() {
             Ok(r)
         },
     );
-    let before = snapshot(&server).await;
+    let before = Snapshot::take(&server).await;
 
     // A unary message over the limit: tonic refuses it unread.
     let labels = vec![
@@ -1621,14 +1366,9 @@ async fn oversized_messages_are_refused_before_they_are_buffered() {
     let result = raw
         .submit_labels(pb::SubmitLabelsRequest { work_id: 1, labels })
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "2 MB unary message",
-        result,
-        Code::OutOfRange,
-    )
-    .await;
+    before
+        .assert_refused("2 MB unary message", result, Code::OutOfRange)
+        .await;
 
     // An upload chunk message over the limit: the upload is refused.
     let bytes = vec![b' '; 3 << 20];
@@ -1640,14 +1380,9 @@ async fn oversized_messages_are_refused_before_they_are_buffered() {
             2 << 20,
         )))
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "2 MiB chunk message",
-        result,
-        Code::ResourceExhausted,
-    )
-    .await;
+    before
+        .assert_refused("2 MiB chunk message", result, Code::ResourceExhausted)
+        .await;
     // A chunk within the message limit but over 1 MiB: INVALID_ARGUMENT.
     let result = raw
         .upload_artifact(futures::stream::iter(upload_messages(
@@ -1657,14 +1392,9 @@ async fn oversized_messages_are_refused_before_they_are_buffered() {
             (1 << 20) + 1,
         )))
         .await;
-    assert_refused_unchanged(
-        &server,
-        &before,
-        "1 MiB + 1 chunk",
-        result,
-        Code::InvalidArgument,
-    )
-    .await;
+    before
+        .assert_refused("1 MiB + 1 chunk", result, Code::InvalidArgument)
+        .await;
 
     // Metadata past the header-list limit never reaches a handler.
     let mut request = tonic::Request::new(pb::WhoAmIRequest {});
@@ -1672,7 +1402,7 @@ async fn oversized_messages_are_refused_before_they_are_buffered() {
         .metadata_mut()
         .insert("x-padding", "p".repeat(64 << 10).parse().expect("ascii"));
     raw.who_am_i(request).await.expect_err("oversized metadata");
-    assert_eq!(snapshot(&server).await, before);
+    before.assert_unchanged("oversized messages").await;
     // And the server still serves.
     server
         .connect(Some(&token))

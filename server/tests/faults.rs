@@ -35,17 +35,6 @@ const STAGES: [(RoundStage, Option<WorkKind>); 6] = [
     (RoundStage::FineTuning, Some(WorkKind::FineTune)),
 ];
 
-const FULL_ROUND: [RoundStage; 8] = [
-    RoundStage::Open,
-    RoundStage::GeneratorTraining,
-    RoundStage::Uploads,
-    RoundStage::Augmenting,
-    RoundStage::Labelling,
-    RoundStage::PolicyTraining,
-    RoundStage::FineTuning,
-    RoundStage::Closed,
-];
-
 /// The smallest round that still runs every step: one generator sub-round,
 /// three robots (so a map keeps two votes when one robot's task went to
 /// another), enough assisted-policy epochs that the cloud's last step is
@@ -56,42 +45,6 @@ fn kill_config() -> pb::RoundConfig {
         assisted_policy_epochs: 20,
         ..round_config(3, 10)
     }
-}
-
-/// Registers a robot per script, starts a round of `config` for them and
-/// spawns their scripts.
-async fn run_scripts(
-    server: &TestServer,
-    config: pb::RoundConfig,
-    scripts: Vec<Script>,
-) -> (u64, Vec<u64>, Vec<tokio::task::JoinHandle<Log>>) {
-    let mut ids = Vec::new();
-    for script in &scripts {
-        ids.push(server.register(&format!("robot{}", script.index)).await);
-    }
-    let tokens: Vec<String> = ids.iter().map(|(_, t)| t.clone()).collect();
-    let round_id = start_round(server, config, &tokens).await;
-    let tasks = ids
-        .iter()
-        .zip(scripts)
-        .map(|((_, token), script)| {
-            tokio::spawn(run_robot(
-                server.url.clone(),
-                token.clone(),
-                round_id,
-                script,
-            ))
-        })
-        .collect();
-    (round_id, ids.into_iter().map(|(id, _)| id).collect(), tasks)
-}
-
-async fn logs(tasks: Vec<tokio::task::JoinHandle<Log>>) -> Vec<Log> {
-    let mut out = Vec::new();
-    for task in tasks {
-        out.push(task.await.expect("robot script"));
-    }
-    out
 }
 
 /// A read-only connection to a server's database (WAL: readable while the
@@ -240,7 +193,7 @@ async fn round_killed_in(kill_in: Option<(RoundStage, Option<WorkKind>)>) -> Rec
             ..Script::honest(i)
         })
         .collect();
-    let (round_id, _, tasks) = run_scripts(&server, kill_config(), scripts).await;
+    let (round_id, _, tasks) = robots_on_round(&server, kill_config(), scripts).await;
     if let Some((stage, _)) = kill_in {
         reach(&server, round_id, stage, handle.as_ref()).await;
         let listen = server.listen_addr();
@@ -271,9 +224,8 @@ async fn round_killed_in(kill_in: Option<(RoundStage, Option<WorkKind>)>) -> Rec
         "killed in {kill_in:?}: {}",
         round.failure_reason
     );
-    let history: Vec<i32> = round.history.iter().map(|t| t.to).collect();
     assert_eq!(
-        history,
+        stages(&round),
         FULL_ROUND.map(|s| s as i32).to_vec(),
         "each stage entered once"
     );
@@ -342,7 +294,7 @@ async fn a_robot_that_never_takes_its_item_fails_the_round_naming_it() {
     let mut scripts: Vec<Script> = (0..3).map(Script::honest).collect();
     // Joins, then is never heard of again.
     scripts[2].stop_at = Some(RoundStage::GeneratorTraining);
-    let (round_id, ids, tasks) = run_scripts(&server, deadline_config(), scripts).await;
+    let (round_id, ids, tasks) = robots_on_round(&server, deadline_config(), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     logs(tasks).await;
     assert_eq!(
@@ -351,7 +303,7 @@ async fn a_robot_that_never_takes_its_item_fails_the_round_naming_it() {
         "{}",
         round.failure_reason
     );
-    let gone = ids[2];
+    let gone = ids[2].0;
     assert!(
         round
             .failure_reason
@@ -372,7 +324,7 @@ async fn a_robot_silent_with_a_lease_fails_the_round_naming_it() {
     let server = TestServer::start(&db).await;
     let mut scripts: Vec<Script> = (0..3).map(Script::honest).collect();
     scripts[1].vanish_with = Some(WorkKind::UploadArtifacts);
-    let (round_id, ids, tasks) = run_scripts(&server, deadline_config(), scripts).await;
+    let (round_id, ids, tasks) = robots_on_round(&server, deadline_config(), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     let logs = logs(tasks).await;
     assert_eq!(
@@ -382,7 +334,7 @@ async fn a_robot_silent_with_a_lease_fails_the_round_naming_it() {
         round.failure_reason
     );
     let item = logs[1].abandoned.expect("robot 1 leased its upload item");
-    let gone = ids[1];
+    let gone = ids[1].0;
     assert!(
         round.failure_reason.starts_with(&format!(
             "ROUND_STAGE_UPLOADS: work item {item} (WORK_KIND_UPLOAD_ARTIFACTS, robot {gone}) failed: robot {gone} went silent"
@@ -407,10 +359,10 @@ async fn a_robot_gone_in_labelling_has_its_tasks_answered_by_others() {
     let server = TestServer::start(&db).await;
     let mut scripts: Vec<Script> = (0..3).map(Script::honest).collect();
     scripts[2].vanish_with = Some(WorkKind::Label);
-    let (round_id, ids, tasks) = run_scripts(&server, deadline_config(), scripts).await;
+    let (round_id, ids, tasks) = robots_on_round(&server, deadline_config(), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     let logs = logs(tasks).await;
-    let gone = ids[2];
+    let gone = ids[2].0;
     let leased = logs[2].abandoned.expect("robot 2 leased a LABEL item");
 
     // Labelling finished without it: every LABEL item answered, by others.
@@ -466,14 +418,8 @@ async fn a_robot_gone_in_labelling_has_its_tasks_answered_by_others() {
 /// Rows of every table, to see that a refused write changed nothing.
 async fn row_counts(db: &Path) -> Vec<(String, i64)> {
     let pool = read_db(db).await;
-    let tables: Vec<String> = sqlx::query_scalar(
-        "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%' ORDER BY name",
-    )
-    .fetch_all(&pool)
-    .await
-    .expect("tables");
     let mut counts = Vec::new();
-    for table in tables {
+    for table in table_names(&pool).await {
         let n: i64 = sqlx::query_scalar(&format!("SELECT count(*) FROM \"{table}\""))
             .fetch_one(&pool)
             .await
@@ -482,26 +428,6 @@ async fn row_counts(db: &Path) -> Vec<(String, i64)> {
     }
     pool.close().await;
     counts
-}
-
-fn upload_request(kind: ArtifactKind, round_id: u64, bytes: &[u8]) -> Vec<pb::UploadRequest> {
-    let mut messages = vec![pb::UploadRequest {
-        msg: Some(pb::upload_request::Msg::Header(pb::UploadHeader {
-            kind: kind as i32,
-            round_id,
-            total_size: bytes.len() as u64,
-            sha256: parl_server::store::sha256_hex(bytes),
-            offset: 0,
-        })),
-    }];
-    messages.extend(
-        bytes
-            .chunks(parl_proto::MAX_CHUNK_BYTES)
-            .map(|c| pb::UploadRequest {
-                msg: Some(pb::upload_request::Msg::Chunk(c.to_vec())),
-            }),
-    );
-    messages
 }
 
 async fn try_upload(
@@ -514,7 +440,12 @@ async fn try_upload(
         .connect(Some(token))
         .await
         .robot()
-        .upload_artifact(futures::stream::iter(upload_request(kind, 0, bytes)))
+        .upload_artifact(futures::stream::iter(upload_messages(
+            kind,
+            0,
+            bytes,
+            parl_proto::MAX_CHUNK_BYTES,
+        )))
         .await
         .map(tonic::Response::into_inner)
 }

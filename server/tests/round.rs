@@ -12,69 +12,6 @@ use parl_dat::generator::Encoder;
 use parl_proto::bundle::BundleSplitter;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind, WorkState};
 
-/// Registers `n` robots and spawns their scripts on a round made for them.
-async fn robots_on_round(
-    server: &TestServer,
-    scripts: Vec<Script>,
-    lease_seconds: u32,
-) -> (u64, Vec<(u64, String)>, Vec<tokio::task::JoinHandle<Log>>) {
-    let mut ids = Vec::new();
-    for script in &scripts {
-        ids.push(server.register(&format!("robot{}", script.index)).await);
-    }
-    let tokens: Vec<String> = ids.iter().map(|(_, t)| t.clone()).collect();
-    let round_id = start_round(
-        server,
-        round_config(scripts.len() as u32, lease_seconds),
-        &tokens,
-    )
-    .await;
-    let tasks = spawn_robots(server, round_id, &ids, scripts);
-    (round_id, ids, tasks)
-}
-
-fn spawn_robots(
-    server: &TestServer,
-    round_id: u64,
-    ids: &[(u64, String)],
-    scripts: Vec<Script>,
-) -> Vec<tokio::task::JoinHandle<Log>> {
-    ids.iter()
-        .zip(scripts)
-        .map(|((_, token), script)| {
-            tokio::spawn(run_robot(
-                server.url.clone(),
-                token.clone(),
-                round_id,
-                script,
-            ))
-        })
-        .collect()
-}
-
-async fn logs(tasks: Vec<tokio::task::JoinHandle<Log>>) -> Vec<Log> {
-    let mut out = Vec::new();
-    for task in tasks {
-        out.push(task.await.expect("robot script"));
-    }
-    out
-}
-
-fn stages(round: &pb::Round) -> Vec<i32> {
-    round.history.iter().map(|t| t.to).collect()
-}
-
-const FULL_ROUND: [RoundStage; 8] = [
-    RoundStage::Open,
-    RoundStage::GeneratorTraining,
-    RoundStage::Uploads,
-    RoundStage::Augmenting,
-    RoundStage::Labelling,
-    RoundStage::PolicyTraining,
-    RoundStage::FineTuning,
-    RoundStage::Closed,
-];
-
 async fn json(server: &TestServer, round_id: u64, kind: ArtifactKind) -> serde_json::Value {
     let found = artifacts(server, round_id, kind).await;
     assert_eq!(found.len(), 1, "one {}", kind.as_str_name());
@@ -89,7 +26,7 @@ async fn a_round_runs_from_open_to_closed() {
     // Robot 2's discriminator rejects every image of its style.
     let mut scripts: Vec<Script> = (0..3).map(Script::honest).collect();
     scripts[2].discriminator_score = 0.1;
-    let (round_id, ids, tasks) = robots_on_round(&server, scripts, 60).await;
+    let (round_id, ids, tasks) = robots_on_round(&server, round_config(3, 60), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     let logs = logs(tasks).await;
     assert_eq!(
@@ -282,7 +219,7 @@ async fn an_abandoned_label_task_goes_to_another_robot() {
     let server = TestServer::start(&db).await;
     let mut scripts: Vec<Script> = (0..3).map(Script::honest).collect();
     scripts[1].abandon_a_label = true;
-    let (round_id, ids, tasks) = robots_on_round(&server, scripts, 3).await;
+    let (round_id, ids, tasks) = robots_on_round(&server, round_config(3, 3), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     let logs = logs(tasks).await;
     assert_eq!(
@@ -334,7 +271,7 @@ async fn a_server_restarted_mid_round_finishes_it() {
             ..Script::honest(i)
         })
         .collect();
-    let (round_id, ids, tasks) = robots_on_round(&server, scripts, 60).await;
+    let (round_id, ids, tasks) = robots_on_round(&server, round_config(3, 60), scripts).await;
     // They stop on seeing AUGMENTING; the server goes down right after,
     // most likely in the middle of the cloud's augmentation.
     logs(tasks).await;
@@ -385,7 +322,7 @@ async fn a_robot_item_that_fails_fails_the_round() {
     let server = TestServer::start(&db).await;
     let mut scripts: Vec<Script> = (0..2).map(Script::honest).collect();
     scripts[1].fail_generator = true;
-    let (round_id, _, tasks) = robots_on_round(&server, scripts, 60).await;
+    let (round_id, _, tasks) = robots_on_round(&server, round_config(2, 60), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     logs(tasks).await;
     assert_eq!(round.stage, RoundStage::Failed as i32);

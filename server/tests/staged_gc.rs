@@ -5,44 +5,25 @@
 use std::path::Path;
 
 use parl_client::Connection;
-use parl_proto::v1::{self as pb, ArtifactKind, UploadHeader, UploadRequest, upload_request};
+use parl_proto::v1::{self as pb, ArtifactKind, UploadHeader};
 use parl_server::Config;
+use parl_test_support::{LoopbackServer, ServerKeys, upload_messages_with};
 use sha2::{Digest, Sha256};
-use tokio::sync::oneshot;
 
 const KEY: &str = "gc-enrollment-key";
 
-struct Running {
-    url: String,
-    stop: oneshot::Sender<()>,
-    task: tokio::task::JoinHandle<Result<(), parl_server::ServeError>>,
-}
-
-async fn start(db: &Path, max_age_s: u64) -> Running {
-    let config = Config {
-        db: db.to_owned(),
-        enrollment_key: KEY.into(),
-        admin_token: "gc-admin-token".into(),
-        read_connections: 2,
-        staged_upload_max_age_s: max_age_s,
-        ..Config::default()
+/// A server over `db` whose staged uploads older than `max_age_s` are
+/// deleted at start.
+async fn start(db: &Path, max_age_s: u64) -> LoopbackServer {
+    let keys = ServerKeys {
+        enrollment_key: KEY,
+        admin_token: "gc-admin-token",
     };
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .expect("bind");
-    let url = format!("http://{}", listener.local_addr().expect("addr"));
-    let (stop, stopped) = oneshot::channel::<()>();
-    let task = tokio::spawn(parl_server::serve_on(listener, config, async {
-        let _ = stopped.await;
-    }));
-    Running { url, stop, task }
-}
-
-impl Running {
-    async fn stop(self) {
-        let _ = self.stop.send(());
-        self.task.await.expect("join").expect("serve");
-    }
+    LoopbackServer::start(Config {
+        staged_upload_max_age_s: max_age_s,
+        ..keys.config(db, 2)
+    })
+    .await
 }
 
 async fn staged_status(conn: &Connection, sha256: &str) -> pb::GetUploadStatusResponse {
@@ -93,20 +74,15 @@ async fn restart_with_max_age_zero_deletes_an_abandoned_partial_upload() {
         .into_inner()
         .token;
     let conn = anonymous.with_token(&token).expect("token");
-    let messages = vec![
-        UploadRequest {
-            msg: Some(upload_request::Msg::Header(UploadHeader {
-                kind: ArtifactKind::Metrics as i32,
-                round_id: 0,
-                total_size: bytes.len() as u64,
-                sha256: sha256.clone(),
-                offset: 0,
-            })),
-        },
-        UploadRequest {
-            msg: Some(upload_request::Msg::Chunk(bytes[..1 << 20].to_vec())),
-        },
-    ];
+    // The header and the first 1 MiB chunk only.
+    let header = UploadHeader {
+        kind: ArtifactKind::Metrics as i32,
+        round_id: 0,
+        total_size: bytes.len() as u64,
+        sha256: sha256.clone(),
+        offset: 0,
+    };
+    let messages = upload_messages_with(header, &bytes[..1 << 20], 1 << 20);
     let refused = conn
         .robot()
         .upload_artifact(futures::stream::iter(messages))

@@ -3,31 +3,34 @@
 
 #![allow(dead_code)]
 
-use std::io::Cursor;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
-use image::{DynamicImage, ImageBuffer, ImageFormat, Luma};
+use image::{DynamicImage, ImageBuffer, Luma};
 use parl_client::Connection;
 use parl_proto::bundle::{BundleIndex, BundleWriter, Layer, VERSION};
-use parl_proto::v1::{self as pb, UploadHeader, UploadRequest, upload_request};
+use parl_proto::v1::{self as pb, RoundStage};
 use parl_server::Config;
-use sha2::{Digest, Sha256};
+use parl_test_support::{LoopbackServer, ServerKeys, collect_download, spawn_serve};
+pub use parl_test_support::{
+    image_set, png, random_bytes, sha256_hex, table_names, upload_messages, upload_messages_with,
+};
 use sqlx::SqlitePool;
-use tokio::sync::oneshot;
-use tokio::task::JoinHandle;
 use tonic::Status;
 
 pub const ENROLLMENT_KEY: &str = "test-enrollment-key";
 pub const ADMIN_TOKEN: &str = "test-admin-token";
+const KEYS: ServerKeys = ServerKeys {
+    enrollment_key: ENROLLMENT_KEY,
+    admin_token: ADMIN_TOKEN,
+};
 
 pub struct TestServer {
     pub addr: SocketAddr,
     pub url: String,
     pub db_path: PathBuf,
     _dir: tempfile::TempDir,
-    stop: Option<oneshot::Sender<()>>,
-    task: Option<JoinHandle<Result<(), parl_server::ServeError>>>,
+    serving: LoopbackServer,
 }
 
 impl TestServer {
@@ -39,29 +42,15 @@ impl TestServer {
     pub async fn start_with(tweak: impl FnOnce(&mut Config)) -> Self {
         let dir = tempfile::tempdir().expect("tempdir");
         let db_path = dir.path().join("parl.db");
-        let mut config = Config {
-            db: db_path.clone(),
-            enrollment_key: ENROLLMENT_KEY.into(),
-            admin_token: ADMIN_TOKEN.into(),
-            read_connections: 4,
-            ..Config::default()
-        };
+        let mut config = KEYS.config(&db_path, 4);
         tweak(&mut config);
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let addr = listener.local_addr().expect("addr");
-        let (stop, stopped) = oneshot::channel::<()>();
-        let task = tokio::spawn(parl_server::serve_on(listener, config, async {
-            let _ = stopped.await;
-        }));
+        let serving = LoopbackServer::start(config).await;
         Self {
-            addr,
-            url: format!("http://{addr}"),
+            addr: serving.addr,
+            url: serving.url.clone(),
             db_path,
             _dir: dir,
-            stop: Some(stop),
-            task: Some(task),
+            serving,
         }
     }
 
@@ -117,68 +106,9 @@ impl TestServer {
     }
 
     /// Stops the server gracefully and waits for it.
-    pub async fn stop(mut self) {
-        if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
-        }
-        if let Some(task) = self.task.take() {
-            task.await.expect("join").expect("serve");
-        }
+    pub async fn stop(self) {
+        self.serving.stop().await;
     }
-}
-
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    hex::encode(Sha256::digest(bytes))
-}
-
-/// Deterministic pseudo-random bytes.
-pub fn random_bytes(len: usize, seed: u64) -> Vec<u8> {
-    let mut x = seed
-        .wrapping_mul(6364136223846793005)
-        .wrapping_add(1442695040888963407);
-    (0..len)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 24) as u8
-        })
-        .collect()
-}
-
-/// The upload messages for `bytes` with a correct header.
-pub fn upload_messages(
-    kind: pb::ArtifactKind,
-    round_id: u64,
-    bytes: &[u8],
-    chunk: usize,
-) -> Vec<UploadRequest> {
-    upload_messages_with(
-        UploadHeader {
-            kind: kind as i32,
-            round_id,
-            total_size: bytes.len() as u64,
-            sha256: sha256_hex(bytes),
-            offset: 0,
-        },
-        bytes,
-        chunk,
-    )
-}
-
-/// Header then `bytes` in chunks of `chunk`.
-pub fn upload_messages_with(
-    header: UploadHeader,
-    bytes: &[u8],
-    chunk: usize,
-) -> Vec<UploadRequest> {
-    let mut messages = vec![UploadRequest {
-        msg: Some(upload_request::Msg::Header(header)),
-    }];
-    messages.extend(bytes.chunks(chunk).map(|c| UploadRequest {
-        msg: Some(upload_request::Msg::Chunk(c.to_vec())),
-    }));
-    messages
 }
 
 /// Uploads `bytes` through `Parl.UploadArtifact`.
@@ -200,8 +130,7 @@ pub async fn download(
     conn: &Connection,
     sha256: &str,
 ) -> Result<(pb::ArtifactInfo, Vec<u8>), Status> {
-    use futures::StreamExt;
-    let mut stream = conn
+    let stream = conn
         .robot()
         .download_artifact(pb::DownloadRequest {
             sha256: sha256.into(),
@@ -209,15 +138,7 @@ pub async fn download(
         })
         .await?
         .into_inner();
-    let mut info = None;
-    let mut bytes = Vec::new();
-    while let Some(message) = stream.next().await {
-        match message?.msg {
-            Some(pb::download_response::Msg::Info(i)) => info = Some(i),
-            Some(pb::download_response::Msg::Chunk(c)) => bytes.extend_from_slice(&c),
-            None => {}
-        }
-    }
+    let (info, bytes) = collect_download(stream).await?;
     Ok((info.expect("info message"), bytes))
 }
 
@@ -238,12 +159,6 @@ pub fn safetensors(tensors: &[(&str, &[u64])]) -> Vec<u8> {
     bytes.extend_from_slice(&json);
     bytes.resize(bytes.len() + at as usize, 0);
     bytes
-}
-
-fn png(image: DynamicImage) -> Vec<u8> {
-    let mut out = Cursor::new(Vec::new());
-    image.write_to(&mut out, ImageFormat::Png).expect("png");
-    out.into_inner()
 }
 
 /// A map bundle of `frames` 16×32 frames: road with one car instance;
@@ -294,24 +209,70 @@ pub fn map_bundle(frames: usize, bad_class: Option<u8>) -> Vec<u8> {
 /// Starts the `parl serve` binary on `listen` (e.g. `127.0.0.1:0`) with
 /// `db`, reads the address it prints; the child and its URL.
 pub fn spawn_server(db: &std::path::Path, listen: &str) -> (std::process::Child, String) {
-    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_parl"))
-        .args(["serve", "--listen", listen, "--db"])
-        .arg(db)
-        .args([
-            "--enrollment-key",
-            ENROLLMENT_KEY,
-            "--admin-token",
-            ADMIN_TOKEN,
-        ])
-        .env("RUST_LOG", "warn")
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::inherit())
-        .spawn()
-        .expect("spawn parl serve");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut line = String::new();
-    std::io::BufRead::read_line(&mut std::io::BufReader::new(stdout), &mut line)
-        .expect("read port line");
-    let addr = line.trim().rsplit(' ').next().expect("address").to_owned();
-    (child, format!("http://{addr}"))
+    spawn_serve(env!("CARGO_BIN_EXE_parl").as_ref(), db, listen, KEYS, &[])
 }
+
+/// Uploads `bytes` as the operator (1 MiB chunks); its SHA-256.
+pub async fn admin_upload(
+    admin: &Connection,
+    kind: pb::ArtifactKind,
+    round: u64,
+    bytes: &[u8],
+) -> String {
+    admin
+        .operator()
+        .upload_artifact(futures::stream::iter(upload_messages(
+            kind,
+            round,
+            bytes,
+            1 << 20,
+        )))
+        .await
+        .expect("admin upload")
+        .into_inner()
+        .artifact
+        .expect("info")
+        .sha256
+}
+
+/// Starts a round of the default config; its id.
+pub async fn start_round(admin: &Connection) -> u64 {
+    admin
+        .operator()
+        .start_round(pb::StartRoundRequest { config: None })
+        .await
+        .expect("start")
+        .into_inner()
+        .id
+}
+
+pub async fn join(robot: &Connection, round_id: u64) {
+    robot
+        .robot()
+        .join_round(pb::JoinRoundRequest { round_id })
+        .await
+        .expect("join");
+}
+
+/// Advances the round through `stages`, in order.
+pub async fn advance_to(admin: &Connection, round_id: u64, stages: &[RoundStage]) {
+    for to in stages {
+        admin
+            .operator()
+            .advance_round(pb::AdvanceRoundRequest {
+                round_id,
+                to: *to as i32,
+                reason: String::new(),
+            })
+            .await
+            .expect("advance");
+    }
+}
+
+/// The stages from OPEN to LABELLING.
+pub const TO_LABELLING: [RoundStage; 4] = [
+    RoundStage::GeneratorTraining,
+    RoundStage::Uploads,
+    RoundStage::Augmenting,
+    RoundStage::Labelling,
+];

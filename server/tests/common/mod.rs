@@ -7,14 +7,12 @@
 #![allow(dead_code)]
 
 use std::collections::BTreeMap;
-use std::io::Cursor;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use futures::StreamExt;
-use image::{DynamicImage, ImageBuffer, ImageFormat, Luma};
+use image::{DynamicImage, ImageBuffer, Luma};
 use parl_client::Connection;
 use parl_dat::checkpoint::{
     ParameterSet, parameters_of, to_safetensors_bytes, validate_safetensors,
@@ -28,12 +26,17 @@ use parl_proto::bundle::{BundleIndex, BundleSplitter, BundleWriter, Layer, VERSI
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
 use parl_server::Config;
 use parl_server::store::sha256_hex;
-use tokio::sync::oneshot;
+use parl_test_support::{LoopbackServer, ServerKeys, collect_download, png, spawn_serve};
+pub use parl_test_support::{table_names, upload_messages};
 use tokio::task::JoinHandle;
 use tonic::Code;
 
 pub const ENROLLMENT_KEY: &str = "coordinator-test-key";
 pub const ADMIN_TOKEN: &str = "coordinator-test-admin";
+const KEYS: ServerKeys = ServerKeys {
+    enrollment_key: ENROLLMENT_KEY,
+    admin_token: ADMIN_TOKEN,
+};
 /// The test rounds' resolution: the synthetic street layout's.
 pub const H: u32 = parl_dat::street_layout::H as u32;
 pub const W: u32 = parl_dat::street_layout::W as u32;
@@ -45,8 +48,7 @@ pub const HANG_GUARD: Duration = Duration::from_secs(600);
 /// child process (which a test can SIGKILL).
 pub struct TestServer {
     pub url: String,
-    stop: Option<oneshot::Sender<()>>,
-    task: Option<JoinHandle<Result<(), parl_server::ServeError>>>,
+    serving: Option<LoopbackServer>,
     process: Option<std::process::Child>,
 }
 
@@ -58,26 +60,12 @@ impl TestServer {
 
     /// Serves the database at `db` with a config `tweak` adjusts.
     pub async fn start_with(db: &Path, tweak: impl FnOnce(&mut Config)) -> Self {
-        let mut config = Config {
-            db: db.to_path_buf(),
-            enrollment_key: ENROLLMENT_KEY.into(),
-            admin_token: ADMIN_TOKEN.into(),
-            read_connections: 4,
-            ..Config::default()
-        };
+        let mut config = KEYS.config(db, 4);
         tweak(&mut config);
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let addr = listener.local_addr().expect("addr");
-        let (stop, stopped) = oneshot::channel::<()>();
-        let task = tokio::spawn(parl_server::serve_on(listener, config, async {
-            let _ = stopped.await;
-        }));
+        let serving = LoopbackServer::start(config).await;
         Self {
-            url: format!("http://{addr}"),
-            stop: Some(stop),
-            task: Some(task),
+            url: serving.url.clone(),
+            serving: Some(serving),
             process: None,
         }
     }
@@ -86,31 +74,11 @@ impl TestServer {
     /// address of a server it replaces) over the database at `db`, with
     /// `extra` flags; reads the address it prints.
     pub fn spawn_binary(db: &Path, listen: &str, extra: &[&str]) -> Self {
-        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_parl-server"))
-            .args(["serve", "--listen", listen, "--db"])
-            .arg(db)
-            .args([
-                "--enrollment-key",
-                ENROLLMENT_KEY,
-                "--admin-token",
-                ADMIN_TOKEN,
-            ])
-            .args(extra)
-            .env("RUST_LOG", "warn")
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::inherit())
-            .spawn()
-            .expect("spawn parl-server");
-        let stdout = child.stdout.take().expect("stdout");
-        let mut line = String::new();
-        std::io::BufRead::read_line(&mut std::io::BufReader::new(stdout), &mut line)
-            .expect("read the listening line");
-        let addr = line.trim().rsplit(' ').next().expect("address").to_owned();
-        assert!(!addr.is_empty(), "parl-server printed no address");
+        let binary = Path::new(env!("CARGO_BIN_EXE_parl-server"));
+        let (child, url) = spawn_serve(binary, db, listen, KEYS, extra);
         Self {
-            url: format!("http://{addr}"),
-            stop: None,
-            task: None,
+            url,
+            serving: None,
             process: Some(child),
         }
     }
@@ -156,11 +124,8 @@ impl TestServer {
     /// Stops gracefully (the coordinator too) and waits; a child process
     /// gets SIGTERM.
     pub async fn stop(mut self) {
-        if let Some(stop) = self.stop.take() {
-            let _ = stop.send(());
-        }
-        if let Some(task) = self.task.take() {
-            task.await.expect("join").expect("serve");
+        if let Some(serving) = self.serving.take() {
+            serving.stop().await;
         }
         if let Some(mut child) = self.process.take() {
             // SAFETY: kill(2) on our own child's pid, which is not reaped yet.
@@ -267,6 +232,70 @@ pub async fn wait_for_stage(server: &TestServer, round_id: u64, stage: RoundStag
     .expect("the round moves on")
 }
 
+/// Every stage of a round that runs to the end, in order.
+pub const FULL_ROUND: [RoundStage; 8] = [
+    RoundStage::Open,
+    RoundStage::GeneratorTraining,
+    RoundStage::Uploads,
+    RoundStage::Augmenting,
+    RoundStage::Labelling,
+    RoundStage::PolicyTraining,
+    RoundStage::FineTuning,
+    RoundStage::Closed,
+];
+
+/// The stages a round entered, in order.
+pub fn stages(round: &pb::Round) -> Vec<i32> {
+    round.history.iter().map(|t| t.to).collect()
+}
+
+/// Registers a robot per script (`robot{index}`), starts a round of
+/// `config` for them and spawns their scripts: the round, each robot's
+/// (client id, token) and their tasks.
+pub async fn robots_on_round(
+    server: &TestServer,
+    config: pb::RoundConfig,
+    scripts: Vec<Script>,
+) -> (u64, Vec<(u64, String)>, Vec<JoinHandle<Log>>) {
+    let mut ids = Vec::new();
+    for script in &scripts {
+        ids.push(server.register(&format!("robot{}", script.index)).await);
+    }
+    let tokens: Vec<String> = ids.iter().map(|(_, t)| t.clone()).collect();
+    let round_id = start_round(server, config, &tokens).await;
+    let tasks = spawn_robots(server, round_id, &ids, scripts);
+    (round_id, ids, tasks)
+}
+
+/// Spawns a scripted robot per (client id, token) on `round_id`.
+pub fn spawn_robots(
+    server: &TestServer,
+    round_id: u64,
+    ids: &[(u64, String)],
+    scripts: Vec<Script>,
+) -> Vec<JoinHandle<Log>> {
+    ids.iter()
+        .zip(scripts)
+        .map(|((_, token), script)| {
+            tokio::spawn(run_robot(
+                server.url.clone(),
+                token.clone(),
+                round_id,
+                script,
+            ))
+        })
+        .collect()
+}
+
+/// Waits for every robot task; their logs, in order.
+pub async fn logs(tasks: Vec<JoinHandle<Log>>) -> Vec<Log> {
+    let mut out = Vec::new();
+    for task in tasks {
+        out.push(task.await.expect("robot script"));
+    }
+    out
+}
+
 /// Every artifact of a kind in a round, as the operator lists them.
 pub async fn artifacts(
     server: &TestServer,
@@ -314,16 +343,9 @@ pub async fn admin_download(server: &TestServer, sha256: &str) -> Vec<u8> {
     collect(stream).await.expect("download stream")
 }
 
-async fn collect(
-    mut stream: tonic::Streaming<pb::DownloadResponse>,
-) -> Result<Vec<u8>, tonic::Status> {
-    let mut bytes = Vec::new();
-    while let Some(message) = stream.next().await {
-        if let Some(pb::download_response::Msg::Chunk(c)) = message?.msg {
-            bytes.extend_from_slice(&c);
-        }
-    }
-    Ok(bytes)
+/// The bytes of a download stream.
+async fn collect(stream: tonic::Streaming<pb::DownloadResponse>) -> Result<Vec<u8>, tonic::Status> {
+    Ok(collect_download(stream).await?.1)
 }
 
 /// The networks of the test rounds.
@@ -362,12 +384,6 @@ pub fn discriminator(seed: u64, score: f32) -> ParameterSet {
         params.insert(name, filled);
     }
     params
-}
-
-fn png(image: DynamicImage) -> Vec<u8> {
-    let mut out = Cursor::new(Vec::new());
-    image.write_to(&mut out, ImageFormat::Png).expect("png");
-    out.into_inner()
 }
 
 /// A MAP_BUNDLE of `frames` synthetic streets (cars, a pedestrian).
@@ -539,23 +555,7 @@ pub struct Log {
 }
 
 async fn upload(conn: &Connection, kind: ArtifactKind, round_id: u64, bytes: &[u8]) -> String {
-    let sha = sha256_hex(bytes);
-    let mut messages = vec![pb::UploadRequest {
-        msg: Some(pb::upload_request::Msg::Header(pb::UploadHeader {
-            kind: kind as i32,
-            round_id,
-            total_size: bytes.len() as u64,
-            sha256: sha.clone(),
-            offset: 0,
-        })),
-    }];
-    messages.extend(
-        bytes
-            .chunks(parl_proto::MAX_CHUNK_BYTES)
-            .map(|c| pb::UploadRequest {
-                msg: Some(pb::upload_request::Msg::Chunk(c.to_vec())),
-            }),
-    );
+    let messages = upload_messages(kind, round_id, bytes, parl_proto::MAX_CHUNK_BYTES);
     // Again from offset 0 after a failure: the server starts the staged
     // upload over, or finds the content already committed.
     retry(|| {
@@ -565,7 +565,7 @@ async fn upload(conn: &Connection, kind: ArtifactKind, round_id: u64, bytes: &[u
     })
     .await
     .unwrap_or_else(|e| panic!("upload {}: {e}", kind.as_str_name()));
-    sha
+    sha256_hex(bytes)
 }
 
 async fn download(conn: &Connection, sha256: &str) -> Vec<u8> {

@@ -1,0 +1,57 @@
+//! Small deterministic test content: bytes, PNGs, image sets.
+
+use std::io::Cursor;
+
+use image::{DynamicImage, ImageBuffer, ImageFormat, Rgb};
+use parl_proto::bundle::{BundleIndex, BundleWriter, Layer, VERSION};
+use sha2::{Digest, Sha256};
+
+/// Lowercase hex SHA-256: an artifact's id.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+/// Deterministic pseudo-random bytes (xorshift), different per `seed`.
+pub fn random_bytes(len: usize, seed: u64) -> Vec<u8> {
+    let mut x = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    (0..len)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 24) as u8
+        })
+        .collect()
+}
+
+/// `image` encoded as PNG.
+pub fn png(image: DynamicImage) -> Vec<u8> {
+    let mut out = Cursor::new(Vec::new());
+    image.write_to(&mut out, ImageFormat::Png).expect("png");
+    out.into_inner()
+}
+
+/// A cloud-made image set (one `image` layer) of `frames` 2 × 2 RGB frames
+/// named `f0`, `f1`, …: the input of a LABEL task.
+pub fn image_set(frames: usize) -> Vec<u8> {
+    let index = BundleIndex {
+        version: VERSION,
+        layers: vec![Layer::Image],
+        height: 2,
+        width: 2,
+        frames: (0..frames).map(|i| format!("f{i}")).collect(),
+        source: Vec::new(),
+    };
+    let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
+    let frame = png(DynamicImage::ImageRgb8(ImageBuffer::from_pixel(
+        2,
+        2,
+        Rgb([1u8, 2, 3]),
+    )));
+    for _ in 0..frames {
+        writer.push_frame(&[&frame]).expect("frame");
+    }
+    writer.finish().expect("finish")
+}

@@ -1,0 +1,18 @@
+//! What the integration tests of `parl` and `parl-server`, and the server's
+//! benches, share: a real server on `127.0.0.1:0` (in this process or as a
+//! child process), the messages of an upload and the collection of a
+//! download, small test content, and a database's tables.
+//!
+//! Dev-only: no crate depends on it outside `[dev-dependencies]`. Helpers
+//! panic on failures of the harness itself (a test's setup failing is that
+//! test failing); what a test asserts stays in the test.
+
+pub mod content;
+pub mod db;
+pub mod server;
+pub mod transfer;
+
+pub use content::{image_set, png, random_bytes, sha256_hex};
+pub use db::table_names;
+pub use server::{LoopbackServer, ServerKeys, spawn_serve};
+pub use transfer::{collect_download, upload_messages, upload_messages_with};
