@@ -109,7 +109,15 @@ pub struct PilotNet {
 }
 
 impl PilotNet {
+    /// The steering policy: one output, the torque.
     pub fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
+        Self::with_outputs(cfg, 1, vb)
+    }
+
+    /// The same convolutions and hidden layers with `outputs` outputs: the
+    /// experiment's style classifier is a PilotNet with one logit per robot,
+    /// so that it sees frames exactly as the policy does.
+    pub fn with_outputs(cfg: &PolicyConfig, outputs: usize, vb: VarBuilder) -> Result<Self> {
         let (c, h, w) = cfg
             .conv_output()
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
@@ -134,11 +142,34 @@ impl PilotNet {
         }
         let mut fcs = Vec::new();
         let mut d_in = c * h * w;
-        for (i, &d) in cfg.hidden.iter().chain(std::iter::once(&1)).enumerate() {
+        for (i, &d) in cfg
+            .hidden
+            .iter()
+            .chain(std::iter::once(&outputs))
+            .enumerate()
+        {
             fcs.push(Linear::new(d_in, d, vb.pp(format!("fc.{i}")))?);
             d_in = d;
         }
         Ok(Self { convs, fcs })
+    }
+
+    /// (b, 3, h, w) → (b, outputs): the last layer's raw outputs (logits for
+    /// a classifier; [`Module::forward`] turns the policy's one into a torque).
+    pub fn outputs(&self, xs: &Tensor) -> Result<Tensor> {
+        let mut xs = xs.clone();
+        for c in &self.convs {
+            xs = ops::relu(&c.forward(&xs)?)?;
+        }
+        let mut xs = xs.flatten_from(1)?;
+        let last = self.fcs.len().saturating_sub(1);
+        for (i, fc) in self.fcs.iter().enumerate() {
+            xs = fc.forward(&xs)?;
+            if i < last {
+                xs = ops::relu(&xs)?;
+            }
+        }
+        Ok(xs)
     }
 
     pub fn tensor_specs(cfg: &PolicyConfig) -> Result<TensorSpecs> {
@@ -156,18 +187,43 @@ impl PilotNet {
 impl Module for PilotNet {
     /// (b, 3, h, w) → (b,): torques; 0.5 is added so that an untrained net steers straight.
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let mut xs = xs.clone();
-        for c in &self.convs {
-            xs = ops::relu(&c.forward(&xs)?)?;
+        self.outputs(xs)?.squeeze(1)? + 0.5
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Stored policies load by these names: the wider head must not rename
+    /// or reshape anything but the last layer's output rows.
+    #[test]
+    fn a_wider_head_keeps_the_policy_parameter_names_and_shapes() -> Result<()> {
+        let cfg = PolicyConfig::tiny();
+        let policy = PilotNet::tensor_specs(&cfg)?;
+        let vars = VarMap::new();
+        let device = candle_core::Device::Cpu;
+        let classifier = PilotNet::with_outputs(&cfg, 5, seeded_var_builder(&vars, 0, &device))?;
+        let wide = specs_of(&vars);
+        assert_eq!(
+            policy.keys().collect::<Vec<_>>(),
+            wide.keys().collect::<Vec<_>>()
+        );
+        let last = format!("fc.{}", cfg.hidden.len());
+        for (name, shape) in &policy {
+            let expected = match name.strip_prefix(&last) {
+                Some(".weight") => vec![5, shape[1]],
+                Some(".bias") => vec![5],
+                _ => shape.clone(),
+            };
+            assert_eq!(wide[name], expected, "{name}");
         }
-        let mut xs = xs.flatten_from(1)?;
-        let last = self.fcs.len().saturating_sub(1);
-        for (i, fc) in self.fcs.iter().enumerate() {
-            xs = fc.forward(&xs)?;
-            if i < last {
-                xs = ops::relu(&xs)?;
-            }
-        }
-        xs.squeeze(1)? + 0.5
+        let frames = Tensor::zeros(
+            (2, 3, cfg.height, cfg.width),
+            candle_core::DType::F32,
+            &device,
+        )?;
+        assert_eq!(classifier.outputs(&frames)?.dims(), [2, 5]);
+        Ok(())
     }
 }

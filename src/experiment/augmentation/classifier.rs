@@ -1,94 +1,30 @@
-//! The style classifier that measures style fidelity: a PilotNet-shaped CNN
-//! (the round's policy convolutions and hidden widths) with one output per
-//! robot, trained with cross-entropy on REAL frames of every robot's
-//! environment. Its accuracy on held-out real frames says how well styles can
+//! The style classifier that measures style fidelity: a PilotNet
+//! ([`PilotNet::with_outputs`]: the round's policy convolutions and hidden
+//! widths) with one output per robot, trained with cross-entropy on REAL
+//! frames of every robot's environment. Its accuracy on held-out real frames says how well styles can
 //! be told apart at all; on generated frames, how often an image looks like
 //! the robot whose style it was meant to have.
 
 use std::path::Path;
 
 use anyhow::{Result, bail};
-use candle_core::{D, Device, Module, Tensor};
+use candle_core::{D, Device, Tensor};
 use candle_nn::VarMap;
 use image::RgbImage;
 use parl_client::pipeline::data::frame_tensor;
 use parl_dat::checkpoint::{load_varmap, save_varmap};
 use parl_dat::init::seeded_var_builder;
-use parl_dat::nn::Linear;
-use parl_dat::ops::{self, Conv2d, ConvParams};
 use parl_dat::optim::{Adam, AdamConfig};
-use parl_dat::policy::PolicyConfig;
+use parl_dat::policy::{PilotNet, PolicyConfig};
 use parl_dat::train::{LoopConfig, TensorSource, Trainer, run_epochs};
 
 /// Frames classified per forward pass.
 const PREDICT_BATCH: usize = 32;
 
-/// The network.
-#[derive(Debug, Clone)]
-struct Net {
-    convs: Vec<Conv2d>,
-    fcs: Vec<Linear>,
-}
-
-impl Net {
-    fn new(cfg: &PolicyConfig, classes: usize, vb: candle_nn::VarBuilder) -> Result<Self> {
-        let (c, h, w) = cfg.conv_output()?;
-        let mut c_in = 3;
-        let mut convs = Vec::new();
-        for (i, k) in cfg.convs.iter().enumerate() {
-            let bound = 1. / ((c_in * k.kernel * k.kernel) as f64).sqrt();
-            convs.push(Conv2d::new(
-                c_in,
-                k.channels,
-                k.kernel,
-                ConvParams::new(k.stride, 0),
-                true,
-                candle_nn::Init::Uniform {
-                    lo: -bound,
-                    up: bound,
-                },
-                vb.pp(format!("conv.{i}")),
-            )?);
-            c_in = k.channels;
-        }
-        let mut fcs = Vec::new();
-        let mut d_in = c * h * w;
-        for (i, &d) in cfg
-            .hidden
-            .iter()
-            .chain(std::iter::once(&classes))
-            .enumerate()
-        {
-            fcs.push(Linear::new(d_in, d, vb.pp(format!("fc.{i}")))?);
-            d_in = d;
-        }
-        Ok(Self { convs, fcs })
-    }
-}
-
-impl Module for Net {
-    /// (b, 3, h, w) → (b, classes) logits.
-    fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let mut xs = xs.clone();
-        for c in &self.convs {
-            xs = ops::relu(&c.forward(&xs)?)?;
-        }
-        let mut xs = xs.flatten_from(1)?;
-        let last = self.fcs.len().saturating_sub(1);
-        for (i, fc) in self.fcs.iter().enumerate() {
-            xs = fc.forward(&xs)?;
-            if i < last {
-                xs = ops::relu(&xs)?;
-            }
-        }
-        Ok(xs)
-    }
-}
-
 /// The classifier with its optimiser.
 struct ClassifierTrainer {
     vars: VarMap,
-    net: Net,
+    net: PilotNet,
     opt: Adam,
 }
 
@@ -107,7 +43,7 @@ impl Trainer for ClassifierTrainer {
                 "style classifier batches are [frames, labels]".into(),
             ));
         };
-        let logits = self.net.forward(frames)?;
+        let logits = self.net.outputs(frames)?;
         let loss = candle_nn::loss::cross_entropy(&logits, labels)?;
         self.opt.backward_step(&loss)?;
         Ok(vec![loss.to_scalar()?])
@@ -140,7 +76,7 @@ pub struct ClassifierTraining {
 
 /// A trained style classifier.
 pub struct StyleClassifier {
-    net: Net,
+    net: PilotNet,
     config: PolicyConfig,
     classes: usize,
     /// Mean cross-entropy per epoch.
@@ -189,7 +125,8 @@ impl StyleClassifier {
             Tensor::from_vec(labels, n, &dev)?,
         ])?;
         let vars = VarMap::new();
-        let net = Net::new(cfg, classes, seeded_var_builder(&vars, training.seed, &dev))?;
+        let net =
+            PilotNet::with_outputs(cfg, classes, seeded_var_builder(&vars, training.seed, &dev))?;
         let opt = Adam::new(&[("style_classifier", &vars)], AdamConfig::default())?;
         let mut trainer = ClassifierTrainer { vars, net, opt };
         let history = run_epochs(
@@ -218,7 +155,7 @@ impl StyleClassifier {
     pub fn predict(&self, frames: &[&RgbImage]) -> Result<Vec<usize>> {
         let mut out = Vec::with_capacity(frames.len());
         for chunk in frames.chunks(PREDICT_BATCH) {
-            let logits = self.net.forward(&frames_tensor(chunk, &self.config)?)?;
+            let logits = self.net.outputs(&frames_tensor(chunk, &self.config)?)?;
             out.extend(
                 logits
                     .argmax(D::Minus1)?
