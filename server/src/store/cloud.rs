@@ -5,14 +5,14 @@
 
 use sha2::{Digest, Sha256};
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
 
 use super::work::insert_work_items;
 use super::{ArtifactRow, NewWorkItem, Store, now_ms, now_s};
 use crate::error::{Error, Result};
 
-/// A work item with everything the coordinator decides on.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// A work item with everything the coordinator decides on (read by
+/// column name, `DETAIL_COLUMNS`).
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
 pub struct WorkDetail {
     /// Id.
     pub id: i64,
@@ -54,23 +54,6 @@ pub struct LabelRow {
 }
 
 const DETAIL_COLUMNS: &str = "id, stage, kind, robot_id, sub_round, inputs_json, params_json, state, lease_owner, outputs_json, result_json, failure_reason";
-
-fn detail_row(row: &SqliteRow) -> WorkDetail {
-    WorkDetail {
-        id: row.get("id"),
-        stage: row.get("stage"),
-        kind: row.get("kind"),
-        robot_id: row.get("robot_id"),
-        sub_round: row.get("sub_round"),
-        inputs_json: row.get("inputs_json"),
-        params_json: row.get("params_json"),
-        state: row.get("state"),
-        lease_owner: row.get("lease_owner"),
-        outputs_json: row.get("outputs_json"),
-        result_json: row.get("result_json"),
-        failure_reason: row.get("failure_reason"),
-    }
-}
 
 /// Lowercase hex SHA-256 of `bytes`: a cloud artifact's id, as an upload's.
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -230,13 +213,13 @@ impl Store {
     /// A round's work items with results, oldest first (read on the writer,
     /// so a completion the coordinator was just woken for is seen).
     pub async fn round_work(&self, round_id: i64) -> Result<Vec<WorkDetail>> {
-        let rows = sqlx::query(&format!(
+        let rows = sqlx::query_as::<_, WorkDetail>(&format!(
             "SELECT {DETAIL_COLUMNS} FROM work_items WHERE round_id = ? ORDER BY id"
         ))
         .bind(round_id)
         .fetch_all(&self.writer)
         .await?;
-        Ok(rows.iter().map(detail_row).collect())
+        Ok(rows)
     }
 
     /// Rounds not yet CLOSED or FAILED, by id.

@@ -2,8 +2,7 @@
 //! in-memory locks) so a restart or a second replica never hands one item
 //! to two robots at once.
 
-use sqlx::sqlite::SqliteRow;
-use sqlx::{Row, Sqlite, Transaction};
+use sqlx::{Sqlite, Transaction};
 
 use super::{Store, now_ms, now_s};
 use crate::auth::RobotId;
@@ -31,8 +30,8 @@ pub struct NewWorkItem {
     pub lease_ms: i64,
 }
 
-/// A stored work item.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// A stored work item (read by column name, `WORK_COLUMNS`).
+#[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
 pub struct WorkRow {
     /// Id.
     pub id: i64,
@@ -59,22 +58,6 @@ pub struct WorkRow {
 }
 
 const WORK_COLUMNS: &str = "id, round_id, kind, robot_id, sub_round, inputs_json, params_json, state, lease_owner, lease_expires_at, attempts";
-
-fn work_row(row: &SqliteRow) -> WorkRow {
-    WorkRow {
-        id: row.get("id"),
-        round_id: row.get("round_id"),
-        kind: row.get("kind"),
-        robot_id: row.get("robot_id"),
-        sub_round: row.get("sub_round"),
-        inputs_json: row.get("inputs_json"),
-        params_json: row.get("params_json"),
-        state: row.get("state"),
-        lease_owner: row.get("lease_owner"),
-        lease_expires_at: row.get("lease_expires_at"),
-        attempts: row.get("attempts"),
-    }
-}
 
 /// Inserts items (and their input rows) inside a caller's transaction.
 pub(super) async fn insert_work_items(
@@ -136,24 +119,24 @@ impl Store {
 
     /// A work item by id.
     pub async fn get_work(&self, id: i64) -> Result<Option<WorkRow>> {
-        let row = sqlx::query(&format!(
+        let row = sqlx::query_as::<_, WorkRow>(&format!(
             "SELECT {WORK_COLUMNS} FROM work_items WHERE id = ?"
         ))
         .bind(id)
         .fetch_optional(&self.writer)
         .await?;
-        Ok(row.as_ref().map(work_row))
+        Ok(row)
     }
 
     /// A round's items, oldest first.
     pub async fn list_work(&self, round_id: i64) -> Result<Vec<WorkRow>> {
-        let rows = sqlx::query(&format!(
+        let rows = sqlx::query_as::<_, WorkRow>(&format!(
             "SELECT {WORK_COLUMNS} FROM work_items WHERE round_id = ? ORDER BY id"
         ))
         .bind(round_id)
         .fetch_all(&self.reader)
         .await?;
-        Ok(rows.iter().map(work_row).collect())
+        Ok(rows)
     }
 
     /// Whether [`Self::lease_next_work`] could lease the robot anything now,
@@ -194,7 +177,7 @@ impl Store {
         .bind(now)
         .execute(&mut *tx)
         .await?;
-        let row = sqlx::query(&format!(
+        let row = sqlx::query_as::<_, WorkRow>(&format!(
             r#"UPDATE work_items
                SET state = 'leased', lease_owner = ?1, lease_expires_at = ?2 + lease_ms, attempts = attempts + 1,
                    updated_at = ?3
@@ -217,7 +200,7 @@ impl Store {
         .fetch_optional(&mut *tx)
         .await?;
         tx.commit().await?;
-        Ok(row.as_ref().map(work_row))
+        Ok(row)
     }
 
     /// Marks an item the robot holds as done with its outputs; false when
