@@ -55,16 +55,7 @@ pub enum Command {
         round: u64,
     },
     /// Upload a file as an artifact (resumes an interrupted upload).
-    Upload {
-        /// The file.
-        file: PathBuf,
-        /// Artifact kind, e.g. `style_head`, `map_bundle`, `metrics`.
-        #[arg(long, value_parser = parse_kind)]
-        kind: ArtifactKind,
-        /// Round it belongs to (0 for none).
-        #[arg(long, default_value_t = 0)]
-        round: u64,
-    },
+    Upload(UploadArgs),
     /// Download an artifact by SHA-256 (resumes a partial download).
     Download {
         /// Lowercase hex SHA-256.
@@ -115,6 +106,19 @@ pub enum Command {
     /// `--data`, then the work the server leases (generator sub-rounds,
     /// uploads, labelling, fine-tuning).
     Run(crate::run_cmd::RunArgs),
+}
+
+/// What to upload: the robot's and the operator's upload take the same.
+#[derive(Debug, Args)]
+pub struct UploadArgs {
+    /// The file.
+    pub file: PathBuf,
+    /// Artifact kind, e.g. `style_head`, `map_bundle`, `metrics`.
+    #[arg(long, value_parser = parse_kind)]
+    pub kind: ArtifactKind,
+    /// Round it belongs to (0 for none).
+    #[arg(long, default_value_t = 0)]
+    pub round: u64,
 }
 
 /// Operator options.
@@ -169,16 +173,7 @@ pub enum AdminCommand {
         round: u64,
     },
     /// Upload a cloud-owned artifact (e.g. the initial shared encoder).
-    Upload {
-        /// The file.
-        file: PathBuf,
-        /// Artifact kind.
-        #[arg(long, value_parser = parse_kind)]
-        kind: ArtifactKind,
-        /// Round (0 for none).
-        #[arg(long, default_value_t = 0)]
-        round: u64,
-    },
+    Upload(UploadArgs),
     /// Revoke a robot's token at once (its open streams end, its leases go back).
     Revoke {
         /// The robot's client id.
@@ -303,7 +298,7 @@ async fn robot_command(state: &std::path::Path, tls: Option<&Tls>, command: Comm
                 println!("  shared encoder {}", encoder.sha256);
             }
         }
-        Command::Upload { file, kind, round } => {
+        Command::Upload(UploadArgs { file, kind, round }) => {
             let response = upload_file(&conn, &file, kind, round).await?;
             let info = response.artifact.context("server sent no artifact info")?;
             println!(
@@ -465,7 +460,7 @@ async fn admin(args: AdminArgs, tls: Option<&Tls>) -> Result<()> {
                 println!("{:#?}", item);
             }
         }
-        AdminCommand::Upload { file, kind, round } => {
+        AdminCommand::Upload(UploadArgs { file, kind, round }) => {
             let info = crate::transfer::admin_upload_file(&conn, &file, kind, round).await?;
             println!("{} {} bytes", info.sha256, info.size);
         }

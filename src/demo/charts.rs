@@ -6,6 +6,7 @@
 use std::path::Path;
 
 use anyhow::{Result, anyhow};
+use plotters::coord::Shift;
 use plotters::prelude::*;
 
 const COLOURS: [RGBColor; 5] = [
@@ -20,21 +21,53 @@ fn err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow!("chart: {e}")
 }
 
+/// A white canvas of `size` pixels, written to `path` as PNG on `present`.
+fn canvas(path: &Path, size: (u32, u32)) -> Result<DrawingArea<BitMapBackend<'_>, Shift>> {
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    Ok(root)
+}
+
+/// Every chart's frame: its title, margin and axis label areas.
+fn frame<'a, DB: DrawingBackend>(
+    root: &'a DrawingArea<DB, Shift>,
+    title: &str,
+) -> ChartBuilder<'a, 'static, DB> {
+    let mut builder = ChartBuilder::on(root);
+    builder
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60);
+    builder
+}
+
+/// The legend box, upper right, then the PNG written.
+fn legend_and_present<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    root: &DrawingArea<DB, Shift>,
+) -> Result<()> {
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
 /// One line per run: (label, mean MSE per epoch).
 pub fn loss_curves(path: &Path, runs: &[(String, Vec<f32>)]) -> Result<()> {
-    let root = BitMapBackend::new(path, (800, 480)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
+    let root = canvas(path, (800, 480))?;
     let epochs = runs.iter().map(|(_, l)| l.len()).max().unwrap_or(1).max(2);
     let finite = runs
         .iter()
         .flat_map(|(_, l)| l.iter().copied())
         .filter(|v| v.is_finite());
     let y_max = finite.fold(0f32, f32::max).max(1e-4) * 1.1;
-    let mut chart = ChartBuilder::on(&root)
-        .caption("Training loss (MSE) per epoch", ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
+    let mut chart = frame(&root, "Training loss (MSE) per epoch")
         .build_cartesian_2d(1f32..epochs as f32, 0f32..y_max)
         .map_err(err)?;
     chart
@@ -86,8 +119,7 @@ pub fn grouped_bars(
     groups: &[String],
     series: &[(String, Vec<f32>)],
 ) -> Result<()> {
-    let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
+    let root = canvas(path, (900, 500))?;
     let y_max = series
         .iter()
         .flat_map(|(_, v)| v.iter().copied())
@@ -96,11 +128,7 @@ pub fn grouped_bars(
         .max(1e-3)
         * 1.25;
     let n_series = series.len().max(1) as f32;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
+    let mut chart = frame(&root, title)
         .build_cartesian_2d(0f32..groups.len() as f32, 0f32..y_max)
         .map_err(err)?;
     let names = groups.to_vec();
@@ -132,15 +160,7 @@ pub fn grouped_bars(
             .label(label.as_str())
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], colour.filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .draw()
-        .map_err(err)?;
-    root.present().map_err(err)?;
-    Ok(())
+    legend_and_present(&mut chart, &root)
 }
 
 /// Per x: (mean, std), or `None` where nothing was measured.
@@ -157,8 +177,7 @@ pub fn lines_with_error_bars(
     xs: &[f64],
     series: &[(String, MeanStdPoints)],
 ) -> Result<()> {
-    let root = BitMapBackend::new(path, (900, 520)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
+    let root = canvas(path, (900, 520))?;
     let x_lo = xs.iter().copied().fold(f64::INFINITY, f64::min);
     let x_hi = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let (x_lo, x_hi) = if x_lo.is_finite() && x_hi > x_lo {
@@ -174,11 +193,7 @@ pub fn lines_with_error_bars(
         .fold(0f64, f64::max)
         .max(1e-4)
         * 1.2;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
+    let mut chart = frame(&root, title)
         .build_cartesian_2d(x_lo..x_hi, 0f64..y_max)
         .map_err(err)?;
     chart
@@ -226,13 +241,5 @@ pub fn lines_with_error_bars(
                 .map_err(err)?;
         }
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .draw()
-        .map_err(err)?;
-    root.present().map_err(err)?;
-    Ok(())
+    legend_and_present(&mut chart, &root)
 }

@@ -8,11 +8,12 @@ use anyhow::Result;
 use candle_core::{Device, Module, Tensor};
 use clap::Args;
 use parl_dat::encoding::image_to_rgb8;
+use parl_dat::train::TensorSource;
 use parl_dat::train::gan::GanTrainer;
-use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
 use parl_sim::classes::NUM_CLASSES;
 use parl_sim::frames::Frame;
 
+use crate::epoch::train_epoch;
 use crate::report::{Report, Table, f, grid, palette_image, rgb_image, save_png};
 use crate::world::{self, H, W};
 
@@ -157,16 +158,8 @@ pub fn run(args: &GeneratorArgs, seed: u64, report: &mut Report) -> Result<()> {
     ]);
     let t_train = Instant::now();
     for epoch in 0..args.epochs {
-        let te = Instant::now();
-        let lc = LoopConfig {
-            epochs: 1,
-            batch_size: args.batch,
-            seed: seed.wrapping_add(epoch as u64),
-            progress: true,
-        };
-        let hist = run_epochs(&mut trainer, &data, &lc, None)?;
-        let secs = te.elapsed().as_secs_f32();
-        let h = hist.last().map(|h| h.values.clone()).unwrap_or_default();
+        let (losses, secs) = train_epoch(&mut trainer, &data, args.batch, seed, epoch)?;
+        let h = losses.map(|h| h.values).unwrap_or_default();
         let held = l1(&generate(&trainer, &eval_cond)?, &eval_real)?;
         let g = |k: &str| f(h.get(k).copied().unwrap_or(f32::NAN), 4);
         table.row(vec![

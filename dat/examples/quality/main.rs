@@ -11,6 +11,7 @@
 //!
 //! `--help` on each part lists its sizes; `docs/quality.md` has the measured numbers.
 
+mod epoch;
 mod generator;
 mod policy;
 mod report;

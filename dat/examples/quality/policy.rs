@@ -9,14 +9,15 @@ use clap::Args;
 use parl_dat::augment::ColorJitter;
 use parl_dat::optim::AdamConfig;
 use parl_dat::policy::PolicyConfig;
+use parl_dat::train::TensorSource;
 use parl_dat::train::policy::PolicyTrainer;
-use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
 use parl_sim::environments::ENVIRONMENT_NAMES;
 use parl_sim::frames::Frame;
 use parl_sim::world::Task;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::epoch::train_epoch;
 use crate::report::{Report, Table, f};
 use crate::world::{self, H, W};
 
@@ -176,16 +177,8 @@ pub fn run(args: &PolicyArgs, seed: u64, report: &mut Report) -> Result<()> {
     );
     let t_train = Instant::now();
     for epoch in 0..args.epochs {
-        let te = Instant::now();
-        let lc = LoopConfig {
-            epochs: 1,
-            batch_size: args.batch,
-            seed: seed.wrapping_add(epoch as u64),
-            progress: true,
-        };
-        let hist = run_epochs(&mut trainer, &data, &lc, None)?;
-        let secs = te.elapsed().as_secs_f32();
-        let mse = hist.last().and_then(|h| h.get("mse")).unwrap_or(f32::NAN);
+        let (losses, secs) = train_epoch(&mut trainer, &data, args.batch, seed, epoch)?;
+        let mse = losses.and_then(|h| h.get("mse")).unwrap_or(f32::NAN);
         let tr = mean(abs_errors(&trainer, &own_train)?.into_iter());
         let rec = mean(abs_errors(&trainer, &sets[0])?.into_iter());
         let bal = mean(abs_errors(&trainer, &sets[1])?.into_iter());

@@ -9,10 +9,11 @@ use clap::Args;
 use parl_dat::encoding::{IGNORE, image_to_rgb8};
 use parl_dat::optim::AdamConfig;
 use parl_dat::segmenter::{SegmenterConfig, SegmenterTrainer, cross_entropy_ignoring};
-use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
+use parl_dat::train::TensorSource;
 use parl_sim::classes::{CLASSES, NUM_CLASSES};
 use parl_sim::frames::Frame;
 
+use crate::epoch::train_epoch;
 use crate::report::{Report, Table, f, grid, palette_image, rgb_image, save_png};
 use crate::world::{self, H, W};
 
@@ -182,19 +183,10 @@ pub fn run(args: &SegmenterArgs, seed: u64, report: &mut Report) -> Result<()> {
     );
     let t_train = Instant::now();
     for epoch in 0..args.epochs {
-        let te = Instant::now();
-        let lc = LoopConfig {
-            epochs: 1,
-            batch_size: args.batch,
-            seed: seed.wrapping_add(epoch as u64),
-            progress: true,
-        };
-        let hist = run_epochs(&mut trainer, &data, &lc, None)?;
-        let ce = hist
-            .last()
+        let (losses, secs) = train_epoch(&mut trainer, &data, args.batch, seed, epoch)?;
+        let ce = losses
             .and_then(|h| h.get("cross_entropy"))
             .unwrap_or(f32::NAN);
-        let secs = te.elapsed().as_secs_f32();
         let mut counts = IouCounts::new(NUM_CLASSES);
         let mut held_ce = 0f32;
         for s in &sets[..own] {

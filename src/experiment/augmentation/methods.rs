@@ -152,19 +152,14 @@ pub fn colour_jitter(
 ) -> Result<Vec<Generated>> {
     let jitter = ColorJitter::default();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut out = Vec::new();
-    let mut maps = Vec::new();
-    for (i, input) in inputs.iter().enumerate() {
+    baseline_copies(inputs, target, judge, copies, |input, frame| {
         let (w, h) = input.sample.rgb.dimensions();
-        let frame = input_frame(input)?;
-        for _ in 0..copies {
-            let rgb = image(image_to_rgb8(&jitter.apply(&frame, &mut rng)?)?, h, w)?;
-            out.push(baseline_sample(rgb, input, i, target));
-            maps.push((input.map.semantic.clone(), input.map.instances.clone()));
-        }
-    }
-    score_all(&mut out, &maps, judge)?;
-    Ok(out)
+        let rgb = image(image_to_rgb8(&jitter.apply(frame, &mut rng)?)?, h, w)?;
+        Ok((
+            rgb,
+            (input.map.semantic.clone(), input.map.instances.clone()),
+        ))
+    })
 }
 
 /// `copies` random resized crops of every input; the map is cropped with the
@@ -178,27 +173,39 @@ pub fn random_resized_crop(
 ) -> Result<Vec<Generated>> {
     let crop = RandomResizedCrop::default();
     let mut seeds = ChaCha8Rng::seed_from_u64(seed);
+    baseline_copies(inputs, target, judge, copies, |input, frame| {
+        let (w, h) = input.sample.rgb.dimensions();
+        // `apply` draws its box with `sample_crop` first: the same seed
+        // gives the same box for the map.
+        let s = seeds.next_u64();
+        let cropped = crop.apply(frame, &mut ChaCha8Rng::seed_from_u64(s))?;
+        let boxed = crop.sample_crop(h as usize, w as usize, &mut ChaCha8Rng::seed_from_u64(s));
+        let map = (
+            crop_map(&input.map.semantic, h as usize, w as usize, boxed),
+            crop_map(&input.map.instances, h as usize, w as usize, boxed),
+        );
+        Ok((image(image_to_rgb8(&cropped)?, h, w)?, map))
+    })
+}
+
+/// The two baselines' common loop: `copies` copies of every input, each
+/// made by `make` from the input and its frame tensor (the image and the
+/// map it shows), then all scored by D of `target` in one pass.
+fn baseline_copies(
+    inputs: &[Input],
+    target: usize,
+    judge: &Judge,
+    copies: usize,
+    mut make: impl FnMut(&Input, &Tensor) -> Result<(RgbImage, (Vec<u8>, Vec<u32>))>,
+) -> Result<Vec<Generated>> {
     let mut out = Vec::new();
     let mut maps = Vec::new();
     for (i, input) in inputs.iter().enumerate() {
-        let (w, h) = input.sample.rgb.dimensions();
         let frame = input_frame(input)?;
         for _ in 0..copies {
-            // `apply` draws its box with `sample_crop` first: the same seed
-            // gives the same box for the map.
-            let s = seeds.next_u64();
-            let cropped = crop.apply(&frame, &mut ChaCha8Rng::seed_from_u64(s))?;
-            let boxed = crop.sample_crop(h as usize, w as usize, &mut ChaCha8Rng::seed_from_u64(s));
-            out.push(baseline_sample(
-                image(image_to_rgb8(&cropped)?, h, w)?,
-                input,
-                i,
-                target,
-            ));
-            maps.push((
-                crop_map(&input.map.semantic, h as usize, w as usize, boxed),
-                crop_map(&input.map.instances, h as usize, w as usize, boxed),
-            ));
+            let (rgb, map) = make(input, &frame)?;
+            out.push(baseline_sample(rgb, input, i, target));
+            maps.push(map);
         }
     }
     score_all(&mut out, &maps, judge)?;
