@@ -655,13 +655,7 @@ async fn rounds_move_only_forward_and_illegal_transitions_fail_precondition() {
         min_robots: 1,
         ..Default::default()
     };
-    let round = ops
-        .start_round(pb::StartRoundRequest {
-            config: Some(config),
-        })
-        .await
-        .expect("start")
-        .into_inner();
+    let round = start_round_with(&admin, config).await;
     assert_eq!(round.stage, RoundStage::Open as i32);
     assert_eq!(round.config.expect("config").generator_sub_rounds, 3);
 
@@ -749,18 +743,13 @@ async fn rounds_move_only_forward_and_illegal_transitions_fail_precondition() {
 #[tokio::test]
 async fn expired_leases_are_offered_again_and_completion_needs_the_lease() {
     let server = TestServer::start().await;
-    let mut ops = server.admin().await.operator();
+    let admin = server.admin().await;
+    let mut ops = admin.operator();
     let config = pb::RoundConfig {
         lease_seconds: 1,
         ..Default::default()
     };
-    let round = ops
-        .start_round(pb::StartRoundRequest {
-            config: Some(config),
-        })
-        .await
-        .expect("start")
-        .into_inner();
+    let round = start_round_with(&admin, config).await;
     let (_, _, robot) = server.robot("alpha").await;
     let mut client = robot.robot();
     client

@@ -13,7 +13,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use common::{ADMIN_TOKEN, ENROLLMENT_KEY, spawn_server};
+use common::{ADMIN_TOKEN, register_robot, spawn_server};
 use parl_client::Connection;
 use parl_client::pipeline::data::RobotData;
 use parl_client::pipeline::supervise::{RetryPolicy, run_robot_supervised};
@@ -23,7 +23,7 @@ use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 use parl_server::cloud::aggregate::{Answer, LabelSet, aggregate_map};
 use parl_sim::dataset::{Dataset, ours};
 use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
-use parl_test_support::collect_download;
+use parl_test_support::{assert_closed, collect_download};
 
 const ENVIRONMENTS: [&str; 3] = ["suburb", "downtown", "mountain"];
 const BOUND: f32 = 0.3;
@@ -81,21 +81,6 @@ fn pipeline(round_id: u64, work_dir: PathBuf, seed: u64, labeller: Labeller) -> 
         labeller,
         ..PipelineConfig::new(round_id, work_dir)
     }
-}
-
-async fn register(url: &str, name: &str) -> Connection {
-    let anonymous = Connection::connect(url, None).await.expect("connect");
-    let token = anonymous
-        .robot()
-        .register(pb::RegisterRequest {
-            enrollment_key: ENROLLMENT_KEY.into(),
-            name: name.into(),
-        })
-        .await
-        .expect("register")
-        .into_inner()
-        .token;
-    anonymous.with_token(&token).expect("token")
 }
 
 async fn get_round(admin: &Connection, round_id: u64) -> pb::Round {
@@ -156,7 +141,7 @@ async fn start_robots(
     let mut tasks = Vec::new();
     for (i, labeller) in labellers.into_iter().enumerate() {
         let data_dir = world(root, i);
-        let conn = register(url, ENVIRONMENTS[i]).await;
+        let (_, _, conn) = register_robot(url, ENVIRONMENTS[i]).await;
         let cfg = pipeline(
             round_id,
             root.join("work").join(ENVIRONMENTS[i]),
@@ -238,12 +223,7 @@ async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
     }
     let admin = server.connect(Some(ADMIN_TOKEN)).await;
     let round = get_round(&admin, round_id).await;
-    assert_eq!(
-        round.stage,
-        RoundStage::Closed as i32,
-        "{}",
-        round.failure_reason
-    );
+    assert_closed(&round);
     let random_robot = outcomes[1].client_id as i64;
 
     let sets = cloud_artifact(&admin, round_id, ArtifactKind::LabelSet).await;
@@ -324,12 +304,7 @@ async fn a_server_killed_mid_round_and_restarted_completes_it() {
         outcomes.push(t.await.expect("robot task"));
     }
     let round = get_round(&admin, round_id).await;
-    assert_eq!(
-        round.stage,
-        RoundStage::Closed as i32,
-        "{}",
-        round.failure_reason
-    );
+    assert_closed(&round);
     for o in &outcomes {
         assert!(
             o.parl.is_some(),

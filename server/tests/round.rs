@@ -29,12 +29,7 @@ async fn a_round_runs_from_open_to_closed() {
     let (round_id, ids, tasks) = robots_on_round(&server, round_config(3, 60), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     let logs = logs(tasks).await;
-    assert_eq!(
-        round.stage,
-        RoundStage::Closed as i32,
-        "{}",
-        round.failure_reason
-    );
+    assert_closed(&round);
     assert_eq!(stages(&round), FULL_ROUND.map(|s| s as i32).to_vec());
 
     // Shared encoders: the initial one, then the FedAvg of each sub-round.
@@ -222,12 +217,7 @@ async fn an_abandoned_label_task_goes_to_another_robot() {
     let (round_id, ids, tasks) = robots_on_round(&server, round_config(3, 3), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     let logs = logs(tasks).await;
-    assert_eq!(
-        round.stage,
-        RoundStage::Closed as i32,
-        "{}",
-        round.failure_reason
-    );
+    assert_closed(&round);
     let abandoned = logs[1].abandoned.expect("robot 1 abandoned a LABEL item");
     let item = work_items(&server, round_id)
         .await
@@ -286,12 +276,7 @@ async fn a_server_restarted_mid_round_finishes_it() {
     );
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     logs(tasks).await;
-    assert_eq!(
-        round.stage,
-        RoundStage::Closed as i32,
-        "{}",
-        round.failure_reason
-    );
+    assert_closed(&round);
     assert_eq!(stages(&round), FULL_ROUND.map(|s| s as i32).to_vec());
     for kind in [
         ArtifactKind::AugmentedMapSet,

@@ -6,12 +6,11 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
-use image::{DynamicImage, ImageBuffer, Luma};
+use image::{ImageBuffer, Luma};
 use parl_client::Connection;
-use parl_proto::bundle::{BundleIndex, BundleWriter, Layer, VERSION};
 use parl_proto::v1::{self as pb, RoundStage};
 use parl_server::Config;
-use parl_test_support::{LoopbackServer, ServerKeys, collect_download, spawn_serve};
+use parl_test_support::{LoopbackServer, ServerKeys, collect_download, map_bundle_of, spawn_serve};
 pub use parl_test_support::{
     image_set, png, random_bytes, sha256_hex, table_names, upload_messages, upload_messages_with,
 };
@@ -62,18 +61,7 @@ impl TestServer {
 
     /// Registers a robot and returns (client id, token, connection).
     pub async fn robot(&self, name: &str) -> (u64, String, Connection) {
-        let anonymous = self.connect(None).await;
-        let response = anonymous
-            .robot()
-            .register(pb::RegisterRequest {
-                enrollment_key: ENROLLMENT_KEY.into(),
-                name: name.into(),
-            })
-            .await
-            .expect("register")
-            .into_inner();
-        let conn = anonymous.with_token(&response.token).expect("token");
-        (response.client_id, response.token, conn)
+        register_robot(&self.url, name).await
     }
 
     pub async fn admin(&self) -> Connection {
@@ -109,6 +97,23 @@ impl TestServer {
     pub async fn stop(self) {
         self.serving.stop().await;
     }
+}
+
+/// Registers a robot with the server at `url`: (client id, token,
+/// connection with that token).
+pub async fn register_robot(url: &str, name: &str) -> (u64, String, Connection) {
+    let anonymous = Connection::connect(url, None).await.expect("connect");
+    let response = anonymous
+        .robot()
+        .register(pb::RegisterRequest {
+            enrollment_key: ENROLLMENT_KEY.into(),
+            name: name.into(),
+        })
+        .await
+        .expect("register")
+        .into_inner();
+    let conn = anonymous.with_token(&response.token).expect("token");
+    (response.client_id, response.token, conn)
 }
 
 /// Uploads `bytes` through `Parl.UploadArtifact`.
@@ -165,45 +170,25 @@ pub fn safetensors(tensors: &[(&str, &[u64])]) -> Vec<u8> {
 /// `bad_class` puts that id into the last frame's semantic map.
 pub fn map_bundle(frames: usize, bad_class: Option<u8>) -> Vec<u8> {
     let (h, w) = (16u32, 32u32);
-    let index = BundleIndex {
-        version: VERSION,
-        layers: vec![Layer::Semantic, Layer::Instance],
-        height: h,
-        width: w,
-        frames: (0..frames).map(|i| format!("frame{i:04}")).collect(),
-        source: Vec::new(),
-    };
-    let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
-    for f in 0..frames {
-        let semantic = ImageBuffer::from_fn(w, h, |x, y| {
-            if f + 1 == frames
-                && x == 3
-                && y == 3
-                && let Some(bad) = bad_class
-            {
-                return Luma([bad]);
-            }
-            Luma([if (8..12).contains(&x) && y > 8 {
-                13u8
-            } else {
-                0
-            }])
-        });
-        let instance = ImageBuffer::from_fn(w, h, |x, y| {
-            Luma([if (8..12).contains(&x) && y > 8 {
-                13001u16
-            } else {
-                0
-            }])
-        });
-        writer
-            .push_frame(&[
-                &png(DynamicImage::ImageLuma8(semantic)),
-                &png(DynamicImage::ImageLuma16(instance)),
-            ])
-            .expect("frame");
-    }
-    writer.finish().expect("finish")
+    let car = |x: u32, y: u32| (8..12).contains(&x) && y > 8;
+    let maps = (0..frames)
+        .map(|f| {
+            let semantic = ImageBuffer::from_fn(w, h, |x, y| {
+                if f + 1 == frames
+                    && x == 3
+                    && y == 3
+                    && let Some(bad) = bad_class
+                {
+                    return Luma([bad]);
+                }
+                Luma([if car(x, y) { 13u8 } else { 0 }])
+            });
+            let instance =
+                ImageBuffer::from_fn(w, h, |x, y| Luma([if car(x, y) { 13001u16 } else { 0 }]));
+            (semantic, instance)
+        })
+        .collect();
+    map_bundle_of(h, w, maps)
 }
 
 /// Starts the `parl serve` binary on `listen` (e.g. `127.0.0.1:0`) with
@@ -237,13 +222,21 @@ pub async fn admin_upload(
 
 /// Starts a round of the default config; its id.
 pub async fn start_round(admin: &Connection) -> u64 {
+    start_round_request(admin, None).await.id
+}
+
+/// Starts a round of `config`.
+pub async fn start_round_with(admin: &Connection, config: pb::RoundConfig) -> pb::Round {
+    start_round_request(admin, Some(config)).await
+}
+
+async fn start_round_request(admin: &Connection, config: Option<pb::RoundConfig>) -> pb::Round {
     admin
         .operator()
-        .start_round(pb::StartRoundRequest { config: None })
+        .start_round(pb::StartRoundRequest { config })
         .await
         .expect("start")
         .into_inner()
-        .id
 }
 
 pub async fn join(robot: &Connection, round_id: u64) {

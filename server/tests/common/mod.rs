@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use image::{DynamicImage, ImageBuffer, Luma};
+use image::{ImageBuffer, Luma};
 use parl_client::Connection;
 use parl_dat::checkpoint::{
     ParameterSet, parameters_of, to_safetensors_bytes, validate_safetensors,
@@ -22,12 +22,12 @@ use parl_dat::generator::{Encoder, StyleHead};
 use parl_dat::init::seeded_var_builder;
 use parl_dat::policy::PilotNet;
 use parl_dat::street_layout::synthetic_street_map;
-use parl_proto::bundle::{BundleIndex, BundleSplitter, BundleWriter, Layer, VERSION};
+use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
 use parl_server::Config;
 use parl_server::store::sha256_hex;
-use parl_test_support::{LoopbackServer, ServerKeys, collect_download, png, spawn_serve};
-pub use parl_test_support::{table_names, upload_messages};
+use parl_test_support::{LoopbackServer, ServerKeys, collect_download, map_bundle_of, spawn_serve};
+pub use parl_test_support::{assert_closed, table_names, upload_messages};
 use tokio::task::JoinHandle;
 use tonic::Code;
 
@@ -388,28 +388,16 @@ pub fn discriminator(seed: u64, score: f32) -> ParameterSet {
 
 /// A MAP_BUNDLE of `frames` synthetic streets (cars, a pedestrian).
 pub fn map_bundle(frames: usize, seed: u64) -> Vec<u8> {
-    let index = BundleIndex {
-        version: VERSION,
-        layers: vec![Layer::Semantic, Layer::Instance],
-        height: H,
-        width: W,
-        frames: (0..frames).map(|i| format!("frame{i:04}")).collect(),
-        source: Vec::new(),
-    };
-    let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
-    for f in 0..frames {
-        let (sem, inst) = synthetic_street_map(seed * 1000 + f as u64);
-        let sem = ImageBuffer::<Luma<u8>, _>::from_raw(W, H, sem).expect("semantic");
-        let inst: Vec<u16> = inst.iter().map(|&i| i as u16).collect();
-        let inst = ImageBuffer::<Luma<u16>, _>::from_raw(W, H, inst).expect("instance");
-        writer
-            .push_frame(&[
-                &png(DynamicImage::ImageLuma8(sem)),
-                &png(DynamicImage::ImageLuma16(inst)),
-            ])
-            .expect("frame");
-    }
-    writer.finish().expect("finish")
+    let maps = (0..frames)
+        .map(|f| {
+            let (sem, inst) = synthetic_street_map(seed * 1000 + f as u64);
+            let sem = ImageBuffer::<Luma<u8>, _>::from_raw(W, H, sem).expect("semantic");
+            let inst: Vec<u16> = inst.iter().map(|&i| i as u16).collect();
+            let inst = ImageBuffer::<Luma<u16>, _>::from_raw(W, H, inst).expect("instance");
+            (sem, inst)
+        })
+        .collect();
+    map_bundle_of(H, W, maps)
 }
 
 /// The labelling rule every scripted robot follows, up to its own small

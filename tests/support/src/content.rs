@@ -1,8 +1,8 @@
-//! Small deterministic test content: bytes, PNGs, image sets.
+//! Small deterministic test content: bytes, PNGs, image sets, map bundles.
 
 use std::io::Cursor;
 
-use image::{DynamicImage, ImageBuffer, ImageFormat, Rgb};
+use image::{DynamicImage, GrayImage, ImageBuffer, ImageFormat, Luma, Rgb};
 use parl_proto::bundle::{BundleIndex, BundleWriter, Layer, VERSION};
 use sha2::{Digest, Sha256};
 
@@ -52,6 +52,32 @@ pub fn image_set(frames: usize) -> Vec<u8> {
     )));
     for _ in 0..frames {
         writer.push_frame(&[&frame]).expect("frame");
+    }
+    writer.finish().expect("finish")
+}
+
+/// A map's two layers: semantic class ids and instance ids.
+pub type MapLayers = (GrayImage, ImageBuffer<Luma<u16>, Vec<u16>>);
+
+/// A MAP_BUNDLE of `height` × `width` frames `frame0000`, `frame0001`, …,
+/// one per map in `maps` (semantic and instance PNGs).
+pub fn map_bundle_of(height: u32, width: u32, maps: Vec<MapLayers>) -> Vec<u8> {
+    let index = BundleIndex {
+        version: VERSION,
+        layers: vec![Layer::Semantic, Layer::Instance],
+        height,
+        width,
+        frames: (0..maps.len()).map(|i| format!("frame{i:04}")).collect(),
+        source: Vec::new(),
+    };
+    let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
+    for (semantic, instance) in maps {
+        writer
+            .push_frame(&[
+                &png(DynamicImage::ImageLuma8(semantic)),
+                &png(DynamicImage::ImageLuma16(instance)),
+            ])
+            .expect("frame");
     }
     writer.finish().expect("finish")
 }
