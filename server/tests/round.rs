@@ -10,7 +10,7 @@ use parl_dat::checkpoint::validate_safetensors;
 use parl_dat::fedavg::fedavg;
 use parl_dat::generator::Encoder;
 use parl_proto::bundle::BundleSplitter;
-use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind, WorkState};
+use parl_proto::v1::{ArtifactKind, RoundStage, WorkKind, WorkState};
 
 async fn json(server: &TestServer, round_id: u64, kind: ArtifactKind) -> serde_json::Value {
     let found = artifacts(server, round_id, kind).await;

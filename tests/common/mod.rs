@@ -11,6 +11,8 @@ use parl_client::Connection;
 use parl_proto::v1::{self as pb, RoundStage};
 use parl_server::Config;
 use parl_test_support::{LoopbackServer, ServerKeys, collect_download, map_bundle_of, spawn_serve};
+// For the test files that include this module; each uses some.
+#[allow(unused_imports)]
 pub use parl_test_support::{
     image_set, png, random_bytes, sha256_hex, table_names, upload_messages, upload_messages_with,
 };

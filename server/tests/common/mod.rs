@@ -27,6 +27,8 @@ use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
 use parl_server::Config;
 use parl_server::store::sha256_hex;
 use parl_test_support::{LoopbackServer, ServerKeys, collect_download, map_bundle_of, spawn_serve};
+// For the test files that include this module; each uses some.
+#[allow(unused_imports)]
 pub use parl_test_support::{assert_closed, table_names, upload_messages};
 use tokio::task::JoinHandle;
 use tonic::Code;
