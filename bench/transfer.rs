@@ -76,6 +76,21 @@ struct Row {
     up_peak_kib: u64,
     /// Peak RSS during the downloads, KiB.
     down_peak_kib: u64,
+    /// Server CPU time, clock ticks: uploads until settled, downloads.
+    up_server_ticks: u64,
+    down_server_ticks: u64,
+    /// This process's (the robots') CPU time, clock ticks: uploads, downloads.
+    up_client_ticks: u64,
+    down_client_ticks: u64,
+}
+
+/// CPU time this process has used, in clock ticks (utime + stime).
+fn own_cpu_ticks() -> Result<u64> {
+    let stat = std::fs::read_to_string("/proc/self/stat")?;
+    let rest = stat.rsplit_once(')').context("malformed stat")?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| -> Result<u64> { Ok(fields.get(i).context("short stat")?.parse()?) };
+    Ok(ticks(11)? + ticks(12)?)
 }
 
 async fn scenario(
@@ -105,6 +120,7 @@ async fn scenario(
         files.push((path, sha, len));
     }
     server.reset_peak();
+    let (server_t0, client_t0) = (server.cpu_ticks()?, own_cpu_ticks()?);
     let start = Instant::now();
     // Each robot is its own task, as each would be its own process.
     let uploads = files.iter().zip(&conns).map(|((path, sha, len), conn)| {
@@ -118,10 +134,13 @@ async fn scenario(
         result??;
     }
     let up_s = start.elapsed().as_secs_f64();
+    let up_client_ticks = own_cpu_ticks()? - client_t0;
     let settle_s = server.settle().await?;
     let (_, up_peak_kib) = server.memory()?;
+    let up_server_ticks = server.cpu_ticks()? - server_t0;
 
     server.reset_peak();
+    let (server_t0, client_t0) = (server.cpu_ticks()?, own_cpu_ticks()?);
     let start = Instant::now();
     let outs: Vec<PathBuf> = (0..robots)
         .map(|r| dir.join(format!("d-{size_mib}-{robots}-{r}")))
@@ -139,6 +158,8 @@ async fn scenario(
     }
     let down_s = start.elapsed().as_secs_f64();
     let (_, down_peak_kib) = server.memory()?;
+    let down_server_ticks = server.cpu_ticks()? - server_t0;
+    let down_client_ticks = own_cpu_ticks()? - client_t0;
     for ((path, _, _), out) in files.iter().zip(&outs) {
         std::fs::remove_file(path)?;
         std::fs::remove_file(out)?;
@@ -151,6 +172,10 @@ async fn scenario(
         settle_s,
         up_peak_kib,
         down_peak_kib,
+        up_server_ticks,
+        down_server_ticks,
+        up_client_ticks,
+        down_client_ticks,
     })
 }
 
@@ -192,15 +217,17 @@ async fn main() -> Result<()> {
         println!("(peak RSS cannot be reset here: each peak is the highest so far)");
     }
     println!(
-        "| size | robots | upload MB/s | upload MiB/s | download MB/s | download MiB/s | busy after upload s | upload peak RSS growth MiB | download peak RSS growth MiB |"
+        "| size | robots | upload MB/s | upload MiB/s | download MB/s | download MiB/s | busy after upload s | upload peak RSS growth MiB | download peak RSS growth MiB | server CPU s/GiB up, down | robots' CPU s/GiB up, down |"
     );
-    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (seed, (size_mib, robots)) in plan.into_iter().enumerate() {
         let row = scenario(&server, dir.path(), size_mib, robots, seed as u64 + 1).await?;
         let bytes = (row.size_mib * MIB) as f64 * row.robots as f64;
         let growth = |peak: u64| peak.saturating_sub(rss_start_kib) as f64 / 1024.0;
+        // Clock ticks are 1/100 s on Linux.
+        let per_gib = |ticks: u64| ticks as f64 / 100.0 / (bytes / (1u64 << 30) as f64);
         println!(
-            "| {} MiB | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.1} | {:.1} | {:.1} |",
+            "| {} MiB | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.1} | {:.1} | {:.1} | {:.2}, {:.2} | {:.2}, {:.2} |",
             row.size_mib,
             row.robots,
             bytes / row.up_s / 1e6,
@@ -210,6 +237,10 @@ async fn main() -> Result<()> {
             row.settle_s,
             growth(row.up_peak_kib),
             growth(row.down_peak_kib),
+            per_gib(row.up_server_ticks),
+            per_gib(row.down_server_ticks),
+            per_gib(row.up_client_ticks),
+            per_gib(row.down_client_ticks),
         );
     }
     Ok(())

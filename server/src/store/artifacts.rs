@@ -7,8 +7,9 @@
 //! stored, drops the staged bytes and adds only the reference.
 
 use sqlx::Row;
+use sqlx::sqlite::SqliteConnection;
 
-use super::{Store, now_s};
+use super::{Store, blob_io, now_s};
 use crate::auth::RobotId;
 use crate::error::{Error, Result};
 
@@ -181,8 +182,8 @@ impl Store {
 
     /// Durably appends consecutive chunks starting at `offset` (which must be
     /// the upload's received count) in one transaction and advances the
-    /// count past them; returns the new count. The chunks are moved into the
-    /// statements, not copied.
+    /// count past them; returns the new count. The chunks are copied once,
+    /// from their buffers straight into their pages (see `blob_io`).
     pub async fn append_chunks(
         &self,
         upload_id: i64,
@@ -190,36 +191,7 @@ impl Store {
         chunks: Vec<Vec<u8>>,
     ) -> Result<u64> {
         let mut tx = self.writer.begin().await?;
-        let mut end = offset;
-        let mut pages = 3; // the chunk table, its index and the upload's row
-        for data in chunks {
-            let len = data.len() as u64;
-            sqlx::query(
-                r#"INSERT INTO upload_chunks (upload_id, byte_offset, data) VALUES (?, ?, ?)"#,
-            )
-            .bind(upload_id)
-            .bind(end as i64)
-            .bind(data)
-            .execute(&mut *tx)
-            .await?;
-            end += len;
-            pages += len.div_ceil(OVERFLOW_PAGE_BYTES);
-        }
-        let updated = sqlx::query(
-            r#"UPDATE uploads SET received = ?, updated_at = ?
-               WHERE id = ? AND state = 'staging' AND received = ?"#,
-        )
-        .bind(end as i64)
-        .bind(now_s())
-        .bind(upload_id)
-        .bind(offset as i64)
-        .execute(&mut *tx)
-        .await?;
-        if updated.rows_affected() != 1 {
-            return Err(Error::Internal(format!(
-                "upload {upload_id} moved under us at offset {offset}"
-            )));
-        }
+        let (end, pages) = stage_chunks(&mut tx, upload_id, offset, chunks).await?;
         tx.commit().await?;
         self.wal.wrote(pages);
         Ok(end)
@@ -367,10 +339,10 @@ impl Store {
         at_or_after: bool,
     ) -> Result<Option<ChunkRow>> {
         let sql = if at_or_after {
-            r#"SELECT byte_offset, data FROM upload_chunks WHERE upload_id = ? AND byte_offset >= ?
+            r#"SELECT rowid, byte_offset FROM upload_chunks WHERE upload_id = ? AND byte_offset >= ?
                ORDER BY byte_offset LIMIT 1"#
         } else {
-            r#"SELECT byte_offset, data FROM upload_chunks WHERE upload_id = ? AND byte_offset <= ?
+            r#"SELECT rowid, byte_offset FROM upload_chunks WHERE upload_id = ? AND byte_offset <= ?
                ORDER BY byte_offset DESC LIMIT 1"#
         };
         let _turn = self
@@ -378,14 +350,22 @@ impl Store {
             .acquire()
             .await
             .map_err(|_| Error::Internal("chunk read gate closed".into()))?;
-        let row = sqlx::query(sql)
+        let mut conn = self.reader.acquire().await?;
+        let found: Option<(i64, i64)> = sqlx::query_as(sql)
             .bind(upload_id)
             .bind(offset as i64)
-            .fetch_optional(&self.reader)
+            .fetch_optional(&mut *conn)
             .await?;
-        Ok(row.map(|row| ChunkRow {
-            offset: row.get::<i64, _>("byte_offset") as u64,
-            data: row.get("data"),
+        let Some((rowid, byte_offset)) = found else {
+            return Ok(None);
+        };
+        // Chunk rows never change once committed; a row deleted between the
+        // lookup and the read (its staged upload collected) fails the read.
+        let mut handle = conn.lock_handle().await?;
+        let data = blob_io::read_blob(&mut handle, rowid)?;
+        Ok(Some(ChunkRow {
+            offset: byte_offset as u64,
+            data,
         }))
     }
 
@@ -471,4 +451,53 @@ impl Store {
         .await?;
         Ok(row.as_ref().map(artifact_row))
     }
+}
+
+/// Inserts consecutive chunks of an upload starting at `offset` (its
+/// received count) and advances the count, in the caller's transaction.
+/// Returns the new count and the pages written (for the checkpointer).
+async fn stage_chunks(
+    conn: &mut SqliteConnection,
+    upload_id: i64,
+    offset: u64,
+    chunks: Vec<Vec<u8>>,
+) -> Result<(u64, u64)> {
+    let mut end = offset;
+    let mut pages = 3; // the chunk table, its index and the upload's row
+    for data in chunks {
+        let len = data.len() as u64;
+        // The row is made at its full length, then filled in place (see
+        // `blob_io`); both in this transaction, so no committed row holds
+        // the zeros.
+        let rowid = sqlx::query(
+            r#"INSERT INTO upload_chunks (upload_id, byte_offset, data) VALUES (?, ?, zeroblob(?))"#,
+        )
+        .bind(upload_id)
+        .bind(end as i64)
+        .bind(len as i64)
+        .execute(&mut *conn)
+        .await?
+        .last_insert_rowid();
+        let mut handle = conn.lock_handle().await?;
+        blob_io::write_blob(&mut handle, rowid, &data)?;
+        drop(handle);
+        end += len;
+        pages += len.div_ceil(OVERFLOW_PAGE_BYTES);
+    }
+    let updated = sqlx::query(
+        r#"UPDATE uploads SET received = ?, updated_at = ?
+           WHERE id = ? AND state = 'staging' AND received = ?"#,
+    )
+    .bind(end as i64)
+    .bind(now_s())
+    .bind(upload_id)
+    .bind(offset as i64)
+    .execute(&mut *conn)
+    .await?;
+    if updated.rows_affected() != 1 {
+        return Err(Error::Internal(format!(
+            "upload {upload_id} moved under us at offset {offset}"
+        )));
+    }
+    Ok((end, pages))
 }

@@ -11,6 +11,7 @@
 //! the server's memory with the number of connections.
 
 mod artifacts;
+mod blob_io;
 mod checkpoint;
 mod cloud;
 mod enrollment;
@@ -63,10 +64,10 @@ pub struct Store {
 /// flow-control windows instead.
 const CHUNK_BUFFERS: usize = 8;
 
-/// Chunk reads at once, across all downloads. A read of a 1 MiB chunk holds
-/// it three times (SQLite assembling it from its pages, the row's copy, the
-/// returned buffer); reads are memory copies, so a few keep the cores busy
-/// and more only add memory.
+/// Chunk reads at once, across all downloads. A read copies a 1 MiB chunk
+/// from its pages straight into the buffer that is sent (see `blob_io`);
+/// reads are memory copies, so a few keep the cores busy and more only add
+/// memory.
 const CHUNK_READS: usize = 2;
 
 /// How the database is opened, besides its path.
