@@ -8,6 +8,29 @@
 //! `PARL_BENCH_SERVER=<path>` runs another build's server. Targets (issue 2): one stream ≥ 300 MB/s each way;
 //! 8 × 64 MiB ≥ 450 MiB/s aggregate; server RSS growth < 64 MiB.
 //!
+//! The last two columns are CPU time per GiB moved, the server's (uploads
+//! counted until it settled) and this process's (the robots'): unlike MB/s
+//! they hardly depend on what else the machine runs.
+//!
+//! Measured 2026-12-16 17:25 UTC, 2 cores under load average 7.5–8.7 (other
+//! builds), `--only 256x1,64x8`, main's server and this one interleaved, two
+//! runs each (`PARL_BENCH_SERVER` = a copy of main's binary):
+//!
+//! | server | case | upload MB/s | download MB/s | server CPU s/GiB up, down |
+//! |---|---|---:|---:|---:|
+//! | main (sqlx bind / SELECT) | 256 MiB × 1 | 154, 221 | 423, 428 | 4.24/4.04, 2.52/2.36 |
+//! | blob I/O | 256 MiB × 1 | 190, 271 | 509, 423 | 3.60/3.48, 1.64/1.40 |
+//! | main | 64 MiB × 8 | 168, 209 | 218, 249 | 4.66/4.50, 2.12/2.22 |
+//! | blob I/O | 64 MiB × 8 | 223, 214 | 300, 310 | 3.86/3.96, 1.36/1.42 |
+//!
+//! RSS growth: 9–11 MiB (256 × 1), 35–42 MiB (64 × 8), ≤ 46 MiB for main.
+//! Tried and dropped (no gain measured here): a group commit of several
+//! uploads' chunks in one transaction, checkpoints deferred until the writer
+//! idles (they only moved the copy into the download phase), 256 KiB HTTP/2
+//! frames, a 2 MiB mmap threshold. At this load MB/s swing by ±30 % run to
+//! run; the issue's targets (≥ 300 MB/s one stream, ≥ 450 MiB/s for 8 × 64
+//! MiB) are for a quiet machine and were not measured on one.
+//!
 //! Upload time excludes the client hashing its file beforehand; download time
 //! includes the client hashing as bytes arrive and writing to disk. Between
 //! the phases the bench waits for the server to go idle and prints how long

@@ -6,6 +6,8 @@
 //! 1 MiB chunk blobs take few overflow pages. Writes go through one connection
 //! (SQLite has one writer anyway; this avoids busy-waiting), reads through a
 //! pool, WAL checkpoints through a third connection (see [`checkpoint`]).
+//! Chunk blobs go in and out through incremental blob I/O (see [`blob_io`]),
+//! one copy between the chunk's buffer and its pages.
 //! Page caches are small (2 MiB for the writer, 512 KiB per reader): chunk
 //! blobs are written once and streamed once, so a big cache would only grow
 //! the server's memory with the number of connections.
