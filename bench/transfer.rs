@@ -8,6 +8,29 @@
 //! `PARL_BENCH_SERVER=<path>` runs another build's server. Targets (issue 2): one stream ≥ 300 MB/s each way;
 //! 8 × 64 MiB ≥ 450 MiB/s aggregate; server RSS growth < 64 MiB.
 //!
+//! The last two columns are CPU time per GiB moved, the server's (uploads
+//! counted until it settled) and this process's (the robots'): unlike MB/s
+//! they hardly depend on what else the machine runs.
+//!
+//! Measured 2026-12-16 17:25 UTC, 2 cores under load average 7.5–8.7 (other
+//! builds), `--only 256x1,64x8`, main's server and this one interleaved, two
+//! runs each (`PARL_BENCH_SERVER` = a copy of main's binary):
+//!
+//! | server | case | upload MB/s | download MB/s | server CPU s/GiB up, down |
+//! |---|---|---:|---:|---:|
+//! | main (sqlx bind / SELECT) | 256 MiB × 1 | 154, 221 | 423, 428 | 4.24/4.04, 2.52/2.36 |
+//! | blob I/O | 256 MiB × 1 | 190, 271 | 509, 423 | 3.60/3.48, 1.64/1.40 |
+//! | main | 64 MiB × 8 | 168, 209 | 218, 249 | 4.66/4.50, 2.12/2.22 |
+//! | blob I/O | 64 MiB × 8 | 223, 214 | 300, 310 | 3.86/3.96, 1.36/1.42 |
+//!
+//! RSS growth: 9–11 MiB (256 × 1), 35–42 MiB (64 × 8), ≤ 46 MiB for main.
+//! Tried and dropped (no gain measured here): a group commit of several
+//! uploads' chunks in one transaction, checkpoints deferred until the writer
+//! idles (they only moved the copy into the download phase), 256 KiB HTTP/2
+//! frames, a 2 MiB mmap threshold. At this load MB/s swing by ±30 % run to
+//! run; the issue's targets (≥ 300 MB/s one stream, ≥ 450 MiB/s for 8 × 64
+//! MiB) are for a quiet machine and were not measured on one.
+//!
 //! Upload time excludes the client hashing its file beforehand; download time
 //! includes the client hashing as bytes arrive and writing to disk. Between
 //! the phases the bench waits for the server to go idle and prints how long
@@ -76,6 +99,21 @@ struct Row {
     up_peak_kib: u64,
     /// Peak RSS during the downloads, KiB.
     down_peak_kib: u64,
+    /// Server CPU time, clock ticks: uploads until settled, downloads.
+    up_server_ticks: u64,
+    down_server_ticks: u64,
+    /// This process's (the robots') CPU time, clock ticks: uploads, downloads.
+    up_client_ticks: u64,
+    down_client_ticks: u64,
+}
+
+/// CPU time this process has used, in clock ticks (utime + stime).
+fn own_cpu_ticks() -> Result<u64> {
+    let stat = std::fs::read_to_string("/proc/self/stat")?;
+    let rest = stat.rsplit_once(')').context("malformed stat")?.1;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| -> Result<u64> { Ok(fields.get(i).context("short stat")?.parse()?) };
+    Ok(ticks(11)? + ticks(12)?)
 }
 
 async fn scenario(
@@ -105,6 +143,7 @@ async fn scenario(
         files.push((path, sha, len));
     }
     server.reset_peak();
+    let (server_t0, client_t0) = (server.cpu_ticks()?, own_cpu_ticks()?);
     let start = Instant::now();
     // Each robot is its own task, as each would be its own process.
     let uploads = files.iter().zip(&conns).map(|((path, sha, len), conn)| {
@@ -118,10 +157,13 @@ async fn scenario(
         result??;
     }
     let up_s = start.elapsed().as_secs_f64();
+    let up_client_ticks = own_cpu_ticks()? - client_t0;
     let settle_s = server.settle().await?;
     let (_, up_peak_kib) = server.memory()?;
+    let up_server_ticks = server.cpu_ticks()? - server_t0;
 
     server.reset_peak();
+    let (server_t0, client_t0) = (server.cpu_ticks()?, own_cpu_ticks()?);
     let start = Instant::now();
     let outs: Vec<PathBuf> = (0..robots)
         .map(|r| dir.join(format!("d-{size_mib}-{robots}-{r}")))
@@ -139,6 +181,8 @@ async fn scenario(
     }
     let down_s = start.elapsed().as_secs_f64();
     let (_, down_peak_kib) = server.memory()?;
+    let down_server_ticks = server.cpu_ticks()? - server_t0;
+    let down_client_ticks = own_cpu_ticks()? - client_t0;
     for ((path, _, _), out) in files.iter().zip(&outs) {
         std::fs::remove_file(path)?;
         std::fs::remove_file(out)?;
@@ -151,6 +195,10 @@ async fn scenario(
         settle_s,
         up_peak_kib,
         down_peak_kib,
+        up_server_ticks,
+        down_server_ticks,
+        up_client_ticks,
+        down_client_ticks,
     })
 }
 
@@ -192,15 +240,17 @@ async fn main() -> Result<()> {
         println!("(peak RSS cannot be reset here: each peak is the highest so far)");
     }
     println!(
-        "| size | robots | upload MB/s | upload MiB/s | download MB/s | download MiB/s | busy after upload s | upload peak RSS growth MiB | download peak RSS growth MiB |"
+        "| size | robots | upload MB/s | upload MiB/s | download MB/s | download MiB/s | busy after upload s | upload peak RSS growth MiB | download peak RSS growth MiB | server CPU s/GiB up, down | robots' CPU s/GiB up, down |"
     );
-    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (seed, (size_mib, robots)) in plan.into_iter().enumerate() {
         let row = scenario(&server, dir.path(), size_mib, robots, seed as u64 + 1).await?;
         let bytes = (row.size_mib * MIB) as f64 * row.robots as f64;
         let growth = |peak: u64| peak.saturating_sub(rss_start_kib) as f64 / 1024.0;
+        // Clock ticks are 1/100 s on Linux.
+        let per_gib = |ticks: u64| ticks as f64 / 100.0 / (bytes / (1u64 << 30) as f64);
         println!(
-            "| {} MiB | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.1} | {:.1} | {:.1} |",
+            "| {} MiB | {} | {:.0} | {:.0} | {:.0} | {:.0} | {:.1} | {:.1} | {:.1} | {:.2}, {:.2} | {:.2}, {:.2} |",
             row.size_mib,
             row.robots,
             bytes / row.up_s / 1e6,
@@ -210,6 +260,10 @@ async fn main() -> Result<()> {
             row.settle_s,
             growth(row.up_peak_kib),
             growth(row.down_peak_kib),
+            per_gib(row.up_server_ticks),
+            per_gib(row.down_server_ticks),
+            per_gib(row.up_client_ticks),
+            per_gib(row.down_client_ticks),
         );
     }
     Ok(())

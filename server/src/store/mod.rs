@@ -6,11 +6,14 @@
 //! 1 MiB chunk blobs take few overflow pages. Writes go through one connection
 //! (SQLite has one writer anyway; this avoids busy-waiting), reads through a
 //! pool, WAL checkpoints through a third connection (see [`checkpoint`]).
+//! Chunk blobs go in and out through incremental blob I/O (see [`blob_io`]),
+//! one copy between the chunk's buffer and its pages.
 //! Page caches are small (2 MiB for the writer, 512 KiB per reader): chunk
 //! blobs are written once and streamed once, so a big cache would only grow
 //! the server's memory with the number of connections.
 
 mod artifacts;
+mod blob_io;
 mod checkpoint;
 mod cloud;
 mod enrollment;
@@ -63,10 +66,10 @@ pub struct Store {
 /// flow-control windows instead.
 const CHUNK_BUFFERS: usize = 8;
 
-/// Chunk reads at once, across all downloads. A read of a 1 MiB chunk holds
-/// it three times (SQLite assembling it from its pages, the row's copy, the
-/// returned buffer); reads are memory copies, so a few keep the cores busy
-/// and more only add memory.
+/// Chunk reads at once, across all downloads. A read copies a 1 MiB chunk
+/// from its pages straight into the buffer that is sent (see `blob_io`);
+/// reads are memory copies, so a few keep the cores busy and more only add
+/// memory.
 const CHUNK_READS: usize = 2;
 
 /// How the database is opened, besides its path.
