@@ -117,6 +117,7 @@ fn robot_data(seed: u64, unmapped: usize) -> RobotData {
         source: PathBuf::from("test"),
         train,
         heldout,
+        validation: Vec::new(),
         world_environment: Some("suburb".into()),
     }
 }

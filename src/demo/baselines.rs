@@ -11,9 +11,10 @@ use candle_core::Device;
 use parl_client::pipeline::PipelineConfig;
 use parl_client::pipeline::data::RobotData;
 use parl_client::pipeline::evaluation::{self, ClosedLoopScores, OfflineReport};
-use parl_client::pipeline::training::TrainedPolicy;
+use parl_client::pipeline::training::{EpochSelection, TrainedPolicy};
 use parl_dat::checkpoint::{ParameterSet, var_builder_from};
 use parl_dat::policy::{PilotNet, PolicyConfig};
+use parl_sim::dataset::Sample;
 use serde::Serialize;
 
 /// A reference policy (centralised IL, FedAvg), scored on one robot's
@@ -35,6 +36,8 @@ pub struct Centralised {
     pub train_frames: usize,
     /// Mean MSE per epoch.
     pub epoch_losses: Vec<f32>,
+    /// The epoch kept, chosen on the robots' validation splits pooled.
+    pub selection: Option<EpochSelection>,
     /// Per robot.
     pub scores: Vec<RobotScore>,
 }
@@ -52,11 +55,23 @@ pub fn centralised(
     let mut on_epoch = |epoch: usize, mse: f32| {
         tracing::info!(epoch, of = cfg.training.epochs, mse, "centralised IL epoch");
     };
-    let trained = TrainedPolicy::train(pooled, policy, &cfg.training, checkpoint, &mut on_epoch)?;
+    let validation: Vec<Sample> = robots
+        .iter()
+        .flat_map(|(_, d)| d.validation.iter().cloned())
+        .collect();
+    let trained = TrainedPolicy::train_selecting(
+        pooled,
+        &validation,
+        policy,
+        &cfg.training,
+        checkpoint,
+        &mut on_epoch,
+    )?;
     let scores = score_on_robots(trained.net(), robots, cfg, policy)?;
     Ok(Centralised {
         train_frames,
         epoch_losses: trained.epoch_losses,
+        selection: trained.selection,
         scores,
     })
 }

@@ -196,7 +196,13 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let started = Instant::now();
     let robot_data: Vec<(String, RobotData)> = robots
         .iter()
-        .map(|(w, _)| Ok((w.name.clone(), RobotData::load(&w.data_dir)?)))
+        .map(|(w, _)| {
+            // The same split the robot set aside, so centralised IL chooses
+            // its epoch on the pooled validation frames as local IL does.
+            let mut data = RobotData::load(&w.data_dir)?;
+            data.set_aside_validation();
+            Ok((w.name.clone(), data))
+        })
         .collect::<Result<_>>()?;
     let cfg = round::pipeline_config(&settings, round.id, out.join("work"), settings.seed);
     let policy = model.policy.clone();

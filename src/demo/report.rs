@@ -6,7 +6,9 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use parl_client::pipeline::RobotOutcome;
+use parl_client::pipeline::data::{VALIDATION_BLOCK, VALIDATION_EVERY};
 use parl_client::pipeline::evaluation::{ClosedLoopScores, OfflineReport};
+use parl_client::pipeline::training::EpochSelection;
 use parl_sim::world::Task;
 
 use super::DemoRun;
@@ -155,6 +157,42 @@ fn overall_table(run: &DemoRun) -> String {
         sums[3] / n
     );
     t
+}
+
+/// "epoch K of N" for a run that chose its epoch on validation frames.
+fn chosen(selection: Option<&EpochSelection>, epochs: usize) -> String {
+    selection.map_or_else(
+        || format!("last of {epochs} (no validation split)"),
+        |s| format!("{} of {epochs}", s.chosen_epoch),
+    )
+}
+
+/// Which epoch each policy kept, chosen on validation frames (never on the
+/// held-out set the tables report).
+fn selection_sentence(run: &DemoRun) -> String {
+    let robots: Vec<String> = run
+        .robots
+        .iter()
+        .map(|(w, o)| {
+            let parl = o.parl.as_ref().map_or("–".into(), |p| {
+                chosen(p.selection.as_ref(), p.fine_tune_losses.len())
+            });
+            format!(
+                "{} ({} validation frames): local IL epoch {}, PARL fine-tuning epoch {parl}",
+                w.name,
+                o.validation_frames,
+                chosen(o.selection.as_ref(), o.epoch_losses.len()),
+            )
+        })
+        .collect();
+    format!(
+        "\nEach policy keeps the epoch with the lowest task-balanced MAE on its robot's validation split (one block of {VALIDATION_BLOCK} consecutive training frames in {VALIDATION_EVERY}, set aside before the round and never trained on; fine-tuning may keep epoch 0, the assisted policy as it came): {}; centralised IL (the splits pooled) epoch {}.\n",
+        robots.join("; "),
+        chosen(
+            run.centralised.selection.as_ref(),
+            run.centralised.epoch_losses.len()
+        ),
+    )
 }
 
 /// The cloud's side in numbers: augmentation, filter, labelling farm.
@@ -398,6 +436,7 @@ fn markdown(run: &DemoRun) -> String {
         "\nFine-tuning rehearsed the labelled maps painted in the robot's own style beside its own frames: {}.",
         rehearsed.join(", ")
     );
+    md.push_str(&selection_sentence(run));
     md.push_str("\n### Per task type (the paper's Table IV)\n\n");
     md.push_str(&results_table(run));
     let _ = writeln!(

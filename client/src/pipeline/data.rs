@@ -18,6 +18,15 @@ use parl_sim::dataset::{Dataset, DatasetError, Sample, ours};
 /// Fraction of a single dataset that is held out when no `heldout/` exists.
 const HOLDOUT_FRACTION: f64 = 0.2;
 
+/// One block of training frames in this many is set aside as the
+/// validation split that picks a training run's best epoch (10 %).
+pub const VALIDATION_EVERY: usize = 10;
+
+/// Consecutive frames per block: recorded frames are 0.3 s apart and nearly
+/// alike, so single frames set aside would be validated against their own
+/// neighbours in training; whole blocks (3 s of driving) are not.
+pub const VALIDATION_BLOCK: usize = 10;
+
 /// Why a robot's data cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
@@ -43,6 +52,14 @@ pub enum DataError {
     /// Tensor conversion failed.
     #[error("building tensors: {0}")]
     Tensor(#[from] parl_dat::Error),
+    /// The record of which epoch a training run keeps could not be used.
+    #[error("epoch selection record {path}: {reason}")]
+    Selection {
+        /// The file or directory.
+        path: PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
     /// Tensor conversion failed inside Candle.
     #[error("building tensors: {0}")]
     Candle(#[from] candle_core::Error),
@@ -57,6 +74,11 @@ pub struct RobotData {
     pub train: Vec<Sample>,
     /// Frames it is evaluated on, never trained on.
     pub heldout: Vec<Sample>,
+    /// Frames of its own recording set aside from `train` by
+    /// [`RobotData::set_aside_validation`] to choose the epoch a policy keeps
+    /// (empty until then). Never trained on; unlike `heldout`, the robot may
+    /// look at them while it trains.
+    pub validation: Vec<Sample>,
     /// The built-in world environment the data was recorded in, if every
     /// sample comes from one (closed-loop evaluation is possible then).
     pub world_environment: Option<String>,
@@ -96,8 +118,28 @@ impl RobotData {
             source: dir.to_owned(),
             train,
             heldout,
+            validation: Vec::new(),
             world_environment,
         })
+    }
+
+    /// Moves one block of [`VALIDATION_BLOCK`] consecutive training frames
+    /// in every [`VALIDATION_EVERY`] (the middle one of each ten, in recording
+    /// order) into `validation`. The choice depends only on the frames'
+    /// order, so a restarted robot sets aside the same frames. Does nothing
+    /// when `validation` is already set or the split would hold less than one
+    /// block.
+    pub fn set_aside_validation(&mut self) {
+        let period = VALIDATION_EVERY * VALIDATION_BLOCK;
+        if !self.validation.is_empty() || self.train.len() < period {
+            return;
+        }
+        let (keep, validation): (Vec<_>, Vec<_>) = std::mem::take(&mut self.train)
+            .into_iter()
+            .enumerate()
+            .partition(|(i, _)| (i / VALIDATION_BLOCK) % VALIDATION_EVERY != VALIDATION_EVERY / 2);
+        self.train = keep.into_iter().map(|(_, s)| s).collect();
+        self.validation = validation.into_iter().map(|(_, s)| s).collect();
     }
 
     /// Training samples that carry semantic and instance maps (what the map
@@ -162,4 +204,55 @@ pub fn policy_tensors<'a>(
         Tensor::stack(&frames, 0)?,
         Tensor::from_vec(torques, n, device)?,
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use parl_sim::frames::{RecordingConfig, record};
+
+    fn data(n: usize) -> RobotData {
+        let env = parl_sim::environments::by_name("suburb").expect("built-in environment");
+        let cfg = RecordingConfig {
+            height: 8,
+            width: 16,
+            ..RecordingConfig::default()
+        };
+        let mut samples: Vec<Sample> = record(&env, 5, n, cfg).into_iter().map(Sample::from).collect();
+        for (i, s) in samples.iter_mut().enumerate() {
+            s.name = format!("{i:06}");
+        }
+        RobotData {
+            source: PathBuf::from("test"),
+            heldout: samples.split_off(n - 2),
+            train: samples,
+            validation: Vec::new(),
+            world_environment: Some("suburb".into()),
+        }
+    }
+
+    #[test]
+    fn validation_is_one_block_in_ten_never_trained_on() {
+        let mut d = data(202);
+        d.set_aside_validation();
+        let names = |v: &[Sample]| v.iter().map(|s| s.name.clone()).collect::<Vec<_>>();
+        let expected: Vec<String> = (50..60).chain(150..160).map(|i| format!("{i:06}")).collect();
+        assert_eq!(names(&d.validation), expected);
+        assert_eq!(d.train.len(), 180);
+        assert!(d.train.iter().all(|s| !expected.contains(&s.name)));
+        assert_eq!(d.heldout.len(), 2, "the held-out split is untouched");
+
+        let before = names(&d.train);
+        d.set_aside_validation();
+        assert_eq!(names(&d.train), before, "set aside once only");
+        assert_eq!(d.validation.len(), 20);
+    }
+
+    #[test]
+    fn too_few_frames_keep_every_frame_for_training() {
+        let mut d = data(90);
+        d.set_aside_validation();
+        assert!(d.validation.is_empty());
+        assert_eq!(d.train.len(), 88);
+    }
 }

@@ -102,6 +102,16 @@ pub fn offline(
     })
 }
 
+/// The mean of the per-task-type MAEs of `report` (its overall MAE when it
+/// has no task types): how a policy would score on a set balanced by task
+/// type, like the held-out evaluation set, given frames in another mix.
+pub fn balanced_mae(report: &OfflineReport) -> f32 {
+    if report.per_task.is_empty() {
+        return report.overall.mae;
+    }
+    report.per_task.values().map(|s| s.mae).sum::<f32>() / report.per_task.len() as f32
+}
+
 /// Closed-loop failure rate per task type of one environment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClosedLoopScores {

@@ -60,8 +60,9 @@ impl Worker<'_> {
                 tracing::info!(robot = %name, epoch, of = epochs, mse, "fine-tuning epoch");
             };
             tracing::info!(robot = %name, own = data.train.len(), rehearsed, "fine-tuning on own frames and the rehearsal set");
-            let tuned = TrainedPolicy::fine_tune(
+            let tuned = TrainedPolicy::fine_tune_selecting(
                 data.train.iter().chain(&rehearsal),
+                &data.validation,
                 &model.policy,
                 &training,
                 &assisted,
@@ -74,6 +75,7 @@ impl Worker<'_> {
                 mae = offline.overall.mae,
                 error_rate = offline.overall.error_rate,
                 closed_loop_failure = closed_loop.as_ref().map(|c| c.overall_failure_rate),
+                chosen_epoch = tuned.selection.as_ref().map(|s| s.chosen_epoch),
                 "evaluated the PARL policy on held-out data"
             );
             Ok((tuned, before, offline, closed_loop))
@@ -88,6 +90,7 @@ impl Worker<'_> {
             "epochs": epochs,
             "rehearsal_frames": rehearsed,
             "final_train_mse": tuned.epoch_losses.last().copied().unwrap_or(0.0),
+            "selection": tuned.selection,
             "offline": offline,
             "assisted_before_fine_tune": { "offline": before },
         });
@@ -104,6 +107,7 @@ impl Worker<'_> {
             work_id: item.id,
             assisted_policy: sha,
             epoch_losses: tuned.epoch_losses.clone(),
+            selection: tuned.selection.clone(),
             rehearsal_frames: rehearsed,
             assisted_before_fine_tune: before,
             offline,

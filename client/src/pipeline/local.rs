@@ -14,7 +14,7 @@ use super::data::RobotData;
 use super::evaluation::{self, ClosedLoopScores, OfflineReport};
 use super::progress::{LocalIlDone, Progress};
 use super::segmentation::{SegmentationConfig, ensure_maps};
-use super::training::TrainedPolicy;
+use super::training::{EpochSelection, TrainedPolicy};
 use super::{PipelineConfig, PipelineError, Prepared, blocking, io};
 
 /// The local policy's file in the round directory (the LOCAL_POLICY
@@ -25,13 +25,17 @@ pub const LOCAL_POLICY_FILE: &str = "local_policy.safetensors";
 /// frame maps; records each step in `progress`.
 pub async fn prepare(
     name: &str,
-    data: RobotData,
+    mut data: RobotData,
     cfg: &PipelineConfig,
     model: &Arc<parl_dat::Config>,
     dir: &Path,
     progress: &mut Progress,
 ) -> Result<Prepared, PipelineError> {
     let mut resumed = Vec::new();
+    // Before anything uses the training frames, so that no step of the round
+    // (maps, painting, labelling, training) sees the frames that choose the
+    // policies' epochs.
+    data.set_aside_validation();
     let data = Arc::new(data);
     let policy_path = dir.join(LOCAL_POLICY_FILE);
     let restored = match &progress.local_il {
@@ -39,6 +43,7 @@ pub async fn prepare(
             &policy_path,
             &model.policy,
             done.epoch_losses.clone(),
+            done.selection.clone(),
         )?),
         _ => None,
     };
@@ -130,8 +135,9 @@ async fn train_and_evaluate(
             let mut on_epoch = |epoch: usize, mse: f32| {
                 tracing::info!(robot = %name, epoch, of = cfg.training.epochs, mse, "local IL epoch");
             };
-            Ok(TrainedPolicy::train(
+            Ok(TrainedPolicy::train_selecting(
                 &data.train,
+                &data.validation,
                 &model.policy,
                 &cfg.training,
                 &checkpoint,
@@ -154,10 +160,12 @@ async fn train_and_evaluate(
         mae = offline.overall.mae,
         error_rate = offline.overall.error_rate,
         closed_loop_failure = closed_loop.as_ref().map(|c| c.overall_failure_rate),
+        chosen_epoch = trained.selection.as_ref().map(|s| s.chosen_epoch),
         "evaluated local IL on held-out data"
     );
     let done = LocalIlDone {
         epoch_losses: trained.epoch_losses.clone(),
+        selection: trained.selection.clone(),
         offline,
         closed_loop,
     };
@@ -204,11 +212,10 @@ fn load_policy(
     path: &Path,
     config: &PolicyConfig,
     epoch_losses: Vec<f32>,
+    selection: Option<EpochSelection>,
 ) -> Result<TrainedPolicy, PipelineError> {
     let params = read_policy(path, config)?;
-    Ok(TrainedPolicy::from_parameters(
-        config,
-        &params,
-        epoch_losses,
-    )?)
+    let mut policy = TrainedPolicy::from_parameters(config, &params, epoch_losses)?;
+    policy.selection = selection;
+    Ok(policy)
 }

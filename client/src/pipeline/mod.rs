@@ -46,7 +46,7 @@ use data::{DataError, RobotData};
 use evaluation::{ClosedLoopScores, OfflineReport};
 use map_bundle::MapBundleError;
 use progress::{LabelsDone, Progress, ProgressError, SegmentationDone, SubRoundDone};
-use training::{TrainedPolicy, TrainingConfig};
+use training::{EpochSelection, TrainedPolicy, TrainingConfig};
 
 /// Why the pipeline stopped (or, inside the work loop, why an item failed).
 #[derive(Debug, thiserror::Error)]
@@ -265,6 +265,8 @@ pub struct Uploaded {
 pub struct ParlScores {
     /// Mean MSE per fine-tuning epoch.
     pub fine_tune_losses: Vec<f32>,
+    /// The fine-tuning epoch kept, chosen on the validation split.
+    pub selection: Option<EpochSelection>,
     /// Painted frames rehearsed beside the robot's own while fine-tuning.
     pub rehearsal_frames: usize,
     /// The assisted policy before fine-tuning, on the held-out split.
@@ -294,8 +296,10 @@ pub struct RobotOutcome {
     pub height: u32,
     /// Frame width of the round.
     pub width: u32,
-    /// Training frames.
+    /// Training frames (the validation split set aside).
     pub train_frames: usize,
+    /// Frames of its own recording set aside to choose epochs.
+    pub validation_frames: usize,
     /// Held-out frames.
     pub heldout_frames: usize,
     /// Training frames per task type (the robot's situation mix).
@@ -304,6 +308,8 @@ pub struct RobotOutcome {
     pub segmentation: Option<SegmentationDone>,
     /// Mean MSE per epoch of local IL.
     pub epoch_losses: Vec<f32>,
+    /// The local IL epoch kept, chosen on the validation split.
+    pub selection: Option<EpochSelection>,
     /// Local IL on the held-out split.
     pub offline: OfflineReport,
     /// Local IL in closed loop (world data only).

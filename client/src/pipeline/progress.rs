@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::Uploaded;
 use super::evaluation::{ClosedLoopScores, OfflineReport};
+use super::training::EpochSelection;
 
 /// Name of the file inside the round directory.
 pub const PROGRESS_FILE: &str = "progress.json";
@@ -43,6 +44,9 @@ pub enum ProgressError {
 pub struct LocalIlDone {
     /// Mean MSE per epoch.
     pub epoch_losses: Vec<f32>,
+    /// The epoch kept, chosen on the validation split (`None`: no split).
+    #[serde(default)]
+    pub selection: Option<EpochSelection>,
     /// On the held-out split.
     pub offline: OfflineReport,
     /// In closed loop (world data only).
@@ -111,6 +115,9 @@ pub struct FineTuneDone {
     pub assisted_policy: String,
     /// Mean MSE per fine-tuning epoch.
     pub epoch_losses: Vec<f32>,
+    /// The epoch kept, chosen on the validation split (`None`: no split).
+    #[serde(default)]
+    pub selection: Option<EpochSelection>,
     /// Painted frames rehearsed beside the robot's own.
     #[serde(default)]
     pub rehearsal_frames: usize,

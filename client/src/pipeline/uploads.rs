@@ -161,6 +161,7 @@ impl Worker<'_> {
         let stats = json!({
             "train_frames": data.train.len(),
             "heldout_frames": data.heldout.len(),
+            "validation_frames": data.validation.len(),
             "frames_with_maps": bundle_frames,
             "frames_segmented": self.progress.segmentation.as_ref().map_or(0, |s| s.segmented),
             "train_tasks": task_counts(&data.train),
@@ -175,6 +176,7 @@ impl Worker<'_> {
             "robot": self.name,
             "epochs": self.cfg.training.epochs,
             "final_train_mse": local.epoch_losses.last().copied().unwrap_or(0.0),
+            "selection": local.selection,
             "offline": local.offline,
         });
         if let Some(cl) = &local.closed_loop {

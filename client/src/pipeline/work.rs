@@ -485,6 +485,7 @@ impl Worker<'_> {
             height: self.round.image_height,
             width: self.round.image_width,
             train_frames: data.train.len(),
+            validation_frames: data.validation.len(),
             heldout_frames: data.heldout.len(),
             train_tasks: super::uploads::task_counts(&data.train),
             segmentation: p.segmentation.clone(),
@@ -492,6 +493,7 @@ impl Worker<'_> {
                 .as_ref()
                 .map(|l| l.epoch_losses.clone())
                 .unwrap_or_default(),
+            selection: local.as_ref().and_then(|l| l.selection.clone()),
             offline: local
                 .as_ref()
                 .map(|l| l.offline.clone())
@@ -504,6 +506,7 @@ impl Worker<'_> {
             labels_answered: p.labels.iter().map(|l| l.frames).sum(),
             parl: p.fine_tune.as_ref().map(|f| ParlScores {
                 fine_tune_losses: f.epoch_losses.clone(),
+                selection: f.selection.clone(),
                 rehearsal_frames: f.rehearsal_frames,
                 assisted_before_fine_tune: f.assisted_before_fine_tune.clone(),
                 offline: f.offline.clone(),
