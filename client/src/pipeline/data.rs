@@ -218,7 +218,10 @@ mod tests {
             width: 16,
             ..RecordingConfig::default()
         };
-        let mut samples: Vec<Sample> = record(&env, 5, n, cfg).into_iter().map(Sample::from).collect();
+        let mut samples: Vec<Sample> = record(&env, 5, n, cfg)
+            .into_iter()
+            .map(Sample::from)
+            .collect();
         for (i, s) in samples.iter_mut().enumerate() {
             s.name = format!("{i:06}");
         }
@@ -236,7 +239,10 @@ mod tests {
         let mut d = data(202);
         d.set_aside_validation();
         let names = |v: &[Sample]| v.iter().map(|s| s.name.clone()).collect::<Vec<_>>();
-        let expected: Vec<String> = (50..60).chain(150..160).map(|i| format!("{i:06}")).collect();
+        let expected: Vec<String> = (50..60)
+            .chain(150..160)
+            .map(|i| format!("{i:06}"))
+            .collect();
         assert_eq!(names(&d.validation), expected);
         assert_eq!(d.train.len(), 180);
         assert!(d.train.iter().all(|s| !expected.contains(&s.name)));

@@ -402,10 +402,17 @@ mod tests {
             &dir.path().join("run"),
             &mut |_, _| {},
         )?;
-        let selection = policy.selection.clone().expect("a validation split was given");
+        let selection = policy
+            .selection
+            .clone()
+            .expect("a validation split was given");
         assert_eq!(selection.validation_frames, 12);
         let epochs: Vec<usize> = selection.scores.iter().map(|s| s.epoch).collect();
-        assert_eq!(epochs, [1, 2, 3, 4], "no epoch 0 when training from scratch");
+        assert_eq!(
+            epochs,
+            [1, 2, 3, 4],
+            "no epoch 0 when training from scratch"
+        );
         let best = selection.best().expect("four scores");
         assert_eq!(selection.chosen_epoch, best.epoch);
         assert!(
@@ -449,13 +456,19 @@ mod tests {
             &dir.path().join("tune"),
             &mut |_, _| {},
         )?;
-        let selection = tuned.selection.clone().expect("a validation split was given");
+        let selection = tuned
+            .selection
+            .clone()
+            .expect("a validation split was given");
         assert_eq!(selection.scores[0].epoch, 0);
         assert!(
             (selection.scores[0].balanced_mae - validation_mae(&start, &validation)?).abs() < 1e-6,
             "epoch 0 scores the initial parameters"
         );
-        assert_eq!(selection.chosen_epoch, selection.best().expect("scores").epoch);
+        assert_eq!(
+            selection.chosen_epoch,
+            selection.best().expect("scores").epoch
+        );
         assert!(
             (validation_mae(&tuned, &validation)? - selection.best().expect("scores").balanced_mae)
                 .abs()
@@ -470,7 +483,10 @@ mod tests {
             &dir.path().join("plain"),
             &mut |_, _| {},
         )?;
-        assert_eq!(plain.selection, None, "no validation split, last epoch kept");
+        assert_eq!(
+            plain.selection, None,
+            "no validation split, last epoch kept"
+        );
         Ok(())
     }
 }
