@@ -207,19 +207,28 @@ def bench_gan(warmup, steps, repeats):
     run_loop("gen_d", step, fwd_flops, warmup, steps, repeats)
 
 
+def cpu_seconds():
+    """User + system CPU seconds of this process, all threads (getrusage): reported per step
+    next to wall time, since under load a 1-thread run's CPU time barely moves."""
+    u = resource.getrusage(resource.RUSAGE_SELF)
+    return u.ru_utime + u.ru_stime
+
+
 def run_loop(name, step, fwd_flops, warmup, steps, repeats):
     t = time.perf_counter()
     for _ in range(warmup):
         step()
     print(f"[{name}] warmup {warmup} steps: {time.perf_counter() - t:.2f}s", file=sys.stderr)
-    rates, tf, tb, to = [], [], [], []
+    rates, tf, tb, to, cpu_ms = [], [], [], [], []
     for r in range(repeats):
         sf = sb = so = 0.0
+        c = cpu_seconds()
         t = time.perf_counter()
         for _ in range(steps):
             f, b, o = step()
             sf += f; sb += b; so += o
         dt = time.perf_counter() - t
+        cpu_ms.append((cpu_seconds() - c) / steps * 1e3)
         rates.append(steps / dt)
         tf.append(sf / steps * 1e3); tb.append(sb / steps * 1e3); to.append(so / steps * 1e3)
         print(f"[{name}] repeat {r}: {steps} steps in {dt:.3f}s = {steps / dt:.3f} steps/s", file=sys.stderr)
@@ -227,7 +236,7 @@ def run_loop(name, step, fwd_flops, warmup, steps, repeats):
     step_flops = 3 * fwd_flops
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"RESULT framework=torch-{torch.__version__} net={name} threads={torch.get_num_threads()} "
-          f"steps_per_s={sps:.3f} ms_per_step={1e3 / sps:.1f} fwd_ms={statistics.median(tf):.1f} "
+          f"steps_per_s={sps:.3f} ms_per_step={1e3 / sps:.1f} cpu_ms_per_step={statistics.median(cpu_ms):.1f} fwd_ms={statistics.median(tf):.1f} "
           f"bwd_ms={statistics.median(tb):.1f} opt_ms={statistics.median(to):.1f} "
           f"fwd_gflop={fwd_flops / 1e9:.3f} step_gflop={step_flops / 1e9:.3f} gflops={step_flops * sps / 1e9:.2f} "
           f"peak_rss_mib={rss:.0f} repeats={[round(r, 3) for r in rates]}")
@@ -253,14 +262,16 @@ def bench(name, model, x, target, loss_fn, fwd_flops, warmup, steps, repeats):
     for _ in range(warmup):
         step()
     print(f"[{name}] warmup {warmup} steps: {time.perf_counter() - t:.2f}s", file=sys.stderr)
-    rates, tf, tb, to = [], [], [], []
+    rates, tf, tb, to, cpu_ms = [], [], [], [], []
     for r in range(repeats):
         sf = sb = so = 0.0
+        c = cpu_seconds()
         t = time.perf_counter()
         for _ in range(steps):
             f, b, o = step()
             sf += f; sb += b; so += o
         dt = time.perf_counter() - t
+        cpu_ms.append((cpu_seconds() - c) / steps * 1e3)
         rates.append(steps / dt)
         tf.append(sf / steps * 1e3); tb.append(sb / steps * 1e3); to.append(so / steps * 1e3)
         print(f"[{name}] repeat {r}: {steps} steps in {dt:.3f}s = {steps / dt:.3f} steps/s", file=sys.stderr)
@@ -268,7 +279,7 @@ def bench(name, model, x, target, loss_fn, fwd_flops, warmup, steps, repeats):
     step_flops = 3 * fwd_flops
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"RESULT framework=torch-{torch.__version__} net={name} threads={torch.get_num_threads()} "
-          f"steps_per_s={sps:.3f} ms_per_step={1e3 / sps:.1f} fwd_ms={statistics.median(tf):.1f} "
+          f"steps_per_s={sps:.3f} ms_per_step={1e3 / sps:.1f} cpu_ms_per_step={statistics.median(cpu_ms):.1f} fwd_ms={statistics.median(tf):.1f} "
           f"bwd_ms={statistics.median(tb):.1f} opt_ms={statistics.median(to):.1f} "
           f"fwd_gflop={fwd_flops / 1e9:.3f} step_gflop={step_flops / 1e9:.3f} gflops={step_flops * sps / 1e9:.2f} "
           f"peak_rss_mib={rss:.0f} repeats={[round(r, 3) for r in rates]}")

@@ -400,7 +400,7 @@ fn gen_d_step() -> Result<Step> {
             for (fs, rs) in pf.iter().zip(&real_feats) {
                 loss = (loss + mse_to(fs.last().context("scale")?, 1.)?)?;
                 for (a, b) in fs.iter().zip(rs).take(fs.len() - 1) {
-                    loss = (loss + ((a - b)?.abs()?.mean_all()? * fm_weight)?)?;
+                    loss = (loss + (ops::mean_abs_diff(a, b)? * fm_weight)?)?;
                 }
             }
             loss.to_scalar::<f32>()?;
@@ -440,8 +440,10 @@ fn run_steps(net: &str, a: &Args) -> Result<()> {
     step()?;
     let fwd_flops = FWD_FLOPS.load(Ordering::Relaxed) as f64;
     let (mut rates, mut tf, mut tb, mut to) = (vec![], vec![], vec![], vec![]);
+    let mut cpu_ms = vec![];
     for r in 0..a.repeats {
         let (mut sf, mut sb, mut so) = (0., 0., 0.);
+        let cpu0 = process_cpu_seconds();
         let t = Instant::now();
         for _ in 0..a.steps {
             let s = step()?;
@@ -452,6 +454,9 @@ fn run_steps(net: &str, a: &Args) -> Result<()> {
         let dt = t.elapsed().as_secs_f64();
         rates.push(a.steps as f64 / dt);
         let n = a.steps as f64;
+        if let (Some(c0), Some(c1)) = (cpu0, process_cpu_seconds()) {
+            cpu_ms.push((c1 - c0) / n * 1e3);
+        }
         tf.push(sf / n * 1e3);
         tb.push(sb / n * 1e3);
         to.push(so / n * 1e3);
@@ -463,8 +468,13 @@ fn run_steps(net: &str, a: &Args) -> Result<()> {
         Backend::Fast => format!("fast-{:?}", ops::fast::gemm::engine()),
         Backend::Candle => "candle".into(),
     };
+    let cpu = if cpu_ms.is_empty() {
+        f64::NAN
+    } else {
+        median(cpu_ms)
+    };
     println!(
-        "RESULT framework=candle-{backend} net={net} threads={} steps_per_s={sps:.3} ms_per_step={:.1} fwd_ms={:.1} bwd_ms={:.1} opt_ms={:.1} fwd_gflop={:.3} step_gflop={:.3} gflops={:.2} repeats={:?}",
+        "RESULT framework=candle-{backend} net={net} threads={} steps_per_s={sps:.3} ms_per_step={:.1} cpu_ms_per_step={cpu:.1} fwd_ms={:.1} bwd_ms={:.1} opt_ms={:.1} fwd_gflop={:.3} step_gflop={:.3} gflops={:.2} repeats={:?}",
         parl_dat::ops::fast::threads(),
         1e3 / sps,
         median(tf),
@@ -480,6 +490,23 @@ fn run_steps(net: &str, a: &Args) -> Result<()> {
     );
     Ok(())
 }
+
+/// CPU seconds (user + system, all threads) this process has used so far, from
+/// `/proc/self/stat` (clock ticks of 1/100 s); `None` where that file is unreadable.
+///
+/// Reported per step next to wall time: on a machine loaded by other jobs the CPU time of a
+/// 1-thread run barely moves while its wall time swings with the load.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = stat.get(stat.rfind(')')? + 2..)?;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| fields.get(i)?.parse::<f64>().ok();
+    Some((ticks(11)? + ticks(12)?) / CLOCK_TICKS_PER_S)
+}
+
+/// `sysconf(_SC_CLK_TCK)` on every Linux target Rust supports.
+const CLOCK_TICKS_PER_S: f64 = 100.;
 
 /// Median seconds of `f` over `reps` runs after one warm-up.
 fn time_median(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {

@@ -36,7 +36,7 @@ pub fn feature_matching_loss(
         let intermediate = f.len().saturating_sub(1);
         let w = lambda / num_d * 4. / intermediate.max(1) as f64;
         for (a, b) in f.iter().zip(r).take(intermediate) {
-            let l = ((a - b)?.abs()?.mean_all()? * w)?;
+            let l = (crate::ops::mean_abs_diff(a, b)? * w)?;
             total = Some(match total {
                 None => l,
                 Some(t) => (t + l)?,

@@ -143,3 +143,16 @@ pub fn tanh(xs: &Tensor) -> Result<Tensor> {
     }
     xs.tanh()
 }
+
+/// `mean |a − b|` over all elements of two same-shape tensors, a scalar: the L1 loss of
+/// Pix2PixHD's feature matching. One op with a one-pass backward on the CPU (subgradient 0
+/// where `a = b`, as PyTorch's `l1_loss`); Candle's `sub → abs → mean_all` elsewhere.
+pub fn mean_abs_diff(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if a.dims() != b.dims() {
+        candle_core::bail!("mean_abs_diff: shapes {:?} and {:?} differ", a.dims(), b.dims())
+    }
+    if backend::use_fast(&[a, b]) {
+        return fast::mean_abs_diff(a, b);
+    }
+    (a - b)?.abs()?.mean_all()
+}

@@ -9,6 +9,7 @@ pub mod adam;
 pub(crate) mod alloc;
 pub mod conv;
 pub mod gemm;
+pub mod loss;
 pub mod plane;
 pub mod pointwise;
 mod storage;
@@ -101,6 +102,11 @@ pub fn leaky_relu(xs: &Tensor, slope: f64) -> Result<Tensor> {
 /// tanh, parallel, with a one-pass backward from its output.
 pub fn tanh(xs: &Tensor) -> Result<Tensor> {
     xs.contiguous()?.apply_op1(pointwise::Activation::Tanh)
+}
+
+/// `mean |a − b|` as one op; same contract as [`super::mean_abs_diff`].
+pub fn mean_abs_diff(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op2(&b.contiguous()?, loss::MeanAbsDiff)
 }
 
 /// Reflection padding; same contract as [`super::reflection_pad2d`].
