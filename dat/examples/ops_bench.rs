@@ -304,7 +304,7 @@ fn gen_step() -> Result<Step> {
     let target = rand_uniform(&[8, 3, 64, 128], -1., 1.)?;
     Ok(Box::new(move || {
         let (loss, fwd) = time(|| {
-            let loss = (g.forward(&x)? - &target)?.abs()?.mean_all()?;
+            let loss = ops::mean_abs_diff(&g.forward(&x)?, &target)?;
             loss.to_scalar::<f32>()?;
             Ok(loss)
         })?;
