@@ -9,7 +9,9 @@ fn var(values: &[f32], dims: &[usize]) -> Var {
 }
 
 fn values(t: &Tensor) -> Vec<f32> {
-    t.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("values")
+    t.flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .expect("values")
 }
 
 #[test]

@@ -18,7 +18,10 @@ fn value_and_grads(
     w: f64,
     loss: impl Fn(&Tensor, &Tensor) -> candle_core::Result<Tensor>,
 ) -> (f32, Tensor, Tensor) {
-    let (va, vb) = (Var::from_tensor(a).expect("a"), Var::from_tensor(b).expect("b"));
+    let (va, vb) = (
+        Var::from_tensor(a).expect("a"),
+        Var::from_tensor(b).expect("b"),
+    );
     let l = (loss(va.as_tensor(), vb.as_tensor()).expect("loss") * w).expect("scaled");
     let grads = l.backward().expect("backward");
     let ga = grads.get(va.as_tensor()).expect("grad a").clone();
@@ -86,8 +89,12 @@ fn mean_abs_diff_gradient_matches_finite_differences() {
     let b = randn(&mut r, &dims);
     let (_, ga, gb) = value_and_grads(&a, &b, 1., fast::mean_abs_diff);
     let (ga, gb) = (
-        ga.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("ga"),
-        gb.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("gb"),
+        ga.flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .expect("ga"),
+        gb.flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .expect("gb"),
     );
     let av = a.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("a");
     let bv = b.flatten_all().and_then(|t| t.to_vec1::<f32>()).expect("b");
@@ -162,5 +169,8 @@ fn mean_abs_diff_agrees_across_backends() {
     let candle_l = ops::mean_abs_diff(&a, &b).and_then(|t| t.to_scalar::<f32>());
     ops::set_backend(prev);
     let candle_l = candle_l.expect("candle");
-    assert!((fast_l - candle_l).abs() <= TOL * candle_l.abs(), "{fast_l} vs {candle_l}");
+    assert!(
+        (fast_l - candle_l).abs() <= TOL * candle_l.abs(),
+        "{fast_l} vs {candle_l}"
+    );
 }

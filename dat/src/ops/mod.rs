@@ -149,7 +149,11 @@ pub fn tanh(xs: &Tensor) -> Result<Tensor> {
 /// where `a = b`, as PyTorch's `l1_loss`); Candle's `sub → abs → mean_all` elsewhere.
 pub fn mean_abs_diff(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     if a.dims() != b.dims() {
-        candle_core::bail!("mean_abs_diff: shapes {:?} and {:?} differ", a.dims(), b.dims())
+        candle_core::bail!(
+            "mean_abs_diff: shapes {:?} and {:?} differ",
+            a.dims(),
+            b.dims()
+        )
     }
     if backend::use_fast(&[a, b]) {
         return fast::mean_abs_diff(a, b);

@@ -114,7 +114,10 @@ impl CustomOp3 for MeanAbsDiffGrad {
         let (a, b) = same_shape(s1, l1, s2, l2, "mean_abs_diff grad")?;
         let g = contiguous_f32(s3, l3)?;
         let &[g] = g else {
-            candle_core::bail!("mean_abs_diff grad: expected a scalar gradient, got {:?}", l3.dims())
+            candle_core::bail!(
+                "mean_abs_diff grad: expected a scalar gradient, got {:?}",
+                l3.dims()
+            )
         };
         let scale = g / a.len().max(1) as f32;
         let da = par_collect(a.len(), CHUNK, |i, out| {

@@ -106,7 +106,8 @@ pub fn tanh(xs: &Tensor) -> Result<Tensor> {
 
 /// `mean |a − b|` as one op; same contract as [`super::mean_abs_diff`].
 pub fn mean_abs_diff(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    a.contiguous()?.apply_op2(&b.contiguous()?, loss::MeanAbsDiff)
+    a.contiguous()?
+        .apply_op2(&b.contiguous()?, loss::MeanAbsDiff)
 }
 
 /// Reflection padding; same contract as [`super::reflection_pad2d`].
