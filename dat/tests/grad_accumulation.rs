@@ -69,3 +69,40 @@ fn gradients_of_two_inputs_that_share_one_upstream_gradient_stay_correct_after_u
     assert_eq!(values(&gb), vec![8., 12.]);
     assert_eq!(values(a.as_tensor()), vec![-7., -10.]);
 }
+
+/// A custom op whose backward returns a gradient of the wrong shape.
+struct WrongShapeGrad;
+
+impl candle_core::CustomOp1 for WrongShapeGrad {
+    fn name(&self) -> &'static str {
+        "wrong-shape-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let candle_core::CpuStorage::F32(v) = s else {
+            candle_core::bail!("f32 only")
+        };
+        let start = l.start_offset();
+        let out = v[start..start + l.shape().elem_count()].to_vec();
+        Ok((candle_core::CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(g.flatten_all()?.narrow(0, 0, 1)?))
+    }
+}
+
+#[test]
+fn a_first_gradient_of_the_wrong_shape_is_an_error_not_a_stored_gradient() {
+    let x = var(&[1., 2., 3.], &[3]);
+    let loss = x
+        .as_tensor()
+        .apply_op1(WrongShapeGrad)
+        .and_then(|t| t.sum_all())
+        .expect("loss");
+    assert!(loss.backward().is_err());
+}
