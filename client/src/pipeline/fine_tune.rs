@@ -90,12 +90,15 @@ impl Worker<'_> {
             "epochs": epochs,
             "rehearsal_frames": rehearsed,
             "final_train_mse": tuned.epoch_losses.last().copied().unwrap_or(0.0),
-            "selection": tuned.selection,
             "offline": offline,
             "assisted_before_fine_tune": { "offline": before },
         });
         if let Some(cl) = &closed_loop {
             metrics["closed_loop"] = serde_json::to_value(cl)?;
+        }
+        // Metrics hold no nulls: a run without a validation split says nothing.
+        if let Some(selection) = &tuned.selection {
+            metrics["selection"] = serde_json::to_value(selection)?;
         }
         let metrics_path =
             self.write("metrics_parl.json", &serde_json::to_vec_pretty(&metrics)?)?;

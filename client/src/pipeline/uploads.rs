@@ -176,11 +176,14 @@ impl Worker<'_> {
             "robot": self.name,
             "epochs": self.cfg.training.epochs,
             "final_train_mse": local.epoch_losses.last().copied().unwrap_or(0.0),
-            "selection": local.selection,
             "offline": local.offline,
         });
         if let Some(cl) = &local.closed_loop {
             metrics["closed_loop"] = serde_json::to_value(cl)?;
+        }
+        // Metrics hold no nulls: a run without a validation split says nothing.
+        if let Some(selection) = &local.selection {
+            metrics["selection"] = serde_json::to_value(selection)?;
         }
         let files = [
             (
