@@ -28,8 +28,16 @@
 //! uploads' chunks in one transaction, checkpoints deferred until the writer
 //! idles (they only moved the copy into the download phase), 256 KiB HTTP/2
 //! frames, a 2 MiB mmap threshold. At this load MB/s swing by ±30 % run to
-//! run; the targets (≥ 300 MB/s one stream, ≥ 450 MiB/s for 8 × 64
-//! MiB) are for a quiet machine and were not measured on one.
+//! run.
+//!
+//! Quiet machine (18:25 UTC, load average 0.8–0.9), this server, two runs
+//! of `--only 256x1,64x8` (main's binary was not at hand for a side by side):
+//! 256 MiB × 1 upload 271 / 271 MB/s, download 582 / 531 MB/s; 64 MiB × 8
+//! aggregate upload 285 / 294 MiB/s, download 555 / 589 MiB/s; RSS growth
+//! ≤ 43 MiB; server CPU 4.0–4.7 s/GiB up, 1.4–1.9 down. Downloads meet the
+//! targets (≥ 300 MB/s one stream, ≥ 450 MiB/s for 8 × 64 MiB); uploads do
+//! not (the WAL write plus its checkpoint copy every byte twice, on a server
+//! that shares the 2 cores with the robots).
 //!
 //! Upload time excludes the client hashing its file beforehand; download time
 //! includes the client hashing as bytes arrive and writing to disk. Between
