@@ -55,6 +55,19 @@ async fn read_db(db: &Path) -> sqlx::SqlitePool {
         .expect("open the database read-only")
 }
 
+/// Copies the whole WAL into the database file and truncates it.
+async fn settle_wal(db: &Path) {
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", db.display()))
+        .await
+        .expect("open the database");
+    let (busy, _, _): (i64, i64, i64) = sqlx::query_as("PRAGMA wal_checkpoint(TRUNCATE)")
+        .fetch_one(&pool)
+        .await
+        .expect("checkpoint");
+    assert_eq!(busy, 0, "the stopped server still holds the database");
+    pool.close().await;
+}
+
 /// `PRAGMA integrity_check` of the database file.
 async fn integrity(db: &Path) -> String {
     let pool = read_db(db).await;
@@ -543,7 +556,12 @@ async fn a_read_only_database_serves_reads_and_refuses_writes_clearly() {
         .expect("artifact")
         .sha256;
     server.stop().await;
-    let (file, counts) = (file_sha(&db), row_counts(&db).await);
+    // The baseline is taken with the WAL copied back and emptied, so no
+    // later close of a connection (ours or the stopped server's) can still
+    // write pages into the file: only the read-only server could change it.
+    settle_wal(&db).await;
+    let counts = row_counts(&db).await;
+    let file = file_sha(&db);
 
     let server = TestServer::start_with(&db, |c| c.read_only = true).await;
     // Reads.
