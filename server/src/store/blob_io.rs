@@ -170,9 +170,8 @@ pub fn write_blob(
             data.len()
         )));
     }
-    let n = c_int::try_from(data.len()).map_err(|_| {
-        sqlx::Error::Protocol(format!("chunk row {rowid}: {} bytes", data.len()))
-    })?;
+    let n = c_int::try_from(data.len())
+        .map_err(|_| sqlx::Error::Protocol(format!("chunk row {rowid}: {} bytes", data.len())))?;
     // SAFETY: `data` is valid for `n` bytes and the blob exactly that long.
     let rc = unsafe {
         ffi::sqlite3_blob_write(blob.blob.as_ptr(), data.as_ptr().cast::<c_void>(), n, 0)
