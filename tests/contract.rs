@@ -41,11 +41,7 @@ async fn register_issues_distinct_tokens_and_refuses_a_wrong_key() {
 
     let anonymous = server.connect(None).await;
     let wrong = anonymous
-        .robot()
-        .register(pb::RegisterRequest {
-            enrollment_key: "nope".into(),
-            name: "gamma".into(),
-        })
+        .register("nope", "gamma")
         .await
         .expect_err("wrong key");
     assert_eq!(wrong.code(), Code::Unauthenticated);

@@ -20,14 +20,9 @@ async fn sigkill_after_a_committed_upload_loses_nothing() {
         .await
         .expect("connect");
     let registered = anonymous
-        .robot()
-        .register(pb::RegisterRequest {
-            enrollment_key: ENROLLMENT_KEY.into(),
-            name: "survivor".into(),
-        })
+        .register(ENROLLMENT_KEY, "survivor")
         .await
-        .expect("register")
-        .into_inner();
+        .expect("register");
     let token = registered.token;
     let robot = anonymous.with_token(&token).expect("token");
     let committed = safetensors(&[("w", &[3 * 256, 1024])]);

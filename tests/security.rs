@@ -371,13 +371,8 @@ async fn register_at(url: &str, tls: Option<&Tls>) -> Result<pb::RegisterRespons
     let conn = Connection::connect_with(url, None, tls)
         .await
         .map_err(|e| format!("connect: {e}"))?;
-    conn.robot()
-        .register(pb::RegisterRequest {
-            enrollment_key: ENROLLMENT_KEY.into(),
-            name: "tls-robot".into(),
-        })
+    conn.register(ENROLLMENT_KEY, "tls-robot")
         .await
-        .map(|r| r.into_inner())
         .map_err(|s| format!("register: {s:?}"))
 }
 
@@ -691,16 +686,7 @@ async fn register_with(
     key: &str,
     name: &str,
 ) -> Result<pb::RegisterResponse, tonic::Status> {
-    server
-        .connect(None)
-        .await
-        .robot()
-        .register(pb::RegisterRequest {
-            enrollment_key: key.into(),
-            name: name.into(),
-        })
-        .await
-        .map(|r| r.into_inner())
+    server.connect(None).await.register(key, name).await
 }
 
 async fn create_key(admin: &Connection, max_uses: u32) -> (u64, String) {

@@ -248,14 +248,9 @@ async fn register(
 ) -> Result<()> {
     let conn = Connection::connect_with(server, None, tls).await?;
     let response = conn
-        .robot()
-        .register(pb::RegisterRequest {
-            enrollment_key: enrollment_key.to_owned(),
-            name: name.to_owned(),
-        })
+        .register(enrollment_key, name)
         .await
-        .context("register")?
-        .into_inner();
+        .context("register")?;
     let robot = RobotState {
         server: server.to_owned(),
         client_id: response.client_id,

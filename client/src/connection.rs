@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use parl_proto::v1::{admin_client::AdminClient, parl_client::ParlClient};
+use parl_proto::v1::{self as pb, admin_client::AdminClient, parl_client::ParlClient};
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
@@ -208,6 +208,21 @@ impl Connection {
         ParlClient::with_interceptor(self.channel.clone(), self.token.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)
+    }
+
+    /// `Parl.Register` with the fleet's enrollment key: the new robot's id
+    /// and bearer token (shown once; the server keeps only its hash). Needs
+    /// no token, so an anonymous connection will do.
+    pub async fn register(
+        &self,
+        enrollment_key: &str,
+        name: &str,
+    ) -> Result<pb::RegisterResponse, Status> {
+        let request = pb::RegisterRequest {
+            enrollment_key: enrollment_key.to_owned(),
+            name: name.to_owned(),
+        };
+        Ok(self.robot().register(request).await?.into_inner())
     }
 
     /// A `parl.v1.Admin` client (the token must be the admin token).

@@ -8,7 +8,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Args;
-use parl_proto::v1 as pb;
 
 use crate::connection::Connection;
 use crate::pipeline::data::RobotData;
@@ -80,14 +79,9 @@ async fn robot_connection(state: &Path, args: &RunArgs) -> Result<(RobotState, C
         .context("no robot state file: pass --enrollment-key to register")?;
     let anonymous = Connection::connect_with(&args.server, None, args.tls.as_ref()).await?;
     let registered = anonymous
-        .robot()
-        .register(pb::RegisterRequest {
-            enrollment_key: key.to_owned(),
-            name: args.name.clone(),
-        })
+        .register(key, &args.name)
         .await
-        .context("register")?
-        .into_inner();
+        .context("register")?;
     let robot = RobotState {
         server: args.server.clone(),
         client_id: registered.client_id,

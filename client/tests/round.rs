@@ -74,14 +74,7 @@ impl Server {
     /// Registers a robot: (client id, connection).
     async fn robot(&self, name: &str) -> anyhow::Result<(u64, Connection)> {
         let anonymous = Connection::connect(&self.url, None).await?;
-        let r = anonymous
-            .robot()
-            .register(pb::RegisterRequest {
-                enrollment_key: ENROLLMENT_KEY.into(),
-                name: name.into(),
-            })
-            .await?
-            .into_inner();
+        let r = anonymous.register(ENROLLMENT_KEY, name).await?;
         Ok((r.client_id, anonymous.with_token(&r.token)?))
     }
 

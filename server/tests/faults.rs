@@ -579,11 +579,7 @@ async fn a_read_only_database_serves_reads_and_refuses_writes_clearly() {
         server
             .connect(None)
             .await
-            .robot()
-            .register(pb::RegisterRequest {
-                enrollment_key: ENROLLMENT_KEY.into(),
-                name: "newcomer".into(),
-            })
+            .register(ENROLLMENT_KEY, "newcomer")
             .await
             .expect_err("register"),
         server

@@ -64,14 +64,9 @@ async fn restart_with_max_age_zero_deletes_an_abandoned_partial_upload() {
         .await
         .expect("connect");
     let token = anonymous
-        .robot()
-        .register(pb::RegisterRequest {
-            enrollment_key: KEY.into(),
-            name: "gc-robot".into(),
-        })
+        .register(KEY, "gc-robot")
         .await
         .expect("register")
-        .into_inner()
         .token;
     let conn = anonymous.with_token(&token).expect("token");
     // The header and the first 1 MiB chunk only.

@@ -82,14 +82,9 @@ impl DemoServer {
     pub async fn register(&self, name: &str) -> Result<Connection> {
         let anonymous = Connection::connect(&self.url, None).await?;
         let registered = anonymous
-            .robot()
-            .register(pb::RegisterRequest {
-                enrollment_key: ENROLLMENT_KEY.into(),
-                name: name.to_owned(),
-            })
+            .register(ENROLLMENT_KEY, name)
             .await
-            .context("register")?
-            .into_inner();
+            .context("register")?;
         Ok(anonymous.with_token(&registered.token)?)
     }
 

@@ -106,14 +106,9 @@ impl TestServer {
 pub async fn register_robot(url: &str, name: &str) -> (u64, String, Connection) {
     let anonymous = Connection::connect(url, None).await.expect("connect");
     let response = anonymous
-        .robot()
-        .register(pb::RegisterRequest {
-            enrollment_key: ENROLLMENT_KEY.into(),
-            name: name.into(),
-        })
+        .register(ENROLLMENT_KEY, name)
         .await
-        .expect("register")
-        .into_inner();
+        .expect("register");
     let conn = anonymous.with_token(&response.token).expect("token");
     (response.client_id, response.token, conn)
 }

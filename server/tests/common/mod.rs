@@ -112,14 +112,9 @@ impl TestServer {
         let response = self
             .connect(None)
             .await
-            .robot()
-            .register(pb::RegisterRequest {
-                enrollment_key: ENROLLMENT_KEY.into(),
-                name: name.into(),
-            })
+            .register(ENROLLMENT_KEY, name)
             .await
-            .expect("register")
-            .into_inner();
+            .expect("register");
         (response.client_id, response.token)
     }
 
