@@ -8,6 +8,7 @@
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Result};
 
+use super::simd::vector_kernel;
 use super::storage::contiguous_f32;
 
 /// The f32 elements of a contiguous tensor, writable.
@@ -45,14 +46,7 @@ impl InplaceOp2 for MomentUpdate {
         if s.len() != g.len() {
             candle_core::bail!("adam moment: {} values, gradient {}", s.len(), g.len())
         }
-        let (b, c) = (self.beta, 1. - self.beta);
-        if self.square {
-            s.iter_mut()
-                .zip(g)
-                .for_each(|(s, g)| *s = b * *s + c * g * g);
-        } else {
-            s.iter_mut().zip(g).for_each(|(s, g)| *s = b * *s + c * g);
-        }
+        update_moment(s, g, self.beta, self.square);
         Ok(())
     }
 }
@@ -99,11 +93,41 @@ impl InplaceOp3 for ParamUpdate {
             eps,
             weight_decay,
         } = *self;
+        update_params(theta, m, v, lr, bias1, bias2, eps, weight_decay);
+        Ok(())
+    }
+}
+
+vector_kernel! {
+    /// `s ← β·s + (1 − β)·g` (`square`: `g²`).
+    fn update_moment(s: &mut [f32], g: &[f32], beta: f32, square: bool) {
+        let (b, c) = (beta, 1. - beta);
+        if square {
+            s.iter_mut()
+                .zip(g)
+                .for_each(|(s, g)| *s = b * *s + c * g * g);
+        } else {
+            s.iter_mut().zip(g).for_each(|(s, g)| *s = b * *s + c * g);
+        }
+    }
+}
+
+vector_kernel! {
+    /// `θ ← θ − lr·(m/b₁)/(√(v/b₂) + eps) − lr·wd·θ`.
+    fn update_params(
+        theta: &mut [f32],
+        m: &[f32],
+        v: &[f32],
+        lr: f32,
+        bias1: f32,
+        bias2: f32,
+        eps: f32,
+        weight_decay: f32,
+    ) {
         let decay = lr * weight_decay;
         for ((t, &m), &v) in theta.iter_mut().zip(m).zip(v) {
             let update = (m / bias1) / ((v / bias2).sqrt() + eps);
             *t = *t - lr * update - decay * *t;
         }
-        Ok(())
     }
 }

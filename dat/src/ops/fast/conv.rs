@@ -16,6 +16,7 @@
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
 use super::gemm::{Operand, engine, sgemm_with};
+use super::simd::vector_kernel;
 use super::storage::{contiguous_f32, par_collect, par_strided, pool_threads, with_scratch};
 
 /// Spatial geometry of the convolution `A` (input side `h × w`, output side `oh × ow`).
@@ -51,44 +52,45 @@ impl ConvGeometry {
     }
 }
 
-/// `col[(c, ky, kx), (oy, ox)] = src[c, oy·s + ky − p, ox·s + kx − p]` (0 outside); row
-/// `r` of `col` starts at `col[r·ld]` (`ld ≥ oh·ow`, so several samples can share one matrix).
-///
-/// For stride `s > 1` the input is first split into its `s` column phases
-/// ([`Phases`]), so that every column-matrix row is a run of plain copies; gathering every
-/// `s`-th element per row and tap cost ≈ 1 ns per element, a quarter of a PilotNet step.
-#[allow(clippy::too_many_arguments)]
-pub fn im2col(
-    src: &[f32],
-    c: usize,
-    hs: usize,
-    ws: usize,
-    k: usize,
-    s: usize,
-    p: usize,
-    oh: usize,
-    ow: usize,
-    ld: usize,
-    col: &mut [f32],
-) {
-    let phases = Phases::split(&src[..c * hs * ws], c, hs, ws, s);
-    let plane = oh * ow;
-    for ci in 0..c {
-        for ky in 0..k {
-            for kx in 0..k {
-                let row = &mut col[((ci * k + ky) * k + kx) * ld..][..plane];
-                let (lo, hi) = valid_range(kx, p, s, ws, ow);
-                for oy in 0..oh {
-                    let out = &mut row[oy * ow..(oy + 1) * ow];
-                    let iy = (oy * s + ky) as isize - p as isize;
-                    if iy < 0 || iy >= hs as isize || hi == lo {
-                        out.fill(0.);
-                        continue;
+vector_kernel! {
+    /// `col[(c, ky, kx), (oy, ox)] = src[c, oy·s + ky − p, ox·s + kx − p]` (0 outside); row
+    /// `r` of `col` starts at `col[r·ld]` (`ld ≥ oh·ow`, so several samples can share one matrix).
+    ///
+    /// For stride `s > 1` the input is first split into its `s` column phases
+    /// ([`Phases`]), so that every column-matrix row is a run of plain copies; gathering every
+    /// `s`-th element per row and tap cost ≈ 1 ns per element, a quarter of a PilotNet step.
+    pub fn im2col(
+        src: &[f32],
+        c: usize,
+        hs: usize,
+        ws: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+        oh: usize,
+        ow: usize,
+        ld: usize,
+        col: &mut [f32],
+    ) {
+        let phases = Phases::split(&src[..c * hs * ws], c, hs, ws, s);
+        let plane = oh * ow;
+        for ci in 0..c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    let row = &mut col[((ci * k + ky) * k + kx) * ld..][..plane];
+                    let (lo, hi) = valid_range(kx, p, s, ws, ow);
+                    for oy in 0..oh {
+                        let out = &mut row[oy * ow..(oy + 1) * ow];
+                        let iy = (oy * s + ky) as isize - p as isize;
+                        if iy < 0 || iy >= hs as isize || hi == lo {
+                            out.fill(0.);
+                            continue;
+                        }
+                        out[..lo].fill(0.);
+                        out[hi..].fill(0.);
+                        let run = phases.run(ci, iy as usize, lo * s + kx - p, hi - lo);
+                        out[lo..hi].copy_from_slice(run);
                     }
-                    out[..lo].fill(0.);
-                    out[hi..].fill(0.);
-                    let run = phases.run(ci, iy as usize, lo * s + kx - p, hi - lo);
-                    out[lo..hi].copy_from_slice(run);
                 }
             }
         }
@@ -108,11 +110,13 @@ struct Phases<'a> {
 
 impl<'a> Phases<'a> {
     /// Width of phase `q`.
+    #[inline(always)]
     fn width(ws: usize, s: usize, q: usize) -> usize {
         (ws.saturating_sub(q)).div_ceil(s)
     }
 
     /// Start of phase `q` in `data` (phases `0..q` before it).
+    #[inline(always)]
     fn offset(&self, q: usize) -> usize {
         (0..q)
             .map(|r| Self::width(self.ws, self.s, r))
@@ -121,6 +125,7 @@ impl<'a> Phases<'a> {
             * self.hs
     }
 
+    #[inline(always)]
     fn split(src: &'a [f32], c: usize, hs: usize, ws: usize, s: usize) -> Self {
         let data = if s == 1 {
             std::borrow::Cow::Borrowed(src)
@@ -140,6 +145,7 @@ impl<'a> Phases<'a> {
     }
 
     /// `n` elements `src[c, y, x0 + j·s]`, `j < n`, as one slice.
+    #[inline(always)]
     fn run(&self, c: usize, y: usize, x0: usize, n: usize) -> &[f32] {
         let q = x0 % self.s;
         let wq = Self::width(self.ws, self.s, q);
@@ -150,6 +156,7 @@ impl<'a> Phases<'a> {
 
 /// `out[j] = src[j·s]` for every `j < out.len()`; stride 2 (every strided PARL layer) as
 /// pairs, which the compiler turns into vector shuffles.
+#[inline(always)]
 fn deinterleave(src: &[f32], s: usize, out: &mut [f32]) {
     if s == 2 {
         let pairs = src.len() / 2;
@@ -168,6 +175,7 @@ fn deinterleave(src: &[f32], s: usize, out: &mut [f32]) {
 }
 
 /// The inverse of [`deinterleave`]: `dst[j·s] = src[j]`.
+#[inline(always)]
 fn interleave(src: &[f32], s: usize, dst: &mut [f32]) {
     if s == 2 {
         let pairs = dst.len() / 2;
@@ -185,82 +193,84 @@ fn interleave(src: &[f32], s: usize, dst: &mut [f32]) {
     }
 }
 
-/// The adjoint of [`im2col`]: `dst[c, iy, ix] += col[(c, ky, kx), (oy, ox)]` over every
-/// window position reading `(iy, ix)`; row `r` of `col` starts at `col[r·ld]`. `dst` is
-/// overwritten. Strides `> 1` accumulate into
-/// column phases (contiguous runs) and interleave them at the end.
-#[allow(clippy::too_many_arguments)]
-pub fn col2im(
-    col: &[f32],
-    c: usize,
-    hs: usize,
-    ws: usize,
-    k: usize,
-    s: usize,
-    p: usize,
-    oh: usize,
-    ow: usize,
-    ld: usize,
-    dst: &mut [f32],
-) {
-    let dst = &mut dst[..c * hs * ws];
-    let mut owned = Vec::new();
-    let acc: &mut [f32] = if s == 1 {
-        dst.fill(0.);
-        &mut *dst
-    } else {
-        owned.resize(c * hs * ws, 0f32);
-        &mut owned
-    };
-    let layout = Phases {
-        data: std::borrow::Cow::Borrowed(&[]),
-        c,
-        hs,
-        ws,
-        s,
-    };
-    let plane = oh * ow;
-    for ci in 0..c {
-        for ky in 0..k {
-            for kx in 0..k {
-                let row = &col[((ci * k + ky) * k + kx) * ld..][..plane];
-                let (lo, hi) = valid_range(kx, p, s, ws, ow);
-                if hi == lo {
-                    continue;
-                }
-                let x0 = lo * s + kx - p;
-                let q = x0 % s;
-                let wq = Phases::width(ws, s, q);
-                let base = layout.offset(q) + x0 / s;
-                for oy in 0..oh {
-                    let iy = (oy * s + ky) as isize - p as isize;
-                    if iy < 0 || iy >= hs as isize {
+vector_kernel! {
+    /// The adjoint of [`im2col`]: `dst[c, iy, ix] += col[(c, ky, kx), (oy, ox)]` over every
+    /// window position reading `(iy, ix)`; row `r` of `col` starts at `col[r·ld]`. `dst` is
+    /// overwritten. Strides `> 1` accumulate into
+    /// column phases (contiguous runs) and interleave them at the end.
+    pub fn col2im(
+        col: &[f32],
+        c: usize,
+        hs: usize,
+        ws: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+        oh: usize,
+        ow: usize,
+        ld: usize,
+        dst: &mut [f32],
+    ) {
+        let dst = &mut dst[..c * hs * ws];
+        let mut owned = Vec::new();
+        let acc: &mut [f32] = if s == 1 {
+            dst.fill(0.);
+            &mut *dst
+        } else {
+            owned.resize(c * hs * ws, 0f32);
+            &mut owned
+        };
+        let layout = Phases {
+            data: std::borrow::Cow::Borrowed(&[]),
+            c,
+            hs,
+            ws,
+            s,
+        };
+        let plane = oh * ow;
+        for ci in 0..c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    let row = &col[((ci * k + ky) * k + kx) * ld..][..plane];
+                    let (lo, hi) = valid_range(kx, p, s, ws, ow);
+                    if hi == lo {
                         continue;
                     }
-                    let start = base + (ci * hs + iy as usize) * wq;
-                    let d = &mut acc[start..start + hi - lo];
-                    for (d, v) in d.iter_mut().zip(&row[oy * ow + lo..oy * ow + hi]) {
-                        *d += v;
+                    let x0 = lo * s + kx - p;
+                    let q = x0 % s;
+                    let wq = Phases::width(ws, s, q);
+                    let base = layout.offset(q) + x0 / s;
+                    for oy in 0..oh {
+                        let iy = (oy * s + ky) as isize - p as isize;
+                        if iy < 0 || iy >= hs as isize {
+                            continue;
+                        }
+                        let start = base + (ci * hs + iy as usize) * wq;
+                        let d = &mut acc[start..start + hi - lo];
+                        for (d, v) in d.iter_mut().zip(&row[oy * ow + lo..oy * ow + hi]) {
+                            *d += v;
+                        }
                     }
                 }
             }
         }
-    }
-    if s > 1 {
-        for q in 0..s {
-            let wq = Phases::width(ws, s, q);
-            let ph = &owned[layout.offset(q)..][..c * hs * wq];
-            if wq == 0 {
-                continue;
-            }
-            for (r, src) in dst.chunks_exact_mut(ws).zip(ph.chunks_exact(wq)) {
-                interleave(src, s, &mut r[q..]);
+        if s > 1 {
+            for q in 0..s {
+                let wq = Phases::width(ws, s, q);
+                let ph = &owned[layout.offset(q)..][..c * hs * wq];
+                if wq == 0 {
+                    continue;
+                }
+                for (r, src) in dst.chunks_exact_mut(ws).zip(ph.chunks_exact(wq)) {
+                    interleave(src, s, &mut r[q..]);
+                }
             }
         }
     }
 }
 
 /// Output columns `[lo, hi)` whose input column `ox·s + kx − p` lies in `[0, ws)`.
+#[inline(always)]
 fn valid_range(kx: usize, p: usize, s: usize, ws: usize, ow: usize) -> (usize, usize) {
     let lo = if p > kx { (p - kx).div_ceil(s) } else { 0 }.min(ow);
     let hi = (ws + p).saturating_sub(kx).div_ceil(s).min(ow).max(lo);

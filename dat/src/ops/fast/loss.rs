@@ -9,6 +9,7 @@
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
+use super::simd::vector_kernel;
 use super::storage::{contiguous_f32, par_collect};
 
 /// Elements per parallel work item.
@@ -75,22 +76,24 @@ impl CustomOp2 for MeanAbsDiff {
     }
 }
 
-/// `Σ |a − b|` in eight independent lanes (vectorisable, like [`super::pointwise::lane_sum`]).
-fn abs_diff_sum(a: &[f32], b: &[f32]) -> f32 {
-    let mut lanes = [0f32; 8];
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| (x - y).abs())
-        .sum();
-    for (xa, xb) in ca.zip(cb) {
-        for ((l, x), y) in lanes.iter_mut().zip(xa).zip(xb) {
-            *l += (x - y).abs();
+vector_kernel! {
+    /// `Σ |a − b|` in eight independent lanes (vectorisable, like [`super::pointwise::lane_sum`]).
+    fn abs_diff_sum(a: &[f32], b: &[f32]) -> f32 {
+        let mut lanes = [0f32; 8];
+        let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+        let tail: f32 = ca
+            .remainder()
+            .iter()
+            .zip(cb.remainder())
+            .map(|(x, y)| (x - y).abs())
+            .sum();
+        for (xa, xb) in ca.zip(cb) {
+            for ((l, x), y) in lanes.iter_mut().zip(xa).zip(xb) {
+                *l += (x - y).abs();
+            }
         }
+        lanes.iter().sum::<f32>() + tail
     }
-    lanes.iter().sum::<f32>() + tail
 }
 
 /// `da = g · sign(a − b) / n` from `a`, `b` and the scalar output gradient `g`.
@@ -122,17 +125,24 @@ impl CustomOp3 for MeanAbsDiffGrad {
         let scale = g / a.len().max(1) as f32;
         let da = par_collect(a.len(), CHUNK, |i, out| {
             let off = i * CHUNK;
-            let (xs, ys) = (&a[off..off + out.len()], &b[off..off + out.len()]);
-            for ((o, &x), &y) in out.iter_mut().zip(xs).zip(ys) {
-                *o = if x > y {
-                    scale
-                } else if x < y {
-                    -scale
-                } else {
-                    0.
-                };
-            }
+            let n = out.len();
+            scaled_sign_diff(&a[off..off + n], &b[off..off + n], scale, out)
         });
         Ok((CpuStorage::F32(da), l1.shape().clone()))
+    }
+}
+
+vector_kernel! {
+    /// `out = scale · sign(a − b)` (0 where `a = b`).
+    fn scaled_sign_diff(a: &[f32], b: &[f32], scale: f32, out: &mut [f32]) {
+        for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+            *o = if x > y {
+                scale
+            } else if x < y {
+                -scale
+            } else {
+                0.
+            };
+        }
     }
 }

@@ -12,6 +12,7 @@ pub mod gemm;
 pub mod loss;
 pub mod plane;
 pub mod pointwise;
+pub(crate) mod simd;
 mod storage;
 mod workers;
 

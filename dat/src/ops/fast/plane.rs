@@ -3,7 +3,8 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
-use super::pointwise::lane_sum;
+use super::pointwise::{Activation, lane_sum};
+use super::simd::vector_kernel;
 use super::storage::{contiguous_f32, par_collect};
 
 fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
@@ -15,6 +16,7 @@ fn dims4(l: &Layout, what: &str) -> Result<(usize, usize, usize, usize)> {
 
 /// Mean and 1/√(var + eps) of one plane (biased variance, two vectorisable passes with
 /// eight-lane f32 sums).
+#[inline(always)]
 fn plane_stats(x: &[f32], eps: f64) -> (f32, f32) {
     let n = x.len().max(1) as f32;
     let mean = lane_sum(x) / n;
@@ -34,6 +36,104 @@ fn plane_stats(x: &[f32], eps: f64) -> (f32, f32) {
     (mean, (1.0 / (var as f64 + eps).sqrt()) as f32)
 }
 
+vector_kernel! {
+    /// `y = (x − mean) · rstd` over one plane.
+    fn normalize_plane(xp: &[f32], eps: f64, yp: &mut [f32]) {
+        let (mean, rstd) = plane_stats(xp, eps);
+        for (o, &v) in yp.iter_mut().zip(xp) {
+            *o = (v - mean) * rstd;
+        }
+    }
+}
+
+vector_kernel! {
+    /// `dx = rstd · (g − mean(g) − x̂ · mean(g · x̂))` over one plane.
+    fn normalize_plane_grad(xp: &[f32], gp: &[f32], eps: f64, dp: &mut [f32]) {
+        let (mean, rstd) = plane_stats(xp, eps);
+        let n = xp.len() as f32;
+        let mut lanes = [0f32; 8];
+        let mut chunks = xp.chunks_exact(8).zip(gp.chunks_exact(8));
+        for (xc, gc) in &mut chunks {
+            for ((l, &xv), &gv) in lanes.iter_mut().zip(xc).zip(gc) {
+                *l += gv * (xv - mean);
+            }
+        }
+        let tail = xp.len() / 8 * 8;
+        let rest: f32 = xp[tail..]
+            .iter()
+            .zip(&gp[tail..])
+            .map(|(&xv, &gv)| gv * (xv - mean))
+            .sum();
+        let sgx = (lanes.iter().sum::<f32>() + rest) * rstd;
+        let (mg, mgx) = (lane_sum(gp) / n, sgx / n);
+        for ((o, &xv), &gv) in dp.iter_mut().zip(xp).zip(gp) {
+            let xh = (xv - mean) * rstd;
+            *o = rstd * (gv - mg - xh * mgx);
+        }
+    }
+}
+
+vector_kernel! {
+    /// `y = act((x − mean) · rstd)` over one plane; one loop per activation so that each is
+    /// a branch-free select.
+    fn normalize_act_plane(xp: &[f32], eps: f64, act: Activation, yp: &mut [f32]) {
+        let (mean, rstd) = plane_stats(xp, eps);
+        match act {
+            Activation::Relu => {
+                for (o, &v) in yp.iter_mut().zip(xp) {
+                    *o = Activation::Relu.apply((v - mean) * rstd);
+                }
+            }
+            Activation::LeakyRelu(s) => {
+                for (o, &v) in yp.iter_mut().zip(xp) {
+                    *o = Activation::LeakyRelu(s).apply((v - mean) * rstd);
+                }
+            }
+            Activation::Tanh => {
+                for (o, &v) in yp.iter_mut().zip(xp) {
+                    *o = Activation::Tanh.apply((v - mean) * rstd);
+                }
+            }
+        }
+    }
+}
+
+vector_kernel! {
+    /// The instance-norm gradient of `g · act'(x̂)` over one plane (ReLU family: the
+    /// derivative's sign test on `x − mean` equals the one on `x̂`).
+    fn normalize_act_plane_grad(xp: &[f32], gp: &[f32], eps: f64, act: Activation, dp: &mut [f32]) {
+        let (mean, rstd) = plane_stats(xp, eps);
+        let n = xp.len() as f32;
+        // The derivative as `1` above 0 and `neg` below: ReLU 0, leaky ReLU its slope.
+        let neg = act.derivative(-1., 0.);
+        let slope = |d: f32| if d > 0. { 1. } else { neg };
+        // Σ g', Σ g'·(x − mean) in eight lanes, g' = g · act'(x̂).
+        let (mut sg, mut sgx) = ([0f32; 8], [0f32; 8]);
+        let tail = xp.len() / 8 * 8;
+        for (xc, gc) in xp[..tail].chunks_exact(8).zip(gp[..tail].chunks_exact(8)) {
+            for l in 0..8 {
+                let d = xc[l] - mean;
+                let gd = gc[l] * slope(d);
+                sg[l] += gd;
+                sgx[l] += gd * d;
+            }
+        }
+        for (&xv, &gv) in xp[tail..].iter().zip(&gp[tail..]) {
+            let d = xv - mean;
+            let gd = gv * slope(d);
+            sg[0] += gd;
+            sgx[0] += gd * d;
+        }
+        let mg = sg.iter().sum::<f32>() / n;
+        let mgx = sgx.iter().sum::<f32>() * rstd / n;
+        for ((o, &xv), &gv) in dp.iter_mut().zip(xp).zip(gp) {
+            let d = xv - mean;
+            let xh = d * rstd;
+            *o = rstd * (gv * slope(d) - mg - xh * mgx);
+        }
+    }
+}
+
 /// Instance norm without affine parameters (PyTorch's `InstanceNorm2d(affine=False)`).
 #[derive(Debug, Clone, Copy)]
 pub struct InstanceNorm {
@@ -50,13 +150,7 @@ impl CustomOp1 for InstanceNorm {
         let x = contiguous_f32(s, l)?;
         let plane = (h * w).max(1);
         let y = par_collect(x.len(), plane, |i, yp| {
-            let xp = &x[i * plane..][..plane];
-            {
-                let (mean, rstd) = plane_stats(xp, self.eps);
-                for (o, &v) in yp.iter_mut().zip(xp) {
-                    *o = (v - mean) * rstd;
-                }
-            }
+            normalize_plane(&x[i * plane..][..plane], self.eps, yp)
         });
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
@@ -96,29 +190,7 @@ impl CustomOp2 for InstanceNormGrad {
         let plane = (h * w).max(1);
         let dx = par_collect(x.len(), plane, |i, dp| {
             let (xp, gp) = (&x[i * plane..][..plane], &g[i * plane..][..plane]);
-            {
-                let (mean, rstd) = plane_stats(xp, self.eps);
-                let n = xp.len() as f32;
-                let mut lanes = [0f32; 8];
-                let mut chunks = xp.chunks_exact(8).zip(gp.chunks_exact(8));
-                for (xc, gc) in &mut chunks {
-                    for ((l, &xv), &gv) in lanes.iter_mut().zip(xc).zip(gc) {
-                        *l += gv * (xv - mean);
-                    }
-                }
-                let tail = xp.len() / 8 * 8;
-                let rest: f32 = xp[tail..]
-                    .iter()
-                    .zip(&gp[tail..])
-                    .map(|(&xv, &gv)| gv * (xv - mean))
-                    .sum();
-                let sgx = (lanes.iter().sum::<f32>() + rest) * rstd;
-                let (mg, mgx) = (lane_sum(gp) / n, sgx / n);
-                for ((o, &xv), &gv) in dp.iter_mut().zip(xp).zip(gp) {
-                    let xh = (xv - mean) * rstd;
-                    *o = rstd * (gv - mg - xh * mgx);
-                }
-            }
+            normalize_plane_grad(xp, gp, self.eps, dp)
         });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
@@ -148,11 +220,7 @@ impl CustomOp1 for InstanceNormAct {
         let plane = (h * w).max(1);
         let act = self.act;
         let y = par_collect(x.len(), plane, |i, yp| {
-            let xp = &x[i * plane..][..plane];
-            let (mean, rstd) = plane_stats(xp, self.eps);
-            for (o, &v) in yp.iter_mut().zip(xp) {
-                *o = act.apply((v - mean) * rstd);
-            }
+            normalize_act_plane(&x[i * plane..][..plane], self.eps, act, yp)
         });
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
@@ -200,32 +268,7 @@ impl CustomOp2 for InstanceNormActGrad {
         let act = self.act;
         let dx = par_collect(x.len(), plane, |i, dp| {
             let (xp, gp) = (&x[i * plane..][..plane], &g[i * plane..][..plane]);
-            let (mean, rstd) = plane_stats(xp, self.eps);
-            let n = xp.len() as f32;
-            // Σ g', Σ g'·(x − mean) in eight lanes, g' = g · act'(x̂).
-            let (mut sg, mut sgx) = ([0f32; 8], [0f32; 8]);
-            let mut add = |l: usize, xv: f32, gv: f32| {
-                let d = xv - mean;
-                let gd = gv * act.derivative(d, 0.);
-                sg[l] += gd;
-                sgx[l] += gd * d;
-            };
-            let tail = xp.len() / 8 * 8;
-            for (xc, gc) in xp[..tail].chunks_exact(8).zip(gp[..tail].chunks_exact(8)) {
-                for l in 0..8 {
-                    add(l, xc[l], gc[l]);
-                }
-            }
-            for (&xv, &gv) in xp[tail..].iter().zip(&gp[tail..]) {
-                add(0, xv, gv);
-            }
-            let mg = sg.iter().sum::<f32>() / n;
-            let mgx = sgx.iter().sum::<f32>() * rstd / n;
-            for ((o, &xv), &gv) in dp.iter_mut().zip(xp).zip(gp) {
-                let d = xv - mean;
-                let xh = d * rstd;
-                *o = rstd * (gv * act.derivative(d, 0.) - mg - xh * mgx);
-            }
+            normalize_act_plane_grad(xp, gp, self.eps, act, dp)
         });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
@@ -434,5 +477,40 @@ impl CustomOp1 for AvgPoolGrad {
             }
         });
         Ok((CpuStorage::F32(dx), Shape::from((b, c, h, w))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::fast::simd::both_copies;
+
+    fn values(n: usize, seed: f32) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i as f32 + seed) * 0.731).sin() * 3.)
+            .collect()
+    }
+
+    /// The AVX2 and baseline copies of the instance-norm kernels agree bit for bit, on a
+    /// plane whose length is not a multiple of the vector width, for every activation.
+    #[test]
+    fn vector_and_baseline_copies_agree_bit_for_bit() {
+        let (x, g) = (values(8 * 37 + 5, 0.), values(8 * 37 + 5, 9.));
+        let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+        let run = |f: &dyn Fn(&mut [f32])| {
+            let mut out = vec![0f32; x.len()];
+            f(&mut out);
+            bits(out)
+        };
+        let check = |f: &dyn Fn(&mut [f32])| {
+            let (a, b) = both_copies(|| run(f));
+            assert_eq!(a, b);
+        };
+        check(&|o| normalize_plane(&x, 1e-5, o));
+        check(&|o| normalize_plane_grad(&x, &g, 1e-5, o));
+        for act in [Activation::Relu, Activation::LeakyRelu(0.2)] {
+            check(&|o| normalize_act_plane(&x, 1e-5, act, o));
+            check(&|o| normalize_act_plane_grad(&x, &g, 1e-5, act, o));
+        }
     }
 }

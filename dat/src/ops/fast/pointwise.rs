@@ -6,6 +6,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
+use super::simd::vector_kernel;
 use super::storage::{contiguous_f32, par_chunks_mut, par_collect};
 
 /// Elements per parallel work item of the elementwise kernels.
@@ -42,10 +43,7 @@ impl<Op: CustomOp2 + Copy + Send + Sync + 'static> CustomOp3 for WithBias<Op> {
             candle_core::bail!("conv with bias: {} biases for {c} channels", bias.len())
         }
         let plane = (h * w).max(1);
-        par_chunks_mut(&mut y, plane, |i, p| {
-            let b = bias[i % c];
-            p.iter_mut().for_each(|v| *v += b);
-        });
+        par_chunks_mut(&mut y, plane, |i, p| add_scalar(p, bias[i % c]));
         Ok((CpuStorage::F32(y), shape))
     }
 
@@ -94,6 +92,7 @@ impl CustomOp1 for ChannelSum {
 }
 
 /// Sum in eight independent lanes (vectorisable; error like a pairwise sum of depth 8).
+#[inline(always)]
 pub fn lane_sum(v: &[f32]) -> f32 {
     let mut lanes = [0f32; 8];
     let mut chunks = v.chunks_exact(8);
@@ -114,6 +113,7 @@ pub enum Activation {
 }
 
 impl Activation {
+    #[inline(always)]
     pub(crate) fn apply(self, v: f32) -> f32 {
         match self {
             Activation::Relu => v.max(0.),
@@ -129,6 +129,7 @@ impl Activation {
     }
 
     /// Derivative from the input `x` (ReLU family) or the output `y` (tanh).
+    #[inline(always)]
     pub(crate) fn derivative(self, x: f32, y: f32) -> f32 {
         match self {
             Activation::Relu => {
@@ -150,6 +151,60 @@ impl Activation {
     }
 }
 
+vector_kernel! {
+    /// `p[i] += b`.
+    fn add_scalar(p: &mut [f32], b: f32) {
+        p.iter_mut().for_each(|v| *v += b);
+    }
+}
+
+vector_kernel! {
+    /// `dst = act(src)`; one loop per activation so that each is a branch-free select.
+    fn activate(act: Activation, src: &[f32], dst: &mut [f32]) {
+        match act {
+            Activation::Relu => {
+                for (d, &v) in dst.iter_mut().zip(src) {
+                    *d = Activation::Relu.apply(v);
+                }
+            }
+            Activation::LeakyRelu(s) => {
+                for (d, &v) in dst.iter_mut().zip(src) {
+                    *d = Activation::LeakyRelu(s).apply(v);
+                }
+            }
+            Activation::Tanh => {
+                for (d, &v) in dst.iter_mut().zip(src) {
+                    *d = v.tanh();
+                }
+            }
+        }
+    }
+}
+
+vector_kernel! {
+    /// `dx = g · act'(x, y)`, one loop per activation.
+    fn activation_grad(act: Activation, x: &[f32], y: &[f32], g: &[f32], dx: &mut [f32]) {
+        let items = dx.iter_mut().zip(x).zip(y).zip(g);
+        match act {
+            Activation::Relu => {
+                for (((o, &xv), _), &gv) in items {
+                    *o = gv * Activation::Relu.derivative(xv, 0.);
+                }
+            }
+            Activation::LeakyRelu(s) => {
+                for (((o, &xv), _), &gv) in items {
+                    *o = gv * Activation::LeakyRelu(s).derivative(xv, 0.);
+                }
+            }
+            Activation::Tanh => {
+                for (((o, _), &yv), &gv) in items {
+                    *o = gv * Activation::Tanh.derivative(0., yv);
+                }
+            }
+        }
+    }
+}
+
 fn map_chunks(src: &[f32], f: impl Fn(&[f32], &mut [f32]) + Sync) -> Vec<f32> {
     par_collect(src.len(), CHUNK, |i, o| f(&src[i * CHUNK..][..o.len()], o))
 }
@@ -162,11 +217,7 @@ impl CustomOp1 for Activation {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l)?;
         let act = *self;
-        let y = map_chunks(x, |src, dst| {
-            for (d, &v) in dst.iter_mut().zip(src) {
-                *d = act.apply(v);
-            }
-        });
+        let y = map_chunks(x, |src, dst| activate(act, src, dst));
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 
@@ -215,10 +266,7 @@ impl CustomOp3 for ActivationGrad {
         let act = self.0;
         let dx = par_collect(x.len(), CHUNK, |i, d| {
             let (off, n) = (i * CHUNK, d.len());
-            let (xs, ys, gs) = (&x[off..off + n], &y[off..off + n], &g[off..off + n]);
-            for (((o, &xv), &yv), &gv) in d.iter_mut().zip(xs).zip(ys).zip(gs) {
-                *o = gv * act.derivative(xv, yv);
-            }
+            activation_grad(act, &x[off..off + n], &y[off..off + n], &g[off..off + n], d)
         });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
