@@ -51,25 +51,9 @@ vector_kernel! {
     fn normalize_plane_grad(xp: &[f32], gp: &[f32], eps: f64, dp: &mut [f32]) {
         let (mean, rstd) = plane_stats(xp, eps);
         let n = xp.len() as f32;
-        let mut lanes = [0f32; 8];
-        let mut chunks = xp.chunks_exact(8).zip(gp.chunks_exact(8));
-        for (xc, gc) in &mut chunks {
-            for ((l, &xv), &gv) in lanes.iter_mut().zip(xc).zip(gc) {
-                *l += gv * (xv - mean);
-            }
-        }
-        let tail = xp.len() / 8 * 8;
-        let rest: f32 = xp[tail..]
-            .iter()
-            .zip(&gp[tail..])
-            .map(|(&xv, &gv)| gv * (xv - mean))
-            .sum();
-        let sgx = (lanes.iter().sum::<f32>() + rest) * rstd;
-        let (mg, mgx) = (lane_sum(gp) / n, sgx / n);
-        for ((o, &xv), &gv) in dp.iter_mut().zip(xp).zip(gp) {
-            let xh = (xv - mean) * rstd;
-            *o = rstd * (gv - mg - xh * mgx);
-        }
+        let (sg, sgx) = masked_sums(xp, gp, mean, 1.);
+        let (mg, mgx) = (sg / n, sgx * rstd / n);
+        normalized_grad(xp, gp, mean, rstd, mg, mgx, 1., dp);
     }
 }
 
@@ -104,33 +88,62 @@ vector_kernel! {
     fn normalize_act_plane_grad(xp: &[f32], gp: &[f32], eps: f64, act: Activation, dp: &mut [f32]) {
         let (mean, rstd) = plane_stats(xp, eps);
         let n = xp.len() as f32;
-        // The derivative as `1` above 0 and `neg` below: ReLU 0, leaky ReLU its slope.
+        // The derivative is 1 above 0 and `neg` below: ReLU 0, leaky ReLU its slope.
         let neg = act.derivative(-1., 0.);
-        let slope = |d: f32| if d > 0. { 1. } else { neg };
-        // Σ g', Σ g'·(x − mean) in eight lanes, g' = g · act'(x̂).
-        let (mut sg, mut sgx) = ([0f32; 8], [0f32; 8]);
-        let tail = xp.len() / 8 * 8;
-        for (xc, gc) in xp[..tail].chunks_exact(8).zip(gp[..tail].chunks_exact(8)) {
-            for l in 0..8 {
-                let d = xc[l] - mean;
-                let gd = gc[l] * slope(d);
-                sg[l] += gd;
-                sgx[l] += gd * d;
-            }
-        }
-        for (&xv, &gv) in xp[tail..].iter().zip(&gp[tail..]) {
-            let d = xv - mean;
-            let gd = gv * slope(d);
-            sg[0] += gd;
-            sgx[0] += gd * d;
-        }
-        let mg = sg.iter().sum::<f32>() / n;
-        let mgx = sgx.iter().sum::<f32>() * rstd / n;
-        for ((o, &xv), &gv) in dp.iter_mut().zip(xp).zip(gp) {
-            let d = xv - mean;
-            let xh = d * rstd;
-            *o = rstd * (gv * slope(d) - mg - xh * mgx);
-        }
+        let (sg, sgx) = masked_sums(xp, gp, mean, neg);
+        let (mg, mgx) = (sg / n, sgx * rstd / n);
+        normalized_grad(xp, gp, mean, rstd, mg, mgx, neg, dp);
+    }
+}
+
+/// `g'` of the instance-norm gradients: `g` where `x − mean > 0`, else `g · neg` (`neg = 1`:
+/// the plain instance norm).
+#[inline(always)]
+fn masked(g: f32, d: f32, neg: f32) -> f32 {
+    if d > 0. { g } else { g * neg }
+}
+
+/// `(Σ g', Σ g'·(x − mean))` in eight lanes, written as whole-array steps so that LLVM
+/// vectorises them (a per-lane loop with two accumulators and a select stays scalar).
+#[inline(always)]
+fn masked_sums(xp: &[f32], gp: &[f32], mean: f32, neg: f32) -> (f32, f32) {
+    let (mut sg, mut sgx) = ([0f32; 8], [0f32; 8]);
+    let (xc, gc) = (xp.chunks_exact(8), gp.chunks_exact(8));
+    let (xr, gr) = (xc.remainder(), gc.remainder());
+    for (xc, gc) in xc.zip(gc) {
+        let d: [f32; 8] = std::array::from_fn(|l| xc[l] - mean);
+        let gd: [f32; 8] = std::array::from_fn(|l| masked(gc[l], d[l], neg));
+        sg = std::array::from_fn(|l| sg[l] + gd[l]);
+        sgx = std::array::from_fn(|l| sgx[l] + gd[l] * d[l]);
+    }
+    for (&xv, &gv) in xr.iter().zip(gr) {
+        let d = xv - mean;
+        let gd = masked(gv, d, neg);
+        sg[0] += gd;
+        sgx[0] += gd * d;
+    }
+    (sg.iter().sum(), sgx.iter().sum())
+}
+
+/// `dx = rstd · (g' − mg − x̂ · mgx)`, indexed over one common length (vectorised).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn normalized_grad(
+    xp: &[f32],
+    gp: &[f32],
+    mean: f32,
+    rstd: f32,
+    mg: f32,
+    mgx: f32,
+    neg: f32,
+    dp: &mut [f32],
+) {
+    let n = dp.len().min(xp.len()).min(gp.len());
+    let (xp, gp, dp) = (&xp[..n], &gp[..n], &mut dp[..n]);
+    for i in 0..n {
+        let d = xp[i] - mean;
+        let xh = d * rstd;
+        dp[i] = rstd * (masked(gp[i], d, neg) - mg - xh * mgx);
     }
 }
 
