@@ -380,7 +380,13 @@ fn use_shifted(g: &ConvGeometry) -> bool {
 /// flattened, tap `(ky, kx)` reads the same flat array at offset `ky·wp + kx`, so
 /// `y' += W[:, :, ky, kx] · Xp[:, off..off + n']` is a plain product on a strided view;
 /// `y'` lives on the padded-width grid and is cropped to `ow` columns at the end.
-fn conv_forward_shifted(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+fn conv_forward_shifted(
+    x: &[f32],
+    wt: &[f32],
+    bias: Option<&[f32]>,
+    b: usize,
+    g: &ConvGeometry,
+) -> Vec<f32> {
     let (hp, wp, k) = (g.h + 2 * g.pad, g.w + 2 * g.pad, g.k);
     let np = (g.oh - 1) * wp + g.ow;
     // Wr[(ky, kx)] = W[:, :, ky, kx] as a contiguous (c_out × c_in) matrix.
@@ -419,13 +425,43 @@ fn conv_forward_shifted(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
                 );
             }
         }
+        // The crop adds the bias: no separate pass over the output.
         for co in 0..g.c_out {
+            let bc = bias.map_or(0., |bs| bs[co]);
             for oy in 0..g.oh {
-                yb[(co * g.oh + oy) * g.ow..][..g.ow]
-                    .copy_from_slice(&yp[co * np + oy * wp..][..g.ow]);
+                let dst = &mut yb[(co * g.oh + oy) * g.ow..][..g.ow];
+                let src = &yp[co * np + oy * wp..][..g.ow];
+                if bias.is_some() {
+                    copy_plus(src, bc, dst);
+                } else {
+                    dst.copy_from_slice(src);
+                }
             }
         }
     })
+}
+
+/// Row `r` of `m` (rows of `n`) set to `bias[r]`.
+fn fill_rows(m: &mut [f32], n: usize, bias: &[f32]) {
+    for (row, &b) in m.chunks_exact_mut(n.max(1)).zip(bias) {
+        row.fill(b);
+    }
+}
+
+/// `bias[r]` added to row `r` of `m` (rows of `n`).
+fn add_to_rows(m: &mut [f32], n: usize, bias: &[f32]) {
+    for (row, &b) in m.chunks_exact_mut(n.max(1)).zip(bias) {
+        super::pointwise::add_scalar(row, b);
+    }
+}
+
+vector_kernel! {
+    /// `dst = src + b`.
+    fn copy_plus(src: &[f32], b: f32, dst: &mut [f32]) {
+        for (d, &v) in dst.iter_mut().zip(src) {
+            *d = v + b;
+        }
+    }
 }
 
 /// `c (m×n) (+)= a (m×k) · b` where row `r` of `b` starts at `b[r·ldb]`.
@@ -444,10 +480,17 @@ fn sgemm_strided_b(
     super::gemm::sgemm_ld(engine(), threads, m, n, k, a, b, ldb, c, accumulate);
 }
 
-/// `y = A x`.
-pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+/// `y = A x` (`+ bias[co]` on output channel `co`; the bias is written into the output
+/// before the product, which then accumulates, instead of a separate pass afterwards).
+pub fn conv_forward(
+    x: &[f32],
+    wt: &[f32],
+    bias: Option<&[f32]>,
+    b: usize,
+    g: &ConvGeometry,
+) -> Vec<f32> {
     if use_shifted(g) {
-        return conv_forward_shifted(x, wt, b, g);
+        return conv_forward_shifted(x, wt, bias, b, g);
     }
     let direct = g.k == 1 && g.stride == 1 && g.pad == 0;
     let gsz = if direct { 1 } else { group_size(b, g) };
@@ -492,7 +535,11 @@ pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f3
                 &mut tmp[..g.c_out * n]
             };
             let (w_op, c_op) = (Operand::plain(wt), Operand::plain(cols));
-            sgemm_with(engine(), t, g.c_out, n, g.kdim(), w_op, c_op, out, false);
+            if let Some(bs) = bias {
+                fill_rows(&mut out[..g.c_out * n], n, bs);
+            }
+            let acc = bias.is_some();
+            sgemm_with(engine(), t, g.c_out, n, g.kdim(), w_op, c_op, out, acc);
             if count > 1 {
                 scatter_group(&tmp[..g.c_out * n], count, g.c_out, plane, yg);
             }
@@ -534,8 +581,15 @@ fn grad_columns(gb: &[f32], g: &ConvGeometry, col: &mut [f32]) {
     );
 }
 
-/// `dx = Aᵀ dy`.
-pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+/// `dx = Aᵀ dy` (`+ bias[ci]` on channel `ci`: the transposed convolution's bias, added
+/// while the output is hot instead of in a separate pass).
+pub fn conv_input_grad(
+    dy: &[f32],
+    wt: &[f32],
+    bias: Option<&[f32]>,
+    b: usize,
+    g: &ConvGeometry,
+) -> Vec<f32> {
     let len = b * g.c_in * g.in_plane();
     let dy_len = g.c_out * g.out_plane();
     if g.use_flipped() {
@@ -543,6 +597,9 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
         let kd = g.c_out * g.k * g.k;
         collect_groups(b, 1, len, kd * g.in_plane(), |i, _, dxb, col, t| {
             grad_columns(&dy[i * dy_len..][..dy_len], g, col);
+            if let Some(bs) = bias {
+                fill_rows(dxb, g.in_plane(), bs);
+            }
             sgemm_with(
                 engine(),
                 t,
@@ -552,7 +609,7 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
                 Operand::plain(&wf),
                 Operand::plain(col),
                 dxb,
-                false,
+                bias.is_some(),
             );
         })
     } else {
@@ -588,6 +645,9 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
                         n,
                         dxb,
                     );
+                    if let Some(bs) = bias {
+                        add_to_rows(dxb, g.in_plane(), bs);
+                    }
                 }
             },
         )
@@ -727,6 +787,33 @@ pub struct ConvForward {
     pub pad: usize,
 }
 
+/// A convolution op that adds a per-output-channel bias while it writes its output
+/// ([`super::pointwise::WithBias`]): no zeroing or bias pass over the output of its own.
+pub trait BiasedConv: CustomOp2 {
+    /// The op's forward pass plus `bias` (one value per output channel; checked).
+    fn cpu_fwd_biased(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)>;
+}
+
+/// A bias must have one value per output channel.
+fn check_bias(bias: Option<&[f32]>, channels: usize) -> Result<()> {
+    match bias {
+        Some(bs) if bs.len() != channels => {
+            candle_core::bail!(
+                "conv with bias: {} biases for {channels} channels",
+                bs.len()
+            )
+        }
+        _ => Ok(()),
+    }
+}
+
 impl CustomOp2 for ConvForward {
     fn name(&self) -> &'static str {
         "parl-conv2d"
@@ -739,33 +826,7 @@ impl CustomOp2 for ConvForward {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, c_in, h, w) = dims4(l1, "conv2d input")?;
-        let (c_out, c_in_w, k, k2) = dims4(l2, "conv2d weight")?;
-        if c_in_w != c_in || k != k2 {
-            candle_core::bail!(
-                "conv2d: weight {:?} does not fit input {:?}",
-                l2.dims(),
-                l1.dims()
-            )
-        }
-        if h + 2 * self.pad < k || w + 2 * self.pad < k {
-            candle_core::bail!("conv2d: kernel {k} larger than padded input {h}x{w}")
-        }
-        let g = ConvGeometry {
-            c_in,
-            h,
-            w,
-            c_out,
-            oh: (h + 2 * self.pad - k) / self.stride + 1,
-            ow: (w + 2 * self.pad - k) / self.stride + 1,
-            k,
-            stride: self.stride,
-            pad: self.pad,
-        };
-        let x = contiguous_f32(s1, l1)?;
-        let wt = contiguous_f32(s2, l2)?;
-        let y = conv_forward(x, wt, b, &g);
-        Ok((CpuStorage::F32(y), Shape::from((b, c_out, g.oh, g.ow))))
+        self.cpu_fwd_biased(s1, l1, s2, l2, None)
     }
 
     fn bwd(
@@ -798,6 +859,46 @@ impl CustomOp2 for ConvForward {
             .then(|| x.apply_op2_no_bwd(&dy, &wg))
             .transpose()?;
         Ok((dx, dw))
+    }
+}
+
+impl BiasedConv for ConvForward {
+    fn cpu_fwd_biased(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, c_in, h, w) = dims4(l1, "conv2d input")?;
+        let (c_out, c_in_w, k, k2) = dims4(l2, "conv2d weight")?;
+        if c_in_w != c_in || k != k2 {
+            candle_core::bail!(
+                "conv2d: weight {:?} does not fit input {:?}",
+                l2.dims(),
+                l1.dims()
+            )
+        }
+        if h + 2 * self.pad < k || w + 2 * self.pad < k {
+            candle_core::bail!("conv2d: kernel {k} larger than padded input {h}x{w}")
+        }
+        let g = ConvGeometry {
+            c_in,
+            h,
+            w,
+            c_out,
+            oh: (h + 2 * self.pad - k) / self.stride + 1,
+            ow: (w + 2 * self.pad - k) / self.stride + 1,
+            k,
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let x = contiguous_f32(s1, l1)?;
+        let wt = contiguous_f32(s2, l2)?;
+        check_bias(bias, c_out)?;
+        let y = conv_forward(x, wt, bias, b, &g);
+        Ok((CpuStorage::F32(y), Shape::from((b, c_out, g.oh, g.ow))))
     }
 }
 
@@ -863,11 +964,7 @@ impl CustomOp2 for ConvInputGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, g) = self.geometry(l1, l2)?;
-        let dy = contiguous_f32(s1, l1)?;
-        let wt = contiguous_f32(s2, l2)?;
-        let dx = conv_input_grad(dy, wt, b, &g);
-        Ok((CpuStorage::F32(dx), Shape::from((b, g.c_in, g.h, g.w))))
+        self.cpu_fwd_biased(s1, l1, s2, l2, None)
     }
 
     fn bwd(
@@ -896,6 +993,24 @@ impl CustomOp2 for ConvInputGrad {
             .then(|| dout.apply_op2_no_bwd(xs, &wg))
             .transpose()?;
         Ok((dx, dw))
+    }
+}
+
+impl BiasedConv for ConvInputGrad {
+    fn cpu_fwd_biased(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, g) = self.geometry(l1, l2)?;
+        let dy = contiguous_f32(s1, l1)?;
+        let wt = contiguous_f32(s2, l2)?;
+        check_bias(bias, g.c_in)?;
+        let dx = conv_input_grad(dy, wt, bias, b, &g);
+        Ok((CpuStorage::F32(dx), Shape::from((b, g.c_in, g.h, g.w))))
     }
 }
 

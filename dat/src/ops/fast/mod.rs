@@ -80,7 +80,7 @@ fn apply_with_bias<Op>(
     op: Op,
 ) -> Result<Tensor>
 where
-    Op: candle_core::CustomOp2 + Copy + Send + Sync + 'static,
+    Op: conv::BiasedConv + Copy + Send + Sync + 'static,
 {
     let (xs, weight) = (xs.contiguous()?, weight.contiguous()?);
     match bias {

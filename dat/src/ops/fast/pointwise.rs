@@ -4,10 +4,11 @@
 //! its ReLU backward builds a mask tensor, converts it and multiplies: each several passes
 //! over an activation. Here each is one pass, split over the pool.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 
+use super::conv::BiasedConv;
 use super::simd::vector_kernel;
-use super::storage::{contiguous_f32, par_chunks_mut, par_collect};
+use super::storage::{contiguous_f32, par_collect};
 
 /// Elements per parallel work item of the elementwise kernels.
 const CHUNK: usize = 1 << 14;
@@ -17,7 +18,7 @@ const CHUNK: usize = 1 << 14;
 #[derive(Debug, Clone, Copy)]
 pub struct WithBias<Op>(pub Op);
 
-impl<Op: CustomOp2 + Copy + Send + Sync + 'static> CustomOp3 for WithBias<Op> {
+impl<Op: BiasedConv + Copy + Send + Sync + 'static> CustomOp3 for WithBias<Op> {
     fn name(&self) -> &'static str {
         "parl-conv-with-bias"
     }
@@ -31,20 +32,11 @@ impl<Op: CustomOp2 + Copy + Send + Sync + 'static> CustomOp3 for WithBias<Op> {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (out, shape) = self.0.cpu_fwd(s1, l1, s2, l2)?;
         let bias = contiguous_f32(s3, l3)?;
-        let CpuStorage::F32(mut y) = out else {
-            candle_core::bail!("conv with bias: expected f32 output")
-        };
-        let &[_, c, h, w] = shape.dims() else {
-            candle_core::bail!("conv with bias: expected a 4-D output, got {shape:?}")
-        };
-        if bias.len() != c {
-            candle_core::bail!("conv with bias: {} biases for {c} channels", bias.len())
+        if l3.dims().len() != 1 {
+            candle_core::bail!("conv with bias: expected a 1-D bias, got {:?}", l3.dims())
         }
-        let plane = (h * w).max(1);
-        par_chunks_mut(&mut y, plane, |i, p| add_scalar(p, bias[i % c]));
-        Ok((CpuStorage::F32(y), shape))
+        self.0.cpu_fwd_biased(s1, l1, s2, l2, Some(bias))
     }
 
     fn bwd(
@@ -153,7 +145,7 @@ impl Activation {
 
 vector_kernel! {
     /// `p[i] += b`.
-    fn add_scalar(p: &mut [f32], b: f32) {
+    pub(crate) fn add_scalar(p: &mut [f32], b: f32) {
         p.iter_mut().for_each(|v| *v += b);
     }
 }

@@ -41,37 +41,6 @@ fn run_on_threads(threads: usize, work: impl Fn(usize) + Sync) {
     super::workers::run(threads, pool_threads(), &work);
 }
 
-/// Runs `f(i, &mut out[i·per..(i+1)·per])` for every chunk, split over the threads.
-pub fn par_chunks_mut(out: &mut [f32], per: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    if per == 0 {
-        return;
-    }
-    let n = out.len() / per;
-    let threads = pool_threads().min(n);
-    if threads < 2 {
-        out.chunks_mut(per).enumerate().for_each(|(i, c)| f(i, c));
-        return;
-    }
-    let base = SharedMut(out.as_mut_ptr());
-    let cursor = AtomicUsize::new(0);
-    run_on_threads(threads, |_| {
-        // Rebinding makes the closure capture the whole `SharedMut` (which is `Sync`), not
-        // its raw-pointer field.
-        #[allow(clippy::redundant_locals)]
-        let base = base;
-        loop {
-            let i = cursor.fetch_add(1, Ordering::Relaxed);
-            if i >= n {
-                break;
-            }
-            // SAFETY: the cursor hands each index to exactly one thread, so the slices
-            // are disjoint and inside `out` (i < n = len / per).
-            let chunk = unsafe { std::slice::from_raw_parts_mut(base.0.add(i * per), per) };
-            f(i, chunk);
-        }
-    });
-}
-
 /// A new vector of `len` elements built chunk by chunk on the pool: chunk `i` (`chunk`
 /// elements, the last possibly fewer) is zeroed and then passed to `f(i, chunk)`.
 ///
