@@ -1083,6 +1083,10 @@ mod tests {
             (2, 7, 13, 3, 3, 1),
             (1, 5, 1, 1, 2, 0),
             (2, 6, 2, 2, 3, 1),
+            // Rows of 8–64 floats with zero margins, stride 2 and 1, and a row of 70.
+            (2, 5, 40, 4, 2, 2),
+            (1, 4, 17, 7, 1, 3),
+            (1, 3, 70, 3, 1, 1),
         ];
         for (case, (c, h, w, k, s, p)) in shapes.into_iter().enumerate() {
             let oh = (h + 2 * p - k) / s + 1;
