@@ -16,6 +16,7 @@
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
 use super::gemm::{Operand, engine, sgemm_with};
+use super::simd::vector_kernel;
 use super::storage::{contiguous_f32, par_collect, par_strided, pool_threads, with_scratch};
 
 /// Spatial geometry of the convolution `A` (input side `h × w`, output side `oh × ow`).
@@ -51,44 +52,45 @@ impl ConvGeometry {
     }
 }
 
-/// `col[(c, ky, kx), (oy, ox)] = src[c, oy·s + ky − p, ox·s + kx − p]` (0 outside); row
-/// `r` of `col` starts at `col[r·ld]` (`ld ≥ oh·ow`, so several samples can share one matrix).
-///
-/// For stride `s > 1` the input is first split into its `s` column phases
-/// ([`Phases`]), so that every column-matrix row is a run of plain copies; gathering every
-/// `s`-th element per row and tap cost ≈ 1 ns per element, a quarter of a PilotNet step.
-#[allow(clippy::too_many_arguments)]
-pub fn im2col(
-    src: &[f32],
-    c: usize,
-    hs: usize,
-    ws: usize,
-    k: usize,
-    s: usize,
-    p: usize,
-    oh: usize,
-    ow: usize,
-    ld: usize,
-    col: &mut [f32],
-) {
-    let phases = Phases::split(&src[..c * hs * ws], c, hs, ws, s);
-    let plane = oh * ow;
-    for ci in 0..c {
-        for ky in 0..k {
-            for kx in 0..k {
-                let row = &mut col[((ci * k + ky) * k + kx) * ld..][..plane];
-                let (lo, hi) = valid_range(kx, p, s, ws, ow);
-                for oy in 0..oh {
-                    let out = &mut row[oy * ow..(oy + 1) * ow];
-                    let iy = (oy * s + ky) as isize - p as isize;
-                    if iy < 0 || iy >= hs as isize || hi == lo {
-                        out.fill(0.);
-                        continue;
+vector_kernel! {
+    /// `col[(c, ky, kx), (oy, ox)] = src[c, oy·s + ky − p, ox·s + kx − p]` (0 outside); row
+    /// `r` of `col` starts at `col[r·ld]` (`ld ≥ oh·ow`, so several samples can share one matrix).
+    ///
+    /// For stride `s > 1` the input is first split into its `s` column phases
+    /// ([`Phases`]), so that every column-matrix row is a run of plain copies; gathering every
+    /// `s`-th element per row and tap cost ≈ 1 ns per element, a quarter of a PilotNet step.
+    pub fn im2col(
+        src: &[f32],
+        c: usize,
+        hs: usize,
+        ws: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+        oh: usize,
+        ow: usize,
+        ld: usize,
+        col: &mut [f32],
+    ) {
+        let phases = Phases::split(&src[..c * hs * ws], c, hs, ws, s);
+        let plane = oh * ow;
+        for ci in 0..c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    let row = &mut col[((ci * k + ky) * k + kx) * ld..][..plane];
+                    let (lo, hi) = valid_range(kx, p, s, ws, ow);
+                    for oy in 0..oh {
+                        let out = &mut row[oy * ow..(oy + 1) * ow];
+                        let iy = (oy * s + ky) as isize - p as isize;
+                        if iy < 0 || iy >= hs as isize || hi == lo {
+                            out.fill(0.);
+                            continue;
+                        }
+                        out[..lo].fill(0.);
+                        out[hi..].fill(0.);
+                        let run = phases.run(ci, iy as usize, lo * s + kx - p, hi - lo);
+                        out[lo..hi].copy_from_slice(run);
                     }
-                    out[..lo].fill(0.);
-                    out[hi..].fill(0.);
-                    let run = phases.run(ci, iy as usize, lo * s + kx - p, hi - lo);
-                    out[lo..hi].copy_from_slice(run);
                 }
             }
         }
@@ -108,11 +110,13 @@ struct Phases<'a> {
 
 impl<'a> Phases<'a> {
     /// Width of phase `q`.
+    #[inline(always)]
     fn width(ws: usize, s: usize, q: usize) -> usize {
         (ws.saturating_sub(q)).div_ceil(s)
     }
 
     /// Start of phase `q` in `data` (phases `0..q` before it).
+    #[inline(always)]
     fn offset(&self, q: usize) -> usize {
         (0..q)
             .map(|r| Self::width(self.ws, self.s, r))
@@ -121,6 +125,7 @@ impl<'a> Phases<'a> {
             * self.hs
     }
 
+    #[inline(always)]
     fn split(src: &'a [f32], c: usize, hs: usize, ws: usize, s: usize) -> Self {
         let data = if s == 1 {
             std::borrow::Cow::Borrowed(src)
@@ -140,6 +145,7 @@ impl<'a> Phases<'a> {
     }
 
     /// `n` elements `src[c, y, x0 + j·s]`, `j < n`, as one slice.
+    #[inline(always)]
     fn run(&self, c: usize, y: usize, x0: usize, n: usize) -> &[f32] {
         let q = x0 % self.s;
         let wq = Self::width(self.ws, self.s, q);
@@ -150,6 +156,7 @@ impl<'a> Phases<'a> {
 
 /// `out[j] = src[j·s]` for every `j < out.len()`; stride 2 (every strided PARL layer) as
 /// pairs, which the compiler turns into vector shuffles.
+#[inline(always)]
 fn deinterleave(src: &[f32], s: usize, out: &mut [f32]) {
     if s == 2 {
         let pairs = src.len() / 2;
@@ -168,6 +175,7 @@ fn deinterleave(src: &[f32], s: usize, out: &mut [f32]) {
 }
 
 /// The inverse of [`deinterleave`]: `dst[j·s] = src[j]`.
+#[inline(always)]
 fn interleave(src: &[f32], s: usize, dst: &mut [f32]) {
     if s == 2 {
         let pairs = dst.len() / 2;
@@ -185,82 +193,84 @@ fn interleave(src: &[f32], s: usize, dst: &mut [f32]) {
     }
 }
 
-/// The adjoint of [`im2col`]: `dst[c, iy, ix] += col[(c, ky, kx), (oy, ox)]` over every
-/// window position reading `(iy, ix)`; row `r` of `col` starts at `col[r·ld]`. `dst` is
-/// overwritten. Strides `> 1` accumulate into
-/// column phases (contiguous runs) and interleave them at the end.
-#[allow(clippy::too_many_arguments)]
-pub fn col2im(
-    col: &[f32],
-    c: usize,
-    hs: usize,
-    ws: usize,
-    k: usize,
-    s: usize,
-    p: usize,
-    oh: usize,
-    ow: usize,
-    ld: usize,
-    dst: &mut [f32],
-) {
-    let dst = &mut dst[..c * hs * ws];
-    let mut owned = Vec::new();
-    let acc: &mut [f32] = if s == 1 {
-        dst.fill(0.);
-        &mut *dst
-    } else {
-        owned.resize(c * hs * ws, 0f32);
-        &mut owned
-    };
-    let layout = Phases {
-        data: std::borrow::Cow::Borrowed(&[]),
-        c,
-        hs,
-        ws,
-        s,
-    };
-    let plane = oh * ow;
-    for ci in 0..c {
-        for ky in 0..k {
-            for kx in 0..k {
-                let row = &col[((ci * k + ky) * k + kx) * ld..][..plane];
-                let (lo, hi) = valid_range(kx, p, s, ws, ow);
-                if hi == lo {
-                    continue;
-                }
-                let x0 = lo * s + kx - p;
-                let q = x0 % s;
-                let wq = Phases::width(ws, s, q);
-                let base = layout.offset(q) + x0 / s;
-                for oy in 0..oh {
-                    let iy = (oy * s + ky) as isize - p as isize;
-                    if iy < 0 || iy >= hs as isize {
+vector_kernel! {
+    /// The adjoint of [`im2col`]: `dst[c, iy, ix] += col[(c, ky, kx), (oy, ox)]` over every
+    /// window position reading `(iy, ix)`; row `r` of `col` starts at `col[r·ld]`. `dst` is
+    /// overwritten. Strides `> 1` accumulate into
+    /// column phases (contiguous runs) and interleave them at the end.
+    pub fn col2im(
+        col: &[f32],
+        c: usize,
+        hs: usize,
+        ws: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+        oh: usize,
+        ow: usize,
+        ld: usize,
+        dst: &mut [f32],
+    ) {
+        let dst = &mut dst[..c * hs * ws];
+        let mut owned = Vec::new();
+        let acc: &mut [f32] = if s == 1 {
+            dst.fill(0.);
+            &mut *dst
+        } else {
+            owned.resize(c * hs * ws, 0f32);
+            &mut owned
+        };
+        let layout = Phases {
+            data: std::borrow::Cow::Borrowed(&[]),
+            c,
+            hs,
+            ws,
+            s,
+        };
+        let plane = oh * ow;
+        for ci in 0..c {
+            for ky in 0..k {
+                for kx in 0..k {
+                    let row = &col[((ci * k + ky) * k + kx) * ld..][..plane];
+                    let (lo, hi) = valid_range(kx, p, s, ws, ow);
+                    if hi == lo {
                         continue;
                     }
-                    let start = base + (ci * hs + iy as usize) * wq;
-                    let d = &mut acc[start..start + hi - lo];
-                    for (d, v) in d.iter_mut().zip(&row[oy * ow + lo..oy * ow + hi]) {
-                        *d += v;
+                    let x0 = lo * s + kx - p;
+                    let q = x0 % s;
+                    let wq = Phases::width(ws, s, q);
+                    let base = layout.offset(q) + x0 / s;
+                    for oy in 0..oh {
+                        let iy = (oy * s + ky) as isize - p as isize;
+                        if iy < 0 || iy >= hs as isize {
+                            continue;
+                        }
+                        let start = base + (ci * hs + iy as usize) * wq;
+                        let d = &mut acc[start..start + hi - lo];
+                        for (d, v) in d.iter_mut().zip(&row[oy * ow + lo..oy * ow + hi]) {
+                            *d += v;
+                        }
                     }
                 }
             }
         }
-    }
-    if s > 1 {
-        for q in 0..s {
-            let wq = Phases::width(ws, s, q);
-            let ph = &owned[layout.offset(q)..][..c * hs * wq];
-            if wq == 0 {
-                continue;
-            }
-            for (r, src) in dst.chunks_exact_mut(ws).zip(ph.chunks_exact(wq)) {
-                interleave(src, s, &mut r[q..]);
+        if s > 1 {
+            for q in 0..s {
+                let wq = Phases::width(ws, s, q);
+                let ph = &owned[layout.offset(q)..][..c * hs * wq];
+                if wq == 0 {
+                    continue;
+                }
+                for (r, src) in dst.chunks_exact_mut(ws).zip(ph.chunks_exact(wq)) {
+                    interleave(src, s, &mut r[q..]);
+                }
             }
         }
     }
 }
 
 /// Output columns `[lo, hi)` whose input column `ox·s + kx − p` lies in `[0, ws)`.
+#[inline(always)]
 fn valid_range(kx: usize, p: usize, s: usize, ws: usize, ow: usize) -> (usize, usize) {
     let lo = if p > kx { (p - kx).div_ceil(s) } else { 0 }.min(ow);
     let hi = (ws + p).saturating_sub(kx).div_ceil(s).min(ow).max(lo);
@@ -370,7 +380,13 @@ fn use_shifted(g: &ConvGeometry) -> bool {
 /// flattened, tap `(ky, kx)` reads the same flat array at offset `ky·wp + kx`, so
 /// `y' += W[:, :, ky, kx] · Xp[:, off..off + n']` is a plain product on a strided view;
 /// `y'` lives on the padded-width grid and is cropped to `ow` columns at the end.
-fn conv_forward_shifted(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+fn conv_forward_shifted(
+    x: &[f32],
+    wt: &[f32],
+    bias: Option<&[f32]>,
+    b: usize,
+    g: &ConvGeometry,
+) -> Vec<f32> {
     let (hp, wp, k) = (g.h + 2 * g.pad, g.w + 2 * g.pad, g.k);
     let np = (g.oh - 1) * wp + g.ow;
     // Wr[(ky, kx)] = W[:, :, ky, kx] as a contiguous (c_out × c_in) matrix.
@@ -409,13 +425,43 @@ fn conv_forward_shifted(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
                 );
             }
         }
+        // The crop adds the bias: no separate pass over the output.
         for co in 0..g.c_out {
+            let bc = bias.map_or(0., |bs| bs[co]);
             for oy in 0..g.oh {
-                yb[(co * g.oh + oy) * g.ow..][..g.ow]
-                    .copy_from_slice(&yp[co * np + oy * wp..][..g.ow]);
+                let dst = &mut yb[(co * g.oh + oy) * g.ow..][..g.ow];
+                let src = &yp[co * np + oy * wp..][..g.ow];
+                if bias.is_some() {
+                    copy_plus(src, bc, dst);
+                } else {
+                    dst.copy_from_slice(src);
+                }
             }
         }
     })
+}
+
+/// Row `r` of `m` (rows of `n`) set to `bias[r]`.
+fn fill_rows(m: &mut [f32], n: usize, bias: &[f32]) {
+    for (row, &b) in m.chunks_exact_mut(n.max(1)).zip(bias) {
+        row.fill(b);
+    }
+}
+
+/// `bias[r]` added to row `r` of `m` (rows of `n`).
+fn add_to_rows(m: &mut [f32], n: usize, bias: &[f32]) {
+    for (row, &b) in m.chunks_exact_mut(n.max(1)).zip(bias) {
+        super::pointwise::add_scalar(row, b);
+    }
+}
+
+vector_kernel! {
+    /// `dst = src + b`.
+    fn copy_plus(src: &[f32], b: f32, dst: &mut [f32]) {
+        for (d, &v) in dst.iter_mut().zip(src) {
+            *d = v + b;
+        }
+    }
 }
 
 /// `c (m×n) (+)= a (m×k) · b` where row `r` of `b` starts at `b[r·ldb]`.
@@ -434,10 +480,17 @@ fn sgemm_strided_b(
     super::gemm::sgemm_ld(engine(), threads, m, n, k, a, b, ldb, c, accumulate);
 }
 
-/// `y = A x`.
-pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+/// `y = A x` (`+ bias[co]` on output channel `co`; the bias is written into the output
+/// before the product, which then accumulates, instead of a separate pass afterwards).
+pub fn conv_forward(
+    x: &[f32],
+    wt: &[f32],
+    bias: Option<&[f32]>,
+    b: usize,
+    g: &ConvGeometry,
+) -> Vec<f32> {
     if use_shifted(g) {
-        return conv_forward_shifted(x, wt, b, g);
+        return conv_forward_shifted(x, wt, bias, b, g);
     }
     let direct = g.k == 1 && g.stride == 1 && g.pad == 0;
     let gsz = if direct { 1 } else { group_size(b, g) };
@@ -482,7 +535,11 @@ pub fn conv_forward(x: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f3
                 &mut tmp[..g.c_out * n]
             };
             let (w_op, c_op) = (Operand::plain(wt), Operand::plain(cols));
-            sgemm_with(engine(), t, g.c_out, n, g.kdim(), w_op, c_op, out, false);
+            if let Some(bs) = bias {
+                fill_rows(&mut out[..g.c_out * n], n, bs);
+            }
+            let acc = bias.is_some();
+            sgemm_with(engine(), t, g.c_out, n, g.kdim(), w_op, c_op, out, acc);
             if count > 1 {
                 scatter_group(&tmp[..g.c_out * n], count, g.c_out, plane, yg);
             }
@@ -524,8 +581,15 @@ fn grad_columns(gb: &[f32], g: &ConvGeometry, col: &mut [f32]) {
     );
 }
 
-/// `dx = Aᵀ dy`.
-pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Vec<f32> {
+/// `dx = Aᵀ dy` (`+ bias[ci]` on channel `ci`: the transposed convolution's bias, added
+/// while the output is hot instead of in a separate pass).
+pub fn conv_input_grad(
+    dy: &[f32],
+    wt: &[f32],
+    bias: Option<&[f32]>,
+    b: usize,
+    g: &ConvGeometry,
+) -> Vec<f32> {
     let len = b * g.c_in * g.in_plane();
     let dy_len = g.c_out * g.out_plane();
     if g.use_flipped() {
@@ -533,6 +597,9 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
         let kd = g.c_out * g.k * g.k;
         collect_groups(b, 1, len, kd * g.in_plane(), |i, _, dxb, col, t| {
             grad_columns(&dy[i * dy_len..][..dy_len], g, col);
+            if let Some(bs) = bias {
+                fill_rows(dxb, g.in_plane(), bs);
+            }
             sgemm_with(
                 engine(),
                 t,
@@ -542,7 +609,7 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
                 Operand::plain(&wf),
                 Operand::plain(col),
                 dxb,
-                false,
+                bias.is_some(),
             );
         })
     } else {
@@ -578,6 +645,9 @@ pub fn conv_input_grad(dy: &[f32], wt: &[f32], b: usize, g: &ConvGeometry) -> Ve
                         n,
                         dxb,
                     );
+                    if let Some(bs) = bias {
+                        add_to_rows(dxb, g.in_plane(), bs);
+                    }
                 }
             },
         )
@@ -717,6 +787,33 @@ pub struct ConvForward {
     pub pad: usize,
 }
 
+/// A convolution op that adds a per-output-channel bias while it writes its output
+/// ([`super::pointwise::WithBias`]): no zeroing or bias pass over the output of its own.
+pub trait BiasedConv: CustomOp2 {
+    /// The op's forward pass plus `bias` (one value per output channel; checked).
+    fn cpu_fwd_biased(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)>;
+}
+
+/// A bias must have one value per output channel.
+fn check_bias(bias: Option<&[f32]>, channels: usize) -> Result<()> {
+    match bias {
+        Some(bs) if bs.len() != channels => {
+            candle_core::bail!(
+                "conv with bias: {} biases for {channels} channels",
+                bs.len()
+            )
+        }
+        _ => Ok(()),
+    }
+}
+
 impl CustomOp2 for ConvForward {
     fn name(&self) -> &'static str {
         "parl-conv2d"
@@ -729,33 +826,7 @@ impl CustomOp2 for ConvForward {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, c_in, h, w) = dims4(l1, "conv2d input")?;
-        let (c_out, c_in_w, k, k2) = dims4(l2, "conv2d weight")?;
-        if c_in_w != c_in || k != k2 {
-            candle_core::bail!(
-                "conv2d: weight {:?} does not fit input {:?}",
-                l2.dims(),
-                l1.dims()
-            )
-        }
-        if h + 2 * self.pad < k || w + 2 * self.pad < k {
-            candle_core::bail!("conv2d: kernel {k} larger than padded input {h}x{w}")
-        }
-        let g = ConvGeometry {
-            c_in,
-            h,
-            w,
-            c_out,
-            oh: (h + 2 * self.pad - k) / self.stride + 1,
-            ow: (w + 2 * self.pad - k) / self.stride + 1,
-            k,
-            stride: self.stride,
-            pad: self.pad,
-        };
-        let x = contiguous_f32(s1, l1)?;
-        let wt = contiguous_f32(s2, l2)?;
-        let y = conv_forward(x, wt, b, &g);
-        Ok((CpuStorage::F32(y), Shape::from((b, c_out, g.oh, g.ow))))
+        self.cpu_fwd_biased(s1, l1, s2, l2, None)
     }
 
     fn bwd(
@@ -788,6 +859,46 @@ impl CustomOp2 for ConvForward {
             .then(|| x.apply_op2_no_bwd(&dy, &wg))
             .transpose()?;
         Ok((dx, dw))
+    }
+}
+
+impl BiasedConv for ConvForward {
+    fn cpu_fwd_biased(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, c_in, h, w) = dims4(l1, "conv2d input")?;
+        let (c_out, c_in_w, k, k2) = dims4(l2, "conv2d weight")?;
+        if c_in_w != c_in || k != k2 {
+            candle_core::bail!(
+                "conv2d: weight {:?} does not fit input {:?}",
+                l2.dims(),
+                l1.dims()
+            )
+        }
+        if h + 2 * self.pad < k || w + 2 * self.pad < k {
+            candle_core::bail!("conv2d: kernel {k} larger than padded input {h}x{w}")
+        }
+        let g = ConvGeometry {
+            c_in,
+            h,
+            w,
+            c_out,
+            oh: (h + 2 * self.pad - k) / self.stride + 1,
+            ow: (w + 2 * self.pad - k) / self.stride + 1,
+            k,
+            stride: self.stride,
+            pad: self.pad,
+        };
+        let x = contiguous_f32(s1, l1)?;
+        let wt = contiguous_f32(s2, l2)?;
+        check_bias(bias, c_out)?;
+        let y = conv_forward(x, wt, bias, b, &g);
+        Ok((CpuStorage::F32(y), Shape::from((b, c_out, g.oh, g.ow))))
     }
 }
 
@@ -853,11 +964,7 @@ impl CustomOp2 for ConvInputGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, g) = self.geometry(l1, l2)?;
-        let dy = contiguous_f32(s1, l1)?;
-        let wt = contiguous_f32(s2, l2)?;
-        let dx = conv_input_grad(dy, wt, b, &g);
-        Ok((CpuStorage::F32(dx), Shape::from((b, g.c_in, g.h, g.w))))
+        self.cpu_fwd_biased(s1, l1, s2, l2, None)
     }
 
     fn bwd(
@@ -886,6 +993,24 @@ impl CustomOp2 for ConvInputGrad {
             .then(|| dout.apply_op2_no_bwd(xs, &wg))
             .transpose()?;
         Ok((dx, dw))
+    }
+}
+
+impl BiasedConv for ConvInputGrad {
+    fn cpu_fwd_biased(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, g) = self.geometry(l1, l2)?;
+        let dy = contiguous_f32(s1, l1)?;
+        let wt = contiguous_f32(s2, l2)?;
+        check_bias(bias, g.c_in)?;
+        let dx = conv_input_grad(dy, wt, bias, b, &g);
+        Ok((CpuStorage::F32(dx), Shape::from((b, g.c_in, g.h, g.w))))
     }
 }
 
@@ -958,6 +1083,10 @@ mod tests {
             (2, 7, 13, 3, 3, 1),
             (1, 5, 1, 1, 2, 0),
             (2, 6, 2, 2, 3, 1),
+            // Rows of 8–64 floats with zero margins, stride 2 and 1, and a row of 70.
+            (2, 5, 40, 4, 2, 2),
+            (1, 4, 17, 7, 1, 3),
+            (1, 3, 70, 3, 1, 1),
         ];
         for (case, (c, h, w, k, s, p)) in shapes.into_iter().enumerate() {
             let oh = (h + 2 * p - k) / s + 1;
