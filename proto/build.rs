@@ -23,6 +23,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         prost::Message::encode_to_vec(&descriptors),
     )?;
     tonic_prost_build::configure()
+        // Upload chunks as `bytes::Bytes`: decoding then takes the chunk as a
+        // slice of tonic's receive buffer instead of copying it into a new
+        // `Vec`, and a client wraps the buffer it read the file into.
+        .bytes(".parl.v1.UploadRequest.chunk")
         .build_client(true)
         .build_server(true)
         .compile_fds(descriptors)?;

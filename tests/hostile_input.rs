@@ -149,7 +149,7 @@ fn header() -> impl Strategy<Value = UploadHeader> {
 fn tail() -> impl Strategy<Value = Vec<UploadRequest>> {
     let message = prop_oneof![
         4 => prop::collection::vec(any::<u8>(), 0..64)
-            .prop_map(|c| UploadRequest { msg: Some(upload_request::Msg::Chunk(c)) }),
+            .prop_map(|c| UploadRequest { msg: Some(upload_request::Msg::Chunk(c.into())) }),
         1 => header().prop_map(|h| UploadRequest { msg: Some(upload_request::Msg::Header(h)) }),
         1 => Just(UploadRequest { msg: None }),
     ];

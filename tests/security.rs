@@ -1174,7 +1174,7 @@ async fn a_million_chunk_upload_stops_at_the_chunk_limit_and_stores_nothing() {
             msg: Some(pb::upload_request::Msg::Header(header)),
         })
         .chain((0..1_000_000).map(|_| pb::UploadRequest {
-            msg: Some(pb::upload_request::Msg::Chunk(Vec::new())),
+            msg: Some(pb::upload_request::Msg::Chunk(Default::default())),
         })),
     );
     let status = robot

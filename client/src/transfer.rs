@@ -198,7 +198,7 @@ async fn file_stream(
         let next = tokio::task::spawn_blocking(move || read_chunk(file));
         Some((
             UploadRequest {
-                msg: Some(upload_request::Msg::Chunk(buf)),
+                msg: Some(upload_request::Msg::Chunk(buf.into())),
             },
             Some(next),
         ))

@@ -16,6 +16,11 @@ pub mod v1 {
         include_bytes!(concat!(env!("OUT_DIR"), "/parl_descriptor.bin"));
 }
 
+/// The buffer type of `UploadRequest.chunk` (see `build.rs`): a slice of
+/// the receive buffer, cheap to clone; `Vec<u8>` converts into it without a
+/// copy.
+pub use prost::bytes::Bytes;
+
 /// Largest chunk, in bytes, of one upload or download message (1 MiB).
 pub const MAX_CHUNK_BYTES: usize = 1 << 20;
 

@@ -15,6 +15,7 @@
 use std::sync::Arc;
 
 use futures::{Stream, StreamExt};
+use parl_proto::Bytes;
 use parl_proto::v1::{ArtifactKind, UploadHeader, UploadRequest, upload_request};
 use sha2::{Digest, Sha256};
 use tokio::sync::{OwnedSemaphorePermit, mpsc};
@@ -265,8 +266,9 @@ const QUEUED_CHUNKS: usize = 2;
 /// most this much.
 const RUN_BYTES: usize = 4 << 20;
 
-/// A chunk on its way to SQLite, with its share of the server-wide budget.
-type Queued = (Vec<u8>, OwnedSemaphorePermit);
+/// A chunk on its way to SQLite (a slice of the receive buffer, not a
+/// copy), with its share of the server-wide budget.
+type Queued = (Bytes, OwnedSemaphorePermit);
 
 /// Receives chunks, hashing and validating each, while a writer task stores
 /// the previous ones (see [`write_chunks`]). Returns the bytes stored, which

@@ -175,7 +175,7 @@ impl Store {
     /// Durably appends a chunk at `offset` (which must be the upload's
     /// received count) and advances it.
     pub async fn append_chunk(&self, upload_id: i64, offset: u64, data: &[u8]) -> Result<()> {
-        self.append_chunks(upload_id, offset, vec![data.to_vec()])
+        self.append_chunks(upload_id, offset, vec![data])
             .await
             .map(|_| ())
     }
@@ -184,11 +184,11 @@ impl Store {
     /// the upload's received count) in one transaction and advances the
     /// count past them; returns the new count. The chunks are copied once,
     /// from their buffers straight into their pages (see `blob_io`).
-    pub async fn append_chunks(
+    pub async fn append_chunks<C: AsRef<[u8]> + Send>(
         &self,
         upload_id: i64,
         offset: u64,
-        chunks: Vec<Vec<u8>>,
+        chunks: Vec<C>,
     ) -> Result<u64> {
         let mut tx = self.writer.begin().await?;
         let (end, pages) = stage_chunks(&mut tx, upload_id, offset, chunks).await?;
@@ -456,15 +456,16 @@ impl Store {
 /// Inserts consecutive chunks of an upload starting at `offset` (its
 /// received count) and advances the count, in the caller's transaction.
 /// Returns the new count and the pages written (for the checkpointer).
-async fn stage_chunks(
+async fn stage_chunks<C: AsRef<[u8]> + Send>(
     conn: &mut SqliteConnection,
     upload_id: i64,
     offset: u64,
-    chunks: Vec<Vec<u8>>,
+    chunks: Vec<C>,
 ) -> Result<(u64, u64)> {
     let mut end = offset;
     let mut pages = 3; // the chunk table, its index and the upload's row
-    for data in chunks {
+    for chunk in chunks {
+        let data = chunk.as_ref();
         let len = data.len() as u64;
         // The row is made at its full length, then filled in place (see
         // `blob_io`); both in this transaction, so no committed row holds
@@ -479,7 +480,7 @@ async fn stage_chunks(
         .await?
         .last_insert_rowid();
         let mut handle = conn.lock_handle().await?;
-        blob_io::write_blob(&mut handle, rowid, &data)?;
+        blob_io::write_blob(&mut handle, rowid, data)?;
         drop(handle);
         end += len;
         pages += len.div_ceil(OVERFLOW_PAGE_BYTES);
