@@ -39,6 +39,33 @@
 //! not (the WAL write plus its checkpoint copy every byte twice, on a server
 //! that shares the 2 cores with the robots).
 //!
+//! Upload chunks as `bytes::Bytes` (2026-12-16 20:08–20:10 UTC, load average
+//! 11.7–14.0: two other helpers' builds; `--only 256x1,64x8`, main's server
+//! binary and this one interleaved, three runs each; server / robots' CPU
+//! s/GiB of the upload phase):
+//!
+//! | server | case | upload MB/s | server CPU s/GiB up | robots' CPU s/GiB up | upload RSS growth MiB |
+//! |---|---|---:|---:|---:|---:|
+//! | main | 256 MiB × 1 | 126, 152, 119 | 3.60, 3.88, 4.56 | 0.60, 0.72, 0.92 | 9.3–9.5 |
+//! | `Bytes` chunks | 256 MiB × 1 | 166, 80, 189 | 3.40, 4.24, 3.24 | 0.72, 0.76, 0.56 | 8.4–8.5 |
+//! | main | 64 MiB × 8 | 86, 106, 127 | 6.50, 5.02, 4.20 | 1.12, 1.06, 1.02 | 40.9–41.8 |
+//! | `Bytes` chunks | 64 MiB × 8 | 126, 119, 142 | 5.16, 4.82, 4.32 | 1.08, 1.04, 0.96 | 34.1–35.1 |
+//!
+//! The decode copy is gone (7 MiB less RSS with 8 robots, consistently); the
+//! CPU saving is a few per cent, inside this load's run-to-run noise.
+//! Where the server's upload CPU goes (`perf record -e cpu-clock -g` on the
+//! server during the 64 × 8 uploads: main's server / this one; the
+//! shares swing with the load): the kernel copying into the page cache for
+//! `write`/`pwrite` 44 % / 14 % (about half WAL frames, half the checkpoint
+//! copying them into the database), kernel-to-user copies (socket receive,
+//! checkpoint `pread`) 5 % / 8 %, SHA-256 (SHA-NI, `sha2::sha256::x86`)
+//! 7.5 % / 13.5 %, scheduling and wake-ups 9 % / 12 %, page faults 6 % / 7 %,
+//! ext4 bookkeeping 3.5 % / 9 %, user-space memcpy 5 %, WAL checksums 3–4 %,
+//! h2/hyper/tonic/tokio 2–2.5 %, malloc 1.5 %. The one large share left is
+//! SQLite writing each byte twice (WAL, then checkpoint); keeping chunk rows
+//! in an attached rollback-journal database (pages appended to a database
+//! are not journaled) would remove the second write and the WAL checksums.
+//!
 //! Upload time excludes the client hashing its file beforehand; download time
 //! includes the client hashing as bytes arrive and writing to disk. Between
 //! the phases the bench waits for the server to go idle and prints how long
