@@ -51,8 +51,14 @@
 //! | main | 64 MiB × 8 | 86, 106, 127 | 6.50, 5.02, 4.20 | 1.12, 1.06, 1.02 | 40.9–41.8 |
 //! | `Bytes` chunks | 64 MiB × 8 | 126, 119, 142 | 5.16, 4.82, 4.32 | 1.08, 1.04, 0.96 | 34.1–35.1 |
 //!
-//! The decode copy is gone (7 MiB less RSS with 8 robots, consistently); the
-//! CPU saving is a few per cent, inside this load's run-to-run noise.
+//! Three more pairs at 20:23–20:29 UTC (load average 17–27, MB/s meaningless):
+//! server CPU s/GiB up, main / `Bytes`: 256 × 1 3.68, 3.40, 3.96 / 5.08,
+//! 3.60, 3.80; 64 × 8 4.74, 4.16, 4.40 / 4.60, 3.96, 4.36; upload RSS growth
+//! 64 × 8 45.7, 41.8, 45.4 / 34.0, 35.4, 37.5 MiB. Over all six pairs the
+//! server's upload CPU averages 3.85 / 3.89 s/GiB (256 × 1) and 4.84 / 4.54
+//! (64 × 8), the robots' 0.73 / 0.69 and 1.05 / 1.03: the decode copy is gone
+//! (7–10 MiB less RSS with 8 robots, every run), the CPU saving is at most a
+//! few per cent, inside this load's noise. The upload targets stay unmet.
 //! Where the server's upload CPU goes (`perf record -e cpu-clock -g` on the
 //! server during the 64 × 8 uploads: main's server / this one; the
 //! shares swing with the load): the kernel copying into the page cache for
