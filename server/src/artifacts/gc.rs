@@ -113,7 +113,9 @@ mod tests {
         })];
         messages.extend(bytes.chunks(1 << 20).take(chunks).map(|c| {
             Ok(UploadRequest {
-                msg: Some(upload_request::Msg::Chunk(parl_proto::Bytes::copy_from_slice(c))),
+                msg: Some(upload_request::Msg::Chunk(
+                    parl_proto::Bytes::copy_from_slice(c),
+                )),
             })
         }));
         messages.push(Err(Status::cancelled("robot went away")));

@@ -39,7 +39,9 @@ pub fn upload_messages_with(
         msg: Some(upload_request::Msg::Header(header)),
     }];
     messages.extend(bytes.chunks(chunk).map(|c| UploadRequest {
-        msg: Some(upload_request::Msg::Chunk(parl_proto::Bytes::copy_from_slice(c))),
+        msg: Some(upload_request::Msg::Chunk(
+            parl_proto::Bytes::copy_from_slice(c),
+        )),
     }));
     messages
 }
