@@ -58,7 +58,13 @@
 //! server's upload CPU averages 3.85 / 3.89 s/GiB (256 × 1) and 4.84 / 4.54
 //! (64 × 8), the robots' 0.73 / 0.69 and 1.05 / 1.03: the decode copy is gone
 //! (7–10 MiB less RSS with 8 robots, every run), the CPU saving is at most a
-//! few per cent, inside this load's noise. The upload targets stay unmet.
+//! few per cent, inside this load's noise. Three more pairs at 20:45–20:47
+//! UTC (load average 6.1–6.7), main / `Bytes`: 256 × 1 upload 197, 258, 213 /
+//! 228, 217, 172 MB/s, server 3.76, 3.56, 3.72 / 3.60, 3.72, 4.32 s/GiB;
+//! 64 × 8 upload 218, 208, 183 / 208, 228, 184 MB/s, server 4.32, 4.20, 4.94 /
+//! 4.48, 4.52, 4.96 s/GiB, RSS growth 40.9–43.7 / 33.6–36.1 MiB: no
+//! throughput or CPU change measurable, the memory one holds. The upload
+//! targets stay unmet.
 //! Where the server's upload CPU goes (`perf record -e cpu-clock -g` on the
 //! server during the 64 × 8 uploads: main's server / this one; the
 //! shares swing with the load): the kernel copying into the page cache for
