@@ -205,13 +205,17 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Every robot frame's raw RGB pixels (training and held-out).
+/// Every robot frame's raw RGB pixels (training, held-out and validation).
 fn robot_frame_pixels(out: &Path) -> anyhow::Result<std::collections::HashSet<Vec<u8>>> {
     let mut pixels = std::collections::HashSet::new();
     for robot in std::fs::read_dir(out.join("robots"))? {
         let robot = robot?.path();
-        for split in ["train", "heldout"] {
-            for f in std::fs::read_dir(robot.join(split).join("frames"))? {
+        for split in ["train", "heldout", "validation"] {
+            let frames = robot.join(split).join("frames");
+            if !frames.is_dir() {
+                continue;
+            }
+            for f in std::fs::read_dir(frames)? {
                 pixels.insert(image::open(f?.path())?.to_rgb8().into_raw());
             }
         }

@@ -163,6 +163,16 @@ pub fn record(env: &Environment, seed: u64, n: usize, cfg: RecordingConfig) -> V
     Recorder::new(env, seed, cfg).take(n).collect()
 }
 
+/// The world seed of scenario number `scenario` of the balanced set drawn
+/// with `seed` (its [`World::scenario`] seed, whatever the task): two sets
+/// share an episode only where these seeds coincide.
+pub fn balanced_scenario_seed(seed: u64, scenario: u64) -> u64 {
+    drive_seed(seed, scenario) ^ 0xe7a1
+}
+
+/// Scenarios [`balanced_eval_set`] tries per task at most.
+pub const MAX_BALANCED_SCENARIOS: u64 = 10_000;
+
 /// A balanced evaluation set in `env`'s style: `per_task` frames each of turn,
 /// obstacle and straight, drawn from forced scenarios ([`World::scenario`]) with
 /// the expert driving. At most 6 frames come from one scenario, spread evenly
@@ -183,7 +193,7 @@ pub fn balanced_eval_set(
         let mut taken = 0;
         let mut scenario = 0u64;
         while taken < per_task {
-            let world = World::scenario(env, task, drive_seed(seed, scenario) ^ 0xe7a1);
+            let world = World::scenario(env, task, balanced_scenario_seed(seed, scenario));
             scenario += 1;
             let (s0, s1) = world.scenario_span(task);
             let mut ego = world.start_state(s0);
@@ -208,7 +218,7 @@ pub fn balanced_eval_set(
                 ));
             }
             taken += n;
-            if scenario >= 10_000 {
+            if scenario >= MAX_BALANCED_SCENARIOS {
                 // Unreachable by construction (every scenario shows its task);
                 // guards against an endless loop should a style ever break that.
                 break;

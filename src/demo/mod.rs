@@ -101,8 +101,8 @@ fn phase(seconds: &mut Vec<(String, f64)>, name: &str, started: Instant) {
     seconds.push((name.to_owned(), s));
 }
 
-/// Pixel identities of every robot's frames (training and held-out), for the
-/// privacy audit.
+/// Pixel identities of every robot's frames (training, held-out and
+/// validation), for the privacy audit.
 fn robot_frame_digests(
     robots: &[(worlds::RobotWorld, RobotOutcome)],
 ) -> Result<std::collections::HashSet<[u8; 32]>> {
@@ -110,7 +110,11 @@ fn robot_frame_digests(
     for (world, _) in robots {
         let data = RobotData::load(&world.data_dir)?;
         digests.extend(privacy::frame_digests(
-            data.train.iter().chain(&data.heldout).map(|s| &s.rgb),
+            data.train
+                .iter()
+                .chain(&data.heldout)
+                .chain(&data.validation)
+                .map(|s| &s.rgb),
         ));
     }
     Ok(digests)
@@ -197,8 +201,9 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let robot_data: Vec<(String, RobotData)> = robots
         .iter()
         .map(|(w, _)| {
-            // The same split the robot set aside, so centralised IL chooses
-            // its epoch on the pooled validation frames as local IL does.
+            // The robot's validation set (or the same split it set aside), so
+            // centralised IL chooses its epoch on the pooled validation
+            // frames as local IL does.
             let mut data = RobotData::load(&w.data_dir)?;
             data.set_aside_validation();
             Ok((w.name.clone(), data))

@@ -185,8 +185,18 @@ fn selection_sentence(run: &DemoRun) -> String {
             )
         })
         .collect();
+    let split = if run.settings.validation_per_task > 0 {
+        format!(
+            "validation set (a balanced development set of its environment, {} frames per task type, drawn like the held-out set from other scenarios: no shared episode or frame; never trained on)",
+            run.settings.validation_per_task
+        )
+    } else {
+        format!(
+            "validation split (one block of {VALIDATION_BLOCK} consecutive training frames in {VALIDATION_EVERY}, set aside before the round and never trained on)"
+        )
+    };
     format!(
-        "\nEach policy keeps the epoch with the lowest task-balanced MAE on its robot's validation split (one block of {VALIDATION_BLOCK} consecutive training frames in {VALIDATION_EVERY}, set aside before the round and never trained on; fine-tuning may keep epoch 0, the assisted policy as it came): {}; centralised IL (the splits pooled) epoch {}.\n",
+        "\nEach policy keeps the epoch with the lowest task-balanced MAE on its robot's {split}; fine-tuning may keep epoch 0, the assisted policy as it came: {}; centralised IL (the robots' validation frames pooled) epoch {}.\n",
         robots.join("; "),
         chosen(
             run.centralised.selection.as_ref(),
@@ -336,6 +346,18 @@ fn markdown(run: &DemoRun) -> String {
                 3 * s.heldout_per_task,
                 s.heldout_per_task
             ),
+        ),
+        (
+            "validation frames per robot (balanced, chooses epochs)",
+            if s.validation_per_task > 0 {
+                format!(
+                    "{} ({} per task type)",
+                    3 * s.validation_per_task,
+                    s.validation_per_task
+                )
+            } else {
+                "none: one training block in ten".to_owned()
+            },
         ),
         (
             "epochs / batch / learning rate",

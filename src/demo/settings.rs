@@ -20,6 +20,11 @@ pub struct DemoSettings {
     pub train_frames: usize,
     /// Held-out frames per task type (balanced evaluation set).
     pub heldout_per_task: usize,
+    /// Validation frames per task type: a balanced development set of the
+    /// robot's environment drawn like the held-out set from other scenarios,
+    /// which chooses every policy's kept epoch (0: none is written, and the
+    /// robots carve their validation split from their own recording).
+    pub validation_per_task: usize,
     /// Local and centralised IL epochs.
     pub epochs: usize,
     /// Mini-batch size.
@@ -69,6 +74,7 @@ impl DemoSettings {
             width: 32,
             train_frames: 40,
             heldout_per_task: 4,
+            validation_per_task: 2,
             epochs: 1,
             batch_size: 8,
             learning_rate: 1e-3,
@@ -99,6 +105,7 @@ impl DemoSettings {
             width: 128,
             train_frames: 200,
             heldout_per_task: 20,
+            validation_per_task: 10,
             epochs: 3,
             batch_size: 16,
             learning_rate: 1e-3,
@@ -129,6 +136,7 @@ impl DemoSettings {
             width: 128,
             train_frames: 1000,
             heldout_per_task: 60,
+            validation_per_task: 40,
             epochs: 5,
             batch_size: 16,
             learning_rate: 1e-3,

@@ -1,8 +1,11 @@
 //! The robots' worlds: each robot records its own frames in its own
 //! environment (its situation mix, so rare situations stay rare) and keeps a
-//! balanced evaluation set of that environment as its held-out split. Both
-//! are written in our dataset format, which the robot pipeline then loads
-//! like any user's data.
+//! balanced evaluation set of that environment as its held-out split, and a
+//! second one, drawn the same way from other scenarios, as its validation
+//! set (a development set drawn like the test set and disjoint from it: it
+//! chooses the epoch every policy keeps, the held-out set chooses nothing).
+//! All are written in our dataset format, which the robot pipeline then
+//! loads like any user's data.
 
 use std::path::{Path, PathBuf};
 
@@ -22,9 +25,15 @@ pub struct RobotWorld {
     pub environment: String,
     /// Its world seed.
     pub seed: u64,
-    /// `train/` + `heldout/` inside.
+    /// `train/` + `heldout/` (+ `validation/`) inside.
     pub data_dir: PathBuf,
 }
+
+/// Mixed into a robot's world seed for its held-out scenarios.
+const HELDOUT_SALT: u64 = 0x00e7_a15e;
+/// Mixed into it for its validation scenarios: a different seed, so the
+/// validation set shares no scenario (and so no frame) with the held-out set.
+const VALIDATION_SALT: u64 = 0x7a1d_a7e5;
 
 /// Records robot `index`'s data in `env_name` under `root`.
 pub fn generate(
@@ -47,13 +56,24 @@ pub fn generate(
         .with_context(|| format!("writing {env_name} training data"))?;
     let heldout = Dataset::from_frames(balanced_eval_set(
         &env,
-        seed ^ 0x00e7_a15e,
+        seed ^ HELDOUT_SALT,
         settings.heldout_per_task,
         settings.height,
         settings.width,
     ));
     ours::write(&data_dir.join("heldout"), &heldout)
         .with_context(|| format!("writing {env_name} held-out data"))?;
+    if settings.validation_per_task > 0 {
+        let validation = Dataset::from_frames(balanced_eval_set(
+            &env,
+            seed ^ VALIDATION_SALT,
+            settings.validation_per_task,
+            settings.height,
+            settings.width,
+        ));
+        ours::write(&data_dir.join("validation"), &validation)
+            .with_context(|| format!("writing {env_name} validation data"))?;
+    }
     Ok(RobotWorld {
         name,
         environment: env_name.to_owned(),
@@ -88,6 +108,77 @@ pub fn fleet(settings: &DemoSettings, robots: usize, root: &Path) -> Result<Vec<
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every frame's pixels of one split of `world`.
+    fn pixels(world: &RobotWorld, split: &str) -> Result<Vec<Vec<u8>>> {
+        Ok(ours::read(&world.data_dir.join(split))?
+            .iter()
+            .map(|s| s.rgb.as_raw().clone())
+            .collect())
+    }
+
+    #[test]
+    fn validation_is_balanced_and_disjoint_from_heldout() -> Result<()> {
+        let settings = DemoSettings {
+            height: 16,
+            width: 32,
+            train_frames: 4,
+            heldout_per_task: 6,
+            validation_per_task: 6,
+            ..DemoSettings::tiny(3)
+        };
+        let dir = tempfile::tempdir()?;
+        let world = generate(&settings, 1, "downtown", dir.path())?;
+        let validation = ours::read(&world.data_dir.join("validation"))?;
+        for task in parl_sim::world::Task::ALL {
+            let n = validation.iter().filter(|s| s.task == Some(task)).count();
+            assert_eq!(n, 6, "{task:?}: drawn like the held-out set, balanced");
+        }
+        let heldout: std::collections::HashSet<_> =
+            pixels(&world, "heldout")?.into_iter().collect();
+        let shared = pixels(&world, "validation")?
+            .iter()
+            .filter(|p| heldout.contains(*p))
+            .count();
+        assert_eq!(shared, 0, "no validation frame is a held-out frame");
+        Ok(())
+    }
+
+    #[test]
+    fn validation_scenarios_are_never_heldout_scenarios() {
+        use parl_sim::frames::{MAX_BALANCED_SCENARIOS, balanced_scenario_seed};
+        // Every robot of the demo's seeds and of larger fleets.
+        for master in 0..4 {
+            let settings = DemoSettings::full(master);
+            for robot in 0..6 {
+                let seed = settings.robot_seed(robot);
+                let heldout: std::collections::HashSet<u64> = (0..MAX_BALANCED_SCENARIOS)
+                    .map(|k| balanced_scenario_seed(seed ^ HELDOUT_SALT, k))
+                    .collect();
+                assert!(
+                    (0..MAX_BALANCED_SCENARIOS)
+                        .all(|k| !heldout.contains(&balanced_scenario_seed(seed ^ VALIDATION_SALT, k))),
+                    "master seed {master}, robot {robot}: a validation scenario is a held-out one"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn no_validation_set_when_its_size_is_zero() -> Result<()> {
+        let settings = DemoSettings {
+            height: 16,
+            width: 32,
+            train_frames: 4,
+            heldout_per_task: 2,
+            validation_per_task: 0,
+            ..DemoSettings::tiny(3)
+        };
+        let dir = tempfile::tempdir()?;
+        let world = generate(&settings, 1, "downtown", dir.path())?;
+        assert!(!world.data_dir.join("validation").exists());
+        Ok(())
+    }
 
     #[test]
     fn repeated_environments_get_distinct_names() {

@@ -65,6 +65,8 @@ impl ExperimentSettings {
                 width: 64,
                 train_frames: 60,
                 heldout_per_task: 10,
+                // The experiment's committed results use the block split.
+                validation_per_task: 0,
                 epochs: 3,
                 batch_size: 16,
                 learning_rate: 1e-3,
@@ -105,6 +107,7 @@ impl ExperimentSettings {
                 width: 64,
                 train_frames: 150,
                 heldout_per_task: 20,
+                validation_per_task: 0,
                 epochs: 5,
                 batch_size: 16,
                 learning_rate: 1e-3,

@@ -5,7 +5,11 @@
 //! either `DIR/train` + `DIR/heldout` (world data: the held-out set is a
 //! balanced evaluation set of the robot's own environment, so situations
 //! rare in its own driving are tested as often as common ones, paper
-//! Table IV), or one dataset in `DIR` whose last fifth is held out.
+//! Table IV), optionally with `DIR/validation` (a balanced development set
+//! drawn like the held-out set from other scenarios, which chooses every
+//! policy's kept epoch), or one dataset in `DIR` whose last fifth is held
+//! out. Without `DIR/validation`, the validation split is carved from the
+//! training frames ([`RobotData::set_aside_validation`]).
 
 use std::path::{Path, PathBuf};
 
@@ -74,10 +78,12 @@ pub struct RobotData {
     pub train: Vec<Sample>,
     /// Frames it is evaluated on, never trained on.
     pub heldout: Vec<Sample>,
-    /// Frames of its own recording set aside from `train` by
-    /// [`RobotData::set_aside_validation`] to choose the epoch a policy keeps
-    /// (empty until then). Never trained on; unlike `heldout`, the robot may
-    /// look at them while it trains.
+    /// Frames that choose the epoch a policy keeps: `DIR/validation` when
+    /// the data has one (a balanced development set, disjoint from
+    /// `heldout`), else frames of its own recording set aside from `train`
+    /// by [`RobotData::set_aside_validation`] (empty until then). Never
+    /// trained on; unlike `heldout`, the robot may look at them while it
+    /// trains.
     pub validation: Vec<Sample>,
     /// The built-in world environment the data was recorded in, if every
     /// sample comes from one (closed-loop evaluation is possible then).
@@ -89,10 +95,17 @@ impl RobotData {
     pub fn load(dir: &Path) -> Result<Self, DataError> {
         let train_dir = dir.join("train");
         let heldout_dir = dir.join("heldout");
-        let (train, heldout) = if train_dir.is_dir() && heldout_dir.is_dir() {
+        let validation_dir = dir.join("validation");
+        let (train, heldout, validation) = if train_dir.is_dir() && heldout_dir.is_dir() {
+            let validation = if validation_dir.is_dir() {
+                labelled(ours::read(&validation_dir)?)
+            } else {
+                Vec::new()
+            };
             (
                 labelled(ours::read(&train_dir)?),
                 labelled(ours::read(&heldout_dir)?),
+                validation,
             )
         } else {
             let all = labelled(ours::read(dir)?);
@@ -106,7 +119,7 @@ impl RobotData {
             let n_out = ((all.len() as f64 * HOLDOUT_FRACTION).round() as usize).max(1);
             let mut train = all;
             let heldout = train.split_off(train.len() - n_out);
-            (train, heldout)
+            (train, heldout, Vec::new())
         };
         if train.is_empty() || heldout.is_empty() {
             return Err(DataError::Unlabelled {
@@ -118,7 +131,7 @@ impl RobotData {
             source: dir.to_owned(),
             train,
             heldout,
-            validation: Vec::new(),
+            validation,
             world_environment,
         })
     }
@@ -127,8 +140,8 @@ impl RobotData {
     /// in every [`VALIDATION_EVERY`] (the middle one of each ten, in recording
     /// order) into `validation`. The choice depends only on the frames'
     /// order, so a restarted robot sets aside the same frames. Does nothing
-    /// when `validation` is already set or the split would hold less than one
-    /// block.
+    /// when `validation` is already set (a `DIR/validation` set was loaded,
+    /// or this ran before) or the split would hold less than one block.
     pub fn set_aside_validation(&mut self) {
         let period = VALIDATION_EVERY * VALIDATION_BLOCK;
         if !self.validation.is_empty() || self.train.len() < period {
@@ -260,5 +273,47 @@ mod tests {
         d.set_aside_validation();
         assert!(d.validation.is_empty());
         assert_eq!(d.train.len(), 88);
+    }
+
+    fn write_split(dir: &Path, env: &str, seed: u64, n: usize) -> anyhow::Result<()> {
+        let env = parl_sim::environments::by_name(env).expect("built-in environment");
+        let cfg = RecordingConfig {
+            height: 8,
+            width: 16,
+            ..RecordingConfig::default()
+        };
+        ours::write(dir, &Dataset::from_frames(record(&env, seed, n, cfg)))?;
+        Ok(())
+    }
+
+    #[test]
+    fn a_validation_directory_chooses_epochs_and_keeps_every_training_frame()
+    -> anyhow::Result<()> {
+        let dir = tempfile::tempdir()?;
+        write_split(&dir.path().join("train"), "suburb", 1, 120)?;
+        write_split(&dir.path().join("heldout"), "suburb", 2, 6)?;
+        write_split(&dir.path().join("validation"), "suburb", 3, 9)?;
+        let mut d = RobotData::load(dir.path())?;
+        assert_eq!(
+            (d.train.len(), d.heldout.len(), d.validation.len()),
+            (120, 6, 9)
+        );
+        d.set_aside_validation();
+        assert_eq!(
+            (d.train.len(), d.validation.len()),
+            (120, 9),
+            "the loaded validation set is used, no training frame is set aside"
+        );
+
+        std::fs::remove_dir_all(dir.path().join("validation"))?;
+        let mut d = RobotData::load(dir.path())?;
+        assert!(d.validation.is_empty());
+        d.set_aside_validation();
+        assert_eq!(
+            (d.train.len(), d.validation.len()),
+            (110, 10),
+            "without one, blocks of the recording are set aside"
+        );
+        Ok(())
     }
 }
