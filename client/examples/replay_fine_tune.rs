@@ -9,7 +9,7 @@
 //! sqlite3 $OUT/parl.db "select w.params_json from work_items w join robots r on r.id = w.robot_id \
 //!   where w.kind = 4 and r.name = '$R'" > /tmp/params.json
 //! cargo run --release -p parl-client --example replay_fine_tune -- \
-//!   $OUT/robots/$R $OUT/work/$R/round-1 /tmp/params.json [epochs] [learning_rate]
+//!   $OUT/robots/$R $OUT/work/$R/round-1 /tmp/params.json [epochs] [learning_rate] [seed]
 //! ```
 
 use std::path::PathBuf;
@@ -26,12 +26,16 @@ use parl_dat::policy::PilotNet;
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
-    let usage = "replay_fine_tune DATA_DIR ROUND_DIR PARAMS_JSON [epochs] [learning_rate]";
+    let usage =
+        "replay_fine_tune DATA_DIR ROUND_DIR PARAMS_JSON [epochs] [learning_rate] [seed]";
     let data_dir = PathBuf::from(args.next().context(usage)?);
     let round_dir = PathBuf::from(args.next().context(usage)?);
     let params_path = PathBuf::from(args.next().context(usage)?);
     let epochs: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(8);
     let learning_rate: f64 = args.next().map(|a| a.parse()).transpose()?.unwrap_or(1e-3);
+    // The demo's robot i trains with seed `DemoSettings::robot_seed(i)`
+    // (master seed × 1000 + i + 1); give it to replay that run exactly.
+    let seed: u64 = args.next().map(|a| a.parse()).transpose()?.unwrap_or(0);
 
     let mut data = RobotData::load(&data_dir)?;
     data.set_aside_validation();
@@ -62,6 +66,7 @@ fn main() -> Result<()> {
     let training = TrainingConfig {
         epochs,
         learning_rate,
+        seed,
         ..TrainingConfig::default()
     };
     let scratch = tempfile::tempdir()?;

@@ -152,9 +152,15 @@ impl DemoSettings {
                 filter_threshold: 0.05,
                 aggregation_bound: 0.1,
                 assisted_policy_epochs: 5,
-                // With rehearsal, 8 epochs: replaying seed 0's fine-tuning,
-                // mean PARL MAE 0.0358 at 5 epochs, 0.0318 at 8.
-                fine_tune_epochs: 8,
+                // 16 epochs (every one scored on the robot's validation set,
+                // the best kept): replaying seed 0's fine-tuning
+                // (`replay_fine_tune`), the best validation score was equal
+                // at 16 and 8 epochs for suburb (0.0272, epoch 8) and
+                // downtown (0.0305, epoch 1) and lower for mountain (0.0295
+                // at epoch 16, 0.0335 at 8). Lower rates (3e-4, 1e-4) and
+                // no rehearsal scored worse there. Chosen on validation
+                // scores only, never on held-out frames.
+                fine_tune_epochs: 16,
             },
         }
     }
