@@ -26,8 +26,7 @@ use parl_dat::policy::PilotNet;
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
-    let usage =
-        "replay_fine_tune DATA_DIR ROUND_DIR PARAMS_JSON [epochs] [learning_rate] [seed]";
+    let usage = "replay_fine_tune DATA_DIR ROUND_DIR PARAMS_JSON [epochs] [learning_rate] [seed]";
     let data_dir = PathBuf::from(args.next().context(usage)?);
     let round_dir = PathBuf::from(args.next().context(usage)?);
     let params_path = PathBuf::from(args.next().context(usage)?);

@@ -157,7 +157,8 @@ mod tests {
                     .collect();
                 assert!(
                     (0..MAX_BALANCED_SCENARIOS)
-                        .all(|k| !heldout.contains(&balanced_scenario_seed(seed ^ VALIDATION_SALT, k))),
+                        .all(|k| !heldout
+                            .contains(&balanced_scenario_seed(seed ^ VALIDATION_SALT, k))),
                     "master seed {master}, robot {robot}: a validation scenario is a held-out one"
                 );
             }

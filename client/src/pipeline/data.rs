@@ -287,8 +287,8 @@ mod tests {
     }
 
     #[test]
-    fn a_validation_directory_chooses_epochs_and_keeps_every_training_frame()
-    -> anyhow::Result<()> {
+    fn a_validation_directory_chooses_epochs_and_keeps_every_training_frame() -> anyhow::Result<()>
+    {
         let dir = tempfile::tempdir()?;
         write_split(&dir.path().join("train"), "suburb", 1, 120)?;
         write_split(&dir.path().join("heldout"), "suburb", 2, 6)?;
