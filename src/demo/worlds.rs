@@ -54,25 +54,23 @@ pub fn generate(
     let train = Dataset::from_frames(record(&env, seed, settings.train_frames, cfg));
     ours::write(&data_dir.join("train"), &train)
         .with_context(|| format!("writing {env_name} training data"))?;
-    let heldout = Dataset::from_frames(balanced_eval_set(
+    write_balanced_set(
         &env,
         seed ^ HELDOUT_SALT,
         settings.heldout_per_task,
-        settings.height,
-        settings.width,
-    ));
-    ours::write(&data_dir.join("heldout"), &heldout)
-        .with_context(|| format!("writing {env_name} held-out data"))?;
+        settings,
+        &data_dir,
+        "heldout",
+    )?;
     if settings.validation_per_task > 0 {
-        let validation = Dataset::from_frames(balanced_eval_set(
+        write_balanced_set(
             &env,
             seed ^ VALIDATION_SALT,
             settings.validation_per_task,
-            settings.height,
-            settings.width,
-        ));
-        ours::write(&data_dir.join("validation"), &validation)
-            .with_context(|| format!("writing {env_name} validation data"))?;
+            settings,
+            &data_dir,
+            "validation",
+        )?;
     }
     Ok(RobotWorld {
         name,
@@ -80,6 +78,21 @@ pub fn generate(
         seed,
         data_dir,
     })
+}
+
+/// Writes `data_dir/split`: a balanced evaluation set of `env`, `per_task`
+/// frames of every task type, drawn from the scenarios of `seed`.
+fn write_balanced_set(
+    env: &environments::Environment,
+    seed: u64,
+    per_task: usize,
+    settings: &DemoSettings,
+    data_dir: &Path,
+    split: &str,
+) -> Result<()> {
+    let set = balanced_eval_set(env, seed, per_task, settings.height, settings.width);
+    ours::write(&data_dir.join(split), &Dataset::from_frames(set))
+        .with_context(|| format!("writing {} {split} data", env.name))
 }
 
 /// `robot-ENV` for the first robot of an environment, `robot-ENV-K` for its

@@ -58,27 +58,10 @@ vector_kernel! {
 }
 
 vector_kernel! {
-    /// `y = act((x − mean) · rstd)` over one plane; one loop per activation so that each is
-    /// a branch-free select.
+    /// `y = act((x − mean) · rstd)` over one plane.
     fn normalize_act_plane(xp: &[f32], eps: f64, act: Activation, yp: &mut [f32]) {
         let (mean, rstd) = plane_stats(xp, eps);
-        match act {
-            Activation::Relu => {
-                for (o, &v) in yp.iter_mut().zip(xp) {
-                    *o = Activation::Relu.apply((v - mean) * rstd);
-                }
-            }
-            Activation::LeakyRelu(s) => {
-                for (o, &v) in yp.iter_mut().zip(xp) {
-                    *o = Activation::LeakyRelu(s).apply((v - mean) * rstd);
-                }
-            }
-            Activation::Tanh => {
-                for (o, &v) in yp.iter_mut().zip(xp) {
-                    *o = Activation::Tanh.apply((v - mean) * rstd);
-                }
-            }
-        }
+        act.map(xp, yp, |v| (v - mean) * rstd);
     }
 }
 

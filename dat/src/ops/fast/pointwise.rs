@@ -120,6 +120,29 @@ impl Activation {
         }
     }
 
+    /// `dst[i] = self(pre(src[i]))`, with the match hoisted out of the loop so that each
+    /// activation's loop is a branch-free select the vectoriser can take.
+    #[inline(always)]
+    pub(crate) fn map(self, src: &[f32], dst: &mut [f32], pre: impl Fn(f32) -> f32) {
+        match self {
+            Activation::Relu => {
+                for (d, &v) in dst.iter_mut().zip(src) {
+                    *d = Activation::Relu.apply(pre(v));
+                }
+            }
+            Activation::LeakyRelu(s) => {
+                for (d, &v) in dst.iter_mut().zip(src) {
+                    *d = Activation::LeakyRelu(s).apply(pre(v));
+                }
+            }
+            Activation::Tanh => {
+                for (d, &v) in dst.iter_mut().zip(src) {
+                    *d = Activation::Tanh.apply(pre(v));
+                }
+            }
+        }
+    }
+
     /// Derivative from the input `x` (ReLU family) or the output `y` (tanh).
     #[inline(always)]
     pub(crate) fn derivative(self, x: f32, y: f32) -> f32 {
@@ -151,25 +174,9 @@ vector_kernel! {
 }
 
 vector_kernel! {
-    /// `dst = act(src)`; one loop per activation so that each is a branch-free select.
+    /// `dst = act(src)`.
     fn activate(act: Activation, src: &[f32], dst: &mut [f32]) {
-        match act {
-            Activation::Relu => {
-                for (d, &v) in dst.iter_mut().zip(src) {
-                    *d = Activation::Relu.apply(v);
-                }
-            }
-            Activation::LeakyRelu(s) => {
-                for (d, &v) in dst.iter_mut().zip(src) {
-                    *d = Activation::LeakyRelu(s).apply(v);
-                }
-            }
-            Activation::Tanh => {
-                for (d, &v) in dst.iter_mut().zip(src) {
-                    *d = v.tanh();
-                }
-            }
-        }
+        act.map(src, dst, |v| v);
     }
 }
 
