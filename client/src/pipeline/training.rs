@@ -75,7 +75,6 @@ impl EpochSelection {
 
     fn save(&self, dir: &Path) -> Result<(), DataError> {
         let path = dir.join(SELECTION_FILE);
-        std::fs::create_dir_all(dir).map_err(|e| selection_error(dir, e))?;
         let bytes = serde_json::to_vec_pretty(self).map_err(|e| selection_error(&path, e))?;
         std::fs::write(&path, bytes).map_err(|e| selection_error(&path, e))
     }
@@ -98,13 +97,14 @@ fn score_epoch(
     selection: &mut EpochSelection,
     dir: &Path,
 ) -> Result<f32, DataError> {
-    let report = evaluation::offline(trainer.net(), config, validation, 0.1)?;
+    // Only the MAE is used, so the error-rate threshold does not matter.
+    let report = evaluation::offline(trainer.net(), config, validation, f32::INFINITY)?;
     let balanced_mae = evaluation::balanced_mae(&report);
     let improved = selection
         .best()
         .is_none_or(|best| balanced_mae < best.balanced_mae);
+    std::fs::create_dir_all(dir).map_err(|e| selection_error(dir, e))?;
     if improved {
-        std::fs::create_dir_all(dir).map_err(|e| selection_error(dir, e))?;
         save_varmap(trainer.vars(), &dir.join(BEST_FILE))?;
         selection.chosen_epoch = epoch;
     }
