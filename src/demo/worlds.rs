@@ -92,7 +92,8 @@ fn write_balanced_set(
 ) -> Result<()> {
     let set = balanced_eval_set(env, seed, per_task, settings.height, settings.width);
     ours::write(&data_dir.join(split), &Dataset::from_frames(set))
-        .with_context(|| format!("writing {} {split} data", env.name))
+        .with_context(|| format!("writing {} {split} data", env.name))?;
+    Ok(())
 }
 
 /// `robot-ENV` for the first robot of an environment, `robot-ENV-K` for its
