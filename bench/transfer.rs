@@ -78,6 +78,34 @@
 //! in an attached rollback-journal database (pages appended to a database
 //! are not journaled) would remove the second write and the WAL checksums.
 //!
+//! Chunk rows in a second SQLite file in rollback-journal mode (built and
+//! measured 2026-12-18, not merged): the file attached to every
+//! connection as `chunks`, chunks committed there before the database
+//! counts them, rows deleted after their upload's. Pages appended to a
+//! rollback-journal file are written once and never journaled, so the
+//! second copy goes away, but a rollback journal is only power-safe when
+//! every commit fsyncs. One run, 18:33–18:34 UTC, helpers paused (load
+//! average 2.4–3.4), `--only 256x1,64x8`, main's binary interleaved, two
+//! runs each; server CPU s/GiB up:
+//!
+//! | server | 256 MiB × 1 upload MB/s | 64 MiB × 8 upload MB/s | server CPU s/GiB up (256 × 1, 64 × 8) |
+//! |---|---:|---:|---:|
+//! | main (WAL) | 138, 164 | 158, 170 | 5.64/4.72, 4.74/4.62 |
+//! | chunk file, `synchronous = NORMAL` | 176, 143 | 123, 175 | 3.60/4.08, 4.40/4.98 |
+//! | chunk file, `synchronous = OFF` | 222, 255 | 237, 361 | 3.60/3.96, 3.32/3.68 |
+//!
+//! `NORMAL` (an fsync per 4 MiB run) makes every acknowledged chunk durable
+//! but serialises eight streams behind one fsync at a time; `OFF` is
+//! 1.4–2.1× main's uploads, but a power loss in the middle of a commit can
+//! tear the chunk table's b-tree pages (committed artifacts included), which
+//! the WAL store never does. Neither was merged: no power-safe SQLite mode
+//! writes a byte once without an fsync before the answer, and the disk takes
+//! 290–550 MB/s with `fdatasync` (`dd bs=1M count=256 conv=fdatasync`), so
+//! a durable answer cannot pass the targets here either. Lesson for the
+//! attempt: set a `cache_size` of an attached file in pages, not KiB (SQLite
+//! converts KiB with the page size it knows at that moment, 4 KiB for a file
+//! not yet read: `-10240` allowed 160 MiB of 64 KiB pages, 165 MiB of RSS).
+//!
 //! Upload time excludes the client hashing its file beforehand; download time
 //! includes the client hashing as bytes arrive and writing to disk. Between
 //! the phases the bench waits for the server to go idle and prints how long
