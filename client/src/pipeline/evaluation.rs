@@ -74,11 +74,7 @@ pub fn offline(
     samples: &[Sample],
     threshold: f32,
 ) -> Result<OfflineReport, DataError> {
-    let labelled: Vec<Sample> = samples
-        .iter()
-        .filter(|s| s.torque.is_some())
-        .cloned()
-        .collect();
+    let labelled: Vec<&Sample> = samples.iter().filter(|s| s.torque.is_some()).collect();
     let predicted = predict_samples(net, config, &labelled)?;
     let mut by_task: BTreeMap<String, Vec<f32>> = BTreeMap::new();
     let mut all = Vec::with_capacity(labelled.len());

@@ -3,6 +3,7 @@
 //! baseline of Tables IV and V). Also used by the demo for centralised IL on
 //! pooled frames, so both are trained identically.
 
+use std::borrow::Borrow;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Module, Tensor};
@@ -337,17 +338,17 @@ impl TrainedPolicy {
 }
 
 /// Predicts torques for samples, in batches (offline evaluation).
-pub fn predict_samples(
+pub fn predict_samples<S: Borrow<Sample>>(
     net: &PilotNet,
     config: &PolicyConfig,
-    samples: &[Sample],
+    samples: &[S],
 ) -> Result<Vec<f32>, DataError> {
     let device = Device::Cpu;
     let mut out = Vec::with_capacity(samples.len());
     for chunk in samples.chunks(32) {
         let frames = chunk
             .iter()
-            .map(|s| frame_tensor(&s.rgb, config.height, config.width, &device))
+            .map(|s| frame_tensor(&s.borrow().rgb, config.height, config.width, &device))
             .collect::<Result<Vec<_>, _>>()?;
         let batch = Tensor::stack(&frames, 0)?;
         out.extend(net.forward(&batch)?.to_vec1::<f32>()?);
