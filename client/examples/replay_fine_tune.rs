@@ -81,11 +81,14 @@ fn main() -> Result<()> {
     if let Some(selection) = &tuned.selection {
         for s in &selection.scores {
             println!(
-                "epoch {}: validation balanced MAE {:.4}",
-                s.epoch, s.balanced_mae
+                "epoch {}: validation balanced MAE {:.4} (mix {})",
+                s.epoch, s.balanced_mae, s.mix
             );
         }
-        println!("kept epoch {}", selection.chosen_epoch);
+        println!(
+            "kept epoch {} at mix {}",
+            selection.chosen_epoch, selection.chosen_mix
+        );
     }
     let report = evaluation::offline(tuned.net(), &model.policy, &data.heldout, 0.1)?;
     for (task, score) in &report.per_task {

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use parl_client::pipeline::RobotOutcome;
 use parl_client::pipeline::data::{VALIDATION_BLOCK, VALIDATION_EVERY};
 use parl_client::pipeline::evaluation::{ClosedLoopScores, OfflineReport};
-use parl_client::pipeline::training::EpochSelection;
+use parl_client::pipeline::training::{EpochSelection, FINE_TUNE_MIXES};
 use parl_sim::world::Task;
 
 use super::DemoRun;
@@ -159,11 +159,24 @@ fn overall_table(run: &DemoRun) -> String {
     t
 }
 
-/// "epoch K of N" for a run that chose its epoch on validation frames.
+/// "epoch K of N" for a run that chose its epoch on validation frames, and
+/// the weight of epoch K's parameters when a fine-tuning run kept a mix of
+/// them with the assisted policy (`training::FINE_TUNE_MIXES`).
 fn chosen(selection: Option<&EpochSelection>, epochs: usize) -> String {
     selection.map_or_else(
         || format!("last of {epochs} (no validation split)"),
-        |s| format!("{} of {epochs}", s.chosen_epoch),
+        |s| {
+            if s.chosen_mix < 1.0 {
+                format!(
+                    "{} of {epochs} mixed {:.1} : {:.1} with the assisted policy",
+                    s.chosen_epoch,
+                    s.chosen_mix,
+                    1.0 - s.chosen_mix
+                )
+            } else {
+                format!("{} of {epochs}", s.chosen_epoch)
+            }
+        },
     )
 }
 
@@ -196,7 +209,13 @@ fn selection_sentence(run: &DemoRun) -> String {
         )
     };
     format!(
-        "\nEach policy keeps the epoch with the lowest task-balanced MAE on its robot's {split}; fine-tuning may keep epoch 0, the assisted policy as it came: {}; centralised IL (the robots' validation frames pooled) epoch {}.\n",
+        "\nEach policy keeps the epoch with the lowest task-balanced MAE on its robot's {split}; fine-tuning may keep epoch 0, the assisted policy as it came, and scores every epoch also mixed back towards it (weights (1 − a)·assisted + a·epoch, a = {} … {}, WiSE-FT): {}; centralised IL (the robots' validation frames pooled) epoch {}.\n",
+        FINE_TUNE_MIXES
+            .iter()
+            .copied()
+            .filter(|&m| m < 1.0)
+            .fold(0.0, f32::max),
+        FINE_TUNE_MIXES.iter().copied().fold(1.0, f32::min),
         robots.join("; "),
         chosen(
             run.centralised.selection.as_ref(),

@@ -31,8 +31,69 @@ pub struct ValidationScore {
     pub epoch: usize,
     /// Mean over task types of the per-type mean absolute torque error, so
     /// that situations rare in the robot's driving weigh as much as common
-    /// ones, as in the balanced held-out evaluation.
+    /// ones, as in the balanced held-out evaluation. For a fine-tuning
+    /// epoch: the best over the [`FINE_TUNE_MIXES`] of that epoch.
     pub balanced_mae: f32,
+    /// The weight of this epoch's parameters in the scored candidate, the
+    /// rest being the initial parameters' ([`interpolate`]); 1 outside
+    /// fine-tuning and in records written before mixing existed.
+    #[serde(default = "unmixed")]
+    pub mix: f32,
+}
+
+fn unmixed() -> f32 {
+    1.0
+}
+
+/// The weights of the fine-tuned parameters scored at every fine-tuning
+/// epoch, from the epoch's parameters alone (1) to half way back to the
+/// assisted policy (0.5): weight-space ensembling of the start and the
+/// fine-tuned end (WiSE-FT, Wortsman et al., CVPR 2022), the weight chosen
+/// on the validation split like the epoch.
+///
+/// Why: fine-tuning on the robot's own frames sharpens its common
+/// situations but forgets what the assisted policy learnt from the peers'
+/// labelled maps about its rare ones. Measured on the default demo (seed 0,
+/// mountain, 85 obstacle frames of 1000): the assisted policy's held-out
+/// obstacle MAE 0.061 became 0.073 at the kept epoch while turns went from
+/// 0.078 to 0.012; the kept mix (0.8 of epoch 5) scored 0.0295 on
+/// validation against 0.0315 for the best plain epoch, and 0.0296 against
+/// 0.0318 on held-out (obstacle 0.063, turn 0.017), now below local IL's
+/// 0.0298. Validation scores of single epochs jump by ±0.005 at the demo's
+/// learning rate; the interpolated candidates, between the two ends, jump
+/// less. The grid was fixed on validation scores alone (seed 0's replayed
+/// fine-tunings, `client/examples/replay_fine_tune.rs`), before the
+/// held-out check; docs/round.md has the numbers.
+pub const FINE_TUNE_MIXES: [f32; 6] = [1.0, 0.9, 0.8, 0.7, 0.6, 0.5];
+
+/// `(1 − mix) · initial + mix · tuned`, parameter by parameter: a point on
+/// the straight line between two parameter sets of the same network (the
+/// fine-tuned one grew from the initial one, so the line stays in one basin).
+/// Sets with different names or shapes are an error, never a partial mix.
+pub fn interpolate(
+    initial: &ParameterSet,
+    tuned: &ParameterSet,
+    mix: f32,
+) -> Result<ParameterSet, DataError> {
+    if initial.len() != tuned.len() || initial.keys().any(|k| !tuned.contains_key(k)) {
+        return Err(DataError::Tensor(parl_dat::Error::Input(
+            "interpolating parameter sets with different tensor names".into(),
+        )));
+    }
+    let mut out = ParameterSet::new();
+    for (name, start) in initial {
+        let end = &tuned[name];
+        if start.shape() != end.shape() {
+            return Err(DataError::Tensor(parl_dat::Error::Input(format!(
+                "interpolating `{name}`: shapes {:?} and {:?}",
+                start.shape(),
+                end.shape()
+            ))));
+        }
+        let mixed = ((start * f64::from(1.0 - mix))? + (end * f64::from(mix))?)?;
+        out.insert(name.clone(), mixed);
+    }
+    Ok(out)
 }
 
 /// How a run chose the parameters it kept: the epoch with the lowest
@@ -46,6 +107,10 @@ pub struct EpochSelection {
     pub scores: Vec<ValidationScore>,
     /// The epoch whose parameters were kept.
     pub chosen_epoch: usize,
+    /// The kept candidate's weight of that epoch's parameters (see
+    /// [`ValidationScore::mix`]).
+    #[serde(default = "unmixed")]
+    pub chosen_mix: f32,
 }
 
 impl EpochSelection {
@@ -67,6 +132,7 @@ impl EpochSelection {
                 validation_frames,
                 scores: Vec::new(),
                 chosen_epoch: 0,
+                chosen_mix: 1.0,
             });
         }
         let bytes = std::fs::read(&path).map_err(|e| selection_error(&path, e))?;
@@ -88,29 +154,56 @@ fn selection_error(path: &Path, reason: impl std::fmt::Display) -> DataError {
 }
 
 /// Scores the trainer's current parameters after `epoch` epochs and, when
-/// they are the best so far, keeps them in `dir`.
+/// they are the best so far, keeps them in `dir`. With `initial` (a
+/// fine-tuning run), every [`FINE_TUNE_MIXES`] candidate between `initial`
+/// and the current parameters is scored and the epoch's score is its best.
 fn score_epoch(
     trainer: &PolicyTrainer,
     config: &PolicyConfig,
     validation: &[Sample],
+    initial: Option<&ParameterSet>,
     epoch: usize,
     selection: &mut EpochSelection,
     dir: &Path,
 ) -> Result<f32, DataError> {
     // Only the MAE is used, so the error-rate threshold does not matter.
-    let report = evaluation::offline(trainer.net(), config, validation, f32::INFINITY)?;
-    let balanced_mae = evaluation::balanced_mae(&report);
+    let score = |net: &PilotNet| -> Result<f32, DataError> {
+        let report = evaluation::offline(net, config, validation, f32::INFINITY)?;
+        Ok(evaluation::balanced_mae(&report))
+    };
+    let mut best = (score(trainer.net())?, 1.0f32, None);
+    // Epoch 0 is the initial parameters themselves: every mix is the same.
+    if let Some(initial) = initial.filter(|_| epoch > 0) {
+        let tuned = parameters_of(trainer.vars())?;
+        for mix in FINE_TUNE_MIXES.into_iter().filter(|&m| m < 1.0) {
+            let candidate = TrainedPolicy::from_parameters(
+                config,
+                &interpolate(initial, &tuned, mix)?,
+                Vec::new(),
+            )?;
+            let mae = score(candidate.net())?;
+            if mae < best.0 {
+                best = (mae, mix, Some(candidate));
+            }
+        }
+    }
+    let (balanced_mae, mix, candidate) = best;
     let improved = selection
         .best()
         .is_none_or(|best| balanced_mae < best.balanced_mae);
     std::fs::create_dir_all(dir).map_err(|e| selection_error(dir, e))?;
     if improved {
-        save_varmap(trainer.vars(), &dir.join(BEST_FILE))?;
+        let vars = candidate
+            .as_ref()
+            .map_or(trainer.vars(), |c| c.trainer.vars());
+        save_varmap(vars, &dir.join(BEST_FILE))?;
         selection.chosen_epoch = epoch;
+        selection.chosen_mix = mix;
     }
     selection.scores.push(ValidationScore {
         epoch,
         balanced_mae,
+        mix,
     });
     selection.save(dir)?;
     Ok(balanced_mae)
@@ -263,7 +356,15 @@ impl TrainedPolicy {
         } else {
             let mut selection = EpochSelection::load(checkpoint, validation.len())?;
             if initial.is_some() && !selection.has(0) {
-                score_epoch(&trainer, config, validation, 0, &mut selection, checkpoint)?;
+                score_epoch(
+                    &trainer,
+                    config,
+                    validation,
+                    initial,
+                    0,
+                    &mut selection,
+                    checkpoint,
+                )?;
             }
             Some(selection)
         };
@@ -288,11 +389,13 @@ impl TrainedPolicy {
                 && !selection.has(epoch)
                 && history.len() == epoch
             {
-                score_epoch(&trainer, config, validation, epoch, selection, checkpoint)?;
+                score_epoch(
+                    &trainer, config, validation, initial, epoch, selection, checkpoint,
+                )?;
             }
         }
         if let Some(selection) = &selection
-            && selection.chosen_epoch != history.len()
+            && (selection.chosen_epoch != history.len() || selection.chosen_mix != 1.0)
         {
             load_varmap(trainer.vars(), &checkpoint.join(BEST_FILE))?;
         }
@@ -487,6 +590,85 @@ mod tests {
             plain.selection, None,
             "no validation split, last epoch kept"
         );
+
+        // Every epoch's score is the best of its mixes with the initial
+        // parameters: replay each epoch without selection (same seed, same
+        // batches) and score the mixes here.
+        for epoch in 1..=2 {
+            let raw = TrainedPolicy::fine_tune(
+                &train,
+                &config,
+                &training(epoch),
+                &initial,
+                &dir.path().join(format!("raw-{epoch}")),
+                &mut |_, _| {},
+            )?;
+            let raw = parameters_of(raw.trainer.vars())?;
+            let mut best = (f32::INFINITY, 0.0);
+            for mix in FINE_TUNE_MIXES {
+                let mixed = interpolate(&initial, &raw, mix)?;
+                let policy = TrainedPolicy::from_parameters(&config, &mixed, Vec::new())?;
+                let mae = validation_mae(&policy, &validation)?;
+                if mae < best.0 {
+                    best = (mae, mix);
+                }
+            }
+            let recorded = selection.scores[epoch];
+            assert_eq!(recorded.epoch, epoch);
+            assert!(
+                (recorded.balanced_mae - best.0).abs() < 1e-6,
+                "epoch {epoch}"
+            );
+            assert_eq!(recorded.mix, best.1, "epoch {epoch}");
+        }
+        assert!(
+            selection.scores.iter().any(|s| s.mix < 1.0),
+            "this run's large steps overshoot: some epoch is best mixed back, {:?}",
+            selection.scores
+        );
+        let kept = selection.scores[selection.chosen_epoch];
+        assert_eq!(selection.chosen_mix, kept.mix);
+
+        // A finished run resumed from its checkpoint keeps the same candidate.
+        let resumed = TrainedPolicy::fine_tune_selecting(
+            &train,
+            &validation,
+            &config,
+            &training(2),
+            &initial,
+            &dir.path().join("tune"),
+            &mut |_, _| {},
+        )?;
+        assert_eq!(resumed.selection, Some(selection));
+        assert_eq!(resumed.safetensors()?, tuned.safetensors()?);
+        Ok(())
+    }
+
+    #[test]
+    fn interpolation_is_per_parameter_and_refuses_other_networks() -> anyhow::Result<()> {
+        let t = |v: &[f32]| Tensor::new(v, &Device::Cpu);
+        let a = ParameterSet::from([("w".to_owned(), t(&[0.0, 2.0])?)]);
+        let b = ParameterSet::from([("w".to_owned(), t(&[1.0, 4.0])?)]);
+        let at = |mix| -> anyhow::Result<Vec<f32>> {
+            Ok(interpolate(&a, &b, mix)?["w"].to_vec1::<f32>()?)
+        };
+        assert_eq!(at(1.0)?, [1.0, 4.0]);
+        assert_eq!(at(0.0)?, [0.0, 2.0]);
+        assert_eq!(at(0.75)?, [0.75, 3.5]);
+        let renamed = ParameterSet::from([("v".to_owned(), t(&[1.0, 4.0])?)]);
+        assert!(interpolate(&a, &renamed, 0.5).is_err());
+        let reshaped = ParameterSet::from([("w".to_owned(), t(&[1.0])?)]);
+        assert!(interpolate(&a, &reshaped, 0.5).is_err());
+        Ok(())
+    }
+
+    #[test]
+    fn selection_records_without_mixes_still_load() -> anyhow::Result<()> {
+        let old: EpochSelection = serde_json::from_str(
+            r#"{"validation_frames": 3, "scores": [{"epoch": 1, "balanced_mae": 0.1}], "chosen_epoch": 1}"#,
+        )?;
+        assert_eq!(old.chosen_mix, 1.0);
+        assert_eq!(old.scores[0].mix, 1.0);
         Ok(())
     }
 }

@@ -48,6 +48,13 @@ impl PolicyTrainer {
         &self.vars
     }
 
+    /// Sets the optimiser's learning rate for the steps that follow (a
+    /// schedule; the rate is not part of a checkpoint, so a resumed run sets
+    /// it again before each epoch).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.opt.set_lr(lr);
+    }
+
     /// Mean absolute torque error over `data` ([frames, torques] batches of `batch_size`).
     pub fn mean_abs_error(&self, data: &dyn BatchSource, batch_size: usize) -> Result<f32> {
         let mut sum = 0f64;
