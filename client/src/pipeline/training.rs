@@ -59,10 +59,8 @@ fn unmixed() -> f32 {
 /// 0.078 to 0.012; the kept mix (0.8 of epoch 5) scored 0.0295 on
 /// validation against 0.0315 for the best plain epoch, and 0.0296 against
 /// 0.0318 on held-out (obstacle 0.063, turn 0.017), now below local IL's
-/// 0.0298. Validation scores of single epochs jump by ±0.005 at the demo's
-/// learning rate; the interpolated candidates, between the two ends, jump
-/// less. The grid was fixed on validation scores alone (seed 0's replayed
-/// fine-tunings, `client/examples/replay_fine_tune.rs`), before the
+/// 0.0298. The grid was fixed on validation scores alone (seed 0's replayed
+/// fine-tunings, `client/examples/fine_tune_study.rs`), before the
 /// held-out check; docs/round.md has the numbers.
 pub const FINE_TUNE_MIXES: [f32; 6] = [1.0, 0.9, 0.8, 0.7, 0.6, 0.5];
 
