@@ -23,17 +23,18 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
-use parl_client::pipeline::data::{RobotData, policy_tensors};
+use parl_client::pipeline::data::policy_tensors;
 use parl_client::pipeline::evaluation;
-use parl_client::pipeline::labelling::read_image_set;
-use parl_client::pipeline::progress::Progress;
-use parl_client::pipeline::rehearsal::{RehearsalParams, samples_of};
 use parl_client::pipeline::training::TrainedPolicy;
-use parl_dat::checkpoint::{ParameterSet, assign, parameters_of, validate_safetensors};
+use parl_dat::checkpoint::{ParameterSet, assign, parameters_of};
 use parl_dat::optim::AdamConfig;
-use parl_dat::policy::PilotNet;
 use parl_dat::train::policy::PolicyTrainer;
 use parl_dat::train::{LoopConfig, TensorSource, Trainer, run_epochs};
+
+#[path = "common/fine_tune_inputs.rs"]
+mod fine_tune_inputs;
+
+use fine_tune_inputs::FineTuneInputs;
 
 /// A policy trainer that also keeps per-step moving averages of its weights.
 struct Ema {
@@ -98,22 +99,13 @@ fn main() -> Result<()> {
     let own_repeat: usize = arg(7)?.parse()?;
     let reh_keep: f64 = a.get(8).map(|x| x.parse()).transpose()?.unwrap_or(1.0);
 
-    let mut data = RobotData::load(&data_dir)?;
-    data.set_aside_validation();
+    let FineTuneInputs {
+        data,
+        model,
+        assisted,
+        rehearsed,
+    } = fine_tune_inputs::load(&data_dir, &round_dir, &params_path)?;
     let (h, w) = data.train[0].size();
-    let model = parl_dat::Config::preset("tiny")?.at_resolution(h as usize, w as usize);
-    let progress = Progress::load_or_new(&round_dir, 0)?;
-    let done = progress.fine_tune.context("no fine-tune")?;
-    let downloads = round_dir.join("downloads");
-    let bytes = std::fs::read(downloads.join(format!("{}.safetensors", done.assisted_policy)))?;
-    let assisted = validate_safetensors(&PilotNet::tensor_specs(&model.policy)?, &bytes)?;
-    let params: serde_json::Value = serde_json::from_slice(&std::fs::read(&params_path)?)?;
-    let rehearsal: RehearsalParams = serde_json::from_value(params["rehearsal"].clone())?;
-    let mut rehearsed = Vec::new();
-    for set in &rehearsal.sets {
-        let frames = read_image_set(&downloads.join(format!("{}.parlbndl", set.sha256)))?;
-        rehearsed.extend(samples_of(set, frames)?);
-    }
     let nkeep = (rehearsed.len() as f64 * reh_keep) as usize;
     let rehearsed: Vec<_> = rehearsed.into_iter().take(nkeep).collect();
     let mut samples = Vec::new();

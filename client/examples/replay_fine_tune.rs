@@ -15,14 +15,13 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use parl_client::pipeline::data::RobotData;
 use parl_client::pipeline::evaluation;
-use parl_client::pipeline::labelling::read_image_set;
-use parl_client::pipeline::progress::Progress;
-use parl_client::pipeline::rehearsal::{RehearsalParams, samples_of};
 use parl_client::pipeline::training::{TrainedPolicy, TrainingConfig};
-use parl_dat::checkpoint::validate_safetensors;
-use parl_dat::policy::PilotNet;
+
+#[path = "common/fine_tune_inputs.rs"]
+mod fine_tune_inputs;
+
+use fine_tune_inputs::FineTuneInputs;
 
 fn main() -> Result<()> {
     let mut args = std::env::args().skip(1);
@@ -36,25 +35,12 @@ fn main() -> Result<()> {
     // (master seed × 1000 + i + 1); give it to replay that run exactly.
     let seed: u64 = args.next().map(|a| a.parse()).transpose()?.unwrap_or(0);
 
-    let mut data = RobotData::load(&data_dir)?;
-    data.set_aside_validation();
-    let (h, w) = data.train[0].size();
-    let model = parl_dat::Config::preset("tiny")?.at_resolution(h as usize, w as usize);
-    let progress = Progress::load_or_new(&round_dir, 0)?;
-    let done = progress
-        .fine_tune
-        .context("the robot has not fine-tuned in this round")?;
-    let downloads = round_dir.join("downloads");
-    let bytes = std::fs::read(downloads.join(format!("{}.safetensors", done.assisted_policy)))?;
-    let assisted = validate_safetensors(&PilotNet::tensor_specs(&model.policy)?, &bytes)?;
-
-    let params: serde_json::Value = serde_json::from_slice(&std::fs::read(&params_path)?)?;
-    let rehearsal: RehearsalParams = serde_json::from_value(params["rehearsal"].clone())?;
-    let mut rehearsed = Vec::new();
-    for set in &rehearsal.sets {
-        let frames = read_image_set(&downloads.join(format!("{}.parlbndl", set.sha256)))?;
-        rehearsed.extend(samples_of(set, frames)?);
-    }
+    let FineTuneInputs {
+        data,
+        model,
+        assisted,
+        rehearsed,
+    } = fine_tune_inputs::load(&data_dir, &round_dir, &params_path)?;
     println!(
         "{}: {} own frames, {} validation, {} rehearsed, {epochs} epochs at lr {learning_rate}",
         data_dir.display(),
