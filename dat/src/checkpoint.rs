@@ -123,7 +123,16 @@ pub fn to_safetensors_bytes(params: &ParameterSet) -> Result<Vec<u8>> {
 
 /// Saves every variable of `map` to `path` (safetensors).
 pub fn save_varmap(map: &VarMap, path: &Path) -> Result<()> {
-    save_tensors(&parameters_of(map)?.into_iter().collect(), path)
+    save_parameters(&parameters_of(map)?, path)
+}
+
+/// Saves a parameter set to `path` (safetensors), as [`save_varmap`] saves
+/// a variable map's, so [`load_varmap`] reads either.
+pub fn save_parameters(params: &ParameterSet, path: &Path) -> Result<()> {
+    save_tensors(
+        &params.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
+        path,
+    )
 }
 
 /// Loads `path` into `map`; the file must hold exactly `map`'s names and shapes.

@@ -8,7 +8,8 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Module, Tensor};
 use parl_dat::checkpoint::{
-    ParameterSet, assign, load_varmap, parameters_of, save_varmap, to_safetensors_bytes,
+    ParameterSet, assign, load_varmap, parameters_of, save_parameters, save_varmap,
+    to_safetensors_bytes,
 };
 use parl_dat::optim::AdamConfig;
 use parl_dat::policy::{PilotNet, PolicyConfig};
@@ -170,32 +171,34 @@ fn score_epoch(
         let report = evaluation::offline(net, config, validation, f32::INFINITY)?;
         Ok(evaluation::balanced_mae(&report))
     };
-    let mut best = (score(trainer.net())?, 1.0f32, None);
+    // The best candidate: its score, its mix and, for a mix below 1, its
+    // parameters (the epoch's own are the trainer's).
+    let mut best: (f32, f32, Option<ParameterSet>) = (score(trainer.net())?, 1.0, None);
     // Epoch 0 is the initial parameters themselves: every mix is the same.
     if let Some(initial) = initial.filter(|_| epoch > 0) {
         let tuned = parameters_of(trainer.vars())?;
+        // One network scores every mix, its parameters replaced each time.
+        let candidate = TrainedPolicy::from_parameters(config, initial, Vec::new())?;
         for mix in FINE_TUNE_MIXES.into_iter().filter(|&m| m < 1.0) {
-            let candidate = TrainedPolicy::from_parameters(
-                config,
-                &interpolate(initial, &tuned, mix)?,
-                Vec::new(),
-            )?;
+            let mixed = interpolate(initial, &tuned, mix)?;
+            assign(candidate.trainer.vars(), &mixed, "mixed policy")?;
             let mae = score(candidate.net())?;
             if mae < best.0 {
-                best = (mae, mix, Some(candidate));
+                best = (mae, mix, Some(mixed));
             }
         }
     }
-    let (balanced_mae, mix, candidate) = best;
+    let (balanced_mae, mix, mixed) = best;
     let improved = selection
         .best()
         .is_none_or(|best| balanced_mae < best.balanced_mae);
     std::fs::create_dir_all(dir).map_err(|e| selection_error(dir, e))?;
     if improved {
-        let vars = candidate
-            .as_ref()
-            .map_or(trainer.vars(), |c| c.trainer.vars());
-        save_varmap(vars, &dir.join(BEST_FILE))?;
+        let path = dir.join(BEST_FILE);
+        match &mixed {
+            Some(params) => save_parameters(params, &path)?,
+            None => save_varmap(trainer.vars(), &path)?,
+        }
         selection.chosen_epoch = epoch;
         selection.chosen_mix = mix;
     }
