@@ -1,11 +1,11 @@
 //! Study of the fine-tuning's kept parameters on a finished `parl demo`:
 //! re-runs one robot's FINE_TUNE (as `replay_fine_tune` does), keeps every
-//! epoch's parameters, and prints, for several ways of turning the run into
-//! one policy, the candidate with the best validation score and its
-//! held-out MAE: the plain epochs (`raw`), exponential moving averages of
-//! the weights per step (`sema<decay>`) and per epoch (`ema<decay>`), tail
-//! and running averages (`tail<k>`, `swa`, `half`), and the interpolations
-//! `(1 − a)·assisted + a·epoch` over grids of `a` (`PICK` lines; WiSE-FT).
+//! epoch's parameters, and prints validation / held-out MAE for several ways
+//! of turning the run into one policy: the plain epochs (`a=1`), the
+//! interpolations `(1 − a)·assisted + a·epoch` for every `a` of
+//! `training::FINE_TUNE_MIXES` (`a=…` lines; WiSE-FT), exponential moving
+//! averages of the weights per step (`sema<decay>` lines), and, for subsets
+//! of the mixes, the candidate with the best validation score (`PICK` lines).
 //! This is how `training::FINE_TUNE_MIXES` was chosen (on the validation
 //! column only; docs/round.md).
 //!
@@ -25,7 +25,7 @@ use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use parl_client::pipeline::data::policy_tensors;
 use parl_client::pipeline::evaluation;
-use parl_client::pipeline::training::TrainedPolicy;
+use parl_client::pipeline::training::{FINE_TUNE_MIXES, TrainedPolicy, interpolate};
 use parl_dat::checkpoint::{ParameterSet, assign, parameters_of};
 use parl_dat::optim::AdamConfig;
 use parl_dat::train::policy::PolicyTrainer;
@@ -62,27 +62,6 @@ impl Trainer for Ema {
     fn load_state(&mut self, dir: &std::path::Path) -> parl_dat::Result<()> {
         self.inner.load_state(dir)
     }
-}
-
-/// The weighted sum of parameter sets of one network.
-fn avg(sets: &[&ParameterSet], w: &[f64]) -> Result<ParameterSet> {
-    let mut out = ParameterSet::new();
-    for k in sets.first().context("no parameter set to average")?.keys() {
-        let mut acc: Option<Tensor> = None;
-        for (s, &wi) in sets.iter().zip(w) {
-            let t = (s
-                .get(k)
-                .context("parameter sets of different networks")?
-                .clone()
-                * wi)?;
-            acc = Some(match acc {
-                None => t,
-                Some(a) => (a + t)?,
-            });
-        }
-        out.insert(k.clone(), acc.context("empty")?);
-    }
-    Ok(out)
 }
 
 fn main() -> Result<()> {
@@ -174,22 +153,16 @@ fn main() -> Result<()> {
             .collect();
         Ok((evaluation::balanced_mae(&v), t.overall.mae, per.join(" ")))
     };
-    let grid = [1.0f64, 0.9, 0.8, 0.7, 0.6, 0.5];
-    let mut all: Vec<(f64, usize, f32, f32, String)> = Vec::new();
+    let mut all: Vec<(f32, usize, f32, f32, String)> = Vec::new();
     let (v0, t0, p0) = score(&snaps[0])?;
     all.push((0.0, 0, v0, t0, p0));
     for e in 1..=epochs {
-        for &a in &grid {
-            let p = if a == 1.0 {
-                snaps[e].clone()
-            } else {
-                avg(&[&snaps[0], &snaps[e]], &[1.0 - a, a])?
-            };
-            let (v, t, per) = score(&p)?;
+        for a in FINE_TUNE_MIXES {
+            let (v, t, per) = score(&interpolate(&snaps[0], &snaps[e], a)?)?;
             all.push((a, e, v, t, per));
         }
     }
-    for &a in &grid {
+    for a in FINE_TUNE_MIXES {
         let line: Vec<String> = all
             .iter()
             .filter(|x| x.0 == a)
@@ -197,7 +170,17 @@ fn main() -> Result<()> {
             .collect();
         println!("a={a}: {}", line.join(" "));
     }
-    let pick = |name: &str, set: &[f64]| {
+    for (decay, emas) in decays.iter().zip(&step_emas) {
+        let line = emas[1..]
+            .iter()
+            .map(|(e, p)| {
+                let (v, t, _) = score(p)?;
+                Ok(format!("{e}:{v:.4}/{t:.4}"))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        println!("sema{decay}: {}", line.join(" "));
+    }
+    let pick = |name: &str, set: &[f32]| {
         let b = all
             .iter()
             .filter(|x| x.1 == 0 || set.contains(&x.0))
@@ -213,6 +196,6 @@ fn main() -> Result<()> {
     pick("1,.5", &[1.0, 0.5]);
     pick("1,.9,.8,.7", &[1.0, 0.9, 0.8, 0.7]);
     pick("1,.8,.6", &[1.0, 0.8, 0.6]);
-    pick("all", &grid);
+    pick("all", &FINE_TUNE_MIXES);
     Ok(())
 }
