@@ -23,6 +23,7 @@ use std::net::SocketAddr;
 use parl_proto::v1::{admin_server::AdminServer, parl_server::ParlServer};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
+use tokio_stream::StreamExt as _;
 use tokio_stream::wrappers::TcpListenerStream;
 
 pub use config::{Config, ServeArgs};
@@ -176,7 +177,18 @@ pub async fn serve_on(
         .add_service(reflection)
         .add_service(parl)
         .add_service(admin)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), signal)
+        // Nagle's algorithm holds back the small frames the server answers an
+        // upload with (window updates) while earlier ones are unacknowledged,
+        // and the robot stops sending until they come: one upload stream
+        // moved 300–430 MB/s with it, 520–590 MB/s without (bench/transfer.rs).
+        .serve_with_incoming_shutdown(
+            TcpListenerStream::new(listener).map(|accepted| {
+                accepted.inspect(|stream| {
+                    let _ = stream.set_nodelay(true);
+                })
+            }),
+            signal,
+        )
         .await;
     // The shutdown signal (or, on a transport error, the dropped sender)
     // stops the coordinator and the staged-upload collector; their last

@@ -21,15 +21,15 @@ use tokio::sync::{Notify, watch};
 use tokio::task::JoinHandle;
 
 /// Pages the writer appends between checkpoints (32 MiB of 64 KiB pages).
-pub const CHECKPOINT_PAGES: u64 = 512;
+pub const CHECKPOINT_PAGES: u64 = 16384;
 
 /// WAL frames not yet copied past which writers wait for a checkpoint
 /// (256 MiB of 64 KiB pages).
-pub const BACKLOG_CAP_FRAMES: i64 = 4096;
+pub const BACKLOG_CAP_FRAMES: i64 = 16384;
 
 /// Checkpoint even without a report this often, for small writes that do
 /// not report (rounds, leases).
-const TICK: Duration = Duration::from_secs(1);
+const TICK: Duration = Duration::from_secs(5);
 
 /// The writer's side: counts pages and wakes the checkpointer.
 #[derive(Debug, Default)]
