@@ -78,18 +78,34 @@ impl Server {
         Ok(ticks(11)? + ticks(12)?)
     }
 
-    /// Waits until the server is idle (no CPU used over 200 ms, at most
-    /// 30 s), so work it does after answering (copying the WAL into the
-    /// database) is not charged to the next phase; returns the seconds waited.
+    /// Whether one of the server's threads waits for the disk (state `D`,
+    /// e.g. a checkpoint's fsync), which uses no CPU.
+    pub fn waits_for_disk(&self) -> Result<bool> {
+        let tasks = std::fs::read_dir(format!("/proc/{}/task", self.child.id()))?;
+        for task in tasks {
+            let stat = std::fs::read_to_string(task?.path().join("stat")).unwrap_or_default();
+            let state = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().next());
+            if state == Some("D") {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    /// Waits until the server is idle (no CPU used and no thread waiting
+    /// for the disk, over two 200 ms windows in a row, at most 30 s), so
+    /// work it does after answering (copying the WAL into the database,
+    /// which starts 100 ms after the writer's last commit and fsyncs both
+    /// files) is not charged to the next phase; returns the seconds waited.
     pub async fn settle(&self) -> Result<f64> {
         let start = Instant::now();
         let mut last = self.cpu_ticks()?;
-        while start.elapsed().as_secs() < 30 {
+        let mut quiet = 0;
+        while start.elapsed().as_secs() < 30 && quiet < 2 {
             tokio::time::sleep(std::time::Duration::from_millis(200)).await;
             let now = self.cpu_ticks()?;
-            if now == last {
-                break;
-            }
+            let idle = now == last && !self.waits_for_disk()?;
+            quiet = if idle { quiet + 1 } else { 0 };
             last = now;
         }
         Ok(start.elapsed().as_secs_f64())

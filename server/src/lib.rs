@@ -104,6 +104,7 @@ pub async fn serve_on(
             read_connections: config.read_connections,
             max_db_bytes: config.max_db_bytes,
             read_only: config.read_only,
+            checkpoints: store::CheckpointPolicy::default(),
         },
     )
     .await
@@ -167,10 +168,11 @@ pub async fn serve_on(
         // Flow-control windows bound what a client can push ahead of SQLite:
         // a robot whose upload waits for the writer parks up to a window of
         // bytes here. Uploads read continuously (the writer works in the
-        // background), so 1 MiB per stream keeps loopback streams full while
-        // it keeps 8 waiting robots to 8 MiB.
-        .initial_stream_window_size(Some(1 << 20))
-        .initial_connection_window_size(Some(2 << 20))
+        // background), and with TCP_NODELAY 256 KiB per stream keeps loopback
+        // streams as fast as 1 MiB did (bench/transfer.rs, 1 and 8 robots)
+        // while 32 waiting robots park 8 MiB, not 32.
+        .initial_stream_window_size(Some(256 << 10))
+        .initial_connection_window_size(Some(512 << 10))
         .max_concurrent_streams(Some(connection_streams))
         .http2_max_header_list_size(Some(MAX_HEADER_LIST_BYTES))
         .add_service(health_service)
@@ -208,21 +210,27 @@ pub async fn serve_on(
     Ok(())
 }
 
-/// Makes freed transfer buffers go back to the OS (glibc only; call once at
+/// Tunes glibc's allocator for 1 MiB transfer buffers (call once at
 /// process start, before threads exist).
 ///
 /// Chunks are 1 MiB buffers allocated and freed on many threads (tokio
-/// workers, SQLite connection threads). glibc raises its mmap threshold
-/// after the first such free, after which these buffers come from per-thread
-/// arenas that keep their pages: the server's RSS then grows with the number
-/// of concurrent transfers and never shrinks. A fixed 256 KiB threshold
-/// keeps every chunk buffer mmapped, so RSS stays flat.
+/// workers, SQLite's). Mapped afresh for each chunk (glibc's threshold is
+/// 128 KiB), every buffer costs 256 page faults, the kernel zeroing its
+/// pages and an `munmap`: 7 % of both cores during eight robots' uploads.
+/// Left to glibc's dynamic threshold, they come from per-thread arenas that
+/// keep whatever they once held, so the RSS grows with the number of
+/// concurrent transfers and never shrinks. Here buffers up to 4 MiB come
+/// from at most two arenas, each keeping at most 16 MiB of freed memory at
+/// its top: 8 robots × 64 MiB uploads 10–15 % faster, RSS growth 24–34 MiB
+/// (bench/transfer.rs).
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets allocator parameters; called before the
     // runtime starts any thread.
     unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 * 1024);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 4 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 16 << 20);
+        libc::mallopt(libc::M_ARENA_MAX, 2);
     }
 }
 

@@ -7,7 +7,6 @@
 //! stored, drops the staged bytes and adds only the reference.
 
 use sqlx::Row;
-use sqlx::sqlite::SqliteConnection;
 
 use super::{Store, blob_io, now_s};
 use crate::auth::RobotId;
@@ -172,27 +171,43 @@ impl Store {
         })
     }
 
-    /// Durably appends a chunk at `offset` (which must be the upload's
-    /// received count) and advances it.
-    pub async fn append_chunk(&self, upload_id: i64, offset: u64, data: &[u8]) -> Result<()> {
-        self.append_chunks(upload_id, offset, vec![data])
-            .await
-            .map(|_| ())
-    }
-
     /// Durably appends consecutive chunks starting at `offset` (which must be
     /// the upload's received count) in one transaction and advances the
-    /// count past them; returns the new count. The chunks are copied once,
-    /// from their buffers straight into their pages (see `blob_io`).
-    pub async fn append_chunks<C: AsRef<[u8]> + Send>(
-        &self,
-        upload_id: i64,
-        offset: u64,
-        chunks: Vec<C>,
-    ) -> Result<u64> {
-        let mut tx = self.writer.begin().await?;
-        let (end, pages) = stage_chunks(&mut tx, upload_id, offset, chunks).await?;
-        tx.commit().await?;
+    /// count past them; returns the new count. The whole run goes through
+    /// SQLite's C API on one blocking thread, with the connection locked out
+    /// of its worker (see `blob_io`); each chunk is copied once, from its
+    /// buffer straight into its pages.
+    pub async fn append_chunks<C>(&self, upload_id: i64, offset: u64, chunks: Vec<C>) -> Result<u64>
+    where
+        C: AsRef<[u8]> + Send + 'static,
+    {
+        let mut conn = self.writer.acquire().await?;
+        let pages = chunks
+            .iter()
+            .map(|c| (c.as_ref().len() as u64).div_ceil(OVERFLOW_PAGE_BYTES))
+            .sum::<u64>()
+            + 3; // the chunk table, its index and the upload's row
+        // The connection comes back from the thread, to return to the pool
+        // here (sqlx returns it with a task of its own).
+        let (conn, staged) = tokio::task::spawn_blocking(move || {
+            let staged = match futures::executor::block_on(conn.lock_handle()) {
+                Ok(mut handle) => blob_io::stage_run(&mut handle, upload_id, offset, &chunks, now_s()),
+                Err(error) => Err(blob_io::RunError::Sql(error)),
+            };
+            (conn, staged)
+        })
+        .await
+        .map_err(|e| Error::Internal(format!("upload {upload_id}: chunk writer: {e}")))?;
+        drop(conn);
+        let end = match staged {
+            Ok(end) => end,
+            Err(blob_io::RunError::Sql(error)) => return Err(error.into()),
+            Err(blob_io::RunError::Moved) => {
+                return Err(Error::Internal(format!(
+                    "upload {upload_id} moved under us at offset {offset}"
+                )));
+            }
+        };
         self.wal.wrote(pages);
         Ok(end)
     }
@@ -451,54 +466,4 @@ impl Store {
         .await?;
         Ok(row.as_ref().map(artifact_row))
     }
-}
-
-/// Inserts consecutive chunks of an upload starting at `offset` (its
-/// received count) and advances the count, in the caller's transaction.
-/// Returns the new count and the pages written (for the checkpointer).
-async fn stage_chunks<C: AsRef<[u8]> + Send>(
-    conn: &mut SqliteConnection,
-    upload_id: i64,
-    offset: u64,
-    chunks: Vec<C>,
-) -> Result<(u64, u64)> {
-    let mut end = offset;
-    let mut pages = 3; // the chunk table, its index and the upload's row
-    for chunk in chunks {
-        let data = chunk.as_ref();
-        let len = data.len() as u64;
-        // The row is made at its full length, then filled in place (see
-        // `blob_io`); both in this transaction, so no committed row holds
-        // the zeros.
-        let rowid = sqlx::query(
-            r#"INSERT INTO upload_chunks (upload_id, byte_offset, data) VALUES (?, ?, zeroblob(?))"#,
-        )
-        .bind(upload_id)
-        .bind(end as i64)
-        .bind(len as i64)
-        .execute(&mut *conn)
-        .await?
-        .last_insert_rowid();
-        let mut handle = conn.lock_handle().await?;
-        blob_io::write_blob(&mut handle, rowid, data)?;
-        drop(handle);
-        end += len;
-        pages += len.div_ceil(OVERFLOW_PAGE_BYTES);
-    }
-    let updated = sqlx::query(
-        r#"UPDATE uploads SET received = ?, updated_at = ?
-           WHERE id = ? AND state = 'staging' AND received = ?"#,
-    )
-    .bind(end as i64)
-    .bind(now_s())
-    .bind(upload_id)
-    .bind(offset as i64)
-    .execute(&mut *conn)
-    .await?;
-    if updated.rows_affected() != 1 {
-        return Err(Error::Internal(format!(
-            "upload {upload_id} moved under us at offset {offset}"
-        )));
-    }
-    Ok((end, pages))
 }

@@ -10,8 +10,15 @@
 //! [`write_blob`] in the same transaction (so no committed row ever holds
 //! the zeros), and read with one [`read_blob`] into the buffer that is sent.
 //!
-//! The calls run on the calling thread while the connection's worker waits;
-//! they are memory copies of at most a chunk.
+//! A run of chunks is staged by [`stage_run`] in one go: its transaction,
+//! inserts, blob writes and the upload's new count all run through SQLite's
+//! C API on the caller's thread. Through sqlx every statement is a round
+//! trip to the connection's worker thread, and with eight uploads on two
+//! cores each trip waits to be scheduled: the single writer sat idle, holding
+//! the connection, for about half of its time (measured: writer thread 46 %
+//! busy, 20 % of both cores idle, while eight robots' uploads waited for it).
+//!
+//! The calls run on the calling thread while the connection's worker waits.
 
 use std::borrow::Cow;
 use std::ffi::{CStr, c_int, c_void};
@@ -21,7 +28,7 @@ use libsqlite3_sys as ffi;
 use sqlx::error::{DatabaseError, ErrorKind};
 use sqlx::sqlite::LockedSqliteHandle;
 
-/// A failed blob call, with SQLite's extended result code (so storage
+/// A failed call on the locked connection, with SQLite's extended result code (so storage
 /// faults such as `SQLITE_FULL` map to the same statuses as elsewhere).
 #[derive(Debug, thiserror::Error)]
 #[error("{message} (SQLite code {code})")]
@@ -156,12 +163,7 @@ pub fn read_blob(handle: &mut LockedSqliteHandle<'_>, rowid: i64) -> Result<Vec<
 
 /// Fills the `data` blob of chunk row `rowid`, inserted as a `zeroblob` of
 /// exactly `data.len()` bytes in the open transaction, with `data`.
-pub fn write_blob(
-    handle: &mut LockedSqliteHandle<'_>,
-    rowid: i64,
-    data: &[u8],
-) -> Result<(), sqlx::Error> {
-    let db = handle.as_raw_handle();
+fn write_blob(db: NonNull<ffi::sqlite3>, rowid: i64, data: &[u8]) -> Result<(), sqlx::Error> {
     let blob = Blob::open(db, rowid, true)?;
     if blob.len() != data.len() {
         return Err(sqlx::Error::Protocol(format!(
@@ -180,4 +182,153 @@ pub fn write_blob(
         return Err(BlobError::last(db, rc));
     }
     Ok(())
+}
+
+/// Why a run was not staged.
+#[derive(Debug)]
+pub enum RunError {
+    /// SQLite refused (full, read-only, I/O, busy past the timeout...).
+    Sql(sqlx::Error),
+    /// The upload is no longer staged at the run's offset (committed,
+    /// discarded or advanced by someone else): nothing was written.
+    Moved,
+}
+
+impl From<sqlx::Error> for RunError {
+    fn from(error: sqlx::Error) -> Self {
+        Self::Sql(error)
+    }
+}
+
+/// Stages consecutive `chunks` of upload `upload_id` from byte `offset`
+/// (its received count) in one transaction: each is inserted as a
+/// `zeroblob` of its length and filled in place, then the upload's count
+/// advances past them (only if it still stands at `offset`). Returns the new
+/// count. On any failure the transaction is rolled back: no row of the run
+/// is visible.
+pub fn stage_run<C: AsRef<[u8]>>(
+    handle: &mut LockedSqliteHandle<'_>,
+    upload_id: i64,
+    offset: u64,
+    chunks: &[C],
+    now_s: i64,
+) -> Result<u64, RunError> {
+    let db = handle.as_raw_handle();
+    exec(db, c"BEGIN IMMEDIATE")?;
+    let staged = insert_run(db, upload_id, offset, chunks, now_s)
+        .and_then(|end| exec(db, c"COMMIT").map_err(RunError::from).map(|()| end));
+    if staged.is_err() {
+        rollback(db);
+    }
+    staged
+}
+
+fn insert_run<C: AsRef<[u8]>>(
+    db: NonNull<ffi::sqlite3>,
+    upload_id: i64,
+    offset: u64,
+    chunks: &[C],
+    now_s: i64,
+) -> Result<u64, RunError> {
+    let mut insert = Statement::prepare(
+        db,
+        c"INSERT INTO upload_chunks (upload_id, byte_offset, data) VALUES (?1, ?2, zeroblob(?3))",
+    )?;
+    let mut end = offset;
+    for chunk in chunks {
+        let data = chunk.as_ref();
+        insert.run(&[upload_id, to_i64(end)?, to_i64(data.len() as u64)?])?;
+        // SAFETY: `db` is open and locked; the insert above just succeeded.
+        let rowid = unsafe { ffi::sqlite3_last_insert_rowid(db.as_ptr()) };
+        write_blob(db, rowid, data)?;
+        end += data.len() as u64;
+    }
+    let mut advance = Statement::prepare(
+        db,
+        c"UPDATE uploads SET received = ?1, updated_at = ?2 WHERE id = ?3 AND state = 'staging' AND received = ?4",
+    )?;
+    advance.run(&[to_i64(end)?, now_s, upload_id, to_i64(offset)?])?;
+    // SAFETY: `db` is open and locked.
+    if unsafe { ffi::sqlite3_changes(db.as_ptr()) } != 1 {
+        return Err(RunError::Moved);
+    }
+    Ok(end)
+}
+
+fn to_i64(n: u64) -> Result<i64, sqlx::Error> {
+    i64::try_from(n).map_err(|_| sqlx::Error::Protocol(format!("{n} is past SQLite's integers")))
+}
+
+/// Runs SQL without parameters or rows (transaction control).
+fn exec(db: NonNull<ffi::sqlite3>, sql: &CStr) -> Result<(), sqlx::Error> {
+    Statement::prepare(db, sql)?.run(&[])
+}
+
+/// Rolls back the open transaction, if SQLite has not already (it does by
+/// itself after some errors, e.g. a full disk).
+fn rollback(db: NonNull<ffi::sqlite3>) {
+    // SAFETY: `db` is open and locked.
+    let in_transaction = unsafe { ffi::sqlite3_get_autocommit(db.as_ptr()) } == 0;
+    if in_transaction && let Err(error) = exec(db, c"ROLLBACK") {
+        tracing::error!(%error, "rolling back a failed chunk run failed");
+    }
+}
+
+/// A prepared statement, finalized on drop.
+struct Statement {
+    db: NonNull<ffi::sqlite3>,
+    stmt: NonNull<ffi::sqlite3_stmt>,
+}
+
+impl Statement {
+    fn prepare(db: NonNull<ffi::sqlite3>, sql: &CStr) -> Result<Self, sqlx::Error> {
+        let mut stmt = std::ptr::null_mut();
+        // SAFETY: `db` is open and locked by the caller; `sql` is
+        // NUL-terminated (length -1); `stmt` receives the statement.
+        let rc = unsafe {
+            ffi::sqlite3_prepare_v2(db.as_ptr(), sql.as_ptr(), -1, &raw mut stmt, std::ptr::null_mut())
+        };
+        match NonNull::new(stmt) {
+            Some(stmt) if rc == ffi::SQLITE_OK => Ok(Self { db, stmt }),
+            Some(stmt) => {
+                let error = BlobError::last(db, rc);
+                drop(Self { db, stmt });
+                Err(error)
+            }
+            None => Err(BlobError::last(db, rc)),
+        }
+    }
+
+    /// Binds `params` to ?1.. and steps the statement to its end (it must
+    /// return no rows), then resets it for the next run.
+    fn run(&mut self, params: &[i64]) -> Result<(), sqlx::Error> {
+        let stmt = self.stmt.as_ptr();
+        for (i, value) in params.iter().enumerate() {
+            // SAFETY: `stmt` is a live statement; SQLite checks the index.
+            let rc = unsafe { ffi::sqlite3_bind_int64(stmt, i as c_int + 1, *value) };
+            if rc != ffi::SQLITE_OK {
+                return Err(BlobError::last(self.db, rc));
+            }
+        }
+        // SAFETY: `stmt` is a live statement with all parameters bound.
+        let rc = unsafe { ffi::sqlite3_step(stmt) };
+        // Read before the reset, which may replace the connection's error.
+        let result = if rc == ffi::SQLITE_DONE {
+            Ok(())
+        } else {
+            Err(BlobError::last(self.db, rc))
+        };
+        // SAFETY: as above; the bindings stay, and the next run replaces them.
+        unsafe { ffi::sqlite3_reset(stmt) };
+        result
+    }
+}
+
+impl Drop for Statement {
+    fn drop(&mut self) {
+        // SAFETY: the statement is live and finalized exactly once, here.
+        unsafe {
+            ffi::sqlite3_finalize(self.stmt.as_ptr());
+        }
+    }
 }

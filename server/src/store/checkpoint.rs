@@ -1,16 +1,26 @@
-//! WAL checkpoints on their own connection, off the writer's path.
+//! WAL checkpoints on their own connection, while the writer rests.
 //!
 //! Every stored byte is written twice: into the WAL at commit, then into the
 //! database file by a checkpoint, which with `synchronous = NORMAL` also
 //! fsyncs both files. SQLite's automatic checkpoint runs inside the commit
 //! that crosses its threshold, so the single writer stopped for the whole
-//! copy and both fsyncs every 64 MiB (measured: about half the writer
-//! thread's time in a 256 MiB upload). Here automatic checkpoints are off;
-//! this task runs `PASSIVE` checkpoints, which never block the writer, each
-//! time the writer reports [`CHECKPOINT_PAGES`] new pages and once a second.
-//! Should the WAL still run ahead by [`BACKLOG_CAP_FRAMES`] (a disk slower
-//! than the writer), a `RESTART` checkpoint makes the writer wait until the
-//! WAL is copied and can start over, which bounds the WAL file on disk.
+//! copy and both fsyncs every 64 MiB; automatic checkpoints are off here.
+//! A checkpoint running *beside* the writer does not stop it, but on a small
+//! machine it takes the cores the uploads need (measured on 2 cores, 8
+//! robots × 64 MiB: 300–390 MiB/s with a checkpoint every 32 MiB, 460–480
+//! without; the copy is the same work either way, done while the robots
+//! wait or after they are answered).
+//!
+//! So this task copies the WAL once the writer has rested for
+//! [`CheckpointPolicy::rest`]: a burst of uploads is absorbed by the WAL
+//! (committed, and as crash-safe as anywhere in SQLite) and copied after it.
+//! The WAL is bounded: once [`CheckpointPolicy::backlog_pages`] pages are
+//! waiting, the task copies at once without waiting for rest (`PASSIVE`,
+//! beside the writer), and should the WAL still hold that many pages after,
+//! a `RESTART` checkpoint makes the writer wait until the WAL is copied and
+//! can start over. The price of a long WAL: reads of recent pages look them
+//! up in the WAL index, and recovery after a crash rereads the WAL (about a
+//! second per GiB).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -20,31 +30,49 @@ use sqlx::sqlite::SqlitePool;
 use tokio::sync::{Notify, watch};
 use tokio::task::JoinHandle;
 
-/// Pages the writer appends between checkpoints (32 MiB of 64 KiB pages).
-pub const CHECKPOINT_PAGES: u64 = 16384;
+/// When the checkpointer copies the WAL.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CheckpointPolicy {
+    /// How long the writer must have committed nothing before the WAL is
+    /// copied.
+    pub rest: Duration,
+    /// Pages (64 KiB) waiting in the WAL past which it is copied without
+    /// waiting for rest.
+    pub backlog_pages: u64,
+    /// How often to look for writes that report no pages (rounds, leases).
+    pub tick: Duration,
+}
 
-/// WAL frames not yet copied past which writers wait for a checkpoint
-/// (256 MiB of 64 KiB pages).
-pub const BACKLOG_CAP_FRAMES: i64 = 16384;
+impl Default for CheckpointPolicy {
+    /// Copies 100 ms after the last commit, or at 1 GiB of waiting pages:
+    /// eight robots' 64 MiB uploads fit in the WAL twice over.
+    fn default() -> Self {
+        Self {
+            rest: Duration::from_millis(100),
+            backlog_pages: 16_384,
+            tick: Duration::from_secs(1),
+        }
+    }
+}
 
-/// Checkpoint even without a report this often, for small writes that do
-/// not report (rounds, leases).
-const TICK: Duration = Duration::from_secs(5);
-
-/// The writer's side: counts pages and wakes the checkpointer.
+/// The writer's side: counts pages and wakes the checkpointer at every
+/// commit.
 #[derive(Debug, Default)]
 pub struct WalPressure {
+    /// Pages written to the WAL since the last checkpoint began.
     pages: AtomicU64,
     wake: Notify,
 }
 
 impl WalPressure {
-    /// Records `pages` pages written to the WAL by a commit.
+    /// Records a commit that wrote `pages` pages to the WAL.
     pub fn wrote(&self, pages: u64) {
-        let before = self.pages.fetch_add(pages, Ordering::Relaxed);
-        if before + pages >= CHECKPOINT_PAGES {
-            self.wake.notify_one();
-        }
+        self.pages.fetch_add(pages, Ordering::Relaxed);
+        self.wake.notify_one();
+    }
+
+    fn pending_pages(&self) -> u64 {
+        self.pages.load(Ordering::Relaxed)
     }
 }
 
@@ -57,9 +85,9 @@ pub struct Checkpointer {
 
 impl Checkpointer {
     /// Starts checkpointing through `pool` (one connection of its own).
-    pub fn start(pool: SqlitePool, pressure: Arc<WalPressure>) -> Self {
+    pub fn start(pool: SqlitePool, pressure: Arc<WalPressure>, policy: CheckpointPolicy) -> Self {
         let (stop, stopped) = watch::channel(false);
-        let task = tokio::spawn(run(pool, pressure, stopped));
+        let task = tokio::spawn(run(pool, pressure, policy, stopped));
         Self { stop, task }
     }
 
@@ -70,17 +98,31 @@ impl Checkpointer {
     }
 }
 
-async fn run(pool: SqlitePool, pressure: Arc<WalPressure>, mut stopped: watch::Receiver<bool>) {
+async fn run(
+    pool: SqlitePool,
+    pressure: Arc<WalPressure>,
+    policy: CheckpointPolicy,
+    mut stopped: watch::Receiver<bool>,
+) {
     loop {
         tokio::select! {
             () = pressure.wake.notified() => {}
-            () = tokio::time::sleep(TICK) => {}
+            () = tokio::time::sleep(policy.tick) => {}
             _ = stopped.wait_for(|stop| *stop) => break,
         }
-        pressure.pages.store(0, Ordering::Relaxed);
-        match checkpoint(&pool, "PASSIVE").await {
-            Ok(backlog) if backlog > BACKLOG_CAP_FRAMES => {
-                tracing::debug!(backlog, "WAL backlog over its cap: restarting checkpoint");
+        tokio::select! {
+            () = writer_rested(&pressure, &policy) => {}
+            _ = stopped.wait_for(|stop| *stop) => break,
+        }
+        let pages = pressure.pages.swap(0, Ordering::Relaxed);
+        let started = std::time::Instant::now();
+        let copied = checkpoint(&pool, "PASSIVE").await;
+        if pages > 0 {
+            tracing::debug!(pages, ms = started.elapsed().as_millis() as u64, "WAL checkpointed");
+        }
+        match copied {
+            Ok(backlog) if backlog as u64 >= policy.backlog_pages => {
+                tracing::debug!(backlog, "WAL backlog at its cap: restarting checkpoint");
                 if let Err(error) = checkpoint(&pool, "RESTART").await {
                     tracing::warn!(%error, "WAL checkpoint (RESTART) failed");
                 }
@@ -90,6 +132,22 @@ async fn run(pool: SqlitePool, pressure: Arc<WalPressure>, mut stopped: watch::R
         }
     }
     pool.close().await;
+}
+
+/// Resolves once the writer has committed nothing for `policy.rest`, or
+/// at once when the pages waiting reach the cap. Every commit wakes it (a
+/// commit while it is not waiting leaves a permit), so the rest is counted
+/// from the last one.
+async fn writer_rested(pressure: &WalPressure, policy: &CheckpointPolicy) {
+    loop {
+        if pressure.pending_pages() >= policy.backlog_pages {
+            return;
+        }
+        tokio::select! {
+            () = tokio::time::sleep(policy.rest) => return,
+            () = pressure.wake.notified() => {}
+        }
+    }
 }
 
 /// Runs one checkpoint; returns the frames still not copied.

@@ -5,7 +5,8 @@
 //! power loss may lose the last commits but never corrupts), 64 KiB pages so
 //! 1 MiB chunk blobs take few overflow pages. Writes go through one connection
 //! (SQLite has one writer anyway; this avoids busy-waiting), reads through a
-//! pool, WAL checkpoints through a third connection (see [`checkpoint`]).
+//! pool, WAL checkpoints through a third connection once the writer rests
+//! (see [`checkpoint`]).
 //! Chunk blobs go in and out through incremental blob I/O (see [`blob_io`]),
 //! one copy between the chunk's buffer and its pages.
 //! Page caches are small (2 MiB for the writer, 512 KiB per reader): chunk
@@ -26,6 +27,7 @@ use std::str::FromStr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+pub use checkpoint::CheckpointPolicy;
 pub use artifacts::{ArtifactRow, ChunkRow, StagingUpload, StaleUpload, Uploader};
 pub use cloud::{LabelRow, WorkDetail, sha256_hex};
 pub use enrollment::EnrollmentKeyRow;
@@ -50,7 +52,8 @@ pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 pub struct Store {
     writer: SqlitePool,
     reader: SqlitePool,
-    /// Told how many pages the writer appends, so checkpoints keep pace.
+    /// Told of every commit and the pages it appended, so checkpoints wait
+    /// for the writer to rest and still bound the WAL.
     wal: Arc<checkpoint::WalPressure>,
     /// The checkpoint task, taken by [`Store::close`].
     checkpointer: Arc<Mutex<Option<checkpoint::Checkpointer>>>,
@@ -86,6 +89,8 @@ pub struct StoreOptions {
     /// mounted read-only): nothing is created or migrated, every write fails
     /// with `SQLITE_READONLY`.
     pub read_only: bool,
+    /// When the WAL is copied into the database (see [`CheckpointPolicy`]).
+    pub checkpoints: CheckpointPolicy,
 }
 
 /// SQLite page size of the store (see the module docs).
@@ -165,6 +170,7 @@ impl Store {
             Some(checkpoint::Checkpointer::start(
                 checkpoints,
                 Arc::clone(&wal),
+                opts.checkpoints,
             ))
         };
         Ok(Self {
