@@ -84,7 +84,9 @@ impl Server {
         let tasks = std::fs::read_dir(format!("/proc/{}/task", self.child.id()))?;
         for task in tasks {
             let stat = std::fs::read_to_string(task?.path().join("stat")).unwrap_or_default();
-            let state = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().next());
+            let state = stat
+                .rsplit_once(')')
+                .and_then(|(_, rest)| rest.split_whitespace().next());
             if state == Some("D") {
                 return Ok(true);
             }

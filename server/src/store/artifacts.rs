@@ -191,7 +191,9 @@ impl Store {
         // here (sqlx returns it with a task of its own).
         let (conn, staged) = tokio::task::spawn_blocking(move || {
             let staged = match futures::executor::block_on(conn.lock_handle()) {
-                Ok(mut handle) => blob_io::stage_run(&mut handle, upload_id, offset, &chunks, now_s()),
+                Ok(mut handle) => {
+                    blob_io::stage_run(&mut handle, upload_id, offset, &chunks, now_s())
+                }
                 Err(error) => Err(blob_io::RunError::Sql(error)),
             };
             (conn, staged)
@@ -465,5 +467,109 @@ impl Store {
         .fetch_optional(&self.reader)
         .await?;
         Ok(row.as_ref().map(artifact_row))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    async fn chunk_rows(store: &Store) -> i64 {
+        sqlx::query_scalar("SELECT count(*) FROM upload_chunks")
+            .fetch_one(&store.reader)
+            .await
+            .expect("count")
+    }
+
+    #[tokio::test]
+    async fn a_run_of_chunks_is_stored_in_order_and_reads_back() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(&dir.path().join("db"), 1).await.expect("open");
+        let sha = "a".repeat(64);
+        let upload = store
+            .begin_upload(Uploader::Cloud, &sha, 8, 0, 3000)
+            .await
+            .expect("begin");
+        let chunks: Vec<Vec<u8>> = [1000, 1, 999]
+            .iter()
+            .enumerate()
+            .map(|(i, &n)| vec![i as u8 + 1; n])
+            .collect();
+        let end = store
+            .append_chunks(upload.id, 0, chunks[..2].to_vec())
+            .await
+            .expect("first run");
+        assert_eq!(end, 1001);
+        let end = store
+            .append_chunks(upload.id, end, chunks[2..].to_vec())
+            .await
+            .expect("second run");
+        assert_eq!(end, 2000);
+        let staged = store
+            .find_staging_upload(Uploader::Cloud, &sha, 8, 0)
+            .await
+            .expect("find")
+            .expect("staged");
+        assert_eq!(staged.received, 2000);
+        let mut offset = 0;
+        for chunk in &chunks {
+            let row = store
+                .read_chunk(upload.id, offset, false)
+                .await
+                .expect("read")
+                .expect("chunk");
+            assert_eq!((row.offset, &row.data), (offset, chunk));
+            offset += chunk.len() as u64;
+        }
+        store.close().await;
+    }
+
+    #[tokio::test]
+    async fn a_run_at_the_wrong_offset_stores_nothing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(&dir.path().join("db"), 1).await.expect("open");
+        let sha = "b".repeat(64);
+        let upload = store
+            .begin_upload(Uploader::Cloud, &sha, 8, 0, 100)
+            .await
+            .expect("begin");
+        store
+            .append_chunks(upload.id, 0, vec![vec![7u8; 10]])
+            .await
+            .expect("first run");
+        // A run that does not start at the received count (a second writer,
+        // a stale offset) is refused whole: its chunks were inserted before
+        // the count was checked, and the rollback takes them back.
+        let error = store
+            .append_chunks(upload.id, 5, vec![vec![8u8; 10], vec![9u8; 10]])
+            .await
+            .expect_err("wrong offset");
+        assert!(
+            matches!(&error, Error::Internal(m) if m.contains("moved")),
+            "{error}"
+        );
+        assert_eq!(chunk_rows(&store).await, 1);
+        let staged = store
+            .find_staging_upload(Uploader::Cloud, &sha, 8, 0)
+            .await
+            .expect("find")
+            .expect("staged");
+        assert_eq!(staged.received, 10);
+        // The connection is usable again, outside any transaction.
+        let end = store
+            .append_chunks(upload.id, 10, vec![vec![8u8; 10]])
+            .await
+            .expect("next run");
+        assert_eq!((end, chunk_rows(&store).await), (20, 2));
+        // A run for an upload that is gone is refused the same way.
+        store.discard_upload(upload.id).await.expect("discard");
+        assert!(
+            store
+                .append_chunks(upload.id, 20, vec![vec![1u8; 4]])
+                .await
+                .is_err()
+        );
+        assert_eq!(chunk_rows(&store).await, 0);
+        store.close().await;
     }
 }

@@ -286,7 +286,13 @@ impl Statement {
         // SAFETY: `db` is open and locked by the caller; `sql` is
         // NUL-terminated (length -1); `stmt` receives the statement.
         let rc = unsafe {
-            ffi::sqlite3_prepare_v2(db.as_ptr(), sql.as_ptr(), -1, &raw mut stmt, std::ptr::null_mut())
+            ffi::sqlite3_prepare_v2(
+                db.as_ptr(),
+                sql.as_ptr(),
+                -1,
+                &raw mut stmt,
+                std::ptr::null_mut(),
+            )
         };
         match NonNull::new(stmt) {
             Some(stmt) if rc == ffi::SQLITE_OK => Ok(Self { db, stmt }),

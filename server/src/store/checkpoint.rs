@@ -16,9 +16,9 @@
 //! (committed, and as crash-safe as anywhere in SQLite) and copied after it.
 //! The WAL is bounded: once [`CheckpointPolicy::backlog_pages`] pages are
 //! waiting, the task copies at once without waiting for rest (`PASSIVE`,
-//! beside the writer), and should the WAL still hold that many pages after,
-//! a `RESTART` checkpoint makes the writer wait until the WAL is copied and
-//! can start over. The price of a long WAL: reads of recent pages look them
+//! beside the writer), and when the WAL file holds that many pages, a
+//! `RESTART` checkpoint then makes the writer wait until the WAL is copied
+//! and can start over from its beginning. The price of a long WAL: reads of recent pages look them
 //! up in the WAL index, and recovery after a crash rereads the WAL (about a
 //! second per GiB).
 
@@ -118,11 +118,18 @@ async fn run(
         let started = std::time::Instant::now();
         let copied = checkpoint(&pool, "PASSIVE").await;
         if pages > 0 {
-            tracing::debug!(pages, ms = started.elapsed().as_millis() as u64, "WAL checkpointed");
+            tracing::debug!(
+                pages,
+                ms = started.elapsed().as_millis() as u64,
+                "WAL checkpointed"
+            );
         }
         match copied {
-            Ok(backlog) if backlog as u64 >= policy.backlog_pages => {
-                tracing::debug!(backlog, "WAL backlog at its cap: restarting checkpoint");
+            // The WAL starts over from its beginning only when a writer finds
+            // it all copied, which under steady writes may never happen while
+            // it keeps growing: past the cap, the writer waits for that.
+            Ok(frames) if frames as u64 >= policy.backlog_pages => {
+                tracing::debug!(frames, "WAL at its cap: restarting checkpoint");
                 if let Err(error) = checkpoint(&pool, "RESTART").await {
                     tracing::warn!(%error, "WAL checkpoint (RESTART) failed");
                 }
@@ -150,11 +157,114 @@ async fn writer_rested(pressure: &WalPressure, policy: &CheckpointPolicy) {
     }
 }
 
-/// Runs one checkpoint; returns the frames still not copied.
+/// Runs one checkpoint; returns the frames the WAL holds (copied or not).
 async fn checkpoint(pool: &SqlitePool, mode: &str) -> Result<i64, sqlx::Error> {
-    let (_busy, log, copied): (i64, i64, i64) =
+    let (_busy, frames, _copied): (i64, i64, i64) =
         sqlx::query_as(&format!("PRAGMA wal_checkpoint({mode})"))
             .fetch_one(pool)
             .await?;
-    Ok(log.saturating_sub(copied))
+    Ok(frames)
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+    use std::time::Instant;
+
+    use super::*;
+    use crate::store::{Store, StoreOptions, Uploader};
+
+    const MIB: usize = 1 << 20;
+
+    async fn open(path: &Path, checkpoints: CheckpointPolicy) -> Store {
+        let options = StoreOptions {
+            read_connections: 1,
+            checkpoints,
+            ..StoreOptions::default()
+        };
+        Store::open_with(path, options).await.expect("open")
+    }
+
+    /// Stores 4 MiB of chunks; returns the database file's length before.
+    async fn write_burst(store: &Store, path: &Path) -> u64 {
+        let before = std::fs::metadata(path).expect("db").len();
+        let upload = store
+            .begin_upload(Uploader::Cloud, &"c".repeat(64), 8, 0, 4 * MIB as u64)
+            .await
+            .expect("begin");
+        let mut offset = 0;
+        for _ in 0..4 {
+            offset = store
+                .append_chunks(upload.id, offset, vec![vec![3u8; MIB]])
+                .await
+                .expect("append");
+        }
+        before
+    }
+
+    /// Whether the burst reaches the database file (is checkpointed) within
+    /// `wait`.
+    async fn copied_within(path: &Path, before: u64, wait: Duration) -> bool {
+        let start = Instant::now();
+        loop {
+            if std::fs::metadata(path).expect("db").len() >= before + 4 * MIB as u64 {
+                return true;
+            }
+            if start.elapsed() > wait {
+                return false;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    #[tokio::test]
+    async fn a_burst_is_copied_once_the_writer_rests() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("db");
+        let policy = CheckpointPolicy {
+            rest: Duration::from_millis(50),
+            backlog_pages: u64::MAX,
+            tick: Duration::from_secs(3600),
+        };
+        let store = open(&path, policy).await;
+        let before = write_burst(&store, &path).await;
+        assert!(copied_within(&path, before, Duration::from_secs(20)).await);
+        store.close().await;
+    }
+
+    #[tokio::test]
+    async fn the_wal_is_left_alone_until_the_writer_rests() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("db");
+        // The writer never rests long enough; ticks come often and must wait
+        // for rest too.
+        let policy = CheckpointPolicy {
+            rest: Duration::from_secs(3600),
+            backlog_pages: u64::MAX,
+            tick: Duration::from_millis(20),
+        };
+        let store = open(&path, policy).await;
+        let before = write_burst(&store, &path).await;
+        assert!(!copied_within(&path, before, Duration::from_millis(300)).await);
+        store.close().await;
+        // Closing the last connection copies it.
+        assert!(std::fs::metadata(&path).expect("db").len() >= before + 4 * MIB as u64);
+    }
+
+    #[tokio::test]
+    async fn a_full_backlog_is_copied_without_waiting_for_rest() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("db");
+        // 2 MiB of pages: the 4 MiB burst crosses it while the writer works.
+        let policy = CheckpointPolicy {
+            rest: Duration::from_secs(3600),
+            backlog_pages: 32,
+            tick: Duration::from_secs(3600),
+        };
+        let store = open(&path, policy).await;
+        let before = write_burst(&store, &path).await;
+        // Every second 1 MiB commit crosses the cap (20 pages each).
+        assert!(copied_within(&path, before, Duration::from_secs(20)).await);
+        store.close().await;
+    }
 }

@@ -27,8 +27,8 @@ use std::str::FromStr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-pub use checkpoint::CheckpointPolicy;
 pub use artifacts::{ArtifactRow, ChunkRow, StagingUpload, StaleUpload, Uploader};
+pub use checkpoint::CheckpointPolicy;
 pub use cloud::{LabelRow, WorkDetail, sha256_hex};
 pub use enrollment::EnrollmentKeyRow;
 pub use robots::{Revocation, RobotRow};
