@@ -5,112 +5,74 @@
 //!
 //! Run: `cargo bench -p parl-server --bench transfer` (add `-- --full` for
 //! 8 × 256 MiB too, or `-- --only 64x1,64x8` for chosen SIZExROBOTS cases).
-//! `PARL_BENCH_SERVER=<path>` runs another build's server. Targets (issue 2): one stream ≥ 300 MB/s each way;
-//! 8 × 64 MiB ≥ 450 MiB/s aggregate; server RSS growth < 64 MiB.
-//!
-//! The last two columns are CPU time per GiB moved, the server's (uploads
-//! counted until it settled) and this process's (the robots'): unlike MB/s
-//! they hardly depend on what else the machine runs.
-//!
-//! Measured 2026-12-16 17:25 UTC, 2 cores under load average 7.5–8.7 (other
-//! builds), `--only 256x1,64x8`, main's server and this one interleaved, two
-//! runs each (`PARL_BENCH_SERVER` = a copy of main's binary):
-//!
-//! | server | case | upload MB/s | download MB/s | server CPU s/GiB up, down |
-//! |---|---|---:|---:|---:|
-//! | main (sqlx bind / SELECT) | 256 MiB × 1 | 154, 221 | 423, 428 | 4.24/4.04, 2.52/2.36 |
-//! | blob I/O | 256 MiB × 1 | 190, 271 | 509, 423 | 3.60/3.48, 1.64/1.40 |
-//! | main | 64 MiB × 8 | 168, 209 | 218, 249 | 4.66/4.50, 2.12/2.22 |
-//! | blob I/O | 64 MiB × 8 | 223, 214 | 300, 310 | 3.86/3.96, 1.36/1.42 |
-//!
-//! RSS growth: 9–11 MiB (256 × 1), 35–42 MiB (64 × 8), ≤ 46 MiB for main.
-//! Tried and dropped (no gain measured here): a group commit of several
-//! uploads' chunks in one transaction, checkpoints deferred until the writer
-//! idles (they only moved the copy into the download phase), 256 KiB HTTP/2
-//! frames, a 2 MiB mmap threshold. At this load MB/s swing by ±30 % run to
-//! run.
-//!
-//! Quiet machine (18:25 UTC, load average 0.8–0.9), this server, two runs
-//! of `--only 256x1,64x8` (main's binary was not at hand for a side by side):
-//! 256 MiB × 1 upload 271 / 271 MB/s, download 582 / 531 MB/s; 64 MiB × 8
-//! aggregate upload 285 / 294 MiB/s, download 555 / 589 MiB/s; RSS growth
-//! ≤ 43 MiB; server CPU 4.0–4.7 s/GiB up, 1.4–1.9 down. Downloads meet the
-//! targets (≥ 300 MB/s one stream, ≥ 450 MiB/s for 8 × 64 MiB); uploads do
-//! not (the WAL write plus its checkpoint copy every byte twice, on a server
-//! that shares the 2 cores with the robots).
-//!
-//! Upload chunks as `bytes::Bytes` (2026-12-16 20:08–20:10 UTC, load average
-//! 11.7–14.0: two other helpers' builds; `--only 256x1,64x8`, main's server
-//! binary and this one interleaved, three runs each; server / robots' CPU
-//! s/GiB of the upload phase):
-//!
-//! | server | case | upload MB/s | server CPU s/GiB up | robots' CPU s/GiB up | upload RSS growth MiB |
-//! |---|---|---:|---:|---:|---:|
-//! | main | 256 MiB × 1 | 126, 152, 119 | 3.60, 3.88, 4.56 | 0.60, 0.72, 0.92 | 9.3–9.5 |
-//! | `Bytes` chunks | 256 MiB × 1 | 166, 80, 189 | 3.40, 4.24, 3.24 | 0.72, 0.76, 0.56 | 8.4–8.5 |
-//! | main | 64 MiB × 8 | 86, 106, 127 | 6.50, 5.02, 4.20 | 1.12, 1.06, 1.02 | 40.9–41.8 |
-//! | `Bytes` chunks | 64 MiB × 8 | 126, 119, 142 | 5.16, 4.82, 4.32 | 1.08, 1.04, 0.96 | 34.1–35.1 |
-//!
-//! Three more pairs at 20:23–20:29 UTC (load average 17–27, MB/s meaningless):
-//! server CPU s/GiB up, main / `Bytes`: 256 × 1 3.68, 3.40, 3.96 / 5.08,
-//! 3.60, 3.80; 64 × 8 4.74, 4.16, 4.40 / 4.60, 3.96, 4.36; upload RSS growth
-//! 64 × 8 45.7, 41.8, 45.4 / 34.0, 35.4, 37.5 MiB. Over all six pairs the
-//! server's upload CPU averages 3.85 / 3.89 s/GiB (256 × 1) and 4.84 / 4.54
-//! (64 × 8), the robots' 0.73 / 0.69 and 1.05 / 1.03: the decode copy is gone
-//! (7–10 MiB less RSS with 8 robots, every run), the CPU saving is at most a
-//! few per cent, inside this load's noise. Three more pairs at 20:45–20:47
-//! UTC (load average 6.1–6.7), main / `Bytes`: 256 × 1 upload 197, 258, 213 /
-//! 228, 217, 172 MB/s, server 3.76, 3.56, 3.72 / 3.60, 3.72, 4.32 s/GiB;
-//! 64 × 8 upload 218, 208, 183 / 208, 228, 184 MB/s, server 4.32, 4.20, 4.94 /
-//! 4.48, 4.52, 4.96 s/GiB, RSS growth 40.9–43.7 / 33.6–36.1 MiB: no
-//! throughput or CPU change measurable, the memory one holds. The upload
-//! targets stay unmet.
-//! Where the server's upload CPU goes (`perf record -e cpu-clock -g` on the
-//! server during the 64 × 8 uploads: main's server / this one; the
-//! shares swing with the load): the kernel copying into the page cache for
-//! `write`/`pwrite` 44 % / 14 % (about half WAL frames, half the checkpoint
-//! copying them into the database), kernel-to-user copies (socket receive,
-//! checkpoint `pread`) 5 % / 8 %, SHA-256 (SHA-NI, `sha2::sha256::x86`)
-//! 7.5 % / 13.5 %, scheduling and wake-ups 9 % / 12 %, page faults 6 % / 7 %,
-//! ext4 bookkeeping 3.5 % / 9 %, user-space memcpy 5 %, WAL checksums 3–4 %,
-//! h2/hyper/tonic/tokio 2–2.5 %, malloc 1.5 %. The one large share left is
-//! SQLite writing each byte twice (WAL, then checkpoint); keeping chunk rows
-//! in an attached rollback-journal database (pages appended to a database
-//! are not journaled) would remove the second write and the WAL checksums.
-//!
-//! Chunk rows in a second SQLite file in rollback-journal mode (built and
-//! measured 2026-12-18, not merged): the file attached to every
-//! connection as `chunks`, chunks committed there before the database
-//! counts them, rows deleted after their upload's. Pages appended to a
-//! rollback-journal file are written once and never journaled, so the
-//! second copy goes away, but a rollback journal is only power-safe when
-//! every commit fsyncs. One run, 18:33–18:34 UTC, helpers paused (load
-//! average 2.4–3.4), `--only 256x1,64x8`, main's binary interleaved, two
-//! runs each; server CPU s/GiB up:
-//!
-//! | server | 256 MiB × 1 upload MB/s | 64 MiB × 8 upload MB/s | server CPU s/GiB up (256 × 1, 64 × 8) |
-//! |---|---:|---:|---:|
-//! | main (WAL) | 138, 164 | 158, 170 | 5.64/4.72, 4.74/4.62 |
-//! | chunk file, `synchronous = NORMAL` | 176, 143 | 123, 175 | 3.60/4.08, 4.40/4.98 |
-//! | chunk file, `synchronous = OFF` | 222, 255 | 237, 361 | 3.60/3.96, 3.32/3.68 |
-//!
-//! `NORMAL` (an fsync per 4 MiB run) makes every acknowledged chunk durable
-//! but serialises eight streams behind one fsync at a time; `OFF` is
-//! 1.4–2.1× main's uploads, but a power loss in the middle of a commit can
-//! tear the chunk table's b-tree pages (committed artifacts included), which
-//! the WAL store never does. Neither was merged: no power-safe SQLite mode
-//! writes a byte once without an fsync before the answer, and the disk takes
-//! 290–550 MB/s with `fdatasync` (`dd bs=1M count=256 conv=fdatasync`), so
-//! a durable answer cannot pass the targets here either. Lesson for the
-//! attempt: set a `cache_size` of an attached file in pages, not KiB (SQLite
-//! converts KiB with the page size it knows at that moment, 4 KiB for a file
-//! not yet read: `-10240` allowed 160 MiB of 64 KiB pages, 165 MiB of RSS).
+//! `PARL_BENCH_SERVER=<path>` runs another build's server. Targets (issue 2):
+//! one stream ≥ 300 MB/s each way; 8 × 64 MiB ≥ 450 MiB/s aggregate; server
+//! RSS growth < 64 MiB.
 //!
 //! Upload time excludes the client hashing its file beforehand; download time
 //! includes the client hashing as bytes arrive and writing to disk. Between
-//! the phases the bench waits for the server to go idle and prints how long
-//! that took ("busy after upload"): work the server defers past its answer
-//! (WAL checkpoints) shows there instead of slowing the downloads.
+//! the phases the bench waits for the server to go idle (no CPU and no thread
+//! waiting for the disk over 400 ms) and prints how long that took ("busy
+//! after upload"): the WAL checkpoint the server runs after answering shows
+//! there, and in the server's upload CPU, instead of slowing the downloads.
+//! The last two columns are CPU time per GiB moved, the server's (uploads
+//! counted until it settled) and this process's (the robots').
+//!
+//! ## Where it stands (2026-12-18, 2 cores, load average 1.4–2.2)
+//!
+//! Main's server (ff1ac94, `PARL_BENCH_SERVER` = a copy of its binary) and
+//! this one interleaved, three pairs of `--only 256x1,64x8` (MiB/s; server
+//! CPU s/GiB up, down; upload / download peak RSS growth MiB):
+//!
+//! | server | case | upload MiB/s | download MiB/s | server CPU | RSS growth |
+//! |---|---|---:|---:|---:|---:|
+//! | main | 256 MiB × 1 | 269, 220, 288 | 596, 548, 503 | 3.2–3.6, 1.3–1.5 | 8.3 / 6.8 |
+//! | this | 256 MiB × 1 | 567, 471, 501 | 642, 729, 727 | 2.6–3.0, 0.8 | 8.1 / 10.5 |
+//! | main | 64 MiB × 8 | 378, 325, 312 | 534, 579, 653 | 3.4–3.9, 1.1 | 36.6 / 39.2 |
+//! | this | 64 MiB × 8 | 390, 494, 502 | 725, 739, 772 | 2.9–3.3, 0.8 | 36.4 / 43.8 |
+//!
+//! Four more runs of this server alone: 256 × 1 up 481–537, down 712–791;
+//! 64 × 8 up 503–513, down 752–800 MiB/s; RSS growth ≤ 38.9 / 46.2 MiB. The
+//! 390 above is the one run of eleven under 450. Every target is met; the
+//! 8 × 64 MiB upload by 10–15 % in most runs.
+//!
+//! One run each of `--only 1x1,64x1,256x1,1x8,64x8,256x8,16x32` (upload /
+//! download MiB/s, RSS growth MiB): main 1 × 1 113/130, 64 × 1 195/538,
+//! 256 × 1 340/553, 1 × 8 167/130, 64 × 8 347/626, 256 × 8 255/512 (42.6 /
+//! 43.4 MiB), 16 × 32 325/606 (93.6 / 70.1 MiB); this server 145/180,
+//! 411/708, 491/623, 293/581, 484/758, 312/514 (33.2 / 34.2 MiB), 501/756
+//! (57.0 / 61.0 MiB). Two limits show: 8 × 256 MiB (2 GiB) passes the 1 GiB
+//! WAL cap, so its second half is copied while the robots wait (312 MiB/s);
+//! and memory grows with the number of robots transferring at once: two
+//! more runs of `--only 256x1,64x8,16x32` gave 32 robots 83.8 / 128.7 and
+//! 82.6 / 141.7 MiB of growth (a message being decoded or encoded per
+//! stream, a queued download chunk and the flow-control window, for every
+//! robot at once).
+//!
+//! ## What made the difference (each measured side by side with the step before)
+//!
+//! * `TCP_NODELAY` on the server's sockets: Nagle held back the window
+//!   updates the robot waits for; one stream 300–430 → 520–590 MB/s.
+//! * WAL copied once the writer rests (`store::checkpoint`), not every
+//!   32 MiB beside it: 8 × 64 MiB 273–313 → 502–505 MB/s before the other
+//!   steps (the copy is the same work, done after the answer).
+//! * A run of chunks staged in one call through SQLite's C API on a blocking
+//!   thread (`store::blob_io::stage_run`) instead of one sqlx round trip per
+//!   statement: 8 × 64 MiB 424–456 → 485–496 MiB/s (the writer sat idle
+//!   holding the connection, waiting to be scheduled).
+//! * glibc keeping chunk buffers (mmap threshold 4 MiB, trim threshold
+//!   16 MiB, 2 arenas) instead of mapping each one: no page faults, zeroing
+//!   or `munmap` per chunk (7 % of both cores): 8 × 64 MiB +10–15 %.
+//! * 256 KiB stream windows (1 MiB before): the same throughput with one and
+//!   eight robots, a quarter of the parked bytes per waiting robot.
+//!
+//! Tried and dropped: 1 MiB HTTP/2 frames (more server CPU), larger upload
+//! buffer budgets (16: no gain; 32: +8 % for 20 MiB more RSS), 2 MiB stream
+//! windows (no gain, +10 MiB), the adaptive window (no gain). Earlier
+//! sessions: chunk blobs bound through sqlx (blob I/O copies once), a group
+//! commit of several uploads in one transaction (under heavy load, no gain),
+//! chunk rows in a rollback-journal file (one write per byte, but only
+//! power-safe with an fsync per commit: 123–176 MB/s).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
