@@ -1252,6 +1252,97 @@ async fn open_streams_per_robot_are_limited() {
 }
 
 #[tokio::test]
+async fn a_stalled_transfer_gives_its_slot_to_waiting_robots() {
+    // One transfer each way at a time, and 200 ms without progress frees a slot.
+    let server = TestServer::start_with(|c| {
+        c.limits.active_transfers = 1;
+        c.limits.transfer_idle_ms = 200;
+    })
+    .await;
+    let (_, _, stalled) = server.robot("stalled").await;
+    let (_, _, other) = server.robot("other").await;
+    let bytes = safetensors(&[("w", &[4 * 256, 1024])]); // 4 MiB
+    let sha = upload(&other, ArtifactKind::EncoderUpdate, 0, &bytes)
+        .await
+        .expect("upload")
+        .artifact
+        .expect("info")
+        .sha256;
+    // The same content, stored once, is the stalled robot's own too.
+    upload(&stalled, ArtifactKind::EncoderUpdate, 0, &bytes)
+        .await
+        .expect("upload");
+    let patience = Duration::from_secs(20);
+
+    // A robot opens a download and stops reading after the first message...
+    let mut stuck = stalled
+        .robot()
+        .download_artifact(pb::DownloadRequest {
+            sha256: sha.clone(),
+            offset: 0,
+        })
+        .await
+        .expect("open download")
+        .into_inner();
+    let first = stuck.next().await.expect("a message");
+    // ...and another robot's download still completes.
+    let (_, got) = tokio::time::timeout(patience, download(&other, &sha))
+        .await
+        .expect("a stalled download held the only slot")
+        .expect("download");
+    assert!(got == bytes, "downloaded bytes differ");
+
+    // A robot sends an upload's header and first chunk, then nothing...
+    let slow = safetensors(&[("w", &[2 * 256, 1024])]);
+    let mut messages = upload_messages(ArtifactKind::EncoderUpdate, 0, &slow, 1 << 20).into_iter();
+    let (feed, fed) = tokio::sync::mpsc::channel(8);
+    for message in messages.by_ref().take(2) {
+        feed.send(message).await.expect("queue");
+    }
+    let mut slow_robot = stalled.robot();
+    let slow_upload = tokio::spawn(async move {
+        slow_robot
+            .upload_artifact(tokio_stream::wrappers::ReceiverStream::new(fed))
+            .await
+    });
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    // ...and another robot's upload still completes.
+    let other_bytes = safetensors(&[("w", &[256, 1024]), ("b", &[8])]);
+    tokio::time::timeout(
+        patience,
+        upload(&other, ArtifactKind::EncoderUpdate, 0, &other_bytes),
+    )
+    .await
+    .expect("a stalled upload held the only slot")
+    .expect("upload");
+
+    // Both stalled transfers finish once their robot moves again.
+    for message in messages {
+        feed.send(message).await.expect("queue");
+    }
+    drop(feed);
+    let response = tokio::time::timeout(patience, slow_upload)
+        .await
+        .expect("the resumed upload finishes")
+        .expect("task")
+        .expect("upload")
+        .into_inner();
+    assert_eq!(response.artifact.expect("info").size, slow.len() as u64);
+    let mut rest = Vec::new();
+    for message in std::iter::once(first).chain(
+        tokio::time::timeout(patience, stuck.collect::<Vec<_>>())
+            .await
+            .expect("the resumed download finishes"),
+    ) {
+        if let Some(pb::download_response::Msg::Chunk(c)) = message.expect("no error").msg {
+            rest.extend_from_slice(&c);
+        }
+    }
+    assert!(rest == bytes, "the resumed download's bytes differ");
+    server.stop().await;
+}
+
+#[tokio::test]
 async fn labels_per_request_free_text_and_outputs_are_limited() {
     let server = TestServer::start_with(|c| {
         c.limits.max_labels_per_request = 2;

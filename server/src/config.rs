@@ -114,6 +114,14 @@ pub struct Limits {
     pub max_text_bytes: usize,
     /// Outputs one `CompleteWork` may name (1,024); more is INVALID_ARGUMENT.
     pub max_outputs_per_completion: usize,
+    /// Uploads, and separately downloads, moving bytes at once, server-wide
+    /// (8: they keep two cores busy); more wait their turn, holding only
+    /// their flow-control window, so the server's memory does not grow with
+    /// the number of robots.
+    pub active_transfers: usize,
+    /// Milliseconds a transfer may make no progress before its slot goes to
+    /// a waiting one (2,000); it queues again when it moves.
+    pub transfer_idle_ms: u64,
 }
 
 impl Default for Limits {
@@ -125,6 +133,8 @@ impl Default for Limits {
             max_concurrent_streams_per_connection: 64,
             max_text_bytes: 64 << 10,
             max_outputs_per_completion: 1024,
+            active_transfers: 8,
+            transfer_idle_ms: 2000,
         }
     }
 }

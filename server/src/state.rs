@@ -2,9 +2,11 @@
 
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use tokio::sync::{Notify, watch};
 
+use crate::artifacts::TransferSlots;
 use crate::auth::token_hash;
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -44,11 +46,22 @@ pub struct ServerState {
     pub shutdown: watch::Receiver<bool>,
     /// Open streams per robot (limit, revocation).
     pub sessions: Sessions,
+    /// Uploads moving bytes at once (see `artifacts::TransferSlots`).
+    pub upload_slots: TransferSlots,
+    /// Downloads moving bytes at once.
+    pub download_slots: TransferSlots,
     active_uploads: Arc<Mutex<HashSet<UploadKey>>>,
     /// `Config::model_specs`, for uploads outside any round.
     unrounded_specs: Arc<ModelSpecs>,
     /// Each round's required tensors, derived from its model preset on first use.
     round_specs: Arc<Mutex<HashMap<i64, Arc<ModelSpecs>>>>,
+}
+
+fn transfer_slots(config: &Config) -> TransferSlots {
+    TransferSlots::new(
+        config.limits.active_transfers,
+        Duration::from_millis(config.limits.transfer_idle_ms),
+    )
 }
 
 impl ServerState {
@@ -60,6 +73,8 @@ impl ServerState {
             enrollment_key_hash: token_hash(&config.enrollment_key),
             unrounded_specs: Arc::new(config.model_specs.clone()),
             sessions: Sessions::new(config.limits.max_streams_per_robot),
+            upload_slots: transfer_slots(&config),
+            download_slots: transfer_slots(&config),
             config: Arc::new(config),
             work_changed: Arc::new(Notify::new()),
             shutdown,

@@ -177,8 +177,14 @@ impl Admin for AdminService {
         self.admin(&request)?;
         let req = request.into_inner();
         Ok(Response::new(
-            artifacts::download(&self.state.store, Uploader::Cloud, &req.sha256, req.offset)
-                .await?,
+            artifacts::download(
+                &self.state.store,
+                &self.state.download_slots,
+                Uploader::Cloud,
+                &req.sha256,
+                req.offset,
+            )
+            .await?,
         ))
     }
 

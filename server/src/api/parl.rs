@@ -324,6 +324,7 @@ impl Parl for ParlService {
         let req = request.into_inner();
         let stream = artifacts::download(
             &self.state.store,
+            &self.state.download_slots,
             Uploader::Robot(robot),
             &req.sha256,
             req.offset,

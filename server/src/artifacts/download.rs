@@ -11,7 +11,7 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Status;
 
-use super::{check_sha256, readable_ref};
+use super::{SlotClaim, TransferSlots, check_sha256, readable_ref};
 use crate::api::convert::artifact_info;
 use crate::error::{Error, Result};
 use crate::store::{Store, Uploader};
@@ -26,6 +26,7 @@ const IN_FLIGHT_CHUNKS: usize = 1;
 /// check: an info message, then the bytes.
 pub async fn download(
     store: &Store,
+    slots: &TransferSlots,
     reader: Uploader,
     sha256: &str,
     offset: u64,
@@ -44,8 +45,9 @@ pub async fn download(
     let info = artifact_info(&artifact);
     let (tx, rx) = mpsc::channel(IN_FLIGHT_CHUNKS);
     let store = store.clone();
+    let slot = slots.claim();
     tokio::spawn(async move {
-        if let Err(error) = send_chunks(&store, upload_id, size, offset, info, &tx).await {
+        if let Err(error) = send_chunks(&store, slot, upload_id, size, offset, info, &tx).await {
             let _ = tx.send(Err(error.into())).await;
         }
     });
@@ -54,6 +56,7 @@ pub async fn download(
 
 async fn send_chunks(
     store: &Store,
+    mut slot: SlotClaim,
     upload_id: i64,
     size: u64,
     mut offset: u64,
@@ -70,8 +73,10 @@ async fn send_chunks(
     }
     let mut first = true;
     while offset < size {
-        // A slot first, then the read: a stalled reader holds no chunk here.
-        let Ok(slot) = tx.reserve().await else {
+        // Room in the channel first, then the read: a stalled reader holds
+        // no chunk here. Waiting for room is this transfer's progress: a
+        // robot that stops reading gives its transfer slot back.
+        let Ok(room) = slot.hold_while(tx.reserve()).await else {
             return Ok(());
         };
         let chunk = store
@@ -92,7 +97,7 @@ async fn send_chunks(
         }
         offset += data.len() as u64;
         first = false;
-        slot.send(msg(download_response::Msg::Chunk(data)));
+        room.send(msg(download_response::Msg::Chunk(data)));
     }
     Ok(())
 }

@@ -329,7 +329,9 @@ where
     let mut offset = staging.received;
     let max_messages = state.config.limits.max_chunks_per_upload;
     let mut messages = 0u64;
-    while let Some(message) = stream.next().await {
+    // The stream is read only while holding a slot (see `TransferSlots`).
+    let mut slot = state.upload_slots.claim();
+    while let Some(message) = slot.hold_while(stream.next()).await {
         // Counted before anything else, empty chunks included: a peer
         // cannot keep the server busy with an endless stream of tiny ones.
         messages += 1;
