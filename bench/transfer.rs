@@ -18,36 +18,34 @@
 //! The last two columns are CPU time per GiB moved, the server's (uploads
 //! counted until it settled) and this process's (the robots').
 //!
-//! ## Where it stands (2026-12-18, 2 cores, load average 1.4–2.2)
+//! ## Where it stands (2026-12-18 22:33–22:34 UTC, 2 cores, load average 1.0–1.9)
 //!
 //! Main's server (ff1ac94, `PARL_BENCH_SERVER` = a copy of its binary) and
-//! this one interleaved, three pairs of `--only 256x1,64x8` (MiB/s; server
-//! CPU s/GiB up, down; upload / download peak RSS growth MiB):
+//! this one interleaved, three pairs of `--only 256x1,64x8,16x32` (server
+//! CPU s/GiB up, down; upload / download peak RSS growth, MiB):
 //!
 //! | server | case | upload MiB/s | download MiB/s | server CPU | RSS growth |
 //! |---|---|---:|---:|---:|---:|
-//! | main | 256 MiB × 1 | 269, 220, 288 | 596, 548, 503 | 3.2–3.6, 1.3–1.5 | 8.3 / 6.8 |
-//! | this | 256 MiB × 1 | 567, 471, 501 | 642, 729, 727 | 2.6–3.0, 0.8 | 8.1 / 10.5 |
-//! | main | 64 MiB × 8 | 378, 325, 312 | 534, 579, 653 | 3.4–3.9, 1.1 | 36.6 / 39.2 |
-//! | this | 64 MiB × 8 | 390, 494, 502 | 725, 739, 772 | 2.9–3.3, 0.8 | 36.4 / 43.8 |
+//! | main | 256 MiB × 1 | 175, 246, 244 | 637, 549, 642 | 3.4–3.7, 1.2–1.5 | ≤ 8.5 / 7.5 |
+//! | this | 256 MiB × 1 | 411, 445, 501 | 625, 663, 794 | 2.7–3.6, 0.7–0.9 | ≤ 10.1 / 10.7 |
+//! | main | 64 MiB × 8 | 301, 325, 319 | 367, 443, 536 | 3.8–4.1, 1.2–1.4 | ≤ 35.2 / 41.2 |
+//! | this | 64 MiB × 8 | 472, 466, 528 | 608, 746, 790 | 2.8–3.2, 0.7–1.0 | ≤ 38.2 / 46.0 |
+//! | main | 16 MiB × 32 | 250, 247, 321 | 386, 382, 669 | 3.8–5.7, 1.0–1.4 | ≤ 91.6 / 130.0 |
+//! | this | 16 MiB × 32 | 345, 459, 494 | 452, 716, 682 | 2.9–4.3, 0.8–1.0 | ≤ 46.1 / 56.5 |
 //!
-//! Four more runs of this server alone: 256 × 1 up 481–537, down 712–791;
-//! 64 × 8 up 503–513, down 752–800 MiB/s; RSS growth ≤ 38.9 / 46.2 MiB. The
-//! 390 above is the one run of eleven under 450. Every target is met; the
-//! 8 × 64 MiB upload by 10–15 % in most runs.
+//! (One MiB/s is 1.049 MB/s: 411 MiB/s is 431 MB/s.) Every target is met in
+//! every run: one stream ≥ 300 MB/s each way, 8 × 64 MiB ≥ 450 MiB/s each
+//! way, RSS growth < 64 MiB, with 32 robots too. Earlier the same day,
+//! before transfer slots, 15 runs of this server's 8 × 64 MiB upload gave
+//! 390 once and 442–513 MiB/s otherwise: the margin is 5–15 %, and a busy
+//! machine takes it.
 //!
-//! One run each of `--only 1x1,64x1,256x1,1x8,64x8,256x8,16x32` (upload /
-//! download MiB/s, RSS growth MiB): main 1 × 1 113/130, 64 × 1 195/538,
-//! 256 × 1 340/553, 1 × 8 167/130, 64 × 8 347/626, 256 × 8 255/512 (42.6 /
-//! 43.4 MiB), 16 × 32 325/606 (93.6 / 70.1 MiB); this server 145/180,
-//! 411/708, 491/623, 293/581, 484/758, 312/514 (33.2 / 34.2 MiB), 501/756
-//! (57.0 / 61.0 MiB). Two limits show: 8 × 256 MiB (2 GiB) passes the 1 GiB
-//! WAL cap, so its second half is copied while the robots wait (312 MiB/s);
-//! and memory grows with the number of robots transferring at once: two
-//! more runs of `--only 256x1,64x8,16x32` gave 32 robots 83.8 / 128.7 and
-//! 82.6 / 141.7 MiB of growth (a message being decoded or encoded per
-//! stream, a queued download chunk and the flow-control window, for every
-//! robot at once).
+//! One run each of `--only 1x1,64x1,256x1,1x8,64x8,256x8,16x32` before
+//! transfer slots (upload / download MiB/s): main 1 × 1 113/130, 64 × 1
+//! 195/538, 256 × 1 340/553, 1 × 8 167/130, 64 × 8 347/626, 256 × 8 255/512;
+//! this server 145/180, 411/708, 491/623, 293/581, 484/758, 312/514. The
+//! limit that shows: 8 × 256 MiB (2 GiB) passes the 1 GiB WAL cap, so its
+//! second half is copied while the robots wait (312 MiB/s).
 //!
 //! ## What made the difference (each measured side by side with the step before)
 //!
@@ -65,6 +63,10 @@
 //!   or `munmap` per chunk (7 % of both cores): 8 × 64 MiB +10–15 %.
 //! * 256 KiB stream windows (1 MiB before): the same throughput with one and
 //!   eight robots, a quarter of the parked bytes per waiting robot.
+//! * Transfer slots (`artifacts::slots`): eight uploads and eight downloads
+//!   move bytes at once, the others wait holding only their window; 32
+//!   robots' RSS growth 74–94 / 93–142 MiB → 37–46 / 51–57 MiB, throughput
+//!   unchanged.
 //!
 //! Tried and dropped: 1 MiB HTTP/2 frames (more server CPU), larger upload
 //! buffer budgets (16: no gain; 32: +8 % for 20 MiB more RSS), 2 MiB stream

@@ -6,7 +6,9 @@
 //! grew the RSS by 83 MiB uploading and 129–142 MiB downloading, against
 //! 24–46 MiB for eight. With slots, a transfer past the limit waits before
 //! it reads or sends anything, holding only its flow-control window, while
-//! the transfers that hold slots keep both cores busy (eight do on two cores).
+//! the transfers that hold slots keep both cores busy (eight do on two
+//! cores): 32 robots then grew it by 37–46 MiB uploading, 51–57 downloading,
+//! at the same throughput.
 //!
 //! A robot that stops moving bytes (stalled, suspended, on a dead link the
 //! keepalive has not noticed yet) must not keep the slot from others: after
