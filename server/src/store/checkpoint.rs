@@ -6,21 +6,21 @@
 //! that crosses its threshold, so the single writer stopped for the whole
 //! copy and both fsyncs every 64 MiB; automatic checkpoints are off here.
 //! A checkpoint running *beside* the writer does not stop it, but on a small
-//! machine it takes the cores the uploads need (measured on 2 cores, 8
-//! robots × 64 MiB: 300–390 MiB/s with a checkpoint every 32 MiB, 460–480
+//! machine it takes the cores the uploads need (2 cores, 8 robots × 64 MiB,
+//! side by side: 260–380 MiB/s with a checkpoint every 32 MiB, 460–485
 //! without; the copy is the same work either way, done while the robots
 //! wait or after they are answered).
 //!
 //! So this task copies the WAL once the writer has rested for
 //! [`CheckpointPolicy::rest`]: a burst of uploads is absorbed by the WAL
-//! (committed, and as crash-safe as anywhere in SQLite) and copied after it.
+//! (committed, and as crash-safe as any WAL commit) and copied after it.
 //! The WAL is bounded: once [`CheckpointPolicy::backlog_pages`] pages are
 //! waiting, the task copies at once without waiting for rest (`PASSIVE`,
 //! beside the writer), and when the WAL file holds that many pages, a
 //! `RESTART` checkpoint then makes the writer wait until the WAL is copied
-//! and can start over from its beginning. The price of a long WAL: reads of recent pages look them
-//! up in the WAL index, and recovery after a crash rereads the WAL (about a
-//! second per GiB).
+//! and can start over from its beginning. The price of a long WAL: reads of
+//! recent pages look them up in the WAL index, and recovery after a crash
+//! rereads the whole WAL.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
