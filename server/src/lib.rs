@@ -214,14 +214,15 @@ pub async fn serve_on(
 /// process start, before threads exist).
 ///
 /// Chunks are 1 MiB buffers allocated and freed on many threads (tokio
-/// workers, SQLite's). Mapped afresh for each chunk (glibc's threshold is
-/// 128 KiB), every buffer costs 256 page faults, the kernel zeroing its
-/// pages and an `munmap`: 7 % of both cores during eight robots' uploads.
-/// Left to glibc's dynamic threshold, they come from per-thread arenas that
-/// keep whatever they once held, so the RSS grows with the number of
-/// concurrent transfers and never shrinks. Here buffers up to 4 MiB come
-/// from at most two arenas, each keeping at most 16 MiB of freed memory at
-/// its top: 8 robots × 64 MiB uploads 10–15 % faster, RSS growth 24–34 MiB
+/// workers, SQLite's). Mapped afresh for each chunk (as with the fixed
+/// 256 KiB mmap threshold this replaced), every buffer costs 256 page
+/// faults, the kernel zeroing its pages and an `munmap`: 7 % of both cores
+/// during eight robots' uploads. Left to glibc's dynamic threshold, they
+/// come from per-thread arenas (up to eight per core) that keep whatever
+/// they once held, so the RSS grows with the number of concurrent transfers
+/// and never shrinks. Here buffers up to 4 MiB come from at most two arenas,
+/// each keeping at most 16 MiB of freed memory at its top: 8 robots × 64 MiB
+/// uploads 10–15 % faster, RSS growth with 8 robots ≤ 46 MiB
 /// (bench/transfer.rs).
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
