@@ -474,6 +474,25 @@ impl Store {
 mod tests {
     use super::*;
 
+    /// A fresh store in `dir` with one staged upload of `size` bytes.
+    async fn store_with_upload(dir: &tempfile::TempDir, size: u64) -> (Store, StagingUpload) {
+        let store = Store::open(&dir.path().join("db"), 1).await.expect("open");
+        let upload = store
+            .begin_upload(Uploader::Cloud, &"a".repeat(64), 8, 0, size)
+            .await
+            .expect("begin");
+        (store, upload)
+    }
+
+    async fn received(store: &Store) -> u64 {
+        store
+            .find_staging_upload(Uploader::Cloud, &"a".repeat(64), 8, 0)
+            .await
+            .expect("find")
+            .expect("staged")
+            .received
+    }
+
     async fn chunk_rows(store: &Store) -> i64 {
         sqlx::query_scalar("SELECT count(*) FROM upload_chunks")
             .fetch_one(&store.reader)
@@ -484,12 +503,7 @@ mod tests {
     #[tokio::test]
     async fn a_run_of_chunks_is_stored_in_order_and_reads_back() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(&dir.path().join("db"), 1).await.expect("open");
-        let sha = "a".repeat(64);
-        let upload = store
-            .begin_upload(Uploader::Cloud, &sha, 8, 0, 3000)
-            .await
-            .expect("begin");
+        let (store, upload) = store_with_upload(&dir, 3000).await;
         let chunks: Vec<Vec<u8>> = [1000, 1, 999]
             .iter()
             .enumerate()
@@ -505,12 +519,7 @@ mod tests {
             .await
             .expect("second run");
         assert_eq!(end, 2000);
-        let staged = store
-            .find_staging_upload(Uploader::Cloud, &sha, 8, 0)
-            .await
-            .expect("find")
-            .expect("staged");
-        assert_eq!(staged.received, 2000);
+        assert_eq!(received(&store).await, 2000);
         let mut offset = 0;
         for chunk in &chunks {
             let row = store
@@ -527,12 +536,7 @@ mod tests {
     #[tokio::test]
     async fn a_run_at_the_wrong_offset_stores_nothing() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let store = Store::open(&dir.path().join("db"), 1).await.expect("open");
-        let sha = "b".repeat(64);
-        let upload = store
-            .begin_upload(Uploader::Cloud, &sha, 8, 0, 100)
-            .await
-            .expect("begin");
+        let (store, upload) = store_with_upload(&dir, 100).await;
         store
             .append_chunks(upload.id, 0, vec![vec![7u8; 10]])
             .await
@@ -549,19 +553,15 @@ mod tests {
             "{error}"
         );
         assert_eq!(chunk_rows(&store).await, 1);
-        let staged = store
-            .find_staging_upload(Uploader::Cloud, &sha, 8, 0)
-            .await
-            .expect("find")
-            .expect("staged");
-        assert_eq!(staged.received, 10);
+        assert_eq!(received(&store).await, 10);
         // The connection is usable again, outside any transaction.
         let end = store
             .append_chunks(upload.id, 10, vec![vec![8u8; 10]])
             .await
             .expect("next run");
         assert_eq!((end, chunk_rows(&store).await), (20, 2));
-        // A run for an upload that is gone is refused the same way.
+        // A run for an upload that is gone is refused (its chunk rows would
+        // reference no upload) and leaves no row behind.
         store.discard_upload(upload.id).await.expect("discard");
         assert!(
             store

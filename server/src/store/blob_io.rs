@@ -28,16 +28,17 @@ use libsqlite3_sys as ffi;
 use sqlx::error::{DatabaseError, ErrorKind};
 use sqlx::sqlite::LockedSqliteHandle;
 
-/// A failed call on the locked connection, with SQLite's extended result code (so storage
-/// faults such as `SQLITE_FULL` map to the same statuses as elsewhere).
+/// A failed call through SQLite's C API on the locked connection, with
+/// SQLite's extended result code (so storage faults such as `SQLITE_FULL`
+/// map to the same statuses as elsewhere).
 #[derive(Debug, thiserror::Error)]
 #[error("{message} (SQLite code {code})")]
-pub struct BlobError {
+pub struct CallError {
     code: c_int,
     message: String,
 }
 
-impl BlobError {
+impl CallError {
     /// The connection's last error, or `fallback` when SQLite recorded none.
     fn last(db: NonNull<ffi::sqlite3>, fallback: c_int) -> sqlx::Error {
         // SAFETY: `db` is an open connection the caller holds locked;
@@ -62,7 +63,7 @@ impl BlobError {
     }
 }
 
-impl DatabaseError for BlobError {
+impl DatabaseError for CallError {
     fn message(&self) -> &str {
         &self.message
     }
@@ -115,11 +116,11 @@ impl Blob {
             Some(blob) if rc == ffi::SQLITE_OK => Ok(Self { blob }),
             // On failure SQLite may still hand back a handle to close.
             Some(blob) => {
-                let error = BlobError::last(db, rc);
+                let error = CallError::last(db, rc);
                 drop(Self { blob });
                 Err(error)
             }
-            None => Err(BlobError::last(db, rc)),
+            None => Err(CallError::last(db, rc)),
         }
     }
 
@@ -154,7 +155,7 @@ pub fn read_blob(handle: &mut LockedSqliteHandle<'_>, rowid: i64) -> Result<Vec<
         ffi::sqlite3_blob_read(blob.blob.as_ptr(), buf.as_mut_ptr().cast::<c_void>(), n, 0)
     };
     if rc != ffi::SQLITE_OK {
-        return Err(BlobError::last(db, rc));
+        return Err(CallError::last(db, rc));
     }
     // SAFETY: the read above initialised all `len` bytes.
     unsafe { buf.set_len(len) };
@@ -179,7 +180,7 @@ fn write_blob(db: NonNull<ffi::sqlite3>, rowid: i64, data: &[u8]) -> Result<(), 
         ffi::sqlite3_blob_write(blob.blob.as_ptr(), data.as_ptr().cast::<c_void>(), n, 0)
     };
     if rc != ffi::SQLITE_OK {
-        return Err(BlobError::last(db, rc));
+        return Err(CallError::last(db, rc));
     }
     Ok(())
 }
@@ -297,11 +298,11 @@ impl Statement {
         match NonNull::new(stmt) {
             Some(stmt) if rc == ffi::SQLITE_OK => Ok(Self { db, stmt }),
             Some(stmt) => {
-                let error = BlobError::last(db, rc);
+                let error = CallError::last(db, rc);
                 drop(Self { db, stmt });
                 Err(error)
             }
-            None => Err(BlobError::last(db, rc)),
+            None => Err(CallError::last(db, rc)),
         }
     }
 
@@ -313,7 +314,7 @@ impl Statement {
             // SAFETY: `stmt` is a live statement; SQLite checks the index.
             let rc = unsafe { ffi::sqlite3_bind_int64(stmt, i as c_int + 1, *value) };
             if rc != ffi::SQLITE_OK {
-                return Err(BlobError::last(self.db, rc));
+                return Err(CallError::last(self.db, rc));
             }
         }
         // SAFETY: `stmt` is a live statement with all parameters bound.
@@ -322,7 +323,7 @@ impl Statement {
         let result = if rc == ffi::SQLITE_DONE {
             Ok(())
         } else {
-            Err(BlobError::last(self.db, rc))
+            Err(CallError::last(self.db, rc))
         };
         // SAFETY: as above; the bindings stay, and the next run replaces them.
         unsafe { ffi::sqlite3_reset(stmt) };

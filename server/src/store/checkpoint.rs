@@ -168,7 +168,7 @@ async fn checkpoint(pool: &SqlitePool, mode: &str) -> Result<i64, sqlx::Error> {
 
 #[cfg(test)]
 mod tests {
-    use std::path::Path;
+    use std::path::{Path, PathBuf};
     use std::time::Instant;
 
     use super::*;
@@ -176,18 +176,20 @@ mod tests {
 
     const MIB: usize = 1 << 20;
 
-    async fn open(path: &Path, checkpoints: CheckpointPolicy) -> Store {
+    /// A store in `dir` checkpointing by `policy`, after a 4 MiB burst of
+    /// chunks: the store, the database file and its length before the burst.
+    async fn after_burst(
+        dir: &tempfile::TempDir,
+        policy: CheckpointPolicy,
+    ) -> (Store, PathBuf, u64) {
+        let path = dir.path().join("db");
         let options = StoreOptions {
             read_connections: 1,
-            checkpoints,
+            checkpoints: policy,
             ..StoreOptions::default()
         };
-        Store::open_with(path, options).await.expect("open")
-    }
-
-    /// Stores 4 MiB of chunks; returns the database file's length before.
-    async fn write_burst(store: &Store, path: &Path) -> u64 {
-        let before = std::fs::metadata(path).expect("db").len();
+        let store = Store::open_with(&path, options).await.expect("open");
+        let before = std::fs::metadata(&path).expect("db").len();
         let upload = store
             .begin_upload(Uploader::Cloud, &"c".repeat(64), 8, 0, 4 * MIB as u64)
             .await
@@ -199,35 +201,35 @@ mod tests {
                 .await
                 .expect("append");
         }
-        before
+        (store, path, before)
     }
 
-    /// Whether the burst reaches the database file (is checkpointed) within
-    /// `wait`.
+    /// Whether the burst is in the database file (checkpointed).
+    fn copied(path: &Path, before: u64) -> bool {
+        std::fs::metadata(path).expect("db").len() >= before + 4 * MIB as u64
+    }
+
+    /// Whether the burst reaches the database file within `wait`.
     async fn copied_within(path: &Path, before: u64, wait: Duration) -> bool {
         let start = Instant::now();
-        loop {
-            if std::fs::metadata(path).expect("db").len() >= before + 4 * MIB as u64 {
-                return true;
-            }
+        while !copied(path, before) {
             if start.elapsed() > wait {
                 return false;
             }
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
+        true
     }
 
     #[tokio::test]
     async fn a_burst_is_copied_once_the_writer_rests() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let path = dir.path().join("db");
         let policy = CheckpointPolicy {
             rest: Duration::from_millis(50),
             backlog_pages: u64::MAX,
             tick: Duration::from_secs(3600),
         };
-        let store = open(&path, policy).await;
-        let before = write_burst(&store, &path).await;
+        let (store, path, before) = after_burst(&dir, policy).await;
         assert!(copied_within(&path, before, Duration::from_secs(20)).await);
         store.close().await;
     }
@@ -235,7 +237,6 @@ mod tests {
     #[tokio::test]
     async fn the_wal_is_left_alone_until_the_writer_rests() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let path = dir.path().join("db");
         // The writer never rests long enough; ticks come often and must wait
         // for rest too.
         let policy = CheckpointPolicy {
@@ -243,27 +244,24 @@ mod tests {
             backlog_pages: u64::MAX,
             tick: Duration::from_millis(20),
         };
-        let store = open(&path, policy).await;
-        let before = write_burst(&store, &path).await;
+        let (store, path, before) = after_burst(&dir, policy).await;
         assert!(!copied_within(&path, before, Duration::from_millis(300)).await);
         store.close().await;
         // Closing the last connection copies it.
-        assert!(std::fs::metadata(&path).expect("db").len() >= before + 4 * MIB as u64);
+        assert!(copied(&path, before));
     }
 
     #[tokio::test]
     async fn a_full_backlog_is_copied_without_waiting_for_rest() {
         let dir = tempfile::tempdir().expect("tempdir");
-        let path = dir.path().join("db");
-        // 2 MiB of pages: the 4 MiB burst crosses it while the writer works.
+        // 2 MiB of pages: the 4 MiB burst crosses it while the writer works,
+        // at every second 1 MiB commit (20 pages each).
         let policy = CheckpointPolicy {
             rest: Duration::from_secs(3600),
             backlog_pages: 32,
             tick: Duration::from_secs(3600),
         };
-        let store = open(&path, policy).await;
-        let before = write_burst(&store, &path).await;
-        // Every second 1 MiB commit crosses the cap (20 pages each).
+        let (store, path, before) = after_burst(&dir, policy).await;
         assert!(copied_within(&path, before, Duration::from_secs(20)).await);
         store.close().await;
     }
