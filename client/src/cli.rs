@@ -146,6 +146,10 @@ pub enum AdminCommand {
         /// Robots needed to leave OPEN.
         #[arg(long, default_value_t = 0)]
         min_robots: u32,
+        /// Steering policy every robot and the cloud train: `pilotnet`
+        /// (Bojarski et al. 2016) or `tiny` (tests); empty: the model preset's own.
+        #[arg(long, default_value = "pilotnet")]
+        policy_preset: String,
     },
     /// Show a round with its history.
     Round {
@@ -381,10 +385,12 @@ async fn admin(args: AdminArgs, tls: Option<&Tls>) -> Result<()> {
         AdminCommand::StartRound {
             lease_seconds,
             min_robots,
+            policy_preset,
         } => {
             let config = pb::RoundConfig {
                 lease_seconds,
                 min_robots,
+                policy_preset,
                 ..Default::default()
             };
             let round = admin

@@ -14,6 +14,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use parl_sim::dataset::ours::DatasetWriter;
 use parl_sim::environments::{self, Environment};
 use parl_sim::frames::{Frame, Recorder, RecordingConfig, balanced_eval_set};
+
+use crate::pipeline::dagger::{DaggerConfig, record_with_recovery};
+use crate::pipeline::training::TrainingConfig;
 use parl_sim::preview::preview_grid;
 
 /// `parl-client sim`.
@@ -60,6 +63,29 @@ pub struct GenerateArgs {
     /// Write frames and labels only (no semantic / instance maps).
     #[arg(long)]
     pub no_maps: bool,
+    /// DART noise injection: standard deviation (rad) of the perturbation
+    /// added to the steering the expert executes while recording (labels stay
+    /// the expert's clean action), so the data shows recoveries; 0 records
+    /// the expert's own path only.
+    #[arg(long, default_value_t = parl_sim::frames::DEFAULT_STEER_NOISE)]
+    pub steer_noise: f32,
+    /// DAgger: after the expert's recording, this many iterations in which a
+    /// policy trained on every frame so far drives new roads of the
+    /// environment and the expert labels the states it visits (0: off).
+    #[arg(long, default_value_t = 0)]
+    pub dagger_iterations: usize,
+    /// Share of `--frames` recorded while the DAgger learner drives.
+    #[arg(long, default_value_t = DaggerConfig::default().learner_share)]
+    pub dagger_share: f32,
+    /// Probability that the expert steers a step instead of the learner (β).
+    #[arg(long, default_value_t = DaggerConfig::default().expert_share)]
+    pub dagger_expert_share: f32,
+    /// Training epochs of each DAgger learner.
+    #[arg(long, default_value_t = DaggerConfig::default().training.epochs)]
+    pub dagger_epochs: usize,
+    /// The DAgger learner: `pilotnet` or `tiny`, at the frame size.
+    #[arg(long, default_value = "pilotnet")]
+    pub policy_preset: String,
 }
 
 #[derive(Debug, Args)]
@@ -129,6 +155,12 @@ fn progress(n: usize) -> ProgressBar {
 
 fn generate(g: &GenerateArgs) -> anyhow::Result<()> {
     let env = environment(&g.env)?;
+    if !(0.0..=0.4).contains(&g.steer_noise) {
+        bail!(
+            "--steer-noise {} is outside [0, 0.4] rad (0.4 rad is full lock)",
+            g.steer_noise
+        );
+    }
     if g.height < 8 || g.width < 8 {
         bail!(
             "frame size {}x{} too small (at least 8x8)",
@@ -144,9 +176,14 @@ fn generate(g: &GenerateArgs) -> anyhow::Result<()> {
         let cfg = RecordingConfig {
             height: g.height,
             width: g.width,
+            steer_noise: g.steer_noise,
             ..RecordingConfig::default()
         };
-        Box::new(Recorder::new(&env, g.seed, cfg).take(g.frames))
+        if g.dagger_iterations == 0 {
+            Box::new(Recorder::new(&env, g.seed, cfg).take(g.frames))
+        } else {
+            Box::new(dagger_frames(g, &env, cfg)?.into_iter())
+        }
     };
     let total = if g.balanced {
         g.frames / 3 * 3
@@ -178,6 +215,48 @@ fn generate(g: &GenerateArgs) -> anyhow::Result<()> {
         g.out.display()
     );
     Ok(())
+}
+
+/// The expert's recording plus `--dagger-iterations` learner-driven ones.
+fn dagger_frames(
+    g: &GenerateArgs,
+    env: &Environment,
+    cfg: RecordingConfig,
+) -> anyhow::Result<Vec<Frame>> {
+    let policy = parl_dat::policy::PolicyConfig::preset(&g.policy_preset)?;
+    let policy = parl_dat::policy::PolicyConfig {
+        height: g.height as usize,
+        width: g.width as usize,
+        ..policy
+    };
+    policy.conv_output().with_context(|| {
+        format!(
+            "--policy-preset {} at {}x{}",
+            g.policy_preset, g.height, g.width
+        )
+    })?;
+    let dagger = DaggerConfig {
+        iterations: g.dagger_iterations,
+        learner_share: g.dagger_share,
+        expert_share: g.dagger_expert_share,
+        training: TrainingConfig {
+            epochs: g.dagger_epochs,
+            seed: g.seed,
+            ..TrainingConfig::default()
+        },
+    };
+    dagger.validate()?;
+    let scratch = tempfile::tempdir().context("creating a scratch directory")?;
+    Ok(record_with_recovery(
+        env,
+        g.seed,
+        g.frames,
+        cfg,
+        &dagger,
+        &policy,
+        scratch.path(),
+        &mut |iteration, frames| eprintln!("DAgger iteration {iteration}: {frames} frames"),
+    )?)
 }
 
 fn preview(p: &PreviewArgs) -> anyhow::Result<()> {

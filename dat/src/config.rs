@@ -91,6 +91,25 @@ impl Config {
         }
     }
 
+    /// The networks of a round: `model_preset` with the policy of
+    /// `policy_preset` (empty: the model preset's own, see
+    /// [`PolicyConfig::preset`]) at `height`×`width`, validated. Robots, the
+    /// cloud and the server's upload checks all build a round's networks here.
+    pub fn for_round(
+        model_preset: &str,
+        policy_preset: &str,
+        height: usize,
+        width: usize,
+    ) -> Result<Self> {
+        let mut model = Self::preset(model_preset)?;
+        if !policy_preset.is_empty() {
+            model.policy = PolicyConfig::preset(policy_preset)?;
+        }
+        let model = model.at_resolution(height, width);
+        model.validate()?;
+        Ok(model)
+    }
+
     /// The same networks at another frame resolution; the policy's fully connected input
     /// follows the new size. [`Config::validate`] says whether the networks fit it.
     pub fn at_resolution(mut self, height: usize, width: usize) -> Self {

@@ -1,6 +1,9 @@
-//! The steering policy: a PilotNet-style regressor (Bojarski et al. 2016) from a frame to the
-//! steering torque in [0, 1] (0.5 = straight), trained with MSE and Adam. The convolution
-//! stack is a config value so that the fully connected input size follows the resolution.
+//! The steering policy: PilotNet (Bojarski et al., "End to End Learning for Self-Driving
+//! Cars", 2016), a regressor from a camera frame to the steering torque in [0, 1]
+//! (0.5 = straight), trained with MSE and Adam. Its input normalisation is fixed, as in
+//! the paper: every frame enters as `pixel / 127.5 − 1` (`parl_dat::encoding`), never
+//! learnt. The convolution stack is a config value so that the fully connected input
+//! size follows the resolution; [`PolicyConfig::preset`] names the geometries.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -74,6 +77,20 @@ impl PolicyConfig {
     /// PilotNet at its original 66×200.
     pub fn paper() -> Self {
         Self::pilotnet(66, 200)
+    }
+
+    /// A named policy (`pilotnet`: five convolutions 24-36-48-64-64 and FC
+    /// 100-50-10-1 at 64×128; `tiny`: the unit tests' small net at 16×32), as a
+    /// round config names it. [`crate::Config::at_resolution`] adapts either to
+    /// the round's frames.
+    pub fn preset(name: &str) -> crate::Result<Self> {
+        match name {
+            "pilotnet" => Ok(Self::two_core()),
+            "tiny" => Ok(Self::tiny()),
+            other => Err(crate::Error::Config(format!(
+                "unknown policy preset {other:?} (known: pilotnet, tiny)"
+            ))),
+        }
     }
 
     /// (channels, h, w) after the convolution stack, or a config error if it vanishes.

@@ -151,12 +151,13 @@ impl ServerState {
 /// The tensors of a round's model preset at its resolution, or why the networks cannot take
 /// them. Instantiating the networks allocates their weights, so it runs off the async threads.
 pub async fn round_model_specs(config: &RoundConfig) -> Result<Result<ModelSpecs, String>> {
-    let (preset, h, w) = (
+    let (preset, policy, h, w) = (
         config.model_preset.clone(),
+        config.policy_preset.clone(),
         config.image_height,
         config.image_width,
     );
-    tokio::task::spawn_blocking(move || ModelSpecs::for_model(&preset, h, w))
+    tokio::task::spawn_blocking(move || ModelSpecs::for_model(&preset, &policy, h, w))
         .await
         .map_err(|e| Error::Internal(format!("model specs task: {e}")))
 }

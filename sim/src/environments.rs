@@ -22,6 +22,8 @@
 
 use serde::Serialize;
 
+use crate::task::Task;
+
 /// RGB colour in linear 0–255 floats (lighting is applied at render time).
 pub type Rgb = [f32; 3];
 
@@ -120,6 +122,9 @@ pub struct Environment {
     pub description: &'static str,
     /// Which situation is rare here (for people reading `sim list`).
     pub rare: &'static str,
+    /// The task types this environment's own recording is short of, while
+    /// peers see them often: its data island's gap.
+    pub rare_tasks: &'static [Task],
     pub style: Style,
     pub stats: SceneStats,
 }
@@ -142,6 +147,7 @@ fn suburb() -> Environment {
         name: "suburb",
         description: "sunny noon in a green suburb: detached houses, gardens, trees",
         rare: "obstacles",
+        rare_tasks: &[Task::Obstacle],
         style: Style {
             sky_zenith: [60.0, 120.0, 220.0],
             sky_horizon: [175.0, 210.0, 245.0],
@@ -215,6 +221,7 @@ fn downtown() -> Environment {
         name: "downtown",
         description: "overcast city centre: tall grey blocks, buses, crowds, straight avenues",
         rare: "turns",
+        rare_tasks: &[Task::Turn],
         style: Style {
             sky_zenith: [150.0, 155.0, 165.0],
             sky_horizon: [200.0, 200.0, 205.0],
@@ -288,6 +295,7 @@ fn mountain() -> Environment {
         name: "mountain",
         description: "forest road at dusk in the hills: fog, pines, gravel shoulders, hairpins",
         rare: "straight road",
+        rare_tasks: &[Task::Straight],
         style: Style {
             sky_zenith: [70.0, 60.0, 120.0],
             sky_horizon: [240.0, 150.0, 90.0],
@@ -354,6 +362,7 @@ fn harbour() -> Environment {
         name: "harbour",
         description: "rainy night in the port: headlights, warehouses, trucks, wide lanes",
         rare: "sharp turns, pedestrians",
+        rare_tasks: &[Task::Turn],
         style: Style {
             sky_zenith: [10.0, 12.0, 25.0],
             sky_horizon: [45.0, 45.0, 60.0],

@@ -98,12 +98,25 @@ mod tests {
     }
 
     #[test]
-    fn steers_left_to_pass_an_obstacle() {
+    fn steers_into_the_other_lane_to_pass_an_obstacle_and_stays_there() {
         let env = environments::by_name("harbour").expect("env");
-        let w = World::scenario(&env, Task::Obstacle, 4);
-        let obstacle = w.obstacles[0].s;
-        let ego = w.start_state(obstacle - 22.0);
-        assert!(Expert::default().torque(&w, &ego) < 0.45);
+        let mut lanes = std::collections::HashSet::new();
+        for seed in 0..8 {
+            let w = World::scenario(&env, Task::Obstacle, seed);
+            let o = w.obstacles[0];
+            lanes.insert(o.lane);
+            let torque = Expert::default().torque(&w, &w.start_state(o.s - 22.0));
+            match o.lane {
+                crate::world::Lane::Right => assert!(torque < 0.45, "seed {seed}: {torque}"),
+                crate::world::Lane::Left => assert!(torque > 0.55, "seed {seed}: {torque}"),
+            }
+            // Past the car the path holds the other lane: no return manoeuvre.
+            let beside = w.lateral_target(o.s);
+            let past = w.lateral_target(o.s + 25.0);
+            assert_eq!(beside, o.lane.other().centre(w.road.lane_width));
+            assert_eq!(past, beside);
+        }
+        assert_eq!(lanes.len(), 2, "scenarios put the ego in both lanes");
     }
 
     #[test]

@@ -1,12 +1,24 @@
-//! Frames as a robot records them: the expert drives (with steering noise so the
-//! data also shows recoveries, as a human driver's would), and every few steps
-//! the camera view is rendered and labelled with the expert's torque at that
-//! state and the task type of the situation.
+//! Frames as a robot records them: the expert drives, and every few steps the
+//! camera view is rendered and labelled with the expert's torque at that state
+//! and the task type of the situation.
+//!
+//! Recovery data comes from DART-style noise injection (Laskey et al., "DART:
+//! Noise Injection for Robust Imitation Learning", CoRL 2017): the *executed*
+//! steering is the expert's plus a slowly drifting perturbation, the *label*
+//! stays the expert's clean action at the state reached. So the data shows the
+//! off-path states a learner drifts into, each labelled with the correction.
+//!
+//! DAgger (Ross, Gordon and Bagnell, AISTATS 2011) goes further: a learnt
+//! policy drives ([`Recorder::driven_by`]), the expert labels every state it
+//! visits, and the frames are aggregated with the expert's own. A robot only
+//! ever labels its own states, in its own environment: nothing about privacy
+//! changes, and its data islands stay what they are.
 
 use image::RgbImage;
 
+use crate::closed_loop::{Observation, Policy};
 use crate::environments::Environment;
-use crate::expert::Expert;
+use crate::expert::{Expert, steer_from_torque};
 use crate::render::{FrameBuffers, InstanceMap, Renderer, SemanticMap};
 use crate::world::{EgoState, Task, World, rng_for};
 use rand::Rng;
@@ -25,6 +37,12 @@ pub struct Frame {
     pub environment: String,
 }
 
+/// The DART perturbation's default standard deviation (rad).
+pub const DEFAULT_STEER_NOISE: f32 = 0.05;
+/// Correlation of the perturbation from one 0.1 s step to the next: drifts
+/// last about 0.6 s, long enough to move the car off its path.
+pub const NOISE_CORRELATION: f32 = 0.85;
+
 /// How frames are recorded.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RecordingConfig {
@@ -34,8 +52,9 @@ pub struct RecordingConfig {
     pub dt: f32,
     /// Simulation steps between recorded frames.
     pub steps_per_frame: usize,
-    /// Standard deviation of the steering noise (rad) added to the executed
-    /// (not the labelled) steering.
+    /// Stationary standard deviation (rad) of the DART perturbation added to
+    /// the executed (never the labelled) steering: an Ornstein–Uhlenbeck
+    /// process with correlation [`NOISE_CORRELATION`] per simulation step.
     pub steer_noise: f32,
     /// Road length of one drive before a fresh world is drawn (m).
     pub drive_length: f32,
@@ -48,7 +67,7 @@ impl Default for RecordingConfig {
             width: crate::render::DEFAULT_WIDTH,
             dt: 0.1,
             steps_per_frame: 3,
-            steer_noise: 0.02,
+            steer_noise: DEFAULT_STEER_NOISE,
             drive_length: 800.0,
         }
     }
@@ -74,10 +93,27 @@ pub(crate) fn capture(
     }
 }
 
+/// Who steers while recording, when it is not the expert alone.
+struct Driver<'d> {
+    /// Sees the camera frame of every simulation step.
+    policy: &'d mut dyn Policy,
+    /// Probability that the expert steers a step instead (DAgger's β).
+    expert_share: f32,
+}
+
+impl std::fmt::Debug for Driver<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Driver")
+            .field("expert_share", &self.expert_share)
+            .finish_non_exhaustive()
+    }
+}
+
 /// An endless, deterministic stream of frames of one environment: the robot's
 /// own data, with the environment's mix of situations.
 #[derive(Debug)]
-pub struct Recorder {
+pub struct Recorder<'d> {
+    driver: Option<Driver<'d>>,
     env: Environment,
     seed: u64,
     cfg: RecordingConfig,
@@ -91,11 +127,50 @@ pub struct Recorder {
     frame: u64,
 }
 
-impl Recorder {
+impl Recorder<'static> {
+    /// The expert drives (with the DART perturbation of `cfg`).
     pub fn new(env: &Environment, seed: u64, cfg: RecordingConfig) -> Self {
+        Self::with_driver(env, seed, cfg, None)
+    }
+}
+
+impl<'d> Recorder<'d> {
+    /// DAgger: `policy` drives from its camera frames, except that each
+    /// simulation step the expert steers instead with probability
+    /// `expert_share`; the DART perturbation of `cfg` is added either way and
+    /// every frame is labelled with the expert's action. A drive that leaves
+    /// the road or hits a car ends there and a fresh road is drawn.
+    pub fn driven_by(
+        env: &Environment,
+        seed: u64,
+        cfg: RecordingConfig,
+        policy: &'d mut dyn Policy,
+        expert_share: f32,
+    ) -> Self {
+        Self::with_driver(
+            env,
+            seed,
+            cfg,
+            Some(Driver {
+                policy,
+                expert_share: expert_share.clamp(0.0, 1.0),
+            }),
+        )
+    }
+
+    fn with_driver(
+        env: &Environment,
+        seed: u64,
+        cfg: RecordingConfig,
+        mut driver: Option<Driver<'d>>,
+    ) -> Self {
         let world = World::generate(env, drive_seed(seed, 0), cfg.drive_length);
         let ego = world.start_state(20.0);
+        if let Some(d) = &mut driver {
+            d.policy.reset();
+        }
         Recorder {
+            driver,
             env: env.clone(),
             seed,
             cfg,
@@ -119,15 +194,35 @@ impl Recorder {
         );
         self.ego = self.world.start_state(20.0);
         self.noise = 0.0;
+        if let Some(d) = &mut self.driver {
+            d.policy.reset();
+        }
     }
 
     fn advance(&mut self) {
         let expert = Expert::default();
         for _ in 0..self.cfg.steps_per_frame {
             // Ornstein–Uhlenbeck noise: slow drifts the expert has to correct.
-            let eps: f32 = self.rng.random::<f32>() * 2.0 - 1.0;
-            self.noise = 0.85 * self.noise + self.cfg.steer_noise * 1.7 * eps;
-            let steer = expert.steer(&self.world, &self.ego) + self.noise;
+            // `eps` is uniform with unit variance; the innovation's scale keeps
+            // the stationary standard deviation at `steer_noise`.
+            let eps: f32 = (self.rng.random::<f32>() * 2.0 - 1.0) * 3f32.sqrt();
+            let innovation = (1.0 - NOISE_CORRELATION * NOISE_CORRELATION).sqrt();
+            self.noise = NOISE_CORRELATION * self.noise + self.cfg.steer_noise * innovation * eps;
+            let expert_steer = expert.steer(&self.world, &self.ego);
+            let steer = match &mut self.driver {
+                Some(d) if self.rng.random::<f32>() >= d.expert_share => {
+                    let noise_seed = drive_seed(self.seed, self.frame) ^ self.rng.random::<u64>();
+                    self.renderer
+                        .render(&self.world, &self.ego, noise_seed, &mut self.buffers);
+                    let obs = Observation {
+                        rgb: &self.buffers.rgb,
+                        world: &self.world,
+                        ego: &self.ego,
+                    };
+                    steer_from_torque(d.policy.torque(&obs))
+                }
+                _ => expert_steer,
+            } + self.noise;
             self.ego = self.world.step(&self.ego, steer, self.cfg.dt);
             let finished = self.ego.s > self.world.road.length() - 130.0;
             if finished || self.world.off_road(&self.ego) || self.world.collides(&self.ego) {
@@ -141,7 +236,7 @@ fn drive_seed(seed: u64, drive: u64) -> u64 {
     seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ drive.wrapping_mul(0xbf58_476d_1ce4_e5b9)
 }
 
-impl Iterator for Recorder {
+impl Iterator for Recorder<'_> {
     type Item = Frame;
 
     fn next(&mut self) -> Option<Frame> {

@@ -4,6 +4,7 @@
 //!
 //! * [`classes`] — the one class table (Cityscapes train ids + lane marking).
 //! * [`environments`] — named environments (style + scene statistics).
+//! * [`task`] — the task types (turn, obstacle, straight).
 //! * [`world`] — roads, vehicles, roadside, ego state, task rule, bicycle model.
 //! * [`render`] — ego camera: RGB + semantic + instance in one pass.
 //! * [`expert`] — the pure-pursuit expert that labels steering torque.
@@ -39,4 +40,5 @@ pub mod frames;
 pub mod maps;
 pub mod preview;
 pub mod render;
+pub mod task;
 pub mod world;

@@ -868,10 +868,10 @@ impl Renderer {
     fn collect_vehicles(&mut self, world: &World, ego: &EgoState, pose: &Pose) {
         self.vehicles.clear();
         let depth = self.camera.object_depth;
-        let obstacles = world
-            .obstacles
-            .iter()
-            .map(|o| (o, o.s, world.road.ego_lane()));
+        let obstacles = world.obstacles.iter().map(|o| {
+            let (s, d) = world.obstacle_position(o);
+            (o, s, d)
+        });
         let companions = world.companions.iter().map(|c| {
             let (s, d) = world.companion_position(c, ego.s);
             (c, s, d)
@@ -1336,7 +1336,7 @@ mod tests {
         world.buildings.clear();
         let obstacle = world.obstacles[0].s;
         let ego = EgoState {
-            d: world.road.ego_lane(),
+            d: world.obstacle_position(&world.obstacles[0]).1,
             ..world.start_state(obstacle - 12.0)
         };
         let mut r = Renderer::new(64, 128);

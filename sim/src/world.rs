@@ -3,8 +3,16 @@
 //!
 //! Coordinates: `s` is arc length along the centreline (m), `d` the signed lateral
 //! offset from it (m, **positive to the left**). The road has two lanes in the
-//! driving direction, `d ∈ [-w, 0]` (the ego lane, on the right) and `d ∈ [0, w]`
-//! (the passing lane), with `w` the lane width.
+//! driving direction, `d ∈ [-w, 0]` (the right lane) and `d ∈ [0, w]` (the left
+//! lane), with `w` the lane width.
+//!
+//! Every vehicle that moves **keeps its lane unless a stopped car blocks it**:
+//! it changes to the other lane on the approach and stays there. So what the
+//! expert does is always visible in one forward camera frame (a stopped car
+//! ahead in its lane: change lanes; otherwise: follow the lane it is in), which
+//! a camera-to-torque policy, and a painted map, can be labelled from. The
+//! older rule (pass, then return to the right lane 8 m past the car) asked the
+//! policy to return when the car it passed was already out of view.
 //!
 //! A world is a pure function of (environment, seed): [`World::generate`] draws a
 //! free-running road with the environment's mix of situations (the robot's own
@@ -12,14 +20,13 @@
 //! environment's style (closed-loop episodes and the balanced evaluation set).
 
 use std::f32::consts::PI;
-use std::fmt;
-use std::str::FromStr;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::environments::{Environment, Rgb, SceneStats};
+pub use crate::task::{Task, UnknownTask};
 
 /// Road sampling step (m).
 pub const DS: f32 = 0.5;
@@ -29,6 +36,10 @@ pub const TURN_CURVATURE: f32 = 1.0 / 60.0;
 pub const TURN_PREVIEW: f32 = 10.0;
 /// An obstacle makes the task `obstacle` from this far ahead of the ego (m)…
 pub const OBSTACLE_AHEAD: f32 = 35.0;
+/// A lane change around a stopped car starts this far before it (m)…
+pub const LANE_CHANGE_START: f32 = 30.0;
+/// …and takes this long (m), so it ends 8 m before the car.
+pub const LANE_CHANGE_LENGTH: f32 = 22.0;
 /// …until the ego is this far past it (m).
 pub const OBSTACLE_BEHIND: f32 = 10.0;
 /// Length and width of a car (m); trucks and buses are longer.
@@ -36,48 +47,6 @@ pub const CAR_LENGTH: f32 = 4.5;
 pub const CAR_WIDTH: f32 = 1.8;
 /// Wheelbase of the ego's kinematic bicycle (m).
 pub const WHEELBASE: f32 = 2.7;
-
-/// What a frame is about (design: "Data"), decided by [`World::task_at`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Task {
-    Turn,
-    Obstacle,
-    Straight,
-}
-
-impl Task {
-    pub const ALL: [Task; 3] = [Task::Turn, Task::Obstacle, Task::Straight];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Task::Turn => "turn",
-            Task::Obstacle => "obstacle",
-            Task::Straight => "straight",
-        }
-    }
-}
-
-impl fmt::Display for Task {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// Error parsing a [`Task`] name.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown task type {0:?} (expected turn, obstacle or straight)")]
-pub struct UnknownTask(pub String);
-
-impl FromStr for Task {
-    type Err = UnknownTask;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Task::ALL
-            .into_iter()
-            .find(|t| t.as_str() == s)
-            .ok_or_else(|| UnknownTask(s.to_string()))
-    }
-}
 
 /// The ego car in road coordinates.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -194,10 +163,31 @@ impl Road {
             .map(|p| p.curvature.abs())
             .fold(0.0, f32::max)
     }
+}
 
-    /// Centre of the ego (right) lane.
-    pub fn ego_lane(&self) -> f32 {
-        -0.5 * self.lane_width
+/// One of the road's two lanes in the driving direction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Lane {
+    Right,
+    Left,
+}
+
+impl Lane {
+    /// The other lane.
+    pub fn other(self) -> Lane {
+        match self {
+            Lane::Right => Lane::Left,
+            Lane::Left => Lane::Right,
+        }
+    }
+
+    /// Lateral offset of the lane's centre (m) on a road with `lane_width`.
+    pub fn centre(self, lane_width: f32) -> f32 {
+        match self {
+            Lane::Right => -0.5 * lane_width,
+            Lane::Left => 0.5 * lane_width,
+        }
     }
 }
 
@@ -228,17 +218,17 @@ impl VehicleKind {
     }
 }
 
-/// A vehicle: either a stopped obstacle in the ego lane (fixed `s`) or a companion
-/// that drives with the ego (`s = ego.s + offset`).
+/// A vehicle: either a stopped obstacle (fixed `s`, in `lane`) or a companion
+/// that drives with the ego (`s = ego.s + offset`), starting in `lane` and
+/// keeping it unless a stopped car blocks it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Vehicle {
     pub kind: VehicleKind,
     /// Obstacles: arc length. Companions: distance ahead of the ego.
     pub s: f32,
     pub color: Rgb,
-    /// Companions only: whether it drives in the passing lane (else the ego lane,
-    /// following the same path around obstacles as the expert).
-    pub passing_lane: bool,
+    /// Obstacles: the lane it stands in. Companions: the lane it starts in.
+    pub lane: Lane,
 }
 
 /// Things beside the road.
@@ -287,25 +277,22 @@ pub struct World {
     pub environment: Environment,
     pub seed: u64,
     pub road: Road,
-    /// Stopped cars in the ego lane, sorted by `s`.
+    /// The lane the ego drives in at the start of the road.
+    pub start_lane: Lane,
+    /// Stopped cars, sorted by `s`, each in the lane the ego's path is in
+    /// when it reaches it (so each one makes the ego change lanes).
     pub obstacles: Vec<Vehicle>,
     pub companions: Vec<Vehicle>,
     pub props: Vec<Prop>,
     pub buildings: Vec<Building>,
 }
 
-/// Where an ego-lane vehicle sits relative to the ego lane while passing an
-/// obstacle at `x = s - s_obstacle`: 0 in its lane, 1 in the passing lane.
-fn passing_profile(x: f32) -> f32 {
-    let smooth = |t: f32| {
-        let t = t.clamp(0.0, 1.0);
-        t * t * (3.0 - 2.0 * t)
-    };
-    if x < 0.0 {
-        smooth((x + 24.0) / 15.0)
-    } else {
-        1.0 - smooth((x - 8.0) / 14.0)
-    }
+/// How far a vehicle has moved from its old lane (0) to its new one (1)
+/// while changing lanes around a stopped car at `x = s - s_obstacle`
+/// (smoothstep over [`LANE_CHANGE_LENGTH`] from [`LANE_CHANGE_START`] before it).
+fn lane_change_progress(x: f32) -> f32 {
+    let t = ((x + LANE_CHANGE_START) / LANE_CHANGE_LENGTH).clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
 }
 
 /// Deterministic per-(environment, seed) RNG.
@@ -359,28 +346,38 @@ impl World {
         }
         let road = Road::from_segments(&segments, st.lane_width, st.sidewalk_width);
         // Poisson process with a 50 m minimum gap (room to pass and return).
+        // Each stopped car stands in the lane the ego is in by then, so the
+        // ego changes lanes at every one (right to left, then left to right…).
         let mut obstacles = Vec::new();
         let rate = st.obstacles_per_100m / 100.0;
         let mut s = 60.0;
+        let mut lane = Lane::Right;
         if rate > 0.0 {
             loop {
                 s += 50.0 - (1.0 - rng.random::<f32>()).ln() / rate;
                 if s > road.length() - 120.0 {
                     break;
                 }
-                obstacles.push(vehicle(&mut rng, env, s, false));
+                obstacles.push(vehicle(&mut rng, env, s, lane));
+                lane = lane.other();
             }
         }
-        World::assemble(env, seed, road, obstacles, &mut rng)
+        World::assemble(env, seed, road, Lane::Right, obstacles, &mut rng)
     }
 
     /// A short road that forces `task` in this environment's style: a sharp curve
-    /// (turn), a stopped car in the ego lane (obstacle) or a straight road. The
-    /// episode runs from [`World::scenario_span`].0 to .1.
+    /// (turn), a stopped car in the ego's lane (obstacle) or a straight road,
+    /// with the ego in either lane. The episode runs from
+    /// [`World::scenario_span`].0 to .1.
     pub fn scenario(env: &Environment, task: Task, seed: u64) -> World {
         let mut rng = rng_for(env.name, seed, 1 + task as u64);
         let st = &env.stats;
         let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
+        let lane = if rng.random::<bool>() {
+            Lane::Right
+        } else {
+            Lane::Left
+        };
         let segments = match task {
             Task::Turn => {
                 let radius = uniform(&mut rng, st.sharp_radius);
@@ -395,10 +392,10 @@ impl World {
         };
         let road = Road::from_segments(&segments, st.lane_width, st.sidewalk_width);
         let obstacles = match task {
-            Task::Obstacle => vec![vehicle(&mut rng, env, 70.0, false)],
+            Task::Obstacle => vec![vehicle(&mut rng, env, 70.0, lane)],
             _ => Vec::new(),
         };
-        World::assemble(env, seed, road, obstacles, &mut rng)
+        World::assemble(env, seed, road, lane, obstacles, &mut rng)
     }
 
     /// Start and end arc length of a scenario's closed-loop episode.
@@ -422,6 +419,7 @@ impl World {
         env: &Environment,
         seed: u64,
         road: Road,
+        start_lane: Lane,
         obstacles: Vec<Vehicle>,
         rng: &mut ChaCha8Rng,
     ) -> World {
@@ -432,6 +430,7 @@ impl World {
             environment: env.clone(),
             seed,
             road,
+            start_lane,
             obstacles,
             companions,
             props,
@@ -439,16 +438,39 @@ impl World {
         }
     }
 
-    /// The lateral path both the expert and ego-lane companions follow: the ego
-    /// lane centre, shifted into the passing lane around each obstacle.
+    /// The lateral offset at `s` of a vehicle that starts in `start` and keeps
+    /// its lane unless a stopped car blocks it: it changes to the other lane
+    /// on the approach to each stopped car in its lane and stays there.
+    pub fn keep_lane_path(&self, start: Lane, s: f32) -> f32 {
+        let w = self.road.lane_width;
+        let mut lane = start;
+        for o in &self.obstacles {
+            if o.lane != lane {
+                continue;
+            }
+            let progress = lane_change_progress(s - o.s);
+            if progress < 1.0 {
+                let (from, to) = (lane.centre(w), lane.other().centre(w));
+                return from + (to - from) * progress;
+            }
+            lane = lane.other();
+        }
+        lane.centre(w)
+    }
+
+    /// The path the expert follows: [`World::keep_lane_path`] from the ego's
+    /// start lane.
     pub fn lateral_target(&self, s: f32) -> f32 {
-        let bump = self
-            .obstacles
-            .iter()
-            .filter(|o| (s - o.s).abs() < 30.0)
-            .map(|o| passing_profile(s - o.s))
-            .fold(0.0, f32::max);
-        self.road.ego_lane() + self.road.lane_width * bump
+        self.keep_lane_path(self.start_lane, s)
+    }
+
+    /// The lane the expert's path is in (or changing into) at `s`.
+    pub fn ego_lane_at(&self, s: f32) -> Lane {
+        if self.lateral_target(s) > 0.0 {
+            Lane::Left
+        } else {
+            Lane::Right
+        }
     }
 
     /// The task type at this ego state. The rule (documented for the dataset):
@@ -471,15 +493,15 @@ impl World {
         }
     }
 
-    /// World positions `(s, d)` of the companions when the ego is at `ego_s`.
+    /// World position `(s, d)` of a companion when the ego is at `ego_s`.
     pub fn companion_position(&self, v: &Vehicle, ego_s: f32) -> (f32, f32) {
         let s = ego_s + v.s;
-        let d = if v.passing_lane {
-            -self.road.ego_lane()
-        } else {
-            self.lateral_target(s)
-        };
-        (s, d)
+        (s, self.keep_lane_path(v.lane, s))
+    }
+
+    /// World position `(s, d)` of a stopped car.
+    pub fn obstacle_position(&self, v: &Vehicle) -> (f32, f32) {
+        (v.s, v.lane.centre(self.road.lane_width))
     }
 
     /// Whether the ego (a car footprint) overlaps any vehicle.
@@ -489,13 +511,13 @@ impl World {
             (s - ego.s).abs() < 0.5 * (len + CAR_LENGTH)
                 && (d - ego.d).abs() < 0.5 * (width + CAR_WIDTH)
         };
-        self.obstacles
-            .iter()
-            .any(|o| hit(o.s, self.road.ego_lane(), o.kind))
-            || self.companions.iter().any(|c| {
-                let (s, d) = self.companion_position(c, ego.s);
-                hit(s, d, c.kind)
-            })
+        self.obstacles.iter().any(|o| {
+            let (s, d) = self.obstacle_position(o);
+            hit(s, d, o.kind)
+        }) || self.companions.iter().any(|c| {
+            let (s, d) = self.companion_position(c, ego.s);
+            hit(s, d, c.kind)
+        })
     }
 
     /// Whether the ego has left the road: its centre 0.3 m beyond the edge line
@@ -504,7 +526,7 @@ impl World {
         ego.d.abs() > self.road.lane_width - 0.5 * CAR_WIDTH + 0.3
     }
 
-    /// The ego state at the start of an episode at `s`, centred in the ego lane.
+    /// The ego state at the start of an episode at `s`, on the expert's path.
     pub fn start_state(&self, s: f32) -> EgoState {
         EgoState {
             s,
@@ -534,7 +556,7 @@ impl World {
     }
 }
 
-fn vehicle(rng: &mut ChaCha8Rng, env: &Environment, s: f32, passing_lane: bool) -> Vehicle {
+fn vehicle(rng: &mut ChaCha8Rng, env: &Environment, s: f32, lane: Lane) -> Vehicle {
     let st = &env.stats;
     let r = rng.random::<f32>();
     let kind = if r < st.truck_fraction {
@@ -549,25 +571,26 @@ fn vehicle(rng: &mut ChaCha8Rng, env: &Environment, s: f32, passing_lane: bool) 
         kind,
         s,
         color: palette[rng.random_range(0..palette.len())],
-        passing_lane,
+        lane,
     }
 }
 
-/// Companions keep a fixed distance ahead of the ego (≥ 18 m in the passing
-/// lane, ≥ 30 m in the ego lane, 12 m apart), so they shape the scene (traffic
-/// density, occlusion) without ever blocking the expert.
+/// Companions keep a fixed distance ahead of the ego (40–85 m, 12 m apart)
+/// and keep their lanes as the ego does, so they shape the scene (traffic
+/// density, occlusion) without ever blocking the expert; a car closer than
+/// 40 m in the ego's lane is always a stopped one.
 fn companions(rng: &mut ChaCha8Rng, env: &Environment, st: &SceneStats) -> Vec<Vehicle> {
     let mut out: Vec<Vehicle> = Vec::new();
     for _ in 0..st.traffic_cars {
         for _try in 0..20 {
-            let passing = rng.random::<bool>();
-            let ahead = if passing {
-                uniform(rng, (18.0, 75.0))
+            let lane = if rng.random::<bool>() {
+                Lane::Left
             } else {
-                uniform(rng, (30.0, 75.0))
+                Lane::Right
             };
+            let ahead = uniform(rng, (40.0, 85.0));
             if out.iter().all(|c| (c.s - ahead).abs() > 12.0) {
-                out.push(vehicle(rng, env, ahead, passing));
+                out.push(vehicle(rng, env, ahead, lane));
                 break;
             }
         }
@@ -742,6 +765,38 @@ mod tests {
                     assert!(tasks.iter().all(|t| *t == Task::Straight));
                 }
             }
+        }
+    }
+
+    #[test]
+    fn every_stopped_car_blocks_the_ego_path_and_no_vehicle_drives_through_one() {
+        for env in environments::all() {
+            let w = World::generate(&env, 11, 3000.0);
+            assert!(!w.obstacles.is_empty(), "{}", env.name);
+            let half_lane = 0.5 * w.road.lane_width;
+            for o in &w.obstacles {
+                let (_, d) = w.obstacle_position(o);
+                // On the approach the ego is in the car's lane, beside it in the other.
+                let approach = w.lateral_target(o.s - LANE_CHANGE_START - 1.0);
+                assert!((approach - d).abs() < 1e-4, "{}: {o:?}", env.name);
+                assert!((w.lateral_target(o.s) + d).abs() < 1e-4);
+                assert_eq!(w.ego_lane_at(o.s), o.lane.other());
+            }
+            // Companions (at every offset from the ego) pass stopped cars too.
+            for c in &w.companions {
+                let mut s = 0.0;
+                while s < w.road.length() {
+                    let (cs, cd) = w.companion_position(c, s);
+                    for o in &w.obstacles {
+                        let (os, od) = w.obstacle_position(o);
+                        let overlap = (cs - os).abs() < 0.5 * (c.kind.size().0 + o.kind.size().0)
+                            && (cd - od).abs() < 0.5 * (c.kind.size().1 + o.kind.size().1);
+                        assert!(!overlap, "{}: {c:?} meets {o:?} at ego s {s}", env.name);
+                    }
+                    s += 1.0;
+                }
+            }
+            assert!(half_lane > 0.0);
         }
     }
 

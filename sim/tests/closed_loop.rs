@@ -14,13 +14,13 @@ fn cfg() -> ClosedLoopConfig {
 }
 
 #[test]
-fn expert_drives_every_environment_with_almost_no_failures() {
+fn expert_passes_every_scenario_type_in_every_environment() {
     for env in environments::all() {
         let report = evaluate(&mut ExpertPolicy::default(), &env, 1, &cfg());
         assert_eq!(report.per_task.len(), 3);
-        assert!(report.overall_failure_rate() <= 0.06, "{report:?}");
         for t in &report.per_task {
             assert_eq!(t.episodes, 6);
+            assert_eq!(t.failures(), 0, "{}: {t:?}", env.name);
         }
     }
 }

@@ -111,6 +111,7 @@ pub async fn start_round(
         image_height: s.height,
         image_width: s.width,
         model_preset: k.model_preset.into(),
+        policy_preset: k.policy_preset.into(),
         generator_sub_rounds: k.generator_sub_rounds,
         generator_local_epochs: k.generator_local_epochs,
         augment_maps_per_robot: k.augment_maps_per_robot,

@@ -2,6 +2,8 @@
 //! in the dev profile), `quick` (CI, ≤ 3 minutes on 2 cores in release) and
 //! the default (≤ 15 minutes on 2 cores in release).
 
+use parl_client::pipeline::dagger::DaggerConfig;
+use parl_client::pipeline::training::TrainingConfig;
 use serde::Serialize;
 
 /// The environments of the three robots: one island each.
@@ -18,6 +20,11 @@ pub struct DemoSettings {
     pub width: u32,
     /// Frames each robot records in its own environment (its training data).
     pub train_frames: usize,
+    /// DART noise while the expert records (rad, `RecordingConfig::steer_noise`).
+    pub steer_noise: f32,
+    /// DAgger iterations of each robot's recording (its learner drives, the
+    /// expert labels; `parl_client::pipeline::dagger`).
+    pub dagger: DaggerConfig,
     /// Held-out frames per task type (balanced evaluation set).
     pub heldout_per_task: usize,
     /// Validation frames per task type: a balanced development set of the
@@ -47,6 +54,9 @@ pub struct DemoSettings {
 pub struct RoundKnobs {
     /// Model preset of every network (robots and cloud).
     pub model_preset: &'static str,
+    /// Policy preset (`pilotnet`, `tiny`; empty: the model preset's own):
+    /// the steering policy of local IL, the assisted policy and PARL.
+    pub policy_preset: &'static str,
     /// Federated generator sub-rounds.
     pub generator_sub_rounds: u32,
     /// Generator epochs per sub-round on a robot.
@@ -73,6 +83,16 @@ impl DemoSettings {
             height: 16,
             width: 32,
             train_frames: 40,
+            steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
+            dagger: DaggerConfig {
+                iterations: 1,
+                learner_share: 0.25,
+                expert_share: 0.0,
+                training: TrainingConfig {
+                    epochs: 1,
+                    ..TrainingConfig::default()
+                },
+            },
             heldout_per_task: 4,
             validation_per_task: 2,
             epochs: 1,
@@ -85,6 +105,7 @@ impl DemoSettings {
             // and the barely trained discriminators score everything low.
             round: RoundKnobs {
                 model_preset: "tiny",
+                policy_preset: "tiny",
                 generator_sub_rounds: 2,
                 generator_local_epochs: 1,
                 augment_maps_per_robot: 8,
@@ -104,6 +125,16 @@ impl DemoSettings {
             height: 64,
             width: 128,
             train_frames: 200,
+            steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
+            dagger: DaggerConfig {
+                iterations: 1,
+                learner_share: 0.3,
+                expert_share: 0.0,
+                training: TrainingConfig {
+                    epochs: 3,
+                    ..TrainingConfig::default()
+                },
+            },
             heldout_per_task: 20,
             validation_per_task: 10,
             epochs: 3,
@@ -114,6 +145,7 @@ impl DemoSettings {
             seed,
             round: RoundKnobs {
                 model_preset: "tiny",
+                policy_preset: "pilotnet",
                 generator_sub_rounds: 2,
                 generator_local_epochs: 1,
                 augment_maps_per_robot: 48,
@@ -135,6 +167,16 @@ impl DemoSettings {
             height: 64,
             width: 128,
             train_frames: 1000,
+            steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
+            dagger: DaggerConfig {
+                iterations: 2,
+                learner_share: 0.4,
+                expert_share: 0.0,
+                training: TrainingConfig {
+                    epochs: 6,
+                    ..TrainingConfig::default()
+                },
+            },
             heldout_per_task: 60,
             validation_per_task: 40,
             epochs: 5,
@@ -145,6 +187,7 @@ impl DemoSettings {
             seed,
             round: RoundKnobs {
                 model_preset: "tiny",
+                policy_preset: "pilotnet",
                 generator_sub_rounds: 3,
                 generator_local_epochs: 1,
                 augment_maps_per_robot: 200,

@@ -10,9 +10,10 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use parl_client::pipeline::dagger::record_with_recovery;
 use parl_sim::dataset::{Dataset, ours};
 use parl_sim::environments;
-use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
+use parl_sim::frames::{RecordingConfig, balanced_eval_set};
 
 use super::settings::{DemoSettings, ROBOT_ENVIRONMENTS};
 
@@ -47,11 +48,47 @@ pub fn generate(
     let cfg = RecordingConfig {
         height: settings.height,
         width: settings.width,
+        steer_noise: settings.steer_noise,
         ..RecordingConfig::default()
     };
     let name = robot_name(index, env_name);
     let data_dir = root.join(&name);
-    let train = Dataset::from_frames(record(&env, seed, settings.train_frames, cfg));
+    // The robot's DAgger learner is the round's own policy network.
+    let policy = parl_dat::Config::for_round(
+        settings.round.model_preset,
+        settings.round.policy_preset,
+        settings.height as usize,
+        settings.width as usize,
+    )?
+    .policy;
+    // The learners' training checkpoints, removed once the data is recorded.
+    let scratch = root.join(format!(".dagger-{name}"));
+    let dagger = parl_client::pipeline::dagger::DaggerConfig {
+        training: parl_client::pipeline::training::TrainingConfig {
+            batch_size: settings.batch_size,
+            learning_rate: settings.learning_rate,
+            ..settings.dagger.training.clone()
+        },
+        ..settings.dagger.clone()
+    };
+    let frames = record_with_recovery(
+        &env,
+        seed,
+        settings.train_frames,
+        cfg,
+        &dagger,
+        &policy,
+        &scratch,
+        &mut |iteration, frames| {
+            tracing::info!(robot = %name, iteration, frames, "DAgger iteration recorded");
+        },
+    )
+    .with_context(|| format!("recording {env_name}'s data"))?;
+    if scratch.exists() {
+        std::fs::remove_dir_all(&scratch)
+            .with_context(|| format!("removing {}", scratch.display()))?;
+    }
+    let train = Dataset::from_frames(frames);
     ours::write(&data_dir.join("train"), &train)
         .with_context(|| format!("writing {env_name} training data"))?;
     write_balanced_set(

@@ -49,7 +49,8 @@ impl ExperimentSettings {
         }
     }
 
-    /// CI size: ≤ 5 minutes on 2 cores (release). 32×64 frames.
+    /// CI size: ≤ 5 minutes on 2 cores (release). 64×128 frames (PilotNet's
+    /// five convolutions need at least 64 rows).
     pub fn quick() -> Self {
         Self {
             preset: "quick",
@@ -61,9 +62,19 @@ impl ExperimentSettings {
             closed_loop_episodes: 1,
             base: DemoSettings {
                 preset: "experiment-quick",
-                height: 32,
-                width: 64,
+                height: 64,
+                width: 128,
                 train_frames: 60,
+                steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
+                dagger: parl_client::pipeline::dagger::DaggerConfig {
+                    iterations: 1,
+                    learner_share: 0.3,
+                    expert_share: 0.0,
+                    training: parl_client::pipeline::training::TrainingConfig {
+                        epochs: 3,
+                        ..parl_client::pipeline::training::TrainingConfig::default()
+                    },
+                },
                 heldout_per_task: 10,
                 // The experiment's committed results use the block split.
                 validation_per_task: 0,
@@ -75,6 +86,7 @@ impl ExperimentSettings {
                 seed: 0,
                 round: RoundKnobs {
                     model_preset: "tiny",
+                    policy_preset: "pilotnet",
                     generator_sub_rounds: 2,
                     generator_local_epochs: 1,
                     augment_maps_per_robot: 16,
@@ -88,10 +100,9 @@ impl ExperimentSettings {
         }
     }
 
-    /// The committed run: ≤ 1 hour on 2 cores (release). 32×64 frames (a
-    /// quarter of the demo's pixels) buy an 8× range of data set sizes and
-    /// three seeds within the hour: `--quick` measured 22 s for a 3 × 60-frame
-    /// round at 32×64, the quick demo 131 s for 3 × 200 frames at 64×128.
+    /// The committed run, at the demo's 64×128 so that the policy is PilotNet
+    /// (its five convolutions need at least 64 rows): an 8× range of data set
+    /// sizes and three seeds.
     pub fn full() -> Self {
         Self {
             preset: "full",
@@ -103,9 +114,19 @@ impl ExperimentSettings {
             closed_loop_episodes: 2,
             base: DemoSettings {
                 preset: "experiment-full",
-                height: 32,
-                width: 64,
+                height: 64,
+                width: 128,
                 train_frames: 150,
+                steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
+                dagger: parl_client::pipeline::dagger::DaggerConfig {
+                    iterations: 1,
+                    learner_share: 0.3,
+                    expert_share: 0.0,
+                    training: parl_client::pipeline::training::TrainingConfig {
+                        epochs: 3,
+                        ..parl_client::pipeline::training::TrainingConfig::default()
+                    },
+                },
                 heldout_per_task: 20,
                 validation_per_task: 0,
                 epochs: 5,
@@ -116,6 +137,7 @@ impl ExperimentSettings {
                 seed: 0,
                 round: RoundKnobs {
                     model_preset: "tiny",
+                    policy_preset: "pilotnet",
                     generator_sub_rounds: 2,
                     generator_local_epochs: 1,
                     augment_maps_per_robot: 48,

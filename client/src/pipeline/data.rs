@@ -53,6 +53,9 @@ pub enum DataError {
         /// Needed.
         needed: usize,
     },
+    /// Recording settings out of range.
+    #[error("recording settings: {0}")]
+    Recording(String),
     /// Tensor conversion failed.
     #[error("building tensors: {0}")]
     Tensor(#[from] parl_dat::Error),

@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use candle_core::{Device, Module};
 use image::RgbImage;
 use parl_dat::policy::{PilotNet, PolicyConfig};
-use parl_sim::closed_loop::{ClosedLoopConfig, ClosedLoopReport, evaluate};
+use parl_sim::closed_loop::{ClosedLoopConfig, ClosedLoopReport, ExpertPolicy, evaluate};
 use parl_sim::dataset::Sample;
 use parl_sim::environments::Environment;
 use parl_sim::world::Task;
@@ -76,6 +76,21 @@ pub fn offline(
 ) -> Result<OfflineReport, DataError> {
     let labelled: Vec<&Sample> = samples.iter().filter(|s| s.torque.is_some()).collect();
     let predicted = predict_samples(net, config, &labelled)?;
+    Ok(report_of(&labelled, predicted, threshold))
+}
+
+/// The demonstrator (the expert, for world data) on the labelled `samples`:
+/// its answer for a frame is the torque it recorded there, since it labelled
+/// every frame, so its MAE and error rate are 0 by construction. Scored
+/// like a policy all the same, so its row is measured, not assumed.
+pub fn expert_offline(samples: &[Sample], threshold: f32) -> OfflineReport {
+    let labelled: Vec<&Sample> = samples.iter().filter(|s| s.torque.is_some()).collect();
+    let answers = labelled.iter().map(|s| s.torque.unwrap_or(0.5)).collect();
+    report_of(&labelled, answers, threshold)
+}
+
+/// Scores `predicted[i]` as the answer for `labelled[i]`.
+fn report_of(labelled: &[&Sample], predicted: Vec<f32>, threshold: f32) -> OfflineReport {
     let mut by_task: BTreeMap<String, Vec<f32>> = BTreeMap::new();
     let mut all = Vec::with_capacity(labelled.len());
     for (s, p) in labelled.iter().zip(predicted) {
@@ -88,14 +103,14 @@ pub fn offline(
                 .push(err);
         }
     }
-    Ok(OfflineReport {
+    OfflineReport {
         threshold,
         per_task: by_task
             .into_iter()
             .map(|(k, v)| (k, score(&v, threshold)))
             .collect(),
         overall: score(&all, threshold),
-    })
+    }
 }
 
 /// The mean of the per-task-type MAEs of `report` (its overall MAE when it
@@ -144,16 +159,21 @@ pub fn closed_loop(
     seed: u64,
     episodes_per_task: usize,
 ) -> ClosedLoopScores {
+    let cfg = closed_loop_config(config, episodes_per_task);
+    let mut policy = camera_policy(net, config);
+    let report = evaluate(&mut policy, env, seed, &cfg);
+    ClosedLoopScores::from(&report)
+}
+
+/// `net` as a driver that sees only the camera frame, as on a robot. A failed
+/// forward pass steers straight (the documented meaning of a non-finite
+/// torque); in closed loop it then shows up as a failure, never a success.
+pub fn camera_policy<'a>(
+    net: &'a PilotNet,
+    config: &'a PolicyConfig,
+) -> impl FnMut(&RgbImage) -> f32 + 'a {
     let device = Device::Cpu;
-    let cfg = ClosedLoopConfig {
-        episodes_per_task,
-        height: config.height as u32,
-        width: config.width as u32,
-        ..ClosedLoopConfig::default()
-    };
-    // A failed forward pass steers straight (the documented meaning of a
-    // non-finite torque); it then shows up as a failure, never as a success.
-    let mut policy = |rgb: &RgbImage| -> f32 {
+    move |rgb: &RgbImage| -> f32 {
         frame_tensor(rgb, config.height, config.width, &device)
             .ok()
             .and_then(|t| t.unsqueeze(0).ok())
@@ -161,9 +181,32 @@ pub fn closed_loop(
             .and_then(|t| t.to_vec1::<f32>().ok())
             .and_then(|v| v.first().copied())
             .unwrap_or(f32::NAN)
-    };
-    let report = evaluate(&mut policy, env, seed, &cfg);
+    }
+}
+
+/// The expert (privileged: it reads the world, not the camera) through the
+/// scenarios [`closed_loop`] drives a policy of `config`'s resolution
+/// through for the same `seed` and episodes: the reference a learnt policy's
+/// failures are read against (the scenarios' own difficulty).
+pub fn expert_closed_loop(
+    config: &PolicyConfig,
+    env: &Environment,
+    seed: u64,
+    episodes_per_task: usize,
+) -> ClosedLoopScores {
+    let cfg = closed_loop_config(config, episodes_per_task);
+    let report = evaluate(&mut ExpertPolicy::default(), env, seed, &cfg);
     ClosedLoopScores::from(&report)
+}
+
+/// Closed-loop settings for a policy of `config`'s input resolution.
+fn closed_loop_config(config: &PolicyConfig, episodes_per_task: usize) -> ClosedLoopConfig {
+    ClosedLoopConfig {
+        episodes_per_task,
+        height: config.height as u32,
+        width: config.width as u32,
+        ..ClosedLoopConfig::default()
+    }
 }
 
 #[cfg(test)]
@@ -177,5 +220,33 @@ mod tests {
         assert!((s.mae - 0.1375).abs() < 1e-6);
         assert!((s.error_rate - 0.5).abs() < 1e-6);
         assert_eq!(score(&[], 0.1).frames, 0);
+    }
+
+    #[test]
+    fn the_expert_scores_zero_against_its_own_labels() {
+        let sample = |torque: Option<f32>, task: Task| Sample {
+            name: String::new(),
+            rgb: RgbImage::new(1, 1),
+            semantic: None,
+            instance: None,
+            torque,
+            task: Some(task),
+            environment: "suburb".into(),
+        };
+        let mut samples: Vec<Sample> = Task::ALL
+            .iter()
+            .flat_map(|&t| [sample(Some(0.2), t), sample(Some(0.9), t)])
+            .collect();
+        samples.push(sample(None, Task::Turn));
+        let report = expert_offline(&samples, 0.1);
+        assert_eq!(report.overall.frames, 6, "unlabelled frames are not scored");
+        assert_eq!((report.overall.mae, report.overall.error_rate), (0.0, 0.0));
+        assert_eq!(report.per_task.len(), Task::ALL.len());
+        assert!(
+            report
+                .per_task
+                .values()
+                .all(|s| s.frames == 2 && s.mae == 0.0)
+        );
     }
 }

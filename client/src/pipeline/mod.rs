@@ -16,6 +16,7 @@
 //! ([`progress`]), so a restarted robot resumes without redoing its local
 //! steps and redoes the item it held.
 
+pub mod dagger;
 pub mod data;
 pub mod evaluation;
 pub mod fine_tune;
@@ -228,8 +229,8 @@ impl PipelineConfig {
     }
 }
 
-/// Every network of a round: `parl_dat::Config::preset(model_preset)` at the
-/// round's resolution, validated (docs/round.md, "Models").
+/// Every network of a round: `parl_dat::Config::for_round` of its model and
+/// policy presets at its resolution, validated (docs/round.md, "Models").
 pub fn round_model(
     round_id: u64,
     config: &pb::RoundConfig,
@@ -237,15 +238,17 @@ pub fn round_model(
     let problem = |e: parl_dat::Error| PipelineError::Round {
         round_id,
         problem: format!(
-            "model preset {:?} at {}x{}: {e}",
-            config.model_preset, config.image_height, config.image_width
+            "model preset {:?} with policy preset {:?} at {}x{}: {e}",
+            config.model_preset, config.policy_preset, config.image_height, config.image_width
         ),
     };
-    let model = parl_dat::Config::preset(&config.model_preset)
-        .map_err(problem)?
-        .at_resolution(config.image_height as usize, config.image_width as usize);
-    model.validate().map_err(problem)?;
-    Ok(model)
+    parl_dat::Config::for_round(
+        &config.model_preset,
+        &config.policy_preset,
+        config.image_height as usize,
+        config.image_width as usize,
+    )
+    .map_err(problem)
 }
 
 /// One artifact the robot uploaded.

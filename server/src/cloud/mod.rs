@@ -134,10 +134,12 @@ async fn blocking<T: Send + 'static>(
 
 /// The networks of a round: its preset at its resolution.
 fn model_config(config: &crate::round::RoundConfig) -> CloudResult<parl_dat::Config> {
-    let model = parl_dat::Config::preset(&config.model_preset)?
-        .at_resolution(config.image_height as usize, config.image_width as usize);
-    model.validate()?;
-    Ok(model)
+    Ok(parl_dat::Config::for_round(
+        &config.model_preset,
+        &config.policy_preset,
+        config.image_height as usize,
+        config.image_width as usize,
+    )?)
 }
 
 #[cfg(test)]

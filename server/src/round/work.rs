@@ -25,6 +25,9 @@ pub struct RoundConfig {
     pub lease_seconds: u32,
     /// Model preset name.
     pub model_preset: String,
+    /// Policy preset name (empty: the model preset's own policy).
+    #[serde(default)]
+    pub policy_preset: String,
     /// Image height, pixels.
     pub image_height: u32,
     /// Image width, pixels.
@@ -92,6 +95,7 @@ impl Default for RoundConfig {
             aggregation_bound: 0.1,
             lease_seconds: 300,
             model_preset: "tiny".into(),
+            policy_preset: String::new(),
             image_height: 64,
             image_width: 128,
             min_robots: 1,
@@ -131,6 +135,7 @@ impl RoundConfig {
             aggregation_bound: or(config.aggregation_bound, d.aggregation_bound),
             lease_seconds: or(config.lease_seconds, d.lease_seconds),
             model_preset: or(config.model_preset.clone(), d.model_preset),
+            policy_preset: config.policy_preset.clone(),
             image_height: or(config.image_height, d.image_height),
             image_width: or(config.image_width, d.image_width),
             min_robots: or(config.min_robots, d.min_robots),
@@ -182,6 +187,7 @@ impl RoundConfig {
             aggregation_bound: self.aggregation_bound,
             lease_seconds: self.lease_seconds,
             model_preset: self.model_preset.clone(),
+            policy_preset: self.policy_preset.clone(),
             image_height: self.image_height,
             image_width: self.image_width,
             min_robots: self.min_robots,

@@ -22,16 +22,20 @@ const PARAMETER_SETS: [(ArtifactKind, ParameterSetKind); 7] = [
 ];
 
 impl ModelSpecs {
-    /// The specs of every model kind for a preset (`tiny`, `two_core`, `paper`) at
-    /// `height`×`width`; an unknown preset or a resolution the networks cannot take is an
-    /// error message for the operator.
+    /// The specs of every model kind for a preset (`tiny`, `two_core`, `paper`) with a
+    /// policy preset (`pilotnet`, `tiny`; empty: the preset's own) at `height`×`width`; an
+    /// unknown preset or a resolution the networks cannot take is an error message for the
+    /// operator.
     ///
     /// Builds each network once (allocating its weights), so callers cache the result.
-    pub fn for_model(preset: &str, height: u32, width: u32) -> Result<Self, String> {
-        let model = ModelConfig::preset(preset)
-            .map_err(|e| e.to_string())?
-            .at_resolution(height as usize, width as usize);
-        model.validate().map_err(|e| e.to_string())?;
+    pub fn for_model(
+        preset: &str,
+        policy_preset: &str,
+        height: u32,
+        width: u32,
+    ) -> Result<Self, String> {
+        let model = ModelConfig::for_round(preset, policy_preset, height as usize, width as usize)
+            .map_err(|e| e.to_string())?;
         let mut specs = Self::default();
         for (kind, set) in PARAMETER_SETS {
             let tensors = model.tensor_specs(set).map_err(|e| e.to_string())?;
@@ -49,8 +53,8 @@ mod tests {
 
     #[test]
     fn specs_follow_the_preset_and_resolution() {
-        let small = ModelSpecs::for_model("tiny", 16, 32).expect("tiny preset");
-        let large = ModelSpecs::for_model("tiny", 32, 64).expect("tiny preset");
+        let small = ModelSpecs::for_model("tiny", "", 16, 32).expect("tiny preset");
+        let large = ModelSpecs::for_model("tiny", "", 32, 64).expect("tiny preset");
         let head = small.for_kind(ArtifactKind::StyleHead).expect("head specs");
         assert!(!head.is_empty());
         assert_eq!(
@@ -62,6 +66,20 @@ mod tests {
             large.for_kind(ArtifactKind::LocalPolicy),
             "the policy's fully connected input follows the resolution"
         );
-        assert!(ModelSpecs::for_model("huge", 16, 32).is_err());
+        assert!(ModelSpecs::for_model("huge", "", 16, 32).is_err());
+        assert!(ModelSpecs::for_model("tiny", "huge", 16, 32).is_err());
+        let pilotnet = ModelSpecs::for_model("tiny", "pilotnet", 64, 128).expect("PilotNet");
+        let tiny = ModelSpecs::for_model("tiny", "", 64, 128).expect("tiny preset");
+        let policy = |s: &ModelSpecs| s.for_kind(ArtifactKind::LocalPolicy).cloned();
+        assert_ne!(
+            policy(&pilotnet),
+            policy(&tiny),
+            "the policy preset picks the policy"
+        );
+        assert_eq!(
+            pilotnet.for_kind(ArtifactKind::StyleHead),
+            tiny.for_kind(ArtifactKind::StyleHead),
+            "and nothing else"
+        );
     }
 }

@@ -158,9 +158,12 @@ pub async fn read(
     let round = closed_round(operator, round_id).await?;
     let config = RoundConfig::from_proto(&round.config.clone().unwrap_or_default())
         .map_err(|e| anyhow::anyhow!("round {round_id}'s config: {e}"))?;
-    let model = parl_dat::Config::preset(&config.model_preset)?
-        .at_resolution(config.image_height as usize, config.image_width as usize);
-    model.validate()?;
+    let model = parl_dat::Config::for_round(
+        &config.model_preset,
+        &config.policy_preset,
+        config.image_height as usize,
+        config.image_width as usize,
+    )?;
     let (h, w) = (config.image_height, config.image_width);
     let ids = client_ids(operator, &round, worlds).await?;
 
