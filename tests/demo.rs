@@ -2,13 +2,22 @@
 //! real gRPC against an in-process server, writes its report, and afterwards
 //! the SQLite file it leaves holds no robot frame in any stored artifact: the
 //! robots' uploads are weights, grey maps, statistics and metrics, and the
-//! colour images the cloud painted are none of the robots' frames.
+//! colour images the cloud painted are none of the robots' frames. Its
+//! `results.json` has the documented shape and the numbers the report and
+//! stdout print.
+
+mod results_json;
 
 use std::path::Path;
 use std::process::Command;
 
 use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::ArtifactKind;
+use results_json::{
+    MAE, PERCENT, TASKS, Unit, assert_printed, assert_printed_number, quoted_after, table_under,
+    value,
+};
+use serde_json::Value;
 use sqlx::{Row, SqlitePool};
 
 /// What robots upload in a round.
@@ -95,11 +104,17 @@ fn robot_frames(out: &Path) -> anyhow::Result<Vec<RobotFrame>> {
 async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("demo-out");
-    let status = Command::new(env!("CARGO_BIN_EXE_parl"))
+    let done = Command::new(env!("CARGO_BIN_EXE_parl"))
         .args(["demo", "--tiny", "--seed", "3", "--out"])
         .arg(&out)
-        .status()?;
-    assert!(status.success(), "parl demo --tiny failed: {status}");
+        .output()?;
+    assert!(
+        done.status.success(),
+        "parl demo --tiny failed: {}\n{}",
+        done.status,
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let stdout = String::from_utf8(done.stdout)?;
 
     let report = std::fs::read_to_string(out.join("report.md"))?;
     for needle in [
@@ -114,9 +129,12 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
         "Label quality against the source frames' recorded torques",
         "Fine-tuning rehearsed the labelled maps painted in the robot's own style",
         "labeller adaptation epochs",
+        "Commit: `",
+        "Closed-loop failure %, every policy",
     ] {
         assert!(report.contains(needle), "report.md lacks {needle:?}");
     }
+    check_results_json(&out, &report, &stdout)?;
     for png in ["loss_curves.png", "mae.png", "environments.png"] {
         let img = image::open(out.join(png))?;
         assert!(
@@ -202,6 +220,123 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
         }
     }
     assert!(painted > 0, "the cloud painted images");
+    Ok(())
+}
+
+/// `results.json`: the documented shape, and every number of it that
+/// report.md prints (Tables IV and V, the closed-loop table, the commit, the
+/// wall time) equal to the printed one; stdout prints the same tables.
+fn check_results_json(out: &Path, report: &str, stdout: &str) -> anyhow::Result<()> {
+    let results: Value = serde_json::from_slice(&std::fs::read(out.join("results.json"))?)?;
+    let robots: Vec<(String, String)> = ["suburb", "downtown", "mountain"]
+        .iter()
+        .map(|e| (format!("robot-{e}"), (*e).to_owned()))
+        .collect();
+    results_json::assert_shape(&results, &robots, 3);
+    let commit = quoted_after(report, "Commit: `");
+    assert_eq!(results["commit"].as_str(), Some(commit));
+    assert!(
+        stdout.contains(&format!("commit {commit})")),
+        "stdout names the commit"
+    );
+    let wall = table_under(report, "Wall time");
+    let total = &wall.row(&["total"])[1];
+    let seconds = Unit {
+        scale: 1.0,
+        digits: 1,
+    };
+    assert_printed(total, &results["wall_s"], seconds, "wall_s");
+    assert!(stdout.contains(&format!("Wall time: {total} s")));
+
+    let per_task = table_under(report, "Per task type (the paper's Table IV)");
+    let closed = table_under(report, "Closed-loop failure %, every policy");
+    assert_eq!(closed.rows.len(), robots.len() * TASKS.len());
+    for (robot, _) in &robots {
+        for task in TASKS {
+            let what = |col: &str| format!("{robot} {task} {col}");
+            let row = per_task.row(&[robot, task]);
+            for (col, policy, field, unit) in [
+                ("local IL error %", "local_il", "error_rate", PERCENT),
+                ("PARL error %", "parl", "error_rate", PERCENT),
+                ("local IL MAE", "local_il", "mae", MAE),
+                ("PARL MAE", "parl", "mae", MAE),
+                (
+                    "local IL closed-loop failure %",
+                    "local_il",
+                    "closed_loop_failure_rate",
+                    PERCENT,
+                ),
+                (
+                    "PARL closed-loop failure %",
+                    "parl",
+                    "closed_loop_failure_rate",
+                    PERCENT,
+                ),
+            ] {
+                let json = value(&results, robot, policy, task, field);
+                assert_printed(&row[per_task.column(col)], json, unit, &what(col));
+            }
+            let row = closed.row(&[robot, task]);
+            let episodes = value(&results, robot, "local_il", task, "closed_loop_episodes");
+            assert_eq!(
+                row[closed.column("episodes")].parse::<u64>().ok(),
+                episodes.as_u64(),
+                "{}",
+                what("episodes")
+            );
+            for (col, policy) in [
+                ("expert", "expert"),
+                ("local IL", "local_il"),
+                ("assisted (before fine-tuning)", "assisted"),
+                ("PARL", "parl"),
+                ("centralised IL", "centralised_il"),
+            ] {
+                let json = value(&results, robot, policy, task, "closed_loop_failure_rate");
+                // The tiny demo drives every policy (1 episode per task type).
+                assert!(json.is_number(), "{}: not measured", what(col));
+                assert_eq!(
+                    value(&results, robot, policy, task, "closed_loop_episodes"),
+                    episodes,
+                    "{}: every policy drives the same episodes",
+                    what(col)
+                );
+                assert_printed(&row[closed.column(col)], json, PERCENT, &what(col));
+            }
+            for table in [&per_task, &closed] {
+                let line = format!("| {} |", table.row(&[robot, task]).join(" | "));
+                assert!(stdout.contains(&line), "stdout lacks {line:?}");
+            }
+        }
+    }
+
+    let overall = table_under(report, "Overall torque MAE (the paper's Table V)");
+    for (robot, _) in &robots {
+        let row = overall.row(&[robot]);
+        for (col, policy) in [
+            ("local IL", "local_il"),
+            ("assisted (before fine-tuning)", "assisted"),
+            ("PARL (fine-tuned)", "parl"),
+            ("centralised IL", "centralised_il"),
+        ] {
+            let json = value(&results, robot, policy, "all", "mae");
+            assert_printed(
+                &row[overall.column(col)],
+                json,
+                MAE,
+                &format!("{robot} {col}"),
+            );
+        }
+    }
+    let mean = overall.row(&["mean"]);
+    let robot_mae = |r: &str| value(&results, r, "parl", "all", "mae").as_f64();
+    let parl: Option<Vec<f64>> = robots.iter().map(|(r, _)| robot_mae(r)).collect();
+    let parl = parl.unwrap_or_default();
+    assert_printed_number(
+        &mean[overall.column("PARL (fine-tuned)")],
+        parl.iter().sum::<f64>() / parl.len() as f64,
+        MAE,
+        "mean PARL MAE",
+    );
     Ok(())
 }
 

@@ -1,12 +1,21 @@
 //! End to end: `parl experiment --tiny` runs every planned round (real
 //! server, robots over gRPC) for two seeds and writes a report whose every
 //! result table has a row per method and seed plus a mean ± std row, with
-//! every cell measured; the charts and `results.json` exist. With
-//! `--data`, the robots' own dataset directories replace the world.
+//! every cell measured; the charts and `results.json` exist, and every
+//! round's numbers are in the shape `parl demo` writes, equal to the
+//! report's. With `--data`, the robots' own dataset directories replace the
+//! world.
+
+mod results_json;
 
 use std::collections::BTreeSet;
 use std::path::Path;
 use std::process::Command;
+
+use results_json::{
+    MAE, PERCENT, Unit, assert_printed, assert_printed_number, quoted_after, value,
+};
+use serde_json::Value;
 
 use parl_sim::dataset::{Dataset, ours};
 use parl_sim::environments;
@@ -130,6 +139,182 @@ fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
         .map(|r| r["robots"].as_array().map_or(0, Vec::len));
     assert_eq!(five, Some(5));
     assert!(json.to_string().contains("robot-suburb-2"));
+    check_round_results(&out, &json, &report)?;
+    Ok(())
+}
+
+/// The report's names of the methods the demo's shape has, by key.
+const METHODS: [(&str, &str); 4] = [
+    ("local IL", "local_il"),
+    ("assisted (before fine-tuning)", "assisted"),
+    ("PARL", "parl"),
+    ("centralised IL", "centralised_il"),
+];
+
+/// Every round's `results` (and its round directory's `results.json`): the
+/// demo's shape, with closed loop where the round drove, and the numbers the
+/// report prints of it.
+fn check_round_results(out: &Path, json: &Value, report: &str) -> anyhow::Result<()> {
+    let commit = quoted_after(report, "Commit: `");
+    assert_eq!(json["commit"].as_str(), Some(commit));
+    assert!(report.contains("rounds/seed-S/robots-F-frames-N/results.json"));
+    let rounds = json["rounds"].as_array().cloned().unwrap_or_default();
+    let main = |r: &Value| r["plan"]["fleet"] == 3 && r["plan"]["frames"] == 40;
+    let wall = results_json::tables_under(report, "Wall time")
+        .pop()
+        .expect("per-round wall times");
+    for round in &rounds {
+        let results = &round["results"];
+        let seed = round["seed"].as_u64().unwrap_or(u64::MAX);
+        let (fleet, frames) = (&round["plan"]["fleet"], &round["plan"]["frames"]);
+        let robots: Vec<(String, String)> = round["robots"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|r| {
+                let text = |k: &str| r[k].as_str().unwrap_or_default().to_owned();
+                (text("robot"), text("environment"))
+            })
+            .collect();
+        results_json::assert_shape(results, &robots, seed);
+        assert_eq!(results["commit"].as_str(), Some(commit));
+        let file = out
+            .join("rounds")
+            .join(format!("seed-{seed}"))
+            .join(format!("robots-{fleet}-frames-{frames}"))
+            .join("results.json");
+        let own: Value = serde_json::from_slice(&std::fs::read(&file)?)?;
+        assert_eq!(&own, results, "{} differs", file.display());
+        for (robot, _) in &robots {
+            for (policy, measured) in [
+                ("expert", main(round)),
+                ("local_il", main(round)),
+                ("assisted", main(round)),
+                ("parl", main(round)),
+                // The experiment drives only its robots' policies and the references.
+                ("centralised_il", false),
+            ] {
+                let cl = value(results, robot, policy, "all", "closed_loop_failure_rate");
+                assert_eq!(
+                    cl.is_number(),
+                    measured,
+                    "seed {seed} {fleet}×{frames} {robot} {policy}"
+                );
+            }
+        }
+        let key = [seed.to_string(), fleet.to_string(), frames.to_string()];
+        let row = wall.row(&key.each_ref().map(String::as_str));
+        let seconds = Unit {
+            scale: 1.0,
+            digits: 1,
+        };
+        assert_printed(
+            &row[wall.column("total s")],
+            &results["wall_s"],
+            seconds,
+            "wall_s",
+        );
+    }
+    let round_of = |seed: &str, fleet: u64, frames: u64| {
+        rounds
+            .iter()
+            .find(|r| {
+                r["seed"].as_u64().map(|s| s.to_string()).as_deref() == Some(seed)
+                    && r["plan"]["fleet"] == fleet
+                    && r["plan"]["frames"] == frames
+            })
+            .unwrap_or_else(|| panic!("no round seed {seed} {fleet}×{frames}"))
+    };
+    // Robot of each environment in the main rounds.
+    let robot_of = |round: &Value, env: &str| -> String {
+        round["robots"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .find(|r| r["environment"] == env)
+            .and_then(|r| r["robot"].as_str())
+            .unwrap_or_else(|| panic!("no robot in {env}"))
+            .to_owned()
+    };
+    let fleet_mae = |round: &Value, policy: &str| -> f64 {
+        let maes: Vec<f64> = round["results"]["robots"]
+            .as_object()
+            .into_iter()
+            .flat_map(|o| o.keys())
+            .filter_map(|r| value(&round["results"], r, policy, "all", "mae").as_f64())
+            .collect();
+        maes.iter().sum::<f64>() / maes.len() as f64
+    };
+    // Comparison 2: per environment × task type, local IL and PARL.
+    for (heading, field) in [
+        ("Offline error %", "error_rate"),
+        ("Closed-loop failure % (", "closed_loop_failure_rate"),
+    ] {
+        let table = results_json::table_under(report, heading);
+        for row in &table.rows {
+            let Some((_, policy)) = METHODS.iter().find(|(m, _)| *m == row[0]) else {
+                continue;
+            };
+            if row[1] == "mean ± std" {
+                continue;
+            }
+            let round = round_of(&row[1], 3, 40);
+            for (c, column) in table.header.iter().enumerate().skip(2) {
+                let Some((env, task)) = column.split_once(' ') else {
+                    continue;
+                };
+                if env == "all" {
+                    continue;
+                }
+                let json = value(
+                    &round["results"],
+                    &robot_of(round, env),
+                    policy,
+                    task,
+                    field,
+                );
+                assert_printed(
+                    &row[c],
+                    json,
+                    PERCENT,
+                    &format!("{heading} {row:?} {column}"),
+                );
+            }
+        }
+    }
+    // Comparisons 3, 4 and 5: overall MAE per environment, data set size, fleet.
+    for heading in ["Comparison 3", "Comparison 4", "Comparison 5"] {
+        let table = results_json::table_under(report, heading);
+        for row in &table.rows {
+            let Some((_, policy)) = METHODS.iter().find(|(m, _)| *m == row[0]) else {
+                continue;
+            };
+            if row[1] == "mean ± std" {
+                continue;
+            }
+            for (c, column) in table.header.iter().enumerate().skip(2) {
+                let what = format!("{heading} {row:?} {column}");
+                let number = |suffix: &str| column.strip_suffix(suffix)?.parse::<u64>().ok();
+                let (round, robot) = if let Some(frames) = number(" frames") {
+                    (round_of(&row[1], 3, frames), None)
+                } else if let Some(fleet) = number(" robots") {
+                    (round_of(&row[1], fleet, 40), None)
+                } else if column == "mean" {
+                    (round_of(&row[1], 3, 40), None)
+                } else {
+                    let round = round_of(&row[1], 3, 40);
+                    (round, Some(robot_of(round, column)))
+                };
+                match robot {
+                    Some(robot) => {
+                        let json = value(&round["results"], &robot, policy, "all", "mae");
+                        assert_printed(&row[c], json, MAE, &what);
+                    }
+                    None => assert_printed_number(&row[c], fleet_mae(round, policy), MAE, &what),
+                }
+            }
+        }
+    }
     Ok(())
 }
 

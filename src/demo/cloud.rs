@@ -121,7 +121,8 @@ pub struct CloudOutcome {
     pub grid: Vec<GridRow>,
 }
 
-async fn only_artifact(
+/// The bytes of the one artifact of `kind` the cloud stored in `round_id`.
+pub async fn only_artifact(
     operator: &Connection,
     round_id: u64,
     kind: ArtifactKind,

@@ -8,9 +8,11 @@
 //! * [`server`] — the in-process `parl-server` and the operator's round control;
 //! * [`round`] — one round on loopback (shared with `parl experiment`);
 //! * `parl_client::pipeline` — what each robot does, over gRPC;
-//! * [`baselines`] — centralised IL and the cross-environment matrix;
+//! * [`baselines`] — centralised IL, the cross-environment matrix and the
+//!   references (the expert, the assisted policy in closed loop);
 //! * [`privacy`] — the audit that no stored artifact holds a frame;
-//! * [`report`], [`charts`] — `report.md`, PNGs and the stdout summary.
+//! * [`report`], [`charts`] — `report.md`, PNGs and the stdout summary;
+//! * [`results`] — `results.json`, the same numbers for programs.
 
 pub mod baselines;
 pub mod charts;
@@ -18,6 +20,7 @@ pub mod cloud;
 pub mod grid;
 pub mod privacy;
 pub mod report;
+pub mod results;
 pub mod round;
 pub mod server;
 pub mod settings;
@@ -71,14 +74,36 @@ pub struct DemoRun {
     pub robots: Vec<(worlds::RobotWorld, RobotOutcome)>,
     /// Centralised IL.
     pub centralised: baselines::Centralised,
+    /// The expert and the assisted policy in closed loop, per robot.
+    pub references: Vec<baselines::RobotReference>,
     /// Local policies across environments.
     pub cross: baselines::CrossEnvironment,
     /// The privacy audit.
     pub privacy: privacy::PrivacyAudit,
     /// What the cloud did, from its stored artifacts.
     pub cloud: cloud::CloudOutcome,
-    /// Seconds per phase.
+    /// Seconds per phase, and "total".
     pub seconds: Vec<(String, f64)>,
+}
+
+impl DemoRun {
+    /// Wall-clock seconds of the whole run.
+    pub fn wall_seconds(&self) -> f64 {
+        self.seconds
+            .iter()
+            .find(|(n, _)| n == "total")
+            .map_or(0.0, |(_, s)| *s)
+    }
+
+    /// Its numbers for `results.json`.
+    pub fn results(&self) -> results::RunResults {
+        results::RunResults {
+            seed: self.settings.seed,
+            commit: results::BUILD_COMMIT.to_owned(),
+            wall_s: self.wall_seconds(),
+            robots: results::collect(&self.robots, &self.centralised, &self.references),
+        }
+    }
 }
 
 fn settings_for(args: &DemoArgs) -> DemoSettings {
@@ -195,8 +220,11 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let frames = robot_frame_digests(&robots)?;
     let privacy = privacy::audit(&operator, round.id, &frames).await?;
     let cloud = cloud::read(&operator, round.id, &robots).await?;
+    let assisted = baselines::assisted_policy(&operator, round.id, &model.policy).await?;
 
-    tracing::info!("stage 5/6: baselines (centralised IL on pooled frames, cross-environment)");
+    tracing::info!(
+        "stage 5/6: baselines (centralised IL on pooled frames, cross-environment) and references (the expert, the assisted policy in closed loop)"
+    );
     let started = Instant::now();
     let robot_data: Vec<(String, RobotData)> = robots
         .iter()
@@ -221,10 +249,11 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             ))
         })
         .collect::<Result<Vec<_>>>()?;
-    let (centralised, cross) = tokio::task::spawn_blocking(move || -> Result<_> {
+    let (centralised, cross, references) = tokio::task::spawn_blocking(move || -> Result<_> {
         let centralised = baselines::centralised(&robot_data, &cfg, &policy, &checkpoint)?;
         let cross = baselines::cross_environment(&policies, &robot_data, &cfg, &policy)?;
-        Ok((centralised, cross))
+        let references = baselines::references(Some(&assisted), &robot_data, &cfg, &policy);
+        Ok((centralised, cross, references))
     })
     .await??;
     phase(&mut seconds, "baselines", started);
@@ -241,12 +270,15 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         robots,
         centralised,
         cross,
+        references,
         privacy,
         cloud,
         seconds,
     };
     report::write(&out, &run)?;
+    results::write(&out, &run.results())?;
     println!("{}", report::summary(&run));
     println!("report: {}", out.join("report.md").display());
+    println!("results: {}", out.join(results::FILE).display());
     Ok(())
 }

@@ -110,6 +110,62 @@ fn results_table(run: &DemoRun) -> String {
     t
 }
 
+/// Closed-loop failure % per robot × task type of every policy that drove
+/// (the expert with privileged state, the others from the camera), with the
+/// episodes behind each row.
+fn closed_loop_table(run: &DemoRun) -> String {
+    let mut t = String::from(
+        "| robot | task | episodes | expert | local IL | assisted (before fine-tuning) | PARL | centralised IL |\n|---|---|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for (world, o) in &run.robots {
+        let reference = run.references.iter().find(|r| r.robot == world.name);
+        let central = run
+            .centralised
+            .scores
+            .iter()
+            .find(|c| c.robot == world.name);
+        let policies = [
+            reference.and_then(|r| r.expert_closed_loop.as_ref()),
+            o.closed_loop.as_ref(),
+            reference.and_then(|r| r.assisted_closed_loop.as_ref()),
+            o.parl.as_ref().and_then(|p| p.closed_loop.as_ref()),
+            central.and_then(|c| c.closed_loop.as_ref()),
+        ];
+        // Every policy drives the same scenarios (same seed and episodes).
+        let Some(episodes) = policies
+            .iter()
+            .flatten()
+            .map(|c| c.episodes_per_task)
+            .next()
+        else {
+            continue;
+        };
+        for task in Task::ALL.iter().map(|t| t.as_str()).chain(["all"]) {
+            let (n, cells): (usize, Vec<String>) = if task == "all" {
+                (
+                    episodes * Task::ALL.len(),
+                    policies
+                        .iter()
+                        .map(|c| c.map_or("–".into(), |c| pct(c.overall_failure_rate)))
+                        .collect(),
+                )
+            } else {
+                (
+                    episodes,
+                    policies.iter().map(|c| closed_cell(*c, task)).collect(),
+                )
+            };
+            let _ = writeln!(
+                t,
+                "| {} | {task} | {n} | {} |",
+                world.name,
+                cells.join(" | ")
+            );
+        }
+    }
+    t
+}
+
 /// Table V: overall torque MAE on each robot's held-out set, every policy.
 fn overall_table(run: &DemoRun) -> String {
     let mut t = String::from(
@@ -313,13 +369,15 @@ fn cross_table(run: &DemoRun) -> String {
 /// The tables printed to stdout at the end of a run.
 pub fn summary(run: &DemoRun) -> String {
     format!(
-        "\nPARL demo ({} preset, seed {}), round {}: {}\n\nOverall torque MAE on each robot's held-out set:\n\n{}\nPer task type (error % = share of frames with |torque error| > 0.1):\n\n{}\nCross-environment MAE of the local policies (error %):\n\n{}\nLabelling farm: {} of {} augmented maps kept a label. Privacy audit: {} stored artifacts, {} robot map bundles ({} grey PNG members), {} cloud-painted images compared with {} robot frames: no frame stored.\nWall time: {:.1} s\n",
+        "\nPARL demo ({} preset, seed {}, commit {}), round {}: {}\n\nOverall torque MAE on each robot's held-out set:\n\n{}\nPer task type (error % = share of frames with |torque error| > 0.1):\n\n{}\nClosed-loop failure % of every policy:\n\n{}\nCross-environment MAE of the local policies (error %):\n\n{}\nLabelling farm: {} of {} augmented maps kept a label. Privacy audit: {} stored artifacts, {} robot map bundles ({} grey PNG members), {} cloud-painted images compared with {} robot frames: no frame stored.\nWall time: {:.1} s\n",
         run.settings.preset,
         run.settings.seed,
+        super::results::BUILD_COMMIT,
         run.round_id,
         run.stages.join(" → "),
         overall_table(run),
         results_table(run),
+        closed_loop_table(run),
         cross_table(run),
         run.cloud.farm.kept,
         run.cloud.farm.maps,
@@ -328,10 +386,7 @@ pub fn summary(run: &DemoRun) -> String {
         run.privacy.members,
         run.privacy.generated_images,
         run.privacy.frames_compared,
-        run.seconds
-            .iter()
-            .find(|(n, _)| n == "total")
-            .map_or(0.0, |(_, s)| *s),
+        run.wall_seconds(),
     )
 }
 
@@ -339,7 +394,13 @@ fn markdown(run: &DemoRun) -> String {
     let s = &run.settings;
     let mut md = String::new();
     let _ = writeln!(md, "# PARL demo report\n");
-    let _ = writeln!(md, "Command: `{}`\n", run.command);
+    let _ = writeln!(
+        md,
+        "Command: `{}`\n\nCommit: `{}`\n\nEvery number of the result tables below is also in `{}` (the shape: `docs/results-json.md`).\n",
+        run.command,
+        super::results::BUILD_COMMIT,
+        super::results::FILE
+    );
     let _ = writeln!(md, "## Settings\n\n| setting | value |\n|---|---|");
     let rows = [
         ("preset", s.preset.to_string()),
@@ -480,6 +541,11 @@ fn markdown(run: &DemoRun) -> String {
     md.push_str(&selection_sentence(run));
     md.push_str("\n### Per task type (the paper's Table IV)\n\n");
     md.push_str(&results_table(run));
+    let closed = closed_loop_table(run);
+    if closed.lines().count() > 2 {
+        md.push_str("\n### Closed-loop failure %, every policy\n\nEvery policy drives the same forced scenarios of the robot's environment (same seed, episodes and resolution). The expert is the demonstrator whose torques label every frame, driving with privileged state (the world, not the camera): where it fails, the scenario is hard, not the policy. Offline it scores 0 by construction (its labels against themselves; `results.json` has the row).\n\n");
+        md.push_str(&closed);
+    }
     let _ = writeln!(
         md,
         "\n## The cloud's work\n\n{}\n## Augmentation grid (the paper's Fig. 5)\n\nOne row per source robot: its camera frame (never uploaded; shown from the robot's disk) → its semantic map → the map with instances inserted by Where/What → the augmented map painted in each robot's style ({}).\n\n![augmentation grid](augmentation.png)\n",

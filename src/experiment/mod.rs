@@ -12,7 +12,9 @@
 //!
 //! * [`settings`] — presets (`--tiny`, `--quick`, full) and the round plan;
 //! * [`fedavg`] — the FedAvg baseline;
-//! * [`results`] — every method's scores per robot and round;
+//! * [`results`] — every method's scores per robot and round (and each
+//!   round's numbers in the demo's `results.json` shape,
+//!   [`crate::demo::results`]);
 //! * [`stats`] — mean ± std over seeds;
 //! * [`tables`], [`report`] — `report.md` and its charts.
 
@@ -30,7 +32,8 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use parl_client::pipeline::data::RobotData;
 
-use crate::demo::baselines;
+use crate::demo::baselines::{self, RobotReference};
+use crate::demo::results as demo_results;
 use crate::demo::round::{self, FinishedRound};
 use crate::demo::settings::DemoSettings;
 use crate::demo::worlds::{self, RobotWorld};
@@ -78,7 +81,7 @@ pub struct Experiment {
     pub source: String,
     /// The command line.
     pub command: String,
-    /// The git commit the binary ran from.
+    /// The git commit the binary was built from.
     pub commit: String,
     /// Every finished round, in run order.
     pub rounds: Vec<RoundResult>,
@@ -103,26 +106,6 @@ fn settings_for(args: &ExperimentArgs) -> ExperimentSettings {
         s.seeds = seeds.clone();
     }
     s
-}
-
-/// The commit of the working tree the experiment runs in, `-dirty` when it
-/// has uncommitted changes; "unknown" outside a git checkout.
-fn git_commit() -> String {
-    let run = |args: &[&str]| {
-        std::process::Command::new("git")
-            .args(args)
-            .output()
-            .ok()
-            .filter(|o| o.status.success())
-            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned())
-    };
-    match run(&["rev-parse", "HEAD"]) {
-        Some(head) => match run(&["status", "--porcelain", "--untracked-files=no"]) {
-            Some(changes) if !changes.is_empty() => format!("{head}-dirty"),
-            _ => head,
-        },
-        None => "unknown (not run from a git checkout)".into(),
-    }
 }
 
 /// Loads the user's datasets (each must load as `parl-client run --data`
@@ -216,7 +199,8 @@ fn round_inputs(
 }
 
 /// Centralised IL and FedAvg on the round's frames (offline scores; closed
-/// loop is measured for local IL and PARL, the robots' own policies).
+/// loop is measured for the robots' own policies, the expert and the
+/// assisted policy, not for these two, to save time).
 async fn run_baselines(
     round_settings: &DemoSettings,
     finished: &FinishedRound,
@@ -240,6 +224,34 @@ async fn run_baselines(
     })
     .await
     .context("baseline thread")?
+}
+
+/// The expert on every robot and, in rounds that measure closed loop, the
+/// round's assisted policy in closed loop: with the round's own closed-loop
+/// settings, so they drive the scenarios local IL and PARL drove.
+async fn run_references(
+    round_settings: &DemoSettings,
+    finished: &FinishedRound,
+    data: Vec<(String, RobotData)>,
+    dir: &Path,
+) -> Result<Vec<RobotReference>> {
+    let cfg = round::pipeline_config(
+        round_settings,
+        finished.round_id,
+        dir.join("work"),
+        round_settings.seed,
+    );
+    let policy = finished.model.policy.clone();
+    let assisted = if cfg.closed_loop_episodes > 0 {
+        Some(baselines::assisted_policy(&finished.operator, finished.round_id, &policy).await?)
+    } else {
+        None
+    };
+    tokio::task::spawn_blocking(move || {
+        baselines::references(assisted.as_ref(), &data, &cfg, &policy)
+    })
+    .await
+    .context("references thread")
 }
 
 /// Comparison 1 on a finished main round: the augmentation study, reading
@@ -284,6 +296,7 @@ async fn run_round(
         main,
         "experiment round"
     );
+    let round_started = Instant::now();
     let started = Instant::now();
     let inputs = round_inputs(source, &settings, plan, dir)?;
     let data_seconds = started.elapsed().as_secs_f64();
@@ -305,9 +318,14 @@ async fn run_round(
     let augmentation_seconds = started.elapsed().as_secs_f64();
 
     let started = Instant::now();
+    let references = run_references(&settings, &finished, data.clone(), dir).await?;
+    let reference_seconds = started.elapsed().as_secs_f64();
+
+    let started = Instant::now();
     let (centralised, fedavg) = run_baselines(&settings, &finished, data, dir).await?;
     let baseline_seconds = started.elapsed().as_secs_f64();
-    let robots = results::collect(&finished.robots, &centralised, &fedavg);
+    let robots = results::collect(&finished.robots, &centralised, &fedavg, &references);
+    let by_robot = demo_results::collect(&finished.robots, &centralised, &references);
     finished.stop().await?;
     // The report needs none of the round's files; keep the database only.
     for bulky in [
@@ -322,6 +340,14 @@ async fn run_round(
             std::fs::remove_dir_all(&p).with_context(|| format!("removing {}", p.display()))?;
         }
     }
+    let total = round_started.elapsed().as_secs_f64();
+    let run_results = demo_results::RunResults {
+        seed,
+        commit: demo_results::BUILD_COMMIT.to_owned(),
+        wall_s: total,
+        robots: by_robot,
+    };
+    demo_results::write(dir, &run_results)?;
     Ok(RoundResult {
         seed,
         plan,
@@ -331,8 +357,11 @@ async fn run_round(
             round: round_seconds,
             baselines: baseline_seconds,
             augmentation: augmentation_seconds,
+            references: reference_seconds,
+            total,
         },
         augmentation,
+        results: run_results,
     })
 }
 
@@ -366,7 +395,7 @@ pub async fn run(args: ExperimentArgs) -> Result<()> {
         settings: settings.clone(),
         source: source_words,
         command: std::env::args().collect::<Vec<_>>().join(" "),
-        commit: git_commit(),
+        commit: demo_results::BUILD_COMMIT.to_owned(),
         rounds: Vec::new(),
         complete: false,
         seconds: 0.0,

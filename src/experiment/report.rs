@@ -8,9 +8,12 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use parl_sim::world::Task;
 
+use serde::Serialize;
+
 use super::Experiment;
 use super::augmentation;
-use super::results::Method;
+use super::results::{Method, RoundResult};
+use super::settings::ExperimentSettings;
 use super::tables::{self, MethodTable};
 use crate::demo::charts;
 
@@ -50,7 +53,7 @@ fn seconds_where(exp: &Experiment, pick: impl Fn(usize, usize) -> bool) -> f64 {
     exp.rounds
         .iter()
         .filter(|r| pick(r.plan.fleet, r.plan.frames))
-        .map(|r| r.seconds.data + r.seconds.round + r.seconds.baselines)
+        .map(|r| r.seconds.data + r.seconds.round + r.seconds.references + r.seconds.baselines)
         .sum()
 }
 
@@ -273,19 +276,21 @@ fn wall_time_section(exp: &Experiment) -> String {
         let _ = writeln!(md, "| {k} | {v:.1} |");
     }
     md.push_str(
-        "\n| seed | robots | frames per robot | data s | PARL round s (incl. local IL) | centralised IL + FedAvg s | augmentation study s |\n|---:|---:|---:|---:|---:|---:|---:|\n",
+        "\n| seed | robots | frames per robot | data s | PARL round s (incl. local IL) | expert + assisted closed loop s | centralised IL + FedAvg s | augmentation study s | total s |\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in &exp.rounds {
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
             r.seed,
             r.plan.fleet,
             r.plan.frames,
             r.seconds.data,
             r.seconds.round,
+            r.seconds.references,
             r.seconds.baselines,
-            r.seconds.augmentation
+            r.seconds.augmentation,
+            r.seconds.total
         );
     }
     md
@@ -313,7 +318,7 @@ fn markdown(exp: &Experiment, t: &Tables) -> String {
     }
     let _ = writeln!(
         md,
-        "Command: `{}`\n\nCommit: `{}`\n",
+        "Command: `{}`\n\nCommit: `{}`\n\nMachine-readable: `results.json` holds every measurement (`rounds`, one entry per finished round), and each entry's `results` holds that round's numbers in the shape `parl demo` writes (seed, commit, wall_s, per robot its rare task types and every policy's scores per task type: `docs/results-json.md`); the same object is the round directory's own `rounds/seed-S/robots-F-frames-N/results.json`. In this shape centralised IL has no closed loop (the experiment drives only the robots' own policies, the expert and the assisted policy), and rounds outside comparisons 2 and 3 have none at all; FedAvg is in `rounds[].robots`.\n",
         exp.command, exp.commit
     );
     let _ = writeln!(md, "## Settings\n\n{}", settings_section(exp));
@@ -482,6 +487,20 @@ fn augmentation_section(exp: &Experiment) -> String {
     md
 }
 
+/// The experiment's `results.json`.
+#[derive(Debug, Serialize)]
+struct ResultsFile<'a> {
+    settings: &'a ExperimentSettings,
+    command: &'a str,
+    commit: &'a str,
+    /// Whether every planned round ran.
+    complete: bool,
+    /// Wall time so far.
+    seconds: f64,
+    /// Every finished round, each with its `results` in the demo's shape.
+    rounds: &'a [RoundResult],
+}
+
 /// Writes `report.md`, the charts and `results.json` into `out`.
 pub fn write(out: &Path, exp: &Experiment) -> Result<()> {
     let t = Tables::of(exp);
@@ -494,14 +513,14 @@ pub fn write(out: &Path, exp: &Experiment) -> Result<()> {
         }
     }
     let json = out.join("results.json");
-    let body = serde_json::to_vec_pretty(&serde_json::json!({
-        "settings": exp.settings,
-        "command": exp.command,
-        "commit": exp.commit,
-        "complete": exp.complete,
-        "seconds": exp.seconds,
-        "rounds": exp.rounds,
-    }))?;
+    let body = serde_json::to_vec_pretty(&ResultsFile {
+        settings: &exp.settings,
+        command: &exp.command,
+        commit: &exp.commit,
+        complete: exp.complete,
+        seconds: exp.seconds,
+        rounds: &exp.rounds,
+    })?;
     std::fs::write(&json, body).with_context(|| format!("writing {}", json.display()))?;
     let path = out.join("report.md");
     std::fs::write(&path, markdown(exp, &t))

@@ -11,7 +11,8 @@ use serde::Serialize;
 
 use super::fedavg::FedAvgOutcome;
 use super::settings::RoundPlan;
-use crate::demo::baselines::{Centralised, RobotScore};
+use crate::demo::baselines::{Centralised, RobotReference, RobotScore};
+use crate::demo::results::RunResults;
 use crate::demo::worlds::RobotWorld;
 
 /// The methods every comparison runs.
@@ -85,6 +86,12 @@ pub struct RoundSeconds {
     pub baselines: f64,
     /// The augmentation study (comparison 1; main rounds only, else 0).
     pub augmentation: f64,
+    /// The references: the expert, and the assisted policy in closed loop
+    /// (main rounds only).
+    pub references: f64,
+    /// The whole round, the parts above and the bookkeeping between them
+    /// (its `results.wall_s`).
+    pub total: f64,
 }
 
 /// One round of the experiment.
@@ -101,6 +108,9 @@ pub struct RoundResult {
     /// Comparison 1, measured on this round's artifacts (main rounds only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub augmentation: Option<super::augmentation::AugmentationStudy>,
+    /// The round's numbers in the shape of `parl demo`'s `results.json`
+    /// (also the round directory's `results.json`).
+    pub results: RunResults,
 }
 
 impl RoundResult {
@@ -117,11 +127,13 @@ fn score_of<'a>(scores: &'a [RobotScore], robot: &str) -> Option<&'a RobotScore>
     scores.iter().find(|s| s.robot == robot)
 }
 
-/// Gathers every method's scores of a finished round.
+/// Gathers every method's scores of a finished round (the assisted
+/// policy's closed loop from `references`).
 pub fn collect(
     robots: &[(RobotWorld, RobotOutcome)],
     centralised: &Centralised,
     fedavg: &FedAvgOutcome,
+    references: &[RobotReference],
 ) -> Vec<RobotResult> {
     robots
         .iter()
@@ -131,6 +143,13 @@ pub fn collect(
             offline.insert(Method::LocalIl, o.offline.clone());
             if let Some(cl) = &o.closed_loop {
                 closed_loop.insert(Method::LocalIl, cl.clone());
+            }
+            if let Some(cl) = references
+                .iter()
+                .find(|r| r.robot == world.name)
+                .and_then(|r| r.assisted_closed_loop.as_ref())
+            {
+                closed_loop.insert(Method::Assisted, cl.clone());
             }
             if let Some(p) = &o.parl {
                 offline.insert(Method::Assisted, p.assisted_before_fine_tune.clone());
