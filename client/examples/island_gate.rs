@@ -26,7 +26,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use parl_client::pipeline::dagger::{DaggerConfig, record_with_recovery};
+use parl_client::pipeline::dagger::{DaggerConfig, Learner, record_with_recovery};
 use parl_client::pipeline::evaluation::{self, ClosedLoopScores, OfflineReport};
 use parl_client::pipeline::training::{TrainedPolicy, TrainingConfig};
 use parl_dat::policy::PolicyConfig;
@@ -156,8 +156,10 @@ fn robots(
                 args.frames,
                 cfg,
                 &dagger,
-                policy,
-                &scratch.join(format!("record-{seed}")),
+                Learner {
+                    policy,
+                    scratch: &scratch.join(format!("record-{seed}")),
+                },
                 &mut |i, n| eprintln!("{name}: DAgger iteration {i}, {n} frames"),
             )?);
             let validation = samples(balanced_eval_set(

@@ -15,7 +15,7 @@ use parl_sim::dataset::ours::DatasetWriter;
 use parl_sim::environments::{self, Environment};
 use parl_sim::frames::{Frame, Recorder, RecordingConfig, balanced_eval_set};
 
-use crate::pipeline::dagger::{DaggerConfig, record_with_recovery};
+use crate::pipeline::dagger::{DaggerConfig, Learner, record_with_recovery};
 use crate::pipeline::training::TrainingConfig;
 use parl_sim::preview::preview_grid;
 
@@ -253,8 +253,10 @@ fn dagger_frames(
         g.frames,
         cfg,
         &dagger,
-        &policy,
-        scratch.path(),
+        Learner {
+            policy: &policy,
+            scratch: scratch.path(),
+        },
         &mut |iteration, frames| eprintln!("DAgger iteration {iteration}: {frames} frames"),
     )?)
 }

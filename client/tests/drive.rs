@@ -4,7 +4,7 @@
 //! scenarios that a policy which never steers fails; and DAgger aggregates
 //! frames its learners drove after the expert's own recording.
 
-use parl_client::pipeline::dagger::{DaggerConfig, record_with_recovery};
+use parl_client::pipeline::dagger::{DaggerConfig, Learner, record_with_recovery};
 use parl_client::pipeline::evaluation;
 use parl_client::pipeline::training::{TrainedPolicy, TrainingConfig};
 use parl_dat::policy::PolicyConfig;
@@ -73,8 +73,10 @@ fn dagger_aggregates_learner_driven_frames_after_the_experts_own() -> anyhow::Re
         40,
         recording(),
         &dagger,
-        &policy,
-        dir.path(),
+        Learner {
+            policy: &policy,
+            scratch: dir.path(),
+        },
         &mut |i, n| reported.push((i, n)),
     )?;
     assert_eq!(frames.len(), 40);
@@ -93,8 +95,10 @@ fn dagger_aggregates_learner_driven_frames_after_the_experts_own() -> anyhow::Re
         40,
         recording(),
         &dagger,
-        &policy,
-        &dir.path().join("again"),
+        Learner {
+            policy: &policy,
+            scratch: &dir.path().join("again"),
+        },
         &mut |_, _| {},
     )?;
     for (f, g) in frames.iter().zip(&again) {
@@ -111,8 +115,10 @@ fn dagger_aggregates_learner_driven_frames_after_the_experts_own() -> anyhow::Re
         10,
         recording(),
         &bad,
-        &policy,
-        dir.path(),
+        Learner {
+            policy: &policy,
+            scratch: dir.path(),
+        },
         &mut |_, _| {},
     )
     .expect_err("a learner share of 1 leaves no expert frames");

@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use parl_client::pipeline::dagger::record_with_recovery;
+use parl_client::pipeline::dagger::{Learner, record_with_recovery};
 use parl_sim::dataset::{Dataset, ours};
 use parl_sim::environments;
 use parl_sim::frames::{RecordingConfig, balanced_eval_set};
@@ -77,8 +77,10 @@ pub fn generate(
         settings.train_frames,
         cfg,
         &dagger,
-        &policy,
-        &scratch,
+        Learner {
+            policy: &policy,
+            scratch: &scratch,
+        },
         &mut |iteration, frames| {
             tracing::info!(robot = %name, iteration, frames, "DAgger iteration recorded");
         },

@@ -74,20 +74,29 @@ impl DaggerConfig {
     }
 }
 
+/// The network DAgger's learners are and where their training checkpoints go.
+#[derive(Debug, Clone, Copy)]
+pub struct Learner<'a> {
+    /// The robot's policy network.
+    pub policy: &'a PolicyConfig,
+    /// A directory for the learners' checkpoints (created).
+    pub scratch: &'a Path,
+}
+
 /// `frames` frames of `env` for `seed`: the expert's DART recording, then
-/// `dagger.iterations` rounds in which a `policy` trained (in `scratch`) on
-/// all frames so far drives and the expert labels. Deterministic for its
-/// arguments. `on_iteration(i, frames)` reports each finished iteration.
+/// `dagger.iterations` rounds in which a `learner` trained on all frames so
+/// far drives and the expert labels. Deterministic for its arguments.
+/// `on_iteration(i, frames)` reports each finished iteration.
 pub fn record_with_recovery(
     env: &Environment,
     seed: u64,
     frames: usize,
     cfg: RecordingConfig,
     dagger: &DaggerConfig,
-    policy: &PolicyConfig,
-    scratch: &Path,
+    learner: Learner<'_>,
     on_iteration: &mut dyn FnMut(usize, usize),
 ) -> Result<Vec<Frame>, DataError> {
+    let Learner { policy, scratch } = learner;
     dagger.validate()?;
     let per_iteration = if dagger.iterations == 0 {
         0
