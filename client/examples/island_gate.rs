@@ -49,7 +49,7 @@ struct Args {
     #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
     seeds: Vec<u64>,
     /// Frames each robot records.
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = 1200)]
     frames: usize,
     /// Validation frames per task type.
     #[arg(long, default_value_t = 40)]
@@ -58,11 +58,11 @@ struct Args {
     #[arg(long, default_value_t = 60)]
     heldout_per_task: usize,
     /// Training epochs (the best on validation is kept).
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 30)]
     epochs: usize,
     #[arg(long, default_value_t = 16)]
     batch_size: usize,
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = 5e-4)]
     learning_rate: f64,
     /// Closed-loop episodes per task type and robot.
     #[arg(long, default_value_t = 20)]

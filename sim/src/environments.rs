@@ -9,8 +9,8 @@
 //! | name | style | rare here | common here |
 //! |---|---|---|---|
 //! | `suburb` | sunny noon, houses and gardens | obstacles | gentle and sharp turns |
-//! | `downtown` | overcast, tall grey blocks | turns (roads are straight) | dense traffic, obstacles, pedestrians |
-//! | `mountain` | dusk, fog, forest, no sidewalks | straight road, buildings, pedestrians | sharp turns |
+//! | `downtown` | overcast, tall grey blocks | turns (roads are straight; the rare corner is tight) | dense traffic, obstacles, pedestrians |
+//! | `mountain` | dusk, fog, forest, no sidewalks | obstacles (hardly a stopped car), straight road, buildings, pedestrians | sharp turns |
 //! | `harbour` | rainy night, headlights, warehouses, trucks | sharp turns, pedestrians | obstacles, wide lanes |
 //!
 //! Style and statistics differ on every axis a camera policy can latch onto
@@ -270,7 +270,7 @@ fn downtown() -> Environment {
             sidewalk_width: 3.0,
             curve_prob: 0.15,
             sharp_prob: 0.05,
-            sharp_radius: (35.0, 50.0),
+            sharp_radius: (20.0, 30.0),
             gentle_radius: (150.0, 300.0),
             straight_length: (80.0, 200.0),
             obstacles_per_100m: 0.9,
@@ -294,8 +294,8 @@ fn mountain() -> Environment {
     Environment {
         name: "mountain",
         description: "forest road at dusk in the hills: fog, pines, gravel shoulders, hairpins",
-        rare: "straight road",
-        rare_tasks: &[Task::Straight],
+        rare: "obstacles, straight road",
+        rare_tasks: &[Task::Obstacle],
         style: Style {
             sky_zenith: [70.0, 60.0, 120.0],
             sky_horizon: [240.0, 150.0, 90.0],
@@ -340,7 +340,7 @@ fn mountain() -> Environment {
             sharp_radius: (22.0, 35.0),
             gentle_radius: (70.0, 120.0),
             straight_length: (10.0, 30.0),
-            obstacles_per_100m: 0.4,
+            obstacles_per_100m: 0.03,
             traffic_cars: 1,
             truck_fraction: 0.0,
             bus_fraction: 0.0,
@@ -457,5 +457,11 @@ mod tests {
         assert!(suburb.obstacles_per_100m * 5.0 < max_by(&|s| s.obstacles_per_100m));
         assert!(sharp(downtown) * 20.0 < max_by(&sharp));
         assert!(mountain.straight_length.1 * 3.0 < max_by(&|s| s.straight_length.1));
+        assert!(mountain.obstacles_per_100m * 5.0 < max_by(&|s| s.obstacles_per_100m));
+        // The rare task types are the ones the statistics make rare.
+        let rare = |name: &str| by_name(name).expect("built-in").rare_tasks;
+        assert_eq!(rare("suburb"), [Task::Obstacle]);
+        assert_eq!(rare("downtown"), [Task::Turn]);
+        assert_eq!(rare("mountain"), [Task::Obstacle]);
     }
 }

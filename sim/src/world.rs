@@ -773,7 +773,6 @@ mod tests {
         for env in environments::all() {
             let w = World::generate(&env, 11, 3000.0);
             assert!(!w.obstacles.is_empty(), "{}", env.name);
-            let half_lane = 0.5 * w.road.lane_width;
             for o in &w.obstacles {
                 let (_, d) = w.obstacle_position(o);
                 // On the approach the ego is in the car's lane, beside it in the other.
@@ -796,7 +795,6 @@ mod tests {
                     s += 1.0;
                 }
             }
-            assert!(half_lane > 0.0);
         }
     }
 

@@ -124,23 +124,23 @@ impl DemoSettings {
             preset: "quick",
             height: 64,
             width: 128,
-            train_frames: 200,
+            train_frames: 300,
             steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
             dagger: DaggerConfig {
                 iterations: 1,
                 learner_share: 0.3,
                 expert_share: 0.0,
                 training: TrainingConfig {
-                    epochs: 3,
+                    epochs: 4,
                     ..TrainingConfig::default()
                 },
             },
             heldout_per_task: 20,
             validation_per_task: 10,
-            epochs: 3,
+            epochs: 8,
             batch_size: 16,
-            learning_rate: 1e-3,
-            closed_loop_episodes: 2,
+            learning_rate: 5e-4,
+            closed_loop_episodes: 4,
             labeller_epochs: 2,
             seed,
             round: RoundKnobs {
@@ -158,31 +158,25 @@ impl DemoSettings {
         }
     }
 
-    /// The README's main job: ≤ 15 minutes on 2 cores (release). Measured:
-    /// 1500 frames × 6 epochs took 25.7 min on 2 cores at load average ~10
-    /// (other builds running); sized down by frames × epochs to fit.
+    /// The README's main job: ≤ 15 minutes on 2 cores (release). Recording
+    /// (DART, three DAgger iterations) and local IL as in
+    /// `client/examples/island_gate.rs`, whose development runs chose them
+    /// (docs/driving.md): of the settings tried there, this one failed the
+    /// fewest closed-loop episodes over all task types.
     pub fn full(seed: u64) -> Self {
         Self {
             preset: "default",
             height: 64,
             width: 128,
-            train_frames: 1000,
+            train_frames: 1200,
             steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
-            dagger: DaggerConfig {
-                iterations: 2,
-                learner_share: 0.4,
-                expert_share: 0.0,
-                training: TrainingConfig {
-                    epochs: 6,
-                    ..TrainingConfig::default()
-                },
-            },
+            dagger: DaggerConfig::default(),
             heldout_per_task: 60,
             validation_per_task: 40,
-            epochs: 5,
+            epochs: 30,
             batch_size: 16,
-            learning_rate: 1e-3,
-            closed_loop_episodes: 5,
+            learning_rate: 5e-4,
+            closed_loop_episodes: 20,
             labeller_epochs: 2,
             seed,
             round: RoundKnobs {

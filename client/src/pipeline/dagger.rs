@@ -44,11 +44,11 @@ pub struct DaggerConfig {
 impl Default for DaggerConfig {
     fn default() -> Self {
         Self {
-            iterations: 2,
-            learner_share: 0.4,
+            iterations: 3,
+            learner_share: 0.5,
             expert_share: 0.0,
             training: TrainingConfig {
-                epochs: 6,
+                epochs: 8,
                 ..TrainingConfig::default()
             },
         }
