@@ -30,7 +30,7 @@ use parl_client::pipeline::dagger::{DaggerConfig, Learner, record_with_recovery}
 use parl_client::pipeline::evaluation::{self, ClosedLoopScores, OfflineReport};
 use parl_client::pipeline::training::{TrainedPolicy, TrainingConfig};
 use parl_dat::policy::PolicyConfig;
-use parl_sim::closed_loop::{ClosedLoopConfig, ExpertPolicy, evaluate};
+use parl_sim::closed_loop::{ClosedLoopConfig, evaluate};
 use parl_sim::dataset::Sample;
 use parl_sim::environments::{self, Environment};
 use parl_sim::frames::{DEFAULT_STEER_NOISE, RecordingConfig, balanced_eval_set};
@@ -85,6 +85,10 @@ struct Args {
     /// Epochs of each DAgger iteration's learner.
     #[arg(long, default_value_t = DaggerConfig::default().training.epochs)]
     dagger_epochs: usize,
+    /// Print centralised IL's closed-loop outcomes and trace one obstacle
+    /// episode per robot (stderr).
+    #[arg(long)]
+    trace: bool,
 }
 
 /// A policy's scores on one robot.
@@ -208,7 +212,6 @@ fn main() -> Result<()> {
         "tiny" => PolicyConfig::tiny(),
         other => anyhow::bail!("unknown policy preset {other:?} (pilotnet or tiny)"),
     };
-    let res = (policy.height as u32, policy.width as u32);
     let scratch = tempfile::tempdir()?;
     // (robot, policy) → per seed scores.
     let mut all: BTreeMap<(String, &str), Vec<Scores>> = BTreeMap::new();
@@ -271,24 +274,24 @@ fn main() -> Result<()> {
             started.elapsed().as_secs_f64()
         );
         for (r, local) in robots.iter().zip(local) {
-            let cfg = ClosedLoopConfig {
-                episodes_per_task: args.episodes,
-                height: res.0,
-                width: res.1,
-                ..ClosedLoopConfig::default()
-            };
             let expert = Scores {
                 offline: None,
-                closed_loop: ClosedLoopScores::from(&evaluate(
-                    &mut ExpertPolicy::default(),
+                closed_loop: evaluation::expert_closed_loop(
+                    &policy,
                     &r.env,
                     closed_loop_seed,
-                    &cfg,
-                )),
+                    args.episodes,
+                ),
             };
             let central = score(centralised.net(), r)?;
-            if std::env::var_os("GATE_DEBUG").is_some() {
-                debug_report(centralised.net(), &policy, &r.env, closed_loop_seed, &cfg);
+            if args.trace {
+                trace(
+                    centralised.net(),
+                    &policy,
+                    &r.env,
+                    closed_loop_seed,
+                    args.episodes,
+                );
             }
             for (name, s) in [
                 ("expert", expert),
@@ -355,24 +358,24 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-fn debug_report(
+/// `--trace`: how `net`'s episodes ended per task type (stderr), and one
+/// obstacle episode step by step: distance to the car, lateral offset, the
+/// expert's path, the policy's and the expert's torque.
+fn trace(
     net: &parl_dat::policy::PilotNet,
     policy: &PolicyConfig,
     env: &Environment,
     seed: u64,
-    cfg: &ClosedLoopConfig,
+    episodes: usize,
 ) {
-    use candle_core::Module;
-    let dev = candle_core::Device::Cpu;
-    let mut p = |rgb: &image::RgbImage| -> f32 {
-        parl_client::pipeline::data::frame_tensor(rgb, policy.height, policy.width, &dev)
-            .ok()
-            .and_then(|t| t.unsqueeze(0).ok())
-            .and_then(|t| net.forward(&t).ok())
-            .and_then(|t| t.to_vec1::<f32>().ok())
-            .map_or(f32::NAN, |v| v[0])
+    let cfg = ClosedLoopConfig {
+        episodes_per_task: episodes,
+        height: policy.height as u32,
+        width: policy.width as u32,
+        ..ClosedLoopConfig::default()
     };
-    let rep = evaluate(&mut p, env, seed, cfg);
+    let mut p = evaluation::camera_policy(net, policy);
+    let rep = evaluate(&mut p, env, seed, &cfg);
     eprintln!("{}: {:?}", env.name, rep.per_task);
     // One obstacle episode, traced: s, d, policy torque, expert torque.
     let world = parl_sim::world::World::scenario(env, Task::Obstacle, 5);

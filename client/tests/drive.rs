@@ -52,10 +52,31 @@ fn a_policy_trained_on_dart_frames_passes_turns_and_straights() -> anyhow::Resul
     Ok(())
 }
 
+/// `frames` frames of suburb for seed 4 with `dagger`, the tiny learner's
+/// checkpoints in `scratch`.
+fn suburb_with_dagger(
+    frames: usize,
+    dagger: &DaggerConfig,
+    scratch: &std::path::Path,
+    on_iteration: &mut dyn FnMut(usize, usize),
+) -> Result<Vec<parl_sim::frames::Frame>, parl_client::pipeline::data::DataError> {
+    let env = environments::by_name("suburb").expect("built-in environment");
+    record_with_recovery(
+        &env,
+        4,
+        frames,
+        recording(),
+        dagger,
+        Learner {
+            policy: &PolicyConfig::tiny(),
+            scratch,
+        },
+        on_iteration,
+    )
+}
+
 #[test]
 fn dagger_aggregates_learner_driven_frames_after_the_experts_own() -> anyhow::Result<()> {
-    let env = environments::by_name("suburb").expect("built-in environment");
-    let policy = PolicyConfig::tiny();
     let dagger = DaggerConfig {
         iterations: 2,
         learner_share: 0.5,
@@ -67,20 +88,10 @@ fn dagger_aggregates_learner_driven_frames_after_the_experts_own() -> anyhow::Re
     };
     let dir = tempfile::tempdir()?;
     let mut reported = Vec::new();
-    let frames = record_with_recovery(
-        &env,
-        4,
-        40,
-        recording(),
-        &dagger,
-        Learner {
-            policy: &policy,
-            scratch: dir.path(),
-        },
-        &mut |i, n| reported.push((i, n)),
-    )?;
+    let frames = suburb_with_dagger(40, &dagger, dir.path(), &mut |i, n| reported.push((i, n)))?;
     assert_eq!(frames.len(), 40);
     assert_eq!(reported, vec![(1, 30), (2, 40)]);
+    let env = environments::by_name("suburb").expect("built-in environment");
     let expert_only = record(&env, 4, 40, recording());
     // The first 20 frames are the expert's own recording, the rest come from
     // other roads, driven by the learners.
@@ -89,19 +100,9 @@ fn dagger_aggregates_learner_driven_frames_after_the_experts_own() -> anyhow::Re
     }
     assert_ne!(frames[20].rgb, expert_only[20].rgb);
     // The same arguments record the same frames and labels.
-    let again = record_with_recovery(
-        &env,
-        4,
-        40,
-        recording(),
-        &dagger,
-        Learner {
-            policy: &policy,
-            scratch: &dir.path().join("again"),
-        },
-        &mut |_, _| {},
-    )?;
+    let again = suburb_with_dagger(40, &dagger, &dir.path().join("again"), &mut |_, _| {})?;
     for (f, g) in frames.iter().zip(&again) {
+        assert_eq!(f.rgb, g.rgb, "deterministic");
         assert_eq!(f.torque, g.torque, "deterministic");
         assert!((0.0..=1.0).contains(&f.torque));
     }
@@ -109,19 +110,8 @@ fn dagger_aggregates_learner_driven_frames_after_the_experts_own() -> anyhow::Re
         learner_share: 1.0,
         ..dagger
     };
-    let err = record_with_recovery(
-        &env,
-        4,
-        10,
-        recording(),
-        &bad,
-        Learner {
-            policy: &policy,
-            scratch: dir.path(),
-        },
-        &mut |_, _| {},
-    )
-    .expect_err("a learner share of 1 leaves no expert frames");
+    let err = suburb_with_dagger(10, &bad, dir.path(), &mut |_, _| {})
+        .expect_err("a learner share of 1 leaves no expert frames");
     assert!(err.to_string().contains("learner share"), "{err}");
     Ok(())
 }

@@ -98,13 +98,7 @@ pub async fn run(
     let started = Instant::now();
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     // LOCAL_POLICY uploads are checked against the round's own policy shapes.
-    let policy = parl_dat::Config::for_round(
-        settings.round.model_preset,
-        settings.round.policy_preset,
-        settings.height as usize,
-        settings.width as usize,
-    )?
-    .policy;
+    let policy = settings.policy()?;
     let server = DemoServer::start(dir, &policy).await?;
     let operator = server.operator().await?;
     let round = server::start_round(&operator, robots.len() as u32, settings).await?;

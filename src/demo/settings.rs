@@ -202,6 +202,19 @@ impl DemoSettings {
         }
     }
 
+    /// The round's steering policy network at the demo's resolution: what
+    /// the robots train, the server checks uploads against, and DAgger's
+    /// learners are.
+    pub fn policy(&self) -> parl_dat::Result<parl_dat::policy::PolicyConfig> {
+        Ok(parl_dat::Config::for_round(
+            self.round.model_preset,
+            self.round.policy_preset,
+            self.height as usize,
+            self.width as usize,
+        )?
+        .policy)
+    }
+
     /// World seed of robot `i` (distinct per robot, fixed by the master seed).
     pub fn robot_seed(&self, i: usize) -> u64 {
         self.seed.wrapping_mul(1000).wrapping_add(i as u64 + 1)

@@ -54,13 +54,7 @@ pub fn generate(
     let name = robot_name(index, env_name);
     let data_dir = root.join(&name);
     // The robot's DAgger learner is the round's own policy network.
-    let policy = parl_dat::Config::for_round(
-        settings.round.model_preset,
-        settings.round.policy_preset,
-        settings.height as usize,
-        settings.width as usize,
-    )?
-    .policy;
+    let policy = settings.policy()?;
     // The learners' training checkpoints, removed once the data is recorded.
     let scratch = root.join(format!(".dagger-{name}"));
     let dagger = parl_client::pipeline::dagger::DaggerConfig {
