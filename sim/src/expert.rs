@@ -1,8 +1,9 @@
 //! The expert driver that labels every frame (design: "Data"; the label comes
 //! from the driver, never from the renderer).
 //!
-//! Pure pursuit on the lateral target path of [`World::lateral_target`]: the ego
-//! lane centre, shifted into the passing lane around a stopped car. The front
+//! Pure pursuit on the lateral target path of [`World::lateral_target`]: the
+//! centre of the lane the ego is in, moving to the other lane on the approach
+//! to a stopped car in it and staying there (keep the lane unless blocked). The front
 //! wheel angle δ maps to torque linearly: `torque = 0.5 − δ / (2·MAX_STEER)`,
 //! so 0.5 is straight, < 0.5 left, > 0.5 right, clamped to [0, 1].
 
