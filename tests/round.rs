@@ -76,6 +76,7 @@ fn pipeline(round_id: u64, work_dir: PathBuf, seed: u64, labeller: Labeller) -> 
             learning_rate: 1e-3,
             seed,
             progress: false,
+            ..TrainingConfig::default()
         },
         closed_loop_episodes: 0,
         labeller,

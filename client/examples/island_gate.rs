@@ -28,12 +28,16 @@ use anyhow::{Context, Result};
 use clap::Parser;
 use parl_client::pipeline::dagger::{DaggerConfig, Learner, record_with_recovery};
 use parl_client::pipeline::evaluation::{self, ClosedLoopScores, OfflineReport};
-use parl_client::pipeline::training::{TrainedPolicy, TrainingConfig};
+use parl_client::pipeline::training::{
+    DEFAULT_VALIDATION_DRIVES, TrainedPolicy, TrainingConfig, ValidationDrives,
+};
 use parl_dat::policy::PolicyConfig;
 use parl_sim::closed_loop::{ClosedLoopConfig, evaluate};
 use parl_sim::dataset::Sample;
 use parl_sim::environments::{self, Environment};
-use parl_sim::frames::{DEFAULT_STEER_NOISE, RecordingConfig, balanced_eval_set};
+use parl_sim::frames::{
+    DEFAULT_LATE_VIEWS, DEFAULT_SIDE_VIEWS, DEFAULT_STEER_NOISE, RecordingConfig, balanced_eval_set,
+};
 use parl_sim::world::Task;
 
 /// The demo's robots and how it draws their seeds and balanced sets.
@@ -49,7 +53,7 @@ struct Args {
     #[arg(long, value_delimiter = ',', default_value = "0,1,2")]
     seeds: Vec<u64>,
     /// Frames each robot records.
-    #[arg(long, default_value_t = 1200)]
+    #[arg(long, default_value_t = 1000)]
     frames: usize,
     /// Validation frames per task type.
     #[arg(long, default_value_t = 40)]
@@ -58,11 +62,11 @@ struct Args {
     #[arg(long, default_value_t = 60)]
     heldout_per_task: usize,
     /// Training epochs (the best on validation is kept).
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 12)]
     epochs: usize,
     #[arg(long, default_value_t = 16)]
     batch_size: usize,
-    #[arg(long, default_value_t = 5e-4)]
+    #[arg(long, default_value_t = 1e-3)]
     learning_rate: f64,
     /// Closed-loop episodes per task type and robot.
     #[arg(long, default_value_t = 20)]
@@ -70,11 +74,25 @@ struct Args {
     /// DART noise while recording (rad).
     #[arg(long, default_value_t = DEFAULT_STEER_NOISE)]
     steer_noise: f32,
+    /// Share of recorded frames rendered from a side view.
+    #[arg(long, default_value_t = DEFAULT_SIDE_VIEWS)]
+    side_views: f32,
+    /// Share of the frames before a stopped car rendered from a late lane
+    /// change.
+    #[arg(long, default_value_t = DEFAULT_LATE_VIEWS)]
+    late_views: f32,
+    /// Validation drives per task type and environment that rank epochs
+    /// before the offline MAE (0: offline MAE only).
+    #[arg(long, default_value_t = DEFAULT_VALIDATION_DRIVES)]
+    validation_drives: usize,
+    /// Repeat the frames of rare task types in training (`balance_tasks`).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    balance_tasks: bool,
     /// Policy preset: `pilotnet` (64×128) or `tiny` (16×32).
     #[arg(long, default_value = "pilotnet")]
     policy: String,
     /// DAgger iterations after the expert's recording (0: none).
-    #[arg(long, default_value_t = DaggerConfig::default().iterations)]
+    #[arg(long, default_value_t = 0)]
     dagger_iterations: usize,
     /// Share of the frames recorded while the learner drives.
     #[arg(long, default_value_t = DaggerConfig::default().learner_share)]
@@ -141,6 +159,8 @@ fn robots(
                 height: h,
                 width: w,
                 steer_noise: args.steer_noise,
+                side_views: args.side_views,
+                late_views: args.late_views,
                 ..RecordingConfig::default()
             };
             let dagger = DaggerConfig {
@@ -150,6 +170,7 @@ fn robots(
                     epochs: args.dagger_epochs,
                     batch_size: args.batch_size,
                     learning_rate: args.learning_rate,
+                    balance_tasks: args.balance_tasks,
                     ..TrainingConfig::default()
                 },
                 expert_share: args.dagger_expert_share,
@@ -218,12 +239,18 @@ fn main() -> Result<()> {
     for &master in &args.seeds {
         let started = Instant::now();
         let robots = robots(&args, master, &policy, scratch.path())?;
-        let training = |seed| TrainingConfig {
+        let training = |seed, envs: &[&str]| TrainingConfig {
             epochs: args.epochs,
             batch_size: args.batch_size,
             learning_rate: args.learning_rate,
             seed,
             progress: false,
+            balance_tasks: args.balance_tasks,
+            validation_drives: (args.validation_drives > 0).then(|| ValidationDrives {
+                environments: envs.iter().map(|e| e.to_string()).collect(),
+                seed: master ^ VALIDATION_SALT,
+                episodes_per_task: args.validation_drives,
+            }),
         };
         let closed_loop_seed = master ^ CLOSED_LOOP_SALT;
         let score = |net: &parl_dat::policy::PilotNet, r: &Robot| -> Result<Scores> {
@@ -251,7 +278,7 @@ fn main() -> Result<()> {
                 &r.train,
                 &r.validation,
                 &policy,
-                &training(r.seed),
+                &training(r.seed, &[r.env.name]),
                 &dir,
                 &mut |_, _| {},
             )?;
@@ -265,7 +292,7 @@ fn main() -> Result<()> {
             robots.iter().flat_map(|r| r.train.iter()),
             &pooled_validation,
             &policy,
-            &training(master.wrapping_mul(1000)),
+            &training(master.wrapping_mul(1000), &ROBOTS),
             &scratch.path().join(format!("{master}-centralised")),
             &mut |_, _| {},
         )?;

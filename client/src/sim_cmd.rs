@@ -69,6 +69,17 @@ pub struct GenerateArgs {
     /// the expert's own path only.
     #[arg(long, default_value_t = parl_sim::frames::DEFAULT_STEER_NOISE)]
     pub steer_noise: f32,
+    /// Share of the frames rendered from a side view: the camera shifted
+    /// across the lane and turned, and before a stopped car placed where a
+    /// late lane change would be, labelled with the expert's action there
+    /// (0: the driven pose only).
+    #[arg(long, default_value_t = parl_sim::frames::DEFAULT_SIDE_VIEWS)]
+    pub side_views: f32,
+    /// Share of the frames on the approach to a stopped car rendered from
+    /// where a lane change begun late would be (the blocked lane, heading
+    /// along the road), labelled with the expert's action there.
+    #[arg(long, default_value_t = parl_sim::frames::DEFAULT_LATE_VIEWS)]
+    pub late_views: f32,
     /// DAgger: after the expert's recording, this many iterations in which a
     /// policy trained on every frame so far drives new roads of the
     /// environment and the expert labels the states it visits (0: off).
@@ -161,6 +172,12 @@ fn generate(g: &GenerateArgs) -> anyhow::Result<()> {
             g.steer_noise
         );
     }
+    if !(0.0..=1.0).contains(&g.side_views) {
+        bail!("--side-views {} is outside [0, 1]", g.side_views);
+    }
+    if !(0.0..=1.0).contains(&g.late_views) {
+        bail!("--late-views {} is outside [0, 1]", g.late_views);
+    }
     if g.height < 8 || g.width < 8 {
         bail!(
             "frame size {}x{} too small (at least 8x8)",
@@ -177,6 +194,8 @@ fn generate(g: &GenerateArgs) -> anyhow::Result<()> {
             height: g.height,
             width: g.width,
             steer_noise: g.steer_noise,
+            side_views: g.side_views,
+            late_views: g.late_views,
             ..RecordingConfig::default()
         };
         if g.dagger_iterations == 0 {

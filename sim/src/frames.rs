@@ -8,6 +8,14 @@
 //! stays the expert's clean action at the state reached. So the data shows the
 //! off-path states a learner drifts into, each labelled with the correction.
 //!
+//! Side views go further off the path than the noise does: a share of the
+//! frames is rendered from a pose beside the one driven, labelled with the
+//! expert's action there. It is PilotNet's left and right cameras (Bojarski
+//! et al. 2016, "Augmentation"), rendered exactly instead of warped: a shift
+//! across the lane and a heading error, and on the approach to a stopped car
+//! the pose of a vehicle that began its lane change late, the state a
+//! learner that reacts late reaches and the expert's path never visits.
+//!
 //! DAgger (Ross, Gordon and Bagnell, AISTATS 2011) goes further: a learnt
 //! policy drives ([`Recorder::driven_by`]), the expert labels every state it
 //! visits, and the frames are aggregated with the expert's own. A robot only
@@ -20,7 +28,7 @@ use crate::closed_loop::{Observation, Policy};
 use crate::environments::Environment;
 use crate::expert::{Expert, steer_from_torque};
 use crate::render::{FrameBuffers, InstanceMap, Renderer, SemanticMap};
-use crate::world::{EgoState, Task, World, rng_for};
+use crate::world::{EgoState, LANE_CHANGE_LENGTH, LANE_CHANGE_START, Task, World, rng_for};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -58,6 +66,81 @@ pub struct RecordingConfig {
     pub steer_noise: f32,
     /// Road length of one drive before a fresh world is drawn (m).
     pub drive_length: f32,
+    /// Share of the recorded frames rendered from a side view
+    /// ([`side_view`]) instead of the pose driven; 0 records the driven pose
+    /// only.
+    pub side_views: f32,
+    /// Share of the frames on the approach to a stopped car
+    /// ([`approaching_stopped_car`]) rendered from a [`late_view`] instead
+    /// (in place of the `side_views` draw there).
+    pub late_views: f32,
+}
+
+/// The share of side views `parl demo`, `parl experiment` and
+/// `parl-client sim generate` record with (docs/driving.md has the
+/// measurement that chose it); [`RecordingConfig::default`] records none.
+pub const DEFAULT_SIDE_VIEWS: f32 = 0.3;
+/// The share of late views on the approach to a stopped car that the same
+/// commands record with; [`RecordingConfig::default`] records none.
+pub const DEFAULT_LATE_VIEWS: f32 = 0.8;
+/// Largest lateral shift of a side view (m) across the lane.
+pub const SIDE_VIEW_SHIFT: f32 = 0.8;
+/// Largest heading error added in a side view (rad).
+pub const SIDE_VIEW_YAW: f32 = 0.1;
+/// A stopped car closer than this (m) is not given a late lane change: from
+/// there on no steering avoids it.
+const SIDE_VIEW_NEAREST_OBSTACLE: f32 = 7.0;
+
+/// Whether `ego` is on the approach to a stopped car in its path, between
+/// [`LANE_CHANGE_START`] and [`SIDE_VIEW_NEAREST_OBSTACLE`] before it: where
+/// [`late_view`] applies.
+pub fn approaching_stopped_car(world: &World, ego: &EgoState) -> bool {
+    world.obstacles.iter().any(|o| {
+        let ahead = o.s - ego.s;
+        (SIDE_VIEW_NEAREST_OBSTACLE..=LANE_CHANGE_START).contains(&ahead)
+            && world.ego_lane_at(o.s - LANE_CHANGE_START) == o.lane
+    })
+}
+
+/// A pose beside `ego` to render a side view from: shifted across the lane
+/// by up to [`SIDE_VIEW_SHIFT`] and turned by up to [`SIDE_VIEW_YAW`]; `None`
+/// where it would be off the road or inside a car.
+pub fn side_view(world: &World, ego: &EgoState, rng: &mut ChaCha8Rng) -> Option<EgoState> {
+    shifted(world, ego, 0.0, 0.0, rng)
+}
+
+/// A side view on the approach to a stopped car ([`approaching_stopped_car`]):
+/// the pose moved and turned to where, and the way, the path would run had
+/// the lane change begun up to [`LANE_CHANGE_LENGTH`] later (down to the
+/// blocked lane's centre, heading along the road), then shifted and turned
+/// as [`side_view`] does.
+pub fn late_view(world: &World, ego: &EgoState, rng: &mut ChaCha8Rng) -> Option<EgoState> {
+    let lag = rng.random::<f32>() * LANE_CHANGE_LENGTH;
+    let path = |s: f32| world.lateral_target(s);
+    // The path's heading relative to the road (rad), from its slope over 1 m.
+    let heading = |s: f32| (path(s + 0.5) - path(s - 0.5)).atan();
+    let offset = path(ego.s - lag) - path(ego.s);
+    let turn = heading(ego.s - lag) - heading(ego.s);
+    shifted(world, ego, offset, turn, rng)
+}
+
+/// `ego` moved across the road by `offset` (m) and turned by `turn` (rad),
+/// then by a random shift and heading error of a side view.
+fn shifted(
+    world: &World,
+    ego: &EgoState,
+    offset: f32,
+    turn: f32,
+    rng: &mut ChaCha8Rng,
+) -> Option<EgoState> {
+    let shift = (rng.random::<f32>() * 2.0 - 1.0) * SIDE_VIEW_SHIFT;
+    let yaw = (rng.random::<f32>() * 2.0 - 1.0) * SIDE_VIEW_YAW;
+    let view = EgoState {
+        d: ego.d + offset + shift,
+        heading_error: ego.heading_error + turn + yaw,
+        ..*ego
+    };
+    (!world.off_road(&view) && !world.collides(&view)).then_some(view)
 }
 
 impl Default for RecordingConfig {
@@ -69,6 +152,8 @@ impl Default for RecordingConfig {
             steps_per_frame: 3,
             steer_noise: DEFAULT_STEER_NOISE,
             drive_length: 800.0,
+            side_views: 0.0,
+            late_views: 0.0,
         }
     }
 }
@@ -120,6 +205,9 @@ pub struct Recorder<'d> {
     renderer: Renderer,
     buffers: FrameBuffers,
     rng: ChaCha8Rng,
+    /// Draws the side views, apart from `rng` so that a recording's driving
+    /// does not depend on its share of side views.
+    side_rng: ChaCha8Rng,
     drive: u64,
     world: World,
     ego: EgoState,
@@ -177,6 +265,7 @@ impl<'d> Recorder<'d> {
             renderer: Renderer::new(cfg.height, cfg.width),
             buffers: FrameBuffers::new(cfg.height, cfg.width),
             rng: rng_for(env.name, seed, 100),
+            side_rng: rng_for(env.name, seed, 101),
             drive: 0,
             world,
             ego,
@@ -243,11 +332,21 @@ impl Iterator for Recorder<'_> {
         self.advance();
         self.frame += 1;
         let noise_seed = drive_seed(self.seed, self.frame) ^ 0x5eed;
+        let draw = self.side_rng.random::<f32>();
+        let view = if approaching_stopped_car(&self.world, &self.ego) {
+            (draw < self.cfg.late_views)
+                .then(|| late_view(&self.world, &self.ego, &mut self.side_rng))
+                .flatten()
+        } else if draw < self.cfg.side_views {
+            side_view(&self.world, &self.ego, &mut self.side_rng)
+        } else {
+            None
+        };
         Some(capture(
             &mut self.renderer,
             &mut self.buffers,
             &self.world,
-            &self.ego,
+            view.as_ref().unwrap_or(&self.ego),
             noise_seed,
         ))
     }

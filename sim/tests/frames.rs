@@ -207,3 +207,79 @@ fn turn_labels_steer_into_the_curve() {
         "{agree}/{total} turn labels steer towards the road ahead"
     );
 }
+
+#[test]
+fn side_views_keep_the_drive_and_label_the_pose_they_show() {
+    let env = environments::by_name("downtown").expect("env");
+    let plain = record(&env, 5, 80, small());
+    let side_cfg = RecordingConfig {
+        side_views: 0.5,
+        late_views: 1.0,
+        ..small()
+    };
+    let side = record(&env, 5, 80, side_cfg);
+    let mut moved = 0;
+    for (p, s) in plain.iter().zip(&side) {
+        // The same drive: only where the camera stands differs.
+        assert_eq!(p.ego.s, s.ego.s);
+        assert_eq!(p.task, s.task);
+        if p.ego.d != s.ego.d || p.ego.heading_error != s.ego.heading_error {
+            moved += 1;
+        }
+    }
+    assert!((15..=65).contains(&moved), "{moved} of 80 side views");
+}
+
+#[test]
+fn a_late_view_before_a_stopped_car_stands_in_the_blocked_lane_and_steers_out() {
+    use parl_sim::expert::Expert;
+    use parl_sim::frames::{SIDE_VIEW_SHIFT, approaching_stopped_car, late_view, side_view};
+    use parl_sim::world::World;
+    use rand::SeedableRng;
+
+    let env = environments::by_name("harbour").expect("env");
+    let world = World::scenario(&env, Task::Obstacle, 3);
+    let car = world.obstacles[0];
+    let ego = world.start_state(car.s - 16.0);
+    assert!(approaching_stopped_car(&world, &ego));
+    assert!(!approaching_stopped_car(
+        &world,
+        &world.start_state(car.s - 40.0)
+    ));
+    let blocked = car.lane.centre(world.road.lane_width);
+    let expert = Expert::default();
+    let on_path = expert.steer(&world, &ego);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut nearest = f32::INFINITY;
+    let mut harder = 0;
+    for _ in 0..200 {
+        let Some(view) = late_view(&world, &ego, &mut rng) else {
+            continue;
+        };
+        assert!(!world.off_road(&view) && !world.collides(&view));
+        nearest = nearest.min((view.d - blocked).abs());
+        // Nearer the blocked lane than the path, the expert steers harder
+        // out of it, the same way.
+        if (view.d - blocked).abs() < (ego.d - blocked).abs() - SIDE_VIEW_SHIFT {
+            let at_view = expert.steer(&world, &view);
+            assert_eq!(at_view.signum(), on_path.signum(), "{at_view} vs {on_path}");
+            harder += usize::from(at_view.abs() > on_path.abs());
+        }
+    }
+    // Beyond the shift alone: some views stand in the blocked lane itself.
+    assert!((ego.d - blocked).abs() > SIDE_VIEW_SHIFT + 0.5);
+    assert!(
+        nearest < 0.5,
+        "nearest view {nearest} m from the blocked lane"
+    );
+    assert!(harder > 20, "{harder} views steer harder than the path");
+
+    // Elsewhere a side view is only shifted.
+    let open = World::scenario(&env, Task::Straight, 3);
+    let ego = open.start_state(60.0);
+    for _ in 0..50 {
+        if let Some(view) = side_view(&open, &ego, &mut rng) {
+            assert!((view.d - ego.d).abs() <= SIDE_VIEW_SHIFT + 1e-4);
+        }
+    }
+}

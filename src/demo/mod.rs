@@ -237,7 +237,16 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             Ok((w.name.clone(), data))
         })
         .collect::<Result<_>>()?;
-    let cfg = round::pipeline_config(&settings, round.id, out.join("work"), settings.seed);
+    let cfg = round::pipeline_config(
+        &settings,
+        round.id,
+        out.join("work"),
+        settings.seed,
+        &robots
+            .iter()
+            .map(|(w, _)| w.environment.as_str())
+            .collect::<Vec<_>>(),
+    );
     let policy = model.policy.clone();
     let checkpoint = out.join("centralised_checkpoint");
     let policies = robots

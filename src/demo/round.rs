@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use parl_client::Connection;
 use parl_client::pipeline::data::RobotData;
-use parl_client::pipeline::training::TrainingConfig;
+use parl_client::pipeline::training::{TrainingConfig, ValidationDrives};
 use parl_client::pipeline::{PipelineConfig, RobotOutcome, round_model, run_robot};
 use parl_proto::v1::RoundStage;
 
@@ -43,14 +43,26 @@ impl FinishedRound {
     }
 }
 
+/// Mixed into the master seed for the validation drives, so that they never
+/// drive the scenarios the closed-loop results are reported on.
+const VALIDATION_DRIVE_SALT: u64 = 0xd21e_5a17;
+
 /// The robots' pipeline settings for one run size; `seed` seeds the robot's
-/// initialisation and shuffling.
+/// initialisation and shuffling; a policy's validation drives go through
+/// `drive_environments` (the robot's own, or every robot's for centralised
+/// IL).
 pub fn pipeline_config(
     s: &DemoSettings,
     round_id: u64,
     work_dir: PathBuf,
     seed: u64,
+    drive_environments: &[&str],
 ) -> PipelineConfig {
+    let validation_drives = (s.validation_drives > 0).then(|| ValidationDrives {
+        environments: drive_environments.iter().map(|e| e.to_string()).collect(),
+        seed: s.seed ^ VALIDATION_DRIVE_SALT,
+        episodes_per_task: s.validation_drives,
+    });
     PipelineConfig {
         training: TrainingConfig {
             epochs: s.epochs,
@@ -58,6 +70,8 @@ pub fn pipeline_config(
             learning_rate: s.learning_rate,
             seed,
             progress: false,
+            balance_tasks: s.balance_tasks,
+            validation_drives,
         },
         closed_loop_episodes: s.closed_loop_episodes,
         closed_loop_seed: s.seed,
@@ -113,6 +127,7 @@ pub async fn run(
             round.id,
             dir.join("work").join(&world.name),
             settings.robot_seed(i),
+            &[world.environment.as_str()],
         );
         tasks.push(tokio::spawn(async move {
             let outcome = run_robot(&conn, &world.name, data, &cfg).await?;

@@ -22,6 +22,12 @@ pub struct DemoSettings {
     pub train_frames: usize,
     /// DART noise while the expert records (rad, `RecordingConfig::steer_noise`).
     pub steer_noise: f32,
+    /// Share of recorded frames rendered from a side view
+    /// (`RecordingConfig::side_views`).
+    pub side_views: f32,
+    /// Share of the frames before a stopped car rendered from a late lane
+    /// change (`RecordingConfig::late_views`).
+    pub late_views: f32,
     /// DAgger iterations of each robot's recording (its learner drives, the
     /// expert labels; `parl_client::pipeline::dagger`).
     pub dagger: DaggerConfig,
@@ -34,6 +40,13 @@ pub struct DemoSettings {
     pub validation_per_task: usize,
     /// Local and centralised IL epochs.
     pub epochs: usize,
+    /// Task-balanced training of every policy on robot frames
+    /// (`TrainingConfig::balance_tasks`).
+    pub balance_tasks: bool,
+    /// Validation drives per task type and environment ranking every
+    /// selecting policy's epochs (`TrainingConfig::validation_drives`; 0:
+    /// the offline MAE alone). Needs a validation set.
+    pub validation_drives: usize,
     /// Mini-batch size.
     pub batch_size: usize,
     /// Adam learning rate.
@@ -84,6 +97,8 @@ impl DemoSettings {
             width: 32,
             train_frames: 40,
             steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
+            side_views: parl_sim::frames::DEFAULT_SIDE_VIEWS,
+            late_views: parl_sim::frames::DEFAULT_LATE_VIEWS,
             dagger: DaggerConfig {
                 iterations: 1,
                 learner_share: 0.25,
@@ -96,6 +111,8 @@ impl DemoSettings {
             heldout_per_task: 4,
             validation_per_task: 2,
             epochs: 1,
+            balance_tasks: true,
+            validation_drives: 0,
             batch_size: 8,
             learning_rate: 1e-3,
             closed_loop_episodes: 1,
@@ -126,20 +143,16 @@ impl DemoSettings {
             width: 128,
             train_frames: 300,
             steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
-            dagger: DaggerConfig {
-                iterations: 1,
-                learner_share: 0.3,
-                expert_share: 0.0,
-                training: TrainingConfig {
-                    epochs: 4,
-                    ..TrainingConfig::default()
-                },
-            },
+            side_views: parl_sim::frames::DEFAULT_SIDE_VIEWS,
+            late_views: parl_sim::frames::DEFAULT_LATE_VIEWS,
+            dagger: DaggerConfig::off(),
             heldout_per_task: 20,
             validation_per_task: 10,
             epochs: 8,
+            balance_tasks: true,
+            validation_drives: 1,
             batch_size: 16,
-            learning_rate: 5e-4,
+            learning_rate: 1e-3,
             closed_loop_episodes: 4,
             labeller_epochs: 2,
             seed,
@@ -159,23 +172,27 @@ impl DemoSettings {
     }
 
     /// The README's main job: ≤ 15 minutes on 2 cores (release). Recording
-    /// (DART, three DAgger iterations) and local IL as in
-    /// `client/examples/island_gate.rs`, whose development runs chose them
-    /// (docs/driving.md): of the settings tried there, this one failed the
-    /// fewest closed-loop episodes over all task types.
+    /// (DART, side and late views, no DAgger) and local IL (task-balanced,
+    /// epochs ranked by validation drives) as in
+    /// `client/examples/island_gate.rs`, whose development runs at seed 0
+    /// chose them (docs/driving.md).
     pub fn full(seed: u64) -> Self {
         Self {
             preset: "default",
             height: 64,
             width: 128,
-            train_frames: 1200,
+            train_frames: 1000,
             steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
-            dagger: DaggerConfig::default(),
+            side_views: parl_sim::frames::DEFAULT_SIDE_VIEWS,
+            late_views: parl_sim::frames::DEFAULT_LATE_VIEWS,
+            dagger: DaggerConfig::off(),
             heldout_per_task: 60,
             validation_per_task: 40,
-            epochs: 30,
+            epochs: 12,
+            balance_tasks: true,
+            validation_drives: parl_client::pipeline::training::DEFAULT_VALIDATION_DRIVES,
             batch_size: 16,
-            learning_rate: 5e-4,
+            learning_rate: 1e-3,
             closed_loop_episodes: 20,
             labeller_epochs: 2,
             seed,

@@ -49,6 +49,8 @@ pub fn generate(
         height: settings.height,
         width: settings.width,
         steer_noise: settings.steer_noise,
+        side_views: settings.side_views,
+        late_views: settings.late_views,
         ..RecordingConfig::default()
     };
     let name = robot_name(index, env_name);

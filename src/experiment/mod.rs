@@ -212,6 +212,11 @@ async fn run_baselines(
         finished.round_id,
         dir.join("work"),
         round_settings.seed,
+        &finished
+            .robots
+            .iter()
+            .map(|(w, _)| w.environment.as_str())
+            .collect::<Vec<_>>(),
     );
     cfg.closed_loop_episodes = 0;
     cfg.error_threshold = settings::ERROR_THRESHOLD;
@@ -240,6 +245,11 @@ async fn run_references(
         finished.round_id,
         dir.join("work"),
         round_settings.seed,
+        &finished
+            .robots
+            .iter()
+            .map(|(w, _)| w.environment.as_str())
+            .collect::<Vec<_>>(),
     );
     let policy = finished.model.policy.clone();
     let assisted = if cfg.closed_loop_episodes > 0 {

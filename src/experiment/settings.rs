@@ -34,20 +34,6 @@ pub struct ExperimentSettings {
     pub base: DemoSettings,
 }
 
-/// The experiment's recordings: one DAgger iteration, its learner driving
-/// 30 % of the frames (the experiment's rounds are many; the demo runs three).
-fn one_dagger_iteration() -> parl_client::pipeline::dagger::DaggerConfig {
-    parl_client::pipeline::dagger::DaggerConfig {
-        iterations: 1,
-        learner_share: 0.3,
-        expert_share: 0.0,
-        training: parl_client::pipeline::training::TrainingConfig {
-            epochs: 3,
-            ..parl_client::pipeline::training::TrainingConfig::default()
-        },
-    }
-}
-
 impl ExperimentSettings {
     /// For the end-to-end test: 16×32 frames, a few dozen per robot.
     pub fn tiny() -> Self {
@@ -80,11 +66,16 @@ impl ExperimentSettings {
                 width: 128,
                 train_frames: 60,
                 steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
-                dagger: one_dagger_iteration(),
+                side_views: parl_sim::frames::DEFAULT_SIDE_VIEWS,
+                late_views: parl_sim::frames::DEFAULT_LATE_VIEWS,
+                dagger: parl_client::pipeline::dagger::DaggerConfig::off(),
                 heldout_per_task: 10,
                 // The experiment's committed results use the block split.
                 validation_per_task: 0,
                 epochs: 3,
+                balance_tasks: true,
+                // No validation set (the block split): nothing to drive for.
+                validation_drives: 0,
                 batch_size: 16,
                 learning_rate: 1e-3,
                 closed_loop_episodes: 1,
@@ -124,10 +115,15 @@ impl ExperimentSettings {
                 width: 128,
                 train_frames: 150,
                 steer_noise: parl_sim::frames::DEFAULT_STEER_NOISE,
-                dagger: one_dagger_iteration(),
+                side_views: parl_sim::frames::DEFAULT_SIDE_VIEWS,
+                late_views: parl_sim::frames::DEFAULT_LATE_VIEWS,
+                dagger: parl_client::pipeline::dagger::DaggerConfig::off(),
                 heldout_per_task: 20,
                 validation_per_task: 0,
                 epochs: 5,
+                balance_tasks: true,
+                // No validation set (the block split): nothing to drive for.
+                validation_drives: 0,
                 batch_size: 16,
                 learning_rate: 1e-3,
                 closed_loop_episodes: 2,

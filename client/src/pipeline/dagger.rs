@@ -56,6 +56,14 @@ impl Default for DaggerConfig {
 }
 
 impl DaggerConfig {
+    /// No learner-driven iterations: the expert's recording alone.
+    pub fn off() -> Self {
+        Self {
+            iterations: 0,
+            ..Self::default()
+        }
+    }
+
     /// Checks the shares.
     pub fn validate(&self) -> Result<(), DataError> {
         if !(0.0..1.0).contains(&self.learner_share) {

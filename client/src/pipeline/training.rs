@@ -41,6 +41,20 @@ pub struct ValidationScore {
     /// fine-tuning and in records written before mixing existed.
     #[serde(default = "unmixed")]
     pub mix: f32,
+    /// Failed validation drives ([`ValidationDrives`]) of the scored
+    /// candidate; `None` where the run drives none.
+    #[serde(default)]
+    pub drive_failures: Option<usize>,
+}
+
+impl ValidationScore {
+    /// Fewer failed validation drives first, then the lower balanced MAE.
+    fn better_than(&self, other: &ValidationScore) -> bool {
+        match (self.drive_failures, other.drive_failures) {
+            (Some(a), Some(b)) if a != b => a < b,
+            _ => self.balanced_mae < other.balanced_mae,
+        }
+    }
 }
 
 fn unmixed() -> f32 {
@@ -118,7 +132,7 @@ impl EpochSelection {
         self.scores
             .iter()
             .copied()
-            .min_by(|a, b| a.balanced_mae.total_cmp(&b.balanced_mae))
+            .reduce(|best, s| if s.better_than(&best) { s } else { best })
     }
 
     fn has(&self, epoch: usize) -> bool {
@@ -156,11 +170,15 @@ fn selection_error(path: &Path, reason: impl std::fmt::Display) -> DataError {
 /// Scores the trainer's current parameters after `epoch` epochs and, when
 /// they are the best so far, keeps them in `dir`. With `initial` (a
 /// fine-tuning run), every [`FINE_TUNE_MIXES`] candidate between `initial`
-/// and the current parameters is scored and the epoch's score is its best.
+/// and the current parameters is scored and the epoch's candidate is the one
+/// with the lowest MAE. With `drives`, that candidate then drives the
+/// validation scenarios, and epochs compare by failed drives first.
+#[allow(clippy::too_many_arguments)]
 fn score_epoch(
     trainer: &PolicyTrainer,
     config: &PolicyConfig,
     validation: &[Sample],
+    drives: Option<&ValidationDrives>,
     initial: Option<&ParameterSet>,
     epoch: usize,
     selection: &mut EpochSelection,
@@ -174,24 +192,45 @@ fn score_epoch(
     // The best candidate: its score, its mix and, for a mix below 1, its
     // parameters (the epoch's own are the trainer's).
     let mut best: (f32, f32, Option<ParameterSet>) = (score(trainer.net())?, 1.0, None);
+    // One network holds a mixed candidate, its parameters replaced each time.
+    let mut candidate = None;
     // Epoch 0 is the initial parameters themselves: every mix is the same.
     if let Some(initial) = initial.filter(|_| epoch > 0) {
         let tuned = parameters_of(trainer.vars())?;
-        // One network scores every mix, its parameters replaced each time.
-        let candidate = TrainedPolicy::from_parameters(config, initial, Vec::new())?;
+        let mixer = TrainedPolicy::from_parameters(config, initial, Vec::new())?;
         for mix in FINE_TUNE_MIXES.into_iter().filter(|&m| m < 1.0) {
             let mixed = interpolate(initial, &tuned, mix)?;
-            assign(candidate.trainer.vars(), &mixed, "mixed policy")?;
-            let mae = score(candidate.net())?;
+            assign(mixer.trainer.vars(), &mixed, "mixed policy")?;
+            let mae = score(mixer.net())?;
             if mae < best.0 {
                 best = (mae, mix, Some(mixed));
             }
         }
+        candidate = Some(mixer);
     }
     let (balanced_mae, mix, mixed) = best;
+    let drive_failures = match drives {
+        Some(drives) => {
+            let net = match (&mixed, &candidate) {
+                (Some(params), Some(mixer)) => {
+                    assign(mixer.trainer.vars(), params, "mixed policy")?;
+                    mixer.net()
+                }
+                _ => trainer.net(),
+            };
+            Some(drives.failures(net, config)?)
+        }
+        None => None,
+    };
+    let scored = ValidationScore {
+        epoch,
+        balanced_mae,
+        mix,
+        drive_failures,
+    };
     let improved = selection
         .best()
-        .is_none_or(|best| balanced_mae < best.balanced_mae);
+        .is_none_or(|best| scored.better_than(&best));
     std::fs::create_dir_all(dir).map_err(|e| selection_error(dir, e))?;
     if improved {
         let path = dir.join(BEST_FILE);
@@ -202,13 +241,53 @@ fn score_epoch(
         selection.chosen_epoch = epoch;
         selection.chosen_mix = mix;
     }
-    selection.scores.push(ValidationScore {
-        epoch,
-        balanced_mae,
-        mix,
-    });
+    selection.scores.push(scored);
     selection.save(dir)?;
     Ok(balanced_mae)
+}
+
+/// Validation drives per task type and environment that `parl demo` and the
+/// island gate rank epochs with (docs/driving.md).
+pub const DEFAULT_VALIDATION_DRIVES: usize = 4;
+
+/// Closed-loop validation: forced scenarios of each named environment,
+/// driven by every epoch's candidate, so that the kept epoch is the one that
+/// drives best and the offline MAE only breaks ties. The scenarios are drawn
+/// from `seed`, which must differ from the seeds results are reported on.
+///
+/// Why: the offline MAE does not rank epochs by how they drive. In the
+/// island gate (docs/driving.md) kept epochs with held-out error 0 % on
+/// straight roads left 100 % of straight roads in closed loop: a torque bias
+/// far below the error threshold is a steady drift off the road.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ValidationDrives {
+    /// Built-in environment names (`parl_sim::environments`).
+    pub environments: Vec<String>,
+    /// Seeds the scenarios.
+    pub seed: u64,
+    /// Episodes per task type and environment.
+    pub episodes_per_task: usize,
+}
+
+impl ValidationDrives {
+    /// Failed episodes of `net` over every environment and task type.
+    fn failures(&self, net: &PilotNet, config: &PolicyConfig) -> Result<usize, DataError> {
+        let mut failed = 0;
+        for name in &self.environments {
+            let env = parl_sim::environments::by_name(name).ok_or_else(|| {
+                DataError::Recording(format!("validation drives: unknown environment {name:?}"))
+            })?;
+            let scores =
+                evaluation::closed_loop(net, config, &env, self.seed, self.episodes_per_task);
+            let episodes = scores.episodes_per_task as f32;
+            failed += scores
+                .failure_rate
+                .values()
+                .map(|rate| (rate * episodes).round() as usize)
+                .sum::<usize>();
+        }
+        Ok(failed)
+    }
 }
 
 /// How a policy is trained.
@@ -224,6 +303,48 @@ pub struct TrainingConfig {
     pub seed: u64,
     /// Draw a progress bar.
     pub progress: bool,
+    /// Repeat the frames of task types rarer than an even share
+    /// ([`balance_tasks`]) so that a rare situation weighs in the loss.
+    #[serde(default)]
+    pub balance_tasks: bool,
+    /// Closed-loop validation that ranks epochs before the offline MAE does
+    /// (used only where a validation split is given too).
+    #[serde(default)]
+    pub validation_drives: Option<ValidationDrives>,
+}
+
+/// The most copies [`balance_tasks`] makes of one frame: a task type with a
+/// handful of frames is not blown up into an epoch of duplicates.
+pub const MAX_TASK_REPEAT: usize = 4;
+
+/// Task-balanced training frames: every frame once, and the frames of each
+/// task type with fewer than an even share (`frames / task types present`)
+/// repeated whole up to that share, at most [`MAX_TASK_REPEAT`] times in all.
+/// Frames without a task type count as one type of their own.
+///
+/// Why: in every robot's recording the frames of a lane change around a
+/// stopped car are a few percent of the whole (downtown 19 %, the others
+/// ~0 %), and the policy met the MSE on the rest by never steering for one.
+pub fn balance_tasks<'a>(samples: impl IntoIterator<Item = &'a Sample>) -> Vec<&'a Sample> {
+    let mut by_task: std::collections::BTreeMap<Option<&str>, Vec<&Sample>> =
+        std::collections::BTreeMap::new();
+    let mut total = 0;
+    for s in samples {
+        by_task
+            .entry(s.task.map(|t| t.as_str()))
+            .or_default()
+            .push(s);
+        total += 1;
+    }
+    let even = total / by_task.len().max(1);
+    let mut out = Vec::with_capacity(total);
+    for frames in by_task.values() {
+        let copies = (even / frames.len()).clamp(1, MAX_TASK_REPEAT);
+        for _ in 0..copies {
+            out.extend_from_slice(frames);
+        }
+    }
+    out
 }
 
 impl Default for TrainingConfig {
@@ -234,6 +355,8 @@ impl Default for TrainingConfig {
             learning_rate: 1e-3,
             seed: 0,
             progress: false,
+            balance_tasks: false,
+            validation_drives: None,
         }
     }
 }
@@ -343,6 +466,11 @@ impl TrainedPolicy {
         on_epoch: &mut dyn FnMut(usize, f32),
     ) -> Result<Self, DataError> {
         let device = Device::Cpu;
+        let samples: Vec<&Sample> = if training.balance_tasks {
+            balance_tasks(samples)
+        } else {
+            samples.into_iter().collect()
+        };
         let (frames, torques) = policy_tensors(samples, config.height, config.width, &device)?;
         let source = TensorSource::new(vec![frames, torques])?;
         let adam = AdamConfig {
@@ -362,6 +490,7 @@ impl TrainedPolicy {
                     &trainer,
                     config,
                     validation,
+                    training.validation_drives.as_ref(),
                     initial,
                     0,
                     &mut selection,
@@ -392,7 +521,14 @@ impl TrainedPolicy {
                 && history.len() == epoch
             {
                 score_epoch(
-                    &trainer, config, validation, initial, epoch, selection, checkpoint,
+                    &trainer,
+                    config,
+                    validation,
+                    training.validation_drives.as_ref(),
+                    initial,
+                    epoch,
+                    selection,
+                    checkpoint,
                 )?;
             }
         }
@@ -464,6 +600,7 @@ pub fn predict_samples<S: Borrow<Sample>>(
 mod tests {
     use super::*;
     use parl_sim::frames::{RecordingConfig, record};
+    use parl_sim::world::Task;
 
     fn samples(seed: u64, n: usize) -> Vec<Sample> {
         let env = parl_sim::environments::by_name("downtown").expect("built-in environment");
@@ -671,6 +808,81 @@ mod tests {
         )?;
         assert_eq!(old.chosen_mix, 1.0);
         assert_eq!(old.scores[0].mix, 1.0);
+        Ok(())
+    }
+
+    #[test]
+    fn balancing_repeats_rare_task_types_whole_and_keeps_every_frame() {
+        let mut frames = samples(3, 40);
+        for (i, s) in frames.iter_mut().enumerate() {
+            s.task = Some(match i {
+                0..30 => Task::Straight,
+                30..38 => Task::Turn,
+                _ => Task::Obstacle,
+            });
+        }
+        let balanced = balance_tasks(&frames);
+        let count = |task: Task| balanced.iter().filter(|s| s.task == Some(task)).count();
+        // An even share is 40 / 3 = 13: turn (8) is repeated once more,
+        // obstacle (2) up to the cap of four copies, straight (30) kept once.
+        assert_eq!(count(Task::Straight), 30);
+        assert_eq!(count(Task::Turn), 8);
+        assert_eq!(count(Task::Obstacle), 2 * MAX_TASK_REPEAT);
+        for f in &frames {
+            assert!(
+                balanced.iter().any(|b| std::ptr::eq(*b, f)),
+                "every frame is kept"
+            );
+        }
+    }
+
+    #[test]
+    fn validation_drives_rank_epochs_before_the_offline_score() -> anyhow::Result<()> {
+        let config = PolicyConfig::tiny();
+        let (train, validation) = (samples(1, 24), samples(2, 12));
+        let dir = tempfile::tempdir()?;
+        let drives = ValidationDrives {
+            environments: vec!["downtown".into()],
+            seed: 9,
+            episodes_per_task: 1,
+        };
+        let policy = TrainedPolicy::train_selecting(
+            &train,
+            &validation,
+            &config,
+            &TrainingConfig {
+                validation_drives: Some(drives.clone()),
+                ..training(3)
+            },
+            &dir.path().join("run"),
+            &mut |_, _| {},
+        )?;
+        let selection = policy.selection.expect("a validation split was given");
+        let failures: Vec<usize> = selection
+            .scores
+            .iter()
+            .map(|s| s.drive_failures.expect("every epoch drives"))
+            .collect();
+        let chosen = selection.scores[selection.chosen_epoch - 1];
+        assert_eq!(chosen.drive_failures, failures.iter().min().copied());
+        for s in &selection.scores {
+            if s.drive_failures == chosen.drive_failures {
+                assert!(
+                    chosen.balanced_mae <= s.balanced_mae,
+                    "ties go to the lower MAE"
+                );
+            }
+        }
+        // The count is the policy's own: its failed episodes in those drives.
+        assert_eq!(
+            drives.failures(policy.trainer.net(), &config)?,
+            chosen.drive_failures.unwrap_or_default()
+        );
+        let unknown = ValidationDrives {
+            environments: vec!["atlantis".into()],
+            ..drives
+        };
+        assert!(unknown.failures(policy.trainer.net(), &config).is_err());
         Ok(())
     }
 }

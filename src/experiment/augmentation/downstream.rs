@@ -110,6 +110,7 @@ pub fn evaluate(
             learning_rate: training.learning_rate,
             seed,
             progress: false,
+            ..TrainingConfig::default()
         };
         let trained = TrainedPolicy::train(train, policy, &cfg, &dir, &mut |_, _| {})?;
         reports.push(offline(
