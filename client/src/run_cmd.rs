@@ -43,6 +43,10 @@ pub struct RunArgs {
     /// Mini-batch size.
     #[arg(long, default_value_t = 16)]
     pub batch_size: usize,
+    /// Repeat the frames of rare task types in training, as `parl demo`
+    /// does (frames without a task type count as one type of their own).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub balance_tasks: bool,
     /// Closed-loop episodes per task type (world data only; 0 = none).
     #[arg(long, default_value_t = 4)]
     pub closed_loop_episodes: usize,
@@ -107,6 +111,7 @@ pub async fn run(state: &Path, args: RunArgs) -> Result<()> {
             batch_size: args.batch_size,
             seed: args.seed,
             progress: args.progress,
+            balance_tasks: args.balance_tasks,
             ..TrainingConfig::default()
         },
         generator_batch_size: args.generator_batch_size,

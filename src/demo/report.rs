@@ -264,8 +264,16 @@ fn selection_sentence(run: &DemoRun) -> String {
             "validation split (one block of {VALIDATION_BLOCK} consecutive training frames in {VALIDATION_EVERY}, set aside before the round and never trained on)"
         )
     };
+    let ranking = if run.settings.validation_drives > 0 {
+        format!(
+            "the fewest failed validation drives ({} per task type in forced scenarios of its robot's environment, all robots' for centralised IL, from a seed no result is reported on), ties broken by the lowest task-balanced MAE on its robot's {split}",
+            run.settings.validation_drives
+        )
+    } else {
+        format!("the lowest task-balanced MAE on its robot's {split}")
+    };
     format!(
-        "\nEach policy keeps the epoch with the lowest task-balanced MAE on its robot's {split}; fine-tuning may keep epoch 0, the assisted policy as it came, and scores every epoch also mixed back towards it (weights (1 − a)·assisted + a·epoch, a = {} … {}, WiSE-FT): {}; centralised IL (the robots' validation frames pooled) epoch {}.\n",
+        "\nEach policy keeps the epoch with {ranking}; fine-tuning may keep epoch 0, the assisted policy as it came, and scores every epoch also mixed back towards it (weights (1 − a)·assisted + a·epoch, a = {} … {}, WiSE-FT): {}; centralised IL (the robots' validation frames pooled) epoch {}.\n",
         FINE_TUNE_MIXES
             .iter()
             .copied()
@@ -418,6 +426,21 @@ fn markdown(run: &DemoRun) -> String {
         (
             "training frames per robot (own driving)",
             s.train_frames.to_string(),
+        ),
+        (
+            "recording (DART noise rad / side views / late views / DAgger iterations)",
+            format!(
+                "{} / {} / {} / {}",
+                s.steer_noise, s.side_views, s.late_views, s.dagger.iterations
+            ),
+        ),
+        (
+            "task-balanced training / validation drives per task type",
+            format!(
+                "{} / {}",
+                if s.balance_tasks { "yes" } else { "no" },
+                s.validation_drives
+            ),
         ),
         (
             "held-out frames per robot (balanced)",
