@@ -70,8 +70,7 @@ pub struct GenerateArgs {
     #[arg(long, default_value_t = parl_sim::frames::DEFAULT_STEER_NOISE)]
     pub steer_noise: f32,
     /// Share of the frames rendered from a side view: the camera shifted
-    /// across the lane and turned, and before a stopped car placed where a
-    /// late lane change would be, labelled with the expert's action there
+    /// across the lane and turned, labelled with the expert's action there
     /// (0: the driven pose only).
     #[arg(long, default_value_t = parl_sim::frames::DEFAULT_SIDE_VIEWS)]
     pub side_views: f32,

@@ -81,3 +81,20 @@ fn unknown_environment_is_an_error_and_preview_writes_a_png() -> anyhow::Result<
     run(&["list"])?;
     Ok(())
 }
+
+#[test]
+fn view_shares_outside_zero_to_one_are_refused_before_anything_is_written() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let out = dir.path().join("data");
+    let out = out.to_str().expect("utf-8 path");
+    for (flag, value) in [("--side-views", "1.5"), ("--late-views", "-0.1")] {
+        let arg = format!("{flag}={value}");
+        let err = run(&["generate", "--env", "suburb", "--out", out, &arg])
+            .expect_err("share outside [0, 1]");
+        assert!(err.to_string().contains(flag), "{err}");
+        assert!(
+            !dir.path().join("data").exists(),
+            "nothing written for {flag}"
+        );
+    }
+}

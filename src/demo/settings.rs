@@ -43,9 +43,9 @@ pub struct DemoSettings {
     /// Task-balanced training of every policy on robot frames
     /// (`TrainingConfig::balance_tasks`).
     pub balance_tasks: bool,
-    /// Validation drives per task type and environment ranking every
-    /// selecting policy's epochs (`TrainingConfig::validation_drives`; 0:
-    /// the offline MAE alone). Needs a validation set.
+    /// Validation drives per task type and environment ranking the epochs
+    /// of every policy chosen on validation frames
+    /// (`TrainingConfig::validation_drives`; 0: the offline MAE alone).
     pub validation_drives: usize,
     /// Mini-batch size.
     pub batch_size: usize,

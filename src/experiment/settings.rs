@@ -74,7 +74,8 @@ impl ExperimentSettings {
                 validation_per_task: 0,
                 epochs: 3,
                 balance_tasks: true,
-                // No validation set (the block split): nothing to drive for.
+                // Epochs ranked offline on the block split, as in the
+                // committed results; drives are untried at these sizes.
                 validation_drives: 0,
                 batch_size: 16,
                 learning_rate: 1e-3,
@@ -122,7 +123,8 @@ impl ExperimentSettings {
                 validation_per_task: 0,
                 epochs: 5,
                 balance_tasks: true,
-                // No validation set (the block split): nothing to drive for.
+                // Epochs ranked offline on the block split, as in the
+                // committed results; drives are untried at these sizes.
                 validation_drives: 0,
                 batch_size: 16,
                 learning_rate: 1e-3,
