@@ -42,8 +42,9 @@ pub struct ValidationScore {
     #[serde(default = "unmixed")]
     pub mix: f32,
     /// Failed validation drives ([`ValidationDrives`]) of the scored
-    /// candidate; `None` where the run drives none.
-    #[serde(default)]
+    /// candidate; `None` where the run drives none, and then left out of the
+    /// record (the server's metrics check refuses nulls).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub drive_failures: Option<usize>,
 }
 
@@ -883,6 +884,28 @@ mod tests {
             ..drives
         };
         assert!(unknown.failures(policy.trainer.net(), &config).is_err());
+        Ok(())
+    }
+
+    #[test]
+    fn a_score_without_drives_has_no_null_in_its_record() -> anyhow::Result<()> {
+        let score = ValidationScore {
+            epoch: 1,
+            balanced_mae: 0.1,
+            mix: 1.0,
+            drive_failures: None,
+        };
+        let json = serde_json::to_string(&score)?;
+        assert!(
+            !json.contains("null") && !json.contains("drive_failures"),
+            "{json}"
+        );
+        let driven = ValidationScore {
+            drive_failures: Some(3),
+            ..score
+        };
+        let back: ValidationScore = serde_json::from_str(&serde_json::to_string(&driven)?)?;
+        assert_eq!(back, driven);
         Ok(())
     }
 }
