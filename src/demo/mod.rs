@@ -242,10 +242,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         round.id,
         out.join("work"),
         settings.seed,
-        &robots
-            .iter()
-            .map(|(w, _)| w.environment.as_str())
-            .collect::<Vec<_>>(),
+        &round::environments(&robots),
     );
     let policy = model.policy.clone();
     let checkpoint = out.join("centralised_checkpoint");

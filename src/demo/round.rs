@@ -43,6 +43,12 @@ impl FinishedRound {
     }
 }
 
+/// The environments of `robots`, in order: where centralised IL's
+/// validation drives go.
+pub fn environments<T>(robots: &[(RobotWorld, T)]) -> Vec<&str> {
+    robots.iter().map(|(w, _)| w.environment.as_str()).collect()
+}
+
 /// Mixed into the master seed for the validation drives, so that they never
 /// drive the scenarios the closed-loop results are reported on.
 const VALIDATION_DRIVE_SALT: u64 = 0xd21e_5a17;

@@ -212,11 +212,7 @@ async fn run_baselines(
         finished.round_id,
         dir.join("work"),
         round_settings.seed,
-        &finished
-            .robots
-            .iter()
-            .map(|(w, _)| w.environment.as_str())
-            .collect::<Vec<_>>(),
+        &round::environments(&finished.robots),
     );
     cfg.closed_loop_episodes = 0;
     cfg.error_threshold = settings::ERROR_THRESHOLD;
@@ -245,11 +241,7 @@ async fn run_references(
         finished.round_id,
         dir.join("work"),
         round_settings.seed,
-        &finished
-            .robots
-            .iter()
-            .map(|(w, _)| w.environment.as_str())
-            .collect::<Vec<_>>(),
+        &round::environments(&finished.robots),
     );
     let policy = finished.model.policy.clone();
     let assisted = if cfg.closed_loop_episodes > 0 {

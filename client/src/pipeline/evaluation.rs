@@ -159,10 +159,26 @@ pub fn closed_loop(
     seed: u64,
     episodes_per_task: usize,
 ) -> ClosedLoopScores {
+    ClosedLoopScores::from(&closed_loop_report(
+        net,
+        config,
+        env,
+        seed,
+        episodes_per_task,
+    ))
+}
+
+/// [`closed_loop`]'s episodes with their outcomes, before they become rates.
+pub fn closed_loop_report(
+    net: &PilotNet,
+    config: &PolicyConfig,
+    env: &Environment,
+    seed: u64,
+    episodes_per_task: usize,
+) -> ClosedLoopReport {
     let cfg = closed_loop_config(config, episodes_per_task);
     let mut policy = camera_policy(net, config);
-    let report = evaluate(&mut policy, env, seed, &cfg);
-    ClosedLoopScores::from(&report)
+    evaluate(&mut policy, env, seed, &cfg)
 }
 
 /// `net` as a driver that sees only the camera frame, as on a robot. A failed

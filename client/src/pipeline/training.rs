@@ -278,14 +278,14 @@ impl ValidationDrives {
             let env = parl_sim::environments::by_name(name).ok_or_else(|| {
                 DataError::Recording(format!("validation drives: unknown environment {name:?}"))
             })?;
-            let scores =
-                evaluation::closed_loop(net, config, &env, self.seed, self.episodes_per_task);
-            let episodes = scores.episodes_per_task as f32;
-            failed += scores
-                .failure_rate
-                .values()
-                .map(|rate| (rate * episodes).round() as usize)
-                .sum::<usize>();
+            let report = evaluation::closed_loop_report(
+                net,
+                config,
+                &env,
+                self.seed,
+                self.episodes_per_task,
+            );
+            failed += report.per_task.iter().map(|t| t.failures()).sum::<usize>();
         }
         Ok(failed)
     }
