@@ -29,10 +29,12 @@ use clap::Parser;
 use parl_client::pipeline::dagger::{DaggerConfig, Learner, record_with_recovery};
 use parl_client::pipeline::evaluation::{self, ClosedLoopScores, OfflineReport};
 use parl_client::pipeline::training::{
-    DEFAULT_VALIDATION_DRIVES, TrainedPolicy, TrainingConfig, ValidationDrives,
+    DEFAULT_COLOUR_JITTER, DEFAULT_VALIDATION_DRIVES, TrainedPolicy, TrainingConfig,
+    ValidationDrives,
 };
 use parl_dat::policy::PolicyConfig;
-use parl_sim::closed_loop::{ClosedLoopConfig, evaluate};
+use parl_dat::train::policy::ColourJitter;
+use parl_sim::closed_loop::ClosedLoopConfig;
 use parl_sim::dataset::Sample;
 use parl_sim::environments::{self, Environment};
 use parl_sim::frames::{
@@ -88,6 +90,10 @@ struct Args {
     /// Repeat the frames of rare task types in training (`balance_tasks`).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     balance_tasks: bool,
+    /// Colour augmentation in training: channel gain in 1 ± GAIN, offset in
+    /// ± OFFSET (normalised [−1, 1] units).
+    #[arg(long, value_name = "GAIN,OFFSET", default_value_t = DEFAULT_COLOUR_JITTER)]
+    colour_jitter: ColourJitter,
     /// Policy preset: `pilotnet` (64×128) or `tiny` (16×32).
     #[arg(long, default_value = "pilotnet")]
     policy: String,
@@ -103,8 +109,8 @@ struct Args {
     /// Epochs of each DAgger iteration's learner.
     #[arg(long, default_value_t = DaggerConfig::default().training.epochs)]
     dagger_epochs: usize,
-    /// Print centralised IL's closed-loop outcomes and trace one obstacle
-    /// episode per robot (stderr).
+    /// Print local and centralised IL's obstacle episodes (start lane, bend,
+    /// outcome) and trace the first failed one per robot (stderr).
     #[arg(long)]
     trace: bool,
 }
@@ -251,6 +257,7 @@ fn main() -> Result<()> {
                 seed: master ^ VALIDATION_SALT,
                 episodes_per_task: args.validation_drives,
             }),
+            colour_jitter: args.colour_jitter,
         };
         let closed_loop_seed = master ^ CLOSED_LOOP_SALT;
         let score = |net: &parl_dat::policy::PilotNet, r: &Robot| -> Result<Scores> {
@@ -282,6 +289,16 @@ fn main() -> Result<()> {
                 &dir,
                 &mut |_, _| {},
             )?;
+            if args.trace {
+                trace(
+                    "local IL",
+                    trained.net(),
+                    &policy,
+                    &r.env,
+                    closed_loop_seed,
+                    args.episodes,
+                );
+            }
             local.push(score(trained.net(), r)?);
         }
         let pooled_validation: Vec<Sample> = robots
@@ -313,6 +330,7 @@ fn main() -> Result<()> {
             let central = score(centralised.net(), r)?;
             if args.trace {
                 trace(
+                    "centralised IL",
                     centralised.net(),
                     &policy,
                     &r.env,
@@ -385,16 +403,19 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// `--trace`: how `net`'s episodes ended per task type (stderr), and one
-/// obstacle episode step by step: distance to the car, lateral offset, the
-/// expert's path, the policy's and the expert's torque.
+/// `--trace`: how each of `net`'s obstacle episodes ended, with its start
+/// lane and bend (stderr), and the first failed one step by step: distance
+/// to the car, lateral offset, the expert's path, the policy's and the
+/// expert's torque.
 fn trace(
+    label: &str,
     net: &parl_dat::policy::PilotNet,
     policy: &PolicyConfig,
     env: &Environment,
     seed: u64,
     episodes: usize,
 ) {
+    use parl_sim::closed_loop::Outcome;
     let cfg = ClosedLoopConfig {
         episodes_per_task: episodes,
         height: policy.height as u32,
@@ -402,11 +423,30 @@ fn trace(
         ..ClosedLoopConfig::default()
     };
     let mut p = evaluation::camera_policy(net, policy);
-    let rep = evaluate(&mut p, env, seed, &cfg);
-    eprintln!("{}: {:?}", env.name, rep.per_task);
-    // One obstacle episode, traced: s, d, policy torque, expert torque.
-    let world = parl_sim::world::World::scenario(env, Task::Obstacle, 5);
-    let mut ego = world.start_state(25.0);
+    let all = parl_sim::closed_loop::episodes(&mut p, env, seed, &cfg);
+    let obstacle: Vec<_> = all.iter().filter(|e| e.task == Task::Obstacle).collect();
+    let line: Vec<String> = obstacle
+        .iter()
+        .map(|e| {
+            format!(
+                "{}{}:{}",
+                if e.start_lane == parl_sim::world::Lane::Left { "L" } else { "R" },
+                if e.curvature > 0.0 { "+" } else { "-" },
+                match e.outcome {
+                    Outcome::Completed => "ok",
+                    Outcome::LaneDeparture => "off",
+                    Outcome::Collision => "hit",
+                    Outcome::Timeout => "slow",
+                }
+            )
+        })
+        .collect();
+    eprintln!("{} {label} obstacle: {}", env.name, line.join(" "));
+    let Some(failed) = obstacle.iter().find(|e| e.outcome != Outcome::Completed) else {
+        return;
+    };
+    let world = parl_sim::world::World::scenario(env, Task::Obstacle, failed.world_seed);
+    let mut ego = world.start_state(world.scenario_span(Task::Obstacle).0);
     let mut renderer = parl_sim::render::Renderer::new(cfg.height, cfg.width);
     let mut buffers = parl_sim::render::FrameBuffers::new(cfg.height, cfg.width);
     let expert = parl_sim::expert::Expert::default();
@@ -416,7 +456,7 @@ fn trace(
         let t = p(&buffers.rgb);
         if step % 3 == 0 {
             eprintln!(
-                "s-obs {:6.1} d {:5.2} target {:5.2} policy {:.3} expert {:.3}",
+                "  s-obs {:6.1} d {:5.2} target {:5.2} policy {:.3} expert {:.3}",
                 ego.s - o.s,
                 ego.d,
                 world.lateral_target(ego.s),
@@ -425,10 +465,11 @@ fn trace(
             );
         }
         ego = world.step(&ego, parl_sim::expert::steer_from_torque(t), cfg.dt);
-        if world.collides(&ego) || ego.s > o.s + 10.0 {
+        if world.collides(&ego) || world.off_road(&ego) || ego.s > o.s + 10.0 {
             eprintln!(
-                "collides {} at s-obs {:.1}",
+                "  collides {} off road {} at s-obs {:.1}",
                 world.collides(&ego),
+                world.off_road(&ego),
                 ego.s - o.s
             );
             break;

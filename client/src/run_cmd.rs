@@ -11,7 +11,8 @@ use clap::Args;
 
 use crate::connection::Connection;
 use crate::pipeline::data::RobotData;
-use crate::pipeline::training::TrainingConfig;
+use crate::pipeline::training::{DEFAULT_COLOUR_JITTER, TrainingConfig};
+use parl_dat::train::policy::ColourJitter;
 use crate::pipeline::{PipelineConfig, run_robot};
 use crate::robot_state::RobotState;
 
@@ -47,6 +48,11 @@ pub struct RunArgs {
     /// does (frames without a task type count as one type of their own).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub balance_tasks: bool,
+    /// Colour augmentation of training frames, as `parl demo` does: each
+    /// channel's gain in 1 ± GAIN and offset in ± OFFSET (normalised [−1, 1]
+    /// units); `0,0` turns it off.
+    #[arg(long, value_name = "GAIN,OFFSET", default_value_t = DEFAULT_COLOUR_JITTER)]
+    pub colour_jitter: ColourJitter,
     /// Closed-loop episodes per task type (world data only; 0 = none).
     #[arg(long, default_value_t = 4)]
     pub closed_loop_episodes: usize,
@@ -112,6 +118,7 @@ pub async fn run(state: &Path, args: RunArgs) -> Result<()> {
             seed: args.seed,
             progress: args.progress,
             balance_tasks: args.balance_tasks,
+            colour_jitter: args.colour_jitter,
             ..TrainingConfig::default()
         },
         generator_batch_size: args.generator_batch_size,

@@ -14,7 +14,7 @@ use serde::Serialize;
 use crate::environments::Environment;
 use crate::expert::{Expert, steer_from_torque};
 use crate::render::{FrameBuffers, Renderer};
-use crate::world::{EgoState, Task, World, rng_for};
+use crate::world::{EgoState, Lane, Task, World, rng_for};
 
 /// What a policy gets each step. Learned policies must use only `rgb` (the
 /// camera, as on a real robot); `world` and `ego` are privileged state for
@@ -155,6 +155,19 @@ impl ClosedLoopReport {
     }
 }
 
+/// One closed-loop episode: the scenario it drove and how it ended.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Episode {
+    pub task: Task,
+    /// The seed of [`World::scenario`] (rebuild the world to replay it).
+    pub world_seed: u64,
+    /// The lane the ego started in.
+    pub start_lane: Lane,
+    /// Signed curvature of the road's bend (1/m; 0 on a straight road).
+    pub curvature: f32,
+    pub outcome: Outcome,
+}
+
 /// Runs `cfg.episodes_per_task` episodes of each task type; deterministic for
 /// (policy, environment, seed, cfg).
 pub fn evaluate(
@@ -163,9 +176,7 @@ pub fn evaluate(
     seed: u64,
     cfg: &ClosedLoopConfig,
 ) -> ClosedLoopReport {
-    let mut renderer = Renderer::new(cfg.height, cfg.width);
-    let mut buffers = FrameBuffers::new(cfg.height, cfg.width);
-    let mut rng = rng_for(env.name, seed, 200);
+    let episodes = episodes(policy, env, seed, cfg);
     let per_task = Task::ALL
         .into_iter()
         .map(|task| {
@@ -176,24 +187,9 @@ pub fn evaluate(
                 collisions: 0,
                 timeouts: 0,
             };
-            for episode in 0..cfg.episodes_per_task {
-                let world_seed =
-                    seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ (episode as u64) ^ 0xc105ed;
-                let world = World::scenario(env, task, world_seed);
-                let mut start = world.start_state(world.scenario_span(task).0);
-                start.d += cfg.start_offset * (2.0 * rng.random::<f32>() - 1.0);
-                start.heading_error += cfg.start_heading * (2.0 * rng.random::<f32>() - 1.0);
-                let outcome = run_episode(
-                    policy,
-                    &world,
-                    task,
-                    start,
-                    cfg,
-                    &mut renderer,
-                    &mut buffers,
-                );
+            for e in episodes.iter().filter(|e| e.task == task) {
                 result.episodes += 1;
-                match outcome {
+                match e.outcome {
                     Outcome::Completed => {}
                     Outcome::LaneDeparture => result.lane_departures += 1,
                     Outcome::Collision => result.collisions += 1,
@@ -208,6 +204,52 @@ pub fn evaluate(
         seed,
         per_task,
     }
+}
+
+/// The episodes behind [`evaluate`], one record each, task type by task type.
+pub fn episodes(
+    policy: &mut dyn Policy,
+    env: &Environment,
+    seed: u64,
+    cfg: &ClosedLoopConfig,
+) -> Vec<Episode> {
+    let mut renderer = Renderer::new(cfg.height, cfg.width);
+    let mut buffers = FrameBuffers::new(cfg.height, cfg.width);
+    let mut rng = rng_for(env.name, seed, 200);
+    let mut out = Vec::with_capacity(Task::ALL.len() * cfg.episodes_per_task);
+    for task in Task::ALL {
+        for episode in 0..cfg.episodes_per_task {
+            let world_seed =
+                seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ (episode as u64) ^ 0xc105ed;
+            let world = World::scenario(env, task, world_seed);
+            let mut start = world.start_state(world.scenario_span(task).0);
+            start.d += cfg.start_offset * (2.0 * rng.random::<f32>() - 1.0);
+            start.heading_error += cfg.start_heading * (2.0 * rng.random::<f32>() - 1.0);
+            let outcome = run_episode(
+                policy,
+                &world,
+                task,
+                start,
+                cfg,
+                &mut renderer,
+                &mut buffers,
+            );
+            let curvature = world
+                .road
+                .samples
+                .iter()
+                .map(|p| p.curvature)
+                .fold(0.0f32, |a, c| if c.abs() > a.abs() { c } else { a });
+            out.push(Episode {
+                task,
+                world_seed,
+                start_lane: world.start_lane,
+                curvature,
+                outcome,
+            });
+        }
+    }
+    out
 }
 
 /// Drives one episode from `start` to the end of the scenario's span.

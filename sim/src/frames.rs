@@ -28,7 +28,7 @@ use crate::closed_loop::{Observation, Policy};
 use crate::environments::Environment;
 use crate::expert::{Expert, steer_from_torque};
 use crate::render::{FrameBuffers, InstanceMap, Renderer, SemanticMap};
-use crate::world::{EgoState, LANE_CHANGE_LENGTH, LANE_CHANGE_START, Task, World, rng_for};
+use crate::world::{EgoState, LANE_CHANGE_LENGTH, LANE_CHANGE_START, Lane, Task, World, rng_for};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -213,6 +213,8 @@ pub struct Recorder<'d> {
     ego: EgoState,
     noise: f32,
     frame: u64,
+    /// The lane the first drive starts in; the next ones alternate.
+    first_lane: Lane,
 }
 
 impl Recorder<'static> {
@@ -253,6 +255,10 @@ impl<'d> Recorder<'d> {
         mut driver: Option<Driver<'d>>,
     ) -> Self {
         let world = World::generate(env, drive_seed(seed, 0), cfg.drive_length);
+        // Drives alternate lanes from the first one's: a robot that meets few
+        // stopped cars (which are what moves it across) still drives both
+        // lanes, as the closed-loop scenarios start in either.
+        let first_lane = world.start_lane;
         let ego = world.start_state(20.0);
         if let Some(d) = &mut driver {
             d.policy.reset();
@@ -271,15 +277,22 @@ impl<'d> Recorder<'d> {
             ego,
             noise: 0.0,
             frame: 0,
+            first_lane,
         }
     }
 
     fn next_drive(&mut self) {
         self.drive += 1;
-        self.world = World::generate(
+        let lane = if self.drive % 2 == 0 {
+            self.first_lane
+        } else {
+            self.first_lane.other()
+        };
+        self.world = World::generate_in(
             &self.env,
             drive_seed(self.seed, self.drive),
             self.cfg.drive_length,
+            lane,
         );
         self.ego = self.world.start_state(20.0);
         self.noise = 0.0;
@@ -364,13 +377,21 @@ pub fn balanced_scenario_seed(seed: u64, scenario: u64) -> u64 {
     drive_seed(seed, scenario) ^ 0xe7a1
 }
 
+/// The random stream of [`balanced_eval_set`]'s late views.
+const EVAL_LATE_VIEW_STREAM: u64 = 102;
+
 /// Scenarios [`balanced_eval_set`] tries per task at most.
 pub const MAX_BALANCED_SCENARIOS: u64 = 10_000;
 
 /// A balanced evaluation set in `env`'s style: `per_task` frames each of turn,
 /// obstacle and straight, drawn from forced scenarios ([`World::scenario`]) with
 /// the expert driving. At most 6 frames come from one scenario, spread evenly
-/// over the states where the task rule says `task`.
+/// over the states where the task rule says `task`. Of the obstacle frames
+/// on the approach to the stopped car, every second one is a [`late_view`]:
+/// the state a policy that reacts late is in. Why: on the expert's path the
+/// decision to change lanes shows in few frames, and a policy that never
+/// changes lanes erred on as few as 0 % of them while failing every
+/// closed-loop obstacle episode (docs/driving.md, "Both lanes").
 pub fn balanced_eval_set(
     env: &Environment,
     seed: u64,
@@ -383,6 +404,7 @@ pub fn balanced_eval_set(
     let expert = Expert::default();
     let dt = 0.1;
     let mut out = Vec::with_capacity(3 * per_task);
+    let mut late_rng = rng_for(env.name, seed, EVAL_LATE_VIEW_STREAM);
     for task in Task::ALL {
         let mut taken = 0;
         let mut scenario = 0u64;
@@ -401,7 +423,10 @@ pub fn balanced_eval_set(
             let n = candidates.len().min(6).min(per_task - taken);
             for j in 0..n {
                 // Evenly spread over the situation (approach, middle, exit).
-                let ego = candidates[(2 * j + 1) * candidates.len() / (2 * n)];
+                let mut ego = candidates[(2 * j + 1) * candidates.len() / (2 * n)];
+                if j % 2 == 1 && approaching_stopped_car(&world, &ego) {
+                    ego = late_view(&world, &ego, &mut late_rng).unwrap_or(ego);
+                }
                 let noise_seed = drive_seed(seed ^ scenario, j as u64);
                 out.push(capture(
                     &mut renderer,

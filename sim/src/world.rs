@@ -295,6 +295,9 @@ fn lane_change_progress(x: f32) -> f32 {
     t * t * (3.0 - 2.0 * t)
 }
 
+/// The random stream of a free-running drive's start lane.
+const START_LANE_STREAM: u64 = 7;
+
 /// Deterministic per-(environment, seed) RNG.
 pub(crate) fn rng_for(env: &str, seed: u64, stream: u64) -> ChaCha8Rng {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -317,7 +320,19 @@ fn uniform(rng: &mut ChaCha8Rng, (lo, hi): (f32, f32)) -> f32 {
 impl World {
     /// A free-running road of about `length` metres with the environment's mix of
     /// situations.
+    /// It starts in either lane, drawn from its own random stream (so the
+    /// road and its cars do not depend on it).
     pub fn generate(env: &Environment, seed: u64, length: f32) -> World {
+        let start_lane = if rng_for(env.name, seed, START_LANE_STREAM).random::<bool>() {
+            Lane::Left
+        } else {
+            Lane::Right
+        };
+        World::generate_in(env, seed, length, start_lane)
+    }
+
+    /// [`World::generate`] with the ego starting in `start_lane`.
+    pub fn generate_in(env: &Environment, seed: u64, length: f32, start_lane: Lane) -> World {
         let mut rng = rng_for(env.name, seed, 0);
         let st = &env.stats;
         let mut segments = vec![(40.0, 0.0)];
@@ -347,11 +362,11 @@ impl World {
         let road = Road::from_segments(&segments, st.lane_width, st.sidewalk_width);
         // Poisson process with a 50 m minimum gap (room to pass and return).
         // Each stopped car stands in the lane the ego is in by then, so the
-        // ego changes lanes at every one (right to left, then left to right…).
+        // ego changes lanes at every one.
         let mut obstacles = Vec::new();
         let rate = st.obstacles_per_100m / 100.0;
         let mut s = 60.0;
-        let mut lane = Lane::Right;
+        let mut lane = start_lane;
         if rate > 0.0 {
             loop {
                 s += 50.0 - (1.0 - rng.random::<f32>()).ln() / rate;
@@ -362,7 +377,7 @@ impl World {
                 lane = lane.other();
             }
         }
-        World::assemble(env, seed, road, Lane::Right, obstacles, &mut rng)
+        World::assemble(env, seed, road, start_lane, obstacles, &mut rng)
     }
 
     /// A short road that forces `task` in this environment's style: a sharp curve

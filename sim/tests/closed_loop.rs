@@ -59,3 +59,32 @@ fn evaluation_is_deterministic_and_takes_camera_closures() {
     let c = evaluate(&mut ConstantPolicy(0.5), &env, 3, &cfg());
     assert_ne!(a, c);
 }
+
+#[test]
+fn episode_records_add_up_to_the_report_and_start_in_both_lanes() {
+    use parl_sim::closed_loop::{Outcome, episodes};
+    use parl_sim::world::Lane;
+    let env = environments::by_name("downtown").expect("env");
+    let mut never_steers = ConstantPolicy(0.5);
+    let report = evaluate(&mut never_steers, &env, 2, &cfg());
+    let records = episodes(&mut never_steers, &env, 2, &cfg());
+    assert_eq!(records.len(), 3 * cfg().episodes_per_task);
+    for t in &report.per_task {
+        let of_task: Vec<_> = records.iter().filter(|e| e.task == t.task).collect();
+        assert_eq!(of_task.len(), t.episodes);
+        let failed = of_task
+            .iter()
+            .filter(|e| e.outcome != Outcome::Completed)
+            .count();
+        assert_eq!(failed, t.failures(), "{:?}", t.task);
+    }
+    let obstacle_lanes: std::collections::HashSet<Lane> = records
+        .iter()
+        .filter(|e| e.task == Task::Obstacle)
+        .map(|e| e.start_lane)
+        .collect();
+    assert_eq!(obstacle_lanes.len(), 2, "{records:?}");
+    // A turn scenario bends; a straight one does not.
+    assert!(records.iter().filter(|e| e.task == Task::Turn).all(|e| e.curvature != 0.0));
+    assert!(records.iter().filter(|e| e.task == Task::Straight).all(|e| e.curvature == 0.0));
+}

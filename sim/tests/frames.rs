@@ -283,3 +283,31 @@ fn a_late_view_before_a_stopped_car_stands_in_the_blocked_lane_and_steers_out() 
         }
     }
 }
+
+#[test]
+fn a_robot_that_meets_no_stopped_car_still_drives_both_lanes() {
+    use parl_sim::world::Lane;
+    // Suburb's stopped cars are rare; short drives make many of them.
+    let env = environments::by_name("suburb").expect("env");
+    let cfg = RecordingConfig {
+        drive_length: 150.0,
+        ..small()
+    };
+    let frames = record(&env, 3, 200, cfg);
+    let width = 3.5;
+    let left = frames.iter().filter(|f| f.ego.d > 0.5 * width / 2.0).count();
+    let right = frames.iter().filter(|f| f.ego.d < -0.5 * width / 2.0).count();
+    assert!(
+        left > 50 && right > 50,
+        "left lane {left}, right lane {right} of 200 frames"
+    );
+    // A free-running road starts in the lane asked for, and its first stopped
+    // car stands there.
+    for lane in [Lane::Left, Lane::Right] {
+        let world = parl_sim::world::World::generate_in(&env, 9, 3000.0, lane);
+        assert_eq!(world.start_lane, lane);
+        if let Some(first) = world.obstacles.first() {
+            assert_eq!(first.lane, lane);
+        }
+    }
+}

@@ -435,11 +435,13 @@ fn markdown(run: &DemoRun) -> String {
             ),
         ),
         (
-            "task-balanced training / validation drives per task type",
+            "task-balanced training / validation drives per task type / colour jitter (gain, offset)",
             format!(
-                "{} / {}",
+                "{} / {} / ±{}, ±{}",
                 if s.balance_tasks { "yes" } else { "no" },
-                s.validation_drives
+                s.validation_drives,
+                s.colour_jitter.gain,
+                s.colour_jitter.offset
             ),
         ),
         (

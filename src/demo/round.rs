@@ -78,6 +78,7 @@ pub fn pipeline_config(
             progress: false,
             balance_tasks: s.balance_tasks,
             validation_drives,
+            colour_jitter: s.colour_jitter,
         },
         closed_loop_episodes: s.closed_loop_episodes,
         closed_loop_seed: s.seed,

@@ -3,7 +3,8 @@
 //! the default (≤ 15 minutes on 2 cores in release).
 
 use parl_client::pipeline::dagger::DaggerConfig;
-use parl_client::pipeline::training::TrainingConfig;
+use parl_client::pipeline::training::{DEFAULT_COLOUR_JITTER, TrainingConfig};
+use parl_dat::train::policy::ColourJitter;
 use serde::Serialize;
 
 /// The environments of the three robots: one island each.
@@ -47,6 +48,9 @@ pub struct DemoSettings {
     /// of every policy chosen on validation frames
     /// (`TrainingConfig::validation_drives`; 0: the offline MAE alone).
     pub validation_drives: usize,
+    /// Colour augmentation of every policy trained on robot frames
+    /// (`TrainingConfig::colour_jitter`).
+    pub colour_jitter: ColourJitter,
     /// Mini-batch size.
     pub batch_size: usize,
     /// Adam learning rate.
@@ -112,6 +116,7 @@ impl DemoSettings {
             validation_per_task: 2,
             epochs: 1,
             balance_tasks: true,
+            colour_jitter: DEFAULT_COLOUR_JITTER,
             validation_drives: 0,
             batch_size: 8,
             learning_rate: 1e-3,
@@ -150,6 +155,7 @@ impl DemoSettings {
             validation_per_task: 10,
             epochs: 8,
             balance_tasks: true,
+            colour_jitter: DEFAULT_COLOUR_JITTER,
             validation_drives: 1,
             batch_size: 16,
             learning_rate: 1e-3,
@@ -190,6 +196,7 @@ impl DemoSettings {
             validation_per_task: 40,
             epochs: 12,
             balance_tasks: true,
+            colour_jitter: DEFAULT_COLOUR_JITTER,
             validation_drives: parl_client::pipeline::training::DEFAULT_VALIDATION_DRIVES,
             batch_size: 16,
             learning_rate: 1e-3,

@@ -74,6 +74,7 @@ impl ExperimentSettings {
                 validation_per_task: 0,
                 epochs: 3,
                 balance_tasks: true,
+                colour_jitter: parl_client::pipeline::training::DEFAULT_COLOUR_JITTER,
                 // Epochs ranked offline on the block split, as in the
                 // committed results; drives are untried at these sizes.
                 validation_drives: 0,
@@ -123,6 +124,7 @@ impl ExperimentSettings {
                 validation_per_task: 0,
                 epochs: 5,
                 balance_tasks: true,
+                colour_jitter: parl_client::pipeline::training::DEFAULT_COLOUR_JITTER,
                 // Epochs ranked offline on the block split, as in the
                 // committed results; drives are untried at these sizes.
                 validation_drives: 0,

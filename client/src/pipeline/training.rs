@@ -13,7 +13,7 @@ use parl_dat::checkpoint::{
 };
 use parl_dat::optim::AdamConfig;
 use parl_dat::policy::{PilotNet, PolicyConfig};
-use parl_dat::train::policy::PolicyTrainer;
+use parl_dat::train::policy::{ColourJitter, PolicyTrainer};
 use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
 use parl_sim::dataset::Sample;
 use serde::{Deserialize, Serialize};
@@ -312,7 +312,20 @@ pub struct TrainingConfig {
     /// (used only where a validation split is given too).
     #[serde(default)]
     pub validation_drives: Option<ValidationDrives>,
+    /// Photometric augmentation of the training frames.
+    #[serde(default)]
+    pub colour_jitter: ColourJitter,
 }
+
+/// The colour augmentation of `parl demo`, the experiment, the gate and
+/// `parl-client run`: chosen on development seeds 0 and 1, where centralised
+/// IL's closed-loop obstacle failures in suburb and mountain (styles that
+/// see almost no stopped car) fell from 100 % to 40–65 %
+/// (docs/driving.md, "Both lanes").
+pub const DEFAULT_COLOUR_JITTER: ColourJitter = ColourJitter {
+    gain: 0.4,
+    offset: 0.15,
+};
 
 /// The most copies [`balance_tasks`] makes of one frame: a task type with a
 /// handful of frames is not blown up into an epoch of duplicates.
@@ -358,6 +371,7 @@ impl Default for TrainingConfig {
             progress: false,
             balance_tasks: false,
             validation_drives: None,
+            colour_jitter: ColourJitter::OFF,
         }
     }
 }
@@ -479,6 +493,7 @@ impl TrainedPolicy {
             ..AdamConfig::default()
         };
         let mut trainer = PolicyTrainer::new(config, adam, training.seed, &device)?;
+        trainer.set_colour_jitter(training.colour_jitter);
         if let Some(initial) = initial {
             assign(trainer.vars(), initial, "initial policy")?;
         }

@@ -22,6 +22,64 @@ pub struct PolicyTrainer {
     vars: VarMap,
     net: PilotNet,
     opt: Adam,
+    seed: u64,
+    jitter: ColourJitter,
+}
+
+/// Photometric augmentation of training frames: each frame's channels are
+/// scaled by a gain in `1 ± gain` and shifted by `± offset` (in the
+/// normalised [−1, 1] units of `parl_dat::encoding`), independently per
+/// channel, before the forward pass. Why: a stopped car is mostly recorded
+/// by one robot, in that robot's colours; the policy should learn the car,
+/// not the palette it was seen in (the colour augmentation of standard
+/// driving-policy training). Zero strength is no augmentation.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct ColourJitter {
+    pub gain: f32,
+    pub offset: f32,
+}
+
+/// `GAIN,OFFSET`, as command lines take it.
+impl std::fmt::Display for ColourJitter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{},{}", self.gain, self.offset)
+    }
+}
+
+impl std::str::FromStr for ColourJitter {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, Self::Err> {
+        let parse = |v: &str| -> std::result::Result<f32, String> {
+            let v: f32 = v
+                .trim()
+                .parse()
+                .map_err(|e| format!("{v:?} is not a number: {e}"))?;
+            if (0.0..=1.0).contains(&v) {
+                Ok(v)
+            } else {
+                Err(format!("{v} is outside [0, 1]"))
+            }
+        };
+        let (gain, offset) = s
+            .split_once(',')
+            .ok_or_else(|| format!("expected GAIN,OFFSET (e.g. 0.4,0.15), got {s:?}"))?;
+        Ok(ColourJitter {
+            gain: parse(gain)?,
+            offset: parse(offset)?,
+        })
+    }
+}
+
+impl ColourJitter {
+    pub const OFF: ColourJitter = ColourJitter {
+        gain: 0.0,
+        offset: 0.0,
+    };
+
+    fn is_off(&self) -> bool {
+        self.gain == 0.0 && self.offset == 0.0
+    }
 }
 
 impl std::fmt::Debug for PolicyTrainer {
@@ -37,7 +95,38 @@ impl PolicyTrainer {
         let vars = VarMap::new();
         let net = PilotNet::new(cfg, seeded_var_builder(&vars, seed, device))?;
         let opt = Adam::new(&[("policy", &vars)], adam)?;
-        Ok(Self { vars, net, opt })
+        Ok(Self {
+            vars,
+            net,
+            opt,
+            seed,
+            jitter: ColourJitter::OFF,
+        })
+    }
+
+    /// Augments every training batch from now on (evaluation never is).
+    pub fn set_colour_jitter(&mut self, jitter: ColourJitter) {
+        self.jitter = jitter;
+    }
+
+    /// `frames` (b, 3, h, w) with [`ColourJitter`] applied. The draws are a
+    /// function of the seed and the optimiser's step count, so a run resumed
+    /// from a checkpoint augments exactly as an uninterrupted one.
+    fn jittered(&self, frames: &Tensor) -> Result<Tensor> {
+        use rand::{Rng, SeedableRng};
+        let (b, c, _, _) = frames.dims4()?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+            self.seed ^ self.opt.step_count().wrapping_mul(0x9e37_79b9_7f4a_7c15),
+        );
+        let mut draw = |scale: f32| (2.0 * rng.random::<f32>() - 1.0) * scale;
+        let gains: Vec<f32> = (0..b * c).map(|_| 1.0 + draw(self.jitter.gain)).collect();
+        let offsets: Vec<f32> = (0..b * c).map(|_| draw(self.jitter.offset)).collect();
+        let device = frames.device();
+        let gains = Tensor::from_vec(gains, (b, c, 1, 1), device)?;
+        let offsets = Tensor::from_vec(offsets, (b, c, 1, 1), device)?;
+        // Gain about black (−1), so a dark pixel stays dark.
+        let shifted = (frames + 1.0)?.broadcast_mul(&gains)?;
+        Ok((shifted.broadcast_add(&offsets)? - 1.0)?.clamp(-1f32, 1f32)?)
     }
 
     pub fn net(&self) -> &PilotNet {
@@ -85,7 +174,12 @@ impl Trainer for PolicyTrainer {
                 batch.len()
             )));
         };
-        let loss = (self.net.forward(frames)? - torques)?.sqr()?.mean_all()?;
+        let frames = if self.jitter.is_off() {
+            frames.clone()
+        } else {
+            self.jittered(frames)?
+        };
+        let loss = (self.net.forward(&frames)? - torques)?.sqr()?.mean_all()?;
         self.opt.backward_step(&loss)?;
         Ok(vec![loss.to_scalar()?])
     }
@@ -197,6 +291,45 @@ mod tests {
         )?;
         load_varmap(fresh.vars(), &dir.path().join(POLICY_FILE))?;
         assert_eq!(fresh.net().predict(&frames)?, t.net().predict(&frames)?);
+        Ok(())
+    }
+
+    #[test]
+    fn colour_jitter_varies_per_frame_and_step_and_repeats_from_a_checkpoint() -> anyhow::Result<()> {
+        let jitter = ColourJitter {
+            gain: 0.4,
+            offset: 0.15,
+        };
+        let new = |seed| -> anyhow::Result<PolicyTrainer> {
+            let mut t = PolicyTrainer::new(
+                &PolicyConfig::tiny(),
+                AdamConfig::default(),
+                seed,
+                &Device::Cpu,
+            )?;
+            t.set_colour_jitter(jitter);
+            Ok(t)
+        };
+        let (frames, torques) = data(4);
+        let mut t = new(3)?;
+        let a = t.jittered(&frames)?;
+        // Inside the normalised range, not the input, and not one gain for all.
+        assert!(a.min_all()?.to_scalar::<f32>()? >= -1.0);
+        assert!(a.max_all()?.to_scalar::<f32>()? <= 1.0);
+        let change = (&a - &frames)?.abs()?.mean((1, 2, 3))?.to_vec1::<f32>()?;
+        assert!(change.iter().all(|&c| c > 1e-3), "{change:?}");
+        assert!(change.windows(2).any(|w| (w[0] - w[1]).abs() > 1e-3), "{change:?}");
+        // The same draw until the optimiser steps; then another.
+        assert_eq!(t.jittered(&frames)?.flatten_all()?.to_vec1::<f32>()?, a.flatten_all()?.to_vec1::<f32>()?);
+        let dir = tempfile::tempdir()?;
+        t.save_state(dir.path())?;
+        t.train_batch(&[frames.clone(), torques])?;
+        let b = t.jittered(&frames)?;
+        assert!((&b - &a)?.abs()?.max_all()?.to_scalar::<f32>()? > 1e-3);
+        // A trainer resumed from the checkpoint draws what the original drew.
+        let mut resumed = new(3)?;
+        resumed.load_state(dir.path())?;
+        assert_eq!(resumed.jittered(&frames)?.flatten_all()?.to_vec1::<f32>()?, a.flatten_all()?.to_vec1::<f32>()?);
         Ok(())
     }
 }
