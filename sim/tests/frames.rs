@@ -311,3 +311,19 @@ fn a_robot_that_meets_no_stopped_car_still_drives_both_lanes() {
         }
     }
 }
+
+#[test]
+fn the_balanced_set_asks_for_the_lane_change_a_late_policy_still_owes() {
+    // Late views put obstacle frames in the blocked lane with the car ahead,
+    // where the expert steers hard: a policy that never changes lanes errs
+    // on them, not only on the few frames of the manoeuvre itself.
+    let env = environments::by_name("downtown").expect("env");
+    let frames = balanced_eval_set(&env, 4, 24, 16, 32);
+    let obstacle: Vec<&Frame> = frames.iter().filter(|f| f.task == Task::Obstacle).collect();
+    assert_eq!(obstacle.len(), 24);
+    let hard = obstacle
+        .iter()
+        .filter(|f| (f.torque - 0.5).abs() > 0.3)
+        .count();
+    assert!(hard >= 6, "{hard} of 24 obstacle frames steer hard");
+}

@@ -332,4 +332,16 @@ mod tests {
         assert_eq!(resumed.jittered(&frames)?.flatten_all()?.to_vec1::<f32>()?, a.flatten_all()?.to_vec1::<f32>()?);
         Ok(())
     }
+
+    #[test]
+    fn colour_jitter_reads_gain_comma_offset_and_refuses_the_rest() {
+        let j: ColourJitter = "0.4,0.15".parse().expect("parses");
+        assert_eq!(j, ColourJitter { gain: 0.4, offset: 0.15 });
+        assert_eq!(j.to_string().parse::<ColourJitter>(), Ok(j));
+        assert_eq!("0,0".parse::<ColourJitter>(), Ok(ColourJitter::OFF));
+        for bad in ["0.4", "a,0.1", "0.4,1.5", "-0.1,0"] {
+            let err = bad.parse::<ColourJitter>().expect_err(bad);
+            assert!(!err.is_empty(), "{bad}");
+        }
+    }
 }
