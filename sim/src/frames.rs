@@ -391,7 +391,7 @@ pub const MAX_BALANCED_SCENARIOS: u64 = 10_000;
 /// the state a policy that reacts late is in. Why: on the expert's path the
 /// decision to change lanes shows in few frames, and a policy that never
 /// changes lanes erred on as few as 0 % of them while failing every
-/// closed-loop obstacle episode (docs/driving.md, "Both lanes").
+/// closed-loop obstacle episode (docs/driving.md, "Both lanes and colour jitter").
 pub fn balanced_eval_set(
     env: &Environment,
     seed: u64,

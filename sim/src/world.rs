@@ -319,9 +319,8 @@ fn uniform(rng: &mut ChaCha8Rng, (lo, hi): (f32, f32)) -> f32 {
 
 impl World {
     /// A free-running road of about `length` metres with the environment's mix of
-    /// situations.
-    /// It starts in either lane, drawn from its own random stream (so the
-    /// road and its cars do not depend on it).
+    /// situations. The ego starts in either lane, drawn from its own random
+    /// stream (so the road and its cars do not depend on it).
     pub fn generate(env: &Environment, seed: u64, length: f32) -> World {
         let start_lane = if rng_for(env.name, seed, START_LANE_STREAM).random::<bool>() {
             Lane::Left

@@ -321,7 +321,7 @@ pub struct TrainingConfig {
 /// `parl-client run`: chosen on development seeds 0 and 1, where centralised
 /// IL's closed-loop obstacle failures in suburb and mountain (styles that
 /// see almost no stopped car) fell from 100 % to 40–65 %
-/// (docs/driving.md, "Both lanes").
+/// (docs/driving.md, "Both lanes and colour jitter").
 pub const DEFAULT_COLOUR_JITTER: ColourJitter = ColourJitter {
     gain: 0.4,
     offset: 0.15,
