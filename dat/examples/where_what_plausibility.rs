@@ -11,9 +11,10 @@ use std::collections::HashMap;
 
 use anyhow::Result;
 use candle_core::Device;
-use parl_dat::street_layout::{CAR, H, PERSON, ROAD, SIDEWALK, W, synthetic_street_map};
+use parl_dat::testing::street_layout::{CAR, H, PERSON, ROAD, SIDEWALK, W, synthetic_street_map};
+use parl_dat::train::where_what::WhereWhatTrainer;
 use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
-use parl_dat::where_what::{WhereWhatConfig, WhereWhatTrainer, instance_tensors, real_instances};
+use parl_dat::where_what::{WhereWhatConfig, instance_tensors, real_instances};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 

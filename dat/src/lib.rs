@@ -7,6 +7,7 @@
 
 pub mod ops;
 
+pub mod allocator;
 pub mod augment;
 pub mod checkpoint;
 pub mod config;
@@ -22,12 +23,11 @@ pub mod optim;
 pub mod policy;
 pub mod segmenter;
 pub mod spatial;
-pub mod street_layout;
 pub mod train;
 pub mod where_what;
 
-#[cfg(test)]
-pub(crate) mod testing;
+#[cfg(any(test, feature = "testing"))]
+pub mod testing;
 
 pub use config::{Config, ParameterSetKind};
 pub use error::{Error, Result};

@@ -4,21 +4,15 @@
 //! instances are the 4-connected regions of thing classes. Used by a robot whose frames have
 //! no maps.
 
-use std::path::Path;
-
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::Deserialize;
 
-use crate::checkpoint::{
-    TensorSpecs, load_tensors, load_varmap, save_tensors, save_varmap, specs_of,
-};
+use crate::checkpoint::{TensorSpecs, specs_of};
 use crate::encoding::IGNORE;
 use crate::init::seeded_var_builder;
 use crate::nn::{Activation, ConvNormAct, ConvSpec, IN_EPS};
 use crate::ops::{self, Conv2d, ConvParams, ConvTranspose2d};
-use crate::optim::{Adam, AdamConfig};
-use crate::train::Trainer;
 
 /// He initialisation: the segmenter is a plain classifier, not a Pix2PixHD network.
 const KAIMING: candle_nn::Init = candle_nn::init::DEFAULT_KAIMING_NORMAL;
@@ -280,78 +274,13 @@ pub fn mean_iou(pred: &[u8], target: &[u8], num_classes: usize) -> f32 {
     }
 }
 
-pub const SEGMENTER_FILE: &str = "segmenter.safetensors";
-const OPT_FILE: &str = "optim_segmenter.safetensors";
-
-/// The segmenter with its parameters and optimiser; batches are [frames, labels (b, h, w) u32].
-pub struct SegmenterTrainer {
-    vars: VarMap,
-    net: Segmenter,
-    opt: Adam,
-}
-
-impl std::fmt::Debug for SegmenterTrainer {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SegmenterTrainer")
-            .field("net", &self.net)
-            .finish_non_exhaustive()
-    }
-}
-
-impl SegmenterTrainer {
-    pub fn new(
-        cfg: &SegmenterConfig,
-        adam: AdamConfig,
-        seed: u64,
-        device: &Device,
-    ) -> crate::Result<Self> {
-        let vars = VarMap::new();
-        let net = Segmenter::new(cfg, seeded_var_builder(&vars, seed, device))?;
-        let opt = Adam::new(&[("segmenter", &vars)], adam)?;
-        Ok(Self { vars, net, opt })
-    }
-
-    pub fn net(&self) -> &Segmenter {
-        &self.net
-    }
-
-    pub fn vars(&self) -> &VarMap {
-        &self.vars
-    }
-}
-
-impl Trainer for SegmenterTrainer {
-    fn loss_names(&self) -> Vec<String> {
-        vec!["cross_entropy".into()]
-    }
-
-    fn train_batch(&mut self, batch: &[Tensor]) -> crate::Result<Vec<f32>> {
-        let [frames, labels] = batch else {
-            return Err(crate::Error::Input(
-                "segmenter batches are [frames, labels]".into(),
-            ));
-        };
-        let loss = cross_entropy_ignoring(&self.net.forward(frames)?, labels)?;
-        self.opt.backward_step(&loss)?;
-        Ok(vec![loss.to_scalar()?])
-    }
-
-    fn save_state(&self, dir: &Path) -> crate::Result<()> {
-        save_varmap(&self.vars, &dir.join(SEGMENTER_FILE))?;
-        save_tensors(&self.opt.state()?, &dir.join(OPT_FILE))
-    }
-
-    fn load_state(&mut self, dir: &Path) -> crate::Result<()> {
-        load_varmap(&self.vars, &dir.join(SEGMENTER_FILE))?;
-        self.opt.load_state(&load_tensors(&dir.join(OPT_FILE))?)?;
-        Ok(())
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::checkpoint::load_varmap;
+    use crate::optim::AdamConfig;
     use crate::testing::{assert_every_parameter_gets_a_gradient, rand_tensor};
+    use crate::train::segmenter::{SEGMENTER_FILE, SegmenterTrainer};
     use crate::train::{LoopConfig, TensorSource, run_epochs};
 
     /// Frames whose colour encodes the class: sky (10) above, road (0) below, a car (13) box.

@@ -16,7 +16,7 @@ use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
 use parl_dat::discriminator::MultiscaleDiscriminator;
 use parl_dat::generator::{Encoder, StyleHead};
 use parl_dat::init::seeded_var_builder;
-use parl_dat::street_layout::synthetic_street_map;
+use parl_dat::testing::street_layout::synthetic_street_map;
 use parl_server::cloud::aggregate::{Answer, aggregate, label_set};
 use parl_server::cloud::paint::{StyleInputs, package, paint_style};
 use parl_server::cloud::semantic::{RobotMaps, augment};
@@ -25,7 +25,7 @@ use parl_server::round::RoundConfig;
 
 /// Street maps (32×64) scaled up by whole factors to `h`×`w`, as a MAP_BUNDLE.
 fn bundle(robot: u64, maps: usize, h: usize, w: usize) -> Result<Vec<u8>> {
-    use parl_dat::street_layout::{H, W};
+    use parl_dat::testing::street_layout::{H, W};
     use parl_proto::bundle::{BundleIndex, BundleWriter, Layer, VERSION};
     let (fy, fx) = (h / H, w / W);
     let index = BundleIndex {

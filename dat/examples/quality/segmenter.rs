@@ -8,8 +8,9 @@ use candle_core::{Device, Module, Tensor};
 use clap::Args;
 use parl_dat::encoding::{IGNORE, image_to_rgb8};
 use parl_dat::optim::AdamConfig;
-use parl_dat::segmenter::{SegmenterConfig, SegmenterTrainer, cross_entropy_ignoring};
+use parl_dat::segmenter::{SegmenterConfig, cross_entropy_ignoring};
 use parl_dat::train::TensorSource;
+use parl_dat::train::segmenter::SegmenterTrainer;
 use parl_sim::classes::{CLASSES, NUM_CLASSES};
 use parl_sim::frames::Frame;
 

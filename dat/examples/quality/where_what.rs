@@ -8,10 +8,9 @@ use std::time::Instant;
 use anyhow::Result;
 use candle_core::Device;
 use clap::Args;
+use parl_dat::train::where_what::WhereWhatTrainer;
 use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
-use parl_dat::where_what::{
-    Rejections, WhereWhatConfig, WhereWhatTrainer, instance_tensors, real_instances,
-};
+use parl_dat::where_what::{Rejections, WhereWhatConfig, instance_tensors, real_instances};
 use parl_sim::classes::{CAR, LANE_MARKING, PERSON, ROAD, SIDEWALK};
 use parl_sim::frames::Frame;
 use rand::SeedableRng;

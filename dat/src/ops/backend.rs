@@ -51,14 +51,14 @@ pub fn backend() -> Backend {
 
 /// Whether the fast kernels handle an op on these tensors.
 /// The first `true` also applies the allocator settings the fast path relies on
-/// ([`super::fast::alloc`]).
+/// (the process's [allocator policy](crate::allocator), unless one was applied).
 pub(crate) fn use_fast(tensors: &[&Tensor]) -> bool {
     let fast = backend() == Backend::Fast
         && tensors
             .iter()
             .all(|t| t.device().is_cpu() && t.dtype() == DType::F32);
     if fast {
-        super::fast::alloc::tune_once();
+        crate::allocator::default_for_training();
     }
     fast
 }

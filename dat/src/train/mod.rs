@@ -4,6 +4,8 @@
 
 pub mod gan;
 pub mod policy;
+pub mod segmenter;
+pub mod where_what;
 
 use std::collections::BTreeMap;
 use std::path::Path;

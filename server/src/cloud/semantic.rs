@@ -6,8 +6,9 @@
 
 use candle_core::Device;
 use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
+use parl_dat::train::where_what::WhereWhatTrainer;
 use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
-use parl_dat::where_what::{WhereWhatConfig, WhereWhatTrainer, instance_tensors, real_instances};
+use parl_dat::where_what::{WhereWhatConfig, instance_tensors, real_instances};
 use parl_proto::bundle::{FrameSource, InsertedInstance};
 use parl_proto::v1::ArtifactKind;
 use rand::{Rng, SeedableRng};

@@ -21,7 +21,7 @@ use parl_dat::discriminator::MultiscaleDiscriminator;
 use parl_dat::generator::{Encoder, StyleHead};
 use parl_dat::init::seeded_var_builder;
 use parl_dat::policy::PilotNet;
-use parl_dat::street_layout::synthetic_street_map;
+use parl_dat::testing::street_layout::synthetic_street_map;
 use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
 use parl_server::Config;
@@ -40,8 +40,8 @@ const KEYS: ServerKeys = ServerKeys {
     admin_token: ADMIN_TOKEN,
 };
 /// The test rounds' resolution: the synthetic street layout's.
-pub const H: u32 = parl_dat::street_layout::H as u32;
-pub const W: u32 = parl_dat::street_layout::W as u32;
+pub const H: u32 = parl_dat::testing::street_layout::H as u32;
+pub const W: u32 = parl_dat::testing::street_layout::W as u32;
 /// Bounds every wait on the server, so a broken coordinator fails the test
 /// instead of hanging it (not a timing assertion: generous on purpose).
 pub const HANG_GUARD: Duration = Duration::from_secs(600);

@@ -107,6 +107,23 @@ fn openblas() -> Option<&'static OpenBlas> {
     LIB.get_or_init(load_openblas).as_ref()
 }
 
+/// The thread count last given to OpenBLAS (0: never set).
+static OPENBLAS_THREADS: AtomicUsize = AtomicUsize::new(0);
+
+/// Gives OpenBLAS `threads` for the products that follow, only when it differs
+/// from what it was last given: the count is process-wide state of OpenBLAS,
+/// set in this one place instead of before every product.
+fn openblas_threads(lib: &OpenBlas, threads: usize) {
+    let Some(set) = lib.set_threads else {
+        return;
+    };
+    if OPENBLAS_THREADS.swap(threads, Ordering::Relaxed) != threads {
+        // SAFETY: `openblas_set_num_threads(int)` has this C signature (checked
+        // non-null at load); it only sets OpenBLAS's thread count.
+        unsafe { set(threads as c_int) }
+    }
+}
+
 /// Whether OpenBLAS could be loaded on this machine.
 pub fn openblas_available() -> bool {
     openblas().is_some()
@@ -186,12 +203,10 @@ pub fn sgemm_with(
             const TRANS: c_int = 112;
             let (ta, lda) = if a.trans { (TRANS, m) } else { (NO_TRANS, k) };
             let (tb, ldb) = if b.trans { (TRANS, k) } else { (NO_TRANS, n) };
+            openblas_threads(lib, threads);
             // SAFETY: buffer sizes checked above; leading dimensions match the contiguous
             // row-major layouts.
             unsafe {
-                if let Some(st) = lib.set_threads {
-                    st(threads as c_int);
-                }
                 (lib.sgemm)(
                     ROW_MAJOR,
                     ta,
@@ -292,11 +307,9 @@ pub fn sgemm_ld_t(
     }
     match (engine, openblas()) {
         (GemmEngine::OpenBlas, Some(lib)) => {
+            openblas_threads(lib, threads);
             // SAFETY: sizes checked above; row-major with leading dimensions k, ldb, n.
             unsafe {
-                if let Some(st) = lib.set_threads {
-                    st(threads as c_int);
-                }
                 (lib.sgemm)(
                     101,
                     111,

@@ -6,7 +6,6 @@
 //! nobody needs (the input gradient of a layer fed with data) is never computed.
 
 pub mod adam;
-pub(crate) mod alloc;
 pub mod conv;
 pub mod gemm;
 pub mod loss;
@@ -85,7 +84,7 @@ where
     let (xs, weight) = (xs.contiguous()?, weight.contiguous()?);
     match bias {
         None => xs.apply_op2(&weight, op),
-        Some(b) => xs.apply_op3(&weight, &b.contiguous()?, pointwise::WithBias(op)),
+        Some(b) => xs.apply_op3(&weight, &b.contiguous()?, conv::WithBias(op)),
     }
 }
 

@@ -1,4 +1,5 @@
-//! Bias addition fused into the convolutions, and activations with a one-pass backward.
+//! The bias gradient of the fused convolutions ([`super::conv::WithBias`]) and activations
+//! with a one-pass backward.
 //!
 //! Candle's backward of `broadcast_add` reduces the gradient over three strided dims, and
 //! its ReLU backward builds a mask tensor, converts it and multiplies: each several passes
@@ -6,56 +7,11 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::conv::BiasedConv;
 use super::simd::vector_kernel;
 use super::storage::{contiguous_f32, par_collect};
 
 /// Elements per parallel work item of the elementwise kernels.
 const CHUNK: usize = 1 << 14;
-
-/// A convolution op plus a per-channel bias `(c_out)` added to its `(b, c_out, h, w)`
-/// output; the bias gradient is the gradient summed over batch and plane.
-#[derive(Debug, Clone, Copy)]
-pub struct WithBias<Op>(pub Op);
-
-impl<Op: BiasedConv + Copy + Send + Sync + 'static> CustomOp3 for WithBias<Op> {
-    fn name(&self) -> &'static str {
-        "parl-conv-with-bias"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let bias = contiguous_f32(s3, l3)?;
-        if l3.dims().len() != 1 {
-            candle_core::bail!("conv with bias: expected a 1-D bias, got {:?}", l3.dims())
-        }
-        self.0.cpu_fwd_biased(s1, l1, s2, l2, Some(bias))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        wt: &Tensor,
-        bias: &Tensor,
-        res: &Tensor,
-        dy: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dy = dy.contiguous()?;
-        let (dx, dw) = self.0.bwd(x, wt, res, &dy)?;
-        let db = bias
-            .track_op()
-            .then(|| dy.apply_op1_no_bwd(&ChannelSum))
-            .transpose()?;
-        Ok((dx, dw, db))
-    }
-}
 
 /// `(b, c, h, w) ↦ (c)`: the sum over batch and plane.
 #[derive(Debug, Clone, Copy)]

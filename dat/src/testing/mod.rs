@@ -1,9 +1,15 @@
-//! Test helpers shared by the unit tests of every network.
+//! Fixtures for tests and examples, outside the model API: compiled for this crate's unit
+//! tests and, with the `testing` feature, for other crates' tests and examples.
 
+pub mod street_layout;
+
+#[cfg(test)]
 use candle_core::Tensor;
+#[cfg(test)]
 use candle_nn::VarMap;
 
 /// Asserts that every variable of `map` receives a non-zero gradient from `loss`.
+#[cfg(test)]
 pub fn assert_every_parameter_gets_a_gradient(map: &VarMap, loss: &Tensor, what: &str) {
     let grads = loss.backward().expect("backward");
     let data = map.data().lock().expect("lock");
@@ -32,6 +38,7 @@ pub fn assert_every_parameter_gets_a_gradient(map: &VarMap, loss: &Tensor, what:
 }
 
 /// A deterministic pseudo-random tensor in [lo, hi).
+#[cfg(test)]
 pub fn rand_tensor(shape: &[usize], seed: u64, lo: f32, hi: f32) -> Tensor {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
