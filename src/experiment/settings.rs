@@ -203,7 +203,7 @@ mod tests {
     use image::{Rgb, RgbImage};
     use parl_client::pipeline::PipelineConfig;
     use parl_client::pipeline::evaluation;
-    use parl_client::pipeline::training::predict_samples;
+    use parl_client::pipeline::predict::predict_samples;
     use parl_dat::optim::AdamConfig;
     use parl_dat::train::policy::PolicyTrainer;
     use parl_sim::dataset::Sample;

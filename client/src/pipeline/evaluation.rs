@@ -16,7 +16,7 @@ use parl_sim::world::Task;
 use serde::{Deserialize, Serialize};
 
 use super::data::{DataError, frame_tensor};
-use super::training::predict_samples;
+use super::predict::predict_samples;
 
 /// Offline error of one group of frames.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -8,8 +8,8 @@
 //!    type and, for world data, in closed loop ([`evaluation`]), and give
 //!    every training frame semantic + instance maps ([`segmentation`]);
 //! 3. the work loop ([`work`]): lease the items the server offers and do
-//!    them — TRAIN_GENERATOR ([`generator`]), UPLOAD_ARTIFACTS ([`uploads`],
-//!    [`map_bundle`]), LABEL ([`labelling`]), FINE_TUNE ([`fine_tune`]) —
+//!    them — TRAIN_GENERATOR ([`generator`]), UPLOAD_ARTIFACTS (`work::uploads`,
+//!    [`map_bundle`]), LABEL ([`labelling`]), FINE_TUNE (`work::fine_tune`) —
 //!    until the round is CLOSED (or FAILED: an error naming the reason).
 //!
 //! Everything the robot did is kept in a per-round progress file
@@ -19,18 +19,17 @@
 pub mod dagger;
 pub mod data;
 pub mod evaluation;
-pub mod fine_tune;
 pub mod generator;
 pub mod labeller;
 pub mod labelling;
 pub mod local;
 pub mod map_bundle;
+pub mod predict;
 pub mod progress;
 pub mod rehearsal;
 pub mod segmentation;
 pub mod supervise;
 pub mod training;
-pub mod uploads;
 pub mod work;
 
 use std::collections::BTreeMap;

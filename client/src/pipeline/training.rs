@@ -3,10 +3,9 @@
 //! baseline of Tables IV and V). Also used by the demo for centralised IL on
 //! pooled frames, so both are trained identically.
 
-use std::borrow::Borrow;
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Module, Tensor};
+use candle_core::Device;
 use parl_dat::checkpoint::{
     ParameterSet, assign, load_varmap, parameters_of, save_parameters, save_varmap,
     to_safetensors_bytes,
@@ -18,7 +17,7 @@ use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
 use parl_sim::dataset::Sample;
 use serde::{Deserialize, Serialize};
 
-use super::data::{DataError, frame_tensor, policy_tensors};
+use super::data::{DataError, policy_tensors};
 use super::evaluation;
 
 /// The selection record kept in a run's checkpoint directory.
@@ -577,29 +576,10 @@ impl TrainedPolicy {
         Ok(to_safetensors_bytes(&parameters_of(self.trainer.vars())?)?)
     }
 }
-
-/// Predicts torques for samples, in batches (offline evaluation).
-pub fn predict_samples<S: Borrow<Sample>>(
-    net: &PilotNet,
-    config: &PolicyConfig,
-    samples: &[S],
-) -> Result<Vec<f32>, DataError> {
-    let device = Device::Cpu;
-    let mut out = Vec::with_capacity(samples.len());
-    for chunk in samples.chunks(32) {
-        let frames = chunk
-            .iter()
-            .map(|s| frame_tensor(&s.borrow().rgb, config.height, config.width, &device))
-            .collect::<Result<Vec<_>, _>>()?;
-        let batch = Tensor::stack(&frames, 0)?;
-        out.extend(net.forward(&batch)?.to_vec1::<f32>()?);
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Tensor;
     use parl_sim::frames::{RecordingConfig, record};
     use parl_sim::world::Task;
 

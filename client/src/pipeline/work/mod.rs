@@ -3,47 +3,32 @@
 //! when retrying cannot help — and carry on. Stops when the round is CLOSED;
 //! a FAILED round is an error with the server's reason.
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use parl_dat::ParameterSetKind;
-use parl_dat::checkpoint::{ParameterSet, validate_safetensors};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
 use serde_json::json;
 use tonic::Code;
 
-use super::generator::{GeneratorTraining, PairSource, parameter_files, train_sub_round};
-use super::labeller::LABELLER_FILE;
-use super::labelling::{label_frames, random_labels, read_image_set};
-use super::local::read_policy;
-use super::progress::{HeldItem, LabelsDone, Progress, SubRoundDone};
-use super::training::TrainedPolicy;
-use super::{
-    Labeller, ParlScores, PipelineConfig, PipelineError, Prepared, RobotOutcome, Uploaded,
-    blocking, io,
-};
-use crate::connection::Connection;
-use crate::transfer::{download_to_file, upload_file};
+mod fine_tune;
+mod uploads;
+mod worker;
+
+pub use worker::{Finish, Worker};
+
+use crate::pipeline::generator::{GeneratorTraining, PairSource, parameter_files, train_sub_round};
+use crate::pipeline::labeller::LABELLER_FILE;
+use crate::pipeline::labelling::{label_frames, random_labels, read_image_set};
+use crate::pipeline::local::read_policy;
+use crate::pipeline::progress::{HeldItem, LabelsDone, SubRoundDone};
+use crate::pipeline::training::TrainedPolicy;
+use crate::pipeline::{Labeller, ParlScores, PipelineError, RobotOutcome, blocking};
 
 /// Longest pause between polls when no work is offered.
 const MAX_IDLE: Duration = Duration::from_secs(2);
 /// Shortest pause between polls.
 const MIN_IDLE: Duration = Duration::from_millis(20);
-
-/// What finishing an item takes after its handler ran.
-#[derive(Debug)]
-pub enum Finish {
-    /// CompleteWork with these outputs and result.
-    Complete {
-        /// Artifact ids.
-        outputs: Vec<String>,
-        /// Result object.
-        result: serde_json::Value,
-    },
-    /// The handler already answered (SubmitLabels completes the item).
-    Answered,
-}
 
 /// The stage a work kind belongs to.
 fn stage_of(kind: i32) -> Option<RoundStage> {
@@ -58,29 +43,6 @@ fn stage_of(kind: i32) -> Option<RoundStage> {
 
 fn kind_name(kind: i32) -> &'static str {
     WorkKind::try_from(kind).map_or("UNKNOWN", |k| k.as_str_name())
-}
-
-/// The robot while it works through a round.
-#[derive(Debug)]
-pub struct Worker<'a> {
-    /// Its connection.
-    pub conn: &'a Connection,
-    /// Its name (log lines).
-    pub name: String,
-    /// Its settings.
-    pub cfg: PipelineConfig,
-    /// The round's config.
-    pub round: pb::RoundConfig,
-    /// The round's networks.
-    pub model: Arc<parl_dat::Config>,
-    /// The round directory.
-    pub dir: PathBuf,
-    /// What is done so far.
-    pub progress: Progress,
-    /// Local IL and the data.
-    pub local: Prepared,
-    /// Generator training pairs, built on first use.
-    pub pairs: Option<Arc<PairSource>>,
 }
 
 impl Worker<'_> {
@@ -203,40 +165,6 @@ impl Worker<'_> {
         Ok(())
     }
 
-    /// The first input of an item, or a permanent error naming what it should be.
-    pub(super) fn first_input(item: &pb::WorkItem, what: &str) -> Result<String, PipelineError> {
-        item.inputs
-            .first()
-            .cloned()
-            .ok_or_else(|| PipelineError::BadItem {
-                work_id: item.id,
-                problem: format!("no input: the item needs {what}"),
-            })
-    }
-
-    /// A `u64` parameter of the item, or `default`.
-    pub(super) fn u64_param(
-        item: &pb::WorkItem,
-        name: &str,
-        default: u64,
-    ) -> Result<u64, PipelineError> {
-        if item.params_json.trim().is_empty() {
-            return Ok(default);
-        }
-        let params: serde_json::Value =
-            serde_json::from_str(&item.params_json).map_err(|e| PipelineError::BadItem {
-                work_id: item.id,
-                problem: format!("params_json: {e}"),
-            })?;
-        match params.get(name) {
-            None => Ok(default),
-            Some(v) => v.as_u64().ok_or_else(|| PipelineError::BadItem {
-                work_id: item.id,
-                problem: format!("params_json.{name} is {v}, need a non-negative integer"),
-            }),
-        }
-    }
-
     /// The policy that answers LABEL items: the labelling policy adapted to
     /// the robot's painted style when UPLOAD_ARTIFACTS made one (its file
     /// survives a restart), else the local IL policy.
@@ -252,56 +180,6 @@ impl Worker<'_> {
             &params,
             Vec::new(),
         )?))
-    }
-
-    /// Downloads an input artifact into the round's `downloads/`.
-    pub(super) async fn download(&self, sha256: &str, ext: &str) -> Result<PathBuf, PipelineError> {
-        let dir = self.dir.join("downloads");
-        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
-        let path = dir.join(format!("{sha256}.{ext}"));
-        download_to_file(self.conn, sha256, &path).await?;
-        Ok(path)
-    }
-
-    /// A downloaded safetensors input checked against the round's shapes of
-    /// `set`; a mismatch is a permanent error naming the file.
-    pub(super) async fn download_parameters_for(
-        &self,
-        item: &pb::WorkItem,
-        sha256: &str,
-        set: ParameterSetKind,
-    ) -> Result<ParameterSet, PipelineError> {
-        let path = self.download(sha256, "safetensors").await?;
-        let bytes = std::fs::read(&path).map_err(io(&path))?;
-        let specs = self.model.tensor_specs(set)?;
-        validate_safetensors(&specs, &bytes).map_err(|e| PipelineError::BadItem {
-            work_id: item.id,
-            problem: format!("input {sha256} ({}): {e}", path.display()),
-        })
-    }
-
-    /// Uploads a file for the round and records it.
-    pub(super) async fn upload(
-        &mut self,
-        path: &std::path::Path,
-        kind: ArtifactKind,
-    ) -> Result<String, PipelineError> {
-        let response = upload_file(self.conn, path, kind, self.cfg.round_id).await?;
-        let info = response.artifact.unwrap_or_default();
-        tracing::info!(robot = %self.name, kind = kind.as_str_name(), size = info.size, "uploaded");
-        self.progress.uploads.push(Uploaded {
-            kind: kind.as_str_name().to_owned(),
-            sha256: info.sha256.clone(),
-            size: info.size,
-        });
-        Ok(info.sha256)
-    }
-
-    /// Writes `bytes` into the round directory.
-    pub(super) fn write(&self, file: &str, bytes: &[u8]) -> Result<PathBuf, PipelineError> {
-        let path = self.dir.join(file);
-        std::fs::write(&path, bytes).map_err(io(&path))?;
-        Ok(path)
     }
 
     fn pairs(&mut self) -> Result<Arc<PairSource>, PipelineError> {
@@ -346,7 +224,7 @@ impl Worker<'_> {
             self.name.clone(),
         );
         let (encoder_update, losses) = blocking(move || {
-            let mut on_epoch = |epoch: usize, l: &super::generator::SubRoundLosses| {
+            let mut on_epoch = |epoch: usize, l: &crate::pipeline::generator::SubRoundLosses| {
                 tracing::info!(robot = %name, sub_round = s, epoch, of = epochs, l1 = l.l1, d_real = l.d_real, d_fake = l.d_fake, g_gan = l.g_gan, g_fm = l.g_fm, "generator epoch");
             };
             let (trainer, losses) = train_sub_round(
@@ -487,7 +365,7 @@ impl Worker<'_> {
             train_frames: data.train.len(),
             validation_frames: data.validation.len(),
             heldout_frames: data.heldout.len(),
-            train_tasks: super::uploads::task_counts(&data.train),
+            train_tasks: uploads::task_counts(&data.train),
             segmentation: p.segmentation.clone(),
             epoch_losses: local
                 .as_ref()
@@ -497,7 +375,7 @@ impl Worker<'_> {
             offline: local
                 .as_ref()
                 .map(|l| l.offline.clone())
-                .unwrap_or_else(super::evaluation::empty_report),
+                .unwrap_or_else(crate::pipeline::evaluation::empty_report),
             closed_loop: local.and_then(|l| l.closed_loop),
             policy_path: self.local.policy_path.clone(),
             generator: p.generator.clone(),
@@ -511,7 +389,7 @@ impl Worker<'_> {
                 assisted_before_fine_tune: f.assisted_before_fine_tune.clone(),
                 offline: f.offline.clone(),
                 closed_loop: f.closed_loop.clone(),
-                policy_path: self.dir.join(super::fine_tune::PARL_POLICY_FILE),
+                policy_path: self.dir.join(fine_tune::PARL_POLICY_FILE),
             }),
             uploads: p.uploads.clone(),
             resumed: self.local.resumed.clone(),

@@ -10,13 +10,13 @@ use parl_dat::ParameterSetKind;
 use parl_proto::v1::{self as pb, ArtifactKind};
 use serde_json::json;
 
-use super::labelling::read_image_set;
-use super::local::evaluate;
-use super::progress::FineTuneDone;
-use super::rehearsal::{RehearsalParams, samples_of};
-use super::training::{TrainedPolicy, TrainingConfig};
-use super::work::{Finish, Worker};
-use super::{PipelineError, blocking, evaluation};
+use super::worker::{Finish, Worker};
+use crate::pipeline::labelling::read_image_set;
+use crate::pipeline::local::evaluate;
+use crate::pipeline::progress::FineTuneDone;
+use crate::pipeline::rehearsal::{RehearsalParams, samples_of};
+use crate::pipeline::training::{TrainedPolicy, TrainingConfig};
+use crate::pipeline::{PipelineError, blocking, evaluation};
 use parl_sim::dataset::Sample;
 
 /// The fine-tuned policy's file in the round directory.

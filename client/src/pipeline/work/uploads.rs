@@ -10,14 +10,14 @@ use parl_proto::v1::{self as pb, ArtifactKind};
 use parl_sim::dataset::Sample;
 use serde_json::json;
 
-use super::data::RobotData;
-use super::evaluation;
-use super::generator::{load_sub_round, parameter_files};
-use super::labeller::{LABELLER_FILE, paint_own, train_labeller};
-use super::map_bundle;
-use super::training::{TrainedPolicy, TrainingConfig};
-use super::work::{Finish, Worker};
-use super::{PipelineError, blocking, io};
+use super::worker::{Finish, Worker};
+use crate::pipeline::data::RobotData;
+use crate::pipeline::evaluation;
+use crate::pipeline::generator::{load_sub_round, parameter_files};
+use crate::pipeline::labeller::{LABELLER_FILE, paint_own, train_labeller};
+use crate::pipeline::map_bundle;
+use crate::pipeline::training::{TrainedPolicy, TrainingConfig};
+use crate::pipeline::{PipelineError, blocking, io};
 use parl_dat::checkpoint::parameters_of;
 use parl_dat::train::gan::GanTrainer;
 
