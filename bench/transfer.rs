@@ -18,63 +18,8 @@
 //! The last two columns are CPU time per GiB moved, the server's (uploads
 //! counted until it settled) and this process's (the robots').
 //!
-//! ## Where it stands (2026-12-18 22:33–22:34 UTC, 2 cores, load average 1.0–1.9)
 //!
-//! Main's server (ff1ac94, `PARL_BENCH_SERVER` = a copy of its binary) and
-//! this one interleaved, three pairs of `--only 256x1,64x8,16x32` (server
-//! CPU s/GiB up, down; upload / download peak RSS growth, MiB):
-//!
-//! | server | case | upload MiB/s | download MiB/s | server CPU | RSS growth |
-//! |---|---|---:|---:|---:|---:|
-//! | main | 256 MiB × 1 | 175, 246, 244 | 637, 549, 642 | 3.4–3.7, 1.2–1.5 | ≤ 8.5 / 7.5 |
-//! | this | 256 MiB × 1 | 411, 445, 501 | 625, 663, 794 | 2.7–3.6, 0.7–0.9 | ≤ 10.1 / 10.7 |
-//! | main | 64 MiB × 8 | 301, 325, 319 | 367, 443, 536 | 3.8–4.1, 1.2–1.4 | ≤ 35.2 / 41.2 |
-//! | this | 64 MiB × 8 | 472, 466, 528 | 608, 746, 790 | 2.8–3.2, 0.7–1.0 | ≤ 38.2 / 46.0 |
-//! | main | 16 MiB × 32 | 250, 247, 321 | 386, 382, 669 | 3.8–5.7, 1.0–1.4 | ≤ 91.6 / 130.0 |
-//! | this | 16 MiB × 32 | 345, 459, 494 | 452, 716, 682 | 2.9–4.3, 0.8–1.0 | ≤ 46.1 / 56.5 |
-//!
-//! (One MiB/s is 1.049 MB/s: 411 MiB/s is 431 MB/s.) Every target is met in
-//! every run: one stream ≥ 300 MB/s each way, 8 × 64 MiB ≥ 450 MiB/s each
-//! way, RSS growth < 64 MiB, with 32 robots too. Earlier the same day,
-//! before transfer slots, 15 runs of this server's 8 × 64 MiB upload gave
-//! 390 once and 442–513 MiB/s otherwise: the margin is 5–15 %, and a busy
-//! machine takes it.
-//!
-//! One run each of `--only 1x1,64x1,256x1,1x8,64x8,256x8,16x32` before
-//! transfer slots (upload / download MiB/s): main 1 × 1 113/130, 64 × 1
-//! 195/538, 256 × 1 340/553, 1 × 8 167/130, 64 × 8 347/626, 256 × 8 255/512;
-//! this server 145/180, 411/708, 491/623, 293/581, 484/758, 312/514. The
-//! limit that shows: 8 × 256 MiB (2 GiB) passes the 1 GiB WAL cap, so its
-//! second half is copied while the robots wait (312 MiB/s).
-//!
-//! ## What made the difference (each measured side by side with the step before)
-//!
-//! * `TCP_NODELAY` on the server's sockets: Nagle held back the window
-//!   updates the robot waits for; one stream 300–430 → 520–590 MB/s.
-//! * WAL copied once the writer rests (`store::checkpoint`), not every
-//!   32 MiB beside it: 8 × 64 MiB 273–313 → 502–505 MB/s before the other
-//!   steps (the copy is the same work, done after the answer).
-//! * A run of chunks staged in one call through SQLite's C API on a blocking
-//!   thread (`store::blob_io::stage_run`) instead of one sqlx round trip per
-//!   statement: 8 × 64 MiB 424–456 → 485–496 MiB/s (the writer sat idle
-//!   holding the connection, waiting to be scheduled).
-//! * glibc keeping chunk buffers (mmap threshold 4 MiB, trim threshold
-//!   16 MiB, 2 arenas) instead of mapping each one: no page faults, zeroing
-//!   or `munmap` per chunk (7 % of both cores): 8 × 64 MiB +10–15 %.
-//! * 256 KiB stream windows (1 MiB before): the same throughput with one and
-//!   eight robots, a quarter of the parked bytes per waiting robot.
-//! * Transfer slots (`artifacts::slots`): eight uploads and eight downloads
-//!   move bytes at once, the others wait holding only their window; 32
-//!   robots' RSS growth 74–94 / 93–142 MiB → 37–46 / 51–57 MiB, throughput
-//!   unchanged.
-//!
-//! Tried and dropped: 1 MiB HTTP/2 frames (more server CPU), larger upload
-//! buffer budgets (16: no gain; 32: +8 % for 20 MiB more RSS), 2 MiB stream
-//! windows (no gain, +10 MiB), the adaptive window (no gain). Earlier
-//! sessions: chunk blobs bound through sqlx (blob I/O copies once), a group
-//! commit of several uploads in one transaction (under heavy load, no gain),
-//! chunk rows in a rollback-journal file (one write per byte, but only
-//! power-safe with an fsync per commit: 123–176 MB/s).
+//! Results, their history and what made the difference: docs/perf-transfers.md.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

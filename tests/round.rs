@@ -20,7 +20,7 @@ use parl_client::pipeline::supervise::{RetryPolicy, run_robot_supervised};
 use parl_client::pipeline::training::TrainingConfig;
 use parl_client::pipeline::{Labeller, PipelineConfig, RobotOutcome};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
-use parl_server::cloud::aggregate::{Answer, LabelSet, aggregate_map};
+use parl_server::round::aggregate::{Answer, LabelSet, aggregate_map};
 use parl_sim::dataset::{Dataset, ours};
 use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
 use parl_test_support::{assert_closed, collect_download};

@@ -17,11 +17,11 @@ use parl_dat::discriminator::MultiscaleDiscriminator;
 use parl_dat::generator::{Encoder, StyleHead};
 use parl_dat::init::seeded_var_builder;
 use parl_dat::testing::street_layout::synthetic_street_map;
-use parl_server::cloud::aggregate::{Answer, aggregate, label_set};
-use parl_server::cloud::paint::{StyleInputs, package, paint_style};
-use parl_server::cloud::semantic::{RobotMaps, augment};
-use parl_server::cloud::{Cancel, policy};
 use parl_server::round::RoundConfig;
+use parl_server::round::aggregate::{Answer, aggregate, label_set};
+use parl_server::round::steps::paint::{StyleInputs, package, paint_style};
+use parl_server::round::steps::semantic::{RobotMaps, augment};
+use parl_server::round::steps::{Cancel, policy};
 
 /// Street maps (32×64) scaled up by whole factors to `h`×`w`, as a MAP_BUNDLE.
 fn bundle(robot: u64, maps: usize, h: usize, w: usize) -> Result<Vec<u8>> {
@@ -119,13 +119,13 @@ fn main() -> Result<()> {
     let (set, _module) = augment(&config, 1, &robot_maps, &cancel)?;
     println!(
         "semantic augmentation (Where/What {} steps + insertion): {:.2} s",
-        parl_server::cloud::semantic::WHERE_WHAT_STEPS,
+        parl_server::round::steps::semantic::WHERE_WHAT_STEPS,
         t.elapsed().as_secs_f32()
     );
 
     let t = Instant::now();
     let (_, augmented) =
-        parl_server::cloud::inputs::decode_maps(&set, h as u32, w as u32, "map set")?;
+        parl_server::round::steps::inputs::decode_maps(&set, h as u32, w as u32, "map set")?;
     let styles = (0..robots as u64)
         .map(|r| {
             Ok(StyleInputs {

@@ -8,6 +8,8 @@ use tonic::metadata::MetadataMap;
 use crate::error::{Error, Result};
 use crate::store::Store;
 
+pub use crate::domain::RobotId;
+
 /// A fresh token (64 lowercase hex chars) and the hash to store.
 pub fn new_token() -> (String, [u8; 32]) {
     let mut bits = [0u8; 32];
@@ -41,10 +43,6 @@ pub fn bearer(metadata: &MetadataMap) -> Result<&str> {
     }
     Ok(token)
 }
-
-/// An authenticated robot.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct RobotId(pub i64);
 
 /// The robot whose token the request carries.
 pub async fn authenticate_robot(store: &Store, metadata: &MetadataMap) -> Result<RobotId> {

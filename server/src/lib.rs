@@ -7,14 +7,15 @@
 pub mod api;
 pub mod artifacts;
 pub mod auth;
-pub mod cloud;
 pub mod config;
+pub mod domain;
 pub mod error;
 pub mod round;
 pub mod sessions;
 pub mod state;
 pub mod store;
 pub mod tls;
+pub mod transfer_slots;
 pub mod validate;
 
 use std::future::Future;
@@ -84,7 +85,7 @@ pub async fn serve(
 /// Serves on an already bound listener (tests bind `127.0.0.1:0` first).
 /// Opens and migrates the database, serves `parl.v1.Parl`, `parl.v1.Admin`,
 /// `grpc.health.v1.Health` and reflection, runs the round coordinator
-/// ([`cloud`]), and after `shutdown` resolves ends open streams, drains
+/// ([`round::coordinator`]), and after `shutdown` resolves ends open streams, drains
 /// in-flight calls, stops the coordinator and closes the database.
 pub async fn serve_on(
     listener: TcpListener,
@@ -146,7 +147,7 @@ pub async fn serve_on(
         .build_v1()?;
 
     let coordinator =
-        (state.config.cloud_steps && !read_only).then(|| cloud::spawn_coordinator(state.clone()));
+        (state.config.cloud_steps && !read_only).then(|| round::spawn_coordinator(state.clone()));
     let parl = ParlServer::new(api::parl::ParlService::new(state.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -167,10 +168,8 @@ pub async fn serve_on(
     let served = builder
         // Flow-control windows bound what a client can push ahead of SQLite:
         // a robot whose upload waits for the writer parks up to a window of
-        // bytes here. Uploads read continuously (the writer works in the
-        // background), and with TCP_NODELAY 256 KiB per stream keeps loopback
-        // streams as fast as 1 MiB did (bench/transfer.rs, 1 and 8 robots)
-        // while 32 waiting robots park 8 MiB, not 32.
+        // bytes here; 256 KiB per stream is as fast as larger windows
+        // (docs/perf-transfers.md).
         .initial_stream_window_size(Some(256 << 10))
         .initial_connection_window_size(Some(512 << 10))
         .max_concurrent_streams(Some(connection_streams))
@@ -181,8 +180,7 @@ pub async fn serve_on(
         .add_service(admin)
         // Nagle's algorithm holds back the small frames the server answers an
         // upload with (window updates) while earlier ones are unacknowledged,
-        // and the robot stops sending until they come: one upload stream
-        // moved 300–430 MB/s with it, 520–590 MB/s without (bench/transfer.rs).
+        // and the robot stops sending until they come (docs/perf-transfers.md).
         .serve_with_incoming_shutdown(
             TcpListenerStream::new(listener).map(|accepted| {
                 accepted.inspect(|stream| {
@@ -210,29 +208,22 @@ pub async fn serve_on(
     Ok(())
 }
 
-/// Tunes glibc's allocator for 1 MiB transfer buffers (call once at
-/// process start, before threads exist).
-///
-/// Chunks are 1 MiB buffers allocated and freed on many threads (tokio
-/// workers, SQLite's). Mapped afresh for each chunk (as with the fixed
-/// 256 KiB mmap threshold this replaced), every buffer costs 256 page
-/// faults, the kernel zeroing its pages and an `munmap`: 7 % of both cores
-/// during eight robots' uploads. Left to glibc's dynamic threshold, they
-/// come from per-thread arenas (up to eight per core) that keep whatever
-/// they once held, so the RSS grows with the number of concurrent transfers
-/// and never shrinks. Here buffers up to 4 MiB come from at most two arenas,
-/// each keeping at most 16 MiB of freed memory at its top: 8 robots × 64 MiB
-/// uploads 10–15 % faster, RSS growth with 8 robots ≤ 46 MiB
-/// (bench/transfer.rs).
+/// The server's allocator policy: transfer buffers (1 MiB chunks, allocated
+/// and freed on many threads) up to 4 MiB come from at most two arenas, each
+/// keeping at most 16 MiB of freed memory at its top, so the RSS stays bounded
+/// with the number of concurrent transfers instead of growing with per-thread
+/// arenas that never shrink (measurements: docs/perf-transfers.md).
+pub const ALLOCATOR_POLICY: parl_dat::allocator::MallocPolicy = parl_dat::allocator::MallocPolicy {
+    mmap_threshold: 4 << 20,
+    trim_threshold: 16 << 20,
+    arena_max: Some(2),
+};
+
+/// Applies [`ALLOCATOR_POLICY`] as the process's one allocator policy (call
+/// once at process start, before threads exist): the cloud steps' training
+/// then runs with it too, instead of replacing it on the first step.
 pub fn tune_allocator() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only sets allocator parameters; called before the
-    // runtime starts any thread.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 4 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 16 << 20);
-        libc::mallopt(libc::M_ARENA_MAX, 2);
-    }
+    parl_dat::allocator::apply(ALLOCATOR_POLICY);
 }
 
 /// Logs to stderr (`RUST_LOG` filters, default `info`), as JSON when `json`.

@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex};
 
 use tokio::sync::watch;
 
-use crate::auth::RobotId;
+use crate::domain::RobotId;
 use crate::error::{Error, Result};
 
 #[derive(Debug)]

@@ -4,15 +4,16 @@ use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use parl_proto::v1::ArtifactKind;
 use tokio::sync::{Notify, watch};
 
-use crate::artifacts::TransferSlots;
 use crate::auth::token_hash;
 use crate::config::Config;
+use crate::domain::RoundConfig;
 use crate::error::{Error, Result};
-use crate::round::RoundConfig;
 use crate::sessions::Sessions;
 use crate::store::{Store, Uploader};
+use crate::transfer_slots::TransferSlots;
 use crate::validate::ModelSpecs;
 
 /// Identity of an upload in progress.
@@ -22,8 +23,8 @@ pub struct UploadKey {
     pub uploader: Uploader,
     /// Content hash.
     pub sha256: String,
-    /// Kind value.
-    pub kind: i32,
+    /// Kind.
+    pub kind: ArtifactKind,
     /// Round.
     pub round_id: i64,
 }
@@ -46,7 +47,7 @@ pub struct ServerState {
     pub shutdown: watch::Receiver<bool>,
     /// Open streams per robot (limit, revocation).
     pub sessions: Sessions,
-    /// Uploads moving bytes at once (see `artifacts::TransferSlots`).
+    /// Uploads moving bytes at once (see [`TransferSlots`]).
     pub upload_slots: TransferSlots,
     /// Downloads moving bytes at once.
     pub download_slots: TransferSlots,

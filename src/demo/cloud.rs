@@ -12,8 +12,8 @@ use parl_client::pipeline::RobotOutcome;
 use parl_client::pipeline::data::RobotData;
 use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::{self as pb, ArtifactKind};
-use parl_server::cloud::aggregate::LabelSet;
-use parl_server::cloud::paint::QualityScores;
+use parl_server::round::aggregate::LabelSet;
+use parl_server::round::quality::QualityScores;
 use serde::Serialize;
 
 use super::grid::GridRow;
@@ -329,7 +329,7 @@ mod tests {
 
     #[test]
     fn label_quality_compares_labels_and_votes_with_the_source_torque() {
-        use parl_server::cloud::aggregate::{MapLabel, RobotVote};
+        use parl_server::round::aggregate::{MapLabel, RobotVote};
         let vote = |robot, torque| RobotVote {
             robot,
             torque,

@@ -37,7 +37,7 @@ use anyhow::{Context, Result};
 use image::RgbImage;
 use parl_client::Connection;
 use parl_client::pipeline::data::RobotData;
-use parl_server::cloud::semantic::evenly_spaced;
+use parl_server::round::steps::semantic::evenly_spaced;
 use parl_sim::dataset::Sample;
 use serde::Serialize;
 

@@ -7,7 +7,7 @@ use super::convert;
 use crate::artifacts::{self, DownloadStream};
 use crate::auth;
 use crate::error::{Error, Result};
-use crate::round::{self, RoundConfig, Stage};
+use crate::round::{self, Stage};
 use crate::state::{ServerState, round_model_specs};
 use crate::store::{NewWorkItem, Uploader};
 
@@ -39,7 +39,7 @@ impl Admin for AdminService {
     ) -> Result<Response<pb::Round>, Status> {
         self.admin(&request)?;
         let config = request.into_inner().config.unwrap_or_default();
-        let config = RoundConfig::from_proto(&config).map_err(Error::InvalidArgument)?;
+        let config = convert::round_config(&config).map_err(Error::InvalidArgument)?;
         // Refused before any robot trains for it: a preset or resolution the networks
         // cannot take.
         let specs = round_model_specs(&config)
@@ -106,8 +106,7 @@ impl Admin for AdminService {
     ) -> Result<Response<pb::WorkItem>, Status> {
         self.admin(&request)?;
         let req = request.into_inner();
-        let kind = pb::WorkKind::try_from(req.kind)
-            .map_err(|_| Error::InvalidArgument(format!("unknown work kind {}", req.kind)))?;
+        let kind = convert::work_kind(req.kind)?;
         let item = NewWorkItem {
             stage: Stage::Open,
             kind,
@@ -183,6 +182,7 @@ impl Admin for AdminService {
                 Uploader::Cloud,
                 &req.sha256,
                 req.offset,
+                convert::artifact_info,
             )
             .await?,
         ))
@@ -198,7 +198,7 @@ impl Admin for AdminService {
         let rows = self
             .state
             .store
-            .list_artifacts(None, convert::id(req.round_id, "round_id")?, kind as i32)
+            .list_artifacts(None, convert::id(req.round_id, "round_id")?, kind)
             .await?;
         Ok(Response::new(pb::ListArtifactsResponse {
             artifacts: rows.iter().map(convert::artifact_info).collect(),

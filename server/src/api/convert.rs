@@ -2,8 +2,10 @@
 
 use parl_proto::v1 as pb;
 
+use crate::domain::{MAX_ROUND_PIXELS, RoundConfig};
+use crate::domain::{Stage, WorkKind, WorkState};
 use crate::error::{Error, Result};
-use crate::round::{LeasedWork, RoundView, Stage};
+use crate::round::{LeasedWork, RoundView};
 use crate::store::{ArtifactRow, EnrollmentKeyRow, RobotRow};
 
 /// A stored robot as `Robot`.
@@ -46,8 +48,8 @@ pub fn artifact_info(row: &ArtifactRow) -> pb::ArtifactInfo {
 pub fn round(view: &RoundView, with_history: bool) -> pb::Round {
     pb::Round {
         id: view.row.id as u64,
-        config: Some(view.config.to_proto()),
-        stage: view.stage.to_proto() as i32,
+        config: Some(round_config_proto(&view.config)),
+        stage: stage_proto(view.stage).into(),
         participants: view.participants.iter().map(|&p| p as u64).collect(),
         failure_reason: view.row.failure_reason.clone(),
         created_at: view.row.created_at,
@@ -71,17 +73,16 @@ pub fn round(view: &RoundView, with_history: bool) -> pb::Round {
 /// A work item as `WorkItem`.
 pub fn work_item(work: &LeasedWork) -> pb::WorkItem {
     let row = &work.row;
-    let state = match row.state.as_str() {
-        "pending" => pb::WorkState::Pending,
-        "leased" => pb::WorkState::Leased,
-        "done" => pb::WorkState::Done,
-        "failed" => pb::WorkState::Failed,
-        _ => pb::WorkState::Unspecified,
+    let state = match row.state {
+        WorkState::Pending => pb::WorkState::Pending,
+        WorkState::Leased => pb::WorkState::Leased,
+        WorkState::Done => pb::WorkState::Done,
+        WorkState::Failed => pb::WorkState::Failed,
     };
     pb::WorkItem {
         id: row.id as u64,
         round_id: row.round_id as u64,
-        kind: row.kind,
+        kind: work_kind_proto(row.kind).into(),
         sub_round: row.sub_round as u32,
         inputs: work.inputs.clone(),
         params_json: row.params_json.clone(),
@@ -91,17 +92,69 @@ pub fn work_item(work: &LeasedWork) -> pb::WorkItem {
             0
         },
         attempt: row.attempts as u32,
-        state: state as i32,
+        state: state.into(),
         client_id: row.robot_id.unwrap_or(0) as u64,
     }
 }
 
-/// A request's round stage.
+/// A stage as `RoundStage`.
+pub fn stage_proto(stage: Stage) -> pb::RoundStage {
+    match stage {
+        Stage::Open => pb::RoundStage::Open,
+        Stage::GeneratorTraining => pb::RoundStage::GeneratorTraining,
+        Stage::Uploads => pb::RoundStage::Uploads,
+        Stage::Augmenting => pb::RoundStage::Augmenting,
+        Stage::Labelling => pb::RoundStage::Labelling,
+        Stage::PolicyTraining => pb::RoundStage::PolicyTraining,
+        Stage::FineTuning => pb::RoundStage::FineTuning,
+        Stage::Closed => pb::RoundStage::Closed,
+        Stage::Failed => pb::RoundStage::Failed,
+    }
+}
+
+/// A request's round stage; UNSPECIFIED has none.
 pub fn stage(value: i32) -> Result<Stage> {
-    pb::RoundStage::try_from(value)
-        .ok()
-        .and_then(Stage::from_proto)
-        .ok_or_else(|| Error::InvalidArgument(format!("unknown round stage {value}")))
+    let stage = match pb::RoundStage::try_from(value) {
+        Ok(pb::RoundStage::Open) => Stage::Open,
+        Ok(pb::RoundStage::GeneratorTraining) => Stage::GeneratorTraining,
+        Ok(pb::RoundStage::Uploads) => Stage::Uploads,
+        Ok(pb::RoundStage::Augmenting) => Stage::Augmenting,
+        Ok(pb::RoundStage::Labelling) => Stage::Labelling,
+        Ok(pb::RoundStage::PolicyTraining) => Stage::PolicyTraining,
+        Ok(pb::RoundStage::FineTuning) => Stage::FineTuning,
+        Ok(pb::RoundStage::Closed) => Stage::Closed,
+        Ok(pb::RoundStage::Failed) => Stage::Failed,
+        Ok(pb::RoundStage::Unspecified) | Err(_) => {
+            return Err(Error::InvalidArgument(format!(
+                "unknown round stage {value}"
+            )));
+        }
+    };
+    Ok(stage)
+}
+
+/// A work kind as `WorkKind`.
+pub fn work_kind_proto(kind: WorkKind) -> pb::WorkKind {
+    match kind {
+        WorkKind::TrainGenerator => pb::WorkKind::TrainGenerator,
+        WorkKind::UploadArtifacts => pb::WorkKind::UploadArtifacts,
+        WorkKind::Label => pb::WorkKind::Label,
+        WorkKind::FineTune => pb::WorkKind::FineTune,
+    }
+}
+
+/// A request's work kind.
+pub fn work_kind(value: i32) -> Result<WorkKind> {
+    match pb::WorkKind::try_from(value) {
+        Ok(pb::WorkKind::TrainGenerator) => Ok(WorkKind::TrainGenerator),
+        Ok(pb::WorkKind::UploadArtifacts) => Ok(WorkKind::UploadArtifacts),
+        Ok(pb::WorkKind::Label) => Ok(WorkKind::Label),
+        Ok(pb::WorkKind::FineTune) => Ok(WorkKind::FineTune),
+        Ok(pb::WorkKind::Unspecified) => {
+            Err(Error::InvalidArgument("work kind is unspecified".into()))
+        }
+        Err(_) => Err(Error::InvalidArgument(format!("unknown work kind {value}"))),
+    }
 }
 
 /// A request's artifact kind; `allow_unspecified` for filters.
@@ -121,4 +174,130 @@ pub fn artifact_kind(value: i32, allow_unspecified: bool) -> Result<pb::Artifact
 pub fn id(value: u64, what: &str) -> Result<i64> {
     i64::try_from(value)
         .map_err(|_| Error::InvalidArgument(format!("{what} {value} is out of range")))
+}
+
+fn or<T: PartialEq + Default>(value: T, default: T) -> T {
+    if value == T::default() {
+        default
+    } else {
+        value
+    }
+}
+
+/// A request's round config with zero fields replaced by defaults;
+/// out-of-range values are refused.
+pub fn round_config(config: &pb::RoundConfig) -> std::result::Result<RoundConfig, String> {
+    let d = RoundConfig::default();
+    let config = RoundConfig {
+        generator_sub_rounds: or(config.generator_sub_rounds, d.generator_sub_rounds),
+        generator_local_epochs: or(config.generator_local_epochs, d.generator_local_epochs),
+        instances_per_map: or(config.instances_per_map, d.instances_per_map),
+        filter_threshold: or(config.filter_threshold, d.filter_threshold),
+        aggregation_bound: or(config.aggregation_bound, d.aggregation_bound),
+        lease_seconds: or(config.lease_seconds, d.lease_seconds),
+        model_preset: or(config.model_preset.clone(), d.model_preset),
+        policy_preset: config.policy_preset.clone(),
+        image_height: or(config.image_height, d.image_height),
+        image_width: or(config.image_width, d.image_width),
+        min_robots: or(config.min_robots, d.min_robots),
+        fine_tune_epochs: or(config.fine_tune_epochs, d.fine_tune_epochs),
+        max_attempts: or(config.max_attempts, d.max_attempts),
+        augment_maps_per_robot: or(config.augment_maps_per_robot, d.augment_maps_per_robot),
+        label_task_frames: or(config.label_task_frames, d.label_task_frames),
+        assisted_policy_epochs: or(config.assisted_policy_epochs, d.assisted_policy_epochs),
+        min_labellers: or(config.min_labellers, d.min_labellers),
+        robot_timeout_s: or(config.robot_timeout_s, d.robot_timeout_s),
+    };
+    if !(0.0..=1.0).contains(&config.filter_threshold) {
+        return Err(format!(
+            "filter_threshold {} is outside [0, 1]",
+            config.filter_threshold
+        ));
+    }
+    if !(config.aggregation_bound > 0.0 && config.aggregation_bound <= 1.0) {
+        return Err(format!(
+            "aggregation_bound {} is outside (0, 1]",
+            config.aggregation_bound
+        ));
+    }
+    // Instantiating the round's networks to learn their tensors allocates
+    // their weights, whose size grows with the resolution: bounded here so
+    // a config cannot exhaust the server's memory.
+    if u64::from(config.image_height) * u64::from(config.image_width) > MAX_ROUND_PIXELS {
+        return Err(format!(
+            "resolution {}x{} exceeds {MAX_ROUND_PIXELS} pixels",
+            config.image_height, config.image_width
+        ));
+    }
+    if !config.image_height.is_multiple_of(16) || !config.image_width.is_multiple_of(16) {
+        return Err(format!(
+            "resolution {}x{} must be a multiple of 16 in both dimensions (generator down-sampling)",
+            config.image_height, config.image_width
+        ));
+    }
+    Ok(config)
+}
+
+/// A round config as `RoundConfig`.
+pub fn round_config_proto(config: &RoundConfig) -> pb::RoundConfig {
+    pb::RoundConfig {
+        generator_sub_rounds: config.generator_sub_rounds,
+        generator_local_epochs: config.generator_local_epochs,
+        instances_per_map: config.instances_per_map,
+        filter_threshold: config.filter_threshold,
+        aggregation_bound: config.aggregation_bound,
+        lease_seconds: config.lease_seconds,
+        model_preset: config.model_preset.clone(),
+        policy_preset: config.policy_preset.clone(),
+        image_height: config.image_height,
+        image_width: config.image_width,
+        min_robots: config.min_robots,
+        fine_tune_epochs: config.fine_tune_epochs,
+        max_attempts: config.max_attempts,
+        augment_maps_per_robot: config.augment_maps_per_robot,
+        label_task_frames: config.label_task_frames,
+        assisted_policy_epochs: config.assisted_policy_epochs,
+        min_labellers: config.min_labellers,
+        robot_timeout_s: config.robot_timeout_s,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zero_fields_take_defaults_and_bad_values_are_refused() {
+        let config = round_config(&pb::RoundConfig {
+            lease_seconds: 7,
+            ..Default::default()
+        })
+        .expect("ok");
+        assert_eq!(config.lease_seconds, 7);
+        assert_eq!(config.generator_sub_rounds, 3);
+        assert_eq!(config.robot_timeout_s, 3600);
+        assert_eq!(round_config_proto(&config).robot_timeout_s, 3600);
+        assert!(
+            round_config(&pb::RoundConfig {
+                filter_threshold: 2.0,
+                ..Default::default()
+            })
+            .is_err()
+        );
+        assert!(
+            round_config(&pb::RoundConfig {
+                image_height: 50,
+                ..Default::default()
+            })
+            .is_err()
+        );
+        assert!(
+            round_config(&pb::RoundConfig {
+                image_height: 1 << 30,
+                image_width: 1 << 30,
+                ..Default::default()
+            })
+            .is_err()
+        );
+    }
 }

@@ -90,7 +90,7 @@ impl Parl for ParlService {
         let encoder = self
             .state
             .store
-            .latest_cloud_artifact(pb::ArtifactKind::SharedEncoder as i32, round_id)
+            .latest_cloud_artifact(pb::ArtifactKind::SharedEncoder, round_id)
             .await?;
         Ok(Response::new(pb::JoinRoundResponse {
             round: Some(convert::round(&view, false)),
@@ -328,6 +328,7 @@ impl Parl for ParlService {
             Uploader::Robot(robot),
             &req.sha256,
             req.offset,
+            convert::artifact_info,
         )
         .await?;
         let stream: DownloadStream = Box::pin(UntilRevoked::new(stream, claim));
@@ -356,11 +357,7 @@ impl Parl for ParlService {
         let rows = self
             .state
             .store
-            .list_artifacts(
-                Some(robot),
-                convert::id(req.round_id, "round_id")?,
-                kind as i32,
-            )
+            .list_artifacts(Some(robot), convert::id(req.round_id, "round_id")?, kind)
             .await?;
         Ok(Response::new(pb::ListArtifactsResponse {
             artifacts: rows.iter().map(convert::artifact_info).collect(),

@@ -12,9 +12,8 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::Status;
 
 use super::{SlotClaim, TransferSlots, check_sha256, readable_ref};
-use crate::api::convert::artifact_info;
 use crate::error::{Error, Result};
-use crate::store::{Store, Uploader};
+use crate::store::{ArtifactRow, Store, Uploader};
 
 /// The stream a download handler returns.
 pub type DownloadStream = Pin<Box<dyn Stream<Item = Result<DownloadResponse, Status>> + Send>>;
@@ -23,13 +22,15 @@ pub type DownloadStream = Pin<Box<dyn Stream<Item = Result<DownloadResponse, Sta
 const IN_FLIGHT_CHUNKS: usize = 1;
 
 /// Starts streaming `sha256` from `offset` to `reader`, after the access
-/// check: an info message, then the bytes.
+/// check: an info message (the stored reference as the API edge's
+/// `info_of` spells it), then the bytes.
 pub async fn download(
     store: &Store,
     slots: &TransferSlots,
     reader: Uploader,
     sha256: &str,
     offset: u64,
+    info_of: fn(&ArtifactRow) -> ArtifactInfo,
 ) -> Result<DownloadStream> {
     check_sha256(sha256)?;
     let artifact = readable_ref(store, reader, sha256).await?;
@@ -42,7 +43,7 @@ pub async fn download(
             "offset {offset} is past the artifact's {size} bytes"
         )));
     }
-    let info = artifact_info(&artifact);
+    let info = info_of(&artifact);
     let (tx, rx) = mpsc::channel(IN_FLIGHT_CHUNKS);
     let store = store.clone();
     let slot = slots.claim();

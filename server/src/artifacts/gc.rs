@@ -9,6 +9,8 @@
 
 use std::time::Duration;
 
+use parl_proto::v1::ArtifactKind;
+
 use crate::error::{Error, Result};
 use crate::state::{ServerState, UploadKey};
 use crate::store::now_s;
@@ -35,7 +37,7 @@ pub async fn collect_stale_uploads(
         let key = UploadKey {
             uploader: stale.uploader,
             sha256: stale.sha256,
-            kind: stale.kind,
+            kind: ArtifactKind::try_from(stale.kind).unwrap_or(ArtifactKind::Unspecified),
             round_id: stale.round_id,
         };
         let _claim = match state.claim_upload(key) {
@@ -173,7 +175,7 @@ mod tests {
         let key = UploadKey {
             uploader: Uploader::Cloud,
             sha256: sha.clone(),
-            kind: kind as i32,
+            kind,
             round_id: 0,
         };
         let claim = state.claim_upload(key).expect("claim");

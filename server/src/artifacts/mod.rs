@@ -4,13 +4,12 @@
 mod access;
 mod download;
 mod gc;
-mod slots;
 mod upload;
 
+pub use crate::transfer_slots::{SlotClaim, TransferSlots};
 pub use access::readable_ref;
 pub use download::{DownloadStream, download};
 pub use gc::{GcReport, collect_stale_uploads, run_staged_upload_gc};
-pub use slots::{SlotClaim, TransferSlots};
 pub use upload::{UploadOutcome, receive_upload, upload_status};
 
 use parl_proto::v1::ArtifactKind;

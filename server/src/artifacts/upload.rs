@@ -48,11 +48,11 @@ pub async fn upload_status(
     check_sha256(sha256)?;
     let committed = state
         .store
-        .has_artifact_ref(uploader, sha256, kind as i32, round_id)
+        .has_artifact_ref(uploader, sha256, kind, round_id)
         .await?;
     let staging = state
         .store
-        .find_staging_upload(uploader, sha256, kind as i32, round_id)
+        .find_staging_upload(uploader, sha256, kind, round_id)
         .await?;
     Ok(staging.map_or((0, 0, committed), |s| (s.received, s.total_size, committed)))
 }
@@ -86,7 +86,7 @@ where
     let key = UploadKey {
         uploader,
         sha256: header.sha256.clone(),
-        kind: kind as i32,
+        kind,
         round_id,
     };
     let claim = Arc::new(state.claim_upload(key)?);
@@ -142,7 +142,7 @@ where
             staging.id,
             uploader,
             &header.sha256,
-            kind as i32,
+            kind,
             round_id,
             header.total_size,
         )
@@ -202,18 +202,12 @@ async fn stage(
     if header.offset == 0 {
         return state
             .store
-            .begin_upload(
-                uploader,
-                &header.sha256,
-                kind as i32,
-                round_id,
-                header.total_size,
-            )
+            .begin_upload(uploader, &header.sha256, kind, round_id, header.total_size)
             .await;
     }
     let staging = state
         .store
-        .find_staging_upload(uploader, &header.sha256, kind as i32, round_id)
+        .find_staging_upload(uploader, &header.sha256, kind, round_id)
         .await?;
     match staging {
         Some(s) if s.received == header.offset && s.total_size == header.total_size => Ok(s),

@@ -1,9 +1,7 @@
 //! Leasing work items to robots and taking their results.
 
-use parl_proto::v1::WorkKind;
-
-use super::{Stage, round_view};
-use crate::auth::RobotId;
+use super::lifecycle::round_view;
+use crate::domain::{RobotId, WorkKind, WorkState};
 use crate::error::{Error, Result};
 use crate::state::ServerState;
 use crate::store::{NewWorkItem, Uploader, WorkRow};
@@ -52,10 +50,10 @@ async fn held_work(state: &ServerState, robot: RobotId, work_id: i64) -> Result<
         .get_work(work_id)
         .await?
         .ok_or_else(|| Error::NotFound(format!("work item {work_id}")))?;
-    if row.state != "leased" || row.lease_owner != Some(robot.0) {
+    if row.state != WorkState::Leased || row.lease_owner != Some(robot.0) {
         return Err(Error::FailedPrecondition(format!(
             "work item {work_id} is {} and not leased to you",
-            row.state
+            row.state.as_str()
         )));
     }
     LeasedWork::from_row(row)
@@ -150,7 +148,7 @@ pub async fn submit_labels(
     labels: &[(u32, f32)],
 ) -> Result<LeasedWork> {
     let work = held_work(state, robot, work_id).await?;
-    if work.row.kind != WorkKind::Label as i32 {
+    if work.row.kind != WorkKind::Label {
         return Err(Error::FailedPrecondition(format!(
             "work item {work_id} is not a labelling task"
         )));
@@ -254,15 +252,7 @@ pub async fn create_work_item(
         ));
     }
     item.params_json = params.to_string();
-    item.stage = match item.kind {
-        WorkKind::TrainGenerator => Stage::GeneratorTraining,
-        WorkKind::UploadArtifacts => Stage::Uploads,
-        WorkKind::Label => Stage::Labelling,
-        WorkKind::FineTune => Stage::FineTuning,
-        WorkKind::Unspecified => {
-            return Err(Error::InvalidArgument("work kind is unspecified".into()));
-        }
-    };
+    item.stage = item.kind.stage();
     if item.kind == WorkKind::Label
         && (item.inputs.len() != 1
             || params

@@ -2,8 +2,9 @@
 
 use parl_proto::v1::ArtifactKind;
 
-use super::{RoundConfig, Stage, check_transition, stage_work};
-use crate::auth::RobotId;
+use super::stage::{Stage, check_transition};
+use crate::domain::RobotId;
+use crate::domain::RoundConfig;
 use crate::error::{Error, Result};
 use crate::state::ServerState;
 use crate::store::{NewWorkItem, RoundRow, TransitionRow};
@@ -48,7 +49,7 @@ pub async fn round_view(state: &ServerState, round_id: i64) -> Result<RoundView>
 /// Creates a round in OPEN.
 pub async fn start_round(state: &ServerState, config: RoundConfig) -> Result<RoundView> {
     let json = serde_json::to_string(&config).map_err(|e| Error::Internal(e.to_string()))?;
-    let row = state.store.insert_round(Stage::Open.to_db(), &json).await?;
+    let row = state.store.insert_round(Stage::Open, &json).await?;
     tracing::info!(round = row.id, "round started");
     round_view(state, row.id).await
 }
@@ -56,22 +57,20 @@ pub async fn start_round(state: &ServerState, config: RoundConfig) -> Result<Rou
 /// Adds a robot to an OPEN round (joining twice is a no-op).
 pub async fn join_round(state: &ServerState, robot: RobotId, round_id: i64) -> Result<RoundView> {
     let view = round_view(state, round_id).await?;
-    if !state
-        .store
-        .join_round(round_id, robot, Stage::Open.to_db())
-        .await?
-    {
+    if !state.store.join_round(round_id, robot, Stage::Open).await? {
         return Err(Error::FailedPrecondition(format!(
             "round {round_id} is {}, not OPEN: it can no longer be joined",
-            view.stage.to_proto().as_str_name()
+            view.stage.name()
         )));
     }
     tracing::info!(round = round_id, robot = robot.0, "robot joined round");
     round_view(state, round_id).await
 }
 
-/// Moves a round to `to` if legal, queueing the new stage's robot work.
-pub async fn advance_round(
+/// Checks that a round may be moved to `to` by an operator now: a legal
+/// transition, enough robots to leave OPEN, a reason to fail it. Returns the
+/// round as it is.
+pub async fn check_advance(
     state: &ServerState,
     round_id: i64,
     to: Stage,
@@ -94,57 +93,46 @@ pub async fn advance_round(
             "failing a round needs a reason".into(),
         ));
     }
-    let shared_input = if to == Stage::GeneratorTraining && !state.config.cloud_steps {
-        state
-            .store
-            .latest_cloud_artifact(ArtifactKind::SharedEncoder as i32, round_id)
-            .await?
-            .map(|a| a.sha256)
-    } else if to == Stage::GeneratorTraining {
-        // Sub-round 0 reads the round's initial encoder, so it must exist
-        // before the items that name it are queued.
-        Some(
-            crate::cloud::encoder::ensure_initial_encoder(state, round_id, &view.config)
-                .await
-                .map_err(|e| match e {
-                    crate::cloud::CloudError::Store(e) => e,
-                    other => Error::FailedPrecondition(format!(
-                        "round {round_id}: no initial encoder: {other}"
-                    )),
-                })?,
-        )
-    } else {
-        let shared_kind = match to {
-            Stage::Uploads => Some(ArtifactKind::SharedEncoder),
-            Stage::FineTuning => Some(ArtifactKind::AssistedPolicy),
-            _ => None,
-        };
-        match shared_kind {
-            Some(kind) => state
-                .store
-                .latest_cloud_artifact(kind as i32, round_id)
-                .await?
-                .map(|a| a.sha256),
-            None => None,
-        }
+    Ok(view)
+}
+
+/// The published artifact the robot work of `to` reads, as stored: the
+/// latest SHARED_ENCODER for generator training and uploads, the latest
+/// ASSISTED_POLICY for fine-tuning, nothing for the other stages.
+pub async fn published_input(
+    state: &ServerState,
+    round_id: i64,
+    to: Stage,
+) -> Result<Option<String>> {
+    let shared_kind = match to {
+        Stage::GeneratorTraining | Stage::Uploads => Some(ArtifactKind::SharedEncoder),
+        Stage::FineTuning => Some(ArtifactKind::AssistedPolicy),
+        _ => None,
     };
-    let work = stage_work(
-        to,
-        &view.config,
-        &view.participants,
-        shared_input.as_deref(),
-    );
+    Ok(match shared_kind {
+        Some(kind) => state
+            .store
+            .latest_cloud_artifact(kind, round_id)
+            .await?
+            .map(|a| a.sha256),
+        None => None,
+    })
+}
+
+/// Moves a round an operator asked to move (checked by [`check_advance`])
+/// to `to`, queueing `work`; FAILED_PRECONDITION when it moved meanwhile.
+pub async fn move_round(
+    state: &ServerState,
+    view: &RoundView,
+    to: Stage,
+    reason: &str,
+    work: &[NewWorkItem],
+) -> Result<RoundView> {
+    let round_id = view.row.id;
     let failure_reason = if to == Stage::Failed { reason } else { "" };
     let moved = state
         .store
-        .transition_round(
-            round_id,
-            view.stage.to_db(),
-            to.to_db(),
-            reason,
-            failure_reason,
-            &work,
-        )
+        .transition_round(round_id, view.stage, to, reason, failure_reason, work)
         .await?;
     if !moved {
         return Err(Error::FailedPrecondition(format!(
@@ -171,14 +159,7 @@ pub async fn advance_round_with_work(
     let failure_reason = if to == Stage::Failed { reason } else { "" };
     let moved = state
         .store
-        .transition_round(
-            round_id,
-            from.to_db(),
-            to.to_db(),
-            reason,
-            failure_reason,
-            work,
-        )
+        .transition_round(round_id, from, to, reason, failure_reason, work)
         .await?;
     if moved {
         tracing::info!(round = round_id, from = ?from, to = ?to, work_items = work.len(), reason, "round transition");

@@ -9,7 +9,9 @@
 use sqlx::Row;
 
 use super::{Store, blob_io, now_s};
-use crate::auth::RobotId;
+use parl_proto::v1::ArtifactKind;
+
+use crate::domain::RobotId;
 use crate::error::{Error, Result};
 
 /// Who uploads: a robot, or the cloud/an operator.
@@ -107,7 +109,7 @@ impl Store {
         &self,
         uploader: Uploader,
         sha256: &str,
-        kind: i32,
+        kind: ArtifactKind,
         round_id: i64,
     ) -> Result<Option<StagingUpload>> {
         let row = sqlx::query(
@@ -117,7 +119,7 @@ impl Store {
         )
         .bind(uploader.robot_id())
         .bind(sha256)
-        .bind(kind)
+        .bind(i32::from(kind))
         .bind(round_id)
         .fetch_optional(&self.writer)
         .await?;
@@ -133,7 +135,7 @@ impl Store {
         &self,
         uploader: Uploader,
         sha256: &str,
-        kind: i32,
+        kind: ArtifactKind,
         round_id: i64,
         total_size: u64,
     ) -> Result<StagingUpload> {
@@ -145,7 +147,7 @@ impl Store {
         )
         .bind(uploader.robot_id())
         .bind(sha256)
-        .bind(kind)
+        .bind(i32::from(kind))
         .bind(round_id)
         .execute(&mut *tx)
         .await?;
@@ -155,7 +157,7 @@ impl Store {
                VALUES (?, ?, ?, ?, ?, 0, 'staging', ?, ?) RETURNING id"#,
         )
         .bind(uploader.robot_id())
-        .bind(kind)
+        .bind(i32::from(kind))
         .bind(round_id)
         .bind(sha256)
         .bind(total_size as i64)
@@ -268,7 +270,7 @@ impl Store {
         upload_id: i64,
         uploader: Uploader,
         sha256: &str,
-        kind: i32,
+        kind: ArtifactKind,
         round_id: i64,
         size: u64,
     ) -> Result<(ArtifactRow, bool)> {
@@ -306,7 +308,7 @@ impl Store {
                ON CONFLICT DO NOTHING"#,
         )
         .bind(sha256)
-        .bind(kind)
+        .bind(i32::from(kind))
         .bind(round_id)
         .bind(uploader.robot_id())
         .bind(now)
@@ -317,7 +319,7 @@ impl Store {
                WHERE a.sha256 = ? AND a.kind = ? AND a.round_id = ? AND ifnull(a.robot_id, 0) = ifnull(?, 0)"#
         ))
         .bind(sha256)
-        .bind(kind)
+        .bind(i32::from(kind))
         .bind(round_id)
         .bind(uploader.robot_id())
         .fetch_one(&mut *tx)
@@ -331,14 +333,14 @@ impl Store {
         &self,
         uploader: Uploader,
         sha256: &str,
-        kind: i32,
+        kind: ArtifactKind,
         round_id: i64,
     ) -> Result<bool> {
         let found: Option<i64> = sqlx::query_scalar(
             r#"SELECT 1 FROM artifacts WHERE sha256 = ? AND kind = ? AND round_id = ? AND ifnull(robot_id, 0) = ifnull(?, 0)"#,
         )
         .bind(sha256)
-        .bind(kind)
+        .bind(i32::from(kind))
         .bind(round_id)
         .bind(uploader.robot_id())
         .fetch_optional(&self.reader)
@@ -432,7 +434,7 @@ impl Store {
         &self,
         robot: Option<RobotId>,
         round_id: i64,
-        kind: i32,
+        kind: ArtifactKind,
     ) -> Result<Vec<ArtifactRow>> {
         let rows = sqlx::query(&format!(
             r#"SELECT {ARTIFACT_COLUMNS} FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
@@ -443,8 +445,8 @@ impl Store {
         .bind(robot.map(|r| r.0))
         .bind(round_id)
         .bind(round_id)
-        .bind(kind)
-        .bind(kind)
+        .bind(i32::from(kind))
+        .bind(i32::from(kind))
         .fetch_all(&self.reader)
         .await?;
         Ok(rows.iter().map(artifact_row).collect())
@@ -453,7 +455,7 @@ impl Store {
     /// The newest cloud-made artifact of a kind, preferring the round's own.
     pub async fn latest_cloud_artifact(
         &self,
-        kind: i32,
+        kind: ArtifactKind,
         round_id: i64,
     ) -> Result<Option<ArtifactRow>> {
         let row = sqlx::query(&format!(
@@ -461,7 +463,7 @@ impl Store {
                WHERE a.robot_id IS NULL AND a.kind = ? AND (a.round_id = ? OR a.round_id = 0)
                ORDER BY (a.round_id = ?) DESC, a.id DESC LIMIT 1"#
         ))
-        .bind(kind)
+        .bind(i32::from(kind))
         .bind(round_id)
         .bind(round_id)
         .fetch_optional(&self.reader)
@@ -478,7 +480,13 @@ mod tests {
     async fn store_with_upload(dir: &tempfile::TempDir, size: u64) -> (Store, StagingUpload) {
         let store = Store::open(&dir.path().join("db"), 1).await.expect("open");
         let upload = store
-            .begin_upload(Uploader::Cloud, &"a".repeat(64), 8, 0, size)
+            .begin_upload(
+                Uploader::Cloud,
+                &"a".repeat(64),
+                ArtifactKind::AugmentedMapSet,
+                0,
+                size,
+            )
             .await
             .expect("begin");
         (store, upload)
@@ -486,7 +494,12 @@ mod tests {
 
     async fn received(store: &Store) -> u64 {
         store
-            .find_staging_upload(Uploader::Cloud, &"a".repeat(64), 8, 0)
+            .find_staging_upload(
+                Uploader::Cloud,
+                &"a".repeat(64),
+                ArtifactKind::AugmentedMapSet,
+                0,
+            )
             .await
             .expect("find")
             .expect("staged")

@@ -6,10 +6,9 @@
 //! that crosses its threshold, so the single writer stopped for the whole
 //! copy and both fsyncs every 64 MiB; automatic checkpoints are off here.
 //! A checkpoint running *beside* the writer does not stop it, but on a small
-//! machine it takes the cores the uploads need (2 cores, 8 robots × 64 MiB,
-//! side by side: 260–380 MiB/s with a checkpoint every 32 MiB, 460–485
-//! without; the copy is the same work either way, done while the robots
-//! wait or after they are answered).
+//! machine it takes the cores the uploads need; the copy is the same work
+//! either way, done while the robots wait or after they are answered
+//! (measurements: docs/perf-transfers.md).
 //!
 //! So this task copies the WAL once the writer has rested for
 //! [`CheckpointPolicy::rest`]: a burst of uploads is absorbed by the WAL
@@ -173,6 +172,7 @@ mod tests {
 
     use super::*;
     use crate::store::{Store, StoreOptions, Uploader};
+    use parl_proto::v1::ArtifactKind;
 
     const MIB: usize = 1 << 20;
 
@@ -191,7 +191,13 @@ mod tests {
         let store = Store::open_with(&path, options).await.expect("open");
         let before = std::fs::metadata(&path).expect("db").len();
         let upload = store
-            .begin_upload(Uploader::Cloud, &"c".repeat(64), 8, 0, 4 * MIB as u64)
+            .begin_upload(
+                Uploader::Cloud,
+                &"c".repeat(64),
+                ArtifactKind::AugmentedMapSet,
+                0,
+                4 * MIB as u64,
+            )
             .await
             .expect("begin");
         let mut offset = 0;

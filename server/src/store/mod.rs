@@ -16,8 +16,9 @@
 mod artifacts;
 mod blob_io;
 mod checkpoint;
-mod cloud;
+mod cloud_artifacts;
 mod enrollment;
+mod labels;
 mod robots;
 mod rounds;
 mod work;
@@ -29,8 +30,9 @@ use std::time::Duration;
 
 pub use artifacts::{ArtifactRow, ChunkRow, StagingUpload, StaleUpload, Uploader};
 pub use checkpoint::CheckpointPolicy;
-pub use cloud::{LabelRow, WorkDetail, sha256_hex};
+pub use cloud_artifacts::sha256_hex;
 pub use enrollment::EnrollmentKeyRow;
+pub use labels::LabelRow;
 pub use robots::{Revocation, RobotRow};
 pub use rounds::{RoundRow, TransitionRow};
 pub use work::{NewWorkItem, WorkRow};

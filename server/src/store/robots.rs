@@ -4,7 +4,7 @@
 use sqlx::Row;
 
 use super::{Store, now_s};
-use crate::auth::RobotId;
+use crate::domain::RobotId;
 use crate::error::Result;
 
 /// A registered robot as the operator sees it.

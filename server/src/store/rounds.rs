@@ -4,7 +4,7 @@ use sqlx::Row;
 
 use super::work::insert_work_items;
 use super::{NewWorkItem, Store, now_s};
-use crate::auth::RobotId;
+use crate::domain::{RobotId, Stage};
 use crate::error::Result;
 
 /// A stored round.
@@ -50,7 +50,7 @@ fn round_row(row: &sqlx::sqlite::SqliteRow) -> RoundRow {
 
 impl Store {
     /// Creates a round in `stage` with its first history row.
-    pub async fn insert_round(&self, stage: i32, config_json: &str) -> Result<RoundRow> {
+    pub async fn insert_round(&self, stage: Stage, config_json: &str) -> Result<RoundRow> {
         let mut tx = self.writer.begin().await?;
         let now = now_s();
         let row = sqlx::query(
@@ -130,7 +130,12 @@ impl Store {
 
     /// Adds a robot to a round while it is in `open_stage`; false when the
     /// round is not in that stage (the check and the insert are one statement).
-    pub async fn join_round(&self, round_id: i64, robot: RobotId, open_stage: i32) -> Result<bool> {
+    pub async fn join_round(
+        &self,
+        round_id: i64,
+        robot: RobotId,
+        open_stage: Stage,
+    ) -> Result<bool> {
         sqlx::query(
             r#"INSERT INTO round_participants (round_id, robot_id, joined_at)
                SELECT id, ?, ? FROM rounds WHERE id = ? AND stage = ?
@@ -158,8 +163,8 @@ impl Store {
     pub async fn transition_round(
         &self,
         round_id: i64,
-        from: i32,
-        to: i32,
+        from: Stage,
+        to: Stage,
         reason: &str,
         failure_reason: &str,
         work: &[NewWorkItem],
@@ -190,5 +195,16 @@ impl Store {
         insert_work_items(&mut tx, round_id, work).await?;
         tx.commit().await?;
         Ok(true)
+    }
+
+    /// Rounds not yet CLOSED or FAILED, by id.
+    pub async fn live_rounds(&self) -> Result<Vec<i64>> {
+        Ok(
+            sqlx::query_scalar(r#"SELECT id FROM rounds WHERE stage NOT IN (?, ?) ORDER BY id"#)
+                .bind(Stage::Closed)
+                .bind(Stage::Failed)
+                .fetch_all(&self.writer)
+                .await?,
+        )
     }
 }

@@ -5,17 +5,16 @@
 use sqlx::{Sqlite, Transaction};
 
 use super::{Store, now_ms, now_s};
-use crate::auth::RobotId;
+use crate::domain::{RobotId, Stage, WorkKind, WorkState};
 use crate::error::{Error, Result};
-use crate::round::Stage;
 
 /// A work item to queue.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NewWorkItem {
     /// Stage it belongs to: offered only while the round is in it.
     pub stage: Stage,
-    /// `WorkKind`.
-    pub kind: parl_proto::v1::WorkKind,
+    /// What the robot is asked to do.
+    pub kind: WorkKind,
     /// Addressee; `None` = any participant.
     pub robot_id: Option<i64>,
     /// Generator sub-round.
@@ -30,34 +29,43 @@ pub struct NewWorkItem {
     pub lease_ms: i64,
 }
 
-/// A stored work item (read by column name, `WORK_COLUMNS`).
+/// A stored work item, the one row struct of `work_items` (read by column
+/// name, `WORK_COLUMNS`).
 #[derive(Debug, Clone, PartialEq, Eq, sqlx::FromRow)]
 pub struct WorkRow {
     /// Id.
     pub id: i64,
     /// Round.
     pub round_id: i64,
-    /// `WorkKind` value.
-    pub kind: i32,
-    /// Addressee.
+    /// Stage it belongs to: offered only while the round is in it.
+    pub stage: Stage,
+    /// What the robot is asked to do.
+    pub kind: WorkKind,
+    /// Addressee; `None` = any participant.
     pub robot_id: Option<i64>,
-    /// Sub-round.
+    /// Generator sub-round.
     pub sub_round: i64,
     /// Inputs, JSON array of SHA-256.
     pub inputs_json: String,
     /// Parameters JSON.
     pub params_json: String,
-    /// 'pending' | 'leased' | 'done' | 'failed'.
-    pub state: String,
-    /// Lease holder.
+    /// Where it is in its life.
+    pub state: WorkState,
+    /// Lease holder (the robot that completed it, once done).
     pub lease_owner: Option<i64>,
     /// Lease end, Unix ms.
     pub lease_expires_at: Option<i64>,
     /// Leases so far.
     pub attempts: i64,
+    /// Outputs, JSON array of SHA-256.
+    pub outputs_json: String,
+    /// Result JSON object.
+    pub result_json: String,
+    /// Why it failed.
+    pub failure_reason: String,
 }
 
-const WORK_COLUMNS: &str = "id, round_id, kind, robot_id, sub_round, inputs_json, params_json, state, lease_owner, lease_expires_at, attempts";
+const WORK_COLUMNS: &str = "id, round_id, stage, kind, robot_id, sub_round, inputs_json, params_json, state, lease_owner, lease_expires_at, attempts, outputs_json, result_json, failure_reason";
 
 /// Inserts items (and their input rows) inside a caller's transaction.
 pub(super) async fn insert_work_items(
@@ -76,8 +84,8 @@ pub(super) async fn insert_work_items(
                VALUES (?, ?, ?, ?, ?, ?, ?, 'pending', ?, ?, ?, ?) RETURNING id"#,
         )
         .bind(round_id)
-        .bind(item.stage.to_db())
-        .bind(item.kind as i32)
+        .bind(item.stage)
+        .bind(item.kind)
         .bind(item.robot_id)
         .bind(item.sub_round)
         .bind(inputs_json)
@@ -290,6 +298,122 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         }
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    /// A round's work items with results, oldest first (read on the writer,
+    /// so a completion the coordinator was just woken for is seen).
+    pub async fn round_work(&self, round_id: i64) -> Result<Vec<WorkRow>> {
+        let rows = sqlx::query_as::<_, WorkRow>(&format!(
+            "SELECT {WORK_COLUMNS} FROM work_items WHERE round_id = ? ORDER BY id"
+        ))
+        .bind(round_id)
+        .fetch_all(&self.writer)
+        .await?;
+        Ok(rows)
+    }
+
+    /// Fails every item whose lease expired on its last attempt (what
+    /// leasing does lazily), so the coordinator sees such items as failed
+    /// even when no robot asks for work any more.
+    pub async fn fail_exhausted_leases(&self) -> Result<u64> {
+        let now = now_ms();
+        let done = sqlx::query(
+            r#"UPDATE work_items SET state = 'failed', failure_reason = 'lease expired on the last attempt', updated_at = ?1
+               WHERE state = 'leased' AND lease_expires_at < ?2 AND attempts >= max_attempts"#,
+        )
+        .bind(now / 1000)
+        .bind(now)
+        .execute(&self.writer)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    /// Fails the items of a round's current stage that nobody answered in
+    /// time (docs/round.md, "Deadlines"): leased, and `timeout_ms` past the
+    /// lease's end; or pending, and `timeout_ms` past one lease length after
+    /// it was queued or last given back. The reason names the robot that
+    /// held or was to take the item. Returns how many were failed.
+    pub async fn fail_overdue_work(&self, round_id: i64, timeout_ms: i64) -> Result<u64> {
+        let now = now_ms();
+        let timeout_s = timeout_ms / 1000;
+        let done = sqlx::query(
+            r#"UPDATE work_items
+               SET failure_reason = CASE
+                       WHEN state = 'leased' THEN 'robot ' || lease_owner || ' went silent: no answer '
+                            || ?4 || ' s (robot_timeout_s) after its lease ended'
+                       WHEN robot_id IS NOT NULL THEN 'robot ' || robot_id || ' never came for it: not leased '
+                            || ?4 || ' s (robot_timeout_s) after one lease length'
+                       ELSE 'no participant took it within ' || ?4 || ' s (robot_timeout_s) after one lease length'
+                   END,
+                   state = 'failed', updated_at = ?5
+               WHERE round_id = ?1
+                 AND stage = (SELECT stage FROM rounds WHERE id = ?1)
+                 AND ((state = 'leased' AND lease_expires_at + ?2 < ?3)
+                      OR (state = 'pending' AND updated_at * 1000 + lease_ms + ?2 < ?3))"#,
+        )
+        .bind(round_id)
+        .bind(timeout_ms)
+        .bind(now)
+        .bind(timeout_s)
+        .bind(now / 1000)
+        .execute(&self.writer)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    /// Offers a round's unanswered items of `kind` to any participant: those
+    /// leased past their lease end, and those never leased within one lease
+    /// length of being queued (their addressee is gone). Returns how many.
+    pub async fn release_unanswered(&self, round_id: i64, kind: WorkKind) -> Result<u64> {
+        let now = now_ms();
+        let done = sqlx::query(
+            r#"UPDATE work_items SET robot_id = NULL, updated_at = ?1
+               WHERE round_id = ?2 AND kind = ?3 AND robot_id IS NOT NULL
+                 AND ((state = 'leased' AND lease_expires_at < ?4)
+                      OR (state = 'pending' AND created_at * 1000 + lease_ms < ?4))"#,
+        )
+        .bind(now / 1000)
+        .bind(round_id)
+        .bind(kind)
+        .bind(now)
+        .execute(&self.writer)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    /// Queues items of one generator sub-round while the round is in
+    /// `stage`, in one transaction; false (nothing written) when the round
+    /// left `stage` or items of that kind and sub-round already exist, so a
+    /// redone step never queues a sub-round twice.
+    pub async fn queue_sub_round(
+        &self,
+        round_id: i64,
+        stage: Stage,
+        kind: WorkKind,
+        sub_round: u32,
+        items: &[NewWorkItem],
+    ) -> Result<bool> {
+        let mut tx = self.writer.begin().await?;
+        let in_stage: Option<i64> =
+            sqlx::query_scalar(r#"SELECT 1 FROM rounds WHERE id = ? AND stage = ?"#)
+                .bind(round_id)
+                .bind(stage)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let existing: i64 = sqlx::query_scalar(
+            r#"SELECT count(*) FROM work_items WHERE round_id = ? AND kind = ? AND sub_round = ?"#,
+        )
+        .bind(round_id)
+        .bind(kind)
+        .bind(sub_round)
+        .fetch_one(&mut *tx)
+        .await?;
+        if in_stage.is_none() || existing > 0 {
+            return Ok(false);
+        }
+        insert_work_items(&mut tx, round_id, items).await?;
         tx.commit().await?;
         Ok(true)
     }

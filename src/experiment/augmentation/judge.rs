@@ -1,6 +1,6 @@
 //! A robot's discriminator D_j as the round's quality filter uses it: the
 //! map as condition, the image judged, the mean patch output clamped to
-//! [0, 1] (non-finite = 0), exactly as `parl_server::cloud::paint` scores
+//! [0, 1] (non-finite = 0), exactly as `parl_server::round::steps::paint` scores
 //! the images it paints — so a baseline's pass rate is measured by the same
 //! judge and threshold as DAT's.
 

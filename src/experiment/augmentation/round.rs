@@ -11,10 +11,11 @@ use anyhow::{Context, Result};
 use parl_client::Connection;
 use parl_proto::bundle::FrameSource;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
-use parl_server::cloud::aggregate::LabelSet;
-use parl_server::cloud::inputs::{MapFrame, decode_images, decode_maps};
-use parl_server::cloud::paint::{QualityScores, StyleInputs};
 use parl_server::round::RoundConfig;
+use parl_server::round::aggregate::LabelSet;
+use parl_server::round::quality::QualityScores;
+use parl_server::round::steps::inputs::{MapFrame, decode_images, decode_maps};
+use parl_server::round::steps::paint::StyleInputs;
 
 use super::StudyError;
 use crate::demo::privacy::download;
@@ -144,7 +145,7 @@ async fn client_ids(
         .collect()
 }
 
-fn cloud_error(e: parl_server::cloud::CloudError) -> anyhow::Error {
+fn cloud_error(e: parl_server::round::steps::CloudError) -> anyhow::Error {
     anyhow::anyhow!("{e}")
 }
 
@@ -156,7 +157,7 @@ pub async fn read(
     worlds: &[RobotWorld],
 ) -> Result<RoundArtifacts> {
     let round = closed_round(operator, round_id).await?;
-    let config = RoundConfig::from_proto(&round.config.clone().unwrap_or_default())
+    let config = parl_server::api::convert::round_config(&round.config.clone().unwrap_or_default())
         .map_err(|e| anyhow::anyhow!("round {round_id}'s config: {e}"))?;
     let model = parl_dat::Config::for_round(
         &config.model_preset,

@@ -2,13 +2,10 @@
 //!
 //! Every stream that moves bytes holds some in the server: the message being
 //! decoded or encoded, a queued download chunk, the upload waiting for the
-//! writer. Measured without a limit (bench/transfer.rs), 32 robots at once
-//! grew the RSS by 83 MiB uploading and 129–142 MiB downloading, against
-//! 24–46 MiB for eight. With slots, a transfer past the limit waits before
-//! it reads or sends anything, holding only its flow-control window, while
-//! the transfers that hold slots keep both cores busy (eight do on two
-//! cores): 32 robots then grew it by 37–46 MiB uploading, 51–57 downloading,
-//! at the same throughput.
+//! writer, so without a limit the RSS grows with the number of robots. With
+//! slots, a transfer past the limit waits before it reads or sends anything,
+//! holding only its flow-control window, while the transfers that hold slots
+//! keep the cores busy (measurements: docs/perf-transfers.md).
 //!
 //! A robot that stops moving bytes (stalled, suspended, on a dead link the
 //! keepalive has not noticed yet) must not keep the slot from others: after

@@ -9,65 +9,17 @@ use parl_dat::checkpoint::var_builder_from;
 use parl_dat::discriminator::MultiscaleDiscriminator;
 use parl_dat::encoding::{generator_input_batch, image_to_rgb8};
 use parl_dat::generator::{Encoder, Generator, StyleHead};
-use parl_proto::v1::{ArtifactKind, WorkKind};
-use serde::{Deserialize, Serialize};
+use parl_proto::v1::ArtifactKind;
 
-use super::inputs::{MapFrame, RobotUploads, blob, decode_maps, encode_images};
+use super::inputs::{MapFrame, RobotUploads, blob, decode_maps, encode_images, stored_json};
 use super::{Artifacts, Cancel, CloudError, CloudResult, blocking, model_config, publish};
-use crate::round::{RoundConfig, Stage};
+use crate::domain::RoundConfig;
+pub use crate::round::quality::{ImageSetRef, QualityScores, StyleScores};
 use crate::state::ServerState;
-use crate::store::{NewWorkItem, sha256_hex};
+use crate::store::sha256_hex;
 
 /// Maps painted per forward pass.
 const PAINT_BATCH: usize = 8;
-
-/// The QUALITY_SCORES artifact (JSON).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct QualityScores {
-    /// Layout version, 1.
-    pub version: u32,
-    /// The round.
-    pub round: i64,
-    /// The AUGMENTED_MAP_SET painted; frame m of every style is its map m.
-    pub map_set: String,
-    /// The shared encoder E_final every style was painted with.
-    pub encoder: String,
-    /// `filter_threshold`: a frame passes when its score is at least this.
-    pub threshold: f32,
-    /// One entry per robot style, by robot id.
-    pub styles: Vec<StyleScores>,
-}
-
-/// The verdicts on one robot's style.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StyleScores {
-    /// The robot whose H_j and D_j painted and scored.
-    pub style_robot: i64,
-    /// Its STYLE_HEAD.
-    pub head: String,
-    /// Its DISCRIMINATOR.
-    pub discriminator: String,
-    /// The image sets holding the painted maps, in map order.
-    pub image_sets: Vec<ImageSetRef>,
-    /// D_j's score of each painted map (mean patch output over scales,
-    /// clamped to [0, 1]), by map index.
-    pub scores: Vec<f32>,
-    /// Whether each map's painting passed the filter, by map index.
-    pub passed: Vec<bool>,
-    /// Fraction passed.
-    pub pass_rate: f32,
-}
-
-/// One GENERATED_IMAGE_SET: maps `first_map .. first_map + frames`.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ImageSetRef {
-    /// Its SHA-256.
-    pub sha256: String,
-    /// The augmented map its frame 0 shows.
-    pub first_map: u32,
-    /// Its frame count.
-    pub frames: u32,
-}
 
 /// One robot's style, as safetensors bytes.
 #[derive(Debug, Clone)]
@@ -101,14 +53,15 @@ pub async fn ensure_painted(
     cancel: &Cancel,
 ) -> CloudResult<QualityScores> {
     let store = &state.store;
-    if let Some(existing) = store
-        .cloud_artifacts(round_id, ArtifactKind::QualityScores as i32)
-        .await?
-        .first()
+    if let Some(scores) = stored_json(
+        store,
+        round_id,
+        ArtifactKind::QualityScores,
+        "QUALITY_SCORES",
+    )
+    .await?
     {
-        let bytes = blob(store, &existing.sha256).await?;
-        return serde_json::from_slice(&bytes)
-            .map_err(|e| CloudError::Task(format!("stored QUALITY_SCORES: {e}")));
+        return Ok(scores);
     }
     let set_bytes = blob(store, map_set).await?;
     let encoder_bytes = blob(store, encoder).await?;
@@ -275,72 +228,4 @@ pub fn package(
     let json = serde_json::to_vec(&scores).map_err(|e| CloudError::Task(e.to_string()))?;
     artifacts.push((ArtifactKind::QualityScores, json));
     Ok((artifacts, scores))
-}
-
-/// The LABEL items of a round: one per image set, addressed to the robot
-/// whose style it shows (docs/round.md, "LABEL").
-pub fn label_tasks(config: &RoundConfig, scores: &QualityScores) -> Vec<NewWorkItem> {
-    scores
-        .styles
-        .iter()
-        .flat_map(|style| {
-            style.image_sets.iter().map(move |set| NewWorkItem {
-                stage: Stage::Labelling,
-                kind: WorkKind::Label,
-                robot_id: Some(style.style_robot),
-                sub_round: 0,
-                inputs: vec![set.sha256.clone()],
-                params_json: serde_json::json!({
-                    "frames": set.frames,
-                    "style_robot": style.style_robot,
-                    "map_set": scores.map_set,
-                    "first_map": set.first_map,
-                })
-                .to_string(),
-                max_attempts: config.max_attempts,
-                lease_ms: config.lease_ms(),
-            })
-        })
-        .collect()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn label_tasks_cover_every_set_of_every_style() {
-        let config = RoundConfig::default();
-        let set = |first_map, frames| ImageSetRef {
-            sha256: format!("{first_map:064}"),
-            first_map,
-            frames,
-        };
-        let scores = QualityScores {
-            version: 1,
-            round: 1,
-            map_set: "m".into(),
-            encoder: "e".into(),
-            threshold: 0.5,
-            styles: [4, 7]
-                .map(|robot| StyleScores {
-                    style_robot: robot,
-                    head: "h".into(),
-                    discriminator: "d".into(),
-                    image_sets: vec![set(0, 32), set(32, 8)],
-                    scores: vec![0.5; 40],
-                    passed: vec![true; 40],
-                    pass_rate: 1.,
-                })
-                .to_vec(),
-        };
-        let tasks = label_tasks(&config, &scores);
-        assert_eq!(tasks.len(), 4);
-        assert_eq!(tasks[3].robot_id, Some(7));
-        let params: serde_json::Value = serde_json::from_str(&tasks[3].params_json).expect("json");
-        assert_eq!(
-            params,
-            serde_json::json!({"frames": 8, "style_robot": 7, "map_set": "m", "first_map": 32})
-        );
-    }
 }

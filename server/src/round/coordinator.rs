@@ -1,4 +1,4 @@
-//! The coordinator task: wakes when work changes (`ServerState::work_changed`)
+//! The round coordinator: it owns the loop. A task wakes when work changes (`ServerState::work_changed`)
 //! and on a periodic tick (leases expire without anyone calling), looks at
 //! every live round and does what its stage needs next (docs/round.md,
 //! "Stages"). Rounds are handled one after another, so at most one cloud
@@ -12,18 +12,59 @@
 
 use std::time::Duration;
 
-use parl_proto::v1::{ArtifactKind, WorkKind};
+use parl_proto::v1::ArtifactKind;
 use tokio::task::JoinHandle;
 
-use super::inputs::{blob, robot_uploads, shas_of};
-use super::paint::{QualityScores, ensure_painted, label_tasks};
-use super::policy::{ensure_assisted_policy, ensure_label_set};
-use super::rehearsal::fine_tune_work;
-use super::semantic::ensure_augmented_maps;
-use super::{Cancel, CloudError, CloudResult, encoder};
-use crate::round::{RoundView, Stage, advance_round_with_work, round_view};
+use super::lifecycle::{
+    RoundView, advance_round_with_work, check_advance, move_round, published_input, round_view,
+};
+use super::quality::QualityScores;
+use super::stage::Stage;
+use super::steps::inputs::{robot_uploads, shas_of, stored_json};
+use super::steps::paint::ensure_painted;
+use super::steps::policy::{ensure_assisted_policy, ensure_label_set};
+use super::steps::semantic::ensure_augmented_maps;
+use super::steps::{Cancel, CloudError, CloudResult, encoder};
+use super::strategy::{fine_tune_work, label_tasks, stage_work};
+use crate::domain::{WorkKind, WorkState};
+use crate::error::{Error, Result};
 use crate::state::ServerState;
-use crate::store::WorkDetail;
+use crate::store::{NewWorkItem, WorkRow};
+
+/// Moves a round to `to` for an operator if legal, queueing the new stage's
+/// robot work (from the [strategy](super::strategy)). Sub-round 0 reads the
+/// round's initial encoder, so with cloud steps on, entering
+/// GENERATOR_TRAINING first makes sure it exists (built and published here
+/// when no encoder was published for the round).
+pub async fn advance_round(
+    state: &ServerState,
+    round_id: i64,
+    to: Stage,
+    reason: &str,
+) -> Result<RoundView> {
+    let view = check_advance(state, round_id, to, reason).await?;
+    let shared_input = if to == Stage::GeneratorTraining && state.config.cloud_steps {
+        Some(
+            encoder::ensure_initial_encoder(state, round_id, &view.config)
+                .await
+                .map_err(|e| match e {
+                    CloudError::Store(e) => e,
+                    other => Error::FailedPrecondition(format!(
+                        "round {round_id}: no initial encoder: {other}"
+                    )),
+                })?,
+        )
+    } else {
+        published_input(state, round_id, to).await?
+    };
+    let work = stage_work(
+        to,
+        &view.config,
+        &view.participants,
+        shared_input.as_deref(),
+    );
+    move_round(state, &view, to, reason, &work).await
+}
 
 /// How often every live round is looked at without a wake-up: bounds how
 /// late an expired lease is noticed.
@@ -69,11 +110,7 @@ async fn run(state: ServerState) {
 
 /// One pass over every live round; true when any round changed.
 async fn scan(state: &ServerState, cancel: &Cancel) -> bool {
-    let rounds = match state
-        .store
-        .live_rounds(Stage::Closed.to_db(), Stage::Failed.to_db())
-        .await
-    {
+    let rounds = match state.store.live_rounds().await {
         Ok(rounds) => rounds,
         Err(error) => {
             tracing::warn!(%error, "coordinator: listing rounds");
@@ -111,7 +148,7 @@ async fn fail_round(state: &ServerState, round_id: i64, why: &str) -> bool {
             return false;
         }
     };
-    let reason = format!("{}: {why}", stage.to_proto().as_str_name());
+    let reason = format!("{}: {why}", stage.name());
     tracing::warn!(round = round_id, reason, "round failed");
     match advance_round_with_work(state, round_id, stage, Stage::Failed, &reason, &[]).await {
         Ok(moved) => moved,
@@ -122,20 +159,16 @@ async fn fail_round(state: &ServerState, round_id: i64, why: &str) -> bool {
     }
 }
 
-fn kind_name(kind: i32) -> &'static str {
-    WorkKind::try_from(kind).map_or("UNKNOWN", |k| k.as_str_name())
-}
-
 /// The first failed robot item that fails the round (any kind but LABEL: a
 /// map simply has fewer labellers).
-fn failed_item(work: &[WorkDetail]) -> Option<String> {
+fn failed_item(work: &[WorkRow]) -> Option<String> {
     work.iter()
-        .find(|w| w.state == "failed" && w.kind != WorkKind::Label as i32)
+        .find(|w| w.state == WorkState::Failed && w.kind != WorkKind::Label)
         .map(|w| {
             format!(
                 "work item {} ({}, robot {}) failed: {}",
                 w.id,
-                kind_name(w.kind),
+                w.kind.name(),
                 w.lease_owner.or(w.robot_id).unwrap_or(0),
                 w.failure_reason
             )
@@ -143,9 +176,9 @@ fn failed_item(work: &[WorkDetail]) -> Option<String> {
 }
 
 /// Items of `kind`, and whether there is at least one and all are done.
-fn all_done(work: &[WorkDetail], kind: WorkKind) -> bool {
-    let mut items = work.iter().filter(|w| w.kind == kind as i32).peekable();
-    items.peek().is_some() && items.all(|w| w.state == "done")
+fn all_done(work: &[WorkRow], kind: WorkKind) -> bool {
+    let mut items = work.iter().filter(|w| w.kind == kind).peekable();
+    items.peek().is_some() && items.all(|w| w.state == WorkState::Done)
 }
 
 /// Does the next thing a round's stage needs; true when the round changed.
@@ -200,7 +233,7 @@ async fn advance(
     view: &RoundView,
     to: Stage,
     reason: &str,
-    work: &[crate::store::NewWorkItem],
+    work: &[NewWorkItem],
 ) -> CloudResult<bool> {
     Ok(advance_round_with_work(state, view.row.id, view.stage, to, reason, work).await?)
 }
@@ -210,7 +243,7 @@ async fn advance(
 async fn augmenting(
     state: &ServerState,
     view: &RoundView,
-    work: &[WorkDetail],
+    work: &[WorkRow],
     cancel: &Cancel,
 ) -> CloudResult<bool> {
     if !all_done(work, WorkKind::UploadArtifacts) {
@@ -220,7 +253,7 @@ async fn augmenting(
     let uploads = robot_uploads(&state.store, round_id, work).await?;
     let upload_item = work
         .iter()
-        .find(|w| w.kind == WorkKind::UploadArtifacts as i32)
+        .find(|w| w.kind == WorkKind::UploadArtifacts)
         .ok_or_else(|| CloudError::Task("no UPLOAD_ARTIFACTS item".into()))?;
     let encoder = shas_of(&upload_item.inputs_json, "inputs")?
         .into_iter()
@@ -256,32 +289,22 @@ async fn augmenting(
 
 /// The round's stored QUALITY_SCORES, if the cloud made them.
 async fn stored_scores(state: &ServerState, round_id: i64) -> CloudResult<Option<QualityScores>> {
-    let Some(row) = state
-        .store
-        .cloud_artifacts(round_id, ArtifactKind::QualityScores as i32)
-        .await?
-        .into_iter()
-        .next()
-    else {
-        return Ok(None);
-    };
-    let bytes = blob(&state.store, &row.sha256).await?;
-    serde_json::from_slice(&bytes)
-        .map(Some)
-        .map_err(|e| CloudError::Task(format!("stored QUALITY_SCORES: {e}")))
+    stored_json(
+        &state.store,
+        round_id,
+        ArtifactKind::QualityScores,
+        "QUALITY_SCORES",
+    )
+    .await
 }
 
 /// Reassigns unanswered LABEL items; once every one is done or failed,
 /// moves to POLICY_TRAINING.
-async fn labelling(
-    state: &ServerState,
-    view: &RoundView,
-    work: &[WorkDetail],
-) -> CloudResult<bool> {
+async fn labelling(state: &ServerState, view: &RoundView, work: &[WorkRow]) -> CloudResult<bool> {
     let round_id = view.row.id;
     let released = state
         .store
-        .release_unanswered(round_id, WorkKind::Label as i32)
+        .release_unanswered(round_id, WorkKind::Label)
         .await?;
     if released > 0 {
         tracing::info!(
@@ -292,11 +315,9 @@ async fn labelling(
         state.work_changed.notify_waiters();
     }
     let finished = {
-        let mut labels = work
-            .iter()
-            .filter(|w| w.kind == WorkKind::Label as i32)
-            .peekable();
-        labels.peek().is_some() && labels.all(|w| w.state == "done" || w.state == "failed")
+        let mut labels = work.iter().filter(|w| w.kind == WorkKind::Label).peekable();
+        labels.peek().is_some()
+            && labels.all(|w| matches!(w.state, WorkState::Done | WorkState::Failed))
     };
     if !finished {
         return Ok(false);
@@ -308,7 +329,7 @@ async fn labelling(
     }
     let answered = work
         .iter()
-        .filter(|w| w.kind == WorkKind::Label as i32 && w.state == "done")
+        .filter(|w| w.kind == WorkKind::Label && w.state == WorkState::Done)
         .count();
     advance(
         state,
@@ -324,7 +345,7 @@ async fn labelling(
 async fn policy_training(
     state: &ServerState,
     view: &RoundView,
-    work: &[WorkDetail],
+    work: &[WorkRow],
     cancel: &Cancel,
 ) -> CloudResult<bool> {
     let round_id = view.row.id;

@@ -28,9 +28,9 @@ pub async fn publish(
         Ok(artifacts)
     })
     .await?;
-    let refs: Vec<(i32, &[u8])> = artifacts
+    let refs: Vec<(ArtifactKind, &[u8])> = artifacts
         .iter()
-        .map(|(kind, bytes)| (*kind as i32, bytes.as_slice()))
+        .map(|(kind, bytes)| (*kind, bytes.as_slice()))
         .collect();
     let rows = state.store.store_cloud_artifacts(round_id, &refs).await?;
     for row in &rows {

@@ -7,10 +7,12 @@ use std::io::Cursor;
 use image::{DynamicImage, ImageBuffer, ImageFormat, Luma, Rgb};
 use parl_dat::checkpoint::{ParameterSet, TensorSpecs, validate_safetensors};
 use parl_proto::bundle::{BundleIndex, BundleSplitter, BundleWriter, FrameSource, Layer, VERSION};
-use parl_proto::v1::{ArtifactKind, WorkKind};
+use parl_proto::v1::ArtifactKind;
+
+use crate::domain::{WorkKind, WorkState};
 
 use super::{CloudError, CloudResult};
-use crate::store::{Store, WorkDetail};
+use crate::store::{Store, WorkRow};
 
 /// What one robot handed in with its UPLOAD_ARTIFACTS item.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -50,7 +52,7 @@ pub fn shas_of(text: &str, what: &str) -> CloudResult<Vec<String>> {
 }
 
 /// The robot that did an item: its lease holder (the addressee otherwise).
-pub fn worker(item: &WorkDetail) -> CloudResult<i64> {
+pub fn worker(item: &WorkRow) -> CloudResult<i64> {
     item.lease_owner
         .or(item.robot_id)
         .ok_or_else(|| CloudError::Task(format!("work item {} has no robot", item.id)))
@@ -60,12 +62,12 @@ pub fn worker(item: &WorkDetail) -> CloudResult<i64> {
 pub async fn output_of_kind(
     store: &Store,
     round_id: i64,
-    item: &WorkDetail,
+    item: &WorkRow,
     kind: ArtifactKind,
 ) -> CloudResult<String> {
     let robot = worker(item)?;
     for sha in shas_of(&item.outputs_json, "outputs")? {
-        if store.robot_artifact_kind(robot, round_id, &sha).await? == Some(kind as i32) {
+        if store.robot_artifact_kind(robot, round_id, &sha).await? == Some(i32::from(kind)) {
             return Ok(sha);
         }
     }
@@ -81,11 +83,11 @@ pub async fn output_of_kind(
 pub async fn robot_uploads(
     store: &Store,
     round_id: i64,
-    work: &[WorkDetail],
+    work: &[WorkRow],
 ) -> CloudResult<Vec<RobotUploads>> {
-    let done: Vec<&WorkDetail> = work
+    let done: Vec<&WorkRow> = work
         .iter()
-        .filter(|w| w.kind == WorkKind::UploadArtifacts as i32 && w.state == "done")
+        .filter(|w| w.kind == WorkKind::UploadArtifacts && w.state == WorkState::Done)
         .collect();
     let mut out = Vec::new();
     for item in done {
@@ -105,6 +107,38 @@ pub async fn robot_uploads(
         )));
     }
     Ok(out)
+}
+
+/// The id of the round's first cloud-made artifact of `kind`, if the cloud
+/// stored one (a step's outputs, looked up before it recomputes them).
+pub async fn stored(
+    store: &Store,
+    round_id: i64,
+    kind: ArtifactKind,
+) -> CloudResult<Option<String>> {
+    Ok(store
+        .cloud_artifacts(round_id, kind)
+        .await?
+        .into_iter()
+        .next()
+        .map(|a| a.sha256))
+}
+
+/// The round's stored JSON document of `kind` (`what` names it in errors),
+/// if the cloud stored one.
+pub async fn stored_json<T: serde::de::DeserializeOwned>(
+    store: &Store,
+    round_id: i64,
+    kind: ArtifactKind,
+    what: &str,
+) -> CloudResult<Option<T>> {
+    let Some(sha) = stored(store, round_id, kind).await? else {
+        return Ok(None);
+    };
+    let bytes = blob(store, &sha).await?;
+    serde_json::from_slice(&bytes)
+        .map(Some)
+        .map_err(|e| CloudError::Task(format!("stored {what}: {e}")))
 }
 
 /// A stored blob's bytes.

@@ -9,15 +9,17 @@ use parl_dat::encoding::image_from_rgb8;
 use parl_dat::train::policy::PolicyTrainer;
 use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
 use parl_proto::bundle::BundleSplitter;
-use parl_proto::v1::{ArtifactKind, WorkKind};
+use parl_proto::v1::ArtifactKind;
 
-use super::aggregate::{Answer, LabelSet, aggregate, label_set};
-use super::inputs::{blob, decode_images, json_of};
-use super::paint::QualityScores;
+use crate::domain::WorkKind;
+
+use super::inputs::{blob, decode_images, json_of, stored, stored_json};
 use super::{Cancel, CloudError, CloudResult, blocking, model_config, publish, seed};
-use crate::round::RoundConfig;
+use crate::domain::RoundConfig;
+use crate::round::aggregate::{Answer, LabelSet, aggregate, label_set};
+use crate::round::quality::QualityScores;
 use crate::state::ServerState;
-use crate::store::{LabelRow, WorkDetail};
+use crate::store::{LabelRow, WorkRow};
 
 /// Assisted-policy mini-batch size (the robots' local IL uses the same).
 const POLICY_BATCH: usize = 16;
@@ -36,9 +38,9 @@ fn frame_names(bytes: &[u8]) -> CloudResult<Vec<String>> {
 
 /// Places every stored answer on its augmented map via its item's
 /// `first_map` and `style_robot`.
-pub fn answers_of(work: &[WorkDetail], labels: &[LabelRow]) -> CloudResult<Vec<Answer>> {
+pub fn answers_of(work: &[WorkRow], labels: &[LabelRow]) -> CloudResult<Vec<Answer>> {
     let mut answers = Vec::with_capacity(labels.len());
-    for item in work.iter().filter(|w| w.kind == WorkKind::Label as i32) {
+    for item in work.iter().filter(|w| w.kind == WorkKind::Label) {
         let params = json_of(&item.params_json, "LABEL params")?;
         let field = |name: &str| {
             params
@@ -69,18 +71,12 @@ pub async fn ensure_label_set(
     state: &ServerState,
     round_id: i64,
     config: &RoundConfig,
-    work: &[WorkDetail],
+    work: &[WorkRow],
     scores: &QualityScores,
 ) -> CloudResult<LabelSet> {
     let store = &state.store;
-    if let Some(existing) = store
-        .cloud_artifacts(round_id, ArtifactKind::LabelSet as i32)
-        .await?
-        .first()
-    {
-        let bytes = blob(store, &existing.sha256).await?;
-        return serde_json::from_slice(&bytes)
-            .map_err(|e| CloudError::Task(format!("stored LABEL_SET: {e}")));
+    if let Some(labels) = stored_json(store, round_id, ArtifactKind::LabelSet, "LABEL_SET").await? {
+        return Ok(labels);
     }
     let frames = frame_names(&blob(store, &scores.map_set).await?)?;
     let answers = answers_of(work, &store.round_labels(round_id).await?)?;
@@ -119,12 +115,8 @@ pub async fn ensure_assisted_policy(
     cancel: &Cancel,
 ) -> CloudResult<String> {
     let store = &state.store;
-    if let Some(existing) = store
-        .cloud_artifacts(round_id, ArtifactKind::AssistedPolicy as i32)
-        .await?
-        .first()
-    {
-        return Ok(existing.sha256.clone());
+    if let Some(policy) = stored(store, round_id, ArtifactKind::AssistedPolicy).await? {
+        return Ok(policy);
     }
     let mut sets = Vec::new();
     for style in &scores.styles {

@@ -14,9 +14,9 @@ use parl_proto::v1::ArtifactKind;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::inputs::{MapFrame, RobotUploads, blob, decode_maps, encode_maps};
+use super::inputs::{MapFrame, RobotUploads, blob, decode_maps, encode_maps, stored};
 use super::{Cancel, CloudError, CloudResult, blocking, model_config, publish, seed};
-use crate::round::RoundConfig;
+use crate::domain::RoundConfig;
 use crate::state::ServerState;
 
 /// Optimiser steps Where/What gets (rounded up to whole epochs): enough for
@@ -53,16 +53,12 @@ pub async fn ensure_augmented_maps(
     cancel: &Cancel,
 ) -> CloudResult<AugmentedMaps> {
     let store = &state.store;
-    let sets = store
-        .cloud_artifacts(round_id, ArtifactKind::AugmentedMapSet as i32)
-        .await?;
-    let modules = store
-        .cloud_artifacts(round_id, ArtifactKind::WhereWhat as i32)
-        .await?;
-    if let (Some(set), Some(module)) = (sets.first(), modules.first()) {
+    let sets = stored(store, round_id, ArtifactKind::AugmentedMapSet).await?;
+    let modules = stored(store, round_id, ArtifactKind::WhereWhat).await?;
+    if let (Some(map_set), Some(where_what)) = (sets, modules) {
         return Ok(AugmentedMaps {
-            map_set: set.sha256.clone(),
-            where_what: module.sha256.clone(),
+            map_set,
+            where_what,
         });
     }
     let mut robots = Vec::with_capacity(uploads.len());

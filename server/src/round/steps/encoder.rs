@@ -7,15 +7,18 @@ use candle_nn::VarMap;
 use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
 use parl_dat::generator::Encoder;
 use parl_dat::init::seeded_var_builder;
-use parl_proto::v1::{ArtifactKind, WorkKind};
+use parl_proto::v1::ArtifactKind;
 
-use super::inputs::{blob, json_of, output_of_kind, parameters, worker};
+use crate::domain::{WorkKind, WorkState};
+
+use super::inputs::{blob, json_of, output_of_kind, parameters, stored, worker};
 use super::{CloudError, CloudResult, blocking, model_config, publish, seed};
-use crate::round::{
-    RoundConfig, RoundView, Stage, advance_round_with_work, generator_params, stage_work,
-};
+use crate::domain::RoundConfig;
+use crate::round::lifecycle::{RoundView, advance_round_with_work};
+use crate::round::stage::Stage;
+use crate::round::strategy::{stage_work, sub_round_work};
 use crate::state::ServerState;
-use crate::store::{NewWorkItem, WorkDetail};
+use crate::store::WorkRow;
 
 /// The safetensors bytes of the round's seeded initial encoder.
 pub fn initial_encoder_bytes(config: &RoundConfig, round_id: i64) -> CloudResult<Vec<u8>> {
@@ -36,12 +39,8 @@ pub async fn ensure_initial_encoder(
     round_id: i64,
     config: &RoundConfig,
 ) -> CloudResult<String> {
-    let existing = state
-        .store
-        .cloud_artifacts(round_id, ArtifactKind::SharedEncoder as i32)
-        .await?;
-    if let Some(first) = existing.into_iter().next() {
-        return Ok(first.sha256);
+    if let Some(first) = stored(&state.store, round_id, ArtifactKind::SharedEncoder).await? {
+        return Ok(first);
     }
     let config = config.clone();
     let bytes = blocking(move || initial_encoder_bytes(&config, round_id)).await?;
@@ -64,7 +63,7 @@ struct Update {
 async fn sub_round_updates(
     state: &ServerState,
     round_id: i64,
-    items: &[&WorkDetail],
+    items: &[&WorkRow],
 ) -> CloudResult<Vec<Update>> {
     let mut updates = Vec::with_capacity(items.len());
     for item in items {
@@ -109,18 +108,18 @@ fn average(config: &RoundConfig, updates: &[Update]) -> CloudResult<Vec<u8>> {
 pub async fn after_sub_round(
     state: &ServerState,
     view: &RoundView,
-    work: &[WorkDetail],
+    work: &[WorkRow],
 ) -> CloudResult<bool> {
     let round_id = view.row.id;
-    let generator: Vec<&WorkDetail> = work
+    let generator: Vec<&WorkRow> = work
         .iter()
-        .filter(|w| w.kind == WorkKind::TrainGenerator as i32)
+        .filter(|w| w.kind == WorkKind::TrainGenerator)
         .collect();
     let Some(s) = generator.iter().map(|w| w.sub_round).max() else {
         return Ok(false);
     };
-    let items: Vec<&WorkDetail> = generator.into_iter().filter(|w| w.sub_round == s).collect();
-    if items.iter().any(|w| w.state != "done") {
+    let items: Vec<&WorkRow> = generator.into_iter().filter(|w| w.sub_round == s).collect();
+    if items.iter().any(|w| w.state != WorkState::Done) {
         return Ok(false);
     }
     let updates = sub_round_updates(state, round_id, &items).await?;
@@ -134,25 +133,13 @@ pub async fn after_sub_round(
     let next = s as u32 + 1;
     tracing::info!(round = round_id, sub_round = s, sha256 = %sha, "FedAvg of encoder updates published");
     if next < view.config.generator_sub_rounds {
-        let items: Vec<NewWorkItem> = stage_work(
-            Stage::GeneratorTraining,
-            &view.config,
-            &view.participants,
-            Some(&sha),
-        )
-        .into_iter()
-        .map(|item| NewWorkItem {
-            sub_round: next,
-            params_json: generator_params(&view.config).to_string(),
-            ..item
-        })
-        .collect();
+        let items = sub_round_work(&view.config, &view.participants, &sha, next);
         state
             .store
             .queue_sub_round(
                 round_id,
-                Stage::GeneratorTraining.to_db(),
-                WorkKind::TrainGenerator as i32,
+                Stage::GeneratorTraining,
+                WorkKind::TrainGenerator,
                 next,
                 &items,
             )

@@ -1,6 +1,6 @@
-//! The cloud's side of a round (docs/round.md, "Cloud steps"): a coordinator
-//! task that watches every live round and runs the cloud step its stage
-//! needs once the robots' inputs are complete, one module per step:
+//! The cloud's steps of a round (docs/round.md, "Cloud steps"), which the
+//! [coordinator](super::coordinator) runs once the robots' inputs of a stage
+//! are complete, one module per step:
 //!
 //! * [`encoder`] — the seeded initial shared encoder and FedAvg between
 //!   generator sub-rounds;
@@ -8,33 +8,28 @@
 //!   (AUGMENTED_MAP_SET, WHERE_WHAT);
 //! * [`paint`] — every augmented map painted in every robot's style and
 //!   scored by that robot's discriminator (GENERATED_IMAGE_SET,
-//!   QUALITY_SCORES), and the LABEL items;
-//! * [`aggregate`] — robust label aggregation (LABEL_SET);
-//! * [`policy`] — the assisted policy trained on the labelled painted images;
-//! * [`rehearsal`] — the FINE_TUNE items, each with the labelled images of
-//!   its robot's style to rehearse while fine-tuning;
-//! * [`inputs`] — the robots' artifacts read back and bundles decoded.
+//!   QUALITY_SCORES);
+//! * [`policy`] — the label set aggregated ([`super::aggregate`]) and the
+//!   assisted policy trained on the labelled painted images;
+//! * [`inputs`] — the robots' artifacts read back and bundles decoded;
+//! * [`publish`] — cloud-made artifacts validated and stored.
 //!
 //! Every step first looks for its outputs in the store and recomputes only
-//! what is missing; a round moves (`advance_round`) only after the step's
-//! outputs are committed. A server killed at any point therefore restarts in
-//! the same stage and finishes it. Seeds derive from the round id, so a
-//! recomputation draws the same randomness.
+//! what is missing; a round moves only after the step's outputs are
+//! committed. A server killed at any point therefore restarts in the same
+//! stage and finishes it. Seeds derive from the round id, so a recomputation
+//! draws the same randomness.
 
-pub mod aggregate;
-mod coordinator;
 pub mod encoder;
 pub mod inputs;
 pub mod paint;
 pub mod policy;
 mod publish;
-pub mod rehearsal;
 pub mod semantic;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-pub use coordinator::spawn_coordinator;
 pub use publish::publish;
 
 /// Why a cloud step did not finish.
@@ -133,7 +128,7 @@ async fn blocking<T: Send + 'static>(
 }
 
 /// The networks of a round: its preset at its resolution.
-fn model_config(config: &crate::round::RoundConfig) -> CloudResult<parl_dat::Config> {
+fn model_config(config: &super::RoundConfig) -> CloudResult<parl_dat::Config> {
     Ok(parl_dat::Config::for_round(
         &config.model_preset,
         &config.policy_preset,
