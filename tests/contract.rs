@@ -19,12 +19,7 @@ async fn register_issues_distinct_tokens_and_refuses_a_wrong_key() {
     assert_ne!(a, b);
     assert_eq!(token_a.len(), 64);
     assert_ne!(token_a, token_b);
-    let me = conn_a
-        .robot()
-        .who_am_i(pb::WhoAmIRequest {})
-        .await
-        .expect("whoami")
-        .into_inner();
+    let me = who_am_i(&conn_a, "whoami").await;
     assert_eq!((me.client_id, me.name.as_str()), (a, "alpha"));
 
     // Only the hash of the token is stored.
@@ -119,12 +114,8 @@ async fn ten_mib_upload_in_chunks_downloads_identical_and_is_stored_once() {
     let (id, _, conn) = server.robot("alpha").await;
     let bytes = safetensors(&[("w", &[10 * 256, 1024])]); // 10 MiB of F32 + header
     let messages = upload_messages(ArtifactKind::EncoderUpdate, 0, &bytes, 300_000);
-    let response = conn
-        .robot()
-        .upload_artifact(futures::stream::iter(messages))
-        .await
-        .expect("upload")
-        .into_inner();
+    let messages = futures::stream::iter(messages);
+    let response = ok(conn.robot().upload_artifact(messages), "upload").await;
     let info = response.artifact.expect("info");
     assert_eq!(
         (info.size, info.owner_client_id, response.deduplicated),
@@ -137,15 +128,11 @@ async fn ten_mib_upload_in_chunks_downloads_identical_and_is_stored_once() {
     assert!(got == bytes, "downloaded bytes differ");
 
     // Resume a download from an offset.
-    let mut stream = conn
-        .robot()
-        .download_artifact(pb::DownloadRequest {
-            sha256: info.sha256.clone(),
-            offset: 5_000_001,
-        })
-        .await
-        .expect("download")
-        .into_inner();
+    let request = pb::DownloadRequest {
+        sha256: info.sha256.clone(),
+        offset: 5_000_001,
+    };
+    let mut stream = ok(conn.robot().download_artifact(request), "download").await;
     let mut tail = Vec::new();
     while let Some(message) = stream.next().await {
         if let Some(pb::download_response::Msg::Chunk(c)) = message.expect("msg").msg {
@@ -596,12 +583,7 @@ async fn another_robots_artifact_is_permission_denied() {
     let (_, _, alice) = server.robot("alice").await;
     let (_, _, bob) = server.robot("bob").await;
     let head = safetensors(&[("h", &[8])]);
-    let sha = upload(&alice, ArtifactKind::StyleHead, 0, &head)
-        .await
-        .expect("upload")
-        .artifact
-        .expect("info")
-        .sha256;
+    let sha = uploaded(&alice, ArtifactKind::StyleHead, 0, &head).await;
 
     let status = download(&bob, &sha).await.expect_err("private");
     assert_eq!(status.code(), Code::PermissionDenied);
@@ -803,12 +785,7 @@ async fn expired_leases_are_offered_again_and_completion_needs_the_lease() {
             .code(),
         Code::InvalidArgument
     );
-    let sha = upload(&robot, ArtifactKind::Metrics, round.id, br#"{"loss": 0.5}"#)
-        .await
-        .expect("upload")
-        .artifact
-        .expect("i")
-        .sha256;
+    let sha = uploaded(&robot, ArtifactKind::Metrics, round.id, br#"{"loss": 0.5}"#).await;
     let done = client
         .complete_work(pb::CompleteWorkRequest {
             work_id: again.id,

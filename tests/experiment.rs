@@ -144,6 +144,15 @@ fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
 }
 
 /// The report's names of the methods the demo's shape has, by key.
+/// The rows of `table` that hold one seed of a compared method (not its mean
+/// ± std), with the method's policy name.
+fn seed_rows(table: &results_json::Table) -> impl Iterator<Item = (&Vec<String>, &'static str)> {
+    table.rows.iter().filter_map(|row| {
+        let (_, policy) = METHODS.iter().find(|(m, _)| *m == row[0])?;
+        (row[1] != "mean ± std").then_some((row, *policy))
+    })
+}
+
 const METHODS: [(&str, &str); 4] = [
     ("local IL", "local_il"),
     ("assisted (before fine-tuning)", "assisted"),
@@ -251,13 +260,7 @@ fn check_round_results(out: &Path, json: &Value, report: &str) -> anyhow::Result
         ("Closed-loop failure % (", "closed_loop_failure_rate"),
     ] {
         let table = results_json::table_under(report, heading);
-        for row in &table.rows {
-            let Some((_, policy)) = METHODS.iter().find(|(m, _)| *m == row[0]) else {
-                continue;
-            };
-            if row[1] == "mean ± std" {
-                continue;
-            }
+        for (row, policy) in seed_rows(&table) {
             let round = round_of(&row[1], 3, 40);
             for (c, column) in table.header.iter().enumerate().skip(2) {
                 let Some((env, task)) = column.split_once(' ') else {
@@ -285,13 +288,7 @@ fn check_round_results(out: &Path, json: &Value, report: &str) -> anyhow::Result
     // Comparisons 3, 4 and 5: overall MAE per environment, data set size, fleet.
     for heading in ["Comparison 3", "Comparison 4", "Comparison 5"] {
         let table = results_json::table_under(report, heading);
-        for row in &table.rows {
-            let Some((_, policy)) = METHODS.iter().find(|(m, _)| *m == row[0]) else {
-                continue;
-            };
-            if row[1] == "mean ± std" {
-                continue;
-            }
+        for (row, policy) in seed_rows(&table) {
             for (c, column) in table.header.iter().enumerate().skip(2) {
                 let what = format!("{heading} {row:?} {column}");
                 let number = |suffix: &str| column.strip_suffix(suffix)?.parse::<u64>().ok();

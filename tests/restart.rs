@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use common::*;
 use futures::StreamExt;
+use parl_client::Connection;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 
 #[tokio::test]
@@ -26,12 +27,7 @@ async fn sigkill_after_a_committed_upload_loses_nothing() {
     let token = registered.token;
     let robot = anonymous.with_token(&token).expect("token");
     let committed = safetensors(&[("w", &[3 * 256, 1024])]);
-    let sha = upload(&robot, ArtifactKind::EncoderUpdate, 0, &committed)
-        .await
-        .expect("upload")
-        .artifact
-        .expect("i")
-        .sha256;
+    let sha = uploaded(&robot, ArtifactKind::EncoderUpdate, 0, &committed).await;
 
     let admin = parl_client::Connection::connect(&url, Some(ADMIN_TOKEN))
         .await
@@ -76,12 +72,7 @@ async fn sigkill_after_a_committed_upload_loses_nothing() {
             .await
     });
     for _ in 0..200 {
-        let status = robot
-            .robot()
-            .get_upload_status(status_req.clone())
-            .await
-            .expect("status")
-            .into_inner();
+        let status = upload_status(&robot, &status_req).await;
         if status.committed_offset == 2 << 20 {
             break;
         }
@@ -129,12 +120,7 @@ async fn sigkill_after_a_committed_upload_loses_nothing() {
     assert_eq!(round.participants.len(), 1);
 
     // The unfinished upload resumes from its committed offset.
-    let status = robot
-        .robot()
-        .get_upload_status(status_req.clone())
-        .await
-        .expect("status")
-        .into_inner();
+    let status = upload_status(&robot, &status_req).await;
     assert_eq!(status.committed_offset, 2 << 20);
     let header = pb::UploadHeader {
         kind: ArtifactKind::StyleHead as i32,
@@ -144,12 +130,8 @@ async fn sigkill_after_a_committed_upload_loses_nothing() {
         offset: status.committed_offset,
     };
     let rest = upload_messages_with(header, &partial[2 << 20..], 1 << 20);
-    let resumed = robot
-        .robot()
-        .upload_artifact(futures::stream::iter(rest))
-        .await
-        .expect("resumed")
-        .into_inner();
+    let rest = futures::stream::iter(rest);
+    let resumed = ok(robot.robot().upload_artifact(rest), "resumed").await;
     let resumed_sha = resumed.artifact.expect("info").sha256;
     let (_, got) = download(&robot, &resumed_sha)
         .await
@@ -165,4 +147,16 @@ async fn sigkill_after_a_committed_upload_loses_nothing() {
 
     child.kill().expect("kill");
     child.wait().expect("reap");
+}
+
+async fn upload_status(
+    robot: &Connection,
+    request: &pb::GetUploadStatusRequest,
+) -> pb::GetUploadStatusResponse {
+    robot
+        .robot()
+        .get_upload_status(request.clone())
+        .await
+        .expect("status")
+        .into_inner()
 }

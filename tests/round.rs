@@ -13,7 +13,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use common::{ADMIN_TOKEN, register_robot, spawn_server};
+use common::{ADMIN_TOKEN, ok, register_robot, spawn_server};
 use parl_client::Connection;
 use parl_client::pipeline::data::RobotData;
 use parl_client::pipeline::supervise::{RetryPolicy, run_robot_supervised};
@@ -85,12 +85,11 @@ fn pipeline(round_id: u64, work_dir: PathBuf, seed: u64, labeller: Labeller) -> 
 }
 
 async fn get_round(admin: &Connection, round_id: u64) -> pb::Round {
-    admin
-        .operator()
-        .get_round(pb::GetRoundRequest { round_id })
-        .await
-        .expect("get round")
-        .into_inner()
+    ok(
+        admin.operator().get_round(pb::GetRoundRequest { round_id }),
+        "get round",
+    )
+    .await
 }
 
 /// Waits (at most `limit`) until the round is in `stage` or has ended.
@@ -194,15 +193,11 @@ async fn cloud_artifact(admin: &Connection, round_id: u64, kind: ArtifactKind) -
         .artifacts;
     let mut out = Vec::new();
     for a in listed.iter().filter(|a| a.owner_client_id == 0) {
-        let stream = admin
-            .operator()
-            .download_artifact(pb::DownloadRequest {
-                sha256: a.sha256.clone(),
-                offset: 0,
-            })
-            .await
-            .expect("download")
-            .into_inner();
+        let request = pb::DownloadRequest {
+            sha256: a.sha256.clone(),
+            offset: 0,
+        };
+        let stream = ok(admin.operator().download_artifact(request), "download").await;
         out.push(collect_download(stream).await.expect("chunk").1);
     }
     out

@@ -10,6 +10,8 @@ use image::{ImageBuffer, Luma};
 use parl_client::Connection;
 use parl_proto::v1::{self as pb, RoundStage};
 use parl_server::Config;
+#[allow(unused_imports)]
+pub use parl_test_support::safetensors;
 use parl_test_support::{LoopbackServer, ServerKeys, collect_download, map_bundle_of, spawn_serve};
 // For the test files that include this module; each uses some.
 #[allow(unused_imports)]
@@ -127,6 +129,38 @@ pub async fn upload(
         .map(|r| r.into_inner())
 }
 
+/// The answer of a unary call that must succeed (`what` names it).
+pub async fn ok<T>(
+    call: impl std::future::Future<Output = Result<tonic::Response<T>, Status>>,
+    what: &str,
+) -> T {
+    call.await.expect(what).into_inner()
+}
+
+/// Who the server says `conn` is; the call must succeed (`what` names it).
+pub async fn who_am_i(conn: &Connection, what: &str) -> pb::WhoAmIResponse {
+    conn.robot()
+        .who_am_i(pb::WhoAmIRequest {})
+        .await
+        .expect(what)
+        .into_inner()
+}
+
+/// Uploads `bytes`, which must be accepted, and returns their id (SHA-256).
+pub async fn uploaded(
+    conn: &Connection,
+    kind: pb::ArtifactKind,
+    round_id: u64,
+    bytes: &[u8],
+) -> String {
+    upload(conn, kind, round_id, bytes)
+        .await
+        .expect("upload")
+        .artifact
+        .expect("artifact info")
+        .sha256
+}
+
 /// Downloads an artifact into memory.
 pub async fn download(
     conn: &Connection,
@@ -142,25 +176,6 @@ pub async fn download(
         .into_inner();
     let (info, bytes) = collect_download(stream).await?;
     Ok((info.expect("info message"), bytes))
-}
-
-/// A valid safetensors file holding F32 tensors of these shapes (zeros).
-pub fn safetensors(tensors: &[(&str, &[u64])]) -> Vec<u8> {
-    let mut header = serde_json::Map::new();
-    let mut at = 0u64;
-    for (name, shape) in tensors {
-        let n = shape.iter().product::<u64>() * 4;
-        header.insert(
-            (*name).into(),
-            serde_json::json!({"dtype": "F32", "shape": shape, "data_offsets": [at, at + n]}),
-        );
-        at += n;
-    }
-    let json = serde_json::to_vec(&header).expect("json");
-    let mut bytes = (json.len() as u64).to_le_bytes().to_vec();
-    bytes.extend_from_slice(&json);
-    bytes.resize(bytes.len() + at as usize, 0);
-    bytes
 }
 
 /// A map bundle of `frames` 16×32 frames: road with one car instance;
@@ -228,12 +243,8 @@ pub async fn start_round_with(admin: &Connection, config: pb::RoundConfig) -> pb
 }
 
 async fn start_round_request(admin: &Connection, config: Option<pb::RoundConfig>) -> pb::Round {
-    admin
-        .operator()
-        .start_round(pb::StartRoundRequest { config })
-        .await
-        .expect("start")
-        .into_inner()
+    let request = pb::StartRoundRequest { config };
+    ok(admin.operator().start_round(request), "start").await
 }
 
 pub async fn join(robot: &Connection, round_id: u64) {

@@ -196,22 +196,9 @@ fn dtype_size(dtype: &str) -> Option<u64> {
 mod tests {
     use super::*;
 
+    /// A valid file of F32 zeros with these tensors.
     fn file(tensors: &[(&str, &[u64])]) -> Vec<u8> {
-        let mut header = serde_json::Map::new();
-        let mut at = 0u64;
-        for (name, shape) in tensors {
-            let n: u64 = shape.iter().product::<u64>() * 4;
-            header.insert(
-                (*name).into(),
-                serde_json::json!({"dtype": "F32", "shape": shape, "data_offsets": [at, at + n]}),
-            );
-            at += n;
-        }
-        let json = serde_json::to_vec(&header).expect("json");
-        let mut bytes = (json.len() as u64).to_le_bytes().to_vec();
-        bytes.extend_from_slice(&json);
-        bytes.resize(bytes.len() + at as usize, 0);
-        bytes
+        parl_test_support::safetensors(tensors)
     }
 
     fn check(

@@ -11,6 +11,34 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
+/// A valid safetensors file holding F32 tensors of these shapes (zeros),
+/// laid out in the order given; the header is compact JSON with its keys
+/// sorted, as `serde_json` writes a map.
+pub fn safetensors(tensors: &[(&str, &[u64])]) -> Vec<u8> {
+    let mut entries = Vec::with_capacity(tensors.len());
+    let mut at = 0u64;
+    for (name, shape) in tensors {
+        let n = shape.iter().product::<u64>() * 4;
+        let dims: Vec<String> = shape.iter().map(u64::to_string).collect();
+        entries.push((
+            *name,
+            format!(
+                r#""{name}":{{"data_offsets":[{at},{}],"dtype":"F32","shape":[{}]}}"#,
+                at + n,
+                dims.join(",")
+            ),
+        ));
+        at += n;
+    }
+    entries.sort_by_key(|(name, _)| *name);
+    let body: Vec<String> = entries.into_iter().map(|(_, entry)| entry).collect();
+    let json = format!("{{{}}}", body.join(","));
+    let mut bytes = (json.len() as u64).to_le_bytes().to_vec();
+    bytes.extend_from_slice(json.as_bytes());
+    bytes.resize(bytes.len() + at as usize, 0);
+    bytes
+}
+
 /// Deterministic pseudo-random bytes (xorshift), different per `seed`.
 pub fn random_bytes(len: usize, seed: u64) -> Vec<u8> {
     let mut x = seed

@@ -13,7 +13,9 @@ pub mod round;
 pub mod server;
 pub mod transfer;
 
-pub use content::{MapLayers, image_set, map_bundle_of, png, random_bytes, sha256_hex};
+pub use content::{
+    MapLayers, image_set, map_bundle_of, png, random_bytes, safetensors, sha256_hex,
+};
 pub use db::table_names;
 pub use round::assert_closed;
 pub use server::{LoopbackServer, ServerKeys, spawn_serve};

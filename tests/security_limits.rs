@@ -1,0 +1,350 @@
+//! Security rules of `parl-server` against a real server on loopback (see
+//! docs/security.md). Every refused call asserts its status code and that the
+//! database did not change (a snapshot of every table, row by row).
+//!
+//! Per-peer limits: chunks per upload, open streams per robot, transfer slots
+//! a stalled robot gives back, labels, free text and outputs per request, and
+//! message sizes refused before they are buffered.
+
+mod common;
+mod security_common;
+
+use std::time::Duration;
+
+use common::*;
+use futures::StreamExt;
+use parl_proto::v1::{self as pb, ArtifactKind, UploadHeader};
+use security_common::*;
+use tonic::Code;
+
+#[tokio::test]
+async fn a_million_chunk_upload_stops_at_the_chunk_limit_and_stores_nothing() {
+    let server = TestServer::start().await;
+    let (_, _, robot) = server.robot("chatty").await;
+    let header = UploadHeader {
+        kind: ArtifactKind::Metrics as i32,
+        round_id: 0,
+        total_size: 1 << 20,
+        sha256: sha256_hex(b"whatever"),
+        offset: 0,
+    };
+    // 10^6 empty chunks, generated lazily.
+    let messages = futures::stream::iter(
+        std::iter::once(pb::UploadRequest {
+            msg: Some(pb::upload_request::Msg::Header(header)),
+        })
+        .chain((0..1_000_000).map(|_| pb::UploadRequest {
+            msg: Some(pb::upload_request::Msg::Chunk(Default::default())),
+        })),
+    );
+    let status = robot
+        .robot()
+        .upload_artifact(messages)
+        .await
+        .expect_err("refused");
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    assert!(status.message().contains("65536"), "{status:?}");
+    server.assert_nothing_stored().await;
+    server.stop().await;
+
+    // With a small limit, 1-byte chunks: the staged bytes are deleted.
+    let server = TestServer::start_with(|c| c.limits.max_chunks_per_upload = 16).await;
+    let (_, _, robot) = server.robot("chatty").await;
+    let bytes = format!(r#"{{"padding": "{}"}}"#, "x".repeat(40));
+    let status = robot
+        .robot()
+        .upload_artifact(futures::stream::iter(upload_messages(
+            ArtifactKind::Metrics,
+            0,
+            bytes.as_bytes(),
+            1,
+        )))
+        .await
+        .expect_err("refused");
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    server.assert_nothing_stored().await;
+    upload(&robot, ArtifactKind::Metrics, 0, bytes.as_bytes())
+        .await
+        .expect("the same content in one chunk");
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn open_streams_per_robot_are_limited() {
+    let server = TestServer::start_with(|c| c.limits.max_streams_per_robot = 2).await;
+    let (_, _, robot) = server.robot("greedy").await;
+    let (_, _, other) = server.robot("modest").await;
+    let sha = uploaded(&robot, ArtifactKind::Metrics, 0, br#"{"a": 1}"#).await;
+    let mut r = robot.robot();
+    let first = r
+        .subscribe(pb::SubscribeRequest { round_id: 0 })
+        .await
+        .expect("1st");
+    let _second = r
+        .subscribe(pb::SubscribeRequest { round_id: 0 })
+        .await
+        .expect("2nd");
+    let before = Snapshot::take(&server).await;
+    let result = r.subscribe(pb::SubscribeRequest { round_id: 0 }).await;
+    before
+        .assert_refused("3rd Subscribe", result, Code::ResourceExhausted)
+        .await;
+    let result = download(&robot, &sha).await;
+    before
+        .assert_refused("download past the limit", result, Code::ResourceExhausted)
+        .await;
+    let result = upload(&robot, ArtifactKind::Metrics, 0, br#"{"b": 2}"#).await;
+    before
+        .assert_refused("upload past the limit", result, Code::ResourceExhausted)
+        .await;
+    // Another robot is not affected.
+    other
+        .robot()
+        .subscribe(pb::SubscribeRequest { round_id: 0 })
+        .await
+        .expect("another robot");
+    // Closing a stream frees its slot (the server notices the reset).
+    drop(first);
+    let mut freed = false;
+    for _ in 0..400 {
+        if r.subscribe(pb::SubscribeRequest { round_id: 0 })
+            .await
+            .is_ok()
+        {
+            freed = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+    assert!(freed, "a closed stream's slot was never freed");
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn a_stalled_transfer_gives_its_slot_to_waiting_robots() {
+    // One transfer each way at a time, and 200 ms without progress frees a slot.
+    let server = TestServer::start_with(|c| {
+        c.limits.active_transfers = 1;
+        c.limits.transfer_idle_ms = 200;
+    })
+    .await;
+    let (_, _, stalled) = server.robot("stalled").await;
+    let (_, _, other) = server.robot("other").await;
+    let bytes = safetensors(&[("w", &[4 * 256, 1024])]); // 4 MiB
+    let sha = uploaded(&other, ArtifactKind::EncoderUpdate, 0, &bytes).await;
+    // The same content, stored once, is the stalled robot's own too.
+    upload(&stalled, ArtifactKind::EncoderUpdate, 0, &bytes)
+        .await
+        .expect("upload");
+    let patience = Duration::from_secs(20);
+
+    // A robot opens a download and stops reading after the first message...
+    let mut stuck = stalled
+        .robot()
+        .download_artifact(pb::DownloadRequest {
+            sha256: sha.clone(),
+            offset: 0,
+        })
+        .await
+        .expect("open download")
+        .into_inner();
+    let first = stuck.next().await.expect("a message");
+    // ...and another robot's download still completes.
+    let (_, got) = tokio::time::timeout(patience, download(&other, &sha))
+        .await
+        .expect("a stalled download held the only slot")
+        .expect("download");
+    assert!(got == bytes, "downloaded bytes differ");
+
+    // A robot sends an upload's header and first chunk, then nothing...
+    let slow = safetensors(&[("w", &[2 * 256, 1024])]);
+    let mut messages = upload_messages(ArtifactKind::EncoderUpdate, 0, &slow, 1 << 20).into_iter();
+    let (feed, fed) = tokio::sync::mpsc::channel(8);
+    for message in messages.by_ref().take(2) {
+        feed.send(message).await.expect("queue");
+    }
+    let mut slow_robot = stalled.robot();
+    let slow_upload = tokio::spawn(async move {
+        slow_robot
+            .upload_artifact(tokio_stream::wrappers::ReceiverStream::new(fed))
+            .await
+    });
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    // ...and another robot's upload still completes.
+    let other_bytes = safetensors(&[("w", &[256, 1024]), ("b", &[8])]);
+    tokio::time::timeout(
+        patience,
+        upload(&other, ArtifactKind::EncoderUpdate, 0, &other_bytes),
+    )
+    .await
+    .expect("a stalled upload held the only slot")
+    .expect("upload");
+
+    // Both stalled transfers finish once their robot moves again.
+    for message in messages {
+        feed.send(message).await.expect("queue");
+    }
+    drop(feed);
+    let response = tokio::time::timeout(patience, slow_upload)
+        .await
+        .expect("the resumed upload finishes")
+        .expect("task")
+        .expect("upload")
+        .into_inner();
+    assert_eq!(response.artifact.expect("info").size, slow.len() as u64);
+    let mut rest = Vec::new();
+    for message in std::iter::once(first).chain(
+        tokio::time::timeout(patience, stuck.collect::<Vec<_>>())
+            .await
+            .expect("the resumed download finishes"),
+    ) {
+        if let Some(pb::download_response::Msg::Chunk(c)) = message.expect("no error").msg {
+            rest.extend_from_slice(&c);
+        }
+    }
+    assert!(rest == bytes, "the resumed download's bytes differ");
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn labels_per_request_free_text_and_outputs_are_limited() {
+    let server = TestServer::start_with(|c| {
+        c.limits.max_labels_per_request = 2;
+        c.limits.max_text_bytes = 1024;
+        c.limits.max_outputs_per_completion = 4;
+    })
+    .await;
+    let (_, _, robot) = server.robot("labeller").await;
+    let (round, _) = labelling_round(&server, &[&robot], 3).await;
+    let task = poll(&robot, round).await.expect("task");
+    let label = |frame_index| pb::Label {
+        frame_index,
+        torque: 0.5,
+    };
+    let mut c = robot.robot();
+    let before = Snapshot::take(&server).await;
+    let result = c
+        .submit_labels(pb::SubmitLabelsRequest {
+            work_id: task.id,
+            labels: vec![label(0), label(1), label(2)],
+        })
+        .await;
+    before
+        .assert_refused("3 labels, limit 2", result, Code::ResourceExhausted)
+        .await;
+    let result = c
+        .fail_work(pb::FailWorkRequest {
+            work_id: task.id,
+            reason: "r".repeat(1025),
+            permanent: false,
+        })
+        .await;
+    before
+        .assert_refused("long reason", result, Code::InvalidArgument)
+        .await;
+    let result = c
+        .complete_work(pb::CompleteWorkRequest {
+            work_id: task.id,
+            outputs: Vec::new(),
+            result_json: format!(r#"{{"x": "{}"}}"#, "y".repeat(1024)),
+        })
+        .await;
+    before
+        .assert_refused("long result_json", result, Code::InvalidArgument)
+        .await;
+    let result = c
+        .complete_work(pb::CompleteWorkRequest {
+            work_id: task.id,
+            outputs: vec![sha256_hex(b"o"); 5],
+            result_json: String::new(),
+        })
+        .await;
+    before
+        .assert_refused("5 outputs, limit 4", result, Code::InvalidArgument)
+        .await;
+    let accepted = c
+        .submit_labels(pb::SubmitLabelsRequest {
+            work_id: task.id,
+            labels: vec![label(0), label(2)],
+        })
+        .await
+        .expect("within the limit")
+        .into_inner()
+        .accepted;
+    assert_eq!(accepted, 2);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn oversized_messages_are_refused_before_they_are_buffered() {
+    let server = TestServer::start().await;
+    let (_, token, _) = server.robot("big").await;
+    // A raw client without the client library's own size limit.
+    let channel = tonic::transport::Endpoint::from_shared(server.url.clone())
+        .expect("url")
+        .connect()
+        .await
+        .expect("connect");
+    let bearer: tonic::metadata::MetadataValue<tonic::metadata::Ascii> =
+        format!("Bearer {token}").parse().expect("ascii");
+    let mut raw = pb::parl_client::ParlClient::with_interceptor(
+        channel,
+        move |mut r: tonic::Request<()>| -> Result<tonic::Request<()>, tonic::Status> {
+            r.metadata_mut().insert("authorization", bearer.clone());
+            Ok(r)
+        },
+    );
+    let before = Snapshot::take(&server).await;
+
+    // A unary message over the limit: tonic refuses it unread.
+    let labels = vec![
+        pb::Label {
+            frame_index: 1,
+            torque: 0.5
+        };
+        200_000
+    ];
+    let result = raw
+        .submit_labels(pb::SubmitLabelsRequest { work_id: 1, labels })
+        .await;
+    before
+        .assert_refused("2 MB unary message", result, Code::OutOfRange)
+        .await;
+
+    // An upload chunk message over the limit: the upload is refused.
+    let bytes = vec![b' '; 3 << 20];
+    let result = raw
+        .upload_artifact(futures::stream::iter(upload_messages(
+            ArtifactKind::Metrics,
+            0,
+            &bytes,
+            2 << 20,
+        )))
+        .await;
+    before
+        .assert_refused("2 MiB chunk message", result, Code::ResourceExhausted)
+        .await;
+    // A chunk within the message limit but over 1 MiB: INVALID_ARGUMENT.
+    let result = raw
+        .upload_artifact(futures::stream::iter(upload_messages(
+            ArtifactKind::Metrics,
+            0,
+            &bytes,
+            (1 << 20) + 1,
+        )))
+        .await;
+    before
+        .assert_refused("1 MiB + 1 chunk", result, Code::InvalidArgument)
+        .await;
+
+    // Metadata past the header-list limit never reaches a handler.
+    let mut request = tonic::Request::new(pb::WhoAmIRequest {});
+    request
+        .metadata_mut()
+        .insert("x-padding", "p".repeat(64 << 10).parse().expect("ascii"));
+    raw.who_am_i(request).await.expect_err("oversized metadata");
+    before.assert_unchanged("oversized messages").await;
+    // And the server still serves.
+    who_am_i(&server.connect(Some(&token)).await, "still serving").await;
+    server.stop().await;
+}
