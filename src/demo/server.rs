@@ -1,9 +1,7 @@
-//! The cloud side of the demo as far as this build goes: a real
-//! `parl-server` on 127.0.0.1:0 with a fresh SQLite file, and the operator's
-//! round control through the Admin service. Until the cloud coordinator
-//! lands, the operator also stands in for its first two steps: it publishes
-//! the seeded initial encoder E_0 and moves the round on when the robots'
-//! items of a stage are done (one generator sub-round, no FedAvg).
+//! The cloud side of the demo: a real `parl-server` on 127.0.0.1:0 with a
+//! fresh SQLite file, whose round coordinator runs the cloud steps, and the
+//! operator's round control through the Admin service (start a round, move
+//! it out of OPEN, read it and its work items back).
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
