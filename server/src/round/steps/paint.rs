@@ -1,0 +1,231 @@
+//! Style augmentation and quality filter (design steps 5–6): every augmented
+//! map painted by E_final ∘ H_j for every robot j and scored by D_j. Stores
+//! the painted images as GENERATED_IMAGE_SETs, one per LABEL item (style j,
+//! at most `label_task_frames` consecutive maps), and the filter's verdicts
+//! as QUALITY_SCORES, in one transaction; the LABEL items follow from them.
+
+use candle_core::{Device, Module};
+use parl_dat::checkpoint::var_builder_from;
+use parl_dat::discriminator::MultiscaleDiscriminator;
+use parl_dat::encoding::{generator_input_batch, image_to_rgb8};
+use parl_dat::generator::{Encoder, Generator, StyleHead};
+use parl_proto::v1::ArtifactKind;
+
+use super::inputs::{MapFrame, RobotUploads, blob, decode_maps, encode_images, stored_json};
+use super::{Artifacts, Cancel, CloudError, CloudResult, blocking, model_config, publish};
+use crate::domain::RoundConfig;
+pub use crate::round::quality::{ImageSetRef, QualityScores, StyleScores};
+use crate::state::ServerState;
+use crate::store::sha256_hex;
+
+/// Maps painted per forward pass.
+const PAINT_BATCH: usize = 8;
+
+/// One robot's style, as safetensors bytes.
+#[derive(Debug, Clone)]
+pub struct StyleInputs {
+    /// Client id.
+    pub robot: i64,
+    /// Its STYLE_HEAD sha and bytes.
+    pub head: (String, Vec<u8>),
+    /// Its DISCRIMINATOR sha and bytes.
+    pub discriminator: (String, Vec<u8>),
+}
+
+/// A style's painted maps: RGB8 frames and scores, by map index.
+#[derive(Debug, Clone)]
+pub struct PaintedStyle {
+    /// Interleaved RGB8 frames.
+    pub frames: Vec<Vec<u8>>,
+    /// Clamped scores.
+    pub scores: Vec<f32>,
+}
+
+/// The round's quality scores: found in the store, or painted, scored and
+/// stored with their image sets.
+pub async fn ensure_painted(
+    state: &ServerState,
+    round_id: i64,
+    config: &RoundConfig,
+    uploads: &[RobotUploads],
+    map_set: &str,
+    encoder: &str,
+    cancel: &Cancel,
+) -> CloudResult<QualityScores> {
+    let store = &state.store;
+    if let Some(scores) = stored_json(
+        store,
+        round_id,
+        ArtifactKind::QualityScores,
+        "QUALITY_SCORES",
+    )
+    .await?
+    {
+        return Ok(scores);
+    }
+    let set_bytes = blob(store, map_set).await?;
+    let encoder_bytes = blob(store, encoder).await?;
+    let mut styles = Vec::with_capacity(uploads.len());
+    for upload in uploads {
+        styles.push(StyleInputs {
+            robot: upload.robot,
+            head: (upload.head.clone(), blob(store, &upload.head).await?),
+            discriminator: (
+                upload.discriminator.clone(),
+                blob(store, &upload.discriminator).await?,
+            ),
+        });
+    }
+    let started = std::time::Instant::now();
+    let (config, cancel, map_set, encoder) = (
+        config.clone(),
+        cancel.clone(),
+        map_set.to_owned(),
+        encoder.to_owned(),
+    );
+    let (artifacts, scores) = blocking(move || {
+        let (_, maps) = decode_maps(
+            &set_bytes,
+            config.image_height,
+            config.image_width,
+            "AUGMENTED_MAP_SET",
+        )?;
+        let painted = styles
+            .iter()
+            .map(|style| paint_style(&config, &maps, &encoder_bytes, style, &cancel))
+            .collect::<CloudResult<Vec<_>>>()?;
+        package(
+            &config, round_id, &map_set, &encoder, &maps, &styles, &painted,
+        )
+    })
+    .await?;
+    publish(state, round_id, artifacts).await?;
+    tracing::info!(
+        round = round_id,
+        seconds = started.elapsed().as_secs_f32(),
+        pass_rates = ?scores.styles.iter().map(|s| s.pass_rate).collect::<Vec<_>>(),
+        "maps painted and scored"
+    );
+    Ok(scores)
+}
+
+/// Paints every map with E ∘ H_j and scores it with D_j.
+pub fn paint_style(
+    config: &RoundConfig,
+    maps: &[MapFrame],
+    encoder: &[u8],
+    style: &StyleInputs,
+    cancel: &Cancel,
+) -> CloudResult<PaintedStyle> {
+    let model = model_config(config)?;
+    let dev = Device::Cpu;
+    let (h, w) = (config.image_height as usize, config.image_width as usize);
+    let what = |kind: &str| format!("robot {}'s {kind}", style.robot);
+    let load = |specs: parl_dat::checkpoint::TensorSpecs, bytes: &[u8], kind: &str| {
+        let params = super::inputs::parameters(&specs, bytes, &what(kind))?;
+        Ok::<_, CloudError>(var_builder_from(&params, &specs, &dev)?)
+    };
+    let generator = Generator::new(
+        &model.generator,
+        load(
+            Encoder::tensor_specs(&model.generator)?,
+            encoder,
+            "shared encoder",
+        )?,
+        load(
+            StyleHead::tensor_specs(&model.generator)?,
+            &style.head.1,
+            "STYLE_HEAD",
+        )?,
+    )?;
+    let discriminator = MultiscaleDiscriminator::new(
+        &model.discriminator,
+        load(
+            MultiscaleDiscriminator::tensor_specs(&model.discriminator)?,
+            &style.discriminator.1,
+            "DISCRIMINATOR",
+        )?,
+    )?;
+    let mut out = PaintedStyle {
+        frames: Vec::with_capacity(maps.len()),
+        scores: Vec::with_capacity(maps.len()),
+    };
+    for batch in maps.chunks(PAINT_BATCH) {
+        cancel.check()?;
+        let pairs: Vec<(&[u8], &[u32])> = batch
+            .iter()
+            .map(|m| (m.semantic.as_slice(), m.instances.as_slice()))
+            .collect();
+        let cond = generator_input_batch(&pairs, h, w, model.num_classes, &dev)?;
+        let frames = generator.forward(&cond)?;
+        let scores = discriminator.score(&cond, &frames)?.to_vec1::<f32>()?;
+        for (i, score) in scores.into_iter().enumerate() {
+            out.frames.push(image_to_rgb8(&frames.get(i)?)?);
+            out.scores.push(if score.is_finite() {
+                score.clamp(0., 1.)
+            } else {
+                0.
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// The image sets of every style (split per LABEL item) and the quality
+/// scores naming them, ready to store.
+pub fn package(
+    config: &RoundConfig,
+    round_id: i64,
+    map_set: &str,
+    encoder: &str,
+    maps: &[MapFrame],
+    styles: &[StyleInputs],
+    painted: &[PaintedStyle],
+) -> CloudResult<(Artifacts, QualityScores)> {
+    let chunk = config.label_task_frames.max(1) as usize;
+    let mut artifacts = Vec::new();
+    let mut scores = QualityScores {
+        version: 1,
+        round: round_id,
+        map_set: map_set.to_owned(),
+        encoder: encoder.to_owned(),
+        threshold: config.filter_threshold,
+        styles: Vec::with_capacity(styles.len()),
+    };
+    for (style, paint) in styles.iter().zip(painted) {
+        let mut image_sets = Vec::new();
+        for (c, frames) in paint.frames.chunks(chunk).enumerate() {
+            let first = c * chunk;
+            let named: Vec<(String, Vec<u8>)> = frames
+                .iter()
+                .zip(&maps[first..])
+                .map(|(rgb, map)| (format!("{}@r{}", map.name, style.robot), rgb.clone()))
+                .collect();
+            let bytes = encode_images(&named, config.image_height, config.image_width)?;
+            image_sets.push(ImageSetRef {
+                sha256: sha256_hex(&bytes),
+                first_map: first as u32,
+                frames: frames.len() as u32,
+            });
+            artifacts.push((ArtifactKind::GeneratedImageSet, bytes));
+        }
+        let passed: Vec<bool> = paint
+            .scores
+            .iter()
+            .map(|&s| s >= config.filter_threshold)
+            .collect();
+        let pass_rate = passed.iter().filter(|&&p| p).count() as f32 / passed.len().max(1) as f32;
+        scores.styles.push(StyleScores {
+            style_robot: style.robot,
+            head: style.head.0.clone(),
+            discriminator: style.discriminator.0.clone(),
+            image_sets,
+            scores: paint.scores.clone(),
+            passed,
+            pass_rate,
+        });
+    }
+    let json = serde_json::to_vec(&scores).map_err(|e| CloudError::Task(e.to_string()))?;
+    artifacts.push((ArtifactKind::QualityScores, json));
+    Ok((artifacts, scores))
+}
