@@ -23,6 +23,9 @@ fn frames(env: &str, seed: u64, n: usize, steps_per_frame: usize) -> Vec<Frame> 
         height: H as u32,
         width: W as u32,
         steps_per_frame,
+        // Short drives, so that a set holds drives in both lanes (they
+        // alternate) and a policy is not tested on a lane it never drove.
+        drive_length: 200.0,
         ..RecordingConfig::default()
     };
     record(&env, seed, n, cfg)
@@ -115,7 +118,7 @@ fn policy_beats_the_mean_torque_on_held_out_world_frames() -> anyhow::Result<()>
     let mean_t = mean(train.iter().map(|f| f.torque));
     let constant = mean(held.iter().map(|f| (f.torque - mean_t).abs()));
     eprintln!("held-out MAE {mae:.4}, constant {constant:.4}");
-    // Seeds 1–7 give 0.32–0.59 of the constant's error.
+    // Training seeds 1, 2, 3, 5 give 0.48, 0.56, 0.68, 0.40 of the constant's error.
     assert!(mae < 0.75 * constant, "MAE {mae} vs constant {constant}");
     Ok(())
 }
