@@ -430,7 +430,11 @@ fn trace(
         .map(|e| {
             format!(
                 "{}{}:{}",
-                if e.start_lane == parl_sim::world::Lane::Left { "L" } else { "R" },
+                if e.start_lane == parl_sim::world::Lane::Left {
+                    "L"
+                } else {
+                    "R"
+                },
                 if e.curvature > 0.0 { "+" } else { "-" },
                 match e.outcome {
                     Outcome::Completed => "ok",

@@ -12,9 +12,9 @@ use clap::Args;
 use crate::connection::Connection;
 use crate::pipeline::data::RobotData;
 use crate::pipeline::training::{DEFAULT_COLOUR_JITTER, TrainingConfig};
-use parl_dat::train::policy::ColourJitter;
 use crate::pipeline::{PipelineConfig, run_robot};
 use crate::robot_state::RobotState;
+use parl_dat::train::policy::ColourJitter;
 
 /// `parl-client run`.
 #[derive(Debug, Args)]

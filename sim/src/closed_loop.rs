@@ -219,8 +219,7 @@ pub fn episodes(
     let mut out = Vec::with_capacity(Task::ALL.len() * cfg.episodes_per_task);
     for task in Task::ALL {
         for episode in 0..cfg.episodes_per_task {
-            let world_seed =
-                seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ (episode as u64) ^ 0xc105ed;
+            let world_seed = seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ (episode as u64) ^ 0xc105ed;
             let world = World::scenario(env, task, world_seed);
             let mut start = world.start_state(world.scenario_span(task).0);
             start.d += cfg.start_offset * (2.0 * rng.random::<f32>() - 1.0);

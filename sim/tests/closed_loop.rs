@@ -85,6 +85,16 @@ fn episode_records_add_up_to_the_report_and_start_in_both_lanes() {
         .collect();
     assert_eq!(obstacle_lanes.len(), 2, "{records:?}");
     // A turn scenario bends; a straight one does not.
-    assert!(records.iter().filter(|e| e.task == Task::Turn).all(|e| e.curvature != 0.0));
-    assert!(records.iter().filter(|e| e.task == Task::Straight).all(|e| e.curvature == 0.0));
+    assert!(
+        records
+            .iter()
+            .filter(|e| e.task == Task::Turn)
+            .all(|e| e.curvature != 0.0)
+    );
+    assert!(
+        records
+            .iter()
+            .filter(|e| e.task == Task::Straight)
+            .all(|e| e.curvature == 0.0)
+    );
 }

@@ -295,8 +295,14 @@ fn a_robot_that_meets_no_stopped_car_still_drives_both_lanes() {
     };
     let frames = record(&env, 3, 200, cfg);
     let width = 3.5;
-    let left = frames.iter().filter(|f| f.ego.d > 0.5 * width / 2.0).count();
-    let right = frames.iter().filter(|f| f.ego.d < -0.5 * width / 2.0).count();
+    let left = frames
+        .iter()
+        .filter(|f| f.ego.d > 0.5 * width / 2.0)
+        .count();
+    let right = frames
+        .iter()
+        .filter(|f| f.ego.d < -0.5 * width / 2.0)
+        .count();
     assert!(
         left > 50 && right > 50,
         "left lane {left}, right lane {right} of 200 frames"

@@ -295,7 +295,8 @@ mod tests {
     }
 
     #[test]
-    fn colour_jitter_varies_per_frame_and_step_and_repeats_from_a_checkpoint() -> anyhow::Result<()> {
+    fn colour_jitter_varies_per_frame_and_step_and_repeats_from_a_checkpoint() -> anyhow::Result<()>
+    {
         let jitter = ColourJitter {
             gain: 0.4,
             offset: 0.15,
@@ -318,9 +319,15 @@ mod tests {
         assert!(a.max_all()?.to_scalar::<f32>()? <= 1.0);
         let change = (&a - &frames)?.abs()?.mean((1, 2, 3))?.to_vec1::<f32>()?;
         assert!(change.iter().all(|&c| c > 1e-3), "{change:?}");
-        assert!(change.windows(2).any(|w| (w[0] - w[1]).abs() > 1e-3), "{change:?}");
+        assert!(
+            change.windows(2).any(|w| (w[0] - w[1]).abs() > 1e-3),
+            "{change:?}"
+        );
         // The same draw until the optimiser steps; then another.
-        assert_eq!(t.jittered(&frames)?.flatten_all()?.to_vec1::<f32>()?, a.flatten_all()?.to_vec1::<f32>()?);
+        assert_eq!(
+            t.jittered(&frames)?.flatten_all()?.to_vec1::<f32>()?,
+            a.flatten_all()?.to_vec1::<f32>()?
+        );
         let dir = tempfile::tempdir()?;
         t.save_state(dir.path())?;
         t.train_batch(&[frames.clone(), torques])?;
@@ -329,14 +336,23 @@ mod tests {
         // A trainer resumed from the checkpoint draws what the original drew.
         let mut resumed = new(3)?;
         resumed.load_state(dir.path())?;
-        assert_eq!(resumed.jittered(&frames)?.flatten_all()?.to_vec1::<f32>()?, a.flatten_all()?.to_vec1::<f32>()?);
+        assert_eq!(
+            resumed.jittered(&frames)?.flatten_all()?.to_vec1::<f32>()?,
+            a.flatten_all()?.to_vec1::<f32>()?
+        );
         Ok(())
     }
 
     #[test]
     fn colour_jitter_reads_gain_comma_offset_and_refuses_the_rest() {
         let j: ColourJitter = "0.4,0.15".parse().expect("parses");
-        assert_eq!(j, ColourJitter { gain: 0.4, offset: 0.15 });
+        assert_eq!(
+            j,
+            ColourJitter {
+                gain: 0.4,
+                offset: 0.15
+            }
+        );
         assert_eq!(j.to_string().parse::<ColourJitter>(), Ok(j));
         assert_eq!("0,0".parse::<ColourJitter>(), Ok(ColourJitter::OFF));
         for bad in ["0.4", "a,0.1", "0.4,1.5", "-0.1,0"] {

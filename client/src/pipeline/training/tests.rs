@@ -189,9 +189,8 @@ fn interpolation_is_per_parameter_and_refuses_other_networks() -> anyhow::Result
     let t = |v: &[f32]| Tensor::new(v, &Device::Cpu);
     let a = ParameterSet::from([("w".to_owned(), t(&[0.0, 2.0])?)]);
     let b = ParameterSet::from([("w".to_owned(), t(&[1.0, 4.0])?)]);
-    let at = |mix| -> anyhow::Result<Vec<f32>> {
-        Ok(interpolate(&a, &b, mix)?["w"].to_vec1::<f32>()?)
-    };
+    let at =
+        |mix| -> anyhow::Result<Vec<f32>> { Ok(interpolate(&a, &b, mix)?["w"].to_vec1::<f32>()?) };
     assert_eq!(at(1.0)?, [1.0, 4.0]);
     assert_eq!(at(0.0)?, [0.0, 2.0]);
     assert_eq!(at(0.75)?, [0.75, 3.5]);
