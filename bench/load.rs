@@ -155,6 +155,7 @@ fn image_set() -> Result<Vec<u8>> {
         width: w,
         frames: (0..FRAMES).map(|i| format!("frame{i:04}")).collect(),
         source: Vec::new(),
+        tasks: Vec::new(),
     };
     let mut writer = BundleWriter::new(Vec::new(), index)?;
     for f in 0..FRAMES {

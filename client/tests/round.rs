@@ -303,6 +303,7 @@ fn image_set(n: usize) -> anyhow::Result<Vec<u8>> {
         width: W as u32,
         frames: (0..n).map(|i| format!("aug{i}")).collect(),
         source: Vec::new(),
+        tasks: Vec::new(),
     };
     let mut writer = BundleWriter::new(Vec::new(), index)?;
     let env = parl_sim::environments::by_name("downtown").expect("built-in environment");

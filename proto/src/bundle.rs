@@ -60,7 +60,17 @@ pub struct BundleIndex {
     /// augmented map); empty, and left out of the JSON, otherwise.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub source: Vec<FrameSource>,
+    /// The task type of each frame (design, "Data": `turn`, `obstacle`,
+    /// `straight`), one per frame when the robot's frames are tagged; empty,
+    /// and left out of the JSON, otherwise. The cloud weighs a robot's label
+    /// votes by how many frames of a map's task type its bundle holds
+    /// (docs/round.md, "POLICY_TRAINING").
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tasks: Vec<String>,
 }
+
+/// Longest task tag a bundle may carry, bytes.
+pub const MAX_TASK_TAG_BYTES: usize = 32;
 
 /// The origin of one frame of a bundle made from other bundles.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -74,6 +84,9 @@ pub struct FrameSource {
     /// Instances the cloud inserted into it, in insertion order.
     #[serde(default)]
     pub inserted: Vec<InsertedInstance>,
+    /// The source map's task tag in that bundle, when it had one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task: Option<String>,
 }
 
 /// One instance the cloud's Where/What module inserted into a map.
@@ -148,8 +161,32 @@ impl BundleIndex {
                 self.frames.len()
             )));
         }
+        if !self.tasks.is_empty() && self.tasks.len() != self.frames.len() {
+            return Err(BundleError::BadIndex(format!(
+                "{} task tags for {} frames",
+                self.tasks.len(),
+                self.frames.len()
+            )));
+        }
+        let tags = self
+            .tasks
+            .iter()
+            .chain(self.source.iter().filter_map(|s| s.task.as_ref()));
+        if let Some(bad) = tags.into_iter().find(|t| !valid_task_tag(t)) {
+            return Err(BundleError::BadIndex(format!(
+                "task tag {bad:?} is not 1..={MAX_TASK_TAG_BYTES} bytes of [a-z0-9_-]"
+            )));
+        }
         Ok(())
     }
+}
+
+/// A task tag is a short lowercase word: it names a situation, nothing more.
+fn valid_task_tag(tag: &str) -> bool {
+    (1..=MAX_TASK_TAG_BYTES).contains(&tag.len())
+        && tag
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-')
 }
 
 /// Writes a bundle frame by frame.
@@ -425,6 +462,7 @@ mod tests {
             width: 3,
             frames: (0..frames).map(|i| format!("f{i}")).collect(),
             source: Vec::new(),
+            tasks: Vec::new(),
         }
     }
 
@@ -457,6 +495,35 @@ mod tests {
             }
         );
         assert_eq!(members[5].layer, Layer::Instance);
+    }
+
+    #[test]
+    fn task_tags_are_one_short_word_per_frame() {
+        let mut tagged = index(2);
+        tagged.tasks = vec!["obstacle".into(), "straight".into()];
+        assert_eq!(tagged.check(), Ok(()));
+        let mut short = index(2);
+        short.tasks = vec!["turn".into()];
+        assert!(
+            matches!(short.check(), Err(BundleError::BadIndex(m)) if m.contains("1 task tags for 2 frames"))
+        );
+        for bad in ["", "Obstacle", "a b", &"x".repeat(MAX_TASK_TAG_BYTES + 1)] {
+            let mut odd = index(1);
+            odd.tasks = vec![bad.to_owned()];
+            assert!(
+                matches!(odd.check(), Err(BundleError::BadIndex(_))),
+                "{bad:?}"
+            );
+        }
+        let mut sourced = index(1);
+        sourced.source = vec![FrameSource {
+            robot: 1,
+            map: 0,
+            frame: "f".into(),
+            inserted: Vec::new(),
+            task: Some("TURN".into()),
+        }];
+        assert!(matches!(sourced.check(), Err(BundleError::BadIndex(_))));
     }
 
     #[test]

@@ -35,6 +35,7 @@ fn bundle(robot: u64, maps: usize, h: usize, w: usize) -> Result<Vec<u8>> {
         width: w as u32,
         frames: (0..maps).map(|i| format!("frame{i:04}")).collect(),
         source: Vec::new(),
+        tasks: Vec::new(),
     };
     let mut writer = BundleWriter::new(Vec::new(), index)?;
     for m in 0..maps {

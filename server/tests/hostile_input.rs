@@ -256,6 +256,7 @@ fn valid_map_bundle() -> Vec<u8> {
         width: w,
         frames: vec!["a".into(), "b".into()],
         source: Vec::new(),
+        tasks: Vec::new(),
     };
     let semantic = png(image::DynamicImage::ImageLuma8(
         image::ImageBuffer::from_fn(w, h, |x, _| image::Luma([if x < 4 { 0u8 } else { 13 }])),

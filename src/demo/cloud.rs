@@ -14,6 +14,7 @@ use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::{self as pb, ArtifactKind};
 use parl_server::round::aggregate::LabelSet;
 use parl_server::round::quality::QualityScores;
+use parl_sim::world::Task;
 use serde::Serialize;
 
 use super::grid::GridRow;
@@ -64,16 +65,56 @@ pub struct LabelQuality {
     pub vote_mae: BTreeMap<i64, f32>,
     /// The same for answering 0.5 (straight) everywhere: the floor to beat.
     pub constant_mae: f32,
+    /// Per task type of the source frame: the same figures over its maps.
+    pub by_task: BTreeMap<String, TaskLabelQuality>,
 }
 
+/// [`LabelQuality`] over the maps whose source frame is of one task type.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TaskLabelQuality {
+    /// Maps of the task type (kept or not).
+    pub maps: usize,
+    /// Of them, kept.
+    pub kept: usize,
+    /// Mean |aggregated label − source torque| over the kept ones.
+    pub label_mae: f32,
+    /// Share of the kept ones off by more than 0.1.
+    pub label_error_rate: f32,
+    /// Mean |vote − source torque| per labelling robot.
+    pub vote_mae: BTreeMap<i64, f32>,
+}
+
+/// The truth the demo knows of a map's source frame: torque and task type.
+pub type SourceTruth = (f32, Option<Task>);
+
 /// [`LabelQuality`] of `labels` against the `sources`' torques.
-pub fn label_quality(labels: &LabelSet, torque_of: &dyn Fn(&str) -> Option<f32>) -> LabelQuality {
+pub fn label_quality(
+    labels: &LabelSet,
+    truth_of: &dyn Fn(&str) -> Option<SourceTruth>,
+) -> LabelQuality {
     let (mut n, mut sum, mut wrong, mut constant) = (0usize, 0f32, 0usize, 0f32);
     let mut votes: BTreeMap<i64, (f32, usize)> = BTreeMap::new();
+    let mut tasks: BTreeMap<String, (usize, usize, f32, usize, BTreeMap<i64, (f32, usize)>)> =
+        BTreeMap::new();
     for map in &labels.maps {
-        let Some(truth) = torque_of(&map.frame) else {
+        let Some((truth, task)) = truth_of(&map.frame) else {
             continue;
         };
+        let t = tasks
+            .entry(task.map_or("untagged", Task::as_str).to_owned())
+            .or_default();
+        t.0 += 1;
+        for v in &map.votes {
+            let e = t.4.entry(v.robot).or_default();
+            e.0 += (v.torque - truth).abs();
+            e.1 += 1;
+        }
+        if let Some(label) = map.label {
+            let err = (label - truth).abs();
+            t.1 += 1;
+            t.2 += err;
+            t.3 += usize::from(err > 0.1);
+        }
         for v in &map.votes {
             let e = votes.entry(v.robot).or_default();
             e.0 += (v.torque - truth).abs();
@@ -88,7 +129,24 @@ pub fn label_quality(labels: &LabelSet, torque_of: &dyn Fn(&str) -> Option<f32>)
         }
     }
     let per = |x: f32, k: usize| if k == 0 { 0.0 } else { x / k as f32 };
+    let by_task = tasks
+        .into_iter()
+        .map(|(task, (maps, kept, sum, wrong, votes))| {
+            let quality = TaskLabelQuality {
+                maps,
+                kept,
+                label_mae: per(sum, kept),
+                label_error_rate: per(wrong as f32, kept),
+                vote_mae: votes
+                    .into_iter()
+                    .map(|(r, (s, k))| (r, per(s, k)))
+                    .collect(),
+            };
+            (task, quality)
+        })
+        .collect();
     LabelQuality {
+        by_task,
         maps: n,
         label_mae: per(sum, n),
         label_error_rate: per(wrong as f32, n),
@@ -310,7 +368,10 @@ pub async fn read(
             painted,
         });
     }
-    let label_quality = label_quality(&labels, &|name| sources.get(name).and_then(|s| s.torque));
+    let label_quality = label_quality(&labels, &|name| {
+        let source = sources.get(name)?;
+        Some((source.torque?, source.task))
+    });
     Ok(CloudOutcome {
         farm: farm_summary(&labels),
         label_quality,
@@ -333,12 +394,15 @@ mod tests {
         let vote = |robot, torque| RobotVote {
             robot,
             torque,
+            weight: 1,
             inlier: true,
             answers: Vec::new(),
         };
         let map = |frame: &str, label, votes| MapLabel {
             map: 0,
             frame: frame.into(),
+            task: None,
+            situations: Vec::new(),
             label,
             median: label,
             kept: label.is_some(),
@@ -351,6 +415,7 @@ mod tests {
             map_set: "m".into(),
             bound: 0.1,
             min_labellers: 2,
+            weighting: parl_server::domain::LabelWeighting::Equal,
             kept: 2,
             dropped: 1,
             maps: vec![
@@ -361,9 +426,9 @@ mod tests {
             ],
         };
         let truth = |name: &str| match name {
-            "r1/a" => Some(0.4),
-            "r1/b" => Some(0.4),
-            "r1/c" => Some(0.5),
+            "r1/a" => Some((0.4, Some(Task::Straight))),
+            "r1/b" => Some((0.4, Some(Task::Obstacle))),
+            "r1/c" => Some((0.5, Some(Task::Obstacle))),
             _ => None,
         };
         let q = label_quality(&labels, &truth);
@@ -373,13 +438,21 @@ mod tests {
         assert!((q.vote_mae[&1] - (0.1 + 0.2 + 0.4) / 3.0).abs() < 1e-6);
         assert!((q.vote_mae[&2] - 0.3 / 2.0).abs() < 1e-5);
         assert!((q.constant_mae - 0.1).abs() < 1e-6);
+        let obstacle = &q.by_task["obstacle"];
+        assert_eq!((obstacle.maps, obstacle.kept), (2, 1));
+        assert!((obstacle.label_mae - 0.2).abs() < 1e-6);
+        assert!((obstacle.label_error_rate - 1.0).abs() < 1e-6);
+        assert!((obstacle.vote_mae[&1] - (0.2 + 0.4) / 2.0).abs() < 1e-6);
+        assert_eq!(q.by_task["straight"].maps, 1);
     }
 
     #[test]
     fn drop_reasons_group_without_their_numbers() {
         assert_eq!(
-            reason_kind("1 inlier vote(s) within 0.1 of the median 0.648, 2 needed"),
-            "inlier vote(s) within of the median needed"
+            reason_kind(
+                "1 inlier vote(s) within 0.1 of the median 0.648 hold 1 of 3 weight, no strict majority"
+            ),
+            "inlier vote(s) within of the median hold of weight, no strict majority"
         );
     }
 }

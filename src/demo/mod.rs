@@ -33,6 +33,7 @@ use anyhow::{Context, Result};
 use parl_client::pipeline::RobotOutcome;
 use parl_client::pipeline::data::RobotData;
 use parl_proto::v1::RoundStage;
+use parl_server::domain::LabelWeighting;
 
 use settings::{DemoSettings, ROBOT_ENVIRONMENTS};
 
@@ -55,6 +56,10 @@ pub struct DemoArgs {
     /// local policy unadapted), for ablations.
     #[arg(long)]
     pub labeller_epochs: Option<usize>,
+    /// How the cloud weighs the robots' label votes on a map (`equal`: the
+    /// plain median, for the ablation).
+    #[arg(long, value_enum, default_value_t = LabelWeighting::Experience)]
+    pub label_weighting: LabelWeighting,
 }
 
 /// Everything a demo run produced, for the report.
@@ -117,6 +122,7 @@ fn settings_for(args: &DemoArgs) -> DemoSettings {
     if let Some(epochs) = args.labeller_epochs {
         settings.labeller_epochs = epochs;
     }
+    settings.round.label_weighting = args.label_weighting;
     settings
 }
 

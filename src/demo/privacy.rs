@@ -189,6 +189,7 @@ mod tests {
             width: w,
             frames: (0..images.len()).map(|i| format!("painted-{i}")).collect(),
             source: Vec::new(),
+            tasks: Vec::new(),
         };
         let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
         for img in images {

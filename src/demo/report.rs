@@ -9,6 +9,7 @@ use parl_client::pipeline::RobotOutcome;
 use parl_client::pipeline::data::{VALIDATION_BLOCK, VALIDATION_EVERY};
 use parl_client::pipeline::evaluation::{ClosedLoopScores, OfflineReport};
 use parl_client::pipeline::training::{EpochSelection, FINE_TUNE_MIXES};
+use parl_server::domain::LabelWeighting;
 use parl_sim::world::Task;
 
 use super::DemoRun;
@@ -23,7 +24,7 @@ const STAGES: [&str; 9] = [
     "Federated generator training: each robot trains E ∘ H_i against its multi-scale discriminators and uploads its E; the cloud averages E (FedAvg by sample count) every sub-round",
     "Robots upload style head, discriminator, semantic + instance map bundle, dataset stats, local policy and metrics — never frames",
     "Cloud: Where/What trained on the pooled maps inserts new instances; every augmented map is painted in every robot's style and scored by that robot's discriminator",
-    "Labelling farm: each robot labels the maps painted in its own style with its local policy, first adapted to that painted style on its own maps and torques; labels are aggregated robustly per map (median, inliers within the bound, strict majority)",
+    "Labelling farm: each robot labels the maps painted in its own style with its local policy, first adapted to that painted style on its own maps and torques; labels are aggregated robustly per map (each robot's vote weighed by its experience of the map's task type, weighted median, inliers within the bound, strict majority of the weight)",
     "Cloud trains the assisted policy on the labelled painted images that passed the filter and publishes it",
     "Robots fine-tune the assisted policy on their own frames mixed with the labelled maps painted in their style (rehearsal) and evaluate it (offline per task type, closed loop)",
     "Round CLOSED; every intermediate set is a stored artifact of the round",
@@ -318,8 +319,18 @@ fn cloud_section(run: &DemoRun) -> String {
     let f = &c.farm;
     let _ = writeln!(
         md,
-        "\nLabelling farm (bound {:.2}, at least {} inlier votes): {} maps, {} kept a label, mean {:.2} votes per kept map, mean inlier spread {:.3}.\n",
-        c.labels.bound, c.labels.min_labellers, f.maps, f.kept, f.mean_votes, f.mean_inlier_spread
+        "\nLabelling farm (bound {:.2}, at least {} votes, {}): {} maps, {} kept a label, mean {:.2} votes per kept map, mean inlier spread {:.3}.\n",
+        c.labels.bound,
+        c.labels.min_labellers,
+        match c.labels.weighting {
+            LabelWeighting::Experience =>
+                "each vote weighed by 1 + the labeller's frames of the map's task type",
+            LabelWeighting::Equal => "equal weights",
+        },
+        f.maps,
+        f.kept,
+        f.mean_votes,
+        f.mean_inlier_spread
     );
     if !f.dropped.is_empty() {
         md.push_str("| dropped because | maps |\n|---|---:|\n");
@@ -344,6 +355,32 @@ fn cloud_section(run: &DemoRun) -> String {
             .get(robot)
             .map_or_else(|| "–".to_owned(), |m| format!("{m:.4}"));
         let _ = writeln!(md, "| {} | {n} | {mae} |", robot_name(run, *robot));
+    }
+    let labellers: Vec<i64> = f.answers_per_robot.keys().copied().collect();
+    md.push_str("\nBy the task type of the map's source frame (vote MAE per labeller):\n\n| source task | maps | kept | label MAE | off by > 0.1 |");
+    for robot in &labellers {
+        let _ = write!(md, " {} |", robot_name(run, *robot));
+    }
+    md.push_str("\n|---|---:|---:|---:|---:|");
+    md.push_str(&"---:|".repeat(labellers.len()));
+    md.push('\n');
+    for (task, t) in &q.by_task {
+        let _ = write!(
+            md,
+            "| {task} | {} | {} | {:.4} | {} % |",
+            t.maps,
+            t.kept,
+            t.label_mae,
+            pct(t.label_error_rate)
+        );
+        for robot in &labellers {
+            let mae = t
+                .vote_mae
+                .get(robot)
+                .map_or_else(|| "–".to_owned(), |m| format!("{m:.4}"));
+            let _ = write!(md, " {mae} |");
+        }
+        md.push('\n');
     }
     md
 }

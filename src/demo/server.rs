@@ -11,6 +11,7 @@ use parl_client::Connection;
 use parl_dat::policy::{PilotNet, PolicyConfig};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 use parl_server::Config;
+use parl_server::domain::LabelWeighting;
 
 use super::settings::DemoSettings;
 use tokio::sync::oneshot;
@@ -118,6 +119,10 @@ pub async fn start_round(
         aggregation_bound: k.aggregation_bound,
         assisted_policy_epochs: k.assisted_policy_epochs,
         fine_tune_epochs: k.fine_tune_epochs,
+        label_weighting: match k.label_weighting {
+            LabelWeighting::Experience => pb::LabelWeighting::Experience,
+            LabelWeighting::Equal => pb::LabelWeighting::Equal,
+        } as i32,
         ..Default::default()
     };
     Ok(operator

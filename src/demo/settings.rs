@@ -5,6 +5,7 @@
 use parl_client::pipeline::dagger::DaggerConfig;
 use parl_client::pipeline::training::{DEFAULT_COLOUR_JITTER, TrainingConfig};
 use parl_dat::train::policy::ColourJitter;
+use parl_server::domain::LabelWeighting;
 use serde::Serialize;
 
 /// The environments of the three robots: one island each.
@@ -90,6 +91,8 @@ pub struct RoundKnobs {
     pub assisted_policy_epochs: u32,
     /// Robot epochs of fine-tuning the assisted policy.
     pub fine_tune_epochs: u32,
+    /// How the cloud weighs the robots' label votes.
+    pub label_weighting: LabelWeighting,
 }
 
 impl DemoSettings {
@@ -136,6 +139,7 @@ impl DemoSettings {
                 aggregation_bound: 0.5,
                 assisted_policy_epochs: 1,
                 fine_tune_epochs: 1,
+                label_weighting: LabelWeighting::Experience,
             },
         }
     }
@@ -173,6 +177,7 @@ impl DemoSettings {
                 aggregation_bound: 0.15,
                 assisted_policy_epochs: 3,
                 fine_tune_epochs: 3,
+                label_weighting: LabelWeighting::Experience,
             },
         }
     }
@@ -222,6 +227,7 @@ impl DemoSettings {
                 // no rehearsal scored worse there. Chosen on validation
                 // scores only, never on held-out frames.
                 fine_tune_epochs: 16,
+                label_weighting: LabelWeighting::Experience,
             },
         }
     }

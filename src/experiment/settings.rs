@@ -6,6 +6,7 @@
 use serde::Serialize;
 
 use crate::demo::settings::{DemoSettings, RoundKnobs};
+use parl_server::domain::LabelWeighting;
 
 /// |torque error| above this is an offline error, for every method (the
 /// robots' pipeline default, the paper's choice).
@@ -94,6 +95,7 @@ impl ExperimentSettings {
                     aggregation_bound: 0.15,
                     assisted_policy_epochs: 3,
                     fine_tune_epochs: 3,
+                    label_weighting: LabelWeighting::Experience,
                 },
             },
         }
@@ -144,6 +146,7 @@ impl ExperimentSettings {
                     aggregation_bound: 0.15,
                     assisted_policy_epochs: 5,
                     fine_tune_epochs: 5,
+                    label_weighting: LabelWeighting::Experience,
                 },
             },
         }

@@ -50,7 +50,8 @@ fn png(image: DynamicImage, name: &str) -> Result<Vec<u8>, MapBundleError> {
 }
 
 /// Bundle bytes with layers `semantic` (8-bit) and `instance` (16-bit) of
-/// every sample that has both maps; returns the bytes and the frame count.
+/// every sample that has both maps, and their task tags when every one has a
+/// task; returns the bytes and the frame count.
 pub fn build<'a>(
     samples: impl IntoIterator<Item = &'a Sample>,
 ) -> Result<(Vec<u8>, usize), MapBundleError> {
@@ -73,6 +74,13 @@ pub fn build<'a>(
             }
         })
         .collect::<Vec<_>>();
+    // Tags only when every frame has one: a partly tagged bundle would make
+    // the untagged frames look like a situation the robot never saw.
+    let tasks = with_maps
+        .iter()
+        .map(|(s, _, _)| s.task.map(|t| t.as_str().to_owned()))
+        .collect::<Option<Vec<_>>>()
+        .unwrap_or_default();
     let index = BundleIndex {
         version: VERSION,
         layers: vec![Layer::Semantic, Layer::Instance],
@@ -80,6 +88,7 @@ pub fn build<'a>(
         width,
         frames: frames.clone(),
         source: Vec::new(),
+        tasks,
     };
     let mut writer = BundleWriter::new(Vec::new(), index)?;
     for ((_, semantic, instance), name) in with_maps.iter().zip(&frames) {
@@ -125,6 +134,16 @@ mod tests {
         let index = splitter.finish().expect("complete");
         assert_eq!(index.layers, vec![Layer::Semantic, Layer::Instance]);
         assert_eq!((index.height, index.width, index.frames.len()), (16, 32, 4));
+        let tasks: Vec<String> = samples
+            .iter()
+            .map(|s| {
+                s.task
+                    .expect("recorded frames are tagged")
+                    .as_str()
+                    .to_owned()
+            })
+            .collect();
+        assert_eq!(index.tasks, tasks);
         assert_eq!(members.len(), 8);
         for m in &members {
             let img = image::load_from_memory(&m.png).expect("png");

@@ -18,10 +18,13 @@
 //! ```
 //!
 //! `labels[f]` is frame f's map label, `null` where the map kept no label or
-//! its painting failed the quality filter (such a frame is not rehearsed).
+//! its painting failed the quality filter (such a frame is not rehearsed);
+//! `tasks[f]` (optional) is the task type of the map's source frame, so that
+//! task balancing counts a peer's stopped car as an obstacle frame.
 
 use image::RgbImage;
 use parl_sim::dataset::Sample;
+use parl_sim::world::Task;
 use serde::Deserialize;
 
 /// `params_json.rehearsal` of a FINE_TUNE item.
@@ -40,6 +43,11 @@ pub struct RehearsalSet {
     pub sha256: String,
     /// Per frame: the aggregated label, or `null` (not rehearsed).
     pub labels: Vec<Option<f32>>,
+    /// Per frame: the task type of the map's source frame, when the cloud
+    /// knows it; empty when it knows none. A name this robot does not know is
+    /// taken as unknown: the frame is still rehearsed.
+    #[serde(default)]
+    pub tasks: Vec<Option<String>>,
 }
 
 /// Why a rehearsal set cannot be used.
@@ -54,6 +62,16 @@ pub enum RehearsalError {
         frames: usize,
         /// Label slots in the params.
         labels: usize,
+    },
+    /// The set and its task slots do not line up.
+    #[error("image set {sha256}: {frames} frames but {tasks} task slots")]
+    Tasks {
+        /// The set.
+        sha256: String,
+        /// Frames in the downloaded set.
+        frames: usize,
+        /// Task slots in the params.
+        tasks: usize,
     },
     /// A label outside the torque range.
     #[error("image set {sha256}, frame {frame}: label {label} is outside [0, 1]")]
@@ -85,9 +103,21 @@ pub fn samples_of(
             labels: set.labels.len(),
         });
     }
+    if !set.tasks.is_empty() && set.tasks.len() != frames.len() {
+        return Err(RehearsalError::Tasks {
+            sha256: set.sha256.clone(),
+            frames: frames.len(),
+            tasks: set.tasks.len(),
+        });
+    }
     let mut out = Vec::new();
     for (frame, (rgb, label)) in frames.into_iter().zip(&set.labels).enumerate() {
         let Some(label) = *label else { continue };
+        let task = set
+            .tasks
+            .get(frame)
+            .and_then(Option::as_deref)
+            .and_then(|t| t.parse::<Task>().ok());
         if !(0.0..=1.0).contains(&label) {
             return Err(RehearsalError::Label {
                 sha256: set.sha256.clone(),
@@ -101,7 +131,7 @@ pub fn samples_of(
             semantic: None,
             instance: None,
             torque: Some(label),
-            task: None,
+            task,
             environment: REHEARSAL_ENVIRONMENT.to_owned(),
         });
     }
@@ -123,6 +153,7 @@ mod tests {
         let set = RehearsalSet {
             sha256: "ab".repeat(32),
             labels: vec![Some(0.4), None, Some(0.6)],
+            tasks: Vec::new(),
         };
         let samples = samples_of(&set, frames(3)).expect("ok");
         assert_eq!(samples.len(), 2);
@@ -131,6 +162,31 @@ mod tests {
         // Frame 2's pixels, so the skipped frame did not shift the pairing.
         assert_eq!(samples[1].rgb.get_pixel(0, 0).0[0], 2);
         assert_eq!(samples[1].environment, REHEARSAL_ENVIRONMENT);
+        assert_eq!(samples[0].task, None);
+    }
+
+    #[test]
+    fn rehearsed_frames_take_their_maps_situation_and_unknown_names_stay_unknown() {
+        let set = RehearsalSet {
+            sha256: "ef".repeat(32),
+            labels: vec![Some(0.9), Some(0.5), Some(0.5)],
+            tasks: vec![Some("obstacle".into()), None, Some("roundabout".into())],
+        };
+        let samples = samples_of(&set, frames(3)).expect("ok");
+        let tasks: Vec<Option<Task>> = samples.iter().map(|s| s.task).collect();
+        assert_eq!(tasks, vec![Some(Task::Obstacle), None, None]);
+        let short = RehearsalSet {
+            tasks: vec![None],
+            ..set
+        };
+        assert!(matches!(
+            samples_of(&short, frames(3)),
+            Err(RehearsalError::Tasks {
+                frames: 3,
+                tasks: 1,
+                ..
+            })
+        ));
     }
 
     #[test]
@@ -138,6 +194,7 @@ mod tests {
         let set = RehearsalSet {
             sha256: "cd".repeat(32),
             labels: vec![Some(0.5); 2],
+            tasks: Vec::new(),
         };
         assert!(matches!(
             samples_of(&set, frames(3)),
@@ -150,6 +207,7 @@ mod tests {
         let bad = RehearsalSet {
             sha256: "cd".repeat(32),
             labels: vec![Some(0.5), Some(1.5)],
+            tasks: Vec::new(),
         };
         assert!(matches!(
             samples_of(&bad, frames(2)),

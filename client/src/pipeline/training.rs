@@ -326,9 +326,7 @@ pub const DEFAULT_COLOUR_JITTER: ColourJitter = ColourJitter {
     offset: 0.15,
 };
 
-/// The most copies [`balance_tasks`] makes of one frame: a task type with a
-/// handful of frames is not blown up into an epoch of duplicates.
-pub const MAX_TASK_REPEAT: usize = 4;
+pub use parl_dat::train::MAX_TASK_REPEAT;
 
 /// Task-balanced training frames: every frame once, and the frames of each
 /// task type with fewer than an even share (`frames / task types present`)
@@ -339,25 +337,13 @@ pub const MAX_TASK_REPEAT: usize = 4;
 /// stopped car are a few percent of the whole (downtown 19 %, the others
 /// ~0 %), and the policy met the MSE on the rest by never steering for one.
 pub fn balance_tasks<'a>(samples: impl IntoIterator<Item = &'a Sample>) -> Vec<&'a Sample> {
-    let mut by_task: std::collections::BTreeMap<Option<&str>, Vec<&Sample>> =
-        std::collections::BTreeMap::new();
-    let mut total = 0;
-    for s in samples {
-        by_task
-            .entry(s.task.map(|t| t.as_str()))
-            .or_default()
-            .push(s);
-        total += 1;
-    }
-    let even = total / by_task.len().max(1);
-    let mut out = Vec::with_capacity(total);
-    for frames in by_task.values() {
-        let copies = (even / frames.len()).clamp(1, MAX_TASK_REPEAT);
-        for _ in 0..copies {
-            out.extend_from_slice(frames);
-        }
-    }
-    out
+    let samples: Vec<&Sample> = samples.into_iter().collect();
+    // Keyed by name, the order the groups have always come in.
+    let tasks: Vec<Option<&str>> = samples.iter().map(|s| s.task.map(|t| t.as_str())).collect();
+    parl_dat::train::balanced_indices(&tasks, MAX_TASK_REPEAT)
+        .into_iter()
+        .map(|i| samples[i])
+        .collect()
 }
 
 impl Default for TrainingConfig {

@@ -44,6 +44,33 @@ impl Default for LoopConfig {
     }
 }
 
+/// The most copies [`balanced_indices`] makes of one sample in PARL's
+/// policies: a task type with a handful of frames is not blown up into an
+/// epoch of duplicates.
+pub const MAX_TASK_REPEAT: usize = 4;
+
+/// Class-balanced repetition: the indices of every sample once, and those of
+/// each key (a task type) with fewer than an even share (`samples / keys
+/// present`) repeated whole up to that share, at most `max_repeat` times in
+/// all; grouped by key in key order, in sample order within a group. Shared by
+/// the robots' policies and the cloud's assisted policy so that a rare
+/// situation weighs in the loss the same way in both.
+pub fn balanced_indices<K: Ord>(keys: &[K], max_repeat: usize) -> Vec<usize> {
+    let mut by_key: BTreeMap<&K, Vec<usize>> = BTreeMap::new();
+    for (i, k) in keys.iter().enumerate() {
+        by_key.entry(k).or_default().push(i);
+    }
+    let even = keys.len() / by_key.len().max(1);
+    let mut out = Vec::with_capacity(keys.len());
+    for indices in by_key.values() {
+        let copies = (even / indices.len()).clamp(1, max_repeat.max(1));
+        for _ in 0..copies {
+            out.extend_from_slice(indices);
+        }
+    }
+    out
+}
+
 /// Mean of each loss over one epoch's batches.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpochLosses {
@@ -240,6 +267,19 @@ fn load_history(path: &Path, names: &[String]) -> Result<Vec<EpochLosses>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn balanced_indices_repeat_rare_keys_up_to_an_even_share() {
+        // 8 "a", 2 "b", 1 "c": even share 11 / 3 = 3; "b" once (3 / 2 rounds
+        // down), "c" capped at 2 copies.
+        let keys = ["a", "a", "b", "a", "a", "a", "c", "a", "b", "a", "a"];
+        let out = balanced_indices(&keys, 2);
+        let count = |k: &str| out.iter().filter(|&&i| keys[i] == k).count();
+        assert_eq!((count("a"), count("b"), count("c")), (8, 2, 2));
+        assert_eq!(&out[..8], &[0, 1, 3, 4, 5, 7, 9, 10]);
+        assert_eq!(&out[8..], &[2, 8, 6, 6]);
+        assert!(balanced_indices::<u8>(&[], 4).is_empty());
+    }
 
     #[test]
     fn sources_and_loops_reject_bad_input() -> anyhow::Result<()> {

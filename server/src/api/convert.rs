@@ -2,7 +2,7 @@
 
 use parl_proto::v1 as pb;
 
-use crate::domain::{MAX_ROUND_PIXELS, RoundConfig};
+use crate::domain::{LabelWeighting, MAX_ROUND_PIXELS, RoundConfig};
 use crate::domain::{Stage, WorkKind, WorkState};
 use crate::error::{Error, Result};
 use crate::round::{LeasedWork, RoundView};
@@ -206,6 +206,7 @@ pub fn round_config(config: &pb::RoundConfig) -> std::result::Result<RoundConfig
         label_task_frames: or(config.label_task_frames, d.label_task_frames),
         assisted_policy_epochs: or(config.assisted_policy_epochs, d.assisted_policy_epochs),
         min_labellers: or(config.min_labellers, d.min_labellers),
+        label_weighting: label_weighting(config.label_weighting)?,
         robot_timeout_s: or(config.robot_timeout_s, d.robot_timeout_s),
     };
     if !(0.0..=1.0).contains(&config.filter_threshold) {
@@ -258,7 +259,21 @@ pub fn round_config_proto(config: &RoundConfig) -> pb::RoundConfig {
         label_task_frames: config.label_task_frames,
         assisted_policy_epochs: config.assisted_policy_epochs,
         min_labellers: config.min_labellers,
+        label_weighting: match config.label_weighting {
+            LabelWeighting::Experience => pb::LabelWeighting::Experience,
+            LabelWeighting::Equal => pb::LabelWeighting::Equal,
+        } as i32,
         robot_timeout_s: config.robot_timeout_s,
+    }
+}
+
+/// A request's label weighting; unspecified is the default.
+fn label_weighting(value: i32) -> std::result::Result<LabelWeighting, String> {
+    match pb::LabelWeighting::try_from(value) {
+        Ok(pb::LabelWeighting::Unspecified) => Ok(LabelWeighting::default()),
+        Ok(pb::LabelWeighting::Experience) => Ok(LabelWeighting::Experience),
+        Ok(pb::LabelWeighting::Equal) => Ok(LabelWeighting::Equal),
+        Err(_) => Err(format!("label_weighting {value} is not a LabelWeighting")),
     }
 }
 

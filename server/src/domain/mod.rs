@@ -9,7 +9,7 @@
 
 mod round_config;
 
-pub use round_config::{MAX_ROUND_PIXELS, RoundConfig};
+pub use round_config::{LabelWeighting, MAX_ROUND_PIXELS, RoundConfig};
 
 /// An authenticated robot.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

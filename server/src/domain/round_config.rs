@@ -46,10 +46,13 @@ pub struct RoundConfig {
     /// Epochs of the cloud's assisted-policy training.
     #[serde(default = "defaults::assisted_policy_epochs")]
     pub assisted_policy_epochs: u32,
-    /// Inlier votes a map needs to keep its label: one honest robot alone
-    /// cannot be told from a wrong one.
+    /// Votes a map needs to keep its label.
     #[serde(default = "defaults::min_labellers")]
     pub min_labellers: u32,
+    /// How the robots' votes on a map are weighed. Rounds stored before it
+    /// ran with equal weights.
+    #[serde(default = "defaults::stored_label_weighting")]
+    pub label_weighting: LabelWeighting,
     /// How long, seconds, a robot item may stay unanswered past its lease's
     /// end (or, never leased, past one lease length after it was queued)
     /// before the round stops waiting for its robot: a LABEL item is failed
@@ -61,9 +64,27 @@ pub struct RoundConfig {
     pub robot_timeout_s: u32,
 }
 
+/// How the robots' label votes on one augmented map are weighed
+/// (`parl.v1.LabelWeighting`, docs/round.md "POLICY_TRAINING").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum LabelWeighting {
+    /// A robot's vote weighs 1 + its frames of the map's task type: the
+    /// robots that drove a situation label it.
+    #[default]
+    Experience,
+    /// Every vote weighs 1: the median.
+    Equal,
+}
+
 /// Defaults of the fields added after the first stored rounds (serde needs
 /// functions).
 mod defaults {
+    use super::LabelWeighting;
+
+    pub fn stored_label_weighting() -> LabelWeighting {
+        LabelWeighting::Equal
+    }
     pub fn augment_maps_per_robot() -> u32 {
         64
     }
@@ -101,6 +122,7 @@ impl Default for RoundConfig {
             label_task_frames: defaults::label_task_frames(),
             assisted_policy_epochs: defaults::assisted_policy_epochs(),
             min_labellers: defaults::min_labellers(),
+            label_weighting: LabelWeighting::default(),
             robot_timeout_s: defaults::robot_timeout_s(),
         }
     }

@@ -2,15 +2,22 @@
 //!
 //! The label belongs to the scene, so every robot's answers for one
 //! augmented map — whatever styles it labelled it in — are averaged into
-//! one vote. Per map: the median m of the votes; inliers are the votes
-//! within `bound` of m; the map keeps a label only when its inliers are a
-//! strict majority of its votes and at least `min_labellers`, and the label
-//! is the inliers' mean. With three honest labellers that agree within the
-//! bound, one arbitrary fourth labeller shifts a label by at most bound/2.
+//! one vote, weighted by the robot's experience of the map's situation
+//! ([`Experience`]; 1 each under equal weighting). Per map: the weighted
+//! median m of the votes; inliers are the votes within `bound` of m; the map
+//! keeps a label only when it has at least `min_labellers` votes and its
+//! inliers hold a strict majority of the weight, and the label is the
+//! inliers' weighted mean. With equal weights and three honest labellers
+//! that agree within the bound, one arbitrary fourth labeller shifts a
+//! label by at most bound/2; with experience weights the same holds for any
+//! labeller holding less weight than the honest ones together.
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
+
+use super::experience::Experience;
+use crate::domain::LabelWeighting;
 
 /// One stored answer, placed on its map.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +49,9 @@ pub struct LabelSet {
     pub bound: f32,
     /// `min_labellers` used.
     pub min_labellers: u32,
+    /// How the votes were weighed (sets stored before it: equal).
+    #[serde(default = "equal")]
+    pub weighting: LabelWeighting,
     /// Maps that kept a label.
     pub kept: usize,
     /// Maps dropped.
@@ -57,9 +67,17 @@ pub struct MapLabel {
     pub map: usize,
     /// Its frame name in the map set.
     pub frame: String,
+    /// Its source map's task type, when tagged (what a robot rehearsing it
+    /// counts it as).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task: Option<String>,
+    /// The task types it shows ([`super::experience::situations`]), which
+    /// its votes were weighed by.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub situations: Vec<String>,
     /// The label, when kept.
     pub label: Option<f32>,
-    /// Median of the votes (none without votes).
+    /// Weighted median of the votes (none without votes).
     pub median: Option<f32>,
     /// Whether the map keeps its label.
     pub kept: bool,
@@ -76,6 +94,9 @@ pub struct RobotVote {
     pub robot: i64,
     /// Its vote.
     pub torque: f32,
+    /// What the vote weighs (sets stored before weights: 1).
+    #[serde(default = "one")]
+    pub weight: u64,
     /// Within the bound of the median.
     pub inlier: bool,
     /// The answers averaged into it.
@@ -95,17 +116,37 @@ pub struct AnswerRef {
     pub torque: f32,
 }
 
-fn median(sorted: &[f32]) -> Option<f32> {
-    let n = sorted.len();
-    match n {
-        0 => None,
-        _ if n % 2 == 1 => Some(sorted[n / 2]),
-        _ => Some((sorted[n / 2 - 1] + sorted[n / 2]) / 2.),
+fn equal() -> LabelWeighting {
+    LabelWeighting::Equal
+}
+
+fn one() -> u64 {
+    1
+}
+
+/// The weighted median of votes sorted by torque: the torque at which the
+/// cumulative weight first passes half the total; where it lands exactly on
+/// half, the mean of the two torques around it (the plain median for equal
+/// weights). Weights are whole numbers, so the comparison is exact.
+fn weighted_median(sorted: &[(f32, u64)]) -> Option<f32> {
+    let total: u64 = sorted.iter().map(|&(_, w)| w).sum();
+    let mut below = 0u64;
+    for (i, &(torque, weight)) in sorted.iter().enumerate() {
+        below += weight;
+        match (2 * below).cmp(&total) {
+            std::cmp::Ordering::Greater => return Some(torque),
+            std::cmp::Ordering::Equal => {
+                let next = sorted.get(i + 1).map_or(torque, |&(t, _)| t);
+                return Some((torque + next) / 2.);
+            }
+            std::cmp::Ordering::Less => {}
+        }
     }
+    None
 }
 
 /// The votes of one map, one per robot (mean of its answers), by robot id.
-fn votes_of(answers: &[&Answer]) -> Vec<RobotVote> {
+fn votes_of(answers: &[&Answer], weight: impl Fn(i64) -> u64) -> Vec<RobotVote> {
     let mut by_robot: BTreeMap<i64, Vec<AnswerRef>> = BTreeMap::new();
     for a in answers {
         by_robot.entry(a.robot).or_default().push(AnswerRef {
@@ -120,78 +161,94 @@ fn votes_of(answers: &[&Answer]) -> Vec<RobotVote> {
         .map(|(robot, answers)| RobotVote {
             robot,
             torque: answers.iter().map(|a| a.torque).sum::<f32>() / answers.len() as f32,
+            weight: weight(robot),
             inlier: false,
             answers,
         })
         .collect()
 }
 
+/// One augmented map to aggregate: its frame name, task and situations.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct MapToLabel {
+    /// Frame name in the map set.
+    pub frame: String,
+    /// Its source map's task type, when tagged.
+    pub task: Option<String>,
+    /// The task types it shows.
+    pub situations: Vec<String>,
+}
+
 /// Aggregates one map's answers.
 pub fn aggregate_map(
     map: usize,
-    frame: String,
+    target: &MapToLabel,
     answers: &[&Answer],
     bound: f32,
     min_labellers: u32,
+    experience: &Experience,
 ) -> MapLabel {
-    let mut votes = votes_of(answers);
-    let mut sorted: Vec<f32> = votes.iter().map(|v| v.torque).collect();
-    sorted.sort_by(f32::total_cmp);
-    let Some(m) = median(&sorted) else {
+    let mut votes = votes_of(answers, |robot| {
+        experience.weight(robot, &target.situations)
+    });
+    let mut sorted: Vec<(f32, u64)> = votes.iter().map(|v| (v.torque, v.weight)).collect();
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let outcome = |value: Option<f32>, median, reason| MapLabel {
+        map,
+        frame: target.frame.clone(),
+        task: target.task.clone(),
+        situations: target.situations.clone(),
+        label: value,
+        median,
+        kept: value.is_some(),
+        reason,
+        votes: Vec::new(),
+    };
+    let Some(m) = weighted_median(&sorted) else {
         return MapLabel {
-            map,
-            frame,
-            label: None,
-            median: None,
-            kept: false,
-            reason: Some("no votes".into()),
             votes,
+            ..outcome(None, None, Some("no votes".into()))
         };
     };
     for vote in &mut votes {
         vote.inlier = (vote.torque - m).abs() <= bound;
     }
-    let inliers: Vec<f32> = votes
+    let total: u64 = votes.iter().map(|v| v.weight).sum();
+    let (inlier_weight, weighted_sum) = votes
         .iter()
         .filter(|v| v.inlier)
-        .map(|v| v.torque)
-        .collect();
-    let reason = if (inliers.len() as u32) < min_labellers {
+        .fold((0u64, 0f64), |(w, s), v| {
+            (w + v.weight, s + f64::from(v.torque) * v.weight as f64)
+        });
+    let inliers = votes.iter().filter(|v| v.inlier).count();
+    let reason = if (votes.len() as u32) < min_labellers {
+        Some(format!("{} vote(s), {min_labellers} needed", votes.len()))
+    } else if 2 * inlier_weight <= total {
         Some(format!(
-            "{} inlier vote(s) within {bound} of the median {m:.3}, {min_labellers} needed",
-            inliers.len()
-        ))
-    } else if 2 * inliers.len() <= votes.len() {
-        Some(format!(
-            "{} inliers of {} votes are no strict majority",
-            inliers.len(),
-            votes.len()
+            "{inliers} inlier vote(s) within {bound} of the median {m:.3} hold {inlier_weight} of \
+             {total} weight, no strict majority"
         ))
     } else {
         None
     };
-    let label = reason
+    let value = reason
         .is_none()
-        .then(|| inliers.iter().sum::<f32>() / inliers.len() as f32);
+        .then(|| (weighted_sum / inlier_weight as f64) as f32);
     MapLabel {
-        map,
-        frame,
-        label,
-        median: Some(m),
-        kept: label.is_some(),
-        reason,
         votes,
+        ..outcome(value, Some(m), reason)
     }
 }
 
-/// Aggregates every map of a set (`frames` = the set's frame names).
+/// Aggregates every map of a set.
 pub fn aggregate(
-    frames: &[String],
+    maps: &[MapToLabel],
     answers: &[Answer],
     bound: f32,
     min_labellers: u32,
+    experience: &Experience,
 ) -> Vec<MapLabel> {
-    let mut by_map: Vec<Vec<&Answer>> = vec![Vec::new(); frames.len()];
+    let mut by_map: Vec<Vec<&Answer>> = vec![Vec::new(); maps.len()];
     for a in answers {
         if let Some(slot) = by_map.get_mut(a.map) {
             slot.push(a);
@@ -199,9 +256,10 @@ pub fn aggregate(
     }
     by_map
         .iter()
+        .zip(maps)
         .enumerate()
-        .map(|(map, answers)| {
-            aggregate_map(map, frames[map].clone(), answers, bound, min_labellers)
+        .map(|(i, (answers, target))| {
+            aggregate_map(i, target, answers, bound, min_labellers, experience)
         })
         .collect()
 }
@@ -212,6 +270,7 @@ pub fn label_set(
     map_set: &str,
     bound: f32,
     min_labellers: u32,
+    weighting: LabelWeighting,
     maps: Vec<MapLabel>,
 ) -> LabelSet {
     let kept = maps.iter().filter(|m| m.kept).count();
@@ -221,6 +280,7 @@ pub fn label_set(
         map_set: map_set.to_owned(),
         bound,
         min_labellers,
+        weighting,
         kept,
         dropped: maps.len() - kept,
         maps,
@@ -229,6 +289,7 @@ pub fn label_set(
 
 #[cfg(test)]
 mod tests {
+    use parl_proto::bundle::{BundleIndex, Layer, VERSION};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -245,9 +306,134 @@ mod tests {
         }
     }
 
+    fn target(situation: Option<&str>) -> MapToLabel {
+        MapToLabel {
+            frame: "f".into(),
+            task: situation.map(str::to_owned),
+            situations: situation.iter().map(|s| (*s).to_owned()).collect(),
+        }
+    }
+
     fn one_map(answers: &[Answer], bound: f32, min: u32) -> MapLabel {
         let refs: Vec<&Answer> = answers.iter().collect();
-        aggregate_map(0, "f".into(), &refs, bound, min)
+        aggregate_map(0, &target(None), &refs, bound, min, &Experience::equal())
+    }
+
+    /// Robot `r` drove `frames[r - 1]` obstacle frames.
+    fn obstacle_experience(frames: &[usize]) -> Experience {
+        let bundles: Vec<BundleIndex> = frames
+            .iter()
+            .map(|&n| BundleIndex {
+                version: VERSION,
+                layers: vec![Layer::Semantic, Layer::Instance],
+                height: 2,
+                width: 2,
+                frames: (0..n + 1).map(|i| format!("f{i}")).collect(),
+                source: Vec::new(),
+                tasks: (0..n)
+                    .map(|_| "obstacle".to_owned())
+                    .chain(["straight".to_owned()])
+                    .collect(),
+            })
+            .collect();
+        Experience::of_bundles(
+            LabelWeighting::Experience,
+            bundles.iter().enumerate().map(|(i, b)| (i as i64 + 1, b)),
+        )
+    }
+
+    fn obstacle_map(answers: &[Answer], experience: &Experience) -> MapLabel {
+        let refs: Vec<&Answer> = answers.iter().collect();
+        aggregate_map(0, &target(Some("obstacle")), &refs, 0.1, 2, experience)
+    }
+
+    #[test]
+    fn the_robot_that_drove_a_situation_labels_it_against_peers_that_never_did() {
+        // Downtown (robot 1) passed 190 stopped cars and steers out; suburb
+        // and mountain never met one and keep their lane.
+        let votes = [answer(1, 1, 0.9), answer(2, 2, 0.5), answer(3, 3, 0.52)];
+        let experience = obstacle_experience(&[190, 0, 2]);
+        let map = obstacle_map(&votes, &experience);
+        assert!(map.kept, "{:?}", map.reason);
+        assert_eq!(map.label, Some(0.9));
+        assert_eq!(map.situations, vec!["obstacle".to_owned()]);
+        assert_eq!(
+            map.votes.iter().map(|v| v.weight).collect::<Vec<_>>(),
+            vec![191, 1, 3]
+        );
+        // The median the same votes get with equal weights: the two that
+        // never saw a stopped car decide.
+        let equal = one_map(&votes, 0.1, 2);
+        assert!((equal.label.expect("kept") - 0.51).abs() < 1e-6);
+        // On a straight map their experience is alike and the median rules.
+        let refs: Vec<&Answer> = votes.iter().collect();
+        let straight = aggregate_map(0, &target(Some("straight")), &refs, 0.1, 2, &experience);
+        assert!((straight.label.expect("kept") - 0.51).abs() < 1e-6);
+    }
+
+    #[test]
+    fn experienced_camps_of_equal_weight_drop_the_map() {
+        let votes = [answer(1, 1, 0.2), answer(2, 2, 0.8), answer(3, 3, 0.5)];
+        let map = obstacle_map(&votes, &obstacle_experience(&[40, 40, 0]));
+        assert_eq!(map.median, Some(0.5));
+        assert!(!map.kept);
+        assert!(
+            map.reason
+                .as_deref()
+                .is_some_and(|r| r.contains("1 of 83 weight"))
+        );
+    }
+
+    #[test]
+    fn a_labeller_lighter_than_the_honest_ones_together_moves_a_label_by_at_most_the_bound() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for draw in 0..5000 {
+            let bound = rng.random_range(0.02f32..0.3);
+            let truth = rng.random_range(0f32..1.);
+            let honest_frames: Vec<usize> = (0..3).map(|_| rng.random_range(0..300)).collect();
+            let honest_weight: usize = honest_frames.iter().map(|n| n + 1).sum();
+            // The rogue's experience: anything lighter than the honest ones together.
+            let rogue_frames = rng.random_range(0..honest_weight - 1);
+            let mut frames = honest_frames.clone();
+            frames.push(rogue_frames);
+            let experience = obstacle_experience(&frames);
+            let honest: Vec<Answer> = (1..=3)
+                .map(|r| {
+                    let noise = rng.random_range(-bound * 0.45..=bound * 0.45);
+                    answer(r, r, (truth + noise).clamp(0., 1.))
+                })
+                .collect();
+            let refs: Vec<&Answer> = honest.iter().collect();
+            let without = aggregate_map(0, &target(Some("obstacle")), &refs, bound, 2, &experience);
+            let honest_label = without
+                .label
+                .expect("agreeing honest labellers keep the map");
+            let rogue = match draw % 3 {
+                0 => rng.random_range(0f32..=1.),
+                1 => [0., 1.][draw % 2],
+                _ => (without.median.expect("median") + bound * 0.999).clamp(0., 1.),
+            };
+            let mut all = honest.clone();
+            all.push(answer(4, 4, rogue));
+            let refs: Vec<&Answer> = all.iter().collect();
+            let with = aggregate_map(0, &target(Some("obstacle")), &refs, bound, 2, &experience);
+            let label = with.label.expect("the honest weight is a majority");
+            assert!(
+                (label - honest_label).abs() <= bound + 1e-5,
+                "draw {draw}: label {label} vs honest {honest_label}, bound {bound}, rogue {rogue} \
+                 weighing {rogue_frames} against {honest_frames:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn weighted_median_is_the_median_for_equal_weights() {
+        assert_eq!(weighted_median(&[]), None);
+        assert_eq!(weighted_median(&[(0.3, 1)]), Some(0.3));
+        assert_eq!(weighted_median(&[(0.2, 1), (0.4, 1), (0.9, 1)]), Some(0.4));
+        assert_eq!(weighted_median(&[(0.2, 1), (0.4, 1)]), Some(0.3));
+        assert_eq!(weighted_median(&[(0.2, 1), (0.4, 1), (0.9, 3)]), Some(0.9));
+        assert_eq!(weighted_median(&[(0.2, 2), (0.4, 1), (0.9, 1)]), Some(0.3));
     }
 
     #[test]
@@ -299,7 +485,7 @@ mod tests {
             spread
                 .reason
                 .as_deref()
-                .is_some_and(|r| r.contains("1 inlier"))
+                .is_some_and(|r| r.contains("1 inlier vote(s)"))
         );
         // Two camps of two: each camp's votes are within the bound of each
         // other but the median sits between the camps.
@@ -354,8 +540,15 @@ mod tests {
             map: 1,
             ..answer(1, 1, 0.1)
         });
-        let maps = aggregate(&frames, &answers, 0.1, 2);
-        let set = label_set(1, "m", 0.1, 2, maps);
+        let maps: Vec<MapToLabel> = frames
+            .iter()
+            .map(|f| MapToLabel {
+                frame: f.clone(),
+                ..MapToLabel::default()
+            })
+            .collect();
+        let maps = aggregate(&maps, &answers, 0.1, 2, &Experience::equal());
+        let set = label_set(1, "m", 0.1, 2, LabelWeighting::Equal, maps);
         assert_eq!((set.kept, set.dropped), (1, 1));
         assert_eq!(set.maps[1].frame, "b");
         assert_eq!(set.maps[1].votes.len(), 1);

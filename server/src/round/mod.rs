@@ -13,7 +13,8 @@
 //!   step its stage needs, and moves it on; an operator's move goes through
 //!   it too ([`advance_round`]);
 //! * [`strategy`] is pure policy: which robot gets which work;
-//! * [`aggregate`] is pure maths: robust label aggregation;
+//! * [`aggregate`] is pure maths: robust label aggregation, weighted by
+//!   [`experience`], each robot's frames of a map's situation;
 //! * [`steps`] are the cloud's steps (encoder FedAvg, Where/What, painting
 //!   and filter, label set, assisted policy), each idempotent;
 //! * [`lifecycle`] and [`leases`] persist the machine: rounds started,
@@ -24,6 +25,7 @@
 
 pub mod aggregate;
 pub mod coordinator;
+pub mod experience;
 mod leases;
 mod lifecycle;
 pub mod quality;

@@ -141,10 +141,14 @@ struct Rehearsal<'a> {
 struct RehearsalSet<'a> {
     sha256: &'a str,
     labels: Vec<Option<f32>>,
+    /// Per frame, the map's source task type, so the robot can balance
+    /// rehearsed situations like its own; absent when no map has one.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    tasks: Vec<Option<&'a str>>,
 }
 
 /// One FINE_TUNE item per participant: inputs `[policy, style sets…]`,
-/// params `{"epochs": n, "rehearsal": {"sets": [{"sha256", "labels"}]}}`.
+/// params `{"epochs": n, "rehearsal": {"sets": [{"sha256", "labels", "tasks"}]}}`.
 /// A participant without a style in `scores` gets no rehearsal.
 pub fn fine_tune_work(
     config: &RoundConfig,
@@ -187,16 +191,16 @@ pub fn fine_tune_work(
 /// Why peers only: the robot's own frames already carry its own scenes with
 /// their true torques; the farm's label of the same scene is noisier, and
 /// rehearsing it pulls the policy off the truth (docs/round.md, `FINE_TUNE`).
-fn rehearsal_sets<'a>(style: &'a StyleScores, labels: &LabelSet) -> Vec<RehearsalSet<'a>> {
+fn rehearsal_sets<'a>(style: &'a StyleScores, labels: &'a LabelSet) -> Vec<RehearsalSet<'a>> {
     let own = format!("r{}/", style.style_robot);
     style
         .image_sets
         .iter()
-        .map(|set| RehearsalSet {
-            sha256: &set.sha256,
-            labels: (0..set.frames as usize)
-                .map(|f| {
-                    let map = set.first_map as usize + f;
+        .map(|set| {
+            let maps = (set.first_map as usize..).take(set.frames as usize);
+            let labels_of: Vec<Option<f32>> = maps
+                .clone()
+                .map(|map| {
                     let passed = style.passed.get(map).copied().unwrap_or(false);
                     labels
                         .maps
@@ -204,7 +208,19 @@ fn rehearsal_sets<'a>(style: &'a StyleScores, labels: &LabelSet) -> Vec<Rehearsa
                         .filter(|m| passed && !m.frame.starts_with(&own))
                         .and_then(|m| m.label)
                 })
-                .collect(),
+                .collect();
+            let mut tasks: Vec<Option<&str>> = maps
+                .zip(&labels_of)
+                .map(|(map, label)| label.and(labels.maps.get(map).and_then(|m| m.task.as_deref())))
+                .collect();
+            if tasks.iter().all(Option::is_none) {
+                tasks.clear();
+            }
+            RehearsalSet {
+                sha256: &set.sha256,
+                labels: labels_of,
+                tasks,
+            }
         })
         .collect()
 }
@@ -266,6 +282,8 @@ mod tests {
         MapLabel {
             map: m,
             frame: format!("r{source}/{m:06}"),
+            task: (m == 0).then(|| "obstacle".to_owned()),
+            situations: Vec::new(),
             label,
             median: label,
             kept: label.is_some(),
@@ -301,6 +319,7 @@ mod tests {
             map_set: "m".into(),
             bound: 0.1,
             min_labellers: 2,
+            weighting: crate::domain::LabelWeighting::Experience,
             kept: 3,
             dropped: 1,
             maps: vec![
@@ -329,10 +348,18 @@ mod tests {
         // 7's own scene, which its own frames already hold with the truth.
         assert_eq!(sets[0]["labels"], json!([0.4, null]));
         assert_eq!(sets[1]["labels"], json!([null, null]));
+        // Each rehearsed frame carries its map's situation; a set without
+        // one leaves the field out.
+        assert_eq!(sets[0]["tasks"], json!(["obstacle", null]));
+        assert!(sets[1].get("tasks").is_none());
         let other: serde_json::Value = serde_json::from_str(&items[1].params_json).expect("json");
         assert_eq!(
             other["rehearsal"]["sets"][0]["labels"],
             json!([0.4, null, 0.6, 0.7])
+        );
+        assert_eq!(
+            other["rehearsal"]["sets"][0]["tasks"],
+            json!(["obstacle", null, null, null])
         );
         // A participant without a style fine-tunes on its own frames only.
         assert_eq!(items[2].inputs, vec!["p"]);

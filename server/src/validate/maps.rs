@@ -280,6 +280,7 @@ mod tests {
             width: semantic.len() as u32,
             frames: vec!["f0".into()],
             source: Vec::new(),
+            tasks: Vec::new(),
         };
         let w = semantic.len() as u32;
         let sem = ImageBuffer::<Luma<u8>, _>::from_raw(w, 1, semantic.to_vec()).expect("sem");
@@ -334,6 +335,7 @@ mod tests {
             width: 1,
             frames: vec!["f".into()],
             source: Vec::new(),
+            tasks: Vec::new(),
         };
         let grey = png(DynamicImage::ImageLuma8(ImageBuffer::from_pixel(
             1,

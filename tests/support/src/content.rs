@@ -71,6 +71,7 @@ pub fn image_set(frames: usize) -> Vec<u8> {
         width: 2,
         frames: (0..frames).map(|i| format!("f{i}")).collect(),
         source: Vec::new(),
+        tasks: Vec::new(),
     };
     let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
     let frame = png(DynamicImage::ImageRgb8(ImageBuffer::from_pixel(
@@ -97,6 +98,7 @@ pub fn map_bundle_of(height: u32, width: u32, maps: Vec<MapLayers>) -> Vec<u8> {
         width,
         frames: (0..maps.len()).map(|i| format!("frame{i:04}")).collect(),
         source: Vec::new(),
+        tasks: Vec::new(),
     };
     let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
     for (semantic, instance) in maps {

@@ -264,6 +264,7 @@ fn index(layers: Vec<Layer>, height: u32, width: u32, frames: Vec<String>) -> Bu
         width,
         frames,
         source: Vec::new(),
+        tasks: Vec::new(),
     }
 }
 
@@ -343,6 +344,7 @@ mod tests {
             map: 0,
             frame: "f0".into(),
             inserted: Vec::new(),
+            task: Some("obstacle".into()),
         }];
         let bytes = encode_maps(std::slice::from_ref(&map), source.clone(), 2, 2).expect("encode");
         let (index, maps) = decode_maps(&bytes, 2, 2, "set").expect("decode");

@@ -7,16 +7,17 @@ use candle_core::{Device, Tensor};
 use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
 use parl_dat::encoding::image_from_rgb8;
 use parl_dat::train::policy::PolicyTrainer;
-use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
-use parl_proto::bundle::BundleSplitter;
+use parl_dat::train::{LoopConfig, MAX_TASK_REPEAT, TensorSource, balanced_indices, run_epochs};
+use parl_proto::bundle::{BundleIndex, BundleSplitter};
 use parl_proto::v1::ArtifactKind;
 
 use crate::domain::WorkKind;
 
-use super::inputs::{blob, decode_images, json_of, stored, stored_json};
+use super::inputs::{blob, decode_images, json_of, robot_uploads, stored, stored_json};
 use super::{Cancel, CloudError, CloudResult, blocking, model_config, publish, seed};
-use crate::domain::RoundConfig;
-use crate::round::aggregate::{Answer, LabelSet, aggregate, label_set};
+use crate::domain::{LabelWeighting, RoundConfig};
+use crate::round::aggregate::{Answer, LabelSet, MapToLabel, aggregate, label_set};
+use crate::round::experience::{Experience, situations};
 use crate::round::quality::QualityScores;
 use crate::state::ServerState;
 use crate::store::{LabelRow, WorkRow};
@@ -24,16 +25,54 @@ use crate::store::{LabelRow, WorkRow};
 /// Assisted-policy mini-batch size (the robots' local IL uses the same).
 const POLICY_BATCH: usize = 16;
 
-/// The frame names of a bundle, from its index.
-fn frame_names(bytes: &[u8]) -> CloudResult<Vec<String>> {
+/// The index of a stored bundle (`what` names it in errors).
+fn bundle_index(bytes: &[u8], what: &str) -> CloudResult<BundleIndex> {
     let mut splitter = BundleSplitter::new();
     splitter
         .feed(bytes)
-        .map_err(|e| CloudError::Task(format!("stored AUGMENTED_MAP_SET: {e}")))?;
+        .map_err(|e| CloudError::Task(format!("stored {what}: {e}")))?;
     splitter
         .finish()
-        .map(|index| index.frames)
-        .map_err(|e| CloudError::Task(format!("stored AUGMENTED_MAP_SET: {e}")))
+        .map_err(|e| CloudError::Task(format!("stored {what}: {e}")))
+}
+
+/// The maps of the AUGMENTED_MAP_SET with their situations.
+fn maps_to_label(index: &BundleIndex) -> Vec<MapToLabel> {
+    index
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(i, frame)| {
+            let source = index.source.get(i);
+            MapToLabel {
+                frame: frame.clone(),
+                task: source.and_then(|s| s.task.clone()),
+                situations: source.map(situations).unwrap_or_default(),
+            }
+        })
+        .collect()
+}
+
+/// Every participant's experience, from the MAP_BUNDLE it uploaded.
+async fn experience(
+    state: &ServerState,
+    round_id: i64,
+    config: &RoundConfig,
+    work: &[WorkRow],
+) -> CloudResult<Experience> {
+    if config.label_weighting == LabelWeighting::Equal {
+        return Ok(Experience::equal());
+    }
+    let mut bundles = Vec::new();
+    for upload in robot_uploads(&state.store, round_id, work).await? {
+        let what = format!("MAP_BUNDLE of robot {}", upload.robot);
+        let index = bundle_index(&blob(&state.store, &upload.map_bundle).await?, &what)?;
+        bundles.push((upload.robot, index));
+    }
+    Ok(Experience::of_bundles(
+        config.label_weighting,
+        bundles.iter().map(|(robot, index)| (*robot, index)),
+    ))
 }
 
 /// Places every stored answer on its augmented map via its item's
@@ -78,19 +117,22 @@ pub async fn ensure_label_set(
     if let Some(labels) = stored_json(store, round_id, ArtifactKind::LabelSet, "LABEL_SET").await? {
         return Ok(labels);
     }
-    let frames = frame_names(&blob(store, &scores.map_set).await?)?;
+    let index = bundle_index(&blob(store, &scores.map_set).await?, "AUGMENTED_MAP_SET")?;
     let answers = answers_of(work, &store.round_labels(round_id).await?)?;
+    let experience = experience(state, round_id, config, work).await?;
     let maps = aggregate(
-        &frames,
+        &maps_to_label(&index),
         &answers,
         config.aggregation_bound,
         config.min_labellers,
+        &experience,
     );
     let set = label_set(
         round_id,
         &scores.map_set,
         config.aggregation_bound,
         config.min_labellers,
+        config.label_weighting,
         maps,
     );
     let json = serde_json::to_vec(&set).map_err(|e| CloudError::Task(e.to_string()))?;
@@ -100,6 +142,7 @@ pub async fn ensure_label_set(
         kept = set.kept,
         dropped = set.dropped,
         answers = answers.len(),
+        weighting = ?set.weighting,
         "labels aggregated"
     );
     Ok(set)
@@ -142,6 +185,17 @@ pub async fn ensure_assisted_policy(
     Ok(sha)
 }
 
+/// One image the assisted policy trains on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LabelledImage {
+    /// RGB8, row-major.
+    pub rgb: Vec<u8>,
+    /// The map's label.
+    pub torque: f32,
+    /// The map's source task type, when tagged.
+    pub task: Option<String>,
+}
+
 /// The training set: every painted image of a kept map whose style's
 /// discriminator passed it, with the map's label. `sets` are the image sets
 /// in the order `scores` lists them.
@@ -150,8 +204,8 @@ pub fn training_set(
     scores: &QualityScores,
     labels: &LabelSet,
     sets: &[Vec<u8>],
-) -> CloudResult<(Vec<Vec<u8>>, Vec<f32>)> {
-    let (mut frames, mut torques) = (Vec::new(), Vec::new());
+) -> CloudResult<Vec<LabelledImage>> {
+    let mut out = Vec::new();
     let mut bytes = sets.iter();
     for style in &scores.styles {
         for set in &style.image_sets {
@@ -166,16 +220,22 @@ pub fn training_set(
             )?;
             for (f, rgb) in images.into_iter().enumerate() {
                 let map = set.first_map as usize + f;
-                let label = labels.maps.get(map).and_then(|m| m.label);
-                let passed = style.passed.get(map).copied().unwrap_or(false);
-                if let (Some(label), true) = (label, passed) {
-                    frames.push(rgb);
-                    torques.push(label);
+                let Some((torque, task)) =
+                    labels.maps.get(map).and_then(|m| Some((m.label?, &m.task)))
+                else {
+                    continue;
+                };
+                if style.passed.get(map).copied().unwrap_or(false) {
+                    out.push(LabelledImage {
+                        rgb,
+                        torque,
+                        task: task.clone(),
+                    });
                 }
             }
         }
     }
-    Ok((frames, torques))
+    Ok(out)
 }
 
 /// Trains the assisted policy on [`training_set`] and returns its safetensors.
@@ -190,8 +250,8 @@ pub fn train(
     let model = model_config(config)?;
     let dev = Device::Cpu;
     let (h, w) = (config.image_height as usize, config.image_width as usize);
-    let (frames, torques) = training_set(config, scores, labels, sets)?;
-    if frames.is_empty() {
+    let images = training_set(config, scores, labels, sets)?;
+    if images.is_empty() {
         return Err(CloudError::Input(format!(
             "no labelled image to train the assisted policy on: {} of {} maps kept a label, \
              pass rates of the quality filter {:?} at threshold {}",
@@ -205,13 +265,18 @@ pub fn train(
             scores.threshold
         )));
     }
-    let images = frames
+    // Task-balanced like the robots' own policies: a peer's stopped car is a
+    // few percent of the maps and would otherwise be met by never steering.
+    let tasks: Vec<Option<&str>> = images.iter().map(|i| i.task.as_deref()).collect();
+    let order = balanced_indices(&tasks, MAX_TASK_REPEAT);
+    let tensors = order
         .iter()
-        .map(|rgb| image_from_rgb8(rgb, h, w, &dev))
+        .map(|&i| image_from_rgb8(&images[i].rgb, h, w, &dev))
         .collect::<parl_dat::Result<Vec<_>>>()?;
+    let torques: Vec<f32> = order.iter().map(|&i| images[i].torque).collect();
     let n = torques.len();
     let data = TensorSource::new(vec![
-        Tensor::stack(&images, 0)?,
+        Tensor::stack(&tensors, 0)?,
         Tensor::from_vec(torques, n, &dev)?,
     ])?;
     let mut trainer = PolicyTrainer::new(

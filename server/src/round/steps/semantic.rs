@@ -104,7 +104,7 @@ pub fn pool_maps(
     let mut pooled = Vec::new();
     for robot in robots {
         let what = format!("robot {}'s MAP_BUNDLE", robot.robot);
-        let (_, maps) = decode_maps(
+        let (index, maps) = decode_maps(
             &robot.bundle,
             config.image_height,
             config.image_width,
@@ -119,6 +119,7 @@ pub fn pool_maps(
                     map: i as u32,
                     frame: map.name.clone(),
                     inserted: Vec::new(),
+                    task: index.tasks.get(i).cloned(),
                 },
             ));
         }
