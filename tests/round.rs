@@ -20,7 +20,7 @@ use parl_client::pipeline::supervise::{RetryPolicy, run_robot_supervised};
 use parl_client::pipeline::training::TrainingConfig;
 use parl_client::pipeline::{Labeller, PipelineConfig, RobotOutcome};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
-use parl_server::round::aggregate::{Answer, LabelSet, aggregate_map};
+use parl_server::round::aggregate::{Answer, LabelSet, MapToLabel, aggregate_map};
 use parl_sim::dataset::{Dataset, ours};
 use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
 use parl_test_support::{assert_closed, collect_download};
@@ -234,6 +234,21 @@ async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
             map.map
         );
         let Some(label) = map.label else { continue };
+        // Experience weighting trusts the robot that drove a situation: on a
+        // map where the random robot holds half the weight or more (its
+        // environment's own situation, which the others never met) it sets
+        // the label, and nothing can tell it from an honest expert
+        // (docs/round.md, "POLICY_TRAINING"). The bound holds everywhere else.
+        let total: u64 = map.votes.iter().map(|v| v.weight).sum();
+        let random_weight: u64 = map
+            .votes
+            .iter()
+            .filter(|v| v.robot == random_robot)
+            .map(|v| v.weight)
+            .sum();
+        if 2 * random_weight >= total {
+            continue;
+        }
         // The same farm's verdict without the random robot's vote.
         let honest: Vec<Answer> = map
             .votes
@@ -251,7 +266,19 @@ async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
             })
             .collect();
         let refs: Vec<&Answer> = honest.iter().collect();
-        if let Some(honest_label) = aggregate_map(map.map, map.frame.clone(), &refs, BOUND, 2).label
+        // The same weights the farm gave each robot's vote on this map.
+        let weight = |robot| {
+            map.votes
+                .iter()
+                .find(|v| v.robot == robot)
+                .map_or(1, |v| v.weight)
+        };
+        let target = MapToLabel {
+            frame: map.frame.clone(),
+            task: map.task.clone(),
+            situations: map.situations.clone(),
+        };
+        if let Some(honest_label) = aggregate_map(map.map, &target, &refs, BOUND, 2, &weight).label
         {
             assert!(
                 (label - honest_label).abs() <= BOUND,

@@ -17,8 +17,10 @@ use parl_dat::discriminator::MultiscaleDiscriminator;
 use parl_dat::generator::{Encoder, StyleHead};
 use parl_dat::init::seeded_var_builder;
 use parl_dat::testing::street_layout::synthetic_street_map;
+use parl_server::domain::LabelWeighting;
 use parl_server::round::RoundConfig;
-use parl_server::round::aggregate::{Answer, aggregate, label_set};
+use parl_server::round::aggregate::{Answer, MapToLabel, aggregate, label_set};
+use parl_server::round::experience::Experience;
 use parl_server::round::steps::paint::{StyleInputs, package, paint_style};
 use parl_server::round::steps::semantic::{RobotMaps, augment};
 use parl_server::round::steps::{Cancel, policy};
@@ -173,8 +175,21 @@ fn main() -> Result<()> {
             })
         })
         .collect();
-    let frames: Vec<String> = augmented.iter().map(|m| m.name.clone()).collect();
-    let labels = label_set(1, "set", 0.1, 2, aggregate(&frames, &answers, 0.1, 2));
+    let maps: Vec<MapToLabel> = augmented
+        .iter()
+        .map(|m| MapToLabel {
+            frame: m.name.clone(),
+            ..MapToLabel::default()
+        })
+        .collect();
+    let labels = label_set(
+        1,
+        "set",
+        0.1,
+        2,
+        LabelWeighting::Equal,
+        aggregate(&maps, &answers, 0.1, 2, &Experience::equal()),
+    );
     println!("aggregation: {:.3} s", t.elapsed().as_secs_f32());
 
     let t = Instant::now();

@@ -179,18 +179,16 @@ pub struct MapToLabel {
     pub situations: Vec<String>,
 }
 
-/// Aggregates one map's answers.
+/// Aggregates one map's answers, each robot's vote weighing `weight(robot)`.
 pub fn aggregate_map(
     map: usize,
     target: &MapToLabel,
     answers: &[&Answer],
     bound: f32,
     min_labellers: u32,
-    experience: &Experience,
+    weight: &dyn Fn(i64) -> u64,
 ) -> MapLabel {
-    let mut votes = votes_of(answers, |robot| {
-        experience.weight(robot, &target.situations)
-    });
+    let mut votes = votes_of(answers, weight);
     let mut sorted: Vec<(f32, u64)> = votes.iter().map(|v| (v.torque, v.weight)).collect();
     sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
     let outcome = |value: Option<f32>, median, reason| MapLabel {
@@ -259,7 +257,8 @@ pub fn aggregate(
         .zip(maps)
         .enumerate()
         .map(|(i, (answers, target))| {
-            aggregate_map(i, target, answers, bound, min_labellers, experience)
+            let weight = |robot| experience.weight(robot, &target.situations);
+            aggregate_map(i, target, answers, bound, min_labellers, &weight)
         })
         .collect()
 }
@@ -316,7 +315,7 @@ mod tests {
 
     fn one_map(answers: &[Answer], bound: f32, min: u32) -> MapLabel {
         let refs: Vec<&Answer> = answers.iter().collect();
-        aggregate_map(0, &target(None), &refs, bound, min, &Experience::equal())
+        aggregate_map(0, &target(None), &refs, bound, min, &|_| 1)
     }
 
     /// Robot `r` drove `frames[r - 1]` obstacle frames.
@@ -344,7 +343,9 @@ mod tests {
 
     fn obstacle_map(answers: &[Answer], experience: &Experience) -> MapLabel {
         let refs: Vec<&Answer> = answers.iter().collect();
-        aggregate_map(0, &target(Some("obstacle")), &refs, 0.1, 2, experience)
+        let obstacle = target(Some("obstacle"));
+        let weight = |robot| experience.weight(robot, &obstacle.situations);
+        aggregate_map(0, &obstacle, &refs, 0.1, 2, &weight)
     }
 
     #[test]
@@ -367,7 +368,9 @@ mod tests {
         assert!((equal.label.expect("kept") - 0.51).abs() < 1e-6);
         // On a straight map their experience is alike and the median rules.
         let refs: Vec<&Answer> = votes.iter().collect();
-        let straight = aggregate_map(0, &target(Some("straight")), &refs, 0.1, 2, &experience);
+        let straight = target(Some("straight"));
+        let weight = |robot| experience.weight(robot, &straight.situations);
+        let straight = aggregate_map(0, &straight, &refs, 0.1, 2, &weight);
         assert!((straight.label.expect("kept") - 0.51).abs() < 1e-6);
     }
 
@@ -397,6 +400,8 @@ mod tests {
             let mut frames = honest_frames.clone();
             frames.push(rogue_frames);
             let experience = obstacle_experience(&frames);
+            let obstacle = target(Some("obstacle"));
+            let weight = |robot| experience.weight(robot, &obstacle.situations);
             let honest: Vec<Answer> = (1..=3)
                 .map(|r| {
                     let noise = rng.random_range(-bound * 0.45..=bound * 0.45);
@@ -404,7 +409,7 @@ mod tests {
                 })
                 .collect();
             let refs: Vec<&Answer> = honest.iter().collect();
-            let without = aggregate_map(0, &target(Some("obstacle")), &refs, bound, 2, &experience);
+            let without = aggregate_map(0, &obstacle, &refs, bound, 2, &weight);
             let honest_label = without
                 .label
                 .expect("agreeing honest labellers keep the map");
@@ -416,7 +421,7 @@ mod tests {
             let mut all = honest.clone();
             all.push(answer(4, 4, rogue));
             let refs: Vec<&Answer> = all.iter().collect();
-            let with = aggregate_map(0, &target(Some("obstacle")), &refs, bound, 2, &experience);
+            let with = aggregate_map(0, &obstacle, &refs, bound, 2, &weight);
             let label = with.label.expect("the honest weight is a majority");
             assert!(
                 (label - honest_label).abs() <= bound + 1e-5,
