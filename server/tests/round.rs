@@ -302,6 +302,76 @@ async fn a_server_restarted_mid_round_finishes_it() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_poisoning_robot_cannot_move_the_median_encoder_out_of_the_honest_range() {
+    let (_dir, db) = database();
+    let server = TestServer::start(&db).await;
+    // Robot 3 sends every encoder update times 1e4 and claims u64::MAX samples.
+    let mut scripts: Vec<Script> = (0..4).map(Script::honest).collect();
+    scripts[3].poison_encoder = Some(1e4);
+    let config = parl_proto::v1::RoundConfig {
+        encoder_aggregator: parl_proto::v1::EncoderAggregator::Median as i32,
+        ..round_config(4, 60)
+    };
+    let (round_id, _, tasks) = robots_on_round(&server, config, scripts).await;
+    let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
+    let logs = logs(tasks).await;
+    assert_closed(&round);
+    assert_eq!(logs[3].updates[0].2, u64::MAX);
+    let encoders = artifacts(&server, round_id, ArtifactKind::SharedEncoder).await;
+    let specs = Encoder::tensor_specs(&model().generator).expect("specs");
+    let published =
+        validate_safetensors(&specs, &admin_download(&server, &encoders[1].sha256).await)
+            .expect("E_1");
+    let honest: Vec<_> = (0..3u64).map(|i| encoder_update(i * 100)).collect();
+    let mut checked = 0;
+    for (name, tensor) in &published {
+        let got = tensor
+            .flatten_all()
+            .and_then(|t| t.to_vec1::<f32>())
+            .expect("E_1");
+        let columns: Vec<Vec<f32>> = honest
+            .iter()
+            .map(|h| {
+                h[name]
+                    .flatten_all()
+                    .and_then(|t| t.to_vec1::<f32>())
+                    .expect("honest")
+            })
+            .collect();
+        for (c, v) in got.iter().enumerate() {
+            let (lo, hi) = columns
+                .iter()
+                .map(|col| col[c])
+                .fold((f32::MAX, f32::MIN), |(lo, hi), x| (lo.min(x), hi.max(x)));
+            assert!(
+                (lo - 1e-6..=hi + 1e-6).contains(v),
+                "{name}[{c}] = {v}, honest updates span {lo}..{hi}"
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked > 0);
+    // FedAvg of the same updates, even with the count clipped, follows the poison.
+    let mut sets: Vec<_> = honest.into_iter().zip([10, 20, 30]).collect();
+    let mut poisoned = encoder_update(300);
+    for t in poisoned.values_mut() {
+        *t = (&*t * 1e4).expect("scaled");
+    }
+    sets.push((poisoned, u64::MAX));
+    let mean = fedavg(&sets).expect("fedavg");
+    let far = mean.iter().any(|(name, t)| {
+        let diff = (t - &published[name])
+            .and_then(|d| d.abs())
+            .and_then(|d| d.max_all())
+            .and_then(|d| d.to_scalar::<f32>())
+            .expect("diff");
+        diff > 1.0
+    });
+    assert!(far, "the poison moves FedAvg far from the median");
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_robot_item_that_fails_fails_the_round() {
     let (_dir, db) = database();
     let server = TestServer::start(&db).await;

@@ -1,5 +1,6 @@
 //! Proto ↔ domain conversions, in one place.
 
+use parl_dat::fedavg::Aggregator;
 use parl_proto::v1 as pb;
 
 use crate::domain::{LabelWeighting, MAX_ROUND_PIXELS, RoundConfig};
@@ -207,8 +208,15 @@ pub fn round_config(config: &pb::RoundConfig) -> std::result::Result<RoundConfig
         assisted_policy_epochs: or(config.assisted_policy_epochs, d.assisted_policy_epochs),
         min_labellers: or(config.min_labellers, d.min_labellers),
         label_weighting: label_weighting(config.label_weighting)?,
+        encoder_aggregator: encoder_aggregator(config.encoder_aggregator)?,
         robot_timeout_s: or(config.robot_timeout_s, d.robot_timeout_s),
     };
+    if config.encoder_aggregator == Aggregator::TrimmedMean && config.min_robots < 3 {
+        return Err(format!(
+            "encoder_aggregator TRIMMED_MEAN drops the highest and lowest update: it needs min_robots >= 3, not {}",
+            config.min_robots
+        ));
+    }
     if !(0.0..=1.0).contains(&config.filter_threshold) {
         return Err(format!(
             "filter_threshold {} is outside [0, 1]",
@@ -263,7 +271,25 @@ pub fn round_config_proto(config: &RoundConfig) -> pb::RoundConfig {
             LabelWeighting::Experience => pb::LabelWeighting::Experience,
             LabelWeighting::Equal => pb::LabelWeighting::Equal,
         } as i32,
+        encoder_aggregator: match config.encoder_aggregator {
+            Aggregator::Mean => pb::EncoderAggregator::Mean,
+            Aggregator::Median => pb::EncoderAggregator::Median,
+            Aggregator::TrimmedMean => pb::EncoderAggregator::TrimmedMean,
+        } as i32,
         robot_timeout_s: config.robot_timeout_s,
+    }
+}
+
+/// A request's encoder aggregator; unspecified is the default.
+fn encoder_aggregator(value: i32) -> std::result::Result<Aggregator, String> {
+    match pb::EncoderAggregator::try_from(value) {
+        Ok(pb::EncoderAggregator::Unspecified) => Ok(Aggregator::default()),
+        Ok(pb::EncoderAggregator::Mean) => Ok(Aggregator::Mean),
+        Ok(pb::EncoderAggregator::Median) => Ok(Aggregator::Median),
+        Ok(pb::EncoderAggregator::TrimmedMean) => Ok(Aggregator::TrimmedMean),
+        Err(_) => Err(format!(
+            "encoder_aggregator {value} is not an EncoderAggregator"
+        )),
     }
 }
 
@@ -292,6 +318,36 @@ mod tests {
         assert_eq!(config.generator_sub_rounds, 3);
         assert_eq!(config.robot_timeout_s, 3600);
         assert_eq!(round_config_proto(&config).robot_timeout_s, 3600);
+        assert_eq!(config.label_weighting, LabelWeighting::Experience);
+        assert_eq!(config.encoder_aggregator, Aggregator::Mean);
+        let robust = round_config(&pb::RoundConfig {
+            min_robots: 3,
+            label_weighting: pb::LabelWeighting::Equal as i32,
+            encoder_aggregator: pb::EncoderAggregator::TrimmedMean as i32,
+            ..Default::default()
+        })
+        .expect("ok");
+        assert_eq!(robust.label_weighting, LabelWeighting::Equal);
+        assert_eq!(robust.encoder_aggregator, Aggregator::TrimmedMean);
+        let back = round_config_proto(&robust);
+        assert_eq!(round_config(&back).expect("round trip"), robust);
+        for bad in [
+            pb::RoundConfig {
+                label_weighting: 7,
+                ..Default::default()
+            },
+            pb::RoundConfig {
+                encoder_aggregator: 9,
+                ..Default::default()
+            },
+            pb::RoundConfig {
+                min_robots: 2,
+                encoder_aggregator: pb::EncoderAggregator::TrimmedMean as i32,
+                ..Default::default()
+            },
+        ] {
+            assert!(round_config(&bad).is_err(), "{bad:?}");
+        }
         assert!(
             round_config(&pb::RoundConfig {
                 filter_threshold: 2.0,

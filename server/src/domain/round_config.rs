@@ -1,6 +1,7 @@
 //! How a round runs: its config with defaults filled in, stored as JSON with
 //! the round.
 
+use parl_dat::fedavg::Aggregator;
 use serde::{Deserialize, Serialize};
 
 /// How a round runs; stored as JSON with the round. See `parl.v1.RoundConfig`
@@ -53,6 +54,10 @@ pub struct RoundConfig {
     /// ran with equal weights.
     #[serde(default = "defaults::stored_label_weighting")]
     pub label_weighting: LabelWeighting,
+    /// How the robots' encoder updates are combined (rounds stored before
+    /// it: FedAvg).
+    #[serde(default)]
+    pub encoder_aggregator: Aggregator,
     /// How long, seconds, a robot item may stay unanswered past its lease's
     /// end (or, never leased, past one lease length after it was queued)
     /// before the round stops waiting for its robot: a LABEL item is failed
@@ -123,6 +128,7 @@ impl Default for RoundConfig {
             assisted_policy_epochs: defaults::assisted_policy_epochs(),
             min_labellers: defaults::min_labellers(),
             label_weighting: LabelWeighting::default(),
+            encoder_aggregator: Aggregator::default(),
             robot_timeout_s: defaults::robot_timeout_s(),
         }
     }

@@ -509,6 +509,9 @@ pub struct Script {
     pub vanish_with: Option<WorkKind>,
     /// Holds items of a kind until the test releases it.
     pub hold: Option<Hold>,
+    /// Poisons its encoder updates: every tensor times this factor, and a
+    /// claimed sample count of `u64::MAX`.
+    pub poison_encoder: Option<f32>,
 }
 
 impl Script {
@@ -522,6 +525,7 @@ impl Script {
             fail_generator: false,
             vanish_with: None,
             hold: None,
+            poison_encoder: None,
         }
     }
 }
@@ -675,7 +679,12 @@ async fn train_generator(conn: &Connection, item: &pb::WorkItem, script: &Script
     let specs = Encoder::tensor_specs(&model().generator).expect("specs");
     validate_safetensors(&specs, &download(conn, encoder).await).expect("a valid shared encoder");
     log.encoders.insert(item.sub_round, encoder.clone());
-    let update = encoder_update(script.index * 100 + u64::from(item.sub_round));
+    let mut update = encoder_update(script.index * 100 + u64::from(item.sub_round));
+    if let Some(factor) = script.poison_encoder {
+        for tensor in update.values_mut() {
+            *tensor = (&*tensor * f64::from(factor)).expect("scaled");
+        }
+    }
     let sha = upload(
         conn,
         ArtifactKind::EncoderUpdate,
@@ -683,7 +692,10 @@ async fn train_generator(conn: &Connection, item: &pb::WorkItem, script: &Script
         &safetensors(&update),
     )
     .await;
-    let samples = 10 * (script.index + 1);
+    let samples = match script.poison_encoder {
+        Some(_) => u64::MAX,
+        None => 10 * (script.index + 1),
+    };
     log.updates.push((item.sub_round, sha.clone(), samples));
     complete(
         conn,

@@ -88,7 +88,8 @@ async fn sub_round_updates(
     Ok(updates)
 }
 
-/// FedAvg of safetensors encoder updates, as safetensors bytes.
+/// The updates combined by the round's `encoder_aggregator`, as safetensors
+/// bytes.
 fn average(config: &RoundConfig, updates: &[Update]) -> CloudResult<Vec<u8>> {
     let specs = Encoder::tensor_specs(&model_config(config)?.generator)?;
     let sets = updates
@@ -98,7 +99,8 @@ fn average(config: &RoundConfig, updates: &[Update]) -> CloudResult<Vec<u8>> {
             Ok((parameters(&specs, &u.bytes, &what)?, u.samples))
         })
         .collect::<CloudResult<Vec<_>>>()?;
-    let averaged = parl_dat::fedavg::fedavg(&sets).map_err(|e| CloudError::Input(e.to_string()))?;
+    let averaged = parl_dat::fedavg::aggregate(&sets, config.encoder_aggregator)
+        .map_err(|e| CloudError::Input(e.to_string()))?;
     Ok(to_safetensors_bytes(&averaged)?)
 }
 
