@@ -1,6 +1,8 @@
 //! Streaming safetensors check: the 8-byte header length and the JSON header
-//! are parsed from the first bytes; the tensor data that follows is only
-//! counted, never buffered.
+//! are parsed from the first bytes; the tensor data that follows is never
+//! buffered, only counted and, for float tensors, scanned for NaN and ±∞ (a
+//! non-finite weight from one robot would otherwise reach FedAvg, the
+//! labeller or a peer's fine-tuning).
 //!
 //! Format (huggingface/safetensors): `u64` LE header length N, N bytes of JSON
 //! `{name: {dtype, shape, data_offsets: [begin, end]}, "__metadata__": {..}}`,
@@ -35,6 +37,128 @@ pub struct SafetensorsValidator {
     header_len: Option<u64>,
     header_done: bool,
     seen: u64,
+    scan: FiniteScan,
+}
+
+/// A float encoding whose non-finite values are refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Float {
+    F16,
+    Bf16,
+    F32,
+    F64,
+}
+
+impl Float {
+    fn of(dtype: &str) -> Option<Self> {
+        Some(match dtype {
+            "F16" => Self::F16,
+            "BF16" => Self::Bf16,
+            "F32" => Self::F32,
+            "F64" => Self::F64,
+            _ => return None,
+        })
+    }
+
+    fn width(self) -> usize {
+        match self {
+            Self::F16 | Self::Bf16 => 2,
+            Self::F32 => 4,
+            Self::F64 => 8,
+        }
+    }
+
+    /// Whether one little-endian element is NaN or ±∞: its exponent bits are
+    /// all ones.
+    fn non_finite(self, element: &[u8]) -> bool {
+        let mut le = [0u8; 8];
+        le[..element.len()].copy_from_slice(element);
+        let bits = u64::from_le_bytes(le);
+        let exponent: u64 = match self {
+            Self::F16 => 0x7C00,
+            Self::Bf16 => 0x7F80,
+            Self::F32 => 0x7F80_0000,
+            Self::F64 => 0x7FF0_0000_0000_0000,
+        };
+        bits & exponent == exponent
+    }
+}
+
+/// One tensor's bytes in the data section.
+#[derive(Debug)]
+struct Span {
+    begin: u64,
+    end: u64,
+    name: String,
+    float: Option<Float>,
+}
+
+/// The data section scanned as it streams past (spans sorted and contiguous,
+/// as `check_header` made sure).
+#[derive(Debug, Default)]
+struct FiniteScan {
+    spans: Vec<Span>,
+    /// Data bytes seen.
+    at: u64,
+    /// The span `at` is in.
+    span: usize,
+    /// The bytes of an element split between two pieces.
+    carry: Vec<u8>,
+}
+
+impl FiniteScan {
+    fn feed(&mut self, mut data: &[u8]) -> Result<(), ValidationError> {
+        while !data.is_empty() {
+            while self.spans.get(self.span).is_some_and(|s| self.at >= s.end) {
+                self.span += 1;
+                self.carry.clear();
+            }
+            let Some(span) = self.spans.get(self.span) else {
+                return Ok(());
+            };
+            let take = (span.end - self.at).min(data.len() as u64) as usize;
+            let (piece, rest) = data.split_at(take);
+            if let Some(float) = span.float {
+                let first = (self.at - span.begin) / float.width() as u64;
+                if let Some(k) = non_finite_at(float, &mut self.carry, piece) {
+                    return Err(ValidationError::Tensor {
+                        name: span.name.clone(),
+                        problem: format!("element {} is NaN or infinite", first + k as u64),
+                    });
+                }
+            }
+            self.at += take as u64;
+            data = rest;
+        }
+        Ok(())
+    }
+}
+
+/// The index (from the first element `carry` starts or `piece` starts) of
+/// the first non-finite element of `carry ++ piece`; what is left of a split
+/// element goes back into `carry`.
+fn non_finite_at(float: Float, carry: &mut Vec<u8>, mut piece: &[u8]) -> Option<usize> {
+    let width = float.width();
+    let mut index = 0;
+    if !carry.is_empty() {
+        let need = (width - carry.len()).min(piece.len());
+        carry.extend_from_slice(&piece[..need]);
+        piece = &piece[need..];
+        if carry.len() < width {
+            return None;
+        }
+        if float.non_finite(carry) {
+            return Some(0);
+        }
+        carry.clear();
+        index = 1;
+    }
+    let elements = piece.chunks_exact(width);
+    carry.extend_from_slice(elements.remainder());
+    elements
+        .enumerate()
+        .find(|(_, e)| float.non_finite(e))
+        .map(|(k, _)| index + k)
 }
 
 impl SafetensorsValidator {
@@ -47,6 +171,7 @@ impl SafetensorsValidator {
             header_len: None,
             header_done: false,
             seen: 0,
+            scan: FiniteScan::default(),
         }
     }
 
@@ -54,7 +179,7 @@ impl SafetensorsValidator {
     pub fn feed(&mut self, bytes: &[u8]) -> Result<(), ValidationError> {
         self.seen += bytes.len() as u64;
         if self.header_done {
-            return Ok(());
+            return self.scan.feed(bytes);
         }
         let wanted = match self.header_len {
             None => 8,
@@ -87,9 +212,10 @@ impl SafetensorsValidator {
         if let Some(len) = self.header_len
             && self.head.len() as u64 == 8 + len
         {
-            self.check_header(&self.head[8..], self.total_size - 8 - len)?;
+            self.scan.spans = self.check_header(&self.head[8..], self.total_size - 8 - len)?;
             self.header_done = true;
             self.head = Vec::new();
+            return self.scan.feed(rest);
         }
         Ok(())
     }
@@ -105,7 +231,8 @@ impl SafetensorsValidator {
         Ok(())
     }
 
-    fn check_header(&self, json: &[u8], data_len: u64) -> Result<(), ValidationError> {
+    /// Checks the header; returns the tensors' spans in data order.
+    fn check_header(&self, json: &[u8], data_len: u64) -> Result<Vec<Span>, ValidationError> {
         let header: BTreeMap<String, Value> = serde_json::from_slice(json)
             .map_err(|e| bad(format!("header is not a JSON object: {e}")))?;
         let mut spans = Vec::with_capacity(header.len());
@@ -138,19 +265,24 @@ impl SafetensorsValidator {
                     ),
                 });
             }
-            spans.push((begin, end, name.clone()));
+            spans.push(Span {
+                begin,
+                end,
+                name: name.clone(),
+                float: Float::of(&entry.dtype),
+            });
             shapes.insert(name, entry.shape);
         }
-        spans.sort();
+        spans.sort_by_key(|s| (s.begin, s.end));
         let mut at = 0;
-        for (begin, end, name) in &spans {
-            if *begin != at {
+        for span in &spans {
+            if span.begin != at {
                 return Err(ValidationError::Tensor {
-                    name: name.clone(),
-                    problem: format!("starts at {begin}, expected {at} (gap or overlap)"),
+                    name: span.name.clone(),
+                    problem: format!("starts at {}, expected {at} (gap or overlap)", span.begin),
                 });
             }
-            at = *end;
+            at = span.end;
         }
         if at != data_len {
             return Err(bad(format!(
@@ -174,7 +306,7 @@ impl SafetensorsValidator {
                 Some(_) => {}
             }
         }
-        Ok(())
+        Ok(spans)
     }
 }
 
@@ -240,5 +372,46 @@ mod tests {
         let mut short = bytes.clone();
         short.truncate(bytes.len() - 4);
         assert!(check(&short, &[], 64).is_err());
+    }
+
+    #[test]
+    fn nan_and_infinities_are_refused_in_any_piece_size_and_naming_the_element() {
+        let bytes = file(&[("a", &[2, 3]), ("b", &[4])]);
+        let data_start = bytes.len() - 10 * 4;
+        // b[2] (element 2 of the second tensor, which starts at byte 24).
+        let at = data_start + 24 + 2 * 4;
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut poisoned = bytes.clone();
+            poisoned[at..at + 4].copy_from_slice(&bad.to_le_bytes());
+            for piece in [1, 3, 5, 8, 1000] {
+                let r = check(&poisoned, &[], piece);
+                assert!(
+                    matches!(&r, Err(ValidationError::Tensor { name, problem })
+                        if name == "b" && problem.contains("element 2")),
+                    "{bad} in pieces of {piece}: {r:?}"
+                );
+            }
+        }
+        // Large finite values, subnormals and -0 are fine.
+        let mut odd = bytes.clone();
+        for (k, v) in [f32::MAX, f32::MIN_POSITIVE / 2.0, -0.0].iter().enumerate() {
+            let at = data_start + 4 * k;
+            odd[at..at + 4].copy_from_slice(&v.to_le_bytes());
+        }
+        check(&odd, &[], 7).expect("finite values pass");
+    }
+
+    #[test]
+    fn each_float_width_knows_its_non_finite_values() {
+        assert!(Float::F64.non_finite(&f64::NAN.to_le_bytes()));
+        assert!(Float::F64.non_finite(&f64::NEG_INFINITY.to_le_bytes()));
+        assert!(!Float::F64.non_finite(&f64::MAX.to_le_bytes()));
+        // F16: 0x7C00 = +inf, 0x7E00 = NaN, 0x7BFF = max; BF16: 0x7F80 = +inf.
+        assert!(Float::F16.non_finite(&0x7C00u16.to_le_bytes()));
+        assert!(Float::F16.non_finite(&0xFE00u16.to_le_bytes()));
+        assert!(!Float::F16.non_finite(&0x7BFFu16.to_le_bytes()));
+        assert!(Float::Bf16.non_finite(&0x7F80u16.to_le_bytes()));
+        assert!(!Float::Bf16.non_finite(&0x7F7Fu16.to_le_bytes()));
+        assert_eq!(Float::of("I32"), None);
     }
 }
