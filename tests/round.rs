@@ -276,7 +276,6 @@ async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
         let target = MapToLabel {
             frame: map.frame.clone(),
             task: map.task.clone(),
-            situations: map.situations.clone(),
         };
         if let Some(honest_label) = aggregate_map(map.map, &target, &refs, BOUND, 2, &weight).label
         {

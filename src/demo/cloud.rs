@@ -402,7 +402,6 @@ mod tests {
             map: 0,
             frame: frame.into(),
             task: None,
-            situations: Vec::new(),
             label,
             median: label,
             kept: label.is_some(),

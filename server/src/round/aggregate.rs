@@ -67,14 +67,10 @@ pub struct MapLabel {
     pub map: usize,
     /// Its frame name in the map set.
     pub frame: String,
-    /// Its source map's task type, when tagged (what a robot rehearsing it
-    /// counts it as).
+    /// Its source map's task type, when tagged: what its votes were weighed
+    /// by, and what a robot rehearsing it counts it as.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub task: Option<String>,
-    /// The task types it shows ([`super::experience::situations`]), which
-    /// its votes were weighed by.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub situations: Vec<String>,
     /// The label, when kept.
     pub label: Option<f32>,
     /// Weighted median of the votes (none without votes).
@@ -168,15 +164,13 @@ fn votes_of(answers: &[&Answer], weight: impl Fn(i64) -> u64) -> Vec<RobotVote> 
         .collect()
 }
 
-/// One augmented map to aggregate: its frame name, task and situations.
+/// One augmented map to aggregate: its frame name and task.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct MapToLabel {
     /// Frame name in the map set.
     pub frame: String,
     /// Its source map's task type, when tagged.
     pub task: Option<String>,
-    /// The task types it shows.
-    pub situations: Vec<String>,
 }
 
 /// Aggregates one map's answers, each robot's vote weighing `weight(robot)`.
@@ -195,7 +189,6 @@ pub fn aggregate_map(
         map,
         frame: target.frame.clone(),
         task: target.task.clone(),
-        situations: target.situations.clone(),
         label: value,
         median,
         kept: value.is_some(),
@@ -257,7 +250,7 @@ pub fn aggregate(
         .zip(maps)
         .enumerate()
         .map(|(i, (answers, target))| {
-            let weight = |robot| experience.weight(robot, &target.situations);
+            let weight = |robot| experience.weight(robot, target.task.as_deref());
             aggregate_map(i, target, answers, bound, min_labellers, &weight)
         })
         .collect()
@@ -309,7 +302,6 @@ mod tests {
         MapToLabel {
             frame: "f".into(),
             task: situation.map(str::to_owned),
-            situations: situation.iter().map(|s| (*s).to_owned()).collect(),
         }
     }
 
@@ -344,7 +336,7 @@ mod tests {
     fn obstacle_map(answers: &[Answer], experience: &Experience) -> MapLabel {
         let refs: Vec<&Answer> = answers.iter().collect();
         let obstacle = target(Some("obstacle"));
-        let weight = |robot| experience.weight(robot, &obstacle.situations);
+        let weight = |robot| experience.weight(robot, obstacle.task.as_deref());
         aggregate_map(0, &obstacle, &refs, 0.1, 2, &weight)
     }
 
@@ -357,7 +349,7 @@ mod tests {
         let map = obstacle_map(&votes, &experience);
         assert!(map.kept, "{:?}", map.reason);
         assert_eq!(map.label, Some(0.9));
-        assert_eq!(map.situations, vec!["obstacle".to_owned()]);
+        assert_eq!(map.task.as_deref(), Some("obstacle"));
         assert_eq!(
             map.votes.iter().map(|v| v.weight).collect::<Vec<_>>(),
             vec![191, 1, 3]
@@ -369,7 +361,7 @@ mod tests {
         // On a straight map their experience is alike and the median rules.
         let refs: Vec<&Answer> = votes.iter().collect();
         let straight = target(Some("straight"));
-        let weight = |robot| experience.weight(robot, &straight.situations);
+        let weight = |robot| experience.weight(robot, straight.task.as_deref());
         let straight = aggregate_map(0, &straight, &refs, 0.1, 2, &weight);
         assert!((straight.label.expect("kept") - 0.51).abs() < 1e-6);
     }
@@ -401,7 +393,7 @@ mod tests {
             frames.push(rogue_frames);
             let experience = obstacle_experience(&frames);
             let obstacle = target(Some("obstacle"));
-            let weight = |robot| experience.weight(robot, &obstacle.situations);
+            let weight = |robot| experience.weight(robot, obstacle.task.as_deref());
             let honest: Vec<Answer> = (1..=3)
                 .map(|r| {
                     let noise = rng.random_range(-bound * 0.45..=bound * 0.45);

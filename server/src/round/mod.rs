@@ -14,7 +14,7 @@
 //!   it too ([`advance_round`]);
 //! * [`strategy`] is pure policy: which robot gets which work;
 //! * [`aggregate`] is pure maths: robust label aggregation, weighted by
-//!   [`experience`], each robot's frames of a map's situation;
+//!   [`experience`], each robot's frames of a map's task type;
 //! * [`steps`] are the cloud's steps (encoder FedAvg, Where/What, painting
 //!   and filter, label set, assisted policy), each idempotent;
 //! * [`lifecycle`] and [`leases`] persist the machine: rounds started,

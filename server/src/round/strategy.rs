@@ -283,7 +283,6 @@ mod tests {
             map: m,
             frame: format!("r{source}/{m:06}"),
             task: (m == 0).then(|| "obstacle".to_owned()),
-            situations: Vec::new(),
             label,
             median: label,
             kept: label.is_some(),

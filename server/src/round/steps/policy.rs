@@ -17,7 +17,7 @@ use super::inputs::{blob, decode_images, json_of, robot_uploads, stored, stored_
 use super::{Cancel, CloudError, CloudResult, blocking, model_config, publish, seed};
 use crate::domain::{LabelWeighting, RoundConfig};
 use crate::round::aggregate::{Answer, LabelSet, MapToLabel, aggregate, label_set};
-use crate::round::experience::{Experience, situations};
+use crate::round::experience::Experience;
 use crate::round::quality::QualityScores;
 use crate::state::ServerState;
 use crate::store::{LabelRow, WorkRow};
@@ -36,19 +36,15 @@ fn bundle_index(bytes: &[u8], what: &str) -> CloudResult<BundleIndex> {
         .map_err(|e| CloudError::Task(format!("stored {what}: {e}")))
 }
 
-/// The maps of the AUGMENTED_MAP_SET with their situations.
+/// The maps of the AUGMENTED_MAP_SET with their source tasks.
 fn maps_to_label(index: &BundleIndex) -> Vec<MapToLabel> {
     index
         .frames
         .iter()
         .enumerate()
-        .map(|(i, frame)| {
-            let source = index.source.get(i);
-            MapToLabel {
-                frame: frame.clone(),
-                task: source.and_then(|s| s.task.clone()),
-                situations: source.map(situations).unwrap_or_default(),
-            }
+        .map(|(i, frame)| MapToLabel {
+            frame: frame.clone(),
+            task: index.source.get(i).and_then(|s| s.task.clone()),
         })
         .collect()
 }

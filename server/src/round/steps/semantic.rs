@@ -4,6 +4,8 @@
 //! map's source robot, source map and inserted instances) and the trained
 //! WHERE_WHAT module, in one transaction.
 
+use std::collections::BTreeMap;
+
 use candle_core::Device;
 use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
 use parl_dat::train::where_what::WhereWhatTrainer;
@@ -95,8 +97,43 @@ pub fn evenly_spaced(n: usize, k: usize) -> Vec<usize> {
     (0..k).map(|i| i * n / k).collect()
 }
 
-/// The pooled maps of every robot (at most `per_robot` each) with their
-/// provenance.
+/// At most `k` of `n` maps, spread evenly over the task types of `tasks`
+/// (one tag per map, or none): each type gets an equal share, a type with
+/// fewer maps gives its spare share to the others, and within a type the
+/// picks are evenly spaced; in bundle order. Without tags, [`evenly_spaced`].
+///
+/// Why: downtown's 192 obstacle frames of 1,000 gave the default demo 40
+/// obstacle maps of its 200 when the maps were taken evenly; the stopped car
+/// is exactly what the others must learn from it.
+pub fn task_balanced(n: usize, tasks: &[String], k: usize) -> Vec<usize> {
+    if tasks.len() != n || tasks.is_empty() {
+        return evenly_spaced(n, k);
+    }
+    let mut groups: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+    for (i, t) in tasks.iter().enumerate() {
+        groups.entry(t.as_str()).or_default().push(i);
+    }
+    // Water-filling: smallest groups first, each taking at most an even
+    // share of what is left.
+    let mut by_size: Vec<&Vec<usize>> = groups.values().collect();
+    by_size.sort_by_key(|g| g.len());
+    let (mut left, mut picked) = (k.min(n), Vec::with_capacity(k.min(n)));
+    for (done, group) in by_size.iter().enumerate() {
+        let share = left / (by_size.len() - done);
+        let take = share.min(group.len());
+        picked.extend(
+            evenly_spaced(group.len(), take)
+                .into_iter()
+                .map(|j| group[j]),
+        );
+        left -= take;
+    }
+    picked.sort_unstable();
+    picked
+}
+
+/// The pooled maps of every robot (at most `per_robot` each, task-balanced
+/// when its bundle is tagged) with their provenance.
 pub fn pool_maps(
     robots: &[RobotMaps],
     config: &RoundConfig,
@@ -110,7 +147,8 @@ pub fn pool_maps(
             config.image_width,
             &what,
         )?;
-        for i in evenly_spaced(maps.len(), config.augment_maps_per_robot as usize) {
+        let per_robot = config.augment_maps_per_robot as usize;
+        for i in task_balanced(maps.len(), &index.tasks, per_robot) {
             let map = &maps[i];
             pooled.push((
                 map.clone(),
@@ -256,5 +294,40 @@ mod tests {
         assert_eq!(evenly_spaced(10, 4), vec![0, 2, 5, 7]);
         assert_eq!(evenly_spaced(3, 64), vec![0, 1, 2]);
         assert!(evenly_spaced(0, 5).is_empty());
+    }
+
+    #[test]
+    fn task_balanced_gives_each_type_an_even_share_and_spare_shares_to_the_others() {
+        let tags = |spec: &[(&str, usize)]| -> Vec<String> {
+            spec.iter()
+                .flat_map(|&(t, n)| std::iter::repeat_n(t.to_owned(), n))
+                .collect()
+        };
+        let count = |tasks: &[String], picked: &[usize], t: &str| {
+            picked.iter().filter(|&&i| tasks[i] == t).count()
+        };
+        // Downtown: 192 obstacle, 808 straight frames, 200 maps: 100 each.
+        let downtown = tags(&[("straight", 404), ("obstacle", 192), ("straight", 404)]);
+        let picked = task_balanced(1000, &downtown, 200);
+        assert_eq!(picked.len(), 200);
+        assert_eq!(count(&downtown, &picked, "obstacle"), 100);
+        assert!(
+            picked.windows(2).all(|w| w[0] < w[1]),
+            "bundle order, no repeats"
+        );
+        // A type with fewer maps than its share gives the rest away.
+        let rare = tags(&[("turn", 10), ("straight", 500), ("obstacle", 90)]);
+        let picked = task_balanced(600, &rare, 150);
+        assert_eq!(
+            [
+                count(&rare, &picked, "turn"),
+                count(&rare, &picked, "obstacle"),
+                count(&rare, &picked, "straight")
+            ],
+            [10, 70, 70]
+        );
+        // More wanted than there are: all of them; untagged: evenly spaced.
+        assert_eq!(task_balanced(3, &tags(&[("turn", 3)]), 64), vec![0, 1, 2]);
+        assert_eq!(task_balanced(10, &[], 4), evenly_spaced(10, 4));
     }
 }
