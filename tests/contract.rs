@@ -896,14 +896,14 @@ async fn labelling_tasks_expose_their_images_and_take_valid_labels() {
 }
 
 #[tokio::test]
-async fn health_and_reflection_are_served() {
+async fn health_is_served() {
     let server = TestServer::start().await;
     let channel = tonic::transport::Endpoint::from_shared(server.url.clone())
         .expect("url")
         .connect()
         .await
         .expect("c");
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
     let status = health
         .check(tonic_health::pb::HealthCheckRequest {
             service: "parl.v1.Parl".into(),
@@ -915,28 +915,80 @@ async fn health_and_reflection_are_served() {
         status.status,
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
+    server.stop().await;
+}
 
+/// The services one `ListServices` over `grpc.reflection.v1` names.
+async fn reflection_v1_services(channel: tonic::transport::Channel) -> Vec<String> {
     use tonic_reflection::pb::v1::{
         ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
         server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
     };
-    let mut reflection = ServerReflectionClient::new(channel);
     let request = ServerReflectionRequest {
         host: String::new(),
         message_request: Some(MessageRequest::ListServices(String::new())),
     };
-    let mut responses = reflection
+    let mut responses = ServerReflectionClient::new(channel)
         .server_reflection_info(futures::stream::iter([request]))
         .await
-        .expect("reflection")
+        .expect("reflection v1")
         .into_inner();
     let response = responses.next().await.expect("one").expect("ok");
     let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
         panic!("unexpected {response:?}")
     };
-    let names: Vec<_> = list.service.iter().map(|s| s.name.as_str()).collect();
-    for expected in ["parl.v1.Parl", "parl.v1.Admin", "grpc.health.v1.Health"] {
-        assert!(names.contains(&expected), "{names:?}");
+    list.service.into_iter().map(|s| s.name).collect()
+}
+
+/// The same over `grpc.reflection.v1alpha`, the only version Python's
+/// grpcio-reflection speaks.
+async fn reflection_v1alpha_services(channel: tonic::transport::Channel) -> Vec<String> {
+    use tonic_reflection::pb::v1alpha::{
+        ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
+        server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+    };
+    let request = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut responses = ServerReflectionClient::new(channel)
+        .server_reflection_info(futures::stream::iter([request]))
+        .await
+        .expect("reflection v1alpha")
+        .into_inner();
+    let response = responses.next().await.expect("one").expect("ok");
+    let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
+        panic!("unexpected {response:?}")
+    };
+    list.service.into_iter().map(|s| s.name).collect()
+}
+
+#[tokio::test]
+async fn reflection_v1_and_v1alpha_list_every_service() {
+    let server = TestServer::start().await;
+    let channel = tonic::transport::Endpoint::from_shared(server.url.clone())
+        .expect("url")
+        .connect()
+        .await
+        .expect("c");
+    let mut v1 = reflection_v1_services(channel.clone()).await;
+    let mut v1alpha = reflection_v1alpha_services(channel).await;
+    for expected in [
+        "parl.v1.Parl",
+        "parl.v1.Admin",
+        "grpc.health.v1.Health",
+        "grpc.reflection.v1.ServerReflection",
+        "grpc.reflection.v1alpha.ServerReflection",
+    ] {
+        assert!(v1.iter().any(|name| name == expected), "v1: {v1:?}");
+        assert!(
+            v1alpha.iter().any(|name| name == expected),
+            "v1alpha: {v1alpha:?}"
+        );
     }
+    // One server, one descriptor set: both versions answer alike.
+    v1.sort();
+    v1alpha.sort();
+    assert_eq!(v1, v1alpha);
     server.stop().await;
 }

@@ -84,7 +84,7 @@ pub async fn serve(
 
 /// Serves on an already bound listener (tests bind `127.0.0.1:0` first).
 /// Opens and migrates the database, serves `parl.v1.Parl`, `parl.v1.Admin`,
-/// `grpc.health.v1.Health` and reflection, runs the round coordinator
+/// `grpc.health.v1.Health` and reflection (v1 and v1alpha), runs the round coordinator
 /// ([`round::coordinator`]), and after `shutdown` resolves ends open streams, drains
 /// in-flight calls, stops the coordinator and closes the database.
 pub async fn serve_on(
@@ -141,10 +141,8 @@ pub async fn serve_on(
     health_reporter
         .set_serving::<AdminServer<api::admin::AdminService>>()
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(parl_proto::v1::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    let reflection_v1 = reflection_builder().build_v1()?;
+    let reflection_v1alpha = reflection_builder().build_v1alpha()?;
 
     let coordinator =
         (state.config.cloud_steps && !read_only).then(|| round::spawn_coordinator(state.clone()));
@@ -175,7 +173,8 @@ pub async fn serve_on(
         .max_concurrent_streams(Some(connection_streams))
         .http2_max_header_list_size(Some(MAX_HEADER_LIST_BYTES))
         .add_service(health_service)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(parl)
         .add_service(admin)
         // Nagle's algorithm holds back the small frames the server answers an
@@ -206,6 +205,21 @@ pub async fn serve_on(
     served?;
     tracing::info!("parl-server stopped");
     Ok(())
+}
+
+/// Reflection over every service this server answers. Both protocol versions
+/// are served because clients disagree: grpcurl asks v1, Python's
+/// grpcio-reflection only speaks v1alpha. Each version lists both reflection
+/// services (tonic-reflection would otherwise add only its own descriptor), so
+/// the two answer ListServices alike. The builder is not `Clone`, hence a
+/// function called once per version.
+fn reflection_builder() -> tonic_reflection::server::Builder<'static> {
+    tonic_reflection::server::Builder::configure()
+        .include_reflection_service(false)
+        .register_encoded_file_descriptor_set(parl_proto::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET)
 }
 
 /// The server's allocator policy: transfer buffers (1 MiB chunks, allocated
