@@ -106,3 +106,30 @@ fn a_first_gradient_of_the_wrong_shape_is_an_error_not_a_stored_gradient() {
         .expect("loss");
     assert!(loss.backward().is_err());
 }
+
+#[test]
+fn the_patched_backprop_is_the_one_built() {
+    // vendor/candle-core/PARL-PATCH.md: the patched `GradStore::accumulate` stores a node's
+    // first (contiguous, same-shape) gradient as is, so both inputs of an add get the very
+    // tensor the add received, with one id. Upstream 0.11.1 adds each into its own fresh
+    // zeros: two new tensors, two ids. Should `[patch.crates-io]` stop applying (a candle
+    // release the `=` pin no longer matches, a path that moved), Cargo only warns "patch
+    // not used"; this fails instead. A candle release with huggingface/candle#3822, which
+    // stores first gradients the same way, would pass it unpatched (PARL-PATCH.md, "Upstream").
+    let a = var(&[1., 2.], &[2]);
+    let b = var(&[3., 4.], &[2]);
+    // The square's backward hands the add one contiguous gradient, 2 (a + b).
+    let ys = (a.as_tensor() + b.as_tensor())
+        .and_then(|t| t.sqr())
+        .expect("ys");
+    let grads = ys.backward().expect("backward");
+    let ga = grads.get(a.as_tensor()).expect("ga");
+    let gb = grads.get(b.as_tensor()).expect("gb");
+    assert_eq!(values(ga), vec![8., 12.]);
+    assert_eq!(values(gb), vec![8., 12.]);
+    assert_eq!(
+        ga.id(),
+        gb.id(),
+        "each input got its own gradient tensor: the unpatched candle-core backprop was built"
+    );
+}
