@@ -918,49 +918,32 @@ async fn health_is_served() {
     server.stop().await;
 }
 
-/// The services one `ListServices` over `grpc.reflection.v1` names.
-async fn reflection_v1_services(channel: tonic::transport::Channel) -> Vec<String> {
-    use tonic_reflection::pb::v1::{
-        ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
-        server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
-    };
-    let request = ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(MessageRequest::ListServices(String::new())),
-    };
-    let mut responses = ServerReflectionClient::new(channel)
-        .server_reflection_info(futures::stream::iter([request]))
-        .await
-        .expect("reflection v1")
-        .into_inner();
-    let response = responses.next().await.expect("one").expect("ok");
-    let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
-        panic!("unexpected {response:?}")
-    };
-    list.service.into_iter().map(|s| s.name).collect()
-}
-
-/// The same over `grpc.reflection.v1alpha`, the only version Python's
-/// grpcio-reflection speaks.
-async fn reflection_v1alpha_services(channel: tonic::transport::Channel) -> Vec<String> {
-    use tonic_reflection::pb::v1alpha::{
-        ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
-        server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
-    };
-    let request = ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(MessageRequest::ListServices(String::new())),
-    };
-    let mut responses = ServerReflectionClient::new(channel)
-        .server_reflection_info(futures::stream::iter([request]))
-        .await
-        .expect("reflection v1alpha")
-        .into_inner();
-    let response = responses.next().await.expect("one").expect("ok");
-    let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
-        panic!("unexpected {response:?}")
-    };
-    list.service.into_iter().map(|s| s.name).collect()
+/// The services one `ListServices` over `grpc.reflection.<version>` names. A macro, not a
+/// function: v1 and v1alpha are the same messages generated into two modules.
+macro_rules! reflected_services {
+    ($version:ident, $channel:expr) => {{
+        use tonic_reflection::pb::$version::{
+            ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
+            server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+        };
+        let request = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut responses = ServerReflectionClient::new($channel)
+            .server_reflection_info(futures::stream::iter([request]))
+            .await
+            .expect(concat!("reflection ", stringify!($version)))
+            .into_inner();
+        let response = responses.next().await.expect("one").expect("ok");
+        let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
+            panic!("unexpected {response:?}")
+        };
+        list.service
+            .into_iter()
+            .map(|s| s.name)
+            .collect::<Vec<String>>()
+    }};
 }
 
 #[tokio::test]
@@ -971,8 +954,9 @@ async fn reflection_v1_and_v1alpha_list_every_service() {
         .connect()
         .await
         .expect("c");
-    let mut v1 = reflection_v1_services(channel.clone()).await;
-    let mut v1alpha = reflection_v1alpha_services(channel).await;
+    let mut v1 = reflected_services!(v1, channel.clone());
+    // The only version Python's grpcio-reflection speaks.
+    let mut v1alpha = reflected_services!(v1alpha, channel);
     for expected in [
         "parl.v1.Parl",
         "parl.v1.Admin",
