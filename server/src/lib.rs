@@ -208,7 +208,7 @@ pub async fn serve_on(
 }
 
 /// Reflection over every service this server answers. Both protocol versions
-/// are served because clients disagree: grpcurl asks v1, Python's
+/// are served because clients differ: grpcurl tries v1 then v1alpha, Python's
 /// grpcio-reflection only speaks v1alpha. Each version lists both reflection
 /// services (tonic-reflection would otherwise add only its own descriptor), so
 /// the two answer ListServices alike. The builder is not `Clone`, hence a
