@@ -95,6 +95,7 @@ async fn tiny_round_gives_a_row_per_method() -> Result<()> {
             out: out.clone(),
             seed: 5,
             labeller_epochs: None,
+            label_weighting: parl_server::domain::LabelWeighting::Experience,
         },
         true,
     )
@@ -198,6 +199,7 @@ async fn quick_round_study() -> Result<()> {
             out: out.join("demo"),
             seed: 0,
             labeller_epochs: None,
+            label_weighting: parl_server::domain::LabelWeighting::Experience,
         },
         true,
     )
