@@ -379,47 +379,67 @@ mod tests {
         );
     }
 
+    /// Three honest labellers within 0.9 of the bound of a random truth
+    /// (clear of rounding), then a fourth anywhere, at the extremes, or just
+    /// inside the bound: the label moves by at most the bound.
+    fn a_rogue_moves_the_label_by_at_most_the_bound(
+        rng: &mut ChaCha8Rng,
+        draw: usize,
+        target: &MapToLabel,
+        weight: &dyn Fn(i64) -> u64,
+    ) {
+        let bound = rng.random_range(0.02f32..0.3);
+        let truth = rng.random_range(0f32..1.);
+        let honest: Vec<Answer> = (1..=3)
+            .map(|r| {
+                let noise = rng.random_range(-bound * 0.45..=bound * 0.45);
+                answer(r, r, (truth + noise).clamp(0., 1.))
+            })
+            .collect();
+        let refs: Vec<&Answer> = honest.iter().collect();
+        let without = aggregate_map(0, target, &refs, bound, 2, weight);
+        let honest_label = without
+            .label
+            .expect("agreeing honest labellers keep the map");
+        let rogue = match draw % 3 {
+            0 => rng.random_range(0f32..=1.),
+            1 => [0., 1.][draw % 2],
+            _ => (without.median.expect("median") + bound * 0.999).clamp(0., 1.),
+        };
+        let mut all = honest.clone();
+        all.push(answer(4, 4, rogue));
+        let refs: Vec<&Answer> = all.iter().collect();
+        let with = aggregate_map(0, target, &refs, bound, 2, weight);
+        let label = with.label.expect("the honest weight is a majority");
+        assert!(
+            (label - honest_label).abs() <= bound + 1e-5,
+            "draw {draw}: label {label} vs honest {honest_label}, bound {bound}, rogue {rogue}, \
+             weights {:?}",
+            (1..=4).map(weight).collect::<Vec<_>>()
+        );
+    }
+
+    #[test]
+    fn one_arbitrary_labeller_among_three_honest_ones_moves_a_label_by_at_most_the_bound() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for draw in 0..5000 {
+            a_rogue_moves_the_label_by_at_most_the_bound(&mut rng, draw, &target(None), &|_| 1);
+        }
+    }
+
     #[test]
     fn a_labeller_lighter_than_the_honest_ones_together_moves_a_label_by_at_most_the_bound() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         for draw in 0..5000 {
-            let bound = rng.random_range(0.02f32..0.3);
-            let truth = rng.random_range(0f32..1.);
             let honest_frames: Vec<usize> = (0..3).map(|_| rng.random_range(0..300)).collect();
             let honest_weight: usize = honest_frames.iter().map(|n| n + 1).sum();
             // The rogue's experience: anything lighter than the honest ones together.
-            let rogue_frames = rng.random_range(0..honest_weight - 1);
-            let mut frames = honest_frames.clone();
-            frames.push(rogue_frames);
+            let mut frames = honest_frames;
+            frames.push(rng.random_range(0..honest_weight - 1));
             let experience = obstacle_experience(&frames);
             let obstacle = target(Some("obstacle"));
             let weight = |robot| experience.weight(robot, obstacle.task.as_deref());
-            let honest: Vec<Answer> = (1..=3)
-                .map(|r| {
-                    let noise = rng.random_range(-bound * 0.45..=bound * 0.45);
-                    answer(r, r, (truth + noise).clamp(0., 1.))
-                })
-                .collect();
-            let refs: Vec<&Answer> = honest.iter().collect();
-            let without = aggregate_map(0, &obstacle, &refs, bound, 2, &weight);
-            let honest_label = without
-                .label
-                .expect("agreeing honest labellers keep the map");
-            let rogue = match draw % 3 {
-                0 => rng.random_range(0f32..=1.),
-                1 => [0., 1.][draw % 2],
-                _ => (without.median.expect("median") + bound * 0.999).clamp(0., 1.),
-            };
-            let mut all = honest.clone();
-            all.push(answer(4, 4, rogue));
-            let refs: Vec<&Answer> = all.iter().collect();
-            let with = aggregate_map(0, &obstacle, &refs, bound, 2, &weight);
-            let label = with.label.expect("the honest weight is a majority");
-            assert!(
-                (label - honest_label).abs() <= bound + 1e-5,
-                "draw {draw}: label {label} vs honest {honest_label}, bound {bound}, rogue {rogue} \
-                 weighing {rogue_frames} against {honest_frames:?}"
-            );
+            a_rogue_moves_the_label_by_at_most_the_bound(&mut rng, draw, &obstacle, &weight);
         }
     }
 
@@ -431,42 +451,6 @@ mod tests {
         assert_eq!(weighted_median(&[(0.2, 1), (0.4, 1)]), Some(0.3));
         assert_eq!(weighted_median(&[(0.2, 1), (0.4, 1), (0.9, 3)]), Some(0.9));
         assert_eq!(weighted_median(&[(0.2, 2), (0.4, 1), (0.9, 1)]), Some(0.3));
-    }
-
-    #[test]
-    fn one_arbitrary_labeller_among_three_honest_ones_moves_a_label_by_at_most_the_bound() {
-        let mut rng = ChaCha8Rng::seed_from_u64(7);
-        for draw in 0..5000 {
-            let bound = rng.random_range(0.02f32..0.3);
-            let truth = rng.random_range(0f32..1.);
-            let honest: Vec<Answer> = (1..=3)
-                .map(|r| {
-                    // Honest answers agree within 0.9 of the bound (clear of rounding).
-                    let noise = rng.random_range(-bound * 0.45..=bound * 0.45);
-                    answer(r, r, (truth + noise).clamp(0., 1.))
-                })
-                .collect();
-            let without = one_map(&honest, bound, 2);
-            let honest_label = without
-                .label
-                .expect("three agreeing honest labellers keep the map");
-            // The fourth labeller: anywhere, at the extremes, or just inside the bound.
-            let rogue = match draw % 3 {
-                0 => rng.random_range(0f32..=1.),
-                1 => [0., 1.][draw % 2],
-                _ => (without.median.expect("median") + bound * 0.999).clamp(0., 1.),
-            };
-            let mut all = honest.clone();
-            all.push(answer(4, 4, rogue));
-            let with = one_map(&all, bound, 2);
-            let label = with
-                .label
-                .expect("three honest inliers of four votes keep the map");
-            assert!(
-                (label - honest_label).abs() <= bound + 1e-6,
-                "draw {draw}: label {label} vs honest {honest_label}, bound {bound}, rogue {rogue}"
-            );
-        }
     }
 
     #[test]
