@@ -166,7 +166,7 @@ mod tests {
     }
 
     #[test]
-    fn rehearsed_frames_take_their_maps_situation_and_unknown_names_stay_unknown() {
+    fn rehearsed_frames_take_their_maps_task_and_unknown_names_stay_unknown() {
         let set = RehearsalSet {
             sha256: "ef".repeat(32),
             labels: vec![Some(0.9), Some(0.5), Some(0.5)],

@@ -13,10 +13,8 @@
 //! each.
 //!
 //! An inserted vehicle does not make a map an obstacle map: tried, it handed
-//! 267 of the 351 straight maps of the default demo to downtown (the one
-//! robot with obstacle frames), whose votes there were off the source
-//! torque by 0.082 on average against suburb's 0.021 (docs/round.md,
-//! "Departures").
+//! most straight maps to the one robot with obstacle frames, whose votes
+//! there were the worst (docs/round.md, "Departures").
 
 use std::collections::BTreeMap;
 

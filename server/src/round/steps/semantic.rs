@@ -102,9 +102,10 @@ pub fn evenly_spaced(n: usize, k: usize) -> Vec<usize> {
 /// fewer maps gives its spare share to the others, and within a type the
 /// picks are evenly spaced; in bundle order. Without tags, [`evenly_spaced`].
 ///
-/// Why: downtown's 192 obstacle frames of 1,000 gave the default demo 40
-/// obstacle maps of its 200 when the maps were taken evenly; the stopped car
-/// is exactly what the others must learn from it.
+/// Why: taken evenly, a situation rare in a robot's bundle stays rare among
+/// its augmented maps, and a peer's rare situation (downtown's stopped car)
+/// is exactly what the others must learn from it (docs/round.md,
+/// "Departures").
 pub fn task_balanced(n: usize, tasks: &[String], k: usize) -> Vec<usize> {
     if tasks.len() != n || tasks.is_empty() {
         return evenly_spaced(n, k);
