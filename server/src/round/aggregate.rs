@@ -2,15 +2,16 @@
 //!
 //! The label belongs to the scene, so every robot's answers for one
 //! augmented map — whatever styles it labelled it in — are averaged into
-//! one vote, weighted by the robot's experience of the map's situation
+//! one vote, weighted by the robot's experience of the map's task type
 //! ([`Experience`]; 1 each under equal weighting). Per map: the weighted
 //! median m of the votes; inliers are the votes within `bound` of m; the map
 //! keeps a label only when it has at least `min_labellers` votes and its
 //! inliers hold a strict majority of the weight, and the label is the
 //! inliers' weighted mean. With equal weights and three honest labellers
 //! that agree within the bound, one arbitrary fourth labeller shifts a
-//! label by at most bound/2; with experience weights the same holds for any
-//! labeller holding less weight than the honest ones together.
+//! label by at most bound/2; with experience weights, a labeller holding
+//! less weight than the honest ones together shifts it by less than the
+//! bound (the tests check the bound in both cases).
 
 use std::collections::BTreeMap;
 
