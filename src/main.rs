@@ -10,6 +10,9 @@ mod experiment;
 #[derive(Debug, Parser)]
 #[command(version, about)]
 struct Cli {
+    /// How logs are written on stderr.
+    #[arg(long, global = true, value_enum, default_value_t = parl_server::LogFormat::Text)]
+    log_format: parl_server::LogFormat,
     #[command(subcommand)]
     command: Command,
 }
@@ -31,7 +34,7 @@ fn main() -> anyhow::Result<()> {
 
 async fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    parl_server::init_tracing(false);
+    parl_server::init_tracing(cli.log_format);
     match cli.command {
         Command::Serve(args) => {
             let config = parl_server::Config::load(&args)?;

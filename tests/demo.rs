@@ -105,7 +105,15 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("demo-out");
     let done = Command::new(env!("CARGO_BIN_EXE_parl"))
-        .args(["demo", "--tiny", "--seed", "3", "--out"])
+        .args([
+            "--log-format",
+            "json",
+            "demo",
+            "--tiny",
+            "--seed",
+            "3",
+            "--out",
+        ])
         .arg(&out)
         .output()?;
     assert!(
@@ -114,6 +122,20 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
         done.status,
         String::from_utf8_lossy(&done.stderr)
     );
+    // `--log-format json`: the server's and the robots' logs, one JSON object a line.
+    let logs = String::from_utf8(done.stderr.clone())?;
+    let lines: Vec<&str> = logs.lines().filter(|l| l.starts_with('{')).collect();
+    assert!(
+        lines.iter().any(|l| l.contains("round transition")),
+        "no JSON log line of a round transition in:\n{logs}"
+    );
+    for line in &lines {
+        let value: serde_json::Value = serde_json::from_str(line)?;
+        assert!(
+            value["level"].is_string() && value["fields"].is_object(),
+            "{line}"
+        );
+    }
     let stdout = String::from_utf8(done.stdout)?;
 
     let report = std::fs::read_to_string(out.join("report.md"))?;

@@ -11,6 +11,16 @@ use crate::connection::{Connection, Tls};
 use crate::robot_state::RobotState;
 use crate::transfer::{download_to_file, upload_file};
 
+/// How `parl-client` writes its logs (`--log-format`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    #[default]
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
 /// PARL robot client.
 #[derive(Debug, Parser)]
 #[command(name = "parl-client", version, about)]
@@ -27,6 +37,10 @@ pub struct Cli {
     /// public web PKI roots). Refused with an `http://` server.
     #[arg(long, global = true, env = "PARL_CA")]
     pub ca: Option<PathBuf>,
+    /// How logs are written on stderr: `text`, or `json` (one JSON object a
+    /// line, for log collectors).
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
     /// What to do.
     #[command(subcommand)]
     pub command: Command,
@@ -550,4 +564,21 @@ fn stage_name(stage: i32) -> &'static str {
 
 fn kind_name(kind: i32) -> &'static str {
     ArtifactKind::try_from(kind).map_or("UNKNOWN", |k| k.as_str_name())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn log_format_is_a_global_flag_with_text_by_default() {
+        let parse = |args: &[&str]| Cli::try_parse_from(args.iter().copied());
+        assert_eq!(
+            parse(&["parl-client", "status"]).expect("ok").log_format,
+            LogFormat::Text
+        );
+        let json = parse(&["parl-client", "status", "--log-format", "json"]).expect("ok");
+        assert_eq!(json.log_format, LogFormat::Json);
+        assert!(parse(&["parl-client", "--log-format", "xml", "status"]).is_err());
+    }
 }

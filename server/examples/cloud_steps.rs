@@ -71,7 +71,7 @@ fn seeded<T>(
 }
 
 fn main() -> Result<()> {
-    parl_server::init_tracing(false);
+    parl_server::init_tracing(parl_server::LogFormat::Text);
     let args: Vec<String> = std::env::args().collect();
     let arg = |i: usize, default: usize| -> Result<usize> {
         Ok(args

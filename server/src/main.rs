@@ -1,14 +1,17 @@
 //! `parl-server serve`: the PARL cloud.
 
 use clap::{Parser, Subcommand};
-use parl_server::{Config, ServeArgs};
+use parl_server::{Config, LogFormat, ServeArgs};
 
 /// PARL cloud server.
 #[derive(Debug, Parser)]
 #[command(version, about)]
 struct Cli {
-    /// Log as JSON lines.
-    #[arg(long, global = true)]
+    /// How logs are written on stderr.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
+    log_format: LogFormat,
+    /// The same as `--log-format json` (kept for scripts that use it).
+    #[arg(long, global = true, hide = true)]
     log_json: bool,
     #[command(subcommand)]
     command: Command,
@@ -27,7 +30,11 @@ fn main() -> anyhow::Result<()> {
 
 async fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    parl_server::init_tracing(cli.log_json);
+    parl_server::init_tracing(if cli.log_json {
+        LogFormat::Json
+    } else {
+        cli.log_format
+    });
     match cli.command {
         Command::Serve(args) => {
             let config = Config::load(&args)?;
