@@ -10,6 +10,7 @@ pub mod auth;
 pub mod config;
 pub mod domain;
 pub mod error;
+pub mod health;
 pub mod round;
 pub mod sessions;
 pub mod state;
@@ -114,6 +115,7 @@ pub async fn serve_on(
         source,
     })?;
     let (stop_tx, stop_rx) = watch::channel(false);
+    let stop_rx_for_health = stop_rx.clone();
     let read_only = config.read_only;
     let state = state::ServerState::new(store.clone(), config, stop_rx);
     // Abandoned staged uploads: one pass before listening, then periodically
@@ -135,12 +137,18 @@ pub async fn serve_on(
     };
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
-    health_reporter
-        .set_serving::<ParlServer<api::parl::ParlService>>()
-        .await;
-    health_reporter
-        .set_serving::<AdminServer<api::admin::AdminService>>()
-        .await;
+    // The first probe before listening, so the first Check already knows.
+    health::report(
+        &health_reporter,
+        health::status_of(read_only, &store.probe().await),
+    )
+    .await;
+    let health_watch = tokio::spawn(health::watch_database(
+        health_reporter,
+        store.clone(),
+        read_only,
+        stop_rx_for_health,
+    ));
     let reflection_v1 = reflection_builder().build_v1()?;
     let reflection_v1alpha = reflection_builder().build_v1alpha()?;
 
@@ -201,6 +209,7 @@ pub async fn serve_on(
     if let Some(gc) = gc {
         let _ = gc.await;
     }
+    let _ = health_watch.await;
     store.close().await;
     served?;
     tracing::info!("parl-server stopped");

@@ -539,6 +539,23 @@ async fn a_full_database_refuses_the_upload_clearly_and_keeps_nothing_of_it() {
     assert_eq!(integrity(&db).await, "ok");
 }
 
+/// What `grpc.health.v1` says of `parl.v1.Parl` on `server`.
+async fn parl_health(server: &TestServer) -> i32 {
+    let channel = tonic::transport::Endpoint::from_shared(server.url.clone())
+        .expect("url")
+        .connect()
+        .await
+        .expect("connect");
+    tonic_health::pb::health_client::HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "parl.v1.Parl".into(),
+        })
+        .await
+        .expect("health")
+        .into_inner()
+        .status
+}
+
 fn file_sha(path: &Path) -> String {
     parl_server::store::sha256_hex(&std::fs::read(path).expect("read database file"))
 }
@@ -547,6 +564,8 @@ fn file_sha(path: &Path) -> String {
 async fn a_read_only_database_serves_reads_and_refuses_writes_clearly() {
     let (dir, db) = database();
     let server = TestServer::start(&db).await;
+    use tonic_health::pb::health_check_response::ServingStatus;
+    assert_eq!(parl_health(&server).await, ServingStatus::Serving as i32);
     let (_, token) = server.register("reader").await;
     let update = big_update(3);
     let sha = try_upload(&server, &token, ArtifactKind::EncoderUpdate, &update)
@@ -564,6 +583,8 @@ async fn a_read_only_database_serves_reads_and_refuses_writes_clearly() {
     let file = file_sha(&db);
 
     let server = TestServer::start_with(&db, |c| c.read_only = true).await;
+    // Health tells a balancer not to send robots here.
+    assert_eq!(parl_health(&server).await, ServingStatus::NotServing as i32);
     // Reads.
     assert_eq!(admin_download(&server, &sha).await, update);
     let conn = server.connect(Some(&token)).await;

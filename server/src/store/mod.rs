@@ -194,6 +194,17 @@ impl Store {
             .map_err(|_| Error::Internal("chunk buffer budget closed".into()))
     }
 
+    /// Whether the database answers: a read of its schema through the writer
+    /// and a reader connection (what health reports).
+    pub async fn probe(&self) -> Result<()> {
+        for pool in [&self.writer, &self.reader] {
+            sqlx::query_scalar::<_, i64>("SELECT count(*) FROM sqlite_master")
+                .fetch_one(pool)
+                .await?;
+        }
+        Ok(())
+    }
+
     /// Stops the checkpointer and closes the pools; the last connection to
     /// close copies the WAL into the database.
     pub async fn close(&self) {
