@@ -34,7 +34,7 @@ const SERVER_LAYERS: [&[&str]; 6] = [
         "transfer_slots",
     ],
     &["store"],
-    &["auth", "sessions"],
+    &["auth", "sessions", "health"],
     &["state"],
     &["artifacts", "round"],
     &["api"],
@@ -43,7 +43,7 @@ const SERVER_LAYERS: [&[&str]; 6] = [
 /// The round wing's modules, bottom layer first.
 const ROUND_LAYERS: [&[&str]; 5] = [
     &["stage", "quality"],
-    &["aggregate", "strategy"],
+    &["experience", "aggregate", "strategy"],
     &["lifecycle", "leases"],
     &["steps"],
     &["coordinator"],

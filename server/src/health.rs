@@ -6,13 +6,10 @@
 use std::time::Duration;
 
 use tokio::sync::watch;
-use tonic::server::NamedService;
 use tonic_health::ServingStatus;
 use tonic_health::server::HealthReporter;
 
 use crate::store::Store;
-use parl_proto::v1::admin_server::AdminServer;
-use parl_proto::v1::parl_server::ParlServer;
 
 /// How often the database is probed.
 pub const PROBE_INTERVAL: Duration = Duration::from_secs(2);
@@ -21,8 +18,8 @@ pub const PROBE_INTERVAL: Duration = Duration::from_secs(2);
 pub fn services() -> [&'static str; 3] {
     [
         "",
-        <ParlServer<crate::api::parl::ParlService> as NamedService>::NAME,
-        <AdminServer<crate::api::admin::AdminService> as NamedService>::NAME,
+        parl_proto::v1::parl_server::SERVICE_NAME,
+        parl_proto::v1::admin_server::SERVICE_NAME,
     ]
 }
 
