@@ -38,26 +38,38 @@ pub fn status_of(read_only: bool, probe: &crate::Result<()>) -> ServingStatus {
     }
 }
 
-/// Probes the database every [`PROBE_INTERVAL`] and reports, until `stop`.
+/// Probes the database and reports what it finds, logging a change from
+/// `last`; returns the status.
+pub async fn check(
+    reporter: &HealthReporter,
+    store: &Store,
+    read_only: bool,
+    last: Option<ServingStatus>,
+) -> ServingStatus {
+    let probe = store.probe().await;
+    let status = status_of(read_only, &probe);
+    if last != Some(status) {
+        match &probe {
+            Err(error) => tracing::warn!(%error, "database probe failed: health NOT_SERVING"),
+            Ok(()) if read_only => tracing::info!("read-only database: health NOT_SERVING"),
+            Ok(()) => tracing::info!("database answers: health SERVING"),
+        }
+        report(reporter, status).await;
+    }
+    status
+}
+
+/// Checks the database every [`PROBE_INTERVAL`] after the `first` check,
+/// until `stop`.
 pub async fn watch_database(
     reporter: HealthReporter,
     store: Store,
     read_only: bool,
+    first: ServingStatus,
     mut stop: watch::Receiver<bool>,
 ) {
-    let mut last = None;
+    let mut last = first;
     loop {
-        let probe = store.probe().await;
-        let status = status_of(read_only, &probe);
-        if last != Some(status) {
-            match &probe {
-                Err(error) => tracing::warn!(%error, "database probe failed: health NOT_SERVING"),
-                Ok(()) if read_only => tracing::info!("read-only database: health NOT_SERVING"),
-                Ok(()) => tracing::info!("database answers: health SERVING"),
-            }
-            report(&reporter, status).await;
-            last = Some(status);
-        }
         tokio::select! {
             () = tokio::time::sleep(PROBE_INTERVAL) => {}
             _ = stop.changed() => return,
@@ -65,6 +77,7 @@ pub async fn watch_database(
         if *stop.borrow() {
             return;
         }
+        last = check(&reporter, &store, read_only, Some(last)).await;
     }
 }
 

@@ -138,15 +138,12 @@ pub async fn serve_on(
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     // The first probe before listening, so the first Check already knows.
-    health::report(
-        &health_reporter,
-        health::status_of(read_only, &store.probe().await),
-    )
-    .await;
+    let first = health::check(&health_reporter, &store, read_only, None).await;
     let health_watch = tokio::spawn(health::watch_database(
         health_reporter,
         store.clone(),
         read_only,
+        first,
         stop_rx_for_health,
     ));
     let reflection_v1 = reflection_builder().build_v1()?;

@@ -12,7 +12,7 @@ use parl_client::pipeline::RobotOutcome;
 use parl_client::pipeline::data::RobotData;
 use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::{self as pb, ArtifactKind};
-use parl_server::round::aggregate::LabelSet;
+use parl_server::round::aggregate::{LabelSet, MapLabel};
 use parl_server::round::quality::QualityScores;
 use parl_sim::world::Task;
 use serde::Serialize;
@@ -87,74 +87,93 @@ pub struct TaskLabelQuality {
 /// The truth the demo knows of a map's source frame: torque and task type.
 pub type SourceTruth = (f32, Option<Task>);
 
+/// Sums over maps of their label's and votes' errors against the truth.
+#[derive(Debug, Default)]
+struct Tally {
+    maps: usize,
+    kept: usize,
+    error: f32,
+    wrong: usize,
+    /// Per labeller: summed |vote − truth| and votes.
+    votes: BTreeMap<i64, (f32, usize)>,
+}
+
+impl Tally {
+    fn add(&mut self, map: &MapLabel, truth: f32) {
+        self.maps += 1;
+        for v in &map.votes {
+            let e = self.votes.entry(v.robot).or_default();
+            e.0 += (v.torque - truth).abs();
+            e.1 += 1;
+        }
+        if let Some(label) = map.label {
+            let err = (label - truth).abs();
+            self.kept += 1;
+            self.error += err;
+            self.wrong += usize::from(err > 0.1);
+        }
+    }
+
+    fn label_mae(&self) -> f32 {
+        per(self.error, self.kept)
+    }
+
+    fn label_error_rate(&self) -> f32 {
+        per(self.wrong as f32, self.kept)
+    }
+
+    fn vote_mae(&self) -> BTreeMap<i64, f32> {
+        self.votes
+            .iter()
+            .map(|(&r, &(s, k))| (r, per(s, k)))
+            .collect()
+    }
+}
+
+fn per(x: f32, k: usize) -> f32 {
+    if k == 0 { 0.0 } else { x / k as f32 }
+}
+
 /// [`LabelQuality`] of `labels` against the `sources`' torques.
 pub fn label_quality(
     labels: &LabelSet,
     truth_of: &dyn Fn(&str) -> Option<SourceTruth>,
 ) -> LabelQuality {
-    let (mut n, mut sum, mut wrong, mut constant) = (0usize, 0f32, 0usize, 0f32);
-    let mut votes: BTreeMap<i64, (f32, usize)> = BTreeMap::new();
-    let mut tasks: BTreeMap<String, (usize, usize, f32, usize, BTreeMap<i64, (f32, usize)>)> =
-        BTreeMap::new();
+    let (mut all, mut constant) = (Tally::default(), 0f32);
+    let mut tasks: BTreeMap<String, Tally> = BTreeMap::new();
     for map in &labels.maps {
         let Some((truth, task)) = truth_of(&map.frame) else {
             continue;
         };
-        let t = tasks
+        all.add(map, truth);
+        tasks
             .entry(task.map_or("untagged", Task::as_str).to_owned())
-            .or_default();
-        t.0 += 1;
-        for v in &map.votes {
-            let e = t.4.entry(v.robot).or_default();
-            e.0 += (v.torque - truth).abs();
-            e.1 += 1;
-        }
-        if let Some(label) = map.label {
-            let err = (label - truth).abs();
-            t.1 += 1;
-            t.2 += err;
-            t.3 += usize::from(err > 0.1);
-        }
-        for v in &map.votes {
-            let e = votes.entry(v.robot).or_default();
-            e.0 += (v.torque - truth).abs();
-            e.1 += 1;
-        }
-        if let Some(label) = map.label {
-            let err = (label - truth).abs();
-            n += 1;
-            sum += err;
-            wrong += usize::from(err > 0.1);
+            .or_default()
+            .add(map, truth);
+        if map.label.is_some() {
             constant += (0.5 - truth).abs();
         }
     }
-    let per = |x: f32, k: usize| if k == 0 { 0.0 } else { x / k as f32 };
     let by_task = tasks
         .into_iter()
-        .map(|(task, (maps, kept, sum, wrong, votes))| {
+        .map(|(task, t)| {
             let quality = TaskLabelQuality {
-                maps,
-                kept,
-                label_mae: per(sum, kept),
-                label_error_rate: per(wrong as f32, kept),
-                vote_mae: votes
-                    .into_iter()
-                    .map(|(r, (s, k))| (r, per(s, k)))
-                    .collect(),
+                maps: t.maps,
+                kept: t.kept,
+                label_mae: t.label_mae(),
+                label_error_rate: t.label_error_rate(),
+                vote_mae: t.vote_mae(),
             };
             (task, quality)
         })
         .collect();
     LabelQuality {
         by_task,
-        maps: n,
-        label_mae: per(sum, n),
-        label_error_rate: per(wrong as f32, n),
-        vote_mae: votes
-            .into_iter()
-            .map(|(r, (s, k))| (r, per(s, k)))
-            .collect(),
-        constant_mae: per(constant, n),
+        maps: all.kept,
+        label_mae: all.label_mae(),
+        label_error_rate: all.label_error_rate(),
+        vote_mae: all.vote_mae(),
+        constant_mae: per(constant, all.kept),
     }
 }
 

@@ -11,7 +11,6 @@ use parl_client::Connection;
 use parl_dat::policy::{PilotNet, PolicyConfig};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 use parl_server::Config;
-use parl_server::domain::LabelWeighting;
 
 use super::settings::DemoSettings;
 use tokio::sync::oneshot;
@@ -119,10 +118,7 @@ pub async fn start_round(
         aggregation_bound: k.aggregation_bound,
         assisted_policy_epochs: k.assisted_policy_epochs,
         fine_tune_epochs: k.fine_tune_epochs,
-        label_weighting: match k.label_weighting {
-            LabelWeighting::Experience => pb::LabelWeighting::Experience,
-            LabelWeighting::Equal => pb::LabelWeighting::Equal,
-        } as i32,
+        label_weighting: parl_server::api::convert::label_weighting_proto(k.label_weighting) as i32,
         ..Default::default()
     };
     Ok(operator

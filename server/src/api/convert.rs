@@ -267,10 +267,7 @@ pub fn round_config_proto(config: &RoundConfig) -> pb::RoundConfig {
         label_task_frames: config.label_task_frames,
         assisted_policy_epochs: config.assisted_policy_epochs,
         min_labellers: config.min_labellers,
-        label_weighting: match config.label_weighting {
-            LabelWeighting::Experience => pb::LabelWeighting::Experience,
-            LabelWeighting::Equal => pb::LabelWeighting::Equal,
-        } as i32,
+        label_weighting: label_weighting_proto(config.label_weighting) as i32,
         encoder_aggregator: match config.encoder_aggregator {
             Aggregator::Mean => pb::EncoderAggregator::Mean,
             Aggregator::Median => pb::EncoderAggregator::Median,
@@ -290,6 +287,14 @@ fn encoder_aggregator(value: i32) -> std::result::Result<Aggregator, String> {
         Err(_) => Err(format!(
             "encoder_aggregator {value} is not an EncoderAggregator"
         )),
+    }
+}
+
+/// A label weighting as `parl.v1.LabelWeighting`.
+pub fn label_weighting_proto(weighting: LabelWeighting) -> pb::LabelWeighting {
+    match weighting {
+        LabelWeighting::Experience => pb::LabelWeighting::Experience,
+        LabelWeighting::Equal => pb::LabelWeighting::Equal,
     }
 }
 

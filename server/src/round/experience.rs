@@ -53,11 +53,6 @@ impl Experience {
         Self { weighting, frames }
     }
 
-    /// How the votes are weighed.
-    pub fn weighting(&self) -> LabelWeighting {
-        self.weighting
-    }
-
     /// Frames of `task` in `robot`'s bundle.
     pub fn frames(&self, robot: i64, task: &str) -> u64 {
         self.frames
@@ -70,7 +65,7 @@ impl Experience {
     /// The weight of `robot`'s vote on a map of `task` (1 for an untagged
     /// map).
     pub fn weight(&self, robot: i64, task: Option<&str>) -> u64 {
-        match (self.weighting(), task) {
+        match (self.weighting, task) {
             (LabelWeighting::Experience, Some(task)) => 1 + self.frames(robot, task),
             _ => 1,
         }

@@ -197,22 +197,19 @@ fn rehearsal_sets<'a>(style: &'a StyleScores, labels: &'a LabelSet) -> Vec<Rehea
         .image_sets
         .iter()
         .map(|set| {
-            let maps = (set.first_map as usize..).take(set.frames as usize);
-            let labels_of: Vec<Option<f32>> = maps
-                .clone()
+            let (labels_of, mut tasks): (Vec<Option<f32>>, Vec<Option<&str>>) = (set.first_map
+                as usize..)
+                .take(set.frames as usize)
                 .map(|map| {
                     let passed = style.passed.get(map).copied().unwrap_or(false);
                     labels
                         .maps
                         .get(map)
                         .filter(|m| passed && !m.frame.starts_with(&own))
-                        .and_then(|m| m.label)
+                        .and_then(|m| Some((m.label?, m.task.as_deref())))
+                        .map_or((None, None), |(label, task)| (Some(label), task))
                 })
-                .collect();
-            let mut tasks: Vec<Option<&str>> = maps
-                .zip(&labels_of)
-                .map(|(map, label)| label.and(labels.maps.get(map).and_then(|m| m.task.as_deref())))
-                .collect();
+                .unzip();
             if tasks.iter().all(Option::is_none) {
                 tasks.clear();
             }

@@ -71,16 +71,19 @@ impl Float {
     /// Whether one little-endian element is NaN or ±∞: its exponent bits are
     /// all ones.
     fn non_finite(self, element: &[u8]) -> bool {
-        let mut le = [0u8; 8];
-        le[..element.len()].copy_from_slice(element);
-        let bits = u64::from_le_bytes(le);
-        let exponent: u64 = match self {
-            Self::F16 => 0x7C00,
-            Self::Bf16 => 0x7F80,
-            Self::F32 => 0x7F80_0000,
-            Self::F64 => 0x7FF0_0000_0000_0000,
-        };
-        bits & exponent == exponent
+        let all_ones = |bits: u64, exponent: u64| bits & exponent == exponent;
+        match (self, element) {
+            (Self::F16, &[a, b]) => all_ones(u16::from_le_bytes([a, b]).into(), 0x7C00),
+            (Self::Bf16, &[a, b]) => all_ones(u16::from_le_bytes([a, b]).into(), 0x7F80),
+            (Self::F32, &[a, b, c, d]) => {
+                all_ones(u32::from_le_bytes([a, b, c, d]).into(), 0x7F80_0000)
+            }
+            (Self::F64, e) => e
+                .try_into()
+                .is_ok_and(|e| all_ones(u64::from_le_bytes(e), 0x7FF0_0000_0000_0000)),
+            // Callers pass whole elements (`chunks_exact`, the carry).
+            _ => false,
+        }
     }
 }
 
