@@ -415,7 +415,7 @@ fn trace(
     seed: u64,
     episodes: usize,
 ) {
-    use parl_sim::closed_loop::Outcome;
+    use parl_sim::closed_loop::{Outcome, Policy};
     let cfg = ClosedLoopConfig {
         episodes_per_task: episodes,
         height: policy.height as u32,
@@ -450,14 +450,18 @@ fn trace(
         return;
     };
     let world = parl_sim::world::World::scenario(env, Task::Obstacle, failed.world_seed);
-    let mut ego = world.start_state(world.scenario_span(Task::Obstacle).0);
+    let mut ego = failed.start;
     let mut renderer = parl_sim::render::Renderer::new(cfg.height, cfg.width);
     let mut buffers = parl_sim::render::FrameBuffers::new(cfg.height, cfg.width);
     let expert = parl_sim::expert::Expert::default();
     let o = world.obstacles[0];
     for step in 0..120 {
         renderer.render(&world, &ego, step, &mut buffers);
-        let t = p(&buffers.rgb);
+        let t = p.torque(&parl_sim::closed_loop::Observation {
+            rgb: &buffers.rgb,
+            world: &world,
+            ego: &ego,
+        });
         if step % 3 == 0 {
             eprintln!(
                 "  s-obs {:6.1} d {:5.2} target {:5.2} policy {:.3} expert {:.3}",

@@ -29,11 +29,19 @@ pub struct Observation<'a> {
 /// A driving policy: camera frame → steering torque in [0, 1]
 /// (0.5 straight, < 0.5 left, > 0.5 right; values outside are clamped and
 /// non-finite values mean straight).
+///
+/// Policies are memoryless: a torque is a function of one observation, as
+/// PARL's labels are a function of one frame (docs/driving.md), which is
+/// what lets [`episodes`] drive many episodes side by side.
 pub trait Policy {
     fn torque(&mut self, obs: &Observation<'_>) -> f32;
 
-    /// Called before each episode (for policies with memory).
-    fn reset(&mut self) {}
+    /// One torque per observation, in order. [`episodes`] steps all its
+    /// episodes in lockstep and asks for their torques at once, so that a
+    /// network scores them as one batch; the default answers one by one.
+    fn torques(&mut self, obs: &[Observation<'_>]) -> Vec<f32> {
+        obs.iter().map(|o| self.torque(o)).collect()
+    }
 }
 
 /// Any closure from the RGB frame to a torque is a policy (e.g. a neural net).
@@ -163,6 +171,9 @@ pub struct Episode {
     pub world_seed: u64,
     /// The lane the ego started in.
     pub start_lane: Lane,
+    /// The ego's start, perturbation included ([`run_episode`] from it in
+    /// `World::scenario(env, task, world_seed)` replays the episode).
+    pub start: EgoState,
     /// Signed curvature of the road's bend (1/m; 0 on a straight road).
     pub curvature: f32,
     pub outcome: Outcome,
@@ -207,16 +218,20 @@ pub fn evaluate(
 }
 
 /// The episodes behind [`evaluate`], one record each, task type by task type.
+///
+/// Every episode is built first (the same scenarios and start perturbations,
+/// drawn in the same order, as driving them one after another), then all of
+/// them step in lockstep: each step renders every episode still running and
+/// asks the policy for all their torques at once ([`Policy::torques`]). An
+/// episode ends exactly as in [`run_episode`].
 pub fn episodes(
     policy: &mut dyn Policy,
     env: &Environment,
     seed: u64,
     cfg: &ClosedLoopConfig,
 ) -> Vec<Episode> {
-    let mut renderer = Renderer::new(cfg.height, cfg.width);
-    let mut buffers = FrameBuffers::new(cfg.height, cfg.width);
     let mut rng = rng_for(env.name, seed, 200);
-    let mut out = Vec::with_capacity(Task::ALL.len() * cfg.episodes_per_task);
+    let mut scenarios = Vec::with_capacity(Task::ALL.len() * cfg.episodes_per_task);
     for task in Task::ALL {
         for episode in 0..cfg.episodes_per_task {
             let world_seed = seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ (episode as u64) ^ 0xc105ed;
@@ -224,31 +239,117 @@ pub fn episodes(
             let mut start = world.start_state(world.scenario_span(task).0);
             start.d += cfg.start_offset * (2.0 * rng.random::<f32>() - 1.0);
             start.heading_error += cfg.start_heading * (2.0 * rng.random::<f32>() - 1.0);
-            let outcome = run_episode(
-                policy,
-                &world,
-                task,
-                start,
-                cfg,
-                &mut renderer,
-                &mut buffers,
-            );
             let curvature = world
                 .road
                 .samples
                 .iter()
                 .map(|p| p.curvature)
                 .fold(0.0f32, |a, c| if c.abs() > a.abs() { c } else { a });
-            out.push(Episode {
-                task,
-                world_seed,
-                start_lane: world.start_lane,
-                curvature,
-                outcome,
-            });
+            scenarios.push((world, start, task, world_seed, curvature));
         }
     }
-    out
+    let mut drives: Vec<Drive<'_>> = scenarios
+        .iter()
+        .map(|(world, start, task, ..)| Drive::new(world, *task, *start, cfg))
+        .collect();
+    let mut renderer = Renderer::new(cfg.height, cfg.width);
+    let mut buffers: Vec<FrameBuffers> = drives
+        .iter()
+        .map(|_| FrameBuffers::new(cfg.height, cfg.width))
+        .collect();
+    for step in 0.. {
+        let running: Vec<usize> = (0..drives.len())
+            .filter(|&i| drives[i].check(step).is_none())
+            .collect();
+        if running.is_empty() {
+            break;
+        }
+        for &i in &running {
+            renderer.render(
+                drives[i].world,
+                &drives[i].ego,
+                step as u64,
+                &mut buffers[i],
+            );
+        }
+        let observations: Vec<Observation<'_>> = running
+            .iter()
+            .map(|&i| Observation {
+                rgb: &buffers[i].rgb,
+                world: drives[i].world,
+                ego: &drives[i].ego,
+            })
+            .collect();
+        let torques = policy.torques(&observations);
+        for (k, &i) in running.iter().enumerate() {
+            // A policy that answers too few torques steers straight.
+            let torque = torques.get(k).copied().unwrap_or(f32::NAN);
+            drives[i].advance(torque, cfg);
+        }
+    }
+    scenarios
+        .iter()
+        .zip(&drives)
+        .map(
+            |((world, start, task, world_seed, curvature), drive)| Episode {
+                task: *task,
+                world_seed: *world_seed,
+                start_lane: world.start_lane,
+                start: *start,
+                curvature: *curvature,
+                outcome: drive.outcome.unwrap_or(Outcome::Timeout),
+            },
+        )
+        .collect()
+}
+
+/// One episode being driven: where the ego is and, once decided, how it ended.
+struct Drive<'w> {
+    world: &'w World,
+    ego: EgoState,
+    s_end: f32,
+    max_steps: usize,
+    outcome: Option<Outcome>,
+}
+
+impl<'w> Drive<'w> {
+    fn new(world: &'w World, task: Task, start: EgoState, cfg: &ClosedLoopConfig) -> Self {
+        let (_, s_end) = world.scenario_span(task);
+        let nominal_steps = (s_end - start.s) / (start.speed.max(0.1) * cfg.dt);
+        Drive {
+            world,
+            ego: start,
+            s_end,
+            max_steps: (2.0 * nominal_steps).ceil() as usize + 10,
+            outcome: None,
+        }
+    }
+
+    /// The outcome before control step `step`: the scenario's end reached,
+    /// or the step budget spent short of it (`None`: still running).
+    fn check(&mut self, step: usize) -> Option<Outcome> {
+        if self.outcome.is_none() {
+            if self.ego.s >= self.s_end {
+                self.outcome = Some(Outcome::Completed);
+            } else if step >= self.max_steps {
+                self.outcome = Some(Outcome::Timeout);
+            }
+        }
+        self.outcome
+    }
+
+    /// Applies one control step's torque and decides a collision or a lane
+    /// departure.
+    fn advance(&mut self, torque: f32, cfg: &ClosedLoopConfig) {
+        self.ego = self
+            .world
+            .step(&self.ego, steer_from_torque(torque), cfg.dt);
+        if self.world.collides(&self.ego) {
+            self.outcome = Some(Outcome::Collision);
+        } else if self.world.off_road(&self.ego) || self.ego.heading_error.abs() > 1.2 {
+            self.outcome = Some(Outcome::LaneDeparture);
+        }
+    }
 }
 
 /// Drives one episode from `start` to the end of the scenario's span.
@@ -261,33 +362,20 @@ pub fn run_episode(
     renderer: &mut Renderer,
     buffers: &mut FrameBuffers,
 ) -> Outcome {
-    let (_, s_end) = world.scenario_span(task);
-    let nominal_steps = (s_end - start.s) / (start.speed.max(0.1) * cfg.dt);
-    let max_steps = (2.0 * nominal_steps).ceil() as usize + 10;
-    let mut ego = start;
-    policy.reset();
-    for step in 0..max_steps {
-        if ego.s >= s_end {
-            return Outcome::Completed;
+    let mut drive = Drive::new(world, task, start, cfg);
+    let mut step = 0;
+    loop {
+        if let Some(outcome) = drive.check(step) {
+            return outcome;
         }
-        renderer.render(world, &ego, step as u64, buffers);
+        renderer.render(world, &drive.ego, step as u64, buffers);
         let obs = Observation {
             rgb: &buffers.rgb,
             world,
-            ego: &ego,
+            ego: &drive.ego,
         };
         let torque = policy.torque(&obs);
-        ego = world.step(&ego, steer_from_torque(torque), cfg.dt);
-        if world.collides(&ego) {
-            return Outcome::Collision;
-        }
-        if world.off_road(&ego) || ego.heading_error.abs() > 1.2 {
-            return Outcome::LaneDeparture;
-        }
-    }
-    if ego.s >= s_end {
-        Outcome::Completed
-    } else {
-        Outcome::Timeout
+        drive.advance(torque, cfg);
+        step += 1;
     }
 }

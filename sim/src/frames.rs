@@ -252,7 +252,7 @@ impl<'d> Recorder<'d> {
         env: &Environment,
         seed: u64,
         cfg: RecordingConfig,
-        mut driver: Option<Driver<'d>>,
+        driver: Option<Driver<'d>>,
     ) -> Self {
         let world = World::generate(env, drive_seed(seed, 0), cfg.drive_length);
         // Drives alternate lanes from the first one's: a robot that meets few
@@ -260,9 +260,6 @@ impl<'d> Recorder<'d> {
         // lanes, as the closed-loop scenarios start in either.
         let first_lane = world.start_lane;
         let ego = world.start_state(20.0);
-        if let Some(d) = &mut driver {
-            d.policy.reset();
-        }
         Recorder {
             driver,
             env: env.clone(),
@@ -296,9 +293,6 @@ impl<'d> Recorder<'d> {
         );
         self.ego = self.world.start_state(20.0);
         self.noise = 0.0;
-        if let Some(d) = &mut self.driver {
-            d.policy.reset();
-        }
     }
 
     fn advance(&mut self) {

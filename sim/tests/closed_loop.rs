@@ -1,6 +1,6 @@
 //! Closed loop: the expert drives safely, a policy that never steers does not.
 
-use parl_sim::closed_loop::{ClosedLoopConfig, ConstantPolicy, ExpertPolicy, evaluate};
+use parl_sim::closed_loop::{ClosedLoopConfig, ConstantPolicy, ExpertPolicy, Outcome, evaluate};
 use parl_sim::environments;
 use parl_sim::world::Task;
 
@@ -62,7 +62,7 @@ fn evaluation_is_deterministic_and_takes_camera_closures() {
 
 #[test]
 fn episode_records_add_up_to_the_report_and_start_in_both_lanes() {
-    use parl_sim::closed_loop::{Outcome, episodes};
+    use parl_sim::closed_loop::episodes;
     use parl_sim::world::Lane;
     let env = environments::by_name("downtown").expect("env");
     let mut never_steers = ConstantPolicy(0.5);
@@ -97,4 +97,73 @@ fn episode_records_add_up_to_the_report_and_start_in_both_lanes() {
             .filter(|e| e.task == Task::Straight)
             .all(|e| e.curvature == 0.0)
     );
+}
+
+/// The expert, except on frames whose pixel sum is a multiple of
+/// [`JOLT_EVERY`], where it jolts to full left lock: each torque depends on
+/// the episode's own frame, and some episodes fail. Records how many
+/// observations each call of `torques` carried.
+struct BrightSide {
+    batches: Vec<usize>,
+}
+
+const JOLT_EVERY: u64 = 4;
+
+impl BrightSide {
+    fn steer(obs: &parl_sim::closed_loop::Observation<'_>) -> f32 {
+        use parl_sim::closed_loop::Policy;
+        let sum: u64 = obs.rgb.as_raw().iter().map(|&v| u64::from(v)).sum();
+        if sum % JOLT_EVERY == 0 {
+            0.0
+        } else {
+            ExpertPolicy::default().torque(obs)
+        }
+    }
+}
+
+impl parl_sim::closed_loop::Policy for BrightSide {
+    fn torque(&mut self, obs: &parl_sim::closed_loop::Observation<'_>) -> f32 {
+        Self::steer(obs)
+    }
+
+    fn torques(&mut self, obs: &[parl_sim::closed_loop::Observation<'_>]) -> Vec<f32> {
+        self.batches.push(obs.len());
+        obs.iter().map(Self::steer).collect()
+    }
+}
+
+#[test]
+fn lockstep_episodes_end_as_each_episode_driven_alone() {
+    use parl_sim::closed_loop::{episodes, run_episode};
+    use parl_sim::render::{FrameBuffers, Renderer};
+    use parl_sim::world::World;
+    let cfg = cfg();
+    for name in ["suburb", "downtown"] {
+        let env = environments::by_name(name).expect("env");
+        let mut policy = BrightSide {
+            batches: Vec::new(),
+        };
+        let records = episodes(&mut policy, &env, 4, &cfg);
+        // Every episode runs in the first step, so the first batch holds all.
+        assert_eq!(policy.batches.first(), Some(&records.len()));
+        assert!(policy.batches.windows(2).all(|w| w[1] <= w[0]));
+        let mut renderer = Renderer::new(cfg.height, cfg.width);
+        let mut buffers = FrameBuffers::new(cfg.height, cfg.width);
+        for e in &records {
+            let world = World::scenario(&env, e.task, e.world_seed);
+            let alone = run_episode(
+                &mut policy,
+                &world,
+                e.task,
+                e.start,
+                &cfg,
+                &mut renderer,
+                &mut buffers,
+            );
+            assert_eq!(alone, e.outcome, "{name}: {e:?}");
+        }
+        // Both outcomes occur, so the comparison is not of trivial episodes.
+        assert!(records.iter().any(|e| e.outcome == Outcome::Completed));
+        assert!(records.iter().any(|e| e.outcome != Outcome::Completed));
+    }
 }

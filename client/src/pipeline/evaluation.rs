@@ -6,10 +6,12 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, Module};
+use candle_core::{Device, Module, Tensor};
 use image::RgbImage;
 use parl_dat::policy::{PilotNet, PolicyConfig};
-use parl_sim::closed_loop::{ClosedLoopConfig, ClosedLoopReport, ExpertPolicy, evaluate};
+use parl_sim::closed_loop::{
+    ClosedLoopConfig, ClosedLoopReport, ExpertPolicy, Observation, Policy, evaluate,
+};
 use parl_sim::dataset::Sample;
 use parl_sim::environments::Environment;
 use parl_sim::world::Task;
@@ -181,22 +183,48 @@ pub fn closed_loop_report(
     evaluate(&mut policy, env, seed, &cfg)
 }
 
-/// `net` as a driver that sees only the camera frame, as on a robot. A failed
-/// forward pass steers straight (the documented meaning of a non-finite
-/// torque); in closed loop it then shows up as a failure, never a success.
-pub fn camera_policy<'a>(
+/// `net` as a driver that sees only the camera frame, as on a robot.
+pub fn camera_policy<'a>(net: &'a PilotNet, config: &'a PolicyConfig) -> CameraPolicy<'a> {
+    CameraPolicy { net, config }
+}
+
+/// A PilotNet driving from the camera frame alone. The episodes of a
+/// closed-loop evaluation step in lockstep, so their frames go through the
+/// network as one batch. A failed forward pass steers straight (the
+/// documented meaning of a non-finite torque); in closed loop it then shows
+/// up as a failure, never a success.
+#[derive(Debug, Clone, Copy)]
+pub struct CameraPolicy<'a> {
     net: &'a PilotNet,
     config: &'a PolicyConfig,
-) -> impl FnMut(&RgbImage) -> f32 + 'a {
-    let device = Device::Cpu;
-    move |rgb: &RgbImage| -> f32 {
-        frame_tensor(rgb, config.height, config.width, &device)
-            .ok()
-            .and_then(|t| t.unsqueeze(0).ok())
-            .and_then(|t| net.forward(&t).ok())
-            .and_then(|t| t.to_vec1::<f32>().ok())
-            .and_then(|v| v.first().copied())
+}
+
+impl CameraPolicy<'_> {
+    fn forward(&self, frames: &[&RgbImage]) -> Result<Vec<f32>, DataError> {
+        let device = Device::Cpu;
+        let frames = frames
+            .iter()
+            .map(|rgb| frame_tensor(rgb, self.config.height, self.config.width, &device))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(self
+            .net
+            .forward(&Tensor::stack(&frames, 0)?)?
+            .to_vec1::<f32>()?)
+    }
+}
+
+impl Policy for CameraPolicy<'_> {
+    fn torque(&mut self, obs: &Observation<'_>) -> f32 {
+        self.torques(std::slice::from_ref(obs))
+            .first()
+            .copied()
             .unwrap_or(f32::NAN)
+    }
+
+    fn torques(&mut self, obs: &[Observation<'_>]) -> Vec<f32> {
+        let frames: Vec<&RgbImage> = obs.iter().map(|o| o.rgb).collect();
+        self.forward(&frames)
+            .unwrap_or_else(|_| vec![f32::NAN; obs.len()])
     }
 }
 
