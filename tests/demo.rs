@@ -219,6 +219,34 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
     }
     assert_eq!(bundles, 3);
 
+    // The communication table: what each robot sent is what the store holds
+    // from it (the server keeps every upload), and it received at least
+    // every distinct artifact in its downloads directory.
+    let communication = results_json::table_under(&report, "Communication");
+    let (sent, received) = (
+        communication.column("sent (B)"),
+        communication.column("received (B)"),
+    );
+    let bytes = |row: &Vec<String>, col: usize| -> u64 { row[col].parse().expect("a byte count") };
+    let sent_total: u64 = communication.rows.iter().map(|r| bytes(r, sent)).sum();
+    let stored_total: u64 = artifacts.iter().map(|(_, _, b)| b.len() as u64).sum();
+    assert_eq!(sent_total, stored_total, "{communication:?}");
+    for row in &communication.rows {
+        let downloads = out
+            .join("work")
+            .join(&row[0])
+            .join("round-1")
+            .join("downloads");
+        let on_disk: u64 = std::fs::read_dir(&downloads)?
+            .map(|e| Ok::<_, std::io::Error>(e?.metadata()?.len()))
+            .sum::<Result<u64, _>>()?;
+        assert!(on_disk > 0, "{} downloaded nothing", row[0]);
+        assert!(
+            bytes(row, received) >= on_disk,
+            "{row:?}: {on_disk} B on disk"
+        );
+    }
+
     let raw_frames: std::collections::HashSet<Vec<u8>> = robot_frame_pixels(&out)?;
     let mut painted = 0;
     for (kind, _, bytes) in &cloud {

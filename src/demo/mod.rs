@@ -56,6 +56,10 @@ pub struct DemoArgs {
     /// local policy unadapted), for ablations.
     #[arg(long)]
     pub labeller_epochs: Option<usize>,
+    /// Override the preset's cloud epochs of the assisted policy, for
+    /// ablations and development runs.
+    #[arg(long)]
+    pub assisted_epochs: Option<u32>,
     /// How the cloud weighs the robots' label votes on a map (`equal`: the
     /// plain median, for the ablation).
     #[arg(long, value_enum, default_value_t = LabelWeighting::Experience)]
@@ -121,6 +125,9 @@ fn settings_for(args: &DemoArgs) -> DemoSettings {
     };
     if let Some(epochs) = args.labeller_epochs {
         settings.labeller_epochs = epochs;
+    }
+    if let Some(epochs) = args.assisted_epochs {
+        settings.round.assisted_policy_epochs = epochs;
     }
     settings.round.label_weighting = args.label_weighting;
     settings

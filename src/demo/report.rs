@@ -1,14 +1,15 @@
 //! The report directory: `report.md` (settings, what ran, the tables),
 //! `loss_curves.png`, `mae.png`, `environments.png`, and the stdout summary.
 
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use parl_client::pipeline::RobotOutcome;
 use parl_client::pipeline::data::{VALIDATION_BLOCK, VALIDATION_EVERY};
 use parl_client::pipeline::evaluation::{ClosedLoopScores, OfflineReport};
 use parl_client::pipeline::training::{EpochSelection, FINE_TUNE_MIXES};
+use parl_client::pipeline::{RobotOutcome, Transfer};
 use parl_server::domain::LabelWeighting;
 use parl_sim::world::Task;
 
@@ -385,6 +386,47 @@ fn cloud_section(run: &DemoRun) -> String {
     md
 }
 
+/// Bytes each robot sent and received in the round, by artifact kind,
+/// beside what FedAvg of the same policy would move per round: PARL ships
+/// generator parts, maps, painted images and one policy; FedAvg the policy's
+/// parameters both ways every round.
+fn communication_section(run: &DemoRun) -> String {
+    let kind = |k: &str| k.trim_start_matches("ARTIFACT_KIND_").to_lowercase();
+    let by_kind = |transfers: &[Transfer]| -> String {
+        let mut sums: BTreeMap<String, (usize, u64)> = BTreeMap::new();
+        for t in transfers {
+            let e = sums.entry(kind(&t.kind)).or_default();
+            e.0 += 1;
+            e.1 += t.size;
+        }
+        sums.into_iter()
+            .map(|(k, (n, b))| format!("{k} {n}× {b}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let total = |transfers: &[Transfer]| -> u64 { transfers.iter().map(|t| t.size).sum() };
+    let mut md = String::from(
+        "\n## Communication\n\nBytes each robot sent and received in the round, as `parl-client` recorded every upload and download, by artifact kind (count × bytes). The figures are the whole PARL round, its generator sub-rounds included. FedAvg of the same policy moves the policy's parameters up and down in every one of its rounds (each way, the size of the robot's LOCAL_POLICY upload).\n\n| robot | sent (B) | received (B) | FedAvg per round, each way (B) | sent, by kind | received, by kind |\n|---|---:|---:|---:|---|---|\n",
+    );
+    for (w, o) in &run.robots {
+        let fedavg = o
+            .uploads
+            .iter()
+            .find(|u| u.kind == "ARTIFACT_KIND_LOCAL_POLICY")
+            .map_or("–".to_owned(), |u| u.size.to_string());
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {fedavg} | {} | {} |",
+            w.name,
+            total(&o.uploads),
+            total(&o.downloads),
+            by_kind(&o.uploads),
+            by_kind(&o.downloads)
+        );
+    }
+    md
+}
+
 fn robot_name(run: &DemoRun, client_id: i64) -> String {
     run.robots
         .iter()
@@ -584,6 +626,7 @@ fn markdown(run: &DemoRun) -> String {
             o.bundle_frames
         );
     }
+    md.push_str(&communication_section(run));
     let _ = writeln!(
         md,
         "\n## Results on each robot's held-out set\n\nLocal IL: the robot's own PilotNet. PARL: the assisted policy the cloud trained on the labelled augmented set, fine-tuned by the robot on its own frames. Centralised IL: one PilotNet trained on all {} raw frames pooled (the privacy-violating upper reference, computed in the demo process, not by PARL). Error % = share of held-out frames with |torque error| > 0.1; closed-loop failure % = lane departures, collisions and timeouts in forced scenarios of the robot's environment.\n\n### Overall torque MAE (the paper's Table V)\n",

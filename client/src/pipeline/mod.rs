@@ -250,9 +250,9 @@ pub fn round_model(
     .map_err(problem)
 }
 
-/// One artifact the robot uploaded.
+/// One artifact the robot uploaded or downloaded.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Uploaded {
+pub struct Transfer {
     /// Its kind (proto name).
     pub kind: String,
     /// Its id.
@@ -329,7 +329,10 @@ pub struct RobotOutcome {
     /// The PARL policy, once FINE_TUNE is done.
     pub parl: Option<ParlScores>,
     /// Uploads, in order.
-    pub uploads: Vec<Uploaded>,
+    pub uploads: Vec<Transfer>,
+    /// Downloads, in order (the round's inputs: shared encoders, image sets
+    /// to label and rehearse, the assisted policy).
+    pub downloads: Vec<Transfer>,
     /// Local steps taken from the progress file instead of being redone.
     pub resumed: Vec<String>,
     /// Seconds per stage.

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use parl_proto::v1 as pb;
 use serde::{Deserialize, Serialize};
 
-use super::Uploaded;
+use super::Transfer;
 use super::evaluation::{ClosedLoopScores, OfflineReport};
 use super::training::EpochSelection;
 
@@ -187,7 +187,11 @@ pub struct Progress {
     /// The FINE_TUNE result.
     pub fine_tune: Option<FineTuneDone>,
     /// Every upload, in order.
-    pub uploads: Vec<Uploaded>,
+    pub uploads: Vec<Transfer>,
+    /// Every download, in order (records written before downloads were
+    /// kept have none).
+    #[serde(default)]
+    pub downloads: Vec<Transfer>,
     /// Seconds per stage (summed over items of the same kind).
     pub seconds: BTreeMap<String, f64>,
     /// The item being worked on, if any.

@@ -124,7 +124,10 @@ impl Worker<'_> {
 
     /// The item's rehearsal samples (none when `params_json` names no
     /// `rehearsal`): every set downloaded, decoded and paired with its labels.
-    async fn rehearsal_samples(&self, item: &pb::WorkItem) -> Result<Vec<Sample>, PipelineError> {
+    async fn rehearsal_samples(
+        &mut self,
+        item: &pb::WorkItem,
+    ) -> Result<Vec<Sample>, PipelineError> {
         let bad = |problem: String| PipelineError::BadItem {
             work_id: item.id,
             problem,

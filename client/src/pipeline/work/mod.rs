@@ -392,6 +392,7 @@ impl Worker<'_> {
                 policy_path: self.dir.join(fine_tune::PARL_POLICY_FILE),
             }),
             uploads: p.uploads.clone(),
+            downloads: p.downloads.clone(),
             resumed: self.local.resumed.clone(),
             seconds: p.seconds.clone(),
         }

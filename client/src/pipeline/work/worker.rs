@@ -11,7 +11,7 @@ use parl_proto::v1::{self as pb, ArtifactKind};
 use crate::connection::Connection;
 use crate::pipeline::generator::PairSource;
 use crate::pipeline::progress::Progress;
-use crate::pipeline::{PipelineConfig, PipelineError, Prepared, Uploaded, io};
+use crate::pipeline::{PipelineConfig, PipelineError, Prepared, Transfer, io};
 use crate::transfer::{download_to_file, upload_file};
 
 /// What finishing an item takes after its handler ran.
@@ -86,19 +86,28 @@ impl Worker<'_> {
         }
     }
 
-    /// Downloads an input artifact into the round's `downloads/`.
-    pub(crate) async fn download(&self, sha256: &str, ext: &str) -> Result<PathBuf, PipelineError> {
+    /// Downloads an input artifact into the round's `downloads/` and records it.
+    pub(crate) async fn download(
+        &mut self,
+        sha256: &str,
+        ext: &str,
+    ) -> Result<PathBuf, PipelineError> {
         let dir = self.dir.join("downloads");
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let path = dir.join(format!("{sha256}.{ext}"));
-        download_to_file(self.conn, sha256, &path).await?;
+        let info = download_to_file(self.conn, sha256, &path).await?;
+        self.progress.downloads.push(Transfer {
+            kind: info.kind().as_str_name().to_owned(),
+            sha256: info.sha256,
+            size: info.size,
+        });
         Ok(path)
     }
 
     /// A downloaded safetensors input checked against the round's shapes of
     /// `set`; a mismatch is a permanent error naming the file.
     pub(crate) async fn download_parameters_for(
-        &self,
+        &mut self,
         item: &pb::WorkItem,
         sha256: &str,
         set: ParameterSetKind,
@@ -121,7 +130,7 @@ impl Worker<'_> {
         let response = upload_file(self.conn, path, kind, self.cfg.round_id).await?;
         let info = response.artifact.unwrap_or_default();
         tracing::info!(robot = %self.name, kind = kind.as_str_name(), size = info.size, "uploaded");
-        self.progress.uploads.push(Uploaded {
+        self.progress.uploads.push(Transfer {
             kind: kind.as_str_name().to_owned(),
             sha256: info.sha256.clone(),
             size: info.size,
