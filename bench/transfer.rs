@@ -4,7 +4,9 @@
 //! prints throughput and the server's resident memory.
 //!
 //! Run: `cargo bench -p parl-server --bench transfer` (add `-- --full` for
-//! 8 × 256 MiB too, or `-- --only 64x1,64x8` for chosen SIZExROBOTS cases).
+//! 8 × 256 MiB too, or `-- --only 64x1,64x8` for chosen SIZExROBOTS cases;
+//! `-- --durability normal,full` runs the plan once per server durability
+//! setting, each on a fresh server, for the cost of an fsync per commit).
 //! `PARL_BENCH_SERVER=<path>` runs another build's server. Targets (issue 2):
 //! one stream ≥ 300 MB/s each way; 8 × 64 MiB ≥ 450 MiB/s aggregate; server
 //! RSS growth < 64 MiB.
@@ -211,15 +213,33 @@ async fn main() -> Result<()> {
         None if full => vec![(1, 1), (64, 1), (256, 1), (1, 8), (64, 8), (256, 8)],
         None => vec![(1, 1), (64, 1), (256, 1), (1, 8), (64, 8)],
     };
+    let durabilities: Vec<String> = args
+        .iter()
+        .position(|a| a == "--durability")
+        .and_then(|i| args.get(i + 1))
+        .map_or(vec!["normal".to_owned()], |list| {
+            list.split(',').map(str::to_owned).collect()
+        });
+    for durability in &durabilities {
+        run_plan(&plan, durability).await?;
+    }
+    Ok(())
+}
+
+/// Every case of `plan` against one fresh server started with `--durability`.
+async fn run_plan(plan: &[(u64, usize)], durability: &str) -> Result<()> {
     let dir = tempfile::tempdir()?;
-    let server = Server::start(&dir.path().join("bench.db"))?;
+    let server = Server::start_with(&dir.path().join("bench.db"), &["--durability", durability])?;
     // Let the server settle, then take its baseline memory.
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
     let (rss_start_kib, _) = server.memory()?;
     server.settle().await?;
     let per_phase = server.reset_peak();
 
-    println!("server start RSS {:.1} MiB", rss_start_kib as f64 / 1024.0);
+    println!(
+        "\ndurability {durability}: server start RSS {:.1} MiB",
+        rss_start_kib as f64 / 1024.0
+    );
     if !per_phase {
         println!("(peak RSS cannot be reset here: each peak is the highest so far)");
     }
@@ -227,7 +247,7 @@ async fn main() -> Result<()> {
         "| size | robots | upload MB/s | upload MiB/s | download MB/s | download MiB/s | busy after upload s | upload peak RSS growth MiB | download peak RSS growth MiB | server CPU s/GiB up, down | robots' CPU s/GiB up, down |"
     );
     println!("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
-    for (seed, (size_mib, robots)) in plan.into_iter().enumerate() {
+    for (seed, &(size_mib, robots)) in plan.iter().enumerate() {
         let row = scenario(&server, dir.path(), size_mib, robots, seed as u64 + 1).await?;
         let bytes = (row.size_mib * MIB) as f64 * row.robots as f64;
         let growth = |peak: u64| peak.saturating_sub(rss_start_kib) as f64 / 1024.0;

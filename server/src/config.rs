@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use crate::store::Durability;
 use crate::validate::{ClassIds, ModelSpecs};
 
 /// Everything `serve` needs.
@@ -66,6 +67,10 @@ pub struct Config {
     /// "database is read-only", and neither the round coordinator nor the
     /// staged-upload collector runs. The database must exist and be migrated.
     pub read_only: bool,
+    /// What an acknowledged write survives (`normal`, the default: a crash
+    /// of the server process; `full`: a power loss too, at an fsync per
+    /// commit; docs/faults.md, "Durability").
+    pub durability: Durability,
 }
 
 impl Default for Config {
@@ -88,6 +93,7 @@ impl Default for Config {
             limits: Limits::default(),
             max_db_bytes: 0,
             read_only: false,
+            durability: Durability::default(),
         }
     }
 }
@@ -207,6 +213,10 @@ pub struct ServeArgs {
     /// Open the database read-only: serve reads, refuse writes.
     #[arg(long, env = "PARL_READ_ONLY")]
     pub read_only: bool,
+    /// What an acknowledged write survives: `normal` (a server crash) or
+    /// `full` (a power loss too, an fsync per commit).
+    #[arg(long, env = "PARL_DURABILITY", value_enum)]
+    pub durability: Option<Durability>,
 }
 
 /// Why a config could not be built.
@@ -292,6 +302,9 @@ impl Config {
             config.max_db_bytes = bytes;
         }
         config.read_only |= args.read_only;
+        if let Some(durability) = args.durability {
+            config.durability = durability;
+        }
         config.check()?;
         Ok(config)
     }
@@ -349,6 +362,37 @@ mod tests {
         assert_eq!(config.size_caps.json, 10);
         assert_eq!(config.size_caps.model, 1 << 30);
         assert_eq!(config.staged_upload_max_age_s, 24 * 60 * 60);
+    }
+
+    #[test]
+    fn durability_is_normal_unless_the_file_or_a_flag_says_full() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("parl.toml");
+        let keys = "enrollment_key = \"k\"\nadmin_token = \"a\"\n";
+        std::fs::write(&path, keys).expect("write");
+        let args = |durability| ServeArgs {
+            config: Some(path.clone()),
+            durability,
+            ..ServeArgs::default()
+        };
+        assert_eq!(
+            Config::load(&args(None)).expect("load").durability,
+            Durability::Normal
+        );
+        assert_eq!(
+            Config::load(&args(Some(Durability::Full)))
+                .expect("load")
+                .durability,
+            Durability::Full
+        );
+        std::fs::write(&path, format!("{keys}durability = \"full\"\n")).expect("write");
+        assert_eq!(
+            Config::load(&args(None)).expect("load").durability,
+            Durability::Full
+        );
+        std::fs::write(&path, format!("{keys}durability = \"sometimes\"\n")).expect("write");
+        let err = Config::load(&args(None)).expect_err("an unknown durability");
+        assert!(err.to_string().contains("durability"), "{err}");
     }
 
     #[test]

@@ -107,6 +107,7 @@ pub async fn serve_on(
             max_db_bytes: config.max_db_bytes,
             read_only: config.read_only,
             checkpoints: store::CheckpointPolicy::default(),
+            durability: config.durability,
         },
     )
     .await

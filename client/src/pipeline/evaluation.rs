@@ -6,7 +6,6 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, Module, Tensor};
 use image::RgbImage;
 use parl_dat::policy::{PilotNet, PolicyConfig};
 use parl_sim::closed_loop::{
@@ -17,8 +16,8 @@ use parl_sim::environments::Environment;
 use parl_sim::world::Task;
 use serde::{Deserialize, Serialize};
 
-use super::data::{DataError, frame_tensor};
-use super::predict::predict_samples;
+use super::data::DataError;
+use super::predict::{predict_frames, predict_samples};
 
 /// Offline error of one group of frames.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -199,20 +198,6 @@ pub struct CameraPolicy<'a> {
     config: &'a PolicyConfig,
 }
 
-impl CameraPolicy<'_> {
-    fn forward(&self, frames: &[&RgbImage]) -> Result<Vec<f32>, DataError> {
-        let device = Device::Cpu;
-        let frames = frames
-            .iter()
-            .map(|rgb| frame_tensor(rgb, self.config.height, self.config.width, &device))
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(self
-            .net
-            .forward(&Tensor::stack(&frames, 0)?)?
-            .to_vec1::<f32>()?)
-    }
-}
-
 impl Policy for CameraPolicy<'_> {
     fn torque(&mut self, obs: &Observation<'_>) -> f32 {
         self.torques(std::slice::from_ref(obs))
@@ -223,8 +208,7 @@ impl Policy for CameraPolicy<'_> {
 
     fn torques(&mut self, obs: &[Observation<'_>]) -> Vec<f32> {
         let frames: Vec<&RgbImage> = obs.iter().map(|o| o.rgb).collect();
-        self.forward(&frames)
-            .unwrap_or_else(|_| vec![f32::NAN; obs.len()])
+        predict_frames(self.net, self.config, &frames).unwrap_or_else(|_| vec![f32::NAN; obs.len()])
     }
 }
 

@@ -1,8 +1,10 @@
 //! SQLite storage behind one small interface (so PostgreSQL + an object
 //! store can be a backend later, not a rewrite).
 //!
-//! WAL journal, `synchronous = NORMAL` (a commit survives a process crash; a
-//! power loss may lose the last commits but never corrupts), 64 KiB pages so
+//! WAL journal, `synchronous = NORMAL` by default (a commit survives a
+//! process crash; a power loss may lose the last commits but never
+//! corrupts) or `FULL` ([`Durability`]: every acknowledged commit survives a
+//! power loss too, at an fsync per commit), 64 KiB pages so
 //! 1 MiB chunk blobs take few overflow pages. Writes go through one connection
 //! (SQLite has one writer anyway; this avoids busy-waiting), reads through a
 //! pool, WAL checkpoints through a third connection once the writer rests
@@ -77,6 +79,31 @@ const CHUNK_BUFFERS: usize = 8;
 /// memory.
 const CHUNK_READS: usize = 2;
 
+/// What an acknowledged write survives: SQLite's `synchronous` setting in
+/// WAL mode (docs/faults.md, "Durability").
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Durability {
+    /// `synchronous = NORMAL`: the WAL is synced at checkpoints only, so a
+    /// commit survives a crash of the process but a power loss or kernel
+    /// crash may take the last commits before the next checkpoint (never
+    /// corrupting the file).
+    #[default]
+    Normal,
+    /// `synchronous = FULL`: the WAL is synced before every commit returns,
+    /// so every commit the server has answered survives a power loss.
+    Full,
+}
+
+impl Durability {
+    fn synchronous(self) -> SqliteSynchronous {
+        match self {
+            Durability::Normal => SqliteSynchronous::Normal,
+            Durability::Full => SqliteSynchronous::Full,
+        }
+    }
+}
+
 /// How the database is opened, besides its path.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct StoreOptions {
@@ -93,6 +120,8 @@ pub struct StoreOptions {
     pub read_only: bool,
     /// When the WAL is copied into the database (see [`CheckpointPolicy`]).
     pub checkpoints: CheckpointPolicy,
+    /// What an acknowledged write survives.
+    pub durability: Durability,
 }
 
 /// SQLite page size of the store (see the module docs).
@@ -121,7 +150,7 @@ impl Store {
             .read_only(opts.read_only)
             .page_size(PAGE_BYTES as u32)
             .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
+            .synchronous(opts.durability.synchronous())
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(30))
             .pragma("cache_size", "-2048")
@@ -254,4 +283,46 @@ pub fn now_ms() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_millis() as i64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `synchronous` as every connection of the store reports it (1 NORMAL,
+    /// 2 FULL).
+    async fn synchronous(store: &Store) -> Vec<i64> {
+        let mut out = Vec::new();
+        for pool in [&store.writer, &store.reader] {
+            let value: i64 = sqlx::query_scalar("PRAGMA synchronous")
+                .fetch_one(pool)
+                .await
+                .expect("pragma");
+            out.push(value);
+        }
+        out
+    }
+
+    #[tokio::test]
+    async fn durability_sets_synchronous_on_every_connection() {
+        let dir = tempfile::tempdir().expect("dir");
+        for (durability, expected) in [(Durability::Normal, 1), (Durability::Full, 2)] {
+            let store = Store::open_with(
+                &dir.path().join(format!("{durability:?}.db")),
+                StoreOptions {
+                    read_connections: 1,
+                    durability,
+                    ..StoreOptions::default()
+                },
+            )
+            .await
+            .expect("open");
+            assert_eq!(
+                synchronous(&store).await,
+                vec![expected; 2],
+                "{durability:?}"
+            );
+            store.close().await;
+        }
+    }
 }
