@@ -192,12 +192,16 @@ impl Store {
         // The connection comes back from the thread, to return to the pool
         // here (sqlx returns it with a task of its own).
         let (conn, staged) = tokio::task::spawn_blocking(move || {
-            let staged = match futures::executor::block_on(conn.lock_handle()) {
+            let mut conn = conn;
+            let (staged, stuck) = match futures::executor::block_on(conn.lock_handle()) {
                 Ok(mut handle) => {
-                    blob_io::stage_run(&mut handle, upload_id, offset, &chunks, now_s())
+                    let staged =
+                        blob_io::stage_run(&mut handle, upload_id, offset, &chunks, now_s());
+                    (staged, blob_io::in_transaction(&mut handle))
                 }
-                Err(error) => Err(blob_io::RunError::Sql(error)),
+                Err(error) => (Err(blob_io::RunError::Sql(error)), false),
             };
+            close_if_stuck(&mut conn, stuck);
             (conn, staged)
         })
         .await
@@ -369,19 +373,24 @@ impl Store {
             .acquire()
             .await
             .map_err(|_| Error::Internal("chunk read gate closed".into()))?;
-        let mut conn = self.reader.acquire().await?;
+        // The lookup and the blob read share one read transaction, so they
+        // see one snapshot: a chunk row deleted meanwhile (its staged upload
+        // collected) is still there for this read.
+        let mut tx = self.reader.begin().await?;
         let found: Option<(i64, i64)> = sqlx::query_as(sql)
             .bind(upload_id)
             .bind(offset as i64)
-            .fetch_optional(&mut *conn)
+            .fetch_optional(&mut *tx)
             .await?;
         let Some((rowid, byte_offset)) = found else {
+            tx.commit().await?;
             return Ok(None);
         };
-        // Chunk rows never change once committed; a row deleted between the
-        // lookup and the read (its staged upload collected) fails the read.
-        let mut handle = conn.lock_handle().await?;
-        let data = blob_io::read_blob(&mut handle, rowid)?;
+        let data = {
+            let mut handle = tx.lock_handle().await?;
+            blob_io::read_blob(&mut handle, rowid)?
+        };
+        tx.commit().await?;
         Ok(Some(ChunkRow {
             offset: byte_offset as u64,
             data,
@@ -472,9 +481,61 @@ impl Store {
     }
 }
 
+/// Marks the writer connection to be closed instead of pooled when a failed
+/// run left it inside its transaction (its ROLLBACK failed too): the next
+/// writer would otherwise run inside that transaction, and the pool opens a
+/// fresh connection in its place.
+fn close_if_stuck(conn: &mut sqlx::pool::PoolConnection<sqlx::Sqlite>, stuck: bool) {
+    if stuck {
+        tracing::error!(
+            "closing the writer connection: a failed chunk run left it in its transaction"
+        );
+        conn.close_on_drop();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[tokio::test]
+    async fn a_writer_left_in_a_transaction_is_closed_not_pooled() {
+        let dir = tempfile::tempdir().expect("dir");
+        let store = Store::open(&dir.path().join("db"), 1).await.expect("open");
+        for close in [false, true] {
+            let mut conn = store.writer.acquire().await.expect("writer");
+            sqlx::query("BEGIN IMMEDIATE")
+                .execute(&mut *conn)
+                .await
+                .expect("begin");
+            let stuck = blob_io::in_transaction(&mut conn.lock_handle().await.expect("lock"));
+            assert!(stuck, "BEGIN opened a transaction");
+            if close {
+                close_if_stuck(&mut conn, stuck);
+            } else {
+                // Without the close the pooled connection keeps the
+                // transaction: show it, then end it by hand.
+                drop(conn);
+                let mut again = store.writer.acquire().await.expect("writer");
+                assert!(blob_io::in_transaction(
+                    &mut again.lock_handle().await.expect("lock")
+                ));
+                sqlx::query("ROLLBACK")
+                    .execute(&mut *again)
+                    .await
+                    .expect("rollback");
+                continue;
+            }
+            drop(conn);
+        }
+        // The pool replaced the closed connection with a clean one.
+        let mut fresh = store.writer.acquire().await.expect("writer");
+        assert!(!blob_io::in_transaction(
+            &mut fresh.lock_handle().await.expect("lock")
+        ));
+        drop(fresh);
+        store.close().await;
+    }
 
     /// A fresh store in `dir` with one staged upload of `size` bytes.
     async fn store_with_upload(dir: &tempfile::TempDir, size: u64) -> (Store, StagingUpload) {

@@ -266,13 +266,27 @@ fn exec(db: NonNull<ffi::sqlite3>, sql: &CStr) -> Result<(), sqlx::Error> {
 }
 
 /// Rolls back the open transaction, if SQLite has not already (it does by
-/// itself after some errors, e.g. a full disk).
+/// itself after some errors, e.g. a full disk). Should the rollback fail,
+/// the connection stays inside the transaction: the caller must not return
+/// it to the pool ([`in_transaction`]).
 fn rollback(db: NonNull<ffi::sqlite3>) {
-    // SAFETY: `db` is open and locked.
-    let in_transaction = unsafe { ffi::sqlite3_get_autocommit(db.as_ptr()) } == 0;
-    if in_transaction && let Err(error) = exec(db, c"ROLLBACK") {
+    if in_transaction_raw(db)
+        && let Err(error) = exec(db, c"ROLLBACK")
+    {
         tracing::error!(%error, "rolling back a failed chunk run failed");
     }
+}
+
+/// Whether the connection is inside a transaction (a connection in that
+/// state after a failed run must be closed, not pooled: the next user would
+/// write inside the failed run's transaction).
+pub fn in_transaction(handle: &mut LockedSqliteHandle<'_>) -> bool {
+    in_transaction_raw(handle.as_raw_handle())
+}
+
+fn in_transaction_raw(db: NonNull<ffi::sqlite3>) -> bool {
+    // SAFETY: `db` is open and locked by the caller.
+    unsafe { ffi::sqlite3_get_autocommit(db.as_ptr()) == 0 }
 }
 
 /// A prepared statement, finalized on drop.
