@@ -220,8 +220,8 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
     assert_eq!(bundles, 3);
 
     // The communication table: what each robot sent is what the store holds
-    // from it (the server keeps every upload), and it received at least
-    // every distinct artifact in its downloads directory.
+    // from it (the server keeps every upload), and what it received is what
+    // its downloads directory holds: every input once, none fetched again.
     let communication = results_json::table_under(&report, "Communication");
     let (sent, received) = (
         communication.column("sent (B)"),
@@ -241,10 +241,7 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
             .map(|e| Ok::<_, std::io::Error>(e?.metadata()?.len()))
             .sum::<Result<u64, _>>()?;
         assert!(on_disk > 0, "{} downloaded nothing", row[0]);
-        assert!(
-            bytes(row, received) >= on_disk,
-            "{row:?}: {on_disk} B on disk"
-        );
+        assert_eq!(bytes(row, received), on_disk, "{row:?}");
     }
 
     let raw_frames: std::collections::HashSet<Vec<u8>> = robot_frame_pixels(&out)?;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use crate::store::Durability;
+use crate::domain::Durability;
 use crate::validate::{ClassIds, ModelSpecs};
 
 /// Everything `serve` needs.

@@ -7,8 +7,10 @@
 //! read back unchanged). Proto ↔ domain conversion lives at the API edge
 //! (`api::convert`), never here.
 
+mod durability;
 mod round_config;
 
+pub use durability::Durability;
 pub use round_config::{LabelWeighting, MAX_ROUND_PIXELS, RoundConfig};
 
 /// An authenticated robot.

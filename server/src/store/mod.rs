@@ -46,6 +46,7 @@ use sqlx::sqlite::{
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
+use crate::domain::Durability;
 use crate::error::{Error, Result};
 
 /// The schema, applied at start.
@@ -79,28 +80,11 @@ const CHUNK_BUFFERS: usize = 8;
 /// memory.
 const CHUNK_READS: usize = 2;
 
-/// What an acknowledged write survives: SQLite's `synchronous` setting in
-/// WAL mode (docs/faults.md, "Durability").
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum Durability {
-    /// `synchronous = NORMAL`: the WAL is synced at checkpoints only, so a
-    /// commit survives a crash of the process but a power loss or kernel
-    /// crash may take the last commits before the next checkpoint (never
-    /// corrupting the file).
-    #[default]
-    Normal,
-    /// `synchronous = FULL`: the WAL is synced before every commit returns,
-    /// so every commit the server has answered survives a power loss.
-    Full,
-}
-
-impl Durability {
-    fn synchronous(self) -> SqliteSynchronous {
-        match self {
-            Durability::Normal => SqliteSynchronous::Normal,
-            Durability::Full => SqliteSynchronous::Full,
-        }
+/// SQLite's `synchronous` for a [`Durability`] (WAL mode).
+fn synchronous(durability: Durability) -> SqliteSynchronous {
+    match durability {
+        Durability::Normal => SqliteSynchronous::Normal,
+        Durability::Full => SqliteSynchronous::Full,
     }
 }
 
@@ -150,7 +134,7 @@ impl Store {
             .read_only(opts.read_only)
             .page_size(PAGE_BYTES as u32)
             .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(opts.durability.synchronous())
+            .synchronous(synchronous(opts.durability))
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(30))
             .pragma("cache_size", "-2048")

@@ -12,7 +12,7 @@ use crate::connection::Connection;
 use crate::pipeline::generator::PairSource;
 use crate::pipeline::progress::Progress;
 use crate::pipeline::{PipelineConfig, PipelineError, Prepared, Transfer, io};
-use crate::transfer::{download_to_file, upload_file};
+use crate::transfer::{download_to_file, sha256_file, upload_file};
 
 /// What finishing an item takes after its handler ran.
 #[derive(Debug)]
@@ -86,7 +86,10 @@ impl Worker<'_> {
         }
     }
 
-    /// Downloads an input artifact into the round's `downloads/` and records it.
+    /// Downloads an input artifact into the round's `downloads/` and records
+    /// it. One already there (the image sets a robot labelled come back as
+    /// its rehearsal sets) is used as it is once its bytes still hash to
+    /// `sha256`: content-addressed, it cannot have changed on the server.
     pub(crate) async fn download(
         &mut self,
         sha256: &str,
@@ -95,6 +98,12 @@ impl Worker<'_> {
         let dir = self.dir.join("downloads");
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let path = dir.join(format!("{sha256}.{ext}"));
+        if path.exists()
+            && let Ok((held, _)) = sha256_file(&path).await
+            && held == sha256
+        {
+            return Ok(path);
+        }
         let info = download_to_file(self.conn, sha256, &path).await?;
         self.progress.downloads.push(Transfer {
             kind: info.kind().as_str_name().to_owned(),
