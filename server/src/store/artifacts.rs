@@ -183,7 +183,7 @@ impl Store {
     where
         C: AsRef<[u8]> + Send + 'static,
     {
-        let mut conn = self.writer.acquire().await?;
+        let conn = self.writer.acquire().await?;
         let pages = chunks
             .iter()
             .map(|c| (c.as_ref().len() as u64).div_ceil(OVERFLOW_PAGE_BYTES))
