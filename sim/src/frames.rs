@@ -280,7 +280,7 @@ impl<'d> Recorder<'d> {
 
     fn next_drive(&mut self) {
         self.drive += 1;
-        let lane = if self.drive % 2 == 0 {
+        let lane = if self.drive.is_multiple_of(2) {
             self.first_lane
         } else {
             self.first_lane.other()

@@ -113,7 +113,7 @@ impl BrightSide {
     fn steer(obs: &parl_sim::closed_loop::Observation<'_>) -> f32 {
         use parl_sim::closed_loop::Policy;
         let sum: u64 = obs.rgb.as_raw().iter().map(|&v| u64::from(v)).sum();
-        if sum % JOLT_EVERY == 0 {
+        if sum.is_multiple_of(JOLT_EVERY) {
             0.0
         } else {
             ExpertPolicy::default().torque(obs)

@@ -516,7 +516,7 @@ mod tests {
 
     #[test]
     fn answers_land_on_their_maps_and_the_set_counts_kept_and_dropped() {
-        let frames = vec!["a".to_owned(), "b".to_owned()];
+        let frames = ["a".to_owned(), "b".to_owned()];
         let mut answers = vec![answer(1, 1, 0.5), answer(2, 2, 0.52)];
         answers.push(Answer {
             map: 1,
