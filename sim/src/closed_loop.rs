@@ -258,8 +258,11 @@ pub fn episodes(
         .map(|_| FrameBuffers::new(cfg.height, cfg.width))
         .collect();
     for step in 0.. {
+        for drive in &mut drives {
+            drive.check(step);
+        }
         let running: Vec<usize> = (0..drives.len())
-            .filter(|&i| drives[i].check(step).is_none())
+            .filter(|&i| drives[i].outcome.is_none())
             .collect();
         if running.is_empty() {
             break;

@@ -217,11 +217,9 @@ impl DemoSettings {
                 instances_per_map: 2,
                 filter_threshold: 0.05,
                 aggregation_bound: 0.1,
-                // 20 epochs: at 5 the cloud's training MSE was still
-                // falling (0.0037 at the last epoch; 0.00045 at 20), and on
-                // development seed 0 the assisted policy at 20 failed 65 %
-                // of suburb's obstacle scenarios against 90 % at 5, which
-                // suburb's fine-tuning then kept (docs/driving.md).
+                // 20, not 5: at 5 the cloud's training loss was still
+                // falling; chosen on development seed 0 (docs/driving.md,
+                // "The assisted policy's epochs").
                 assisted_policy_epochs: 20,
                 // 16 epochs (every one scored on the robot's validation set,
                 // the best kept): replaying seed 0's fine-tuning

@@ -206,13 +206,17 @@ pub fn aggregate_map(
         vote.inlier = (vote.torque - m).abs() <= bound;
     }
     let total: u64 = votes.iter().map(|v| v.weight).sum();
-    let (inlier_weight, weighted_sum) = votes
-        .iter()
-        .filter(|v| v.inlier)
-        .fold((0u64, 0f64), |(w, s), v| {
-            (w + v.weight, s + f64::from(v.torque) * v.weight as f64)
-        });
-    let inliers = votes.iter().filter(|v| v.inlier).count();
+    let (inliers, inlier_weight, weighted_sum) =
+        votes
+            .iter()
+            .filter(|v| v.inlier)
+            .fold((0usize, 0u64, 0f64), |(n, w, s), v| {
+                (
+                    n + 1,
+                    w + v.weight,
+                    s + f64::from(v.torque) * v.weight as f64,
+                )
+            });
     let reason = if (votes.len() as u32) < min_labellers {
         Some(format!("{} vote(s), {min_labellers} needed", votes.len()))
     } else if 2 * inlier_weight <= total {
