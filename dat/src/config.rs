@@ -47,6 +47,19 @@ impl Config {
         }
     }
 
+    /// 64×128 with the `small` generator and discriminators (ngf 16, three residual blocks,
+    /// ndf 16) and the other networks of `tiny`: the DAT models of `parl demo`, which trains
+    /// three robots at once on two cores.
+    pub fn small() -> Self {
+        Self {
+            height: 64,
+            width: 128,
+            generator: GeneratorConfig::small(),
+            discriminator: DiscriminatorConfig::small(),
+            ..Self::tiny()
+        }
+    }
+
     /// The default: 64×128, sized to train on two CPU cores.
     pub fn two_core() -> Self {
         Self {
@@ -79,14 +92,15 @@ impl Config {
         }
     }
 
-    /// A named preset (`tiny`, `two_core`, `paper`), as a round config names it.
+    /// A named preset (`tiny`, `small`, `two_core`, `paper`), as a round config names it.
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "tiny" => Ok(Self::tiny()),
+            "small" => Ok(Self::small()),
             "two_core" => Ok(Self::two_core()),
             "paper" => Ok(Self::paper()),
             other => Err(Error::Config(format!(
-                "unknown model preset {other:?} (known: tiny, two_core, paper)"
+                "unknown model preset {other:?} (known: tiny, small, two_core, paper)"
             ))),
         }
     }

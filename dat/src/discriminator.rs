@@ -41,6 +41,16 @@ impl DiscriminatorConfig {
         }
     }
 
+    /// Partner of the `small` generator: ndf 16, three layers per PatchGAN.
+    pub const fn small() -> Self {
+        Self {
+            num_classes: 20,
+            ndf: 16,
+            n_layers: 3,
+            num_d: 3,
+        }
+    }
+
     pub const fn two_core() -> Self {
         Self {
             num_classes: 20,

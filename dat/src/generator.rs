@@ -35,6 +35,16 @@ impl GeneratorConfig {
         }
     }
 
+    /// The smallest generator that paints usefully at 64×128: ngf 16, three residual blocks.
+    pub const fn small() -> Self {
+        Self {
+            num_classes: 20,
+            ngf: 16,
+            n_downsampling: 2,
+            n_blocks: 3,
+        }
+    }
+
     /// The default at 64×128 on two CPU cores.
     pub const fn two_core() -> Self {
         Self {

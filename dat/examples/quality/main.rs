@@ -12,6 +12,7 @@
 //! `--help` on each part lists its sizes; `docs/quality.md` has the measured numbers.
 
 mod epoch;
+mod filter;
 mod generator;
 mod policy;
 mod report;
@@ -43,6 +44,8 @@ enum Part {
     Segmenter(segmenter::SegmenterArgs),
     /// Generator L1 on held-out maps per epoch and a visual grid.
     Generator(generator::GeneratorArgs),
+    /// The quality filter: D_j's scores on good and degraded paintings, threshold rules.
+    Filter(filter::FilterArgs),
     /// PilotNet torque MAE on its own and on every other environment.
     Policy(policy::PolicyArgs),
     /// Where/What insertion plausibility on world maps.
@@ -56,6 +59,7 @@ fn main() -> Result<()> {
     let name = match &cli.part {
         Part::Segmenter(_) => "segmenter".to_string(),
         Part::Generator(a) => format!("generator_{}", a.preset),
+        Part::Filter(a) => format!("filter_{}_{}", a.preset, a.env),
         Part::Policy(a) => format!("policy_{}", a.env),
         Part::WhereWhat(_) => "where_what".to_string(),
     };
@@ -71,6 +75,7 @@ fn main() -> Result<()> {
     match &cli.part {
         Part::Segmenter(a) => segmenter::run(a, cli.seed, &mut report)?,
         Part::Generator(a) => generator::run(a, cli.seed, &mut report)?,
+        Part::Filter(a) => filter::run(a, cli.seed, &mut report)?,
         Part::Policy(a) => policy::run(a, cli.seed, &mut report)?,
         Part::WhereWhat(a) => where_what::run(a, cli.seed, &mut report)?,
     }
