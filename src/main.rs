@@ -5,6 +5,7 @@ use clap::{Parser, Subcommand};
 
 mod demo;
 mod experiment;
+mod fidelity;
 
 /// Peer-Assisted Robotic Learning.
 #[derive(Debug, Parser)]

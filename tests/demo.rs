@@ -244,6 +244,26 @@ async fn tiny_demo_runs_a_round_and_stores_no_frames() -> anyhow::Result<()> {
         assert_eq!(bytes(row, received), on_disk, "{row:?}");
     }
 
+    // Style fidelity: one row per robot, its numbers those of results.json,
+    // as many paintings classified as the cloud painted in its style.
+    let results: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("results.json"))?)?;
+    let fidelity = results_json::table_under(&report, "Style fidelity");
+    assert_eq!(fidelity.rows.len(), 3, "{fidelity:?}");
+    for row in &fidelity.rows {
+        let r = &results["style_fidelity"][&row[0]];
+        let painted = fidelity.column("paintings");
+        assert_eq!(row[painted].parse::<u64>().ok(), r["paintings"].as_u64());
+        let recognised = fidelity.column("recognised as this robot");
+        let cell = row[recognised].trim_end_matches(" %");
+        results_json::assert_printed(
+            cell,
+            &r["painted_recognised"],
+            results_json::PERCENT,
+            &format!("{} painted_recognised", row[0]),
+        );
+    }
+
     let raw_frames: std::collections::HashSet<Vec<u8>> = robot_frame_pixels(&out)?;
     let mut painted = 0;
     for (kind, _, bytes) in &cloud {

@@ -140,7 +140,46 @@ fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
     assert_eq!(five, Some(5));
     assert!(json.to_string().contains("robot-suburb-2"));
     check_round_results(&out, &json, &report)?;
+    check_communication(&json, &report);
     Ok(())
+}
+
+/// The communication table: one row per robot of the main rounds (3 robots,
+/// 40 frames), PARL's bytes the mean over seeds of what its robots recorded,
+/// FedAvg's a positive policy-sized figure.
+fn check_communication(json: &Value, report: &str) {
+    let table = results_json::table_under(report, "Communication");
+    assert_eq!(table.rows.len(), 3, "{table:?}");
+    let main: Vec<&Value> = json["rounds"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter(|r| r["plan"]["fleet"] == 3 && r["plan"]["frames"] == 40)
+        .collect();
+    assert_eq!(main.len(), 2, "a main round per seed");
+    let (sent, fedavg) = (
+        table.column("PARL sent (B)"),
+        table.column("FedAvg sent = received (B)"),
+    );
+    for row in &table.rows {
+        let recorded: Vec<f64> = main
+            .iter()
+            .filter_map(|r| {
+                r["robots"]
+                    .as_array()?
+                    .iter()
+                    .find(|x| x["robot"] == row[0].as_str())
+            })
+            .filter_map(|x| x["communication"]["parl_sent"].as_f64())
+            .collect();
+        assert_eq!(recorded.len(), 2, "{}: sent bytes per seed", row[0]);
+        let mean = recorded.iter().sum::<f64>() / 2.0;
+        let printed: f64 = row[sent].parse().expect("a byte count");
+        assert!((printed - mean).abs() <= 0.5, "{row:?}: mean {mean}");
+        assert!(mean > 0.0, "{row:?}");
+        let f: f64 = row[fedavg].parse().expect("FedAvg bytes");
+        assert!(f > 0.0, "{row:?}");
+    }
 }
 
 /// The report's names of the methods the demo's shape has, by key.

@@ -262,6 +262,48 @@ fn painted_frame(bytes: &[u8], frame: usize) -> Result<RgbImage> {
         .to_rgb8())
 }
 
+/// Every image of a GENERATED_IMAGE_SET, in frame order.
+fn painted_frames(bytes: &[u8]) -> Result<Vec<RgbImage>> {
+    let mut splitter = BundleSplitter::new();
+    let mut members = splitter.feed(bytes).context("generated image set")?;
+    let index = splitter.finish().context("generated image set")?;
+    members.sort_by_key(|m| m.frame);
+    if members.len() != index.frames.len() {
+        bail!(
+            "generated image set has {} images for {} frames",
+            members.len(),
+            index.frames.len()
+        );
+    }
+    members
+        .iter()
+        .map(|m| {
+            Ok(image::load_from_memory(&m.png)
+                .context("generated image PNG")?
+                .to_rgb8())
+        })
+        .collect()
+}
+
+/// Every image the cloud painted, per style in the order of
+/// `quality.styles`, each style's in map order.
+pub async fn painted_images(
+    operator: &Connection,
+    quality: &QualityScores,
+) -> Result<Vec<Vec<RgbImage>>> {
+    let mut styles = Vec::with_capacity(quality.styles.len());
+    for style in &quality.styles {
+        let mut sets: Vec<_> = style.image_sets.iter().collect();
+        sets.sort_by_key(|s| s.first_map);
+        let mut images = Vec::new();
+        for set in sets {
+            images.extend(painted_frames(&download(operator, &set.sha256).await?)?);
+        }
+        styles.push(images);
+    }
+    Ok(styles)
+}
+
 fn instance_ids(ids: impl IntoIterator<Item = u32>) -> BTreeSet<u32> {
     ids.into_iter().filter(|&i| i != 0).collect()
 }

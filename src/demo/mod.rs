@@ -37,6 +37,11 @@ use parl_server::domain::LabelWeighting;
 
 use settings::{DemoSettings, ROBOT_ENVIRONMENTS};
 
+/// Frames per mini-batch of the style classifier.
+const STYLE_CLASSIFIER_BATCH: usize = 32;
+/// Mixed into the master seed for the style classifier's random streams.
+const STYLE_CLASSIFIER_STREAM: u64 = 0x5717_e000;
+
 /// `parl demo` flags.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DemoArgs {
@@ -60,6 +65,11 @@ pub struct DemoArgs {
     /// ablations and development runs.
     #[arg(long)]
     pub assisted_epochs: Option<u32>,
+    /// Override the preset's DAT generator and discriminators (`tiny`:
+    /// ngf 4, one residual block, ndf 4; `small`: ngf 16, three residual
+    /// blocks, ndf 16), for ablations and development runs.
+    #[arg(long, value_parser = ["tiny", "small", "two_core"])]
+    pub model_preset: Option<String>,
     /// How the cloud weighs the robots' label votes on a map (`equal`: the
     /// plain median, for the ablation).
     #[arg(long, value_enum, default_value_t = LabelWeighting::Experience)]
@@ -91,6 +101,9 @@ pub struct DemoRun {
     pub privacy: privacy::PrivacyAudit,
     /// What the cloud did, from its stored artifacts.
     pub cloud: cloud::CloudOutcome,
+    /// How often the cloud's paintings look like the robot whose style they
+    /// were painted in (`None`: not measured).
+    pub fidelity: Option<crate::fidelity::StyleFidelity>,
     /// Seconds per phase, and "total".
     pub seconds: Vec<(String, f64)>,
 }
@@ -111,6 +124,7 @@ impl DemoRun {
             commit: results::BUILD_COMMIT.to_owned(),
             wall_s: self.wall_seconds(),
             robots: results::collect(&self.robots, &self.centralised, &self.references),
+            style_fidelity: self.fidelity.as_ref().map(results::StyleResults::of),
         }
     }
 }
@@ -128,6 +142,13 @@ fn settings_for(args: &DemoArgs) -> DemoSettings {
     }
     if let Some(epochs) = args.assisted_epochs {
         settings.round.assisted_policy_epochs = epochs;
+    }
+    if let Some(preset) = &args.model_preset {
+        settings.round.model_preset = match preset.as_str() {
+            "tiny" => "tiny",
+            "small" => "small",
+            _ => "two_core",
+        };
     }
     settings.round.label_weighting = args.label_weighting;
     settings
@@ -234,6 +255,22 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let privacy = privacy::audit(&operator, round.id, &frames).await?;
     let cloud = cloud::read(&operator, round.id, &robots).await?;
     let assisted = baselines::assisted_policy(&operator, round.id, &model.policy).await?;
+    let painted = if settings.style_classifier_steps > 0 {
+        let mut styles = cloud::painted_images(&operator, &cloud.quality).await?;
+        let mut by_robot = Vec::with_capacity(robots.len());
+        for (w, o) in &robots {
+            let k = cloud
+                .quality
+                .styles
+                .iter()
+                .position(|s| s.style_robot == o.client_id as i64)
+                .with_context(|| format!("the cloud painted nothing in {}'s style", w.name))?;
+            by_robot.push(std::mem::take(&mut styles[k]));
+        }
+        Some(by_robot)
+    } else {
+        None
+    };
 
     tracing::info!(
         "stage 5/6: baselines (centralised IL on pooled frames, cross-environment) and references (the expert, the assisted policy in closed loop)"
@@ -278,6 +315,51 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     phase(&mut seconds, "baselines", started);
     server.stop().await?;
 
+    let started = Instant::now();
+    let fidelity = match painted {
+        Some(painted) => {
+            let (names, policy, seed) = (
+                robots
+                    .iter()
+                    .map(|(w, _)| w.name.clone())
+                    .collect::<Vec<_>>(),
+                model.policy.clone(),
+                settings.seed,
+            );
+            let steps = settings.style_classifier_steps;
+            let data = robots
+                .iter()
+                .map(|(w, _)| Ok(RobotData::load(&w.data_dir)?))
+                .collect::<Result<Vec<_>>>()?;
+            let fidelity = tokio::task::spawn_blocking(move || {
+                let train: Vec<Vec<_>> = data
+                    .iter()
+                    .map(|d| d.train.iter().map(|s| &s.rgb).collect())
+                    .collect();
+                let heldout: Vec<Vec<_>> = data
+                    .iter()
+                    .map(|d| d.heldout.iter().map(|s| &s.rgb).collect())
+                    .collect();
+                crate::fidelity::measure(
+                    &names,
+                    &train,
+                    &heldout,
+                    &painted,
+                    &policy,
+                    crate::fidelity::ClassifierSteps {
+                        steps,
+                        batch: STYLE_CLASSIFIER_BATCH,
+                        seed: seed ^ STYLE_CLASSIFIER_STREAM,
+                    },
+                )
+            })
+            .await??;
+            phase(&mut seconds, "style fidelity", started);
+            Some(fidelity)
+        }
+        None => None,
+    };
+
     tracing::info!("stage 6/6: writing the report");
     seconds.push(("total".into(), wall.elapsed().as_secs_f64()));
     let run = DemoRun {
@@ -292,6 +374,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
         references,
         privacy,
         cloud,
+        fidelity,
         seconds,
     };
     report::write(&out, &run)?;

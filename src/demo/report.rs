@@ -290,6 +290,38 @@ fn selection_sentence(run: &DemoRun) -> String {
     )
 }
 
+/// How often the paintings look like the robot whose style they carry.
+fn fidelity_section(run: &DemoRun) -> String {
+    let Some(fid) = &run.fidelity else {
+        return String::new();
+    };
+    let names: Vec<&str> = fid.robots.iter().map(|r| r.robot.as_str()).collect();
+    let mut md = format!(
+        "\n## Style fidelity\n\nA style classifier (the round's policy network with one output per robot) trained {} epochs on the robots' {} real training frames (final cross-entropy {:.3}), in the demo process, never by PARL, classifies each robot's real held-out frames and every image the cloud painted in that robot's style. Issue 19 asks for paintings recognised as their robot's style ≥ 90 % of the time, for every robot.\n\n| style (robot) | real held-out recognised | paintings | recognised as this robot | taken for {} |\n|---|---:|---:|---:|---|\n",
+        fid.epochs,
+        fid.train_frames,
+        fid.final_loss,
+        names.join(" / ")
+    );
+    for r in &fid.robots {
+        let _ = writeln!(
+            md,
+            "| {} | {} % ({}) | {} | {} % | {} |",
+            r.robot,
+            pct(r.real_recognised),
+            r.real_frames,
+            r.painted,
+            pct(r.painted_recognised),
+            r.painted_as
+                .iter()
+                .map(|&v| format!("{} %", pct(v)))
+                .collect::<Vec<_>>()
+                .join(" / ")
+        );
+    }
+    md
+}
+
 /// The cloud's side in numbers: augmentation, filter, labelling farm.
 fn cloud_section(run: &DemoRun) -> String {
     let c = &run.cloud;
@@ -661,6 +693,7 @@ fn markdown(run: &DemoRun) -> String {
             .collect::<Vec<_>>()
             .join(", ")
     );
+    md.push_str(&fidelity_section(run));
     let _ = writeln!(
         md,
         "\n![MAE](mae.png)\n\n## Cross-environment matrix\n\nEach robot's local policy on every environment's held-out set: MAE (error %). The diagonal is the robot's own environment.\n"

@@ -49,6 +49,42 @@ pub struct RunResults {
     pub wall_s: f64,
     /// Per robot, by name.
     pub robots: BTreeMap<String, RobotResults>,
+    /// How often a style classifier trained on real frames takes each
+    /// robot's real held-out frames and the cloud's paintings in its style
+    /// for that robot, by name (`null`: not measured).
+    pub style_fidelity: Option<BTreeMap<String, StyleResults>>,
+}
+
+/// One robot's style fidelity, shares in [0, 1].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StyleResults {
+    /// Its real held-out frames recognised as its own.
+    pub real_recognised: f32,
+    /// Paintings in its style recognised as its own.
+    pub painted_recognised: f32,
+    /// Paintings classified.
+    pub paintings: usize,
+}
+
+impl StyleResults {
+    /// Every robot's entry of a measurement.
+    pub fn of(fidelity: &crate::fidelity::StyleFidelity) -> BTreeMap<String, Self> {
+        fidelity
+            .robots
+            .iter()
+            .map(|r| {
+                (
+                    r.robot.clone(),
+                    Self {
+                        real_recognised: r.real_recognised,
+                        painted_recognised: r.painted_recognised,
+                        paintings: r.painted,
+                    },
+                )
+            })
+            .collect()
+    }
 }
 
 /// One robot's numbers.
@@ -274,6 +310,18 @@ mod tests {
             )]
             .into_iter()
             .collect(),
+            style_fidelity: Some(
+                [(
+                    "robot-suburb".to_owned(),
+                    StyleResults {
+                        real_recognised: 1.0,
+                        painted_recognised: 0.5,
+                        paintings: 8,
+                    },
+                )]
+                .into_iter()
+                .collect(),
+            ),
         };
         let json = serde_json::to_value(&results)?;
         let robot = &json["robots"]["robot-suburb"];
@@ -289,7 +337,14 @@ mod tests {
             keys.sort();
             keys
         };
-        assert_eq!(keys(&json), ["commit", "robots", "seed", "wall_s"]);
+        assert_eq!(
+            keys(&json),
+            ["commit", "robots", "seed", "style_fidelity", "wall_s"]
+        );
+        assert_eq!(
+            keys(&json["style_fidelity"]["robot-suburb"]),
+            ["painted_recognised", "paintings", "real_recognised"]
+        );
         assert_eq!(
             keys(&robot["policies"]),
             ["assisted", "centralised_il", "expert", "local_il", "parl"]

@@ -61,6 +61,9 @@ pub struct DemoSettings {
     /// Epochs adapting each robot's labelling policy to its painted style
     /// (0: robots label with their local policy as it is).
     pub labeller_epochs: usize,
+    /// Mini-batches (of 32) of the style classifier that measures the
+    /// paintings' style fidelity (0: not measured).
+    pub style_classifier_steps: usize,
     /// Master seed.
     pub seed: u64,
     /// How the round runs (the fields the demo sets; zero = server default).
@@ -125,6 +128,7 @@ impl DemoSettings {
             learning_rate: 1e-3,
             closed_loop_episodes: 1,
             labeller_epochs: 1,
+            style_classifier_steps: 4,
             seed,
             // Untrained policies disagree widely: a loose bound keeps labels,
             // and the barely trained discriminators score everything low.
@@ -165,6 +169,7 @@ impl DemoSettings {
             learning_rate: 1e-3,
             closed_loop_episodes: 4,
             labeller_epochs: 2,
+            style_classifier_steps: 300,
             seed,
             round: RoundKnobs {
                 model_preset: "tiny",
@@ -207,6 +212,7 @@ impl DemoSettings {
             learning_rate: 1e-3,
             closed_loop_episodes: 20,
             labeller_epochs: 2,
+            style_classifier_steps: 600,
             seed,
             round: RoundKnobs {
                 model_preset: "tiny",

@@ -12,14 +12,14 @@
 //! * discriminator pass rate: D of the intended style's robot, with the
 //!   round's threshold ([`judge`]);
 //! * style fidelity: a style classifier trained on real frames of every
-//!   robot's environment recognises the intended robot ([`classifier`]);
+//!   robot's environment recognises the intended robot
+//!   ([`crate::fidelity::classifier`]);
 //! * the downstream result: a policy trained on inputs + samples, torque MAE
 //!   and per-task error rate on the target's held-out set ([`downstream`]),
 //!
 //! against "no augmentation" as the reference row. [`markdown`] and
 //! [`charts`] write the report ([`report`]).
 
-pub mod classifier;
 pub mod downstream;
 pub mod judge;
 pub mod methods;
@@ -42,7 +42,7 @@ use parl_sim::dataset::Sample;
 use serde::Serialize;
 
 use crate::demo::worlds::RobotWorld;
-use classifier::{ClassifierTraining, StyleClassifier};
+use crate::fidelity::classifier::{ClassifierTraining, StyleClassifier};
 use downstream::{Downstream, PolicyTraining};
 use judge::{Judge, Judged};
 use methods::{Generated, Input, Method};

@@ -348,6 +348,8 @@ async fn run_round(
         commit: demo_results::BUILD_COMMIT.to_owned(),
         wall_s: total,
         robots: by_robot,
+        // The augmentation study measures style fidelity per seed.
+        style_fidelity: None,
     };
     demo_results::write(dir, &run_results)?;
     Ok(RoundResult {

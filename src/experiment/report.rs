@@ -253,6 +253,42 @@ fn losses_section(t: &Tables) -> String {
     md
 }
 
+/// Bytes per robot in the main rounds, mean over seeds: the PARL round
+/// against FedAvg of the same policy.
+fn communication_section(exp: &Experiment) -> String {
+    let mut md = String::from(
+        "Bytes each robot sent and received in the main round (mean over seeds), as `parl-client` recorded every upload and download (generator sub-rounds, maps, painted images to label, the assisted policy), against FedAvg of the same policy, which sends and receives the policy's parameters in each of its rounds (its rounds × the robot's LOCAL_POLICY upload, each way).\n\n| robot | environment | PARL sent (B) | PARL received (B) | FedAvg sent = received (B) | PARL total / FedAvg total |\n|---|---|---:|---:|---:|---:|\n",
+    );
+    for (robot, env) in tables::main_robots(exp) {
+        let rows: Vec<_> = tables::seeds(exp)
+            .into_iter()
+            .filter_map(|seed| tables::main_round(exp, seed))
+            .filter_map(|r| r.robots.iter().find(|x| x.robot == robot))
+            .map(|x| x.communication)
+            .collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let mean = |v: &dyn Fn(&super::results::Communication) -> Option<u64>| -> Option<f64> {
+            let v: Option<Vec<u64>> = rows.iter().map(v).collect();
+            v.map(|v| v.iter().sum::<u64>() as f64 / v.len() as f64)
+        };
+        let sent = mean(&|c| Some(c.parl_sent)).unwrap_or(0.);
+        let received = mean(&|c| Some(c.parl_received)).unwrap_or(0.);
+        let fedavg = mean(&|c| c.fedavg_each_way);
+        let _ = writeln!(
+            md,
+            "| {robot} | {env} | {sent:.0} | {received:.0} | {} | {} |",
+            fedavg.map_or("–".into(), |f| format!("{f:.0}")),
+            fedavg.filter(|&f| f > 0.).map_or("–".into(), |f| format!(
+                "{:.2}",
+                (sent + received) / (2. * f)
+            ))
+        );
+    }
+    md
+}
+
 fn wall_time_section(exp: &Experiment) -> String {
     let s = &exp.settings;
     let (main_fleet, main_frames) = (s.main_fleet, s.main_frames);
@@ -346,6 +382,7 @@ Rows per seed are single runs; the **mean ± std** row is over seeds (sample sta
     md.push_str(&t.fleet.markdown());
     md.push_str("\n![fleet size](fleet.png)\n\n## Where PARL loses\n\n");
     md.push_str(&losses_section(t));
+    let _ = writeln!(md, "\n## Communication\n\n{}", communication_section(exp));
     let _ = writeln!(md, "\n## Wall time\n\n{}", wall_time_section(exp));
     md.push_str("\nEvery measurement is also in `results.json`.\n");
     md

@@ -66,6 +66,38 @@ pub struct RobotResult {
     pub offline: BTreeMap<Method, OfflineReport>,
     /// Closed-loop scores per method (main rounds, world data).
     pub closed_loop: BTreeMap<Method, ClosedLoopScores>,
+    /// Bytes it moved in the round, and FedAvg's equivalent.
+    pub communication: Communication,
+}
+
+/// Bytes one robot sends and receives: in the PARL round, as `parl-client`
+/// recorded every upload and download, and in FedAvg of the same policy,
+/// which moves the policy's parameters each way in every one of its rounds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Communication {
+    /// PARL: every upload of the round.
+    pub parl_sent: u64,
+    /// PARL: every download of the round.
+    pub parl_received: u64,
+    /// FedAvg, each way: its rounds × the robot's LOCAL_POLICY upload
+    /// (`None`: the robot uploaded no local policy).
+    pub fedavg_each_way: Option<u64>,
+}
+
+impl Communication {
+    /// A robot's transfers in the round and FedAvg's rounds.
+    pub fn of(outcome: &RobotOutcome, fedavg_rounds: usize) -> Self {
+        let total = |t: &[parl_client::pipeline::Transfer]| t.iter().map(|t| t.size).sum();
+        Self {
+            parl_sent: total(&outcome.uploads),
+            parl_received: total(&outcome.downloads),
+            fedavg_each_way: outcome
+                .uploads
+                .iter()
+                .find(|u| u.kind == "ARTIFACT_KIND_LOCAL_POLICY")
+                .map(|u| u.size * fedavg_rounds as u64),
+        }
+    }
 }
 
 impl RobotResult {
@@ -175,6 +207,7 @@ pub fn collect(
                 train_frames: o.train_frames,
                 offline,
                 closed_loop,
+                communication: Communication::of(o, fedavg.rounds),
             }
         })
         .collect()

@@ -83,6 +83,8 @@ impl ExperimentSettings {
                 learning_rate: 1e-3,
                 closed_loop_episodes: 1,
                 labeller_epochs: 2,
+                // The augmentation study trains its own classifier.
+                style_classifier_steps: 0,
                 seed: 0,
                 round: RoundKnobs {
                     model_preset: "tiny",
@@ -134,6 +136,8 @@ impl ExperimentSettings {
                 learning_rate: 1e-3,
                 closed_loop_episodes: 2,
                 labeller_epochs: 2,
+                // The augmentation study trains its own classifier.
+                style_classifier_steps: 0,
                 seed: 0,
                 round: RoundKnobs {
                     model_preset: "tiny",

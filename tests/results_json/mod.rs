@@ -58,9 +58,34 @@ fn assert_rate(v: &Value, what: &str) {
 pub fn assert_shape(results: &Value, robots: &[(String, String)], seed: u64) {
     assert_eq!(
         keys(results),
-        set(["seed", "commit", "wall_s", "robots"]),
+        set(["seed", "commit", "wall_s", "robots", "style_fidelity"]),
         "top level of {results}"
     );
+    let style = &results["style_fidelity"];
+    if !style.is_null() {
+        assert_eq!(
+            keys(style),
+            robots.iter().map(|(n, _)| n.as_str()).collect(),
+            "style_fidelity"
+        );
+        for (name, _) in robots {
+            let r = &style[name];
+            assert_eq!(
+                keys(r),
+                set(["real_recognised", "painted_recognised", "paintings"]),
+                "style_fidelity of {name}"
+            );
+            assert_rate(&r["real_recognised"], &format!("{name} real_recognised"));
+            assert_rate(
+                &r["painted_recognised"],
+                &format!("{name} painted_recognised"),
+            );
+            assert!(
+                r["paintings"].as_u64().is_some_and(|n| n > 0),
+                "{name}: {r}"
+            );
+        }
+    }
     assert_eq!(results["seed"].as_u64(), Some(seed));
     let commit = results["commit"].as_str().unwrap_or_default();
     assert!(!commit.is_empty(), "no commit");
