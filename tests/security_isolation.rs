@@ -227,6 +227,25 @@ async fn a_robot_acts_only_on_its_own_leases() {
     before
         .assert_refused("another's upload as output", result, Code::InvalidArgument)
         .await;
+    // Nor her own upload outside the round (id 0), which was checked against
+    // no round's tensors.
+    let unrounded = uploaded(&alice, ArtifactKind::Metrics, 0, br#"{"a": 1}"#).await;
+    let before = Snapshot::take(&server).await;
+    let result = alice
+        .robot()
+        .complete_work(pb::CompleteWorkRequest {
+            work_id: task.id,
+            outputs: vec![unrounded],
+            result_json: String::new(),
+        })
+        .await;
+    before
+        .assert_refused(
+            "an upload outside the round as output",
+            result,
+            Code::InvalidArgument,
+        )
+        .await;
     server.stop().await;
 }
 

@@ -3,8 +3,9 @@
 //! database did not change (a snapshot of every table, row by row).
 //!
 //! Per-peer limits: chunks per upload, open streams per robot, transfer slots
-//! a stalled robot gives back, labels, free text and outputs per request, and
-//! message sizes refused before they are buffered.
+//! a stalled robot gives back, labels, free text and outputs per request,
+//! message sizes refused before they are buffered, and map bundles held to a
+//! frame limit and the round's frame size.
 
 mod common;
 mod security_common;
@@ -14,6 +15,7 @@ use std::time::Duration;
 use common::*;
 use futures::StreamExt;
 use parl_proto::v1::{self as pb, ArtifactKind, UploadHeader};
+use parl_test_support::map_bundle_of;
 use security_common::*;
 use tonic::Code;
 
@@ -346,5 +348,52 @@ async fn oversized_messages_are_refused_before_they_are_buffered() {
     before.assert_unchanged("oversized messages").await;
     // And the server still serves.
     who_am_i(&server.connect(Some(&token)).await, "still serving").await;
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn map_bundles_past_the_frame_limit_or_of_another_size_than_the_rounds_are_refused() {
+    let server = TestServer::start_with(|c| c.limits.max_bundle_frames = 3).await;
+    let (_, _, robot) = server.robot("alice").await;
+    let admin = server.admin().await;
+    let round = start_round_with(
+        &admin,
+        pb::RoundConfig {
+            image_height: 16,
+            image_width: 32,
+            ..Default::default()
+        },
+    )
+    .await
+    .id;
+    join(&robot, round).await;
+    uploaded(&robot, ArtifactKind::MapBundle, round, &map_bundle(3, None)).await;
+
+    let before = Snapshot::take(&server).await;
+    let result = upload(&robot, ArtifactKind::MapBundle, round, &map_bundle(4, None)).await;
+    let message = result.as_ref().err().map(|s| s.message().to_owned());
+    before
+        .assert_refused("4 frames, 3 allowed", result, Code::InvalidArgument)
+        .await;
+    assert!(
+        message.is_some_and(|m| m.contains("4 frames exceed the limit of 3")),
+        "the status names the limit"
+    );
+
+    let small = map_bundle_of(
+        8,
+        8,
+        vec![(image::GrayImage::new(8, 8), image::ImageBuffer::new(8, 8))],
+    );
+    let before = Snapshot::take(&server).await;
+    let result = upload(&robot, ArtifactKind::MapBundle, round, &small).await;
+    let message = result.as_ref().err().map(|s| s.message().to_owned());
+    before
+        .assert_refused("8x8 frames in a 32x16 round", result, Code::InvalidArgument)
+        .await;
+    assert!(
+        message.is_some_and(|m| m.contains("the round's are 32x16")),
+        "the status names the round's size"
+    );
     server.stop().await;
 }

@@ -113,6 +113,11 @@ pub struct Limits {
     /// Labels one `SubmitLabels` may carry (10,000); more is
     /// RESOURCE_EXHAUSTED.
     pub max_labels_per_request: usize,
+    /// Frames one uploaded map bundle or image set may index (10,000); more
+    /// is INVALID_ARGUMENT before any frame is decoded. With the round's
+    /// frame size, also checked then, it bounds what one bundle makes the
+    /// cloud decode.
+    pub max_bundle_frames: usize,
     /// Concurrent HTTP/2 streams (calls) per connection (64).
     pub max_concurrent_streams_per_connection: u32,
     /// Bytes of a `result_json`, failure `reason` or other free text a robot
@@ -136,6 +141,7 @@ impl Default for Limits {
             max_chunks_per_upload: 65_536,
             max_streams_per_robot: 16,
             max_labels_per_request: 10_000,
+            max_bundle_frames: 10_000,
             max_concurrent_streams_per_connection: 64,
             max_text_bytes: 64 << 10,
             max_outputs_per_completion: 1024,

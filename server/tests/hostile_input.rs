@@ -107,6 +107,7 @@ fn validate(
     let rules = Rules {
         specs: &specs,
         class_ids: &class_ids,
+        max_bundle_frames: 1 << 20,
     };
     let mut validator = ContentValidator::new(kind, total_size, rules).ok_or("no validator")?;
     let mut rest = bytes;

@@ -96,6 +96,7 @@ where
     let rules = Rules {
         specs: &specs,
         class_ids: &state.config.class_ids,
+        max_bundle_frames: state.config.limits.max_bundle_frames,
     };
     let mut validator = ContentValidator::new(kind, header.total_size, rules)
         .ok_or_else(|| Error::InvalidArgument("artifact kind is unspecified".into()))?;

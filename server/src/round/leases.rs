@@ -66,7 +66,8 @@ fn lost_lease(work_id: i64) -> Error {
 }
 
 /// Completes an item the robot holds; every output must be a committed
-/// artifact the robot uploaded.
+/// artifact the robot uploaded to the item's round (an upload outside a
+/// round, id 0, was checked against no round's tensors).
 pub async fn complete_work(
     state: &ServerState,
     robot: RobotId,
@@ -74,7 +75,7 @@ pub async fn complete_work(
     outputs: &[String],
     result_json: &str,
 ) -> Result<LeasedWork> {
-    held_work(state, robot, work_id).await?;
+    let round_id = held_work(state, robot, work_id).await?.row.round_id;
     let result_json = if result_json.trim().is_empty() {
         "{}"
     } else {
@@ -90,9 +91,12 @@ pub async fn complete_work(
     for sha in outputs {
         crate::artifacts::check_sha256(sha)?;
         let refs = state.store.artifact_refs(sha).await?;
-        if !refs.iter().any(|r| r.robot_id == Some(robot.0)) {
+        if !refs
+            .iter()
+            .any(|r| r.robot_id == Some(robot.0) && r.round_id == round_id)
+        {
             return Err(Error::InvalidArgument(format!(
-                "output {sha} is not an artifact you uploaded"
+                "output {sha} is not an artifact you uploaded to round {round_id}"
             )));
         }
     }

@@ -58,33 +58,48 @@ const IGNORE: u8 = 255;
 /// member may allocate: at most this many pixels × 3 bytes (RGB8).
 pub const MAX_FRAME_PIXELS: u64 = 4096 * 4096;
 
+/// What a bundle's index may declare: checked before any member is
+/// decoded, so a small upload cannot make the cloud decode more frames than
+/// a round uses, or frames of another size.
+#[derive(Debug, Clone, Copy)]
+pub struct BundleLimits {
+    /// Frames the index may name.
+    pub max_frames: usize,
+    /// (height, width) every frame must have: the round's (`None` outside a
+    /// round: any size up to [`MAX_FRAME_PIXELS`]).
+    pub frame_size: Option<(u32, u32)>,
+}
+
 /// Validates a bundle fed in pieces.
 #[derive(Debug)]
 pub struct BundleValidator {
     splitter: BundleSplitter,
     expected_layers: Vec<Layer>,
     class_ids: ClassIds,
+    limits: BundleLimits,
     /// The current frame's semantic map, kept until its instance map arrives.
     semantic: Option<GrayImage>,
 }
 
 impl BundleValidator {
     /// Semantic + instance map bundles.
-    pub fn maps(class_ids: ClassIds) -> Self {
+    pub fn maps(class_ids: ClassIds, limits: BundleLimits) -> Self {
         Self {
             splitter: BundleSplitter::new(),
             expected_layers: vec![Layer::Semantic, Layer::Instance],
             class_ids,
+            limits,
             semantic: None,
         }
     }
 
     /// RGB image sets.
-    pub fn images() -> Self {
+    pub fn images(limits: BundleLimits) -> Self {
         Self {
             splitter: BundleSplitter::new(),
             expected_layers: vec![Layer::Image],
             class_ids: ClassIds::default(),
+            limits,
             semantic: None,
         }
     }
@@ -102,14 +117,30 @@ impl BundleValidator {
                     )),
                 ));
             }
+            let bad = |problem: String| {
+                ValidationError::Bundle(parl_proto::bundle::BundleError::BadIndex(problem))
+            };
             let pixels = u64::from(index.height) * u64::from(index.width);
             if pixels > MAX_FRAME_PIXELS {
-                return Err(ValidationError::Bundle(
-                    parl_proto::bundle::BundleError::BadIndex(format!(
-                        "frames of {}x{} pixels exceed {MAX_FRAME_PIXELS} pixels",
-                        index.height, index.width
-                    )),
-                ));
+                return Err(bad(format!(
+                    "frames of {}x{} pixels exceed {MAX_FRAME_PIXELS} pixels",
+                    index.height, index.width
+                )));
+            }
+            if index.frames.len() > self.limits.max_frames {
+                return Err(bad(format!(
+                    "{} frames exceed the limit of {} per bundle",
+                    index.frames.len(),
+                    self.limits.max_frames
+                )));
+            }
+            if let Some((h, w)) = self.limits.frame_size
+                && (index.height, index.width) != (h, w)
+            {
+                return Err(bad(format!(
+                    "frames of {}x{} (width x height), the round's are {w}x{h}",
+                    index.width, index.height
+                )));
             }
         }
         for member in members {
@@ -202,12 +233,34 @@ fn layer_color(layer: Layer) -> (ColorType, &'static str) {
     }
 }
 
+/// The longest PNG a frame of `width` × `height` pixels of
+/// `bytes_per_pixel` needs: its filtered rows (one filter byte each) stored
+/// uncompressed, plus a generous 1/64 and 4 KiB for zlib blocks, chunk
+/// headers and ancillary chunks. Longer members are padding; refusing them
+/// keeps a bundle's size proportional to its frames.
+fn max_png_bytes(width: u32, height: u32, bytes_per_pixel: u8) -> u64 {
+    let raw = u64::from(height) * (1 + u64::from(width) * u64::from(bytes_per_pixel));
+    raw + raw / 64 + 4096
+}
+
 /// Decodes one member after checking, from the PNG header alone, that its
 /// size and colour type are the ones the index and layer call for: the
 /// pixel buffer is allocated only for a PNG of the right shape, and never
 /// larger than the index's frame at the layer's pixel size.
 fn decode(member: &Member, index: &BundleIndex) -> Result<DynamicImage, ValidationError> {
     let (color, color_name) = layer_color(member.layer);
+    let most = max_png_bytes(index.width, index.height, color.bytes_per_pixel());
+    if member.png.len() as u64 > most {
+        return Err(map_error(
+            member,
+            format!(
+                "{} bytes of PNG for a {}x{} frame, at most {most}",
+                member.png.len(),
+                index.width,
+                index.height
+            ),
+        ));
+    }
     let not_png = |e: image::ImageError| {
         map_error(
             member,
@@ -295,8 +348,17 @@ mod tests {
         writer.finish().expect("finish")
     }
 
+    const ANY: BundleLimits = BundleLimits {
+        max_frames: 10,
+        frame_size: None,
+    };
+
     fn check(bytes: &[u8]) -> Result<(), ValidationError> {
-        let mut v = BundleValidator::maps(ClassIds::default());
+        check_with(bytes, ANY)
+    }
+
+    fn check_with(bytes: &[u8], limits: BundleLimits) -> Result<(), ValidationError> {
+        let mut v = BundleValidator::maps(ClassIds::default(), limits);
         for chunk in bytes.chunks(13) {
             v.feed(chunk)?;
         }
@@ -306,6 +368,97 @@ mod tests {
     #[test]
     fn accepts_consistent_maps() {
         check(&bundle(&[0, 13, 13, 255], &[0, 13001, 13002, 255])).expect("valid");
+    }
+
+    /// The index alone decides: too many frames, or frames of another size
+    /// than the round's, are refused before a member is decoded (the members
+    /// here would be valid).
+    #[test]
+    fn the_index_is_held_to_the_frame_limit_and_the_rounds_size() {
+        let one = bundle(&[0, 13], &[0, 13001]);
+        check_with(
+            &one,
+            BundleLimits {
+                max_frames: 1,
+                frame_size: Some((1, 2)),
+            },
+        )
+        .expect("within the limits");
+        let err = check_with(
+            &one,
+            BundleLimits {
+                max_frames: 0,
+                frame_size: None,
+            },
+        )
+        .expect_err("over the frame limit");
+        assert!(
+            err.to_string().contains("1 frames exceed the limit of 0"),
+            "{err}"
+        );
+        let err = check_with(
+            &one,
+            BundleLimits {
+                max_frames: 1,
+                frame_size: Some((2, 1)),
+            },
+        )
+        .expect_err("another size");
+        assert!(err.to_string().contains("the round's are 1x2"), "{err}");
+    }
+
+    /// A member padded far past what its frame can need is refused even
+    /// though it decodes (the padding sits in an ancillary chunk).
+    #[test]
+    fn padded_members_are_refused() {
+        let mut padded = png(DynamicImage::ImageLuma8(ImageBuffer::from_pixel(
+            2,
+            1,
+            Luma([0u8]),
+        )));
+        let filler = vec![0u8; 8192];
+        // A private ancillary chunk ("paRl") after the IHDR (8 + 25 bytes).
+        let mut chunk = (filler.len() as u32).to_be_bytes().to_vec();
+        chunk.extend_from_slice(b"paRl");
+        chunk.extend_from_slice(&filler);
+        let crc = chunk[4..].iter().fold(!0u32, |mut c, &b| {
+            c ^= u32::from(b);
+            for _ in 0..8 {
+                c = if c & 1 == 1 {
+                    (c >> 1) ^ 0xedb8_8320
+                } else {
+                    c >> 1
+                };
+            }
+            c
+        }) ^ !0;
+        chunk.extend_from_slice(&crc.to_be_bytes());
+        padded.splice(33..33, chunk);
+        assert!(
+            image::load_from_memory(&padded).is_ok(),
+            "still a valid PNG"
+        );
+        let index = BundleIndex {
+            version: VERSION,
+            layers: vec![Layer::Semantic, Layer::Instance],
+            height: 1,
+            width: 2,
+            frames: vec!["f0".into()],
+            source: Vec::new(),
+            tasks: Vec::new(),
+        };
+        let ins = png(DynamicImage::ImageLuma16(ImageBuffer::from_pixel(
+            2,
+            1,
+            Luma([0u16]),
+        )));
+        let mut writer = BundleWriter::new(Vec::new(), index).expect("writer");
+        writer.push_frame(&[&padded, &ins]).expect("frame");
+        let err = check(&writer.finish().expect("finish")).expect_err("padded");
+        assert!(
+            err.to_string().contains("bytes of PNG for a 2x1 frame"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -351,7 +504,7 @@ mod tests {
             let mut writer = BundleWriter::new(Vec::new(), index.clone()).expect("writer");
             writer.push_frame(&[&member]).expect("frame");
             let bytes = writer.finish().expect("finish");
-            let mut v = BundleValidator::images();
+            let mut v = BundleValidator::images(ANY);
             let result = v.feed(&bytes).and_then(|()| v.finish());
             assert_eq!(result.is_ok(), ok);
         }

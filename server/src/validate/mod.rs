@@ -52,13 +52,33 @@ pub enum ValidationError {
 /// only holds the value. Build it with [`ModelSpecs::insert`] (e.g. from
 /// `parl-dat`'s `VarMap` of a preset) and put it in `Config::model_specs`.
 /// Kinds without an entry get the structural check only.
+///
+/// A round's specs also carry its frame size, which its map bundles must
+/// have ([`ModelSpecs::for_model`]); configured specs (outside a round) do
+/// not.
 #[derive(Debug, Clone, Default, Deserialize)]
-#[serde(transparent)]
+#[serde(from = "BTreeMap<String, BTreeMap<String, Vec<u64>>>")]
 pub struct ModelSpecs {
     by_kind: BTreeMap<String, BTreeMap<String, Vec<u64>>>,
+    frame_size: Option<(u32, u32)>,
+}
+
+impl From<BTreeMap<String, BTreeMap<String, Vec<u64>>>> for ModelSpecs {
+    fn from(by_kind: BTreeMap<String, BTreeMap<String, Vec<u64>>>) -> Self {
+        Self {
+            by_kind,
+            frame_size: None,
+        }
+    }
 }
 
 impl ModelSpecs {
+    /// (height, width) of the frames of a round's map bundles; `None`
+    /// outside a round.
+    pub fn frame_size(&self) -> Option<(u32, u32)> {
+        self.frame_size
+    }
+
     /// Requires `name` with `shape` in artifacts of `kind`.
     pub fn insert(&mut self, kind: ArtifactKind, name: impl Into<String>, shape: Vec<u64>) {
         self.by_kind
@@ -118,10 +138,13 @@ pub fn format_of(kind: ArtifactKind) -> Option<Format> {
 /// What a validator needs to know beyond the bytes.
 #[derive(Debug, Clone, Copy)]
 pub struct Rules<'a> {
-    /// Required tensors, for safetensors kinds.
+    /// Required tensors, for safetensors kinds; the round's frame size, for
+    /// map bundles.
     pub specs: &'a ModelSpecs,
     /// Valid semantic class ids, for map bundles.
     pub class_ids: &'a ClassIds,
+    /// Frames a bundle may index.
+    pub max_bundle_frames: usize,
 }
 
 /// A streaming validator for one artifact.
@@ -143,8 +166,21 @@ impl ContentValidator {
                 total_size,
                 rules.specs.for_kind(kind).cloned().unwrap_or_default(),
             )),
-            Format::MapBundle => Self::Bundle(maps::BundleValidator::maps(rules.class_ids.clone())),
-            Format::ImageBundle => Self::Bundle(maps::BundleValidator::images()),
+            Format::MapBundle => Self::Bundle(maps::BundleValidator::maps(
+                rules.class_ids.clone(),
+                maps::BundleLimits {
+                    max_frames: rules.max_bundle_frames,
+                    frame_size: rules.specs.frame_size(),
+                },
+            )),
+            // Image sets are the cloud's (or an operator's): the frame limit
+            // only.
+            Format::ImageBundle => {
+                Self::Bundle(maps::BundleValidator::images(maps::BundleLimits {
+                    max_frames: rules.max_bundle_frames,
+                    frame_size: None,
+                }))
+            }
             Format::JsonObject => Self::Json(json::JsonValidator::new(false)),
             Format::Metrics => Self::Json(json::JsonValidator::new(true)),
         })

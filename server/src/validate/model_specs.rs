@@ -36,7 +36,10 @@ impl ModelSpecs {
     ) -> Result<Self, String> {
         let model = ModelConfig::for_round(preset, policy_preset, height as usize, width as usize)
             .map_err(|e| e.to_string())?;
-        let mut specs = Self::default();
+        let mut specs = Self {
+            frame_size: Some((height, width)),
+            ..Self::default()
+        };
         for (kind, set) in PARAMETER_SETS {
             let tensors = model.tensor_specs(set).map_err(|e| e.to_string())?;
             for (name, shape) in tensors {

@@ -156,30 +156,63 @@ pub fn parameters(specs: &TensorSpecs, bytes: &[u8], what: &str) -> CloudResult<
 
 /// Splits a bundle into its index and members, checking it has `layers` at
 /// `height`×`width`.
+/// Bytes fed to the splitter at a time: members of frames not kept are
+/// dropped as they arrive, so only the kept ones are ever copied out.
+const SPLIT_PIECE: usize = 1 << 20;
+
+/// The index and the members of the frames `keep` chooses from it, checked
+/// against the round's layers and size before any member is kept.
 fn split(
     bytes: &[u8],
     layers: &[Layer],
     height: u32,
     width: u32,
     what: &str,
-) -> CloudResult<(BundleIndex, Vec<parl_proto::bundle::Member>)> {
+    keep: impl FnOnce(&BundleIndex) -> Vec<usize>,
+) -> CloudResult<(BundleIndex, Vec<usize>, Vec<parl_proto::bundle::Member>)> {
     let bad = |e: String| CloudError::Input(format!("{what}: {e}"));
     let mut splitter = BundleSplitter::new();
-    let members = splitter.feed(bytes).map_err(|e| bad(e.to_string()))?;
+    let mut kept: Option<(Vec<usize>, Vec<bool>)> = None;
+    let mut keep = Some(keep);
+    let mut members = Vec::new();
+    for piece in bytes.chunks(SPLIT_PIECE) {
+        let arrived = splitter.feed(piece).map_err(|e| bad(e.to_string()))?;
+        if kept.is_none()
+            && let Some(index) = splitter.index()
+        {
+            if index.layers != layers {
+                return Err(bad(format!(
+                    "layers {:?}, expected {layers:?}",
+                    index.layers
+                )));
+            }
+            if (index.height, index.width) != (height, width) {
+                return Err(bad(format!(
+                    "maps are {}x{}, the round is {height}x{width}",
+                    index.height, index.width
+                )));
+            }
+            let picks = keep.take().map_or_else(Vec::new, |k| k(index));
+            let mut wanted = vec![false; index.frames.len()];
+            for &i in &picks {
+                if let Some(w) = wanted.get_mut(i) {
+                    *w = true;
+                }
+            }
+            kept = Some((picks, wanted));
+        }
+        let Some((_, wanted)) = &kept else {
+            continue;
+        };
+        members.extend(
+            arrived
+                .into_iter()
+                .filter(|m| wanted.get(m.frame).copied().unwrap_or(false)),
+        );
+    }
     let index = splitter.finish().map_err(|e| bad(e.to_string()))?;
-    if index.layers != layers {
-        return Err(bad(format!(
-            "layers {:?}, expected {layers:?}",
-            index.layers
-        )));
-    }
-    if (index.height, index.width) != (height, width) {
-        return Err(bad(format!(
-            "maps are {}x{}, the round is {height}x{width}",
-            index.height, index.width
-        )));
-    }
-    Ok((index, members))
+    let (picks, _) = kept.ok_or_else(|| bad("no index".into()))?;
+    Ok((index, picks, members))
 }
 
 fn png(member: &[u8], frame: usize, what: &str) -> CloudResult<DynamicImage> {
@@ -194,20 +227,46 @@ pub fn decode_maps(
     width: u32,
     what: &str,
 ) -> CloudResult<(BundleIndex, Vec<MapFrame>)> {
-    let (index, members) = split(
+    let (index, picked) = decode_picked_maps(bytes, height, width, what, |index| {
+        (0..index.frames.len()).collect()
+    })?;
+    Ok((index, picked.into_iter().map(|(_, m)| m).collect()))
+}
+
+/// Decodes only the frames `pick` chooses from a map bundle's index (in
+/// bundle order, with their indices): a bundle of many frames costs the
+/// cloud the frames it uses, not all of them.
+pub fn decode_picked_maps(
+    bytes: &[u8],
+    height: u32,
+    width: u32,
+    what: &str,
+    pick: impl FnOnce(&BundleIndex) -> Vec<usize>,
+) -> CloudResult<(BundleIndex, Vec<(usize, MapFrame)>)> {
+    let (index, mut picks, members) = split(
         bytes,
         &[Layer::Semantic, Layer::Instance],
         height,
         width,
         what,
+        pick,
     )?;
-    let mut frames = Vec::with_capacity(index.frames.len());
-    for (i, pair) in members.chunks(2).enumerate() {
-        let [semantic, instance] = pair else {
+    picks.retain(|&i| i < index.frames.len());
+    picks.sort_unstable();
+    picks.dedup();
+    let mut frames = Vec::with_capacity(picks.len());
+    let mut pairs = members.chunks(2);
+    for &i in &picks {
+        let Some([semantic, instance]) = pairs.next() else {
             return Err(CloudError::Input(format!(
                 "{what}: frame {i} is incomplete"
             )));
         };
+        if (semantic.frame, instance.frame) != (i, i) {
+            return Err(CloudError::Input(format!(
+                "{what}: frame {i}'s layers are out of order"
+            )));
+        }
         let DynamicImage::ImageLuma8(semantic) = png(&semantic.png, i, what)? else {
             return Err(CloudError::Input(format!(
                 "{what} frame {i}: semantic map is not 8-bit grey"
@@ -218,11 +277,14 @@ pub fn decode_maps(
                 "{what} frame {i}: instance map is not 16-bit grey"
             )));
         };
-        frames.push(MapFrame {
-            name: index.frames.get(i).cloned().unwrap_or_default(),
-            semantic: semantic.into_raw(),
-            instances: instance.into_raw().into_iter().map(u32::from).collect(),
-        });
+        frames.push((
+            i,
+            MapFrame {
+                name: index.frames.get(i).cloned().unwrap_or_default(),
+                semantic: semantic.into_raw(),
+                instances: instance.into_raw().into_iter().map(u32::from).collect(),
+            },
+        ));
     }
     Ok((index, frames))
 }
@@ -234,7 +296,9 @@ pub fn decode_images(
     width: u32,
     what: &str,
 ) -> CloudResult<Vec<Vec<u8>>> {
-    let (_, members) = split(bytes, &[Layer::Image], height, width, what)?;
+    let (_, _, members) = split(bytes, &[Layer::Image], height, width, what, |index| {
+        (0..index.frames.len()).collect()
+    })?;
     members
         .iter()
         .enumerate()
@@ -331,6 +395,27 @@ pub fn encode_images(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn only_the_picked_maps_are_decoded_in_bundle_order() {
+        let maps: Vec<MapFrame> = (0..3u8)
+            .map(|k| MapFrame {
+                name: format!("r1/f{k}"),
+                semantic: vec![k, 13, 13, 10],
+                instances: vec![0, 13001, 13001, 10],
+            })
+            .collect();
+        let bytes = encode_maps(&maps, Vec::new(), 2, 2).expect("encode");
+        let mut seen = 0;
+        let (_, picked) = decode_picked_maps(&bytes, 2, 2, "set", |index| {
+            seen = index.frames.len();
+            vec![2, 0, 2, 7]
+        })
+        .expect("decode");
+        assert_eq!(seen, 3);
+        // Out of range picks are skipped, repeats taken once, order restored.
+        assert_eq!(picked, vec![(0, maps[0].clone()), (2, maps[2].clone())]);
+    }
 
     #[test]
     fn maps_and_images_round_trip_through_bundles() {

@@ -62,6 +62,8 @@ fn check(
     let rules = Rules {
         specs,
         class_ids: &config.class_ids,
+        // The cloud's own sets hold robots × maps frames by construction.
+        max_bundle_frames: usize::MAX,
     };
     let mut validator = ContentValidator::new(kind, bytes.len() as u64, rules)
         .ok_or_else(|| CloudError::Task(format!("no validator for {}", kind.as_str_name())))?;

@@ -16,7 +16,7 @@ use parl_proto::v1::ArtifactKind;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::inputs::{MapFrame, RobotUploads, blob, decode_maps, encode_maps, stored};
+use super::inputs::{MapFrame, RobotUploads, blob, decode_picked_maps, encode_maps, stored};
 use super::{Cancel, CloudError, CloudResult, blocking, model_config, publish, seed};
 use crate::domain::RoundConfig;
 use crate::state::ServerState;
@@ -142,25 +142,23 @@ pub fn pool_maps(
     let mut pooled = Vec::new();
     for robot in robots {
         let what = format!("robot {}'s MAP_BUNDLE", robot.robot);
-        let (index, maps) = decode_maps(
+        let per_robot = config.augment_maps_per_robot as usize;
+        let (index, maps) = decode_picked_maps(
             &robot.bundle,
             config.image_height,
             config.image_width,
             &what,
+            |index| task_balanced(index.frames.len(), &index.tasks, per_robot),
         )?;
-        let per_robot = config.augment_maps_per_robot as usize;
-        for i in task_balanced(maps.len(), &index.tasks, per_robot) {
-            let map = &maps[i];
-            pooled.push((
-                map.clone(),
-                FrameSource {
-                    robot: robot.robot as u64,
-                    map: i as u32,
-                    frame: map.name.clone(),
-                    inserted: Vec::new(),
-                    task: index.tasks.get(i).cloned(),
-                },
-            ));
+        for (i, map) in maps {
+            let source = FrameSource {
+                robot: robot.robot as u64,
+                map: i as u32,
+                frame: map.name.clone(),
+                inserted: Vec::new(),
+                task: index.tasks.get(i).cloned(),
+            };
+            pooled.push((map, source));
         }
     }
     if pooled.is_empty() {
