@@ -11,12 +11,14 @@
 //! * [`baselines`] — centralised IL, the cross-environment matrix and the
 //!   references (the expert, the assisted policy in closed loop);
 //! * [`privacy`] — the audit that no stored artifact holds a frame;
+//! * [`fidelity`] — how often the paintings look like their robot's style;
 //! * [`report`], [`charts`] — `report.md`, PNGs and the stdout summary;
 //! * [`results`] — `results.json`, the same numbers for programs.
 
 pub mod baselines;
 pub mod charts;
 pub mod cloud;
+pub mod fidelity;
 pub mod grid;
 pub mod privacy;
 pub mod report;
@@ -36,11 +38,6 @@ use parl_proto::v1::RoundStage;
 use parl_server::domain::LabelWeighting;
 
 use settings::{DemoSettings, ROBOT_ENVIRONMENTS};
-
-/// Frames per mini-batch of the style classifier.
-const STYLE_CLASSIFIER_BATCH: usize = 32;
-/// Mixed into the master seed for the style classifier's random streams.
-const STYLE_CLASSIFIER_STREAM: u64 = 0x5717_e000;
 
 /// `parl demo` flags.
 #[derive(Debug, Clone, clap::Args)]
@@ -256,18 +253,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let cloud = cloud::read(&operator, round.id, &robots).await?;
     let assisted = baselines::assisted_policy(&operator, round.id, &model.policy).await?;
     let painted = if settings.style_classifier_steps > 0 {
-        let mut styles = cloud::painted_images(&operator, &cloud.quality).await?;
-        let mut by_robot = Vec::with_capacity(robots.len());
-        for (w, o) in &robots {
-            let k = cloud
-                .quality
-                .styles
-                .iter()
-                .position(|s| s.style_robot == o.client_id as i64)
-                .with_context(|| format!("the cloud painted nothing in {}'s style", w.name))?;
-            by_robot.push(std::mem::take(&mut styles[k]));
-        }
-        Some(by_robot)
+        Some(fidelity::paintings_by_robot(&operator, &cloud.quality, &robots).await?)
     } else {
         None
     };
@@ -318,44 +304,17 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let started = Instant::now();
     let fidelity = match painted {
         Some(painted) => {
-            let (names, policy, seed) = (
-                robots
-                    .iter()
-                    .map(|(w, _)| w.name.clone())
-                    .collect::<Vec<_>>(),
+            let (robots, policy, sizes) = (
+                robots.iter().map(|(w, _)| w.clone()).collect::<Vec<_>>(),
                 model.policy.clone(),
-                settings.seed,
+                fidelity::sizes(&settings),
             );
-            let steps = settings.style_classifier_steps;
-            let data = robots
-                .iter()
-                .map(|(w, _)| Ok(RobotData::load(&w.data_dir)?))
-                .collect::<Result<Vec<_>>>()?;
-            let fidelity = tokio::task::spawn_blocking(move || {
-                let train: Vec<Vec<_>> = data
-                    .iter()
-                    .map(|d| d.train.iter().map(|s| &s.rgb).collect())
-                    .collect();
-                let heldout: Vec<Vec<_>> = data
-                    .iter()
-                    .map(|d| d.heldout.iter().map(|s| &s.rgb).collect())
-                    .collect();
-                crate::fidelity::measure(
-                    &names,
-                    &train,
-                    &heldout,
-                    &painted,
-                    &policy,
-                    crate::fidelity::ClassifierSteps {
-                        steps,
-                        batch: STYLE_CLASSIFIER_BATCH,
-                        seed: seed ^ STYLE_CLASSIFIER_STREAM,
-                    },
-                )
+            let measured = tokio::task::spawn_blocking(move || {
+                fidelity::measure(&robots, &painted, &policy, sizes)
             })
             .await??;
             phase(&mut seconds, "style fidelity", started);
-            Some(fidelity)
+            Some(measured)
         }
         None => None,
     };

@@ -50,10 +50,9 @@ use round::RoundArtifacts;
 
 pub use report::{charts, markdown};
 
-/// Mixed into the master seed so the classifier's and the augmentations'
-/// random streams differ from the policies' (which use the seed itself).
-const CLASSIFIER_STREAM: u64 = 0x5717_e000;
-/// The colour jitter's stream.
+/// Mixed into the master seed so the augmentations' random streams differ
+/// from the policies' (which use the seed itself). The colour jitter's
+/// stream.
 const JITTER_STREAM: u64 = 0xc010_0000;
 /// The random crop's stream.
 const CROP_STREAM: u64 = 0xc209_0000;
@@ -355,7 +354,7 @@ fn style_classifier(
         ClassifierTraining {
             epochs,
             batch_size: sizes.classifier_batch,
-            seed: seed ^ CLASSIFIER_STREAM,
+            seed: seed ^ crate::fidelity::CLASSIFIER_STREAM,
         },
     )?;
     let mut per_robot = Vec::new();

@@ -13,6 +13,10 @@ use serde::Serialize;
 
 use classifier::{ClassifierTraining, StyleClassifier};
 
+/// Mixed into a run's master seed for the classifier's random streams, so
+/// they differ from the policies' (which use the seed itself).
+pub const CLASSIFIER_STREAM: u64 = 0x5717_e000;
+
 /// The classifier's verdicts on one robot's real frames and on the
 /// paintings in its style.
 #[derive(Debug, Clone, PartialEq, Serialize)]

@@ -75,25 +75,31 @@ fn class_mean_painting(style: &[Frame], maps: &[Frame], dev: &Device) -> Result<
     let mut count = vec![0f64; 256];
     for fr in style {
         for (c, px) in fr.semantic.as_raw().iter().zip(fr.rgb.pixels()) {
-            for k in 0..3 {
-                sum[*c as usize][k] += px.0[k] as f64;
+            for (s, &v) in sum[*c as usize].iter_mut().zip(&px.0) {
+                *s += f64::from(v);
             }
             count[*c as usize] += 1.;
         }
     }
-    let mut v = Vec::with_capacity(maps.len() * 3 * H * W);
-    for fr in maps {
-        for k in 0..3 {
-            v.extend(fr.semantic.as_raw().iter().map(|&c| {
-                let c = c as usize;
-                let mean = if count[c] > 0. {
-                    sum[c][k] / count[c]
+    // Mean colour per class in [−1, 1], mid-grey for a class the style lacks.
+    let mean: Vec<[f32; 3]> = sum
+        .iter()
+        .zip(&count)
+        .map(|(s, &n)| {
+            s.map(|v| {
+                if n > 0. {
+                    (v / n / 127.5 - 1.) as f32
                 } else {
-                    127.5
-                };
-                (mean / 127.5 - 1.) as f32
-            }));
-        }
+                    0.
+                }
+            })
+        })
+        .collect();
+    let mut v = Vec::with_capacity(maps.len() * 3 * H * W);
+    let mean = &mean;
+    for fr in maps {
+        let classes = fr.semantic.as_raw();
+        v.extend((0..3).flat_map(|k| classes.iter().map(move |&c| mean[c as usize][k])));
     }
     Ok(Tensor::from_vec(v, (maps.len(), 3, H, W), dev)?)
 }

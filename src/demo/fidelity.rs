@@ -1,0 +1,73 @@
+//! The demo's style fidelity: every image the cloud painted, by the robot
+//! whose style it carries, classified by a style classifier trained on the
+//! robots' real frames ([`crate::fidelity`]) in the demo process, never by
+//! PARL.
+
+use anyhow::{Context, Result};
+use image::RgbImage;
+use parl_client::Connection;
+use parl_client::pipeline::RobotOutcome;
+use parl_client::pipeline::data::RobotData;
+use parl_dat::policy::PolicyConfig;
+use parl_server::round::quality::QualityScores;
+
+use super::cloud;
+use super::settings::DemoSettings;
+use super::worlds::RobotWorld;
+use crate::fidelity::{self as style, ClassifierSteps, StyleFidelity};
+
+/// Frames per mini-batch of the style classifier.
+const BATCH: usize = 32;
+
+/// The classifier's training for a run.
+pub fn sizes(settings: &DemoSettings) -> ClassifierSteps {
+    ClassifierSteps {
+        steps: settings.style_classifier_steps,
+        batch: BATCH,
+        seed: settings.seed ^ style::CLASSIFIER_STREAM,
+    }
+}
+
+/// Every painting of the round, per robot in `robots` order (its style's).
+pub async fn paintings_by_robot(
+    operator: &Connection,
+    quality: &QualityScores,
+    robots: &[(RobotWorld, RobotOutcome)],
+) -> Result<Vec<Vec<RgbImage>>> {
+    let mut styles = cloud::painted_images(operator, quality).await?;
+    robots
+        .iter()
+        .map(|(w, o)| {
+            let k = quality
+                .styles
+                .iter()
+                .position(|s| s.style_robot == o.client_id as i64)
+                .with_context(|| format!("the cloud painted nothing in {}'s style", w.name))?;
+            Ok(std::mem::take(&mut styles[k]))
+        })
+        .collect()
+}
+
+/// Trains the classifier on each robot's real training frames and
+/// classifies its real held-out frames and `painted[k]`, robot k's style.
+pub fn measure(
+    robots: &[RobotWorld],
+    painted: &[Vec<RgbImage>],
+    policy: &PolicyConfig,
+    sizes: ClassifierSteps,
+) -> Result<StyleFidelity> {
+    let data = robots
+        .iter()
+        .map(|w| Ok(RobotData::load(&w.data_dir)?))
+        .collect::<Result<Vec<_>>>()?;
+    let names: Vec<String> = robots.iter().map(|w| w.name.clone()).collect();
+    let train: Vec<Vec<&RgbImage>> = data
+        .iter()
+        .map(|d| d.train.iter().map(|s| &s.rgb).collect())
+        .collect();
+    let heldout: Vec<Vec<&RgbImage>> = data
+        .iter()
+        .map(|d| d.heldout.iter().map(|s| &s.rgb).collect())
+        .collect();
+    style::measure(&names, &train, &heldout, painted, policy, sizes)
+}
