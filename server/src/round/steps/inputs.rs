@@ -154,14 +154,13 @@ pub fn parameters(specs: &TensorSpecs, bytes: &[u8], what: &str) -> CloudResult<
     validate_safetensors(specs, bytes).map_err(|e| CloudError::Input(format!("{what}: {e}")))
 }
 
-/// Splits a bundle into its index and members, checking it has `layers` at
-/// `height`×`width`.
 /// Bytes fed to the splitter at a time: members of frames not kept are
 /// dropped as they arrive, so only the kept ones are ever copied out.
 const SPLIT_PIECE: usize = 1 << 20;
 
-/// The index and the members of the frames `keep` chooses from it, checked
-/// against the round's layers and size before any member is kept.
+/// Splits a bundle into its index, the frames `keep` chooses from it and
+/// their members, checking it has `layers` at `height`×`width` before any
+/// member is kept.
 fn split(
     bytes: &[u8],
     layers: &[Layer],
