@@ -68,6 +68,22 @@ impl Store {
         token_sha256: &[u8; 32],
     ) -> Result<Option<RobotId>> {
         let now = now_s();
+        // A wrong key is answered from a reader: an unauthenticated caller
+        // must not queue on the single writer. The update below checks again,
+        // in the transaction that spends the use.
+        let usable: Option<i64> = sqlx::query_scalar(
+            r#"SELECT 1 FROM enrollment_keys
+               WHERE key_sha256 = ? AND uses < max_uses AND revoked_at IS NULL
+                 AND (expires_at IS NULL OR expires_at > ?)
+               LIMIT 1"#,
+        )
+        .bind(&key_sha256[..])
+        .bind(now)
+        .fetch_optional(&self.reader)
+        .await?;
+        if usable.is_none() {
+            return Ok(None);
+        }
         let mut tx = self.writer.begin().await?;
         let key_id: Option<i64> = sqlx::query_scalar(
             r#"UPDATE enrollment_keys SET uses = uses + 1
@@ -174,5 +190,53 @@ impl Store {
             robot: robot_row(row),
             released_leases: released,
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::Duration;
+
+    use super::*;
+
+    /// While the writer is held (a long upload commit, say), a Register
+    /// with a wrong key is still answered at once, and a right one waits for
+    /// the writer and then enrols.
+    #[tokio::test]
+    async fn a_wrong_enrollment_key_never_waits_for_the_writer() {
+        let dir = tempfile::tempdir().expect("dir");
+        let store = Store::open(&dir.path().join("db"), 1).await.expect("open");
+        let key = [7u8; 32];
+        store
+            .insert_enrollment_key(&key, "fleet", 1, None)
+            .await
+            .expect("key");
+        let held = store.writer.begin().await.expect("hold the writer");
+        let wrong = tokio::time::timeout(
+            Duration::from_secs(2),
+            store.insert_robot_with_key(&[8u8; 32], "mallory", &[1u8; 32]),
+        )
+        .await
+        .expect("answered without the writer")
+        .expect("query");
+        assert_eq!(wrong, None);
+        let right = tokio::spawn({
+            let store = store.clone();
+            async move { store.insert_robot_with_key(&key, "alice", &[2u8; 32]).await }
+        });
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert!(
+            !right.is_finished(),
+            "a right key spends its use on the writer"
+        );
+        held.rollback().await.expect("release");
+        let robot = right.await.expect("task").expect("query");
+        assert!(robot.is_some(), "enrolled once the writer was free");
+        // The key is used up now: refused from the reader too.
+        let again = store
+            .insert_robot_with_key(&key, "bob", &[3u8; 32])
+            .await
+            .expect("query");
+        assert_eq!(again, None);
     }
 }
