@@ -397,3 +397,60 @@ async fn map_bundles_past_the_frame_limit_or_of_another_size_than_the_rounds_are
     );
     server.stop().await;
 }
+
+#[tokio::test]
+async fn register_calls_per_peer_are_limited_whatever_the_key() {
+    let server = TestServer::start_with(|c| c.limits.register_per_minute = 3).await;
+    let register = |key: &'static str| {
+        let server = &server;
+        async move {
+            server
+                .connect(None)
+                .await
+                .robot()
+                .register(pb::RegisterRequest {
+                    enrollment_key: key.into(),
+                    name: "mallory".into(),
+                })
+                .await
+        }
+    };
+    // An operator call opens the database (the server connects lazily).
+    server
+        .admin()
+        .await
+        .operator()
+        .list_robots(pb::ListRobotsRequest::default())
+        .await
+        .expect("list robots");
+    let before = Snapshot::take(&server).await;
+    for _ in 0..3 {
+        let result = register("wrong").await;
+        before
+            .assert_refused("a wrong key", result, Code::Unauthenticated)
+            .await;
+    }
+    let result = register("wrong").await;
+    let message = result.as_ref().err().map(|s| s.message().to_owned());
+    before
+        .assert_refused(
+            "a 4th Register in a minute",
+            result,
+            Code::ResourceExhausted,
+        )
+        .await;
+    assert!(
+        message.is_some_and(|m| m.contains("more than 3 Register calls a minute from 127.0.0.1")),
+        "the status names the limit and the peer"
+    );
+    // The budget is the peer's, not the key's: a right key waits too.
+    let result = register(ENROLLMENT_KEY).await;
+    before
+        .assert_refused(
+            "a right key past the limit",
+            result,
+            Code::ResourceExhausted,
+        )
+        .await;
+    server.stop().await;
+}

@@ -113,6 +113,9 @@ pub struct Limits {
     /// Labels one `SubmitLabels` may carry (10,000); more is
     /// RESOURCE_EXHAUSTED.
     pub max_labels_per_request: usize,
+    /// `Register` calls one peer address may make a minute (600: a burst of
+    /// 600, then one every 0.1 s); more are RESOURCE_EXHAUSTED. 0: no limit.
+    pub register_per_minute: u32,
     /// Frames one uploaded map bundle or image set may index (10,000); more
     /// is INVALID_ARGUMENT before any frame is decoded. With the round's
     /// frame size, also checked then, it bounds what one bundle makes the
@@ -141,6 +144,7 @@ impl Default for Limits {
             max_chunks_per_upload: 65_536,
             max_streams_per_robot: 16,
             max_labels_per_request: 10_000,
+            register_per_minute: 600,
             max_bundle_frames: 10_000,
             max_concurrent_streams_per_connection: 64,
             max_text_bytes: 64 << 10,

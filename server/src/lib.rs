@@ -11,6 +11,7 @@ pub mod config;
 pub mod domain;
 pub mod error;
 pub mod health;
+pub mod peers;
 pub mod round;
 pub mod sessions;
 pub mod state;

@@ -11,6 +11,7 @@ use crate::auth::token_hash;
 use crate::config::Config;
 use crate::domain::RoundConfig;
 use crate::error::{Error, Result};
+use crate::peers::RegisterLimit;
 use crate::sessions::Sessions;
 use crate::store::{Store, Uploader};
 use crate::transfer_slots::TransferSlots;
@@ -52,6 +53,8 @@ pub struct ServerState {
     /// Downloads moving bytes at once.
     pub download_slots: TransferSlots,
     active_uploads: Arc<Mutex<HashSet<UploadKey>>>,
+    /// `Register` calls admitted per peer.
+    pub register_limit: RegisterLimit,
     /// `Config::model_specs`, for uploads outside any round.
     unrounded_specs: Arc<ModelSpecs>,
     /// Each round's required tensors, derived from its model preset on first use.
@@ -72,6 +75,7 @@ impl ServerState {
             store,
             admin_token_hash: token_hash(&config.admin_token),
             enrollment_key_hash: token_hash(&config.enrollment_key),
+            register_limit: RegisterLimit::new(config.limits.register_per_minute),
             unrounded_specs: Arc::new(config.model_specs.clone()),
             sessions: Sessions::new(config.limits.max_streams_per_robot),
             upload_slots: transfer_slots(&config),

@@ -46,6 +46,7 @@ impl Parl for ParlService {
         &self,
         request: Request<pb::RegisterRequest>,
     ) -> Result<Response<pb::RegisterResponse>, Status> {
+        self.state.register_limit.admit(request.remote_addr())?;
         let req = request.into_inner();
         let (robot, token) = auth::enroll(
             &self.state.store,
