@@ -34,7 +34,7 @@ const SERVER_LAYERS: [&[&str]; 6] = [
         "transfer_slots",
     ],
     &["store"],
-    &["auth", "sessions", "health"],
+    &["auth", "sessions", "peers", "health"],
     &["state"],
     &["artifacts", "round"],
     &["api"],
