@@ -371,14 +371,14 @@ async fn map_bundles_past_the_frame_limit_or_of_another_size_than_the_rounds_are
 
     let before = Snapshot::take(&server).await;
     let result = upload(&robot, ArtifactKind::MapBundle, round, &map_bundle(4, None)).await;
-    let message = result.as_ref().err().map(|s| s.message().to_owned());
     before
-        .assert_refused("4 frames, 3 allowed", result, Code::InvalidArgument)
+        .assert_refused_saying(
+            "4 frames, 3 allowed",
+            result,
+            Code::InvalidArgument,
+            "4 frames exceed the limit of 3",
+        )
         .await;
-    assert!(
-        message.is_some_and(|m| m.contains("4 frames exceed the limit of 3")),
-        "the status names the limit"
-    );
 
     let small = map_bundle_of(
         8,
@@ -387,14 +387,14 @@ async fn map_bundles_past_the_frame_limit_or_of_another_size_than_the_rounds_are
     );
     let before = Snapshot::take(&server).await;
     let result = upload(&robot, ArtifactKind::MapBundle, round, &small).await;
-    let message = result.as_ref().err().map(|s| s.message().to_owned());
     before
-        .assert_refused("8x8 frames in a 32x16 round", result, Code::InvalidArgument)
+        .assert_refused_saying(
+            "8x8 frames in a 32x16 round",
+            result,
+            Code::InvalidArgument,
+            "the round's are 32x16",
+        )
         .await;
-    assert!(
-        message.is_some_and(|m| m.contains("the round's are 32x16")),
-        "the status names the round's size"
-    );
     server.stop().await;
 }
 
@@ -431,18 +431,14 @@ async fn register_calls_per_peer_are_limited_whatever_the_key() {
             .await;
     }
     let result = register("wrong").await;
-    let message = result.as_ref().err().map(|s| s.message().to_owned());
     before
-        .assert_refused(
+        .assert_refused_saying(
             "a 4th Register in a minute",
             result,
             Code::ResourceExhausted,
+            "more than 3 Register calls a minute from 127.0.0.1",
         )
         .await;
-    assert!(
-        message.is_some_and(|m| m.contains("more than 3 Register calls a minute from 127.0.0.1")),
-        "the status names the limit and the peer"
-    );
     // The budget is the peer's, not the key's: a right key waits too.
     let result = register(ENROLLMENT_KEY).await;
     before

@@ -14,6 +14,7 @@ use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::{self as pb, ArtifactKind};
 use parl_server::round::aggregate::{LabelSet, MapLabel};
 use parl_server::round::quality::QualityScores;
+use parl_server::round::steps::inputs::decode_images;
 use parl_sim::world::Task;
 use serde::Serialize;
 
@@ -262,34 +263,13 @@ fn painted_frame(bytes: &[u8], frame: usize) -> Result<RgbImage> {
         .to_rgb8())
 }
 
-/// Every image of a GENERATED_IMAGE_SET, in frame order.
-fn painted_frames(bytes: &[u8]) -> Result<Vec<RgbImage>> {
-    let mut splitter = BundleSplitter::new();
-    let mut members = splitter.feed(bytes).context("generated image set")?;
-    let index = splitter.finish().context("generated image set")?;
-    members.sort_by_key(|m| m.frame);
-    if members.len() != index.frames.len() {
-        bail!(
-            "generated image set has {} images for {} frames",
-            members.len(),
-            index.frames.len()
-        );
-    }
-    members
-        .iter()
-        .map(|m| {
-            Ok(image::load_from_memory(&m.png)
-                .context("generated image PNG")?
-                .to_rgb8())
-        })
-        .collect()
-}
-
-/// Every image the cloud painted, per style in the order of
-/// `quality.styles`, each style's in map order.
+/// Every image the cloud painted (`height`×`width`), per style in the
+/// order of `quality.styles`, each style's in map order.
 pub async fn painted_images(
     operator: &Connection,
     quality: &QualityScores,
+    height: u32,
+    width: u32,
 ) -> Result<Vec<Vec<RgbImage>>> {
     let mut styles = Vec::with_capacity(quality.styles.len());
     for style in &quality.styles {
@@ -297,7 +277,13 @@ pub async fn painted_images(
         sets.sort_by_key(|s| s.first_map);
         let mut images = Vec::new();
         for set in sets {
-            images.extend(painted_frames(&download(operator, &set.sha256).await?)?);
+            let bytes = download(operator, &set.sha256).await?;
+            for rgb in decode_images(&bytes, height, width, "generated image set")? {
+                images.push(
+                    RgbImage::from_raw(width, height, rgb)
+                        .context("generated image of the wrong size")?,
+                );
+            }
         }
         styles.push(images);
     }

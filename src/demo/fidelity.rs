@@ -28,13 +28,15 @@ pub fn sizes(settings: &DemoSettings) -> ClassifierSteps {
     }
 }
 
-/// Every painting of the round, per robot in `robots` order (its style's).
+/// Every painting of the round (`(height, width)`), per robot in `robots`
+/// order (its style's).
 pub async fn paintings_by_robot(
     operator: &Connection,
     quality: &QualityScores,
     robots: &[(RobotWorld, RobotOutcome)],
+    (height, width): (u32, u32),
 ) -> Result<Vec<Vec<RgbImage>>> {
-    let mut styles = cloud::painted_images(operator, quality).await?;
+    let mut styles = cloud::painted_images(operator, quality, height, width).await?;
     robots
         .iter()
         .map(|(w, o)| {
@@ -49,25 +51,22 @@ pub async fn paintings_by_robot(
 }
 
 /// Trains the classifier on each robot's real training frames and
-/// classifies its real held-out frames and `painted[k]`, robot k's style.
+/// classifies its real held-out frames and `painted[k]`, robot k's style;
+/// `robots` are (name, data), the data the baselines used.
 pub fn measure(
-    robots: &[RobotWorld],
+    robots: &[(String, RobotData)],
     painted: &[Vec<RgbImage>],
     policy: &PolicyConfig,
     sizes: ClassifierSteps,
 ) -> Result<StyleFidelity> {
-    let data = robots
+    let names: Vec<String> = robots.iter().map(|(n, _)| n.clone()).collect();
+    let train: Vec<Vec<&RgbImage>> = robots
         .iter()
-        .map(|w| Ok(RobotData::load(&w.data_dir)?))
-        .collect::<Result<Vec<_>>>()?;
-    let names: Vec<String> = robots.iter().map(|w| w.name.clone()).collect();
-    let train: Vec<Vec<&RgbImage>> = data
-        .iter()
-        .map(|d| d.train.iter().map(|s| &s.rgb).collect())
+        .map(|(_, d)| d.train.iter().map(|s| &s.rgb).collect())
         .collect();
-    let heldout: Vec<Vec<&RgbImage>> = data
+    let heldout: Vec<Vec<&RgbImage>> = robots
         .iter()
-        .map(|d| d.heldout.iter().map(|s| &s.rgb).collect())
+        .map(|(_, d)| d.heldout.iter().map(|s| &s.rgb).collect())
         .collect();
     style::measure(&names, &train, &heldout, painted, policy, sizes)
 }

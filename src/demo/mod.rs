@@ -65,12 +65,35 @@ pub struct DemoArgs {
     /// Override the preset's DAT generator and discriminators (`tiny`:
     /// ngf 4, one residual block, ndf 4; `small`: ngf 16, three residual
     /// blocks, ndf 16), for ablations and development runs.
-    #[arg(long, value_parser = ["tiny", "small", "two_core"])]
-    pub model_preset: Option<String>,
+    #[arg(long, value_enum)]
+    pub model_preset: Option<ModelPreset>,
     /// How the cloud weighs the robots' label votes on a map (`equal`: the
     /// plain median, for the ablation).
     #[arg(long, value_enum, default_value_t = LabelWeighting::Experience)]
     pub label_weighting: LabelWeighting,
+}
+
+/// The DAT model presets `--model-preset` offers (`parl_dat::Config::preset`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModelPreset {
+    /// ngf 4, one residual block, ndf 4.
+    Tiny,
+    /// ngf 16, three residual blocks, ndf 16.
+    Small,
+    /// ngf 32, four residual blocks, ndf 32.
+    #[value(name = "two_core")]
+    TwoCore,
+}
+
+impl ModelPreset {
+    /// The preset's name in a round config.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Tiny => "tiny",
+            Self::Small => "small",
+            Self::TwoCore => "two_core",
+        }
+    }
 }
 
 /// Everything a demo run produced, for the report.
@@ -140,12 +163,8 @@ fn settings_for(args: &DemoArgs) -> DemoSettings {
     if let Some(epochs) = args.assisted_epochs {
         settings.round.assisted_policy_epochs = epochs;
     }
-    if let Some(preset) = &args.model_preset {
-        settings.round.model_preset = match preset.as_str() {
-            "tiny" => "tiny",
-            "small" => "small",
-            _ => "two_core",
-        };
+    if let Some(preset) = args.model_preset {
+        settings.round.model_preset = preset.name();
     }
     settings.round.label_weighting = args.label_weighting;
     settings
@@ -253,7 +272,15 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let cloud = cloud::read(&operator, round.id, &robots).await?;
     let assisted = baselines::assisted_policy(&operator, round.id, &model.policy).await?;
     let painted = if settings.style_classifier_steps > 0 {
-        Some(fidelity::paintings_by_robot(&operator, &cloud.quality, &robots).await?)
+        Some(
+            fidelity::paintings_by_robot(
+                &operator,
+                &cloud.quality,
+                &robots,
+                (settings.height, settings.width),
+            )
+            .await?,
+        )
     } else {
         None
     };
@@ -291,26 +318,23 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             ))
         })
         .collect::<Result<Vec<_>>>()?;
-    let (centralised, cross, references) = tokio::task::spawn_blocking(move || -> Result<_> {
-        let centralised = baselines::centralised(&robot_data, &cfg, &policy, &checkpoint)?;
-        let cross = baselines::cross_environment(&policies, &robot_data, &cfg, &policy)?;
-        let references = baselines::references(Some(&assisted), &robot_data, &cfg, &policy);
-        Ok((centralised, cross, references))
-    })
-    .await??;
+    let (centralised, cross, references, robot_data) =
+        tokio::task::spawn_blocking(move || -> Result<_> {
+            let centralised = baselines::centralised(&robot_data, &cfg, &policy, &checkpoint)?;
+            let cross = baselines::cross_environment(&policies, &robot_data, &cfg, &policy)?;
+            let references = baselines::references(Some(&assisted), &robot_data, &cfg, &policy);
+            Ok((centralised, cross, references, robot_data))
+        })
+        .await??;
     phase(&mut seconds, "baselines", started);
     server.stop().await?;
 
     let started = Instant::now();
     let fidelity = match painted {
         Some(painted) => {
-            let (robots, policy, sizes) = (
-                robots.iter().map(|(w, _)| w.clone()).collect::<Vec<_>>(),
-                model.policy.clone(),
-                fidelity::sizes(&settings),
-            );
+            let (policy, sizes) = (model.policy.clone(), fidelity::sizes(&settings));
             let measured = tokio::task::spawn_blocking(move || {
-                fidelity::measure(&robots, &painted, &policy, sizes)
+                fidelity::measure(&robot_data, &painted, &policy, sizes)
             })
             .await??;
             phase(&mut seconds, "style fidelity", started);

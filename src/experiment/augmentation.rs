@@ -42,7 +42,8 @@ use parl_sim::dataset::Sample;
 use serde::Serialize;
 
 use crate::demo::worlds::RobotWorld;
-use crate::fidelity::classifier::{ClassifierTraining, StyleClassifier};
+use crate::fidelity::ClassifierSteps;
+use crate::fidelity::classifier::StyleClassifier;
 use downstream::{Downstream, PolicyTraining};
 use judge::{Judge, Judged};
 use methods::{Generated, Input, Method};
@@ -347,16 +348,14 @@ fn style_classifier(
         .map(|d| d.train.iter().map(|s| &s.rgb).collect())
         .collect();
     let frames: usize = train.iter().map(Vec::len).sum();
-    let epochs = (sizes.classifier_steps / frames.div_ceil(sizes.classifier_batch).max(1)).max(1);
-    let classifier = StyleClassifier::train(
-        &train,
-        &art.model.policy,
-        ClassifierTraining {
-            epochs,
-            batch_size: sizes.classifier_batch,
-            seed: seed ^ crate::fidelity::CLASSIFIER_STREAM,
-        },
-    )?;
+    let training = ClassifierSteps {
+        steps: sizes.classifier_steps,
+        batch: sizes.classifier_batch,
+        seed: seed ^ crate::fidelity::CLASSIFIER_STREAM,
+    }
+    .training(frames);
+    let epochs = training.epochs;
+    let classifier = StyleClassifier::train(&train, &art.model.policy, training)?;
     let mut per_robot = Vec::new();
     let (mut right, mut total) = (0f32, 0usize);
     for (k, d) in data.iter().enumerate() {

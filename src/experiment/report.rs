@@ -269,13 +269,15 @@ fn communication_section(exp: &Experiment) -> String {
         if rows.is_empty() {
             continue;
         }
-        let mean = |v: &dyn Fn(&super::results::Communication) -> Option<u64>| -> Option<f64> {
-            let v: Option<Vec<u64>> = rows.iter().map(v).collect();
-            v.map(|v| v.iter().sum::<u64>() as f64 / v.len() as f64)
-        };
-        let sent = mean(&|c| Some(c.parl_sent)).unwrap_or(0.);
-        let received = mean(&|c| Some(c.parl_received)).unwrap_or(0.);
-        let fedavg = mean(&|c| c.fedavg_each_way);
+        let mean = |v: Vec<u64>| v.iter().sum::<u64>() as f64 / v.len() as f64;
+        let sent = mean(rows.iter().map(|c| c.parl_sent).collect());
+        let received = mean(rows.iter().map(|c| c.parl_received).collect());
+        // Only where every seed's robot uploaded a local policy.
+        let fedavg = rows
+            .iter()
+            .map(|c| c.fedavg_each_way)
+            .collect::<Option<Vec<u64>>>()
+            .map(mean);
         let _ = writeln!(
             md,
             "| {robot} | {env} | {sent:.0} | {received:.0} | {} | {} |",

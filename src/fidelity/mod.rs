@@ -60,6 +60,23 @@ pub struct ClassifierSteps {
     pub seed: u64,
 }
 
+impl ClassifierSteps {
+    /// Whole epochs over `frames` training frames that come nearest
+    /// `steps` mini-batches, at least one.
+    pub fn epochs(&self, frames: usize) -> usize {
+        (self.steps / frames.div_ceil(self.batch).max(1)).max(1)
+    }
+
+    /// The training of [`StyleClassifier::train`] on `frames` frames.
+    pub fn training(&self, frames: usize) -> ClassifierTraining {
+        ClassifierTraining {
+            epochs: self.epochs(frames),
+            batch_size: self.batch,
+            seed: self.seed,
+        }
+    }
+}
+
 /// Trains the classifier on `train[k]` (robot k's real training frames)
 /// and classifies `heldout[k]` (its real held-out frames) and `painted[k]`
 /// (images painted in its style).
@@ -71,7 +88,6 @@ pub fn measure(
     cfg: &PolicyConfig,
     sizes: ClassifierSteps,
 ) -> Result<StyleFidelity> {
-    let ClassifierSteps { steps, batch, seed } = sizes;
     let robots = names.len();
     if train.len() != robots || heldout.len() != robots || painted.len() != robots {
         bail!(
@@ -82,16 +98,8 @@ pub fn measure(
         );
     }
     let frames: usize = train.iter().map(Vec::len).sum();
-    let epochs = (steps / frames.div_ceil(batch).max(1)).max(1);
-    let classifier = StyleClassifier::train(
-        train,
-        cfg,
-        ClassifierTraining {
-            epochs,
-            batch_size: batch,
-            seed,
-        },
-    )?;
+    let training = sizes.training(frames);
+    let classifier = StyleClassifier::train(train, cfg, training)?;
     let mut out = Vec::with_capacity(robots);
     for (k, name) in names.iter().enumerate() {
         let real = classifier
@@ -116,7 +124,7 @@ pub fn measure(
     }
     Ok(StyleFidelity {
         train_frames: frames,
-        epochs,
+        epochs: training.epochs,
         final_loss: classifier.epoch_losses.last().copied().unwrap_or(f32::NAN),
         robots: out,
     })

@@ -51,6 +51,23 @@ impl<'a> Snapshot<'a> {
         assert_eq!(status.code(), code, "{what}: {status:?}");
         self.assert_unchanged(what).await;
     }
+
+    /// As [`Snapshot::assert_refused`], the status's message containing
+    /// `says`.
+    pub async fn assert_refused_saying<T: std::fmt::Debug>(
+        &self,
+        what: &str,
+        result: Result<T, tonic::Status>,
+        code: Code,
+        says: &str,
+    ) {
+        let message = result.as_ref().err().map(|s| s.message().to_owned());
+        self.assert_refused(what, result, code).await;
+        assert!(
+            message.as_deref().is_some_and(|m| m.contains(says)),
+            "{what}: {message:?} does not say {says:?}"
+        );
+    }
 }
 
 pub async fn rows_of_every_table(server: &TestServer) -> Vec<String> {

@@ -22,6 +22,11 @@ pub struct RobotRow {
     pub enrollment_key_id: Option<i64>,
 }
 
+/// An enrollment key that admits one more robot now; binds its SHA-256,
+/// then the time (seconds).
+const USABLE_KEY: &str = "key_sha256 = ? AND uses < max_uses AND revoked_at IS NULL \
+     AND (expires_at IS NULL OR expires_at > ?)";
+
 const ROBOT_COLUMNS: &str = "id, name, created_at, revoked_at, enrollment_key_id";
 
 fn robot_row(row: &sqlx::sqlite::SqliteRow) -> RobotRow {
@@ -71,12 +76,9 @@ impl Store {
         // A wrong key is answered from a reader: an unauthenticated caller
         // must not queue on the single writer. The update below checks again,
         // in the transaction that spends the use.
-        let usable: Option<i64> = sqlx::query_scalar(
-            r#"SELECT 1 FROM enrollment_keys
-               WHERE key_sha256 = ? AND uses < max_uses AND revoked_at IS NULL
-                 AND (expires_at IS NULL OR expires_at > ?)
-               LIMIT 1"#,
-        )
+        let usable: Option<i64> = sqlx::query_scalar(&format!(
+            "SELECT 1 FROM enrollment_keys WHERE {USABLE_KEY} LIMIT 1"
+        ))
         .bind(&key_sha256[..])
         .bind(now)
         .fetch_optional(&self.reader)
@@ -85,12 +87,9 @@ impl Store {
             return Ok(None);
         }
         let mut tx = self.writer.begin().await?;
-        let key_id: Option<i64> = sqlx::query_scalar(
-            r#"UPDATE enrollment_keys SET uses = uses + 1
-               WHERE key_sha256 = ? AND uses < max_uses AND revoked_at IS NULL
-                 AND (expires_at IS NULL OR expires_at > ?)
-               RETURNING id"#,
-        )
+        let key_id: Option<i64> = sqlx::query_scalar(&format!(
+            "UPDATE enrollment_keys SET uses = uses + 1 WHERE {USABLE_KEY} RETURNING id"
+        ))
         .bind(&key_sha256[..])
         .bind(now)
         .fetch_optional(&mut *tx)

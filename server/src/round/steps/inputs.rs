@@ -158,9 +158,9 @@ pub fn parameters(specs: &TensorSpecs, bytes: &[u8], what: &str) -> CloudResult<
 /// dropped as they arrive, so only the kept ones are ever copied out.
 const SPLIT_PIECE: usize = 1 << 20;
 
-/// Splits a bundle into its index, the frames `keep` chooses from it and
-/// their members, checking it has `layers` at `height`×`width` before any
-/// member is kept.
+/// Splits a bundle into its index and the members of the frames `keep`
+/// chooses from it (in bundle order), checking it has `layers` at
+/// `height`×`width` before any member is kept.
 fn split(
     bytes: &[u8],
     layers: &[Layer],
@@ -168,16 +168,17 @@ fn split(
     width: u32,
     what: &str,
     keep: impl FnOnce(&BundleIndex) -> Vec<usize>,
-) -> CloudResult<(BundleIndex, Vec<usize>, Vec<parl_proto::bundle::Member>)> {
+) -> CloudResult<(BundleIndex, Vec<parl_proto::bundle::Member>)> {
     let bad = |e: String| CloudError::Input(format!("{what}: {e}"));
     let mut splitter = BundleSplitter::new();
-    let mut kept: Option<(Vec<usize>, Vec<bool>)> = None;
     let mut keep = Some(keep);
+    // Frame index → kept, decided once the index has arrived.
+    let mut wanted: Option<Vec<bool>> = None;
     let mut members = Vec::new();
     for piece in bytes.chunks(SPLIT_PIECE) {
         let arrived = splitter.feed(piece).map_err(|e| bad(e.to_string()))?;
-        if kept.is_none()
-            && let Some(index) = splitter.index()
+        if wanted.is_none()
+            && let (Some(index), Some(keep)) = (splitter.index(), keep.take())
         {
             if index.layers != layers {
                 return Err(bad(format!(
@@ -191,27 +192,24 @@ fn split(
                     index.height, index.width
                 )));
             }
-            let picks = keep.take().map_or_else(Vec::new, |k| k(index));
-            let mut wanted = vec![false; index.frames.len()];
-            for &i in &picks {
-                if let Some(w) = wanted.get_mut(i) {
-                    *w = true;
+            let mut w = vec![false; index.frames.len()];
+            for i in keep(index) {
+                if let Some(k) = w.get_mut(i) {
+                    *k = true;
                 }
             }
-            kept = Some((picks, wanted));
+            wanted = Some(w);
         }
-        let Some((_, wanted)) = &kept else {
-            continue;
-        };
-        members.extend(
-            arrived
-                .into_iter()
-                .filter(|m| wanted.get(m.frame).copied().unwrap_or(false)),
-        );
+        if let Some(w) = &wanted {
+            members.extend(
+                arrived
+                    .into_iter()
+                    .filter(|m| w.get(m.frame).copied().unwrap_or(false)),
+            );
+        }
     }
     let index = splitter.finish().map_err(|e| bad(e.to_string()))?;
-    let (picks, _) = kept.ok_or_else(|| bad("no index".into()))?;
-    Ok((index, picks, members))
+    Ok((index, members))
 }
 
 fn png(member: &[u8], frame: usize, what: &str) -> CloudResult<DynamicImage> {
@@ -242,7 +240,7 @@ pub fn decode_picked_maps(
     what: &str,
     pick: impl FnOnce(&BundleIndex) -> Vec<usize>,
 ) -> CloudResult<(BundleIndex, Vec<(usize, MapFrame)>)> {
-    let (index, mut picks, members) = split(
+    let (index, members) = split(
         bytes,
         &[Layer::Semantic, Layer::Instance],
         height,
@@ -250,18 +248,16 @@ pub fn decode_picked_maps(
         what,
         pick,
     )?;
-    picks.retain(|&i| i < index.frames.len());
-    picks.sort_unstable();
-    picks.dedup();
-    let mut frames = Vec::with_capacity(picks.len());
-    let mut pairs = members.chunks(2);
-    for &i in &picks {
-        let Some([semantic, instance]) = pairs.next() else {
+    let mut frames = Vec::with_capacity(members.len() / 2);
+    for pair in members.chunks(2) {
+        let [semantic, instance] = pair else {
             return Err(CloudError::Input(format!(
-                "{what}: frame {i} is incomplete"
+                "{what}: frame {} is incomplete",
+                pair[0].frame
             )));
         };
-        if (semantic.frame, instance.frame) != (i, i) {
+        let i = semantic.frame;
+        if instance.frame != i {
             return Err(CloudError::Input(format!(
                 "{what}: frame {i}'s layers are out of order"
             )));
@@ -295,7 +291,7 @@ pub fn decode_images(
     width: u32,
     what: &str,
 ) -> CloudResult<Vec<Vec<u8>>> {
-    let (_, _, members) = split(bytes, &[Layer::Image], height, width, what, |index| {
+    let (_, members) = split(bytes, &[Layer::Image], height, width, what, |index| {
         (0..index.frames.len()).collect()
     })?;
     members
