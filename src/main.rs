@@ -37,13 +37,7 @@ async fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     parl_server::init_tracing(cli.log_format);
     match cli.command {
-        Command::Serve(args) => {
-            let config = parl_server::Config::load(&args)?;
-            let listener = tokio::net::TcpListener::bind(config.listen).await?;
-            // On stdout so scripts and tests started with port 0 learn the port.
-            println!("parl-server listening on {}", listener.local_addr()?);
-            parl_server::serve_on(listener, config, parl_server::shutdown_signal()).await?;
-        }
+        Command::Serve(args) => parl_server::serve_command(&args).await?,
         Command::Demo(args) => demo::run(args).await?,
         Command::Experiment(args) => experiment::run(args).await?,
     }

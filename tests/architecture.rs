@@ -32,6 +32,7 @@ const SERVER_LAYERS: [&[&str]; 6] = [
         "config",
         "tls",
         "transfer_slots",
+        "metrics",
     ],
     &["store"],
     &["auth", "sessions", "peers", "health"],

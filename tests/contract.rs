@@ -3,12 +3,15 @@
 //! stored.
 
 mod common;
+mod security_common;
 
 use std::time::Duration;
 
 use common::*;
 use futures::StreamExt;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, UploadHeader};
+use security_common::{labelling_round, poll};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tonic::Code;
 
 #[tokio::test]
@@ -574,6 +577,34 @@ async fn upload_resumes_after_a_dropped_stream() {
         .await
         .expect("download_to_file");
     assert!(std::fs::read(&out).expect("read") == bytes);
+
+    // Byte progress: a fresh upload ends at its size; a download resumed
+    // from a partial file starts at what the file holds and ends at the size.
+    let note = dir.path().join("note.json");
+    let json = format!(r#"{{"note": "{}"}}"#, "a".repeat(2 << 20));
+    std::fs::write(&note, &json).expect("write");
+    let bar = indicatif::ProgressBar::hidden();
+    let uploaded =
+        parl_client::upload_file_with_progress(&conn, &note, ArtifactKind::Metrics, 0, &bar)
+            .await
+            .expect("upload with progress");
+    assert!(!uploaded.deduplicated);
+    assert_eq!(
+        (bar.position(), bar.length()),
+        (json.len() as u64, Some(json.len() as u64))
+    );
+    let json_sha = uploaded.artifact.expect("info").sha256;
+    let resumed = dir.path().join("resumed.json");
+    std::fs::write(resumed.with_extension("part"), &json.as_bytes()[..1 << 20]).expect("part");
+    let bar = indicatif::ProgressBar::hidden();
+    parl_client::download_to_file_with_progress(&conn, &json_sha, &resumed, &bar)
+        .await
+        .expect("resumed download with progress");
+    assert!(std::fs::read(&resumed).expect("read") == json.as_bytes());
+    assert_eq!(
+        (bar.position(), bar.length()),
+        (json.len() as u64, Some(json.len() as u64))
+    );
     server.stop().await;
 }
 
@@ -974,5 +1005,82 @@ async fn reflection_v1_and_v1alpha_list_every_service() {
     v1.sort();
     v1alpha.sort();
     assert_eq!(v1, v1alpha);
+    server.stop().await;
+}
+
+/// `GET /metrics` over HTTP/1: the Content-Type and the body.
+async fn scrape(addr: std::net::SocketAddr) -> (String, String) {
+    let mut socket = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    socket
+        .write_all(b"GET /metrics HTTP/1.1\r\nHost: parl\r\nConnection: close\r\n\r\n")
+        .await
+        .expect("request");
+    let mut answer = String::new();
+    socket.read_to_string(&mut answer).await.expect("answer");
+    let (head, body) = answer.split_once("\r\n\r\n").expect("an HTTP answer");
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    let content_type = head
+        .lines()
+        .find_map(|l| l.strip_prefix("content-type: "))
+        .expect("a content type");
+    (content_type.to_owned(), body.to_owned())
+}
+
+/// The value of one series on a metrics page.
+fn value(page: &str, series: &str) -> f64 {
+    page.lines()
+        .find_map(|line| line.strip_prefix(series)?.strip_prefix(' '))
+        .unwrap_or_else(|| panic!("{series} missing from\n{page}"))
+        .parse()
+        .expect("a number")
+}
+
+#[tokio::test]
+async fn the_metrics_page_counts_rounds_streams_leases_bytes_and_refused_uploads() {
+    let server = TestServer::start_with_metrics().await;
+    let page_at = server.metrics.expect("a metrics address");
+    let (_, _, robot) = server.robot("alice").await;
+
+    let metrics_json = br#"{"loss": 0.5}"#;
+    let sha = upload(&robot, ArtifactKind::Metrics, 0, metrics_json)
+        .await
+        .expect("upload")
+        .artifact
+        .expect("info")
+        .sha256;
+    download(&robot, &sha).await.expect("download");
+    let refused = upload(&robot, ArtifactKind::Metrics, 0, b"not json").await;
+    assert_eq!(refused.expect_err("not JSON").code(), Code::InvalidArgument);
+
+    let frames = 2;
+    let (round, _) = labelling_round(&server, &[&robot], frames).await;
+    poll(&robot, round).await.expect("a lease");
+    let _subscribed = robot
+        .robot()
+        .subscribe(pb::SubscribeRequest { round_id: round })
+        .await
+        .expect("subscribe");
+
+    let (content_type, page) = scrape(page_at).await;
+    assert_eq!(content_type, "text/plain; version=0.0.4; charset=utf-8");
+    assert_eq!(value(&page, "parl_rounds{stage=\"LABELLING\"}"), 1.0);
+    assert_eq!(value(&page, "parl_rounds{stage=\"OPEN\"}"), 0.0);
+    assert_eq!(value(&page, "parl_leases"), 1.0);
+    assert_eq!(value(&page, "parl_robots_connected"), 1.0);
+    // In: the robot's JSON, then the operator's image set; out: one download.
+    let received = value(&page, "parl_transfer_bytes_total{direction=\"in\"}");
+    let set_bytes = image_set(frames).len();
+    assert!(
+        received >= (metrics_json.len() + set_bytes) as f64,
+        "{received} bytes in"
+    );
+    assert_eq!(
+        value(&page, "parl_transfer_bytes_total{direction=\"out\"}"),
+        metrics_json.len() as f64
+    );
+    assert_eq!(
+        value(&page, "parl_upload_errors_total{code=\"InvalidArgument\"}"),
+        1.0
+    );
     server.stop().await;
 }

@@ -182,15 +182,9 @@ async fn start_robots(
 
 async fn cloud_artifact(admin: &Connection, round_id: u64, kind: ArtifactKind) -> Vec<Vec<u8>> {
     let listed = admin
-        .operator()
-        .list_artifacts(pb::ListArtifactsRequest {
-            round_id,
-            kind: kind as i32,
-        })
+        .operator_artifacts(round_id, kind)
         .await
-        .expect("list")
-        .into_inner()
-        .artifacts;
+        .expect("list");
     let mut out = Vec::new();
     for a in listed.iter().filter(|a| a.owner_client_id == 0) {
         let request = pb::DownloadRequest {

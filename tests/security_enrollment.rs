@@ -120,7 +120,7 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
     register_with(&server, ENROLLMENT_KEY, "static")
         .await
         .expect("static key");
-    let request = pb::ListEnrollmentKeysRequest {};
+    let request = pb::ListEnrollmentKeysRequest::default();
     let keys = ok(admin.operator().list_enrollment_keys(request), "list keys")
         .await
         .keys;
@@ -135,7 +135,9 @@ async fn enrollment_keys_admit_exactly_their_uses_and_nothing_after() {
     assert_eq!(uses(revoked_id), Some((0, 5)));
     assert!(keys.iter().any(|k| k.id == revoked_id && k.revoked_at != 0));
     let robots = ok(
-        admin.operator().list_robots(pb::ListRobotsRequest {}),
+        admin
+            .operator()
+            .list_robots(pb::ListRobotsRequest::default()),
         "robots",
     )
     .await

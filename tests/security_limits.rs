@@ -5,7 +5,7 @@
 //! Per-peer limits: chunks per upload, open streams per robot, transfer slots
 //! a stalled robot gives back, labels, free text and outputs per request,
 //! message sizes refused before they are buffered, and map bundles held to a
-//! frame limit and the round's frame size.
+//! frame limit and the round's frame size; lists answered page by page.
 
 mod common;
 mod security_common;
@@ -446,6 +446,159 @@ async fn register_calls_per_peer_are_limited_whatever_the_key() {
             "a right key past the limit",
             result,
             Code::ResourceExhausted,
+        )
+        .await;
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn lists_past_one_message_come_page_by_page_each_entry_once() {
+    let server = TestServer::start().await;
+    let admin = server.admin().await;
+    // An operator call opens the database (the server connects lazily).
+    admin.operator_robots().await.expect("list robots");
+    // 25,000 robots with 48-character names: about 1.4 MB as one answer,
+    // past the 1 MiB message cap.
+    const ROBOTS: i64 = 25_000;
+    let pool = server.db().await;
+    sqlx::query(
+        "WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < ?)
+         INSERT INTO robots (name, token_sha256, created_at)
+         SELECT printf('robot-%042d', i), randomblob(32), 0 FROM n",
+    )
+    .bind(ROBOTS)
+    .execute(&pool)
+    .await
+    .expect("insert robots");
+    pool.close().await;
+
+    let page = |size: i32, token: &str| {
+        let mut operator = admin.operator();
+        let request = pb::ListRobotsRequest {
+            page_size: size,
+            page_token: token.into(),
+        };
+        async move { operator.list_robots(request).await }
+    };
+    // Unsized, the server's default page; oversized, capped at 1,000.
+    let first = page(0, "").await.expect("default page").into_inner();
+    assert_eq!(first.robots.len(), 100);
+    assert!(!first.next_page_token.is_empty());
+    let big = page(1_000_000, "").await.expect("big page").into_inner();
+    assert_eq!(big.robots.len(), 1000);
+
+    let mut ids = Vec::new();
+    let mut token = String::new();
+    let mut pages = 0;
+    loop {
+        let answer = page(1000, &token).await.expect("page").into_inner();
+        ids.extend(answer.robots.iter().map(|r| r.client_id));
+        pages += 1;
+        if answer.next_page_token.is_empty() {
+            break;
+        }
+        token = answer.next_page_token;
+    }
+    assert_eq!(pages, 25);
+    let expected: Vec<u64> = (1..=ROBOTS as u64).collect();
+    assert_eq!(ids, expected, "every robot once, by id");
+    assert_eq!(
+        admin.operator_robots().await.expect("every page").len(),
+        ROBOTS as usize
+    );
+
+    // A token of another list, an invented one and a negative size are refused.
+    let before = Snapshot::take(&server).await;
+    let request = pb::ListEnrollmentKeysRequest {
+        page_size: 10,
+        page_token: first.next_page_token.clone(),
+    };
+    let result = admin.operator().list_enrollment_keys(request).await;
+    before
+        .assert_refused_saying(
+            "a robots token on enrollment keys",
+            result,
+            Code::InvalidArgument,
+            "belongs to another request",
+        )
+        .await;
+    let result = page(10, "not-a-token").await;
+    before
+        .assert_refused_saying(
+            "an invented token",
+            result,
+            Code::InvalidArgument,
+            "not a token this server issued",
+        )
+        .await;
+    let result = page(-1, "").await;
+    before
+        .assert_refused_saying("page_size -1", result, Code::InvalidArgument, "negative")
+        .await;
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn artifact_pages_keep_their_filter_and_the_robots_own_references() {
+    let server = TestServer::start().await;
+    let (_, _, alice) = server.robot("alice").await;
+    let (_, _, bob) = server.robot("bob").await;
+    for i in 0..5 {
+        upload(
+            &alice,
+            ArtifactKind::Metrics,
+            0,
+            format!("{{\"i\": {i}}}").as_bytes(),
+        )
+        .await
+        .expect("alice's metrics");
+    }
+    upload(&bob, ArtifactKind::Metrics, 0, b"{\"bob\": 1}")
+        .await
+        .expect("bob's metrics");
+
+    let list = |conn: &parl_client::Connection, kind: ArtifactKind, token: String| {
+        let mut robot = conn.robot();
+        let request = pb::ListArtifactsRequest {
+            kind: kind as i32,
+            page_size: 2,
+            page_token: token,
+            ..Default::default()
+        };
+        async move { robot.list_artifacts(request).await.map(|r| r.into_inner()) }
+    };
+    let mut sizes = Vec::new();
+    let mut seen = Vec::new();
+    let mut token = String::new();
+    loop {
+        let answer = list(&alice, ArtifactKind::Metrics, token)
+            .await
+            .expect("page");
+        sizes.push(answer.artifacts.len());
+        seen.extend(answer.artifacts.into_iter().map(|a| a.sha256));
+        token = answer.next_page_token;
+        if token.is_empty() {
+            break;
+        }
+    }
+    assert_eq!(sizes, [2, 2, 1], "alice's five, two a page, none of bob's");
+    let mut unique = seen.clone();
+    unique.sort();
+    unique.dedup();
+    assert_eq!(unique.len(), 5, "each once: {seen:?}");
+
+    // A token keeps its filter: asking another kind with it is refused.
+    let first = list(&alice, ArtifactKind::Metrics, String::new())
+        .await
+        .expect("first page");
+    let before = Snapshot::take(&server).await;
+    let result = list(&alice, ArtifactKind::MapBundle, first.next_page_token).await;
+    before
+        .assert_refused_saying(
+            "a Metrics token asking for map bundles",
+            result,
+            Code::InvalidArgument,
+            "belongs to another request",
         )
         .await;
     server.stop().await;

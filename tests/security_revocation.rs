@@ -115,7 +115,9 @@ async fn revocation_takes_effect_at_once_on_calls_streams_and_leases() {
         .into_inner();
     assert_eq!(again.released_leases, 0);
     let robots = ok(
-        admin.operator().list_robots(pb::ListRobotsRequest {}),
+        admin
+            .operator()
+            .list_robots(pb::ListRobotsRequest::default()),
         "list",
     )
     .await

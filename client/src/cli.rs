@@ -5,11 +5,12 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
+use parl_proto::paging::all_pages;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 
 use crate::connection::{Connection, Tls};
 use crate::robot_state::RobotState;
-use crate::transfer::{download_to_file, upload_file};
+use crate::transfer::{download_to_file_with_progress, upload_file_with_progress};
 
 /// How `parl-client` writes its logs (`--log-format`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -312,7 +313,9 @@ async fn robot_command(state: &std::path::Path, tls: Option<&Tls>, command: Comm
             }
         }
         Command::Upload(UploadArgs { file, kind, round }) => {
-            let response = upload_file(&conn, &file, kind, round).await?;
+            let bar = byte_progress(&format!("upload {}", file.display()));
+            let response = upload_file_with_progress(&conn, &file, kind, round, &bar).await?;
+            bar.finish_and_clear();
             let info = response.artifact.context("server sent no artifact info")?;
             println!(
                 "{} {} bytes{}",
@@ -326,18 +329,22 @@ async fn robot_command(state: &std::path::Path, tls: Option<&Tls>, command: Comm
             );
         }
         Command::Download { sha256, out } => {
-            let info = download_to_file(&conn, &sha256, &out).await?;
+            let bar = byte_progress(&format!("download {}", out.display()));
+            let info = download_to_file_with_progress(&conn, &sha256, &out, &bar).await?;
+            bar.finish_and_clear();
             println!("{} {} bytes -> {}", info.sha256, info.size, out.display());
         }
         Command::List { round } => {
-            let list = client
-                .list_artifacts(pb::ListArtifactsRequest {
-                    round_id: round,
-                    kind: 0,
-                })
-                .await?
-                .into_inner();
-            for a in list.artifacts {
+            let request = pb::ListArtifactsRequest {
+                round_id: round,
+                ..Default::default()
+            };
+            let artifacts = all_pages(request, |r| {
+                let mut client = client.clone();
+                async move { client.list_artifacts(r).await }
+            })
+            .await?;
+            for a in artifacts {
                 println!(
                     "{} {:>12} {} round {}",
                     a.sha256,
@@ -425,12 +432,7 @@ async fn admin(args: AdminArgs, tls: Option<&Tls>) -> Result<()> {
             );
         }
         AdminCommand::Rounds => {
-            for round in admin
-                .list_rounds(pb::ListRoundsRequest {})
-                .await?
-                .into_inner()
-                .rounds
-            {
+            for round in conn.operator_rounds().await? {
                 println!(
                     "round {}: {} ({} robots)",
                     round.id,
@@ -451,12 +453,7 @@ async fn admin(args: AdminArgs, tls: Option<&Tls>) -> Result<()> {
             println!("round {} is now {}", round.id, stage_name(round.stage));
         }
         AdminCommand::Robots => {
-            for robot in admin
-                .list_robots(pb::ListRobotsRequest {})
-                .await?
-                .into_inner()
-                .robots
-            {
+            for robot in conn.operator_robots().await? {
                 let revoked = if robot.revoked_at != 0 {
                     format!(" (revoked at {})", robot.revoked_at)
                 } else {
@@ -466,12 +463,7 @@ async fn admin(args: AdminArgs, tls: Option<&Tls>) -> Result<()> {
             }
         }
         AdminCommand::Work { round } => {
-            for item in admin
-                .list_work_items(pb::ListWorkItemsRequest { round_id: round })
-                .await?
-                .into_inner()
-                .items
-            {
+            for item in conn.operator_work_items(round).await? {
                 println!("{:#?}", item);
             }
         }
@@ -517,12 +509,12 @@ async fn admin(args: AdminArgs, tls: Option<&Tls>) -> Result<()> {
             println!("{}", created.key);
         }
         AdminCommand::EnrollmentKeys => {
-            for key in admin
-                .list_enrollment_keys(pb::ListEnrollmentKeysRequest {})
-                .await?
-                .into_inner()
-                .keys
-            {
+            let keys = all_pages(pb::ListEnrollmentKeysRequest::default(), |r| {
+                let mut admin = admin.clone();
+                async move { admin.list_enrollment_keys(r).await }
+            })
+            .await?;
+            for key in keys {
                 let state = if key.revoked_at != 0 {
                     "revoked"
                 } else if key.uses >= key.max_uses {
@@ -564,6 +556,20 @@ fn stage_name(stage: i32) -> &'static str {
 
 fn kind_name(kind: i32) -> &'static str {
     ArtifactKind::try_from(kind).map_or("UNKNOWN", |k| k.as_str_name())
+}
+
+/// A bar in bytes on stderr; indicatif draws nothing when stderr is not a
+/// terminal, so scripts and logs get only the result line.
+fn byte_progress(what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} {wide_bar} {bytes}/{total_bytes} {binary_bytes_per_sec} eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar.set_message(what.to_owned());
+    bar
 }
 
 #[cfg(test)]

@@ -7,6 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
+use parl_proto::paging::all_pages;
 use parl_proto::v1::{self as pb, admin_client::AdminClient, parl_client::ParlClient};
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
@@ -230,5 +231,55 @@ impl Connection {
         AdminClient::with_interceptor(self.channel.clone(), self.token.clone())
             .max_decoding_message_size(MAX_MESSAGE_BYTES)
             .max_encoding_message_size(MAX_MESSAGE_BYTES)
+    }
+
+    /// `Admin.ListArtifacts`, every page: the references of round
+    /// `round_id` (0: every round) of `kind` (`Unspecified`: every kind).
+    pub async fn operator_artifacts(
+        &self,
+        round_id: u64,
+        kind: pb::ArtifactKind,
+    ) -> Result<Vec<pb::ArtifactInfo>, Status> {
+        let request = pb::ListArtifactsRequest {
+            round_id,
+            kind: kind as i32,
+            ..Default::default()
+        };
+        all_pages(request, |r| {
+            let mut admin = self.operator();
+            async move { admin.list_artifacts(r).await }
+        })
+        .await
+    }
+
+    /// `Admin.ListWorkItems`, every page: the round's items, oldest first.
+    pub async fn operator_work_items(&self, round_id: u64) -> Result<Vec<pb::WorkItem>, Status> {
+        let request = pb::ListWorkItemsRequest {
+            round_id,
+            ..Default::default()
+        };
+        all_pages(request, |r| {
+            let mut admin = self.operator();
+            async move { admin.list_work_items(r).await }
+        })
+        .await
+    }
+
+    /// `Admin.ListRobots`, every page: every robot, by id.
+    pub async fn operator_robots(&self) -> Result<Vec<pb::Robot>, Status> {
+        all_pages(pb::ListRobotsRequest::default(), |r| {
+            let mut admin = self.operator();
+            async move { admin.list_robots(r).await }
+        })
+        .await
+    }
+
+    /// `Admin.ListRounds`, every page: every round, newest first.
+    pub async fn operator_rounds(&self) -> Result<Vec<pb::Round>, Status> {
+        all_pages(pb::ListRoundsRequest::default(), |r| {
+            let mut admin = self.operator();
+            async move { admin.list_rounds(r).await }
+        })
+        .await
     }
 }

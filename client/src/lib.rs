@@ -12,4 +12,7 @@ pub mod transfer;
 
 pub use connection::{Connection, ConnectionError, Tls};
 pub use robot_state::{RobotState, StateFileError};
-pub use transfer::{TransferError, download_to_file, sha256_file, upload_file, upload_file_hashed};
+pub use transfer::{
+    TransferError, download_to_file, download_to_file_with_progress, sha256_file, upload_file,
+    upload_file_hashed, upload_file_with_progress,
+};

@@ -5,12 +5,17 @@
 //! retried from the server's committed offset. Download: stream into
 //! `<path>.part`, resume from its length after a break, check size and
 //! SHA-256, then rename into place.
+//!
+//! The `_with_progress` forms move an indicatif bar along in bytes (its
+//! length the artifact's size, starting at a resume's offset); the others
+//! keep a hidden one.
 
 use std::io::{Read, Seek, Write};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use futures::StreamExt;
+use indicatif::ProgressBar;
 use parl_proto::v1::{
     ArtifactInfo, ArtifactKind, DownloadRequest, GetArtifactRequest, GetUploadStatusRequest,
     UploadHeader, UploadRequest, UploadResponse, download_response, upload_request,
@@ -92,8 +97,19 @@ pub async fn upload_file(
     kind: ArtifactKind,
     round_id: u64,
 ) -> Result<UploadResponse, TransferError> {
+    upload_file_with_progress(conn, path, kind, round_id, &ProgressBar::hidden()).await
+}
+
+/// [`upload_file`], moving `progress` along as bytes are sent.
+pub async fn upload_file_with_progress(
+    conn: &Connection,
+    path: &Path,
+    kind: ArtifactKind,
+    round_id: u64,
+    progress: &ProgressBar,
+) -> Result<UploadResponse, TransferError> {
     let (sha256, size) = sha256_file(path).await?;
-    upload_file_hashed(conn, path, kind, round_id, &sha256, size).await
+    upload_hashed(conn, path, kind, round_id, &sha256, size, progress).await
 }
 
 /// [`upload_file`] for a file whose SHA-256 and size are already known.
@@ -105,7 +121,21 @@ pub async fn upload_file_hashed(
     sha256: &str,
     size: u64,
 ) -> Result<UploadResponse, TransferError> {
+    let progress = ProgressBar::hidden();
+    upload_hashed(conn, path, kind, round_id, sha256, size, &progress).await
+}
+
+async fn upload_hashed(
+    conn: &Connection,
+    path: &Path,
+    kind: ArtifactKind,
+    round_id: u64,
+    sha256: &str,
+    size: u64,
+    progress: &ProgressBar,
+) -> Result<UploadResponse, TransferError> {
     let sha256 = sha256.to_owned();
+    progress.set_length(size);
     let mut robot = conn.robot();
     let mut attempt = 0;
     loop {
@@ -119,6 +149,7 @@ pub async fn upload_file_hashed(
             .await?
             .into_inner();
         if status.committed {
+            progress.set_position(size);
             let info = robot
                 .get_artifact(GetArtifactRequest {
                     sha256: sha256.clone(),
@@ -142,7 +173,8 @@ pub async fn upload_file_hashed(
             sha256: sha256.clone(),
             offset,
         };
-        let stream = file_stream(path, header).await?;
+        progress.set_position(offset);
+        let stream = file_stream(path, header, progress.clone()).await?;
         match robot.upload_artifact(stream).await {
             Ok(response) => return Ok(response.into_inner()),
             Err(status) if is_transient(&status) && attempt < MAX_ATTEMPTS => {
@@ -165,10 +197,12 @@ pub async fn upload_file_hashed(
 
 /// The header, then the file from `header.offset` in 1 MiB chunks. Chunks
 /// are read on a blocking thread one ahead of the network, straight into
-/// the buffer that is sent (no zeroing, no intermediate copy).
+/// the buffer that is sent (no zeroing, no intermediate copy); `progress`
+/// moves by each chunk handed to the transport.
 async fn file_stream(
     path: &Path,
     header: UploadHeader,
+    progress: ProgressBar,
 ) -> Result<impl futures::Stream<Item = UploadRequest> + Send + 'static, TransferError> {
     let mut file = std::fs::File::open(path).map_err(io(path))?;
     file.seek(std::io::SeekFrom::Start(header.offset))
@@ -177,31 +211,35 @@ async fn file_stream(
         msg: Some(upload_request::Msg::Header(header)),
     };
     let ahead = tokio::task::spawn_blocking(move || read_chunk(file));
-    let chunks = futures::stream::unfold(Some(ahead), |ahead| async move {
-        let read = ahead?.await;
-        let (file, buf) = match read {
-            Ok(Ok(read)) => read,
-            // A read error ends the stream early; the server then refuses
-            // the short upload and the caller sees INVALID_ARGUMENT.
-            Ok(Err(error)) => {
-                tracing::error!(%error, "reading upload");
+    let chunks = futures::stream::unfold(Some(ahead), move |ahead| {
+        let progress = progress.clone();
+        async move {
+            let read = ahead?.await;
+            let (file, buf) = match read {
+                Ok(Ok(read)) => read,
+                // A read error ends the stream early; the server then refuses
+                // the short upload and the caller sees INVALID_ARGUMENT.
+                Ok(Err(error)) => {
+                    tracing::error!(%error, "reading upload");
+                    return None;
+                }
+                Err(error) => {
+                    tracing::error!(%error, "reading upload: task failed");
+                    return None;
+                }
+            };
+            if buf.is_empty() {
                 return None;
             }
-            Err(error) => {
-                tracing::error!(%error, "reading upload: task failed");
-                return None;
-            }
-        };
-        if buf.is_empty() {
-            return None;
+            progress.inc(buf.len() as u64);
+            let next = tokio::task::spawn_blocking(move || read_chunk(file));
+            Some((
+                UploadRequest {
+                    msg: Some(upload_request::Msg::Chunk(buf.into())),
+                },
+                Some(next),
+            ))
         }
-        let next = tokio::task::spawn_blocking(move || read_chunk(file));
-        Some((
-            UploadRequest {
-                msg: Some(upload_request::Msg::Chunk(buf.into())),
-            },
-            Some(next),
-        ))
     });
     Ok(futures::stream::iter([first]).chain(chunks))
 }
@@ -223,13 +261,24 @@ pub async fn download_to_file(
     sha256: &str,
     path: &Path,
 ) -> Result<ArtifactInfo, TransferError> {
+    download_to_file_with_progress(conn, sha256, path, &ProgressBar::hidden()).await
+}
+
+/// [`download_to_file`], moving `progress` along as bytes arrive.
+pub async fn download_to_file_with_progress(
+    conn: &Connection,
+    sha256: &str,
+    path: &Path,
+    progress: &ProgressBar,
+) -> Result<ArtifactInfo, TransferError> {
     let part = path.with_extension("part");
     let mut robot = conn.robot();
     let mut attempt = 0;
     let (info, hasher, size) = loop {
         attempt += 1;
         let (hasher, offset) = hash_prefix(&part).await?;
-        match download_once(&mut robot, sha256, &part, offset, hasher).await {
+        progress.set_position(offset);
+        match download_once(&mut robot, sha256, &part, offset, hasher, progress).await {
             Ok(done) => break done,
             Err(TransferError::Server(status))
                 if is_transient(&status) && attempt < MAX_ATTEMPTS =>
@@ -279,6 +328,7 @@ async fn download_once(
     part: &Path,
     offset: u64,
     hasher: Sha256,
+    progress: &ProgressBar,
 ) -> Result<(ArtifactInfo, Sha256, u64), TransferError> {
     let mut stream = robot
         .download_artifact(DownloadRequest {
@@ -305,9 +355,13 @@ async fn download_once(
             }
         };
         match message.msg {
-            Some(download_response::Msg::Info(i)) => info = Some(i),
+            Some(download_response::Msg::Info(i)) => {
+                progress.set_length(i.size);
+                info = Some(i);
+            }
             Some(download_response::Msg::Chunk(chunk)) => {
                 size += chunk.len() as u64;
+                progress.inc(chunk.len() as u64);
                 sink.push(chunk).await?;
             }
             None => {}
@@ -390,7 +444,7 @@ pub async fn admin_upload_file(
         sha256: sha256.clone(),
         offset: 0,
     };
-    let stream = file_stream(path, header).await?;
+    let stream = file_stream(path, header, ProgressBar::hidden()).await?;
     let response = conn.operator().upload_artifact(stream).await?.into_inner();
     response.artifact.ok_or_else(|| TransferError::Corrupt {
         sha256,

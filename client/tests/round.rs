@@ -166,12 +166,7 @@ async fn advance(admin: &Connection, round_id: u64, to: RoundStage) -> anyhow::R
 }
 
 async fn items(admin: &Connection, round_id: u64) -> anyhow::Result<Vec<pb::WorkItem>> {
-    Ok(admin
-        .operator()
-        .list_work_items(pb::ListWorkItemsRequest { round_id })
-        .await?
-        .into_inner()
-        .items)
+    Ok(admin.operator_work_items(round_id).await?)
 }
 
 type RobotTask = JoinHandle<Result<RobotOutcome, parl_client::pipeline::PipelineError>>;
@@ -274,15 +269,7 @@ async fn artifacts(
     round_id: u64,
     kind: ArtifactKind,
 ) -> anyhow::Result<Vec<pb::ArtifactInfo>> {
-    Ok(admin
-        .operator()
-        .list_artifacts(pb::ListArtifactsRequest {
-            round_id,
-            kind: kind as i32,
-        })
-        .await?
-        .into_inner()
-        .artifacts)
+    Ok(admin.operator_artifacts(round_id, kind).await?)
 }
 
 /// The cloud's seeded initial encoder E_0.

@@ -1,10 +1,12 @@
 //! PARL's gRPC contract (package `parl.v1`, sources in `proto/parl/v1/`) and the
-//! byte formats that travel inside artifacts ([`bundle`]).
+//! byte formats that travel inside artifacts ([`bundle`]); [`paging`] follows
+//! the List calls' page tokens.
 //!
 //! `docs/contract.md` describes the services, their status codes and the
 //! artifact kinds.
 
 pub mod bundle;
+pub mod paging;
 
 /// Generated messages and services of package `parl.v1`.
 #[allow(missing_debug_implementations, clippy::unwrap_used)]

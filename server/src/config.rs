@@ -17,6 +17,10 @@ pub struct Config {
     /// Address to listen on (`127.0.0.1:50051`); port 0 picks a free port,
     /// which the server logs and prints on stdout.
     pub listen: SocketAddr,
+    /// Where to serve Prometheus metrics over plain HTTP (`GET /metrics`);
+    /// none by default. The page holds counts and durations only, no
+    /// names, tokens or artifacts.
+    pub metrics_listen: Option<SocketAddr>,
     /// SQLite database file, created if missing (`parl.db`).
     pub db: PathBuf,
     /// Shared secret robots present to `Register`. Required, non-empty.
@@ -77,6 +81,7 @@ impl Default for Config {
     fn default() -> Self {
         Self {
             listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            metrics_listen: None,
             db: PathBuf::from("parl.db"),
             enrollment_key: String::new(),
             admin_token: String::new(),
@@ -193,6 +198,9 @@ pub struct ServeArgs {
     /// Address to listen on.
     #[arg(long, env = "PARL_LISTEN")]
     pub listen: Option<SocketAddr>,
+    /// Serve Prometheus metrics at `http://ADDR/metrics`.
+    #[arg(long, env = "PARL_METRICS_LISTEN", value_name = "ADDR")]
+    pub metrics_listen: Option<SocketAddr>,
     /// SQLite database file.
     #[arg(long, env = "PARL_DB")]
     pub db: Option<PathBuf>,
@@ -285,6 +293,9 @@ impl Config {
         };
         if let Some(listen) = args.listen {
             config.listen = listen;
+        }
+        if let Some(metrics) = args.metrics_listen {
+            config.metrics_listen = Some(metrics);
         }
         if let Some(db) = &args.db {
             config.db = db.clone();

@@ -11,6 +11,7 @@ pub mod config;
 pub mod domain;
 pub mod error;
 pub mod health;
+pub mod metrics;
 pub mod peers;
 pub mod round;
 pub mod sessions;
@@ -43,6 +44,9 @@ const MAX_HEADER_LIST_BYTES: u32 = 16 << 10;
 /// Why the server stopped with an error.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
+    /// The settings are incomplete or inconsistent.
+    #[error(transparent)]
+    Config(#[from] config::ConfigError),
     /// Could not bind the listen address.
     #[error("binding {addr}: {source}")]
     Bind {
@@ -70,27 +74,71 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
 }
 
-/// Binds `config.listen` and serves until `shutdown` resolves.
+/// Binds `config.listen` (and `config.metrics_listen`) and serves until
+/// `shutdown` resolves.
 pub async fn serve(
     config: Config,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
-    let listener = TcpListener::bind(config.listen)
-        .await
-        .map_err(|source| ServeError::Bind {
-            addr: config.listen,
-            source,
-        })?;
+    let listener = bind(config.listen).await?;
     serve_on(listener, config, shutdown).await
 }
 
-/// Serves on an already bound listener (tests bind `127.0.0.1:0` first).
+/// The `serve` command of `parl-server` and `parl`: loads the settings,
+/// binds, prints the bound addresses on stdout (gRPC first, then the metrics
+/// page if any) so that scripts and tests started with port 0 learn the
+/// ports, and serves until SIGINT or SIGTERM.
+pub async fn serve_command(args: &ServeArgs) -> Result<(), ServeError> {
+    let config = Config::load(args)?;
+    let listener = bind(config.listen).await?;
+    let local = listener.local_addr().map_err(|source| ServeError::Bind {
+        addr: config.listen,
+        source,
+    })?;
+    println!("parl-server listening on {local}");
+    let metrics = match config.metrics_listen {
+        Some(addr) => {
+            let metrics = bind(addr).await?;
+            let local = metrics
+                .local_addr()
+                .map_err(|source| ServeError::Bind { addr, source })?;
+            println!("parl-server metrics on http://{local}/metrics");
+            Some(metrics)
+        }
+        None => None,
+    };
+    serve_on_listeners(listener, metrics, config, shutdown_signal()).await
+}
+
+async fn bind(addr: SocketAddr) -> Result<TcpListener, ServeError> {
+    TcpListener::bind(addr)
+        .await
+        .map_err(|source| ServeError::Bind { addr, source })
+}
+
+/// Serves on an already bound listener (tests bind `127.0.0.1:0` first),
+/// binding `config.metrics_listen` when set.
+pub async fn serve_on(
+    listener: TcpListener,
+    config: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let metrics = match config.metrics_listen {
+        Some(addr) => Some(bind(addr).await?),
+        None => None,
+    };
+    serve_on_listeners(listener, metrics, config, shutdown).await
+}
+
+/// Serves gRPC on `listener` and, when given, the Prometheus page
+/// (`GET /metrics`) on `metrics`, whatever `config.metrics_listen` says.
 /// Opens and migrates the database, serves `parl.v1.Parl`, `parl.v1.Admin`,
 /// `grpc.health.v1.Health` and reflection (v1 and v1alpha), runs the round coordinator
 /// ([`round::coordinator`]), and after `shutdown` resolves ends open streams, drains
-/// in-flight calls, stops the coordinator and closes the database.
-pub async fn serve_on(
+/// in-flight calls, stops the coordinator and the metrics page and closes the database.
+pub async fn serve_on_listeners(
     listener: TcpListener,
+    metrics: Option<TcpListener>,
     config: Config,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
@@ -153,6 +201,24 @@ pub async fn serve_on(
 
     let coordinator =
         (state.config.cloud_steps && !read_only).then(|| round::spawn_coordinator(state.clone()));
+    let metrics_page = match metrics {
+        Some(metrics) => {
+            let addr = metrics.local_addr().map_err(|source| ServeError::Bind {
+                addr: local,
+                source,
+            })?;
+            tracing::info!(%addr, "metrics at http://{addr}/metrics");
+            let mut stop = state.shutdown.clone();
+            Some(tokio::spawn(api::metrics_http::serve(
+                metrics,
+                state.clone(),
+                async move {
+                    let _ = stop.wait_for(|stopped| *stopped).await;
+                },
+            )))
+        }
+        None => None,
+    };
     let parl = ParlServer::new(api::parl::ParlService::new(state.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -209,6 +275,13 @@ pub async fn serve_on(
         let _ = gc.await;
     }
     let _ = health_watch.await;
+    if let Some(page) = metrics_page {
+        match page.await {
+            Ok(Err(error)) => tracing::warn!(%error, "metrics page failed"),
+            Err(error) => tracing::error!(%error, "metrics page panicked"),
+            Ok(Ok(())) => {}
+        }
+    }
     store.close().await;
     served?;
     tracing::info!("parl-server stopped");

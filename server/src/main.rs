@@ -1,7 +1,7 @@
 //! `parl-server serve`: the PARL cloud.
 
 use clap::{Parser, Subcommand};
-use parl_server::{Config, LogFormat, ServeArgs};
+use parl_server::{LogFormat, ServeArgs};
 
 /// PARL cloud server.
 #[derive(Debug, Parser)]
@@ -36,13 +36,7 @@ async fn run() -> anyhow::Result<()> {
         cli.log_format
     });
     match cli.command {
-        Command::Serve(args) => {
-            let config = Config::load(&args)?;
-            let listener = tokio::net::TcpListener::bind(config.listen).await?;
-            // On stdout so scripts and tests started with port 0 learn the port.
-            println!("parl-server listening on {}", listener.local_addr()?);
-            parl_server::serve_on(listener, config, parl_server::shutdown_signal()).await?;
-        }
+        Command::Serve(args) => parl_server::serve_command(&args).await?,
     }
     Ok(())
 }

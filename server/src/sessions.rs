@@ -94,6 +94,12 @@ impl Sessions {
         self.lock().is_ok_and(|r| r.revoked.contains(&robot.0))
     }
 
+    /// Robots holding at least one open stream now.
+    pub fn robots_streaming(&self) -> usize {
+        self.lock()
+            .map_or(0, |r| r.robots.values().filter(|e| e.open > 0).count())
+    }
+
     /// Streams the robot holds open now.
     pub fn open_streams(&self, robot: RobotId) -> usize {
         self.lock()

@@ -11,6 +11,7 @@ use crate::auth::token_hash;
 use crate::config::Config;
 use crate::domain::RoundConfig;
 use crate::error::{Error, Result};
+use crate::metrics::Metrics;
 use crate::peers::RegisterLimit;
 use crate::sessions::Sessions;
 use crate::store::{Store, Uploader};
@@ -55,6 +56,8 @@ pub struct ServerState {
     active_uploads: Arc<Mutex<HashSet<UploadKey>>>,
     /// `Register` calls admitted per peer.
     pub register_limit: RegisterLimit,
+    /// What `--metrics-listen` serves.
+    pub metrics: Arc<Metrics>,
     /// `Config::model_specs`, for uploads outside any round.
     unrounded_specs: Arc<ModelSpecs>,
     /// Each round's required tensors, derived from its model preset on first use.
@@ -76,6 +79,7 @@ impl ServerState {
             admin_token_hash: token_hash(&config.admin_token),
             enrollment_key_hash: token_hash(&config.enrollment_key),
             register_limit: RegisterLimit::new(config.limits.register_per_minute),
+            metrics: Arc::new(Metrics::new()),
             unrounded_specs: Arc::new(config.model_specs.clone()),
             sessions: Sessions::new(config.limits.max_streams_per_robot),
             upload_slots: transfer_slots(&config),

@@ -11,7 +11,7 @@ use parl_client::Connection;
 use parl_client::pipeline::RobotOutcome;
 use parl_client::pipeline::data::RobotData;
 use parl_proto::bundle::{BundleSplitter, Layer};
-use parl_proto::v1::{self as pb, ArtifactKind};
+use parl_proto::v1::ArtifactKind;
 use parl_server::round::aggregate::{LabelSet, MapLabel};
 use parl_server::round::quality::QualityScores;
 use parl_server::round::steps::inputs::decode_images;
@@ -205,15 +205,7 @@ pub async fn only_artifact(
     round_id: u64,
     kind: ArtifactKind,
 ) -> Result<Vec<u8>> {
-    let listed = operator
-        .operator()
-        .list_artifacts(pb::ListArtifactsRequest {
-            round_id,
-            kind: kind as i32,
-        })
-        .await?
-        .into_inner()
-        .artifacts;
+    let listed = operator.operator_artifacts(round_id, kind).await?;
     let cloud: Vec<_> = listed.iter().filter(|a| a.owner_client_id == 0).collect();
     match cloud.as_slice() {
         [one] => download(operator, &one.sha256).await,

@@ -132,11 +132,8 @@ pub async fn audit(
     frames: &HashSet<[u8; 32]>,
 ) -> Result<PrivacyAudit> {
     let artifacts = operator
-        .operator()
-        .list_artifacts(pb::ListArtifactsRequest { round_id, kind: 0 })
-        .await?
-        .into_inner()
-        .artifacts;
+        .operator_artifacts(round_id, ArtifactKind::Unspecified)
+        .await?;
     let mut audit = PrivacyAudit {
         artifacts: artifacts.len(),
         frames_compared: frames.len(),

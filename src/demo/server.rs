@@ -183,10 +183,5 @@ pub async fn wait_joined(
 
 /// The round's work items (to report what is queued).
 pub async fn work_items(operator: &Connection, round_id: u64) -> Result<Vec<pb::WorkItem>> {
-    Ok(operator
-        .operator()
-        .list_work_items(pb::ListWorkItemsRequest { round_id })
-        .await?
-        .into_inner()
-        .items)
+    Ok(operator.operator_work_items(round_id).await?)
 }

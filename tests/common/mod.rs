@@ -31,6 +31,8 @@ const KEYS: ServerKeys = ServerKeys {
 pub struct TestServer {
     pub addr: SocketAddr,
     pub url: String,
+    /// Its Prometheus page, when started with [`Self::start_with_metrics`].
+    pub metrics: Option<SocketAddr>,
     pub db_path: PathBuf,
     _dir: tempfile::TempDir,
     serving: LoopbackServer,
@@ -43,14 +45,28 @@ impl TestServer {
 
     /// Starts a server whose config `tweak` adjusts.
     pub async fn start_with(tweak: impl FnOnce(&mut Config)) -> Self {
+        Self::start_serving(tweak, false).await
+    }
+
+    /// Starts a server with its Prometheus page on a loopback port of its own.
+    pub async fn start_with_metrics() -> Self {
+        Self::start_serving(|_| {}, true).await
+    }
+
+    async fn start_serving(tweak: impl FnOnce(&mut Config), with_metrics: bool) -> Self {
         let dir = tempfile::tempdir().expect("tempdir");
         let db_path = dir.path().join("parl.db");
         let mut config = KEYS.config(&db_path, 4);
         tweak(&mut config);
-        let serving = LoopbackServer::start(config).await;
+        let serving = if with_metrics {
+            LoopbackServer::start_with_metrics(config).await
+        } else {
+            LoopbackServer::start(config).await
+        };
         Self {
             addr: serving.addr,
             url: serving.url.clone(),
+            metrics: serving.metrics,
             db_path,
             _dir: dir,
             serving,

@@ -257,7 +257,7 @@ pub async fn every_admin_call(
         ),
         (
             "ListRounds",
-            code_of(a.list_rounds(pb::ListRoundsRequest {})).await,
+            code_of(a.list_rounds(pb::ListRoundsRequest::default())).await,
         ),
         (
             "AdvanceRound",
@@ -281,11 +281,15 @@ pub async fn every_admin_call(
         ),
         (
             "ListWorkItems",
-            code_of(a.list_work_items(pb::ListWorkItemsRequest { round_id })).await,
+            code_of(a.list_work_items(pb::ListWorkItemsRequest {
+                round_id,
+                ..Default::default()
+            }))
+            .await,
         ),
         (
             "ListRobots",
-            code_of(a.list_robots(pb::ListRobotsRequest {})).await,
+            code_of(a.list_robots(pb::ListRobotsRequest::default())).await,
         ),
         (
             "UploadArtifact",
@@ -323,7 +327,7 @@ pub async fn every_admin_call(
         ),
         (
             "ListEnrollmentKeys",
-            code_of(a.list_enrollment_keys(pb::ListEnrollmentKeysRequest {})).await,
+            code_of(a.list_enrollment_keys(pb::ListEnrollmentKeysRequest::default())).await,
         ),
         (
             "RevokeEnrollmentKey",

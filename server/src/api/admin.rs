@@ -3,7 +3,8 @@
 use parl_proto::v1::{self as pb, admin_server::Admin};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::convert;
+use super::paging::PageRequest;
+use super::{artifact_list, convert};
 use crate::artifacts::{self, DownloadStream};
 use crate::auth;
 use crate::error::{Error, Result};
@@ -68,14 +69,21 @@ impl Admin for AdminService {
         request: Request<pb::ListRoundsRequest>,
     ) -> Result<Response<pb::ListRoundsResponse>, Status> {
         self.admin(&request)?;
-        let mut rounds = Vec::new();
-        for row in self.state.store.list_rounds().await? {
+        let req = request.get_ref();
+        let page = PageRequest::parse("rounds", String::new(), req.page_size, &req.page_token)?;
+        let mut rows = self.state.store.list_rounds(page.store_page()).await?;
+        let next_page_token = page.finish(&mut rows, |row| row.id);
+        let mut rounds = Vec::with_capacity(rows.len());
+        for row in rows {
             rounds.push(convert::round(
                 &round::round_view(&self.state, row.id).await?,
                 false,
             ));
         }
-        Ok(Response::new(pb::ListRoundsResponse { rounds }))
+        Ok(Response::new(pb::ListRoundsResponse {
+            rounds,
+            next_page_token,
+        }))
     }
 
     async fn advance_round(
@@ -132,15 +140,30 @@ impl Admin for AdminService {
         request: Request<pb::ListWorkItemsRequest>,
     ) -> Result<Response<pb::ListWorkItemsResponse>, Status> {
         self.admin(&request)?;
-        let round_id = convert::id(request.get_ref().round_id, "round_id")?;
-        let rows = self.state.store.list_work(round_id).await?;
+        let req = request.get_ref();
+        let round_id = convert::id(req.round_id, "round_id")?;
+        let page = PageRequest::parse(
+            "work items",
+            format!("round {round_id}"),
+            req.page_size,
+            &req.page_token,
+        )?;
+        let mut rows = self
+            .state
+            .store
+            .list_work(round_id, page.store_page())
+            .await?;
+        let next_page_token = page.finish(&mut rows, |row| row.id);
         let mut items = Vec::with_capacity(rows.len());
         for row in rows {
             let inputs = serde_json::from_str(&row.inputs_json)
                 .map_err(|e| Error::Internal(e.to_string()))?;
             items.push(convert::work_item(&round::LeasedWork { row, inputs }));
         }
-        Ok(Response::new(pb::ListWorkItemsResponse { items }))
+        Ok(Response::new(pb::ListWorkItemsResponse {
+            items,
+            next_page_token,
+        }))
     }
 
     async fn list_robots(
@@ -148,9 +171,13 @@ impl Admin for AdminService {
         request: Request<pb::ListRobotsRequest>,
     ) -> Result<Response<pb::ListRobotsResponse>, Status> {
         self.admin(&request)?;
-        let robots = self.state.store.list_robots().await?;
+        let req = request.get_ref();
+        let page = PageRequest::parse("robots", String::new(), req.page_size, &req.page_token)?;
+        let mut robots = self.state.store.list_robots(page.store_page()).await?;
+        let next_page_token = page.finish(&mut robots, |robot| robot.id);
         Ok(Response::new(pb::ListRobotsResponse {
             robots: robots.iter().map(convert::robot).collect(),
+            next_page_token,
         }))
     }
 
@@ -158,9 +185,12 @@ impl Admin for AdminService {
         &self,
         request: Request<Streaming<pb::UploadRequest>>,
     ) -> Result<Response<pb::UploadResponse>, Status> {
-        self.admin(&request)?;
-        let outcome =
-            artifacts::receive_upload(&self.state, Uploader::Cloud, request.into_inner()).await?;
+        let metrics = &self.state.metrics;
+        self.admin(&request)
+            .map_err(|error| metrics.upload_refused(error.into()))?;
+        let outcome = artifacts::receive_upload(&self.state, Uploader::Cloud, request.into_inner())
+            .await
+            .map_err(|error| metrics.upload_refused(error.into()))?;
         Ok(Response::new(pb::UploadResponse {
             artifact: Some(convert::artifact_info(&outcome.artifact)),
             deduplicated: outcome.deduplicated,
@@ -177,8 +207,7 @@ impl Admin for AdminService {
         let req = request.into_inner();
         Ok(Response::new(
             artifacts::download(
-                &self.state.store,
-                &self.state.download_slots,
+                &self.state,
                 Uploader::Cloud,
                 &req.sha256,
                 req.offset,
@@ -193,16 +222,9 @@ impl Admin for AdminService {
         request: Request<pb::ListArtifactsRequest>,
     ) -> Result<Response<pb::ListArtifactsResponse>, Status> {
         self.admin(&request)?;
-        let req = request.into_inner();
-        let kind = convert::artifact_kind(req.kind, true)?;
-        let rows = self
-            .state
-            .store
-            .list_artifacts(None, convert::id(req.round_id, "round_id")?, kind)
-            .await?;
-        Ok(Response::new(pb::ListArtifactsResponse {
-            artifacts: rows.iter().map(convert::artifact_info).collect(),
-        }))
+        Ok(Response::new(
+            artifact_list::list_artifacts(&self.state, None, request.get_ref()).await?,
+        ))
     }
 
     async fn revoke_robot(
@@ -299,9 +321,22 @@ impl Admin for AdminService {
         request: Request<pb::ListEnrollmentKeysRequest>,
     ) -> Result<Response<pb::ListEnrollmentKeysResponse>, Status> {
         self.admin(&request)?;
-        let rows = self.state.store.list_enrollment_keys().await?;
+        let req = request.get_ref();
+        let page = PageRequest::parse(
+            "enrollment keys",
+            String::new(),
+            req.page_size,
+            &req.page_token,
+        )?;
+        let mut rows = self
+            .state
+            .store
+            .list_enrollment_keys(page.store_page())
+            .await?;
+        let next_page_token = page.finish(&mut rows, |key| key.id);
         Ok(Response::new(pb::ListEnrollmentKeysResponse {
             keys: rows.iter().map(convert::enrollment_key).collect(),
+            next_page_token,
         }))
     }
 

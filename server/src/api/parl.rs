@@ -9,8 +9,8 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
-use super::convert;
 use super::guard::{self, UntilRevoked};
+use super::{artifact_list, convert};
 use crate::artifacts::{self, DownloadStream};
 use crate::auth::{self, RobotId};
 use crate::error::{Error, Result};
@@ -31,6 +31,45 @@ impl ParlService {
     /// A service over shared state.
     pub fn new(state: ServerState) -> Self {
         Self { state }
+    }
+
+    /// `UploadArtifact`, its failures counted by the caller.
+    async fn upload(
+        &self,
+        request: Request<Streaming<pb::UploadRequest>>,
+    ) -> Result<Response<pb::UploadResponse>, Status> {
+        let robot = self.robot(&request).await?;
+        let claim = self.state.sessions.claim(robot)?;
+        let mut incoming = request.into_inner();
+        // The header names the round: refuse a round the robot did not join
+        // before anything is staged.
+        let first = incoming.next().await;
+        match &first {
+            Some(Ok(pb::UploadRequest {
+                msg: Some(pb::upload_request::Msg::Header(header)),
+            })) => {
+                let round_id = convert::id(header.round_id, "round_id")?;
+                guard::require_participant(&self.state, robot, round_id).await?;
+            }
+            Some(Err(status)) if status.code() == tonic::Code::OutOfRange => {
+                return Err(Error::LimitExceeded(status.message().to_owned()).into());
+            }
+            _ => {}
+        }
+        let stream = UntilRevoked::new(futures::stream::iter(first).chain(incoming), claim);
+        let outcome =
+            match artifacts::receive_upload(&self.state, Uploader::Robot(robot), stream).await {
+                Ok(outcome) => outcome,
+                // Revoked mid-stream: say so, not "stream broken".
+                Err(_) if self.state.sessions.is_revoked(robot) => {
+                    return Err(Error::Unauthenticated("token revoked").into());
+                }
+                Err(error) => return Err(error.into()),
+            };
+        Ok(Response::new(pb::UploadResponse {
+            artifact: Some(convert::artifact_info(&outcome.artifact)),
+            deduplicated: outcome.deduplicated,
+        }))
     }
 
     async fn robot<T>(&self, request: &Request<T>) -> Result<RobotId> {
@@ -256,38 +295,9 @@ impl Parl for ParlService {
         &self,
         request: Request<Streaming<pb::UploadRequest>>,
     ) -> Result<Response<pb::UploadResponse>, Status> {
-        let robot = self.robot(&request).await?;
-        let claim = self.state.sessions.claim(robot)?;
-        let mut incoming = request.into_inner();
-        // The header names the round: refuse a round the robot did not join
-        // before anything is staged.
-        let first = incoming.next().await;
-        match &first {
-            Some(Ok(pb::UploadRequest {
-                msg: Some(pb::upload_request::Msg::Header(header)),
-            })) => {
-                let round_id = convert::id(header.round_id, "round_id")?;
-                guard::require_participant(&self.state, robot, round_id).await?;
-            }
-            Some(Err(status)) if status.code() == tonic::Code::OutOfRange => {
-                return Err(Error::LimitExceeded(status.message().to_owned()).into());
-            }
-            _ => {}
-        }
-        let stream = UntilRevoked::new(futures::stream::iter(first).chain(incoming), claim);
-        let outcome =
-            match artifacts::receive_upload(&self.state, Uploader::Robot(robot), stream).await {
-                Ok(outcome) => outcome,
-                // Revoked mid-stream: say so, not "stream broken".
-                Err(_) if self.state.sessions.is_revoked(robot) => {
-                    return Err(Error::Unauthenticated("token revoked").into());
-                }
-                Err(error) => return Err(error.into()),
-            };
-        Ok(Response::new(pb::UploadResponse {
-            artifact: Some(convert::artifact_info(&outcome.artifact)),
-            deduplicated: outcome.deduplicated,
-        }))
+        self.upload(request)
+            .await
+            .map_err(|status| self.state.metrics.upload_refused(status))
     }
 
     async fn get_upload_status(
@@ -324,8 +334,7 @@ impl Parl for ParlService {
         let claim = self.state.sessions.claim(robot)?;
         let req = request.into_inner();
         let stream = artifacts::download(
-            &self.state.store,
-            &self.state.download_slots,
+            &self.state,
             Uploader::Robot(robot),
             &req.sha256,
             req.offset,
@@ -353,15 +362,8 @@ impl Parl for ParlService {
         request: Request<pb::ListArtifactsRequest>,
     ) -> Result<Response<pb::ListArtifactsResponse>, Status> {
         let robot = self.robot(&request).await?;
-        let req = request.into_inner();
-        let kind = convert::artifact_kind(req.kind, true)?;
-        let rows = self
-            .state
-            .store
-            .list_artifacts(Some(robot), convert::id(req.round_id, "round_id")?, kind)
-            .await?;
-        Ok(Response::new(pb::ListArtifactsResponse {
-            artifacts: rows.iter().map(convert::artifact_info).collect(),
-        }))
+        Ok(Response::new(
+            artifact_list::list_artifacts(&self.state, Some(robot), request.get_ref()).await?,
+        ))
     }
 }

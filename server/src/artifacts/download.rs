@@ -4,6 +4,7 @@
 //! place in the channel, and that read overlaps the sending of the last.
 
 use std::pin::Pin;
+use std::sync::Arc;
 
 use futures::Stream;
 use parl_proto::v1::{ArtifactInfo, DownloadResponse, download_response};
@@ -11,8 +12,10 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Status;
 
-use super::{SlotClaim, TransferSlots, check_sha256, readable_ref};
+use super::{SlotClaim, check_sha256, readable_ref};
 use crate::error::{Error, Result};
+use crate::metrics::Metrics;
+use crate::state::ServerState;
 use crate::store::{ArtifactRow, Store, Uploader};
 
 /// The stream a download handler returns.
@@ -25,14 +28,14 @@ const IN_FLIGHT_CHUNKS: usize = 1;
 /// check: an info message (the stored reference as the API edge's
 /// `info_of` spells it), then the bytes.
 pub async fn download(
-    store: &Store,
-    slots: &TransferSlots,
+    state: &ServerState,
     reader: Uploader,
     sha256: &str,
     offset: u64,
     info_of: fn(&ArtifactRow) -> ArtifactInfo,
 ) -> Result<DownloadStream> {
     check_sha256(sha256)?;
+    let store = &state.store;
     let artifact = readable_ref(store, reader, sha256).await?;
     let (upload_id, size) = store
         .find_blob(sha256)
@@ -46,17 +49,21 @@ pub async fn download(
     let info = info_of(&artifact);
     let (tx, rx) = mpsc::channel(IN_FLIGHT_CHUNKS);
     let store = store.clone();
-    let slot = slots.claim();
+    let metrics = Arc::clone(&state.metrics);
+    let slot = state.download_slots.claim();
     tokio::spawn(async move {
-        if let Err(error) = send_chunks(&store, slot, upload_id, size, offset, info, &tx).await {
+        let sent = send_chunks(&store, &metrics, slot, upload_id, size, offset, info, &tx).await;
+        if let Err(error) = sent {
             let _ = tx.send(Err(error.into())).await;
         }
     });
     Ok(Box::pin(ReceiverStream::new(rx)))
 }
 
+#[allow(clippy::too_many_arguments)]
 async fn send_chunks(
     store: &Store,
+    metrics: &Metrics,
     mut slot: SlotClaim,
     upload_id: i64,
     size: u64,
@@ -98,6 +105,7 @@ async fn send_chunks(
         }
         offset += data.len() as u64;
         first = false;
+        metrics.sent(data.len());
         room.send(msg(download_response::Msg::Chunk(data)));
     }
     Ok(())

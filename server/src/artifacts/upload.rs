@@ -370,6 +370,7 @@ where
         }
         hasher.update(&chunk);
         validator.feed(&chunk)?;
+        state.metrics.received(chunk.len());
         // Taken only once the chunk is here, so a robot that stalls holds
         // none of the budget; given back when its run is committed.
         let permit = state.store.chunk_buffer_permit().await?;

@@ -8,7 +8,7 @@
 
 use sqlx::Row;
 
-use super::{Store, blob_io, now_s};
+use super::{Page, Store, blob_io, now_s};
 use parl_proto::v1::ArtifactKind;
 
 use crate::domain::RobotId;
@@ -64,6 +64,8 @@ pub struct StaleUpload {
 /// A visible artifact reference.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ArtifactRow {
+    /// The reference's row id (lists are paged by it).
+    pub id: i64,
     /// Content hash, lowercase hex.
     pub sha256: String,
     /// `ArtifactKind` value.
@@ -89,6 +91,7 @@ pub struct ChunkRow {
 
 pub(super) fn artifact_row(row: &sqlx::sqlite::SqliteRow) -> ArtifactRow {
     ArtifactRow {
+        id: row.get("id"),
         sha256: row.get("sha256"),
         kind: row.get("kind"),
         size: row.get::<i64, _>("size") as u64,
@@ -101,7 +104,9 @@ pub(super) fn artifact_row(row: &sqlx::sqlite::SqliteRow) -> ArtifactRow {
 /// Content bytes one 64 KiB overflow page holds (the rest is its link).
 const OVERFLOW_PAGE_BYTES: u64 = 65536 - 4;
 
-const ARTIFACT_COLUMNS: &str = "a.sha256, a.kind, b.size, a.round_id, a.robot_id, a.created_at";
+/// What [`artifact_row`] reads, from `artifacts a JOIN blobs b`.
+pub(super) const ARTIFACT_COLUMNS: &str =
+    "a.id, a.sha256, a.kind, b.size, a.round_id, a.robot_id, a.created_at";
 
 impl Store {
     /// The uploader's unfinished upload of this content, kind and round.
@@ -438,17 +443,20 @@ impl Store {
         Ok(found.is_some())
     }
 
-    /// Artifact references, filtered; `robot` = `Some` limits to its own.
+    /// A page of artifact references, filtered, oldest first; `robot` =
+    /// `Some` limits to its own.
     pub async fn list_artifacts(
         &self,
         robot: Option<RobotId>,
         round_id: i64,
         kind: ArtifactKind,
+        page: Page,
     ) -> Result<Vec<ArtifactRow>> {
         let rows = sqlx::query(&format!(
             r#"SELECT {ARTIFACT_COLUMNS} FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
                WHERE (? IS NULL OR a.robot_id = ?) AND (? = 0 OR a.round_id = ?) AND (? = 0 OR a.kind = ?)
-               ORDER BY a.id"#
+                 AND (? IS NULL OR a.id > ?)
+               ORDER BY a.id LIMIT ?"#
         ))
         .bind(robot.map(|r| r.0))
         .bind(robot.map(|r| r.0))
@@ -456,6 +464,9 @@ impl Store {
         .bind(round_id)
         .bind(i32::from(kind))
         .bind(i32::from(kind))
+        .bind(page.after)
+        .bind(page.after)
+        .bind(page.limit)
         .fetch_all(&self.reader)
         .await?;
         Ok(rows.iter().map(artifact_row).collect())

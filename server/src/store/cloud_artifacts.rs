@@ -5,6 +5,7 @@ use parl_proto::v1::ArtifactKind;
 use sha2::{Digest, Sha256};
 use sqlx::Row;
 
+use super::artifacts::{ARTIFACT_COLUMNS, artifact_row};
 use super::{ArtifactRow, Store, now_s};
 use crate::error::{Error, Result};
 
@@ -85,17 +86,16 @@ impl Store {
         }
         let mut rows = Vec::with_capacity(shas.len());
         for (sha, kind) in shas {
-            let row = sqlx::query(
-                r#"SELECT a.sha256, a.kind, b.size, a.round_id, a.robot_id, a.created_at
-                   FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
-                   WHERE a.sha256 = ? AND a.kind = ? AND a.round_id = ? AND a.robot_id IS NULL"#,
-            )
+            let row = sqlx::query(&format!(
+                r#"SELECT {ARTIFACT_COLUMNS} FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
+                   WHERE a.sha256 = ? AND a.kind = ? AND a.round_id = ? AND a.robot_id IS NULL"#
+            ))
             .bind(&sha)
             .bind(kind)
             .bind(round_id)
             .fetch_one(&mut *tx)
             .await?;
-            rows.push(super::artifacts::artifact_row(&row));
+            rows.push(artifact_row(&row));
         }
         tx.commit().await?;
         Ok(rows)
@@ -107,16 +107,15 @@ impl Store {
         round_id: i64,
         kind: ArtifactKind,
     ) -> Result<Vec<ArtifactRow>> {
-        let rows = sqlx::query(
-            r#"SELECT a.sha256, a.kind, b.size, a.round_id, a.robot_id, a.created_at
-               FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
-               WHERE a.robot_id IS NULL AND a.round_id = ? AND a.kind = ? ORDER BY a.id"#,
-        )
+        let rows = sqlx::query(&format!(
+            r#"SELECT {ARTIFACT_COLUMNS} FROM artifacts a JOIN blobs b ON b.sha256 = a.sha256
+               WHERE a.robot_id IS NULL AND a.round_id = ? AND a.kind = ? ORDER BY a.id"#
+        ))
         .bind(round_id)
         .bind(i32::from(kind))
         .fetch_all(&self.writer)
         .await?;
-        Ok(rows.iter().map(super::artifacts::artifact_row).collect())
+        Ok(rows.iter().map(artifact_row).collect())
     }
 
     /// The kind under which `robot` uploaded `sha256` to `round_id`, if it did.

@@ -3,7 +3,7 @@
 
 use sqlx::Row;
 
-use super::{Store, now_s};
+use super::{Page, Store, now_s};
 use crate::error::Result;
 
 /// A stored enrollment key (never the key itself).
@@ -62,11 +62,14 @@ impl Store {
         Ok(key_row(&row))
     }
 
-    /// Every key, by id.
-    pub async fn list_enrollment_keys(&self) -> Result<Vec<EnrollmentKeyRow>> {
+    /// A page of keys, by id.
+    pub async fn list_enrollment_keys(&self, page: Page) -> Result<Vec<EnrollmentKeyRow>> {
         let rows = sqlx::query(&format!(
-            "SELECT {KEY_COLUMNS} FROM enrollment_keys ORDER BY id"
+            "SELECT {KEY_COLUMNS} FROM enrollment_keys WHERE (? IS NULL OR id > ?) ORDER BY id LIMIT ?"
         ))
+        .bind(page.after)
+        .bind(page.after)
+        .bind(page.limit)
         .fetch_all(&self.reader)
         .await?;
         Ok(rows.iter().map(key_row).collect())

@@ -49,6 +49,17 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use crate::domain::Durability;
 use crate::error::{Error, Result};
 
+/// One page of a list: at most `limit` rows, those after the row whose id is
+/// `after` in the list's order (`None`: from the start). Lists are keyed by
+/// their rows' ids, so a page does not shift when rows are added meanwhile.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Page {
+    /// Id of the last row of the previous page.
+    pub after: Option<i64>,
+    /// Most rows.
+    pub limit: i64,
+}
+
 /// The schema, applied at start.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 

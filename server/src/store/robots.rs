@@ -3,7 +3,7 @@
 
 use sqlx::Row;
 
-use super::{Store, now_s};
+use super::{Page, Store, now_s};
 use crate::domain::RobotId;
 use crate::error::Result;
 
@@ -142,11 +142,16 @@ impl Store {
         Ok(row.as_ref().map(robot_row))
     }
 
-    /// Every robot, by id.
-    pub async fn list_robots(&self) -> Result<Vec<RobotRow>> {
-        let rows = sqlx::query(&format!("SELECT {ROBOT_COLUMNS} FROM robots ORDER BY id"))
-            .fetch_all(&self.reader)
-            .await?;
+    /// A page of robots, by id.
+    pub async fn list_robots(&self, page: Page) -> Result<Vec<RobotRow>> {
+        let rows = sqlx::query(&format!(
+            "SELECT {ROBOT_COLUMNS} FROM robots WHERE (? IS NULL OR id > ?) ORDER BY id LIMIT ?"
+        ))
+        .bind(page.after)
+        .bind(page.after)
+        .bind(page.limit)
+        .fetch_all(&self.reader)
+        .await?;
         Ok(rows.iter().map(robot_row).collect())
     }
 

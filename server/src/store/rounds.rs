@@ -3,7 +3,7 @@
 use sqlx::Row;
 
 use super::work::insert_work_items;
-use super::{NewWorkItem, Store, now_s};
+use super::{NewWorkItem, Page, Store, now_s};
 use crate::domain::{RobotId, Stage};
 use crate::error::Result;
 
@@ -83,11 +83,26 @@ impl Store {
         Ok(row.as_ref().map(round_row))
     }
 
-    /// Every round, newest first.
-    pub async fn list_rounds(&self) -> Result<Vec<RoundRow>> {
-        let rows = sqlx::query(r#"SELECT id, stage, config_json, failure_reason, created_at, updated_at FROM rounds ORDER BY id DESC"#)
-            .fetch_all(&self.reader)
-            .await?;
+    /// How many rounds each stage holds (stages without any left out).
+    pub async fn rounds_by_stage(&self) -> Result<Vec<(Stage, i64)>> {
+        Ok(
+            sqlx::query_as("SELECT stage, count(*) FROM rounds GROUP BY stage")
+                .fetch_all(&self.reader)
+                .await?,
+        )
+    }
+
+    /// A page of rounds, newest first.
+    pub async fn list_rounds(&self, page: Page) -> Result<Vec<RoundRow>> {
+        let rows = sqlx::query(
+            r#"SELECT id, stage, config_json, failure_reason, created_at, updated_at FROM rounds
+               WHERE (? IS NULL OR id < ?) ORDER BY id DESC LIMIT ?"#,
+        )
+        .bind(page.after)
+        .bind(page.after)
+        .bind(page.limit)
+        .fetch_all(&self.reader)
+        .await?;
         Ok(rows.iter().map(round_row).collect())
     }
 

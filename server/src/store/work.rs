@@ -4,7 +4,7 @@
 
 use sqlx::{Sqlite, Transaction};
 
-use super::{Store, now_ms, now_s};
+use super::{Page, Store, now_ms, now_s};
 use crate::domain::{RobotId, Stage, WorkKind, WorkState};
 use crate::error::{Error, Result};
 
@@ -136,12 +136,27 @@ impl Store {
         Ok(row)
     }
 
-    /// A round's items, oldest first.
-    pub async fn list_work(&self, round_id: i64) -> Result<Vec<WorkRow>> {
+    /// Work items whose lease runs at `now_ms` (a lapsed lease is offered
+    /// again, so it is not counted).
+    pub async fn live_leases(&self, now_ms: i64) -> Result<i64> {
+        Ok(sqlx::query_scalar(
+            "SELECT count(*) FROM work_items WHERE state = 'leased' AND lease_expires_at >= ?",
+        )
+        .bind(now_ms)
+        .fetch_one(&self.reader)
+        .await?)
+    }
+
+    /// A page of a round's items, oldest first.
+    pub async fn list_work(&self, round_id: i64, page: Page) -> Result<Vec<WorkRow>> {
         let rows = sqlx::query_as::<_, WorkRow>(&format!(
-            "SELECT {WORK_COLUMNS} FROM work_items WHERE round_id = ? ORDER BY id"
+            "SELECT {WORK_COLUMNS} FROM work_items WHERE round_id = ? AND (? IS NULL OR id > ?)
+             ORDER BY id LIMIT ?"
         ))
         .bind(round_id)
+        .bind(page.after)
+        .bind(page.after)
+        .bind(page.limit)
         .fetch_all(&self.reader)
         .await?;
         Ok(rows)

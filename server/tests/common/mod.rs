@@ -302,27 +302,18 @@ pub async fn artifacts(
     server
         .admin()
         .await
-        .operator()
-        .list_artifacts(pb::ListArtifactsRequest {
-            round_id,
-            kind: kind as i32,
-        })
+        .operator_artifacts(round_id, kind)
         .await
         .expect("list artifacts")
-        .into_inner()
-        .artifacts
 }
 
 pub async fn work_items(server: &TestServer, round_id: u64) -> Vec<pb::WorkItem> {
     server
         .admin()
         .await
-        .operator()
-        .list_work_items(pb::ListWorkItemsRequest { round_id })
+        .operator_work_items(round_id)
         .await
         .expect("list work")
-        .into_inner()
-        .items
 }
 
 /// Downloads an artifact as the operator.

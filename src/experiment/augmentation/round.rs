@@ -59,16 +59,10 @@ async fn artifacts(
     round_id: u64,
     kind: ArtifactKind,
 ) -> Result<Vec<pb::ArtifactInfo>> {
-    Ok(operator
-        .operator()
-        .list_artifacts(pb::ListArtifactsRequest {
-            round_id,
-            kind: kind as i32,
-        })
+    operator
+        .operator_artifacts(round_id, kind)
         .await
-        .with_context(|| format!("listing round {round_id}'s {}", kind.as_str_name()))?
-        .into_inner()
-        .artifacts)
+        .with_context(|| format!("listing round {round_id}'s {}", kind.as_str_name()))
 }
 
 /// The single artifact of `kind` that `owner` (0 = the cloud) stored.
@@ -120,13 +114,7 @@ async fn client_ids(
     round: &pb::Round,
     worlds: &[RobotWorld],
 ) -> Result<Vec<u64>> {
-    let registered = operator
-        .operator()
-        .list_robots(pb::ListRobotsRequest {})
-        .await
-        .context("listing robots")?
-        .into_inner()
-        .robots;
+    let registered = operator.operator_robots().await.context("listing robots")?;
     worlds
         .iter()
         .map(|w| {

@@ -58,12 +58,7 @@ async fn demo_then_study(args: DemoArgs, quick: bool) -> Result<AugmentationStud
     crate::demo::run(args).await?;
     let (url, stop, task) = serve(&out.join("parl.db")).await?;
     let operator = Connection::connect(&url, Some(server::ADMIN_TOKEN)).await?;
-    let rounds = operator
-        .operator()
-        .list_rounds(parl_proto::v1::ListRoundsRequest::default())
-        .await?
-        .into_inner()
-        .rounds;
+    let rounds = operator.operator_rounds().await?;
     let round_id = rounds.first().context("the demo ran no round")?.id;
     let worlds = demo_worlds(&settings, &out);
     let study = run(&AugmentationInputs {

@@ -36,6 +36,8 @@ pub struct LoopbackServer {
     pub addr: SocketAddr,
     /// `http://{addr}`.
     pub url: String,
+    /// Where its Prometheus page is, when started with one.
+    pub metrics: Option<SocketAddr>,
     stop: Option<oneshot::Sender<()>>,
     task: Option<JoinHandle<Result<(), ServeError>>>,
 }
@@ -43,17 +45,38 @@ pub struct LoopbackServer {
 impl LoopbackServer {
     /// Binds `127.0.0.1:0` and serves `config` there until [`Self::stop`].
     pub async fn start(config: Config) -> Self {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
+        Self::start_serving(config, false).await
+    }
+
+    /// As [`Self::start`], with the Prometheus page on another
+    /// `127.0.0.1:0` ([`Self::metrics`]).
+    pub async fn start_with_metrics(config: Config) -> Self {
+        Self::start_serving(config, true).await
+    }
+
+    async fn start_serving(config: Config, with_metrics: bool) -> Self {
+        let bind = || tokio::net::TcpListener::bind("127.0.0.1:0");
+        let listener = bind().await.expect("bind");
         let addr = listener.local_addr().expect("addr");
+        let metrics = if with_metrics {
+            Some(bind().await.expect("bind metrics"))
+        } else {
+            None
+        };
+        let metrics_addr = metrics.as_ref().map(|m| m.local_addr().expect("addr"));
         let (stop, stopped) = oneshot::channel::<()>();
-        let task = tokio::spawn(parl_server::serve_on(listener, config, async {
-            let _ = stopped.await;
-        }));
+        let task = tokio::spawn(parl_server::serve_on_listeners(
+            listener,
+            metrics,
+            config,
+            async {
+                let _ = stopped.await;
+            },
+        ));
         Self {
             addr,
             url: format!("http://{addr}"),
+            metrics: metrics_addr,
             stop: Some(stop),
             task: Some(task),
         }

@@ -43,7 +43,10 @@ pub async fn ensure_initial_encoder(
         return Ok(first);
     }
     let config = config.clone();
-    let bytes = blocking(move || initial_encoder_bytes(&config, round_id)).await?;
+    let bytes = blocking(state, "initial_encoder", move || {
+        initial_encoder_bytes(&config, round_id)
+    })
+    .await?;
     let shas = publish(state, round_id, vec![(ArtifactKind::SharedEncoder, bytes)]).await?;
     let sha = shas
         .into_iter()
@@ -126,7 +129,10 @@ pub async fn after_sub_round(
     }
     let updates = sub_round_updates(state, round_id, &items).await?;
     let config = view.config.clone();
-    let bytes = blocking(move || average(&config, &updates)).await?;
+    let bytes = blocking(state, "encoder_aggregation", move || {
+        average(&config, &updates)
+    })
+    .await?;
     let sha = publish(state, round_id, vec![(ArtifactKind::SharedEncoder, bytes)])
         .await?
         .into_iter()

@@ -32,6 +32,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 pub use publish::publish;
 
+use crate::state::ServerState;
+
 /// Why a cloud step did not finish.
 #[derive(Debug, thiserror::Error)]
 pub enum CloudError {
@@ -118,13 +120,19 @@ pub fn seed(round_id: i64, purpose: &str) -> u64 {
         })
 }
 
-/// Runs CPU-heavy model code off the async threads.
+/// Runs CPU-heavy model code off the async threads, its duration recorded
+/// as the cloud step `step` (`parl_cloud_step_seconds`).
 async fn blocking<T: Send + 'static>(
+    state: &ServerState,
+    step: &'static str,
     f: impl FnOnce() -> CloudResult<T> + Send + 'static,
 ) -> CloudResult<T> {
-    tokio::task::spawn_blocking(f)
+    let started = std::time::Instant::now();
+    let result = tokio::task::spawn_blocking(f)
         .await
-        .map_err(|e| CloudError::Task(e.to_string()))?
+        .map_err(|e| CloudError::Task(e.to_string()))?;
+    state.metrics.cloud_step(step, started.elapsed());
+    result
 }
 
 /// The networks of a round: its preset at its resolution.

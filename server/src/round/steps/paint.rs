@@ -83,7 +83,7 @@ pub async fn ensure_painted(
         map_set.to_owned(),
         encoder.to_owned(),
     );
-    let (artifacts, scores) = blocking(move || {
+    let (artifacts, scores) = blocking(state, "painting", move || {
         let (_, maps) = decode_maps(
             &set_bytes,
             config.image_height,

@@ -170,8 +170,10 @@ pub async fn ensure_assisted_policy(
         labels.clone(),
         cancel.clone(),
     );
-    let bytes =
-        blocking(move || train(&config, round_id, &scores, &labels, &sets, &cancel)).await?;
+    let bytes = blocking(state, "policy_training", move || {
+        train(&config, round_id, &scores, &labels, &sets, &cancel)
+    })
+    .await?;
     let sha = publish(state, round_id, vec![(ArtifactKind::AssistedPolicy, bytes)])
         .await?
         .into_iter()

@@ -21,7 +21,7 @@ pub async fn publish(
 ) -> CloudResult<Vec<String>> {
     let specs = state.model_specs(round_id).await?;
     let config = Arc::clone(&state.config);
-    let artifacts = blocking(move || {
+    let artifacts = blocking(state, "publish", move || {
         for (kind, bytes) in &artifacts {
             check(&config, &specs, *kind, bytes)?;
         }

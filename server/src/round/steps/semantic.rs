@@ -72,7 +72,10 @@ pub async fn ensure_augmented_maps(
     }
     let (config, cancel) = (config.clone(), cancel.clone());
     let started = std::time::Instant::now();
-    let (set, module) = blocking(move || augment(&config, round_id, &robots, &cancel)).await?;
+    let (set, module) = blocking(state, "semantic_augmentation", move || {
+        augment(&config, round_id, &robots, &cancel)
+    })
+    .await?;
     let shas = publish(
         state,
         round_id,
