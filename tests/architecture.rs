@@ -33,6 +33,8 @@ const SERVER_LAYERS: [&[&str]; 6] = [
         "tls",
         "transfer_slots",
         "metrics",
+        "deadline",
+        "connection_cap",
     ],
     &["store"],
     &["auth", "sessions", "peers", "health"],

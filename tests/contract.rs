@@ -11,7 +11,6 @@ use common::*;
 use futures::StreamExt;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, UploadHeader};
 use security_common::{labelling_round, poll};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tonic::Code;
 
 #[tokio::test]
@@ -1008,36 +1007,9 @@ async fn reflection_v1_and_v1alpha_list_every_service() {
     server.stop().await;
 }
 
-/// `GET /metrics` over HTTP/1: the Content-Type and the body.
-async fn scrape(addr: std::net::SocketAddr) -> (String, String) {
-    let mut socket = tokio::net::TcpStream::connect(addr).await.expect("connect");
-    socket
-        .write_all(b"GET /metrics HTTP/1.1\r\nHost: parl\r\nConnection: close\r\n\r\n")
-        .await
-        .expect("request");
-    let mut answer = String::new();
-    socket.read_to_string(&mut answer).await.expect("answer");
-    let (head, body) = answer.split_once("\r\n\r\n").expect("an HTTP answer");
-    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
-    let content_type = head
-        .lines()
-        .find_map(|l| l.strip_prefix("content-type: "))
-        .expect("a content type");
-    (content_type.to_owned(), body.to_owned())
-}
-
-/// The value of one series on a metrics page.
-fn value(page: &str, series: &str) -> f64 {
-    page.lines()
-        .find_map(|line| line.strip_prefix(series)?.strip_prefix(' '))
-        .unwrap_or_else(|| panic!("{series} missing from\n{page}"))
-        .parse()
-        .expect("a number")
-}
-
 #[tokio::test]
 async fn the_metrics_page_counts_rounds_streams_leases_bytes_and_refused_uploads() {
-    let server = TestServer::start_with_metrics().await;
+    let server = TestServer::start_with_metrics(|_| {}).await;
     let page_at = server.metrics.expect("a metrics address");
     let (_, _, robot) = server.robot("alice").await;
 
@@ -1061,25 +1033,25 @@ async fn the_metrics_page_counts_rounds_streams_leases_bytes_and_refused_uploads
         .await
         .expect("subscribe");
 
-    let (content_type, page) = scrape(page_at).await;
+    let (content_type, page) = scrape_metrics(page_at).await;
     assert_eq!(content_type, "text/plain; version=0.0.4; charset=utf-8");
-    assert_eq!(value(&page, "parl_rounds{stage=\"LABELLING\"}"), 1.0);
-    assert_eq!(value(&page, "parl_rounds{stage=\"OPEN\"}"), 0.0);
-    assert_eq!(value(&page, "parl_leases"), 1.0);
-    assert_eq!(value(&page, "parl_robots_connected"), 1.0);
+    assert_eq!(metric(&page, "parl_rounds{stage=\"LABELLING\"}"), 1.0);
+    assert_eq!(metric(&page, "parl_rounds{stage=\"OPEN\"}"), 0.0);
+    assert_eq!(metric(&page, "parl_leases"), 1.0);
+    assert_eq!(metric(&page, "parl_robots_connected"), 1.0);
     // In: the robot's JSON, then the operator's image set; out: one download.
-    let received = value(&page, "parl_transfer_bytes_total{direction=\"in\"}");
+    let received = metric(&page, "parl_transfer_bytes_total{direction=\"in\"}");
     let set_bytes = image_set(frames).len();
     assert!(
         received >= (metrics_json.len() + set_bytes) as f64,
         "{received} bytes in"
     );
     assert_eq!(
-        value(&page, "parl_transfer_bytes_total{direction=\"out\"}"),
+        metric(&page, "parl_transfer_bytes_total{direction=\"out\"}"),
         metrics_json.len() as f64
     );
     assert_eq!(
-        value(&page, "parl_upload_errors_total{code=\"InvalidArgument\"}"),
+        metric(&page, "parl_upload_errors_total{code=\"InvalidArgument\"}"),
         1.0
     );
     server.stop().await;

@@ -603,3 +603,150 @@ async fn artifact_pages_keep_their_filter_and_the_robots_own_references() {
         .await;
     server.stop().await;
 }
+
+/// A TCP relay in front of a server that can stop moving bytes either way
+/// while keeping both sockets open: a link gone half-open (a robot out of
+/// radio range, a NAT that dropped its mapping).
+struct FreezingRelay {
+    url: String,
+    frozen: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl FreezingRelay {
+    async fn start(target: std::net::SocketAddr) -> Self {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind relay");
+        let url = format!("http://{}", listener.local_addr().expect("addr"));
+        let frozen = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let task = tokio::spawn({
+            let frozen = frozen.clone();
+            async move {
+                while let Ok((robot, _)) = listener.accept().await {
+                    let server = tokio::net::TcpStream::connect(target)
+                        .await
+                        .expect("relay to the server");
+                    let (robot_in, robot_out) = robot.into_split();
+                    let (server_in, server_out) = server.into_split();
+                    tokio::spawn(pump(robot_in, server_out, frozen.clone()));
+                    tokio::spawn(pump(server_in, robot_out, frozen.clone()));
+                }
+            }
+        });
+        Self { url, frozen, task }
+    }
+
+    fn freeze(&self) {
+        self.frozen.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
+impl Drop for FreezingRelay {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+/// Copies `from` to `to` until either closes; once `frozen`, it holds what
+/// it read and reads no more, keeping both sockets open.
+async fn pump(
+    mut from: tokio::net::tcp::OwnedReadHalf,
+    mut to: tokio::net::tcp::OwnedWriteHalf,
+    frozen: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut buf = vec![0u8; 64 << 10];
+    loop {
+        let n = match from.read(&mut buf).await {
+            Ok(0) | Err(_) => return,
+            Ok(n) => n,
+        };
+        while frozen.load(std::sync::atomic::Ordering::SeqCst) {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        if to.write_all(&buf[..n]).await.is_err() {
+            return;
+        }
+    }
+}
+
+#[tokio::test]
+async fn a_half_open_link_is_dropped_by_keepalive_and_gives_back_its_streams() {
+    let server = TestServer::start_with_metrics(|c| {
+        c.limits.keepalive_interval_ms = 200;
+        c.limits.keepalive_timeout_ms = 200;
+    })
+    .await;
+    let page_at = server.metrics.expect("metrics");
+    let (_, token, _) = server.robot("walkabout").await;
+    let relay = FreezingRelay::start(server.addr).await;
+    let robot = parl_client::Connection::connect(&relay.url, Some(&token))
+        .await
+        .expect("connect through the relay");
+    let _work = robot
+        .robot()
+        .subscribe(pb::SubscribeRequest { round_id: 0 })
+        .await
+        .expect("subscribe");
+    let connected = || async { metric(&scrape_metrics(page_at).await.1, "parl_robots_connected") };
+    assert_eq!(connected().await, 1.0);
+
+    relay.freeze();
+    let mut waited = Duration::ZERO;
+    while connected().await != 0.0 {
+        assert!(
+            waited < PATIENCE,
+            "the half-open link still holds its stream after {waited:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        waited += Duration::from_millis(50);
+    }
+    drop(robot);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn unary_calls_meet_their_deadline_while_uploads_run_as_long_as_they_move() {
+    let server = TestServer::start_with(|c| c.limits.request_timeout_ms = 1).await;
+    let admin = server.admin().await;
+    // Three 1 MiB chunks through SQLite: far more than 1 ms, and not cut.
+    let json = format!(r#"{{"note": "{}"}}"#, "a".repeat(3 << 20));
+    admin_upload(&admin, ArtifactKind::Metrics, 0, json.as_bytes()).await;
+    // StartRound builds the round's networks: far more than 1 ms.
+    let result = admin
+        .operator()
+        .start_round(pb::StartRoundRequest::default())
+        .await;
+    let status = result.expect_err("past the deadline");
+    assert_eq!(status.code(), Code::DeadlineExceeded, "{status:?}");
+    assert!(
+        status.message().contains("request_timeout_ms"),
+        "{status:?}"
+    );
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn connections_past_the_cap_wait_until_one_closes() {
+    let server = TestServer::start_with(|c| c.limits.max_connections = 1).await;
+    let first = server.admin().await;
+    first
+        .operator_robots()
+        .await
+        .expect("the first connection is served");
+    let second = server.admin().await;
+    let waiting = tokio::spawn(async move { second.operator_robots().await.map(|r| r.len()) });
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert!(
+        !waiting.is_finished(),
+        "a second connection was served past a cap of 1"
+    );
+    drop(first);
+    let served = tokio::time::timeout(PATIENCE, waiting)
+        .await
+        .expect("served once the first closed")
+        .expect("join");
+    assert_eq!(served.expect("list robots"), 0);
+    server.stop().await;
+}

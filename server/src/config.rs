@@ -141,6 +141,24 @@ pub struct Limits {
     /// Milliseconds a transfer may make no progress before its slot goes to
     /// a waiting one (2,000); it queues again when it moves.
     pub transfer_idle_ms: u64,
+    /// Milliseconds a unary call may take before it is answered
+    /// DEADLINE_EXCEEDED (60,000; a client's shorter `grpc-timeout` wins).
+    /// Client-streaming uploads are bounded by their transfer rate instead,
+    /// streaming answers by their peer.
+    pub request_timeout_ms: u64,
+    /// Milliseconds between HTTP/2 pings on an idle connection (30,000; 0:
+    /// none). A peer that does not answer one within `keepalive_timeout_ms`
+    /// is disconnected, and its streams end: a half-open link gives back
+    /// what its calls held.
+    pub keepalive_interval_ms: u64,
+    /// Milliseconds to wait for a ping's answer (10,000).
+    pub keepalive_timeout_ms: u64,
+    /// TCP connections served at once (1,024); further peers wait in the
+    /// listen backlog until one closes.
+    pub max_connections: usize,
+    /// Milliseconds a TLS handshake may take (10,000); a peer that stalls
+    /// in it is disconnected.
+    pub tls_handshake_timeout_ms: u64,
 }
 
 impl Default for Limits {
@@ -156,6 +174,11 @@ impl Default for Limits {
             max_outputs_per_completion: 1024,
             active_transfers: 8,
             transfer_idle_ms: 2000,
+            request_timeout_ms: 60_000,
+            keepalive_interval_ms: 30_000,
+            keepalive_timeout_ms: 10_000,
+            max_connections: 1024,
+            tls_handshake_timeout_ms: 10_000,
         }
     }
 }
@@ -343,6 +366,23 @@ impl Config {
                 setting: "staged_upload_gc_interval_s",
                 problem: "must be at least 1 second",
             });
+        }
+        let limits = &self.limits;
+        for (setting, value) in [
+            ("limits.request_timeout_ms", limits.request_timeout_ms),
+            ("limits.keepalive_timeout_ms", limits.keepalive_timeout_ms),
+            (
+                "limits.tls_handshake_timeout_ms",
+                limits.tls_handshake_timeout_ms,
+            ),
+            ("limits.max_connections", limits.max_connections as u64),
+        ] {
+            if value == 0 {
+                return Err(ConfigError::Invalid {
+                    setting,
+                    problem: "must be at least 1",
+                });
+            }
         }
         if self.tls_cert.is_some() != self.tls_key.is_some() {
             return Err(ConfigError::Inconsistent(

@@ -8,6 +8,8 @@ pub mod api;
 pub mod artifacts;
 pub mod auth;
 pub mod config;
+pub mod connection_cap;
+pub mod deadline;
 pub mod domain;
 pub mod error;
 pub mod health;
@@ -23,12 +25,11 @@ pub mod validate;
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::time::Duration;
 
 use parl_proto::v1::{admin_server::AdminServer, parl_server::ParlServer};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio_stream::StreamExt as _;
-use tokio_stream::wrappers::TcpListenerStream;
 
 pub use config::{Config, ServeArgs};
 pub use error::{Error, Result};
@@ -148,7 +149,7 @@ pub async fn serve_on_listeners(
     })?;
     // Checked before the database opens: a refused transport changes nothing.
     let tls = tls::server_tls(&config, local)?;
-    let connection_streams = config.limits.max_concurrent_streams_per_connection;
+    let limits = config.limits.clone();
     let store = Store::open_with(
         &config.db,
         store::StoreOptions {
@@ -236,6 +237,8 @@ pub async fn serve_on_listeners(
     if let Some(tls) = tls {
         builder = builder.tls_config(tls)?;
     }
+    let keepalive = (limits.keepalive_interval_ms > 0)
+        .then(|| Duration::from_millis(limits.keepalive_interval_ms));
     let served = builder
         // Flow-control windows bound what a client can push ahead of SQLite:
         // a robot whose upload waits for the writer parks up to a window of
@@ -243,22 +246,24 @@ pub async fn serve_on_listeners(
         // (docs/perf-transfers.md).
         .initial_stream_window_size(Some(256 << 10))
         .initial_connection_window_size(Some(512 << 10))
-        .max_concurrent_streams(Some(connection_streams))
+        .max_concurrent_streams(Some(limits.max_concurrent_streams_per_connection))
         .http2_max_header_list_size(Some(MAX_HEADER_LIST_BYTES))
+        .http2_keepalive_interval(keepalive)
+        .http2_keepalive_timeout(Some(Duration::from_millis(limits.keepalive_timeout_ms)))
+        .layer(deadline::UnaryDeadlineLayer::new(Duration::from_millis(
+            limits.request_timeout_ms,
+        )))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(parl)
         .add_service(admin)
-        // Nagle's algorithm holds back the small frames the server answers an
-        // upload with (window updates) while earlier ones are unacknowledged,
-        // and the robot stops sending until they come (docs/perf-transfers.md).
+        // Nagle's algorithm is off on every connection: it holds back the small
+        // frames the server answers an upload with (window updates) while earlier
+        // ones are unacknowledged, and the robot stops sending until they come
+        // (docs/perf-transfers.md).
         .serve_with_incoming_shutdown(
-            TcpListenerStream::new(listener).map(|accepted| {
-                accepted.inspect(|stream| {
-                    let _ = stream.set_nodelay(true);
-                })
-            }),
+            connection_cap::accept_capped(listener, limits.max_connections),
             signal,
         )
         .await;

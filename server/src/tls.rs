@@ -8,6 +8,7 @@
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 use tonic::transport::{Identity, ServerTlsConfig};
 
@@ -56,7 +57,11 @@ pub fn server_tls(config: &Config, local: SocketAddr) -> Result<Option<ServerTls
     let cert_pem = read_pem(cert, "tls_cert", "CERTIFICATE")?;
     let key_pem = read_pem(key, "tls_key", "PRIVATE KEY")?;
     Ok(Some(
-        ServerTlsConfig::new().identity(Identity::from_pem(cert_pem, key_pem)),
+        ServerTlsConfig::new()
+            .identity(Identity::from_pem(cert_pem, key_pem))
+            .timeout(Duration::from_millis(
+                config.limits.tls_handshake_timeout_ms,
+            )),
     ))
 }
 

@@ -48,9 +48,10 @@ impl TestServer {
         Self::start_serving(tweak, false).await
     }
 
-    /// Starts a server with its Prometheus page on a loopback port of its own.
-    pub async fn start_with_metrics() -> Self {
-        Self::start_serving(|_| {}, true).await
+    /// Starts a server whose config `tweak` adjusts, with its Prometheus
+    /// page on a loopback port of its own.
+    pub async fn start_with_metrics(tweak: impl FnOnce(&mut Config)) -> Self {
+        Self::start_serving(tweak, true).await
     }
 
     async fn start_serving(tweak: impl FnOnce(&mut Config), with_metrics: bool) -> Self {
@@ -293,3 +294,32 @@ pub const TO_LABELLING: [RoundStage; 4] = [
     RoundStage::Augmenting,
     RoundStage::Labelling,
 ];
+
+/// `GET /metrics` over HTTP/1: the Content-Type and the body.
+pub async fn scrape_metrics(addr: std::net::SocketAddr) -> (String, String) {
+    let mut socket = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    let request = b"GET /metrics HTTP/1.1\r\nHost: parl\r\nConnection: close\r\n\r\n";
+    tokio::io::AsyncWriteExt::write_all(&mut socket, request)
+        .await
+        .expect("request");
+    let mut answer = String::new();
+    tokio::io::AsyncReadExt::read_to_string(&mut socket, &mut answer)
+        .await
+        .expect("answer");
+    let (head, body) = answer.split_once("\r\n\r\n").expect("an HTTP answer");
+    assert!(head.starts_with("HTTP/1.1 200"), "{head}");
+    let content_type = head
+        .lines()
+        .find_map(|l| l.strip_prefix("content-type: "))
+        .expect("a content type");
+    (content_type.to_owned(), body.to_owned())
+}
+
+/// The value of one series on a metrics page.
+pub fn metric(page: &str, series: &str) -> f64 {
+    page.lines()
+        .find_map(|line| line.strip_prefix(series)?.strip_prefix(' '))
+        .unwrap_or_else(|| panic!("{series} missing from\n{page}"))
+        .parse()
+        .expect("a number")
+}
