@@ -518,8 +518,14 @@ async fn main() -> Result<()> {
     let (robots, tasks, idle_robots) = args()?;
     let dir = tempfile::tempdir()?;
     let config = dir.path().join("server.toml");
-    // The operator drives the stages: no cloud steps between them.
-    std::fs::write(&config, "cloud_steps = false\n")?;
+    // The operator drives the stages: no cloud steps between them. Every
+    // simulated robot comes from 127.0.0.1, so the per-peer Register limit is
+    // lifted, and the connection cap raised above the fleet (one connection a
+    // robot).
+    std::fs::write(
+        &config,
+        "cloud_steps = false\n[limits]\nregister_per_minute = 0\nmax_connections = 4096\n",
+    )?;
     let config = config.to_str().context("config path")?.to_owned();
     let server = Server::start_with(&dir.path().join("load.db"), &["--config", &config])?;
     let stats = Arc::new(Stats::default());

@@ -750,3 +750,79 @@ async fn connections_past_the_cap_wait_until_one_closes() {
     assert_eq!(served.expect("list robots"), 0);
     server.stop().await;
 }
+
+#[tokio::test]
+async fn a_robot_trickling_on_every_stream_leaves_the_slots_to_others() {
+    // Two slots each way, one per robot, rates judged over 1 s; a byte every
+    // 0.5 s never idles a slot for transfer_idle_ms (2 s).
+    let server = TestServer::start_with(|c| {
+        c.limits.active_transfers = 2;
+        c.limits.transfer_slots_per_robot = 1;
+        c.limits.transfer_rate_window_ms = 1000;
+    })
+    .await;
+    let (_, _, hostile) = server.robot("trickler").await;
+    let (_, _, other) = server.robot("other").await;
+    let bytes = safetensors(&[("w", &[256, 1024])]); // 1 MiB
+    let sha = uploaded(&other, ArtifactKind::EncoderUpdate, 0, &bytes).await;
+
+    // Every stream the trickler may open: a byte of its upload every 0.5 s.
+    let streams = 16;
+    let mut trickles = Vec::new();
+    for i in 0..streams {
+        let json = format!(r#"{{"stream": {i}, "pad": "{}"}}"#, "x".repeat(40));
+        let messages = upload_messages(ArtifactKind::Metrics, 0, json.as_bytes(), 1);
+        let slow = futures::stream::iter(messages).then(|message| async move {
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            message
+        });
+        let mut robot = hostile.robot();
+        trickles.push(tokio::spawn(
+            async move { robot.upload_artifact(slow).await },
+        ));
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+
+    // Another robot's 1 MiB upload and download go through meanwhile.
+    let started = std::time::Instant::now();
+    let other_bytes = safetensors(&[("w", &[256, 1024]), ("b", &[4])]);
+    tokio::time::timeout(
+        PATIENCE,
+        upload(&other, ArtifactKind::EncoderUpdate, 0, &other_bytes),
+    )
+    .await
+    .expect("the trickler held every upload slot")
+    .expect("upload");
+    let (_, got) = tokio::time::timeout(PATIENCE, download(&other, &sha))
+        .await
+        .expect("the trickler held every download slot")
+        .expect("download");
+    assert!(got == bytes);
+    eprintln!(
+        "1 MiB up and down beside {streams} trickling streams: {:.2} s",
+        started.elapsed().as_secs_f64()
+    );
+
+    // The trickle that holds a slot for a whole window is ended, resumable.
+    let mut waited = Duration::ZERO;
+    while !trickles.iter().any(|t| t.is_finished()) {
+        assert!(waited < PATIENCE, "no trickling upload ended in {waited:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        waited += Duration::from_millis(50);
+    }
+    let mut aborted = 0;
+    for trickle in trickles {
+        trickle.abort();
+        if let Ok(Err(status)) = trickle.await {
+            assert_eq!(status.code(), Code::Aborted, "{status:?}");
+            assert!(
+                status.message().contains("min_transfer_bytes_per_s")
+                    && status.message().contains("resume from offset"),
+                "{status:?}"
+            );
+            aborted += 1;
+        }
+    }
+    assert!(aborted >= 1, "no trickling upload was ended for its rate");
+    server.stop().await;
+}

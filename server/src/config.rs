@@ -141,6 +141,17 @@ pub struct Limits {
     /// Milliseconds a transfer may make no progress before its slot goes to
     /// a waiting one (2,000); it queues again when it moves.
     pub transfer_idle_ms: u64,
+    /// Of `active_transfers`, the slots one robot may hold at once in each
+    /// direction (2): a robot's further transfers wait behind its own, so a
+    /// robot, however many streams it opens, leaves the rest to others.
+    pub transfer_slots_per_robot: usize,
+    /// Bytes per second a transfer must move while it holds a slot,
+    /// averaged over `transfer_rate_window_ms` (16,384; 0: no minimum). A
+    /// slower one is ended ABORTED, an upload's staged bytes kept for a
+    /// resume: a robot trickling a byte at a time cannot sit on a slot.
+    pub min_transfer_bytes_per_s: u64,
+    /// Milliseconds over which that rate is judged (10,000).
+    pub transfer_rate_window_ms: u64,
     /// Milliseconds a unary call may take before it is answered
     /// DEADLINE_EXCEEDED (60,000; a client's shorter `grpc-timeout` wins).
     /// Client-streaming uploads are bounded by their transfer rate instead,
@@ -174,6 +185,9 @@ impl Default for Limits {
             max_outputs_per_completion: 1024,
             active_transfers: 8,
             transfer_idle_ms: 2000,
+            transfer_slots_per_robot: 2,
+            min_transfer_bytes_per_s: 16 << 10,
+            transfer_rate_window_ms: 10_000,
             request_timeout_ms: 60_000,
             keepalive_interval_ms: 30_000,
             keepalive_timeout_ms: 10_000,

@@ -49,6 +49,10 @@ pub enum Error {
     /// The client's stream broke mid-way; what was stored stays for a resume.
     #[error("stream broken: {0}")]
     StreamBroken(String),
+    /// A transfer moved too few bytes while holding a slot; an upload's
+    /// staged bytes stay for a resume.
+    #[error("too slow: {0}")]
+    TooSlow(String),
     /// The server is shutting down.
     #[error("server shutting down")]
     ShuttingDown,
@@ -73,6 +77,7 @@ impl From<Error> for Status {
             Error::FailedPrecondition(why) => Status::failed_precondition(why),
             Error::Aborted(why) => Status::aborted(why),
             Error::StreamBroken(why) => Status::new(Code::Cancelled, why),
+            Error::TooSlow(why) => Status::aborted(why),
             Error::ShuttingDown => Status::unavailable("server shutting down"),
             Error::Database(error) => match StorageFault::of(&error) {
                 // The operator must act (free space, remount): said plainly

@@ -15,7 +15,7 @@ use crate::metrics::Metrics;
 use crate::peers::RegisterLimit;
 use crate::sessions::Sessions;
 use crate::store::{Store, Uploader};
-use crate::transfer_slots::TransferSlots;
+use crate::transfer_slots::{SlotRules, TransferSlots};
 use crate::validate::ModelSpecs;
 
 /// Identity of an upload in progress.
@@ -65,10 +65,14 @@ pub struct ServerState {
 }
 
 fn transfer_slots(config: &Config) -> TransferSlots {
-    TransferSlots::new(
-        config.limits.active_transfers,
-        Duration::from_millis(config.limits.transfer_idle_ms),
-    )
+    let limits = &config.limits;
+    TransferSlots::new(SlotRules {
+        slots: limits.active_transfers,
+        idle: Duration::from_millis(limits.transfer_idle_ms),
+        per_robot: limits.transfer_slots_per_robot,
+        min_bytes_per_s: limits.min_transfer_bytes_per_s,
+        rate_window: Duration::from_millis(limits.transfer_rate_window_ms),
+    })
 }
 
 impl ServerState {

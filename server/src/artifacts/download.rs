@@ -50,7 +50,7 @@ pub async fn download(
     let (tx, rx) = mpsc::channel(IN_FLIGHT_CHUNKS);
     let store = store.clone();
     let metrics = Arc::clone(&state.metrics);
-    let slot = state.download_slots.claim();
+    let slot = state.download_slots.claim(reader.robot_id());
     tokio::spawn(async move {
         let sent = send_chunks(&store, &metrics, slot, upload_id, size, offset, info, &tx).await;
         if let Err(error) = sent {
@@ -103,6 +103,9 @@ async fn send_chunks(
                 "upload {upload_id}: empty chunk at {offset}"
             )));
         }
+        slot.moved(data.len()).map_err(|slow| {
+            Error::TooSlow(format!("download {slow}; resume from offset {offset}"))
+        })?;
         offset += data.len() as u64;
         first = false;
         metrics.sent(data.len());

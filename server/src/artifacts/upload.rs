@@ -21,7 +21,7 @@ use sha2::{Digest, Sha256};
 use tokio::sync::{OwnedSemaphorePermit, mpsc};
 use tonic::Status;
 
-use super::{check_sha256, size_cap};
+use super::{SlotClaim, check_sha256, size_cap};
 use crate::error::{Error, Result};
 use crate::state::{ServerState, UploadClaim, UploadKey};
 use crate::store::{ArtifactRow, StagingUpload, Store, Uploader};
@@ -101,11 +101,17 @@ where
     let mut validator = ContentValidator::new(kind, header.total_size, rules)
         .ok_or_else(|| Error::InvalidArgument("artifact kind is unspecified".into()))?;
     let mut hasher = Sha256::new();
+    // The stream is read only while holding a slot (see `TransferSlots`); so is
+    // the staged prefix re-read, or a robot resuming over and over would make the
+    // server re-read its bytes outside every limit.
+    let mut slot = state.upload_slots.claim(uploader.robot_id());
+    slot.take().await;
     replay_staged(state, &staging, &mut hasher, &mut validator).await?;
 
     let result = receive_chunks(
         state,
         &claim,
+        &mut slot,
         &staging,
         &header,
         &mut stream,
@@ -126,8 +132,8 @@ where
             return Err(error);
         }
         Ok(received) => finish(hasher, validator, &header, received),
-        Err(error @ Error::StreamBroken(_)) => {
-            tracing::info!(upload = staging.id, %error, "upload stream broke; staged bytes kept for resume");
+        Err(error @ (Error::StreamBroken(_) | Error::TooSlow(_))) => {
+            tracing::info!(upload = staging.id, %error, "upload stream ended; staged bytes kept for resume");
             return Err(error);
         }
         Err(error) => Err(error),
@@ -270,9 +276,11 @@ type Queued = (Bytes, OwnedSemaphorePermit);
 /// after a clean end are the bytes received. Whatever ends the stream, every
 /// chunk received before it is stored before this returns (a broken stream
 /// thus stays resumable from its last byte), and the writer has ended.
+#[allow(clippy::too_many_arguments)]
 async fn receive_chunks<S>(
     state: &ServerState,
     claim: &Arc<UploadClaim>,
+    slot: &mut SlotClaim,
     staging: &StagingUpload,
     header: &UploadHeader,
     stream: &mut S,
@@ -290,7 +298,10 @@ where
         staging.received,
         queued,
     ));
-    let received = feed_chunks(state, staging, header, stream, hasher, validator, queue).await;
+    let received = feed_chunks(
+        state, slot, staging, header, stream, hasher, validator, queue,
+    )
+    .await;
     let stored = writer
         .await
         .map_err(|e| Error::Internal(format!("upload {}: writer task: {e}", staging.id)))?;
@@ -309,8 +320,10 @@ where
 /// Reads the stream, checks, hashes and validates each chunk and queues it
 /// for the writer; returns the bytes received. Dropping `queue` at the end
 /// tells the writer no more chunks come.
+#[allow(clippy::too_many_arguments)]
 async fn feed_chunks<S>(
     state: &ServerState,
+    slot: &mut SlotClaim,
     staging: &StagingUpload,
     header: &UploadHeader,
     stream: &mut S,
@@ -324,8 +337,6 @@ where
     let mut offset = staging.received;
     let max_messages = state.config.limits.max_chunks_per_upload;
     let mut messages = 0u64;
-    // The stream is read only while holding a slot (see `TransferSlots`).
-    let mut slot = state.upload_slots.claim();
     while let Some(message) = slot.hold_while(stream.next()).await {
         // Counted before anything else, empty chunks included: a peer
         // cannot keep the server busy with an endless stream of tiny ones.
@@ -351,6 +362,9 @@ where
             }
             Err(status) => return Err(Error::StreamBroken(status.message().to_owned())),
         };
+        slot.moved(chunk.len()).map_err(|slow| {
+            Error::TooSlow(format!("upload {slow}; resume from offset {offset}"))
+        })?;
         if chunk.len() > parl_proto::MAX_CHUNK_BYTES {
             return Err(Error::InvalidArgument(format!(
                 "chunk of {} bytes exceeds {} bytes",

@@ -24,7 +24,8 @@ pub enum Uploader {
 }
 
 impl Uploader {
-    fn robot_id(self) -> Option<i64> {
+    /// The robot's id; `None` for the cloud.
+    pub fn robot_id(self) -> Option<i64> {
         match self {
             Self::Robot(id) => Some(id.0),
             Self::Cloud => None,
