@@ -35,6 +35,7 @@ const SERVER_LAYERS: [&[&str]; 6] = [
         "metrics",
         "deadline",
         "connection_cap",
+        "crash_points",
     ],
     &["store"],
     &["auth", "sessions", "peers", "health"],

@@ -826,3 +826,46 @@ async fn a_robot_trickling_on_every_stream_leaves_the_slots_to_others() {
     assert!(aborted >= 1, "no trickling upload was ended for its rate");
     server.stop().await;
 }
+
+#[tokio::test]
+async fn a_robot_holds_at_most_its_round_quota_staged_uploads_included() {
+    const MIB: usize = 1 << 20;
+    let server =
+        TestServer::start_with(|c| c.limits.robot_round_quota_bytes = 5 * MIB as u64).await;
+    let (_, _, robot) = server.robot("hoarder").await;
+    let (_, _, other) = server.robot("other").await;
+    let note = |tag: &str| format!(r#"{{"{tag}": "{}"}}"#, "a".repeat(2 * MIB)).into_bytes();
+
+    upload(&robot, ArtifactKind::Metrics, 0, &note("a"))
+        .await
+        .expect("2 MiB of 5");
+    // A second upload that stops after its first chunk stays staged, and counts.
+    let staged = note("b");
+    let first_chunk = upload_messages(ArtifactKind::Metrics, 0, &staged, MIB)
+        .into_iter()
+        .take(2);
+    let broken = robot
+        .robot()
+        .upload_artifact(futures::stream::iter(first_chunk))
+        .await;
+    assert_eq!(
+        broken.expect_err("ended early").code(),
+        Code::InvalidArgument
+    );
+
+    let before = Snapshot::take(&server).await;
+    let result = upload(&robot, ArtifactKind::Metrics, 0, &note("c")).await;
+    before
+        .assert_refused_saying(
+            "2 MiB more on 4 MiB held",
+            result,
+            Code::ResourceExhausted,
+            "limits.robot_round_quota_bytes",
+        )
+        .await;
+    // Another robot has a quota of its own.
+    upload(&other, ArtifactKind::Metrics, 0, &note("c"))
+        .await
+        .expect("another robot's 2 MiB");
+    server.stop().await;
+}

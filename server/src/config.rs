@@ -141,6 +141,12 @@ pub struct Limits {
     /// Milliseconds a transfer may make no progress before its slot goes to
     /// a waiting one (2,000); it queues again when it moves.
     pub transfer_idle_ms: u64,
+    /// Bytes one robot may hold in one round (round 0, outside rounds,
+    /// counts as one): its artifacts' content and its staged uploads'
+    /// declared sizes (8 GiB; 0: no quota). An upload past it is
+    /// RESOURCE_EXHAUSTED before anything is staged. A robot acts only in
+    /// rounds it joined, so this bounds what it can store.
+    pub robot_round_quota_bytes: u64,
     /// Of `active_transfers`, the slots one robot may hold at once in each
     /// direction (2): a robot's further transfers wait behind its own, so a
     /// robot, however many streams it opens, leaves the rest to others.
@@ -185,6 +191,7 @@ impl Default for Limits {
             max_outputs_per_completion: 1024,
             active_transfers: 8,
             transfer_idle_ms: 2000,
+            robot_round_quota_bytes: 8 << 30,
             transfer_slots_per_robot: 2,
             min_transfer_bytes_per_s: 16 << 10,
             transfer_rate_window_ms: 10_000,

@@ -9,6 +9,7 @@ pub mod artifacts;
 pub mod auth;
 pub mod config;
 pub mod connection_cap;
+pub mod crash_points;
 pub mod deadline;
 pub mod domain;
 pub mod error;

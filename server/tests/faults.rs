@@ -18,6 +18,7 @@ use std::time::Duration;
 
 use common::*;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind, WorkState};
+use parl_server::crash_points::{self, CrashPoint};
 use tonic::Code;
 
 /// Every stage a round passes through between OPEN and CLOSED, with the
@@ -835,4 +836,133 @@ async fn a_robot_whose_link_drops_mid_download_resumes_it() {
         proxy.down()
     );
     server.stop().await;
+}
+
+/// Rows of `table` in the database at `db`.
+async fn count(db: &Path, table: &str, condition: &str) -> i64 {
+    let pool = read_db(db).await;
+    let n = sqlx::query_scalar(&format!("SELECT count(*) FROM {table} WHERE {condition}"))
+        .fetch_one(&pool)
+        .await
+        .expect("count");
+    pool.close().await;
+    n
+}
+
+/// The server binary with `point` armed (`PARL_TEST_CRASH_AT`).
+fn crashing_server(db: &Path, point: CrashPoint) -> TestServer {
+    TestServer::spawn_binary_with_env(db, "127.0.0.1:0", &[], &[(crash_points::ENV, point.name())])
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_killed_inside_an_upload_transaction_loses_and_duplicates_nothing() {
+    for point in [CrashPoint::ChunkStaging, CrashPoint::UploadCommit] {
+        let (dir, db) = database();
+        let server = crashing_server(&db, point);
+        let (_, token) = server.register("robot").await;
+        let conn = server.connect(Some(&token)).await;
+        let (path, bytes) = big_file(dir.path(), 21);
+        let messages = upload_messages(ArtifactKind::EncoderUpdate, 0, &bytes, 1 << 20);
+        let cut = conn
+            .robot()
+            .upload_artifact(futures::stream::iter(messages))
+            .await;
+        assert!(cut.is_err(), "{point:?}: the upload outlived its server");
+        let listen = server.listen_addr();
+        server.wait_for_crash();
+        assert_eq!(integrity(&db).await, "ok", "{point:?}");
+        // What the dead transaction wrote is not there; what came before is.
+        assert_eq!(count(&db, "artifacts", "1").await, 0, "{point:?}");
+        assert_eq!(count(&db, "blobs", "1").await, 0, "{point:?}");
+        let staged: i64 = count(&db, "upload_chunks", "1").await;
+        match point {
+            // The first run of chunks died with its transaction.
+            CrashPoint::ChunkStaging => assert_eq!(staged, 0),
+            // Every chunk was staged before the commit that died.
+            _ => assert_eq!(staged, bytes.len().div_ceil(1 << 20) as i64),
+        }
+
+        let server = TestServer::spawn_binary(&db, &listen, &[]);
+        let conn = server.connect(Some(&token)).await;
+        let done = parl_client::upload_file(&conn, &path, ArtifactKind::EncoderUpdate, 0)
+            .await
+            .expect("the robot's upload completes after the restart");
+        let sha = done.artifact.expect("info").sha256;
+        assert_eq!(sha, parl_server::store::sha256_hex(&bytes));
+        assert_eq!(admin_download(&server, &sha).await, bytes, "{point:?}");
+        assert_eq!(
+            count(&db, "artifacts", "1").await,
+            1,
+            "{point:?}: stored once"
+        );
+        assert_eq!(count(&db, "blobs", "1").await, 1, "{point:?}");
+        assert_eq!(
+            count(&db, "uploads", "state = 'staging'").await,
+            0,
+            "{point:?}"
+        );
+        server.stop().await;
+        assert_eq!(integrity(&db).await, "ok", "{point:?}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_killed_inside_a_round_transition_moves_the_round_once() {
+    let (_dir, db) = database();
+    let server = crashing_server(&db, CrashPoint::RoundTransition);
+    let (_, a) = server.register("a").await;
+    let (_, b) = server.register("b").await;
+    let mut ops = server.admin().await.operator();
+    let round = ops
+        .start_round(pb::StartRoundRequest {
+            config: Some(round_config(2, 60)),
+        })
+        .await
+        .expect("start round")
+        .into_inner()
+        .id;
+    for token in [&a, &b] {
+        server
+            .connect(Some(token))
+            .await
+            .robot()
+            .join_round(pb::JoinRoundRequest { round_id: round })
+            .await
+            .expect("join");
+    }
+    let advance = pb::AdvanceRoundRequest {
+        round_id: round,
+        to: RoundStage::GeneratorTraining as i32,
+        reason: "all robots joined".into(),
+    };
+    assert!(ops.advance_round(advance.clone()).await.is_err());
+    let listen = server.listen_addr();
+    server.wait_for_crash();
+    assert_eq!(integrity(&db).await, "ok");
+    assert_eq!(count(&db, "rounds", "stage = 1").await, 1, "still OPEN");
+    let into_training = "to_stage = 2";
+    assert_eq!(count(&db, "round_transitions", into_training).await, 0);
+    assert_eq!(count(&db, "work_items", "1").await, 0);
+
+    let server = TestServer::spawn_binary(&db, &listen, &[]);
+    let moved = server
+        .admin()
+        .await
+        .operator()
+        .advance_round(advance)
+        .await
+        .expect("advance after the restart")
+        .into_inner();
+    assert_eq!(moved.stage, RoundStage::GeneratorTraining as i32);
+    assert_eq!(
+        count(&db, "round_transitions", into_training).await,
+        1,
+        "moved once"
+    );
+    // One generator sub-round item per robot, and one initial encoder.
+    assert_eq!(count(&db, "work_items", "1").await, 2);
+    let encoders = artifacts(&server, round, ArtifactKind::SharedEncoder).await;
+    assert_eq!(encoders.len(), 1, "{encoders:?}");
+    server.stop().await;
+    assert_eq!(integrity(&db).await, "ok");
 }

@@ -209,7 +209,14 @@ async fn stage(
     if header.offset == 0 {
         return state
             .store
-            .begin_upload(uploader, &header.sha256, kind, round_id, header.total_size)
+            .begin_upload(
+                uploader,
+                &header.sha256,
+                kind,
+                round_id,
+                header.total_size,
+                state.config.limits.robot_round_quota_bytes,
+            )
             .await;
     }
     let staging = state
@@ -250,8 +257,8 @@ async fn replay_staged(
                 ))
             })?;
         hasher.update(&chunk.data);
-        validator.feed(&chunk.data)?;
         offset += chunk.data.len() as u64;
+        validator.feed_chunk(&Bytes::from(chunk.data)).await?;
     }
     Ok(())
 }
@@ -383,7 +390,7 @@ where
             )));
         }
         hasher.update(&chunk);
-        validator.feed(&chunk)?;
+        validator.feed_chunk(&chunk).await?;
         state.metrics.received(chunk.len());
         // Taken only once the chunk is here, so a robot that stalls holds
         // none of the budget; given back when its run is committed.

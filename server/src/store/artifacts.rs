@@ -11,6 +11,7 @@ use sqlx::Row;
 use super::{Page, Store, blob_io, now_s};
 use parl_proto::v1::ArtifactKind;
 
+use crate::crash_points::{self, CrashPoint};
 use crate::domain::RobotId;
 use crate::error::{Error, Result};
 
@@ -136,7 +137,12 @@ impl Store {
         }))
     }
 
-    /// Starts a new staging upload, dropping any unfinished one of the same key.
+    /// Starts a new staging upload, dropping any unfinished one of the same
+    /// key. A robot's upload is refused (LimitExceeded, nothing changed) when
+    /// what the robot holds in the round, its artifacts' content and its
+    /// staged uploads' declared sizes, plus `total_size` would pass
+    /// `round_quota` bytes (0: no quota); checked in the same transaction,
+    /// so concurrent uploads cannot pass it together.
     pub async fn begin_upload(
         &self,
         uploader: Uploader,
@@ -144,6 +150,7 @@ impl Store {
         kind: ArtifactKind,
         round_id: i64,
         total_size: u64,
+        round_quota: u64,
     ) -> Result<StagingUpload> {
         let mut tx = self.writer.begin().await?;
         sqlx::query(
@@ -157,6 +164,27 @@ impl Store {
         .bind(round_id)
         .execute(&mut *tx)
         .await?;
+        if let (Some(robot), true) = (uploader.robot_id(), round_quota > 0) {
+            let held: i64 = sqlx::query_scalar(
+                r#"SELECT
+                     (SELECT ifnull(sum(b.size), 0) FROM blobs b WHERE b.sha256 IN
+                        (SELECT sha256 FROM artifacts WHERE robot_id = ?1 AND round_id = ?2))
+                   + (SELECT ifnull(sum(total_size), 0) FROM uploads
+                        WHERE robot_id = ?1 AND round_id = ?2 AND state = 'staging')"#,
+            )
+            .bind(robot)
+            .bind(round_id)
+            .fetch_one(&mut *tx)
+            .await?;
+            let held = u64::try_from(held).unwrap_or(0);
+            if held.saturating_add(total_size) > round_quota {
+                return Err(Error::LimitExceeded(format!(
+                    "robot {robot} holds {held} bytes in round {round_id} (artifacts and staged \
+                     uploads); {total_size} more would pass its quota of {round_quota} bytes \
+                     (limits.robot_round_quota_bytes)"
+                )));
+            }
+        }
         let now = now_s();
         let id: i64 = sqlx::query_scalar(
             r#"INSERT INTO uploads (robot_id, kind, round_id, sha256, total_size, received, state, created_at, updated_at)
@@ -334,6 +362,7 @@ impl Store {
         .bind(uploader.robot_id())
         .fetch_one(&mut *tx)
         .await?;
+        crash_points::reached(CrashPoint::UploadCommit);
         tx.commit().await?;
         Ok((artifact_row(&row), deduplicated))
     }
@@ -559,6 +588,7 @@ mod tests {
                 ArtifactKind::AugmentedMapSet,
                 0,
                 size,
+                0,
             )
             .await
             .expect("begin");

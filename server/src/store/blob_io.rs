@@ -28,6 +28,8 @@ use libsqlite3_sys as ffi;
 use sqlx::error::{DatabaseError, ErrorKind};
 use sqlx::sqlite::LockedSqliteHandle;
 
+use crate::crash_points::{self, CrashPoint};
+
 /// A failed call through SQLite's C API on the locked connection, with
 /// SQLite's extended result code (so storage faults such as `SQLITE_FULL`
 /// map to the same statuses as elsewhere).
@@ -216,8 +218,10 @@ pub fn stage_run<C: AsRef<[u8]>>(
 ) -> Result<u64, RunError> {
     let db = handle.as_raw_handle();
     exec(db, c"BEGIN IMMEDIATE")?;
-    let staged = insert_run(db, upload_id, offset, chunks, now_s)
-        .and_then(|end| exec(db, c"COMMIT").map_err(RunError::from).map(|()| end));
+    let staged = insert_run(db, upload_id, offset, chunks, now_s).and_then(|end| {
+        crash_points::reached(CrashPoint::ChunkStaging);
+        exec(db, c"COMMIT").map_err(RunError::from).map(|()| end)
+    });
     if staged.is_err() {
         rollback(db);
     }

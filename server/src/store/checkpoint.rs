@@ -197,6 +197,7 @@ mod tests {
                 ArtifactKind::AugmentedMapSet,
                 0,
                 4 * MIB as u64,
+                0,
             )
             .await
             .expect("begin");

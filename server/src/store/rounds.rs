@@ -4,6 +4,7 @@ use sqlx::Row;
 
 use super::work::insert_work_items;
 use super::{NewWorkItem, Page, Store, now_s};
+use crate::crash_points::{self, CrashPoint};
 use crate::domain::{RobotId, Stage};
 use crate::error::Result;
 
@@ -208,6 +209,7 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         insert_work_items(&mut tx, round_id, work).await?;
+        crash_points::reached(CrashPoint::RoundTransition);
         tx.commit().await?;
         Ok(true)
     }

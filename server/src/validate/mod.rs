@@ -6,6 +6,7 @@ mod maps;
 mod model_specs;
 mod safetensors;
 
+use parl_proto::Bytes;
 use std::collections::BTreeMap;
 
 use parl_proto::v1::ArtifactKind;
@@ -44,6 +45,9 @@ pub enum ValidationError {
     /// Not the JSON the kind needs.
     #[error("json: {0}")]
     Json(String),
+    /// The blocking task that validated a piece failed (a bug).
+    #[error("validator task: {0}")]
+    Task(String),
 }
 
 /// Required tensors per safetensors artifact kind: kind → tensor name → shape.
@@ -196,6 +200,27 @@ impl ContentValidator {
                 Ok(())
             }
         }
+    }
+
+    /// [`Self::feed`] on a blocking thread when the content's members are
+    /// images (a bundle's PNGs are decoded as they complete): that work then
+    /// never holds up the async workers that serve every other call. Other
+    /// formats are fed in place (header parsing, counting, buffering).
+    pub async fn feed_chunk(&mut self, chunk: &Bytes) -> Result<(), ValidationError> {
+        if !matches!(self, Self::Bundle(_)) {
+            return self.feed(chunk);
+        }
+        // Moved to the thread and back; an empty JSON buffer stands in meanwhile.
+        let mut owned = std::mem::replace(self, Self::Json(json::JsonValidator::new(false)));
+        let chunk = chunk.clone();
+        let (owned, result) = tokio::task::spawn_blocking(move || {
+            let result = owned.feed(&chunk);
+            (owned, result)
+        })
+        .await
+        .map_err(|e| ValidationError::Task(e.to_string()))?;
+        *self = owned;
+        result
     }
 
     /// Checks the content is complete and valid.

@@ -26,7 +26,9 @@ use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
 use parl_server::Config;
 use parl_server::store::sha256_hex;
-use parl_test_support::{LoopbackServer, ServerKeys, collect_download, map_bundle_of, spawn_serve};
+use parl_test_support::{
+    LoopbackServer, ServerKeys, collect_download, map_bundle_of, spawn_serve_with_env,
+};
 // For the test files that include this module; each uses some.
 #[allow(unused_imports)]
 pub use parl_test_support::{assert_closed, table_names, upload_messages};
@@ -76,8 +78,18 @@ impl TestServer {
     /// address of a server it replaces) over the database at `db`, with
     /// `extra` flags; reads the address it prints.
     pub fn spawn_binary(db: &Path, listen: &str, extra: &[&str]) -> Self {
+        Self::spawn_binary_with_env(db, listen, extra, &[])
+    }
+
+    /// [`Self::spawn_binary`] with `env` added to the server's environment.
+    pub fn spawn_binary_with_env(
+        db: &Path,
+        listen: &str,
+        extra: &[&str],
+        env: &[(&str, &str)],
+    ) -> Self {
         let binary = Path::new(env!("CARGO_BIN_EXE_parl-server"));
-        let (child, url) = spawn_serve(binary, db, listen, KEYS, extra);
+        let (child, url) = spawn_serve_with_env(binary, db, listen, KEYS, extra, env);
         Self {
             url,
             serving: None,
@@ -88,6 +100,17 @@ impl TestServer {
     /// `host:port` it listens on.
     pub fn listen_addr(&self) -> String {
         self.url.trim_start_matches("http://").to_owned()
+    }
+
+    /// Waits for the child process to end by itself (a crash point) and
+    /// reaps it; panics if it exits cleanly.
+    pub fn wait_for_crash(mut self) {
+        let mut child = self.process.take().expect("a server binary");
+        let status = child.wait().expect("reap");
+        assert!(
+            !status.success(),
+            "the server was to die, it exited {status}"
+        );
     }
 
     /// SIGKILLs the child process (no shutdown, no last writes) and reaps it.

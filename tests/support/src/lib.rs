@@ -18,5 +18,5 @@ pub use content::{
 };
 pub use db::table_names;
 pub use round::assert_closed;
-pub use server::{LoopbackServer, ServerKeys, spawn_serve};
+pub use server::{LoopbackServer, ServerKeys, spawn_serve, spawn_serve_with_env};
 pub use transfer::{collect_download, upload_messages, upload_messages_with};

@@ -103,7 +103,20 @@ pub fn spawn_serve(
     keys: ServerKeys,
     extra: &[&str],
 ) -> (Child, String) {
+    spawn_serve_with_env(binary, db, listen, keys, extra, &[])
+}
+
+/// [`spawn_serve`] with `env` added to the child's environment.
+pub fn spawn_serve_with_env(
+    binary: &Path,
+    db: &Path,
+    listen: &str,
+    keys: ServerKeys,
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> (Child, String) {
     let mut child = Command::new(binary)
+        .envs(env.iter().copied())
         .args(["serve", "--listen", listen, "--db"])
         .arg(db)
         .args([
