@@ -28,7 +28,7 @@ use parl_dat::fedavg::{Aggregator, aggregate};
 use parl_proto::v1::ArtifactKind;
 use parl_server::round::steps::inputs;
 use parl_server::validate::{ClassIds, ContentValidator, ModelSpecs, Rules};
-use parl_test_support::{image_set, map_bundle_of, safetensors};
+use parl_test_support::{MapLayers, image_set, map_bundle_of, safetensors};
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -66,15 +66,18 @@ fn args() -> Result<Args> {
     Ok(args)
 }
 
-/// One decoder under fuzz: its seed inputs and how bytes are fed to it
-/// (`Ok` accepted, `Err` rejected; a panic is a finding).
+/// How bytes are fed to a decoder: `Ok` accepted, `Err` rejected; a panic
+/// is a finding.
+type Feed = Box<dyn Fn(&[u8], &mut ChaCha8Rng) -> Result<(), String>>;
+
+/// One decoder under fuzz and its seed inputs.
 struct Target {
     name: &'static str,
     seeds: Vec<Vec<u8>>,
-    run: Box<dyn Fn(&[u8], &mut ChaCha8Rng) -> Result<(), String>>,
+    run: Feed,
 }
 
-fn maps(frames: usize) -> Vec<(GrayImage, ImageBuffer<Luma<u16>, Vec<u16>>)> {
+fn maps(frames: usize) -> Vec<MapLayers> {
     (0..frames)
         .map(|i| {
             // Road and sidewalk, and one car (class 13) whose instance id is 13_001.
