@@ -9,7 +9,7 @@ use axum::routing::get;
 use tokio::net::TcpListener;
 
 use crate::domain::Stage;
-use crate::metrics::{CONTENT_TYPE, Metrics};
+use crate::metrics::CONTENT_TYPE;
 use crate::state::ServerState;
 use crate::store::now_ms;
 
@@ -28,7 +28,7 @@ pub async fn serve(
 }
 
 async fn scrape(State(state): State<ServerState>) -> Response {
-    match refresh(&state, &state.metrics).await {
+    match refresh(&state).await {
         Ok(()) => (
             [(header::CONTENT_TYPE, CONTENT_TYPE)],
             state.metrics.encode(),
@@ -46,7 +46,8 @@ async fn scrape(State(state): State<ServerState>) -> Response {
 }
 
 /// Sets the gauges from the database and the stream registry.
-async fn refresh(state: &ServerState, metrics: &Metrics) -> crate::error::Result<()> {
+async fn refresh(state: &ServerState) -> crate::error::Result<()> {
+    let metrics = &state.metrics;
     let counts = state.store.rounds_by_stage().await?;
     for stage in Stage::ALL {
         let rounds = counts
