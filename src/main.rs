@@ -6,6 +6,7 @@ use clap::{Parser, Subcommand};
 mod demo;
 mod experiment;
 mod fidelity;
+mod progress;
 
 /// Peer-Assisted Robotic Learning.
 #[derive(Debug, Parser)]
@@ -35,7 +36,11 @@ fn main() -> anyhow::Result<()> {
 
 async fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    parl_server::init_tracing(cli.log_format);
+    match cli.command {
+        // A line per robot on a terminal (see `progress`); the server logs plainly.
+        Command::Demo(_) | Command::Experiment(_) => progress::init_tracing(cli.log_format),
+        Command::Serve(_) => parl_server::init_tracing(cli.log_format),
+    }
     match cli.command {
         Command::Serve(args) => parl_server::serve_command(&args).await?,
         Command::Demo(args) => demo::run(args).await?,
