@@ -77,7 +77,8 @@ impl RobotLines {
     }
 
     /// Each robot's line as it stands (robot, message).
-    pub fn lines(&self) -> Vec<(String, String)> {
+    #[cfg(test)]
+    fn lines(&self) -> Vec<(String, String)> {
         let bars = self.bars.lock().unwrap_or_else(|e| e.into_inner());
         bars.iter()
             .map(|(robot, bar)| (robot.clone(), bar.message()))
