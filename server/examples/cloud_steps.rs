@@ -112,10 +112,11 @@ fn main() -> Result<()> {
 
     let robot_maps = (0..robots as u64)
         .map(|r| {
-            Ok(RobotMaps {
-                robot: r as i64 + 1,
-                bundle: bundle(r, maps, h, w)?,
-            })
+            Ok(RobotMaps::from_bundle(
+                r as i64 + 1,
+                &bundle(r, maps, h, w)?,
+                &config,
+            )?)
         })
         .collect::<Result<Vec<_>>>()?;
     let t = Instant::now();

@@ -3,7 +3,6 @@
 
 use parl_proto::v1::ArtifactKind;
 use sha2::{Digest, Sha256};
-use sqlx::Row;
 
 use super::artifacts::{ARTIFACT_COLUMNS, artifact_row};
 use super::{ArtifactRow, Store, now_s};
@@ -137,34 +136,77 @@ impl Store {
     }
 
     /// The whole content of a stored blob, or `None` when it is not stored.
+    /// For blobs of bounded size (the cloud's own artifacts, checked
+    /// networks); a robot's bundle is read with [`Store::blob_chunks`].
     pub async fn read_blob(&self, sha256: &str) -> Result<Option<Vec<u8>>> {
-        let Some((upload_id, size)) = self.find_blob(sha256).await? else {
+        let Some(mut chunks) = self.blob_chunks(sha256).await? else {
             return Ok(None);
         };
-        let chunks = sqlx::query(
-            r#"SELECT byte_offset, data FROM upload_chunks WHERE upload_id = ? ORDER BY byte_offset"#,
-        )
-        .bind(upload_id)
-        .fetch_all(&self.reader)
-        .await?;
-        let mut bytes = Vec::with_capacity(size as usize);
-        for chunk in &chunks {
-            let offset: i64 = chunk.get("byte_offset");
-            if offset as usize != bytes.len() {
-                return Err(Error::Internal(format!(
-                    "blob {sha256}: chunk at {offset}, expected {}",
-                    bytes.len()
-                )));
-            }
-            bytes.extend_from_slice(&chunk.get::<Vec<u8>, _>("data"));
-        }
-        if bytes.len() as u64 != size {
-            return Err(Error::Internal(format!(
-                "blob {sha256}: {} of {size} bytes stored",
-                bytes.len()
-            )));
+        let mut bytes = Vec::with_capacity(chunks.size() as usize);
+        while let Some(chunk) = chunks.next().await? {
+            bytes.extend_from_slice(&chunk);
         }
         Ok(Some(bytes))
+    }
+
+    /// A stored blob to be read a chunk at a time, or `None` when it is not
+    /// stored: the reader holds one chunk, whatever the blob's size.
+    pub async fn blob_chunks(&self, sha256: &str) -> Result<Option<BlobChunks<'_>>> {
+        Ok(self
+            .find_blob(sha256)
+            .await?
+            .map(|(upload_id, size)| BlobChunks {
+                store: self,
+                sha256: sha256.to_owned(),
+                upload_id,
+                size,
+                offset: 0,
+            }))
+    }
+}
+
+/// A stored blob's chunks in order (see [`Store::blob_chunks`]).
+#[derive(Debug)]
+pub struct BlobChunks<'s> {
+    store: &'s Store,
+    sha256: String,
+    upload_id: i64,
+    size: u64,
+    offset: u64,
+}
+
+impl BlobChunks<'_> {
+    /// The blob's size, bytes.
+    pub fn size(&self) -> u64 {
+        self.size
+    }
+
+    /// The next chunk, `None` after the last. A gap, an empty chunk or
+    /// bytes past the blob's size are an internal error: the store broke
+    /// its invariant, and the reader says where.
+    pub async fn next(&mut self) -> Result<Option<Vec<u8>>> {
+        if self.offset == self.size {
+            return Ok(None);
+        }
+        let chunk = self
+            .store
+            .read_chunk(self.upload_id, self.offset, true)
+            .await?
+            .filter(|c| c.offset == self.offset && !c.data.is_empty())
+            .ok_or_else(|| {
+                Error::Internal(format!(
+                    "blob {}: no chunk at byte {} of {}",
+                    self.sha256, self.offset, self.size
+                ))
+            })?;
+        self.offset += chunk.data.len() as u64;
+        if self.offset > self.size {
+            return Err(Error::Internal(format!(
+                "blob {}: chunks run to byte {}, past its {} bytes",
+                self.sha256, self.offset, self.size
+            )));
+        }
+        Ok(Some(chunk.data))
     }
 }
 

@@ -32,7 +32,7 @@ use std::time::Duration;
 
 pub use artifacts::{ArtifactRow, ChunkRow, StagingUpload, StaleUpload, Uploader};
 pub use checkpoint::CheckpointPolicy;
-pub use cloud_artifacts::sha256_hex;
+pub use cloud_artifacts::{BlobChunks, sha256_hex};
 pub use enrollment::EnrollmentKeyRow;
 pub use labels::LabelRow;
 pub use robots::{Revocation, RobotRow};

@@ -6,7 +6,9 @@ use std::io::Cursor;
 
 use image::{DynamicImage, ImageBuffer, ImageFormat, Luma, Rgb};
 use parl_dat::checkpoint::{ParameterSet, TensorSpecs, validate_safetensors};
-use parl_proto::bundle::{BundleIndex, BundleSplitter, BundleWriter, FrameSource, Layer, VERSION};
+use parl_proto::bundle::{
+    BundleIndex, BundleSplitter, BundleWriter, FrameSource, Layer, Member, VERSION,
+};
 use parl_proto::v1::ArtifactKind;
 
 use crate::domain::{WorkKind, WorkState};
@@ -158,9 +160,99 @@ pub fn parameters(specs: &TensorSpecs, bytes: &[u8], what: &str) -> CloudResult<
 /// dropped as they arrive, so only the kept ones are ever copied out.
 const SPLIT_PIECE: usize = 1 << 20;
 
-/// Splits a bundle into its index and the members of the frames `keep`
-/// chooses from it (in bundle order), checking it has `layers` at
-/// `height`×`width` before any member is kept.
+/// The frames picked from a bundle, still PNG-encoded, with its index.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PickedFrames {
+    /// The bundle's index.
+    pub index: BundleIndex,
+    /// The members of the picked frames, in bundle order.
+    pub members: Vec<Member>,
+}
+
+/// Cuts the members of the frames `keep` chooses out of a bundle fed in
+/// pieces, checking it has `layers` at `height`×`width` before any member
+/// is kept. Holds the kept members and one member in progress, never the
+/// bundle.
+struct Picker<'a, K> {
+    layers: &'a [Layer],
+    height: u32,
+    width: u32,
+    what: &'a str,
+    splitter: BundleSplitter,
+    keep: Option<K>,
+    /// Frame index → kept, decided once the index has arrived.
+    wanted: Option<Vec<bool>>,
+    members: Vec<Member>,
+}
+
+impl<'a, K: FnOnce(&BundleIndex) -> Vec<usize>> Picker<'a, K> {
+    fn new(layers: &'a [Layer], height: u32, width: u32, what: &'a str, keep: K) -> Self {
+        Self {
+            layers,
+            height,
+            width,
+            what,
+            splitter: BundleSplitter::new(),
+            keep: Some(keep),
+            wanted: None,
+            members: Vec::new(),
+        }
+    }
+
+    fn bad(&self, e: impl std::fmt::Display) -> CloudError {
+        CloudError::Input(format!("{}: {e}", self.what))
+    }
+
+    fn feed(&mut self, piece: &[u8]) -> CloudResult<()> {
+        let arrived = self.splitter.feed(piece).map_err(|e| self.bad(e))?;
+        if self.wanted.is_none()
+            && let Some(index) = self.splitter.index()
+            && let Some(keep) = self.keep.take()
+        {
+            if index.layers != self.layers {
+                return Err(self.bad(format!(
+                    "layers {:?}, expected {:?}",
+                    index.layers, self.layers
+                )));
+            }
+            if (index.height, index.width) != (self.height, self.width) {
+                return Err(self.bad(format!(
+                    "maps are {}x{}, the round is {}x{}",
+                    index.height, index.width, self.height, self.width
+                )));
+            }
+            let mut wanted = vec![false; index.frames.len()];
+            for i in keep(index) {
+                if let Some(k) = wanted.get_mut(i) {
+                    *k = true;
+                }
+            }
+            self.wanted = Some(wanted);
+        }
+        if let Some(wanted) = &self.wanted {
+            self.members.extend(
+                arrived
+                    .into_iter()
+                    .filter(|m| wanted.get(m.frame).copied().unwrap_or(false)),
+            );
+        }
+        Ok(())
+    }
+
+    fn finish(self) -> CloudResult<PickedFrames> {
+        let what = self.what;
+        let index = self
+            .splitter
+            .finish()
+            .map_err(|e| CloudError::Input(format!("{what}: {e}")))?;
+        Ok(PickedFrames {
+            index,
+            members: self.members,
+        })
+    }
+}
+
+/// [`Picker`] over a bundle in memory.
 fn split(
     bytes: &[u8],
     layers: &[Layer],
@@ -168,48 +260,66 @@ fn split(
     width: u32,
     what: &str,
     keep: impl FnOnce(&BundleIndex) -> Vec<usize>,
-) -> CloudResult<(BundleIndex, Vec<parl_proto::bundle::Member>)> {
-    let bad = |e: String| CloudError::Input(format!("{what}: {e}"));
-    let mut splitter = BundleSplitter::new();
-    let mut keep = Some(keep);
-    // Frame index → kept, decided once the index has arrived.
-    let mut wanted: Option<Vec<bool>> = None;
-    let mut members = Vec::new();
+) -> CloudResult<PickedFrames> {
+    let mut picker = Picker::new(layers, height, width, what, keep);
     for piece in bytes.chunks(SPLIT_PIECE) {
-        let arrived = splitter.feed(piece).map_err(|e| bad(e.to_string()))?;
-        if wanted.is_none()
-            && let (Some(index), Some(keep)) = (splitter.index(), keep.take())
-        {
-            if index.layers != layers {
-                return Err(bad(format!(
-                    "layers {:?}, expected {layers:?}",
-                    index.layers
-                )));
-            }
-            if (index.height, index.width) != (height, width) {
-                return Err(bad(format!(
-                    "maps are {}x{}, the round is {height}x{width}",
-                    index.height, index.width
-                )));
-            }
-            let mut w = vec![false; index.frames.len()];
-            for i in keep(index) {
-                if let Some(k) = w.get_mut(i) {
-                    *k = true;
-                }
-            }
-            wanted = Some(w);
-        }
-        if let Some(w) = &wanted {
-            members.extend(
-                arrived
-                    .into_iter()
-                    .filter(|m| w.get(m.frame).copied().unwrap_or(false)),
-            );
+        picker.feed(piece)?;
+    }
+    picker.finish()
+}
+
+/// The frames `pick` chooses from a stored map bundle (semantic + instance
+/// layers at the round's size), read a chunk at a time: a robot's bundle of
+/// many frames costs the cloud the frames it uses, in memory as in
+/// decoding, not the bundle.
+pub async fn pick_stored_maps(
+    store: &Store,
+    sha256: &str,
+    height: u32,
+    width: u32,
+    what: &str,
+    pick: impl FnOnce(&BundleIndex) -> Vec<usize>,
+) -> CloudResult<PickedFrames> {
+    let mut chunks = store
+        .blob_chunks(sha256)
+        .await?
+        .ok_or_else(|| CloudError::Task(format!("artifact {sha256} has no stored content")))?;
+    let mut picker = Picker::new(
+        &[Layer::Semantic, Layer::Instance],
+        height,
+        width,
+        what,
+        pick,
+    );
+    while let Some(chunk) = chunks.next().await? {
+        picker.feed(&chunk)?;
+    }
+    picker.finish()
+}
+
+/// A stored bundle's index, read from its first chunks only (the bundle
+/// was checked whole when it was uploaded).
+pub async fn stored_bundle_index(
+    store: &Store,
+    sha256: &str,
+    what: &str,
+) -> CloudResult<BundleIndex> {
+    let mut chunks = store
+        .blob_chunks(sha256)
+        .await?
+        .ok_or_else(|| CloudError::Task(format!("artifact {sha256} has no stored content")))?;
+    let mut splitter = BundleSplitter::new();
+    while let Some(chunk) = chunks.next().await? {
+        splitter
+            .feed(&chunk)
+            .map_err(|e| CloudError::Task(format!("stored {what}: {e}")))?;
+        if let Some(index) = splitter.index() {
+            return Ok(index.clone());
         }
     }
-    let index = splitter.finish().map_err(|e| bad(e.to_string()))?;
-    Ok((index, members))
+    Err(CloudError::Task(format!(
+        "stored {what} ends before its index"
+    )))
 }
 
 fn png(member: &[u8], frame: usize, what: &str) -> CloudResult<DynamicImage> {
@@ -240,14 +350,36 @@ pub fn decode_picked_maps(
     what: &str,
     pick: impl FnOnce(&BundleIndex) -> Vec<usize>,
 ) -> CloudResult<(BundleIndex, Vec<(usize, MapFrame)>)> {
-    let (index, members) = split(
+    let picked = pick_maps(bytes, height, width, what, pick)?;
+    let frames = decode_map_members(&picked, what)?;
+    Ok((picked.index, frames))
+}
+
+/// The frames `pick` chooses from a map bundle in memory, still encoded.
+pub fn pick_maps(
+    bytes: &[u8],
+    height: u32,
+    width: u32,
+    what: &str,
+    pick: impl FnOnce(&BundleIndex) -> Vec<usize>,
+) -> CloudResult<PickedFrames> {
+    split(
         bytes,
         &[Layer::Semantic, Layer::Instance],
         height,
         width,
         what,
         pick,
-    )?;
+    )
+}
+
+/// Decodes picked map frames (semantic + instance members in pairs) with
+/// their indices in the bundle.
+pub fn decode_map_members(
+    picked: &PickedFrames,
+    what: &str,
+) -> CloudResult<Vec<(usize, MapFrame)>> {
+    let (index, members) = (&picked.index, &picked.members);
     let mut frames = Vec::with_capacity(members.len() / 2);
     for pair in members.chunks(2) {
         let [semantic, instance] = pair else {
@@ -281,7 +413,7 @@ pub fn decode_picked_maps(
             },
         ));
     }
-    Ok((index, frames))
+    Ok(frames)
 }
 
 /// Decodes an image set (one RGB layer) into interleaved RGB8 frames.
@@ -291,10 +423,11 @@ pub fn decode_images(
     width: u32,
     what: &str,
 ) -> CloudResult<Vec<Vec<u8>>> {
-    let (_, members) = split(bytes, &[Layer::Image], height, width, what, |index| {
+    let picked = split(bytes, &[Layer::Image], height, width, what, |index| {
         (0..index.frames.len()).collect()
     })?;
-    members
+    picked
+        .members
         .iter()
         .enumerate()
         .map(|(i, m)| match png(&m.png, i, what)? {
@@ -410,6 +543,58 @@ mod tests {
         assert_eq!(seen, 3);
         // Out of range picks are skipped, repeats taken once, order restored.
         assert_eq!(picked, vec![(0, maps[0].clone()), (2, maps[2].clone())]);
+    }
+
+    #[tokio::test]
+    async fn a_stored_bundle_is_picked_a_chunk_at_a_time_as_in_memory() {
+        use rand::{Rng, SeedableRng};
+        // Noise frames so the bundle spans several store chunks (1 MiB each).
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (h, w) = (96u32, 96u32);
+        let maps: Vec<MapFrame> = (0..120)
+            .map(|k| MapFrame {
+                name: format!("r1/f{k}"),
+                semantic: (0..h * w).map(|_| rng.random_range(0..19)).collect(),
+                instances: (0..h * w).map(|_| rng.random_range(0..30_000)).collect(),
+            })
+            .collect();
+        let bytes = encode_maps(&maps, Vec::new(), h, w).expect("encode");
+        assert!(bytes.len() > 2 << 20, "{} bytes", bytes.len());
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = Store::open(&dir.path().join("db"), 2).await.expect("open");
+        let round = store
+            .insert_round(crate::domain::Stage::Augmenting, "{}")
+            .await
+            .expect("round");
+        let rows = store
+            .store_cloud_artifacts(round.id, &[(ArtifactKind::AugmentedMapSet, &bytes)])
+            .await
+            .expect("store");
+        let sha = &rows[0].sha256;
+        let pick = |index: &BundleIndex| vec![119, 3, index.frames.len()];
+        let stored = pick_stored_maps(&store, sha, h, w, "set", pick)
+            .await
+            .expect("stored pick");
+        assert_eq!(stored, pick_maps(&bytes, h, w, "set", pick).expect("pick"));
+        assert_eq!(stored.members.len(), 4);
+        let decoded = decode_map_members(&stored, "set").expect("decode");
+        assert_eq!(
+            decoded,
+            vec![(3, maps[3].clone()), (119, maps[119].clone())]
+        );
+        let index = stored_bundle_index(&store, sha, "set")
+            .await
+            .expect("index");
+        assert_eq!(index, stored.index);
+        assert!(matches!(
+            pick_stored_maps(&store, sha, 64, 64, "set", pick).await,
+            Err(CloudError::Input(e)) if e.contains("96x96")
+        ));
+        assert!(matches!(
+            pick_stored_maps(&store, &"0".repeat(64), h, w, "set", pick).await,
+            Err(CloudError::Task(e)) if e.contains("no stored content")
+        ));
+        store.close().await;
     }
 
     #[test]

@@ -8,12 +8,14 @@ use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
 use parl_dat::encoding::image_from_rgb8;
 use parl_dat::train::policy::PolicyTrainer;
 use parl_dat::train::{LoopConfig, MAX_TASK_REPEAT, TensorSource, balanced_indices, run_epochs};
-use parl_proto::bundle::{BundleIndex, BundleSplitter};
+use parl_proto::bundle::BundleIndex;
 use parl_proto::v1::ArtifactKind;
 
 use crate::domain::WorkKind;
 
-use super::inputs::{blob, decode_images, json_of, robot_uploads, stored, stored_json};
+use super::inputs::{
+    blob, decode_images, json_of, robot_uploads, stored, stored_bundle_index, stored_json,
+};
 use super::{Cancel, CloudError, CloudResult, blocking, model_config, publish, seed};
 use crate::domain::{LabelWeighting, RoundConfig};
 use crate::round::aggregate::{Answer, LabelSet, MapToLabel, aggregate, label_set};
@@ -24,17 +26,6 @@ use crate::store::{LabelRow, WorkRow};
 
 /// Assisted-policy mini-batch size (the robots' local IL uses the same).
 const POLICY_BATCH: usize = 16;
-
-/// The index of a stored bundle (`what` names it in errors).
-fn bundle_index(bytes: &[u8], what: &str) -> CloudResult<BundleIndex> {
-    let mut splitter = BundleSplitter::new();
-    splitter
-        .feed(bytes)
-        .map_err(|e| CloudError::Task(format!("stored {what}: {e}")))?;
-    splitter
-        .finish()
-        .map_err(|e| CloudError::Task(format!("stored {what}: {e}")))
-}
 
 /// The maps of the AUGMENTED_MAP_SET with their source tasks.
 fn maps_to_label(index: &BundleIndex) -> Vec<MapToLabel> {
@@ -62,7 +53,7 @@ async fn experience(
     let mut bundles = Vec::new();
     for upload in robot_uploads(&state.store, round_id, work).await? {
         let what = format!("MAP_BUNDLE of robot {}", upload.robot);
-        let index = bundle_index(&blob(&state.store, &upload.map_bundle).await?, &what)?;
+        let index = stored_bundle_index(&state.store, &upload.map_bundle, &what).await?;
         bundles.push((upload.robot, index));
     }
     Ok(Experience::of_bundles(
@@ -113,7 +104,7 @@ pub async fn ensure_label_set(
     if let Some(labels) = stored_json(store, round_id, ArtifactKind::LabelSet, "LABEL_SET").await? {
         return Ok(labels);
     }
-    let index = bundle_index(&blob(store, &scores.map_set).await?, "AUGMENTED_MAP_SET")?;
+    let index = stored_bundle_index(store, &scores.map_set, "AUGMENTED_MAP_SET").await?;
     let answers = answers_of(work, &store.round_labels(round_id).await?)?;
     let experience = experience(state, round_id, config, work).await?;
     let maps = aggregate(

@@ -16,10 +16,14 @@ use parl_proto::v1::ArtifactKind;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::inputs::{MapFrame, RobotUploads, blob, decode_picked_maps, encode_maps, stored};
+use super::inputs::{
+    MapFrame, PickedFrames, RobotUploads, decode_map_members, encode_maps, pick_maps,
+    pick_stored_maps, stored,
+};
 use super::{Cancel, CloudError, CloudResult, blocking, model_config, publish, seed};
 use crate::domain::RoundConfig;
 use crate::state::ServerState;
+use crate::store::Store;
 
 /// Optimiser steps Where/What gets (rounded up to whole epochs): enough for
 /// its boxes to leave their initial position on a two-core budget; the
@@ -37,13 +41,54 @@ pub struct AugmentedMaps {
     pub where_what: String,
 }
 
-/// One robot's uploaded maps.
+/// The maps the cloud takes from one robot's MAP_BUNDLE (at most
+/// `augment_maps_per_robot`, task-balanced when its bundle is tagged),
+/// still PNG-encoded.
 #[derive(Debug, Clone)]
 pub struct RobotMaps {
     /// Client id.
     pub robot: i64,
-    /// Its MAP_BUNDLE, encoded.
-    pub bundle: Vec<u8>,
+    /// The picked frames and the bundle's index.
+    pub picked: PickedFrames,
+}
+
+impl RobotMaps {
+    /// The pick from a MAP_BUNDLE in memory.
+    pub fn from_bundle(robot: i64, bundle: &[u8], config: &RoundConfig) -> CloudResult<Self> {
+        let per_robot = config.augment_maps_per_robot as usize;
+        let picked = pick_maps(
+            bundle,
+            config.image_height,
+            config.image_width,
+            &bundle_name(robot),
+            |index| task_balanced(index.frames.len(), &index.tasks, per_robot),
+        )?;
+        Ok(Self { robot, picked })
+    }
+
+    /// The pick from a stored MAP_BUNDLE, read a chunk at a time.
+    pub async fn from_store(
+        store: &Store,
+        robot: i64,
+        sha256: &str,
+        config: &RoundConfig,
+    ) -> CloudResult<Self> {
+        let per_robot = config.augment_maps_per_robot as usize;
+        let picked = pick_stored_maps(
+            store,
+            sha256,
+            config.image_height,
+            config.image_width,
+            &bundle_name(robot),
+            |index| task_balanced(index.frames.len(), &index.tasks, per_robot),
+        )
+        .await?;
+        Ok(Self { robot, picked })
+    }
+}
+
+fn bundle_name(robot: i64) -> String {
+    format!("robot {robot}'s MAP_BUNDLE")
 }
 
 /// The round's augmented maps: found in the store, or computed and stored.
@@ -65,10 +110,7 @@ pub async fn ensure_augmented_maps(
     }
     let mut robots = Vec::with_capacity(uploads.len());
     for upload in uploads {
-        robots.push(RobotMaps {
-            robot: upload.robot,
-            bundle: blob(store, &upload.map_bundle).await?,
-        });
+        robots.push(RobotMaps::from_store(store, upload.robot, &upload.map_bundle, config).await?);
     }
     let (config, cancel) = (config.clone(), cancel.clone());
     let started = std::time::Instant::now();
@@ -138,22 +180,11 @@ pub fn task_balanced(n: usize, tasks: &[String], k: usize) -> Vec<usize> {
 
 /// The pooled maps of every robot (at most `per_robot` each, task-balanced
 /// when its bundle is tagged) with their provenance.
-pub fn pool_maps(
-    robots: &[RobotMaps],
-    config: &RoundConfig,
-) -> CloudResult<Vec<(MapFrame, FrameSource)>> {
+pub fn pool_maps(robots: &[RobotMaps]) -> CloudResult<Vec<(MapFrame, FrameSource)>> {
     let mut pooled = Vec::new();
     for robot in robots {
-        let what = format!("robot {}'s MAP_BUNDLE", robot.robot);
-        let per_robot = config.augment_maps_per_robot as usize;
-        let (index, maps) = decode_picked_maps(
-            &robot.bundle,
-            config.image_height,
-            config.image_width,
-            &what,
-            |index| task_balanced(index.frames.len(), &index.tasks, per_robot),
-        )?;
-        for (i, map) in maps {
+        let index = &robot.picked.index;
+        for (i, map) in decode_map_members(&robot.picked, &bundle_name(robot.robot))? {
             let source = FrameSource {
                 robot: robot.robot as u64,
                 map: i as u32,
@@ -240,7 +271,7 @@ pub fn augment(
 ) -> CloudResult<(Vec<u8>, Vec<u8>)> {
     let model = model_config(config)?;
     let (h, w) = (config.image_height as usize, config.image_width as usize);
-    let pooled = pool_maps(robots, config)?;
+    let pooled = pool_maps(robots)?;
     let maps: Vec<MapFrame> = pooled.iter().map(|(m, _)| m.clone()).collect();
     let trainer = train_where_what(&model.where_what, &maps, h, w, round_id, cancel)?;
     let module = trainer.model();
