@@ -526,6 +526,8 @@ pub struct Script {
     /// Poisons its encoder updates: every tensor times this factor, and a
     /// claimed sample count of `u64::MAX`.
     pub poison_encoder: Option<f32>,
+    /// The MAP_BUNDLE it uploads instead of 7 synthetic streets.
+    pub map_bundle: Option<std::sync::Arc<Vec<u8>>>,
 }
 
 impl Script {
@@ -540,6 +542,7 @@ impl Script {
             vanish_with: None,
             hold: None,
             poison_encoder: None,
+            map_bundle: None,
         }
     }
 }
@@ -740,7 +743,10 @@ async fn upload_artifacts(conn: &Connection, item: &pb::WorkItem, script: &Scrip
             &safetensors(&discriminator(seed + 30, script.discriminator_score)),
         )
         .await,
-        upload(conn, ArtifactKind::MapBundle, round, &map_bundle(7, seed)).await,
+        match &script.map_bundle {
+            Some(bundle) => upload(conn, ArtifactKind::MapBundle, round, bundle).await,
+            None => upload(conn, ArtifactKind::MapBundle, round, &map_bundle(7, seed)).await,
+        },
         upload(conn, ArtifactKind::DatasetStats, round, br#"{"frames": 7}"#).await,
         upload(
             conn,
