@@ -92,7 +92,9 @@ fn hostile_bundle(robot: usize, frames: usize) -> Result<Vec<u8>> {
         layers: vec![Layer::Semantic, Layer::Instance],
         height: h,
         width: w,
-        frames: (0..frames).map(|f| format!("robot{robot}/frame{f:05}")).collect(),
+        frames: (0..frames)
+            .map(|f| format!("robot{robot}/frame{f:05}"))
+            .collect(),
         source: Vec::new(),
         tasks: Vec::new(),
     };
@@ -241,6 +243,9 @@ async fn main() -> Result<()> {
         );
     }
     let most = peaks.iter().map(|p| p.peak_mib).fold(0.0, f64::max);
-    println!("| whole round | {:.1} s | {most:.1} MiB |", started.elapsed().as_secs_f64());
+    println!(
+        "| whole round | {:.1} s | {most:.1} MiB |",
+        started.elapsed().as_secs_f64()
+    );
     Ok(())
 }

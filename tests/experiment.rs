@@ -17,7 +17,7 @@ use results_json::{
 };
 use serde_json::Value;
 
-use parl_sim::dataset::{Dataset, ours};
+use parl_sim::dataset::{Dataset, Sample, ours};
 use parl_sim::environments;
 use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
 
@@ -38,7 +38,13 @@ fn method_tables(md: &str) -> Vec<Vec<Vec<String>>> {
         } else if !current.is_empty() {
             let table = std::mem::take(&mut current);
             if table[0].len() > 2 && table[0][0] == "method" && table[0][1] == "seed" {
-                tables.push(table.into_iter().skip(2).collect());
+                // The header, then the rows (past the alignment row).
+                let header = table[0].clone();
+                tables.push(
+                    std::iter::once(header)
+                        .chain(table.into_iter().skip(2))
+                        .collect(),
+                );
             }
         }
     }
@@ -57,9 +63,21 @@ fn run(args: &[&str], out: &Path) -> anyhow::Result<std::process::Output> {
 /// Asserts every method table has, for each of its methods, one row per
 /// seed and a mean row, and that no cell is unmeasured.
 fn assert_tables(report: &str, seeds: &[&str], tables_expected: usize) {
+    assert_tables_unmeasured_in(report, seeds, tables_expected, |_| false);
+}
+
+/// [`assert_tables`], except that the columns `unmeasurable` picks (by
+/// header) may be "–".
+fn assert_tables_unmeasured_in(
+    report: &str,
+    seeds: &[&str],
+    tables_expected: usize,
+    unmeasurable: impl Fn(&str) -> bool,
+) {
     let tables = method_tables(report);
     assert_eq!(tables.len(), tables_expected, "result tables in report.md");
     for table in &tables {
+        let (header, table) = table.split_first().expect("a header");
         let methods: BTreeSet<&str> = table.iter().map(|r| r[0].as_str()).collect();
         assert!(methods.contains("local IL") && methods.contains("PARL"));
         for method in &methods {
@@ -72,9 +90,10 @@ fn assert_tables(report: &str, seeds: &[&str], tables_expected: usize) {
             }
         }
         for row in table {
-            for cell in &row[2..] {
+            for (cell, column) in row[2..].iter().zip(&header[2..]) {
                 assert!(
-                    cell.split(" ± ").all(|v| v.parse::<f64>().is_ok()),
+                    (unmeasurable(column) && cell == "–")
+                        || cell.split(" ± ").all(|v| v.parse::<f64>().is_ok()),
                     "unmeasured cell {cell:?} in row {row:?}"
                 );
             }
@@ -372,12 +391,48 @@ fn write_dataset(dir: &Path, env: &str, seed: u64, frames: usize) -> anyhow::Res
     Ok(())
 }
 
+/// `frames` steered frames of `name` as an AirSim recording in
+/// `drives/name` and 12 more with maps in the Cityscapes layout under
+/// `annotated` (city `name`): every sample's environment is the world's, so
+/// the robot is driven in it closed loop like world data.
+fn write_airsim_and_cityscapes(
+    drives: &Path,
+    annotated: &Path,
+    name: &str,
+    seed: u64,
+    frames: usize,
+) -> anyhow::Result<()> {
+    let env = environments::by_name(name).ok_or_else(|| anyhow::anyhow!("no {name}"))?;
+    let cfg = RecordingConfig {
+        height: 16,
+        width: 32,
+        ..RecordingConfig::default()
+    };
+    let samples = |seed, n| -> Vec<Sample> {
+        record(&env, seed, n, cfg)
+            .into_iter()
+            .map(Sample::from)
+            .collect()
+    };
+    parl_test_support::foreign_datasets::write_airsim(&drives.join(name), &samples(seed, frames));
+    parl_test_support::foreign_datasets::write_cityscapes(
+        annotated,
+        "train",
+        name,
+        &samples(seed + 50, 12),
+    );
+    Ok(())
+}
+
 #[test]
 fn user_datasets_replace_the_world() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
-    let (a, b) = (dir.path().join("lab-a"), dir.path().join("lab-b"));
+    let a = dir.path().join("lab-a");
     write_dataset(&a, "suburb", 11, 50)?;
-    write_dataset(&b, "mountain", 12, 50)?;
+    // Robot b's data: AirSim drives and Cityscapes-layout annotations.
+    let (drives, annotated) = (dir.path().join("drives"), dir.path().join("annotated"));
+    write_airsim_and_cityscapes(&drives, &annotated, "mountain", 12, 50)?;
+    let b = format!("{}+{}", drives.display(), annotated.display());
     let out = dir.path().join("out");
     let args = [
         "--tiny",
@@ -385,7 +440,10 @@ fn user_datasets_replace_the_world() -> anyhow::Result<()> {
         "4",
         "--data",
         &a.display().to_string(),
-        &b.display().to_string(),
+        &b,
+        "--format",
+        "ours",
+        "airsim+cityscapes",
     ];
     let done = run(&args, &out)?;
     assert!(
@@ -396,7 +454,21 @@ fn user_datasets_replace_the_world() -> anyhow::Result<()> {
     let report = std::fs::read_to_string(out.join("report.md"))?;
     assert!(report.contains("user datasets:"), "report names the data");
     assert!(report.contains("Fleet sizes [3, 5] need more than the 2 datasets given"));
-    assert_tables(&report, &["4"], 6);
+    // AirSim drives carry no task types: the mountain robot's offline
+    // error has no per-task cells to fill, only its whole; closed loop, it
+    // is driven in its world's situations like world data.
+    let per_task = |column: &str| {
+        ["turn", "obstacle", "straight"]
+            .iter()
+            .any(|t| column == format!("mountain {t}"))
+    };
+    assert_tables_unmeasured_in(&report, &["4"], 6, per_task);
+    let offline = report
+        .split("### Offline error %")
+        .nth(1)
+        .and_then(|rest| rest.lines().find(|l| l.starts_with("| local IL | 4 |")))
+        .expect("the offline error table's local IL row");
+    assert!(offline.contains("| – | – | – |"), "{offline}");
     Ok(())
 }
 
@@ -413,6 +485,28 @@ fn one_dataset_is_refused_with_a_clear_message() -> anyhow::Result<()> {
     let stderr = String::from_utf8_lossy(&done.stderr);
     assert!(
         stderr.contains("--data needs at least 2 dataset directories"),
+        "{stderr}"
+    );
+    // Formats that do not pair with the datasets are named.
+    let b = dir.path().join("other");
+    write_dataset(&b, "mountain", 2, 10)?;
+    let done = run(
+        &[
+            "--tiny",
+            "--data",
+            &a.display().to_string(),
+            &b.display().to_string(),
+            "--format",
+            "ours",
+            "ours",
+            "airsim",
+        ],
+        &dir.path().join("out"),
+    )?;
+    assert!(!done.status.success());
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert!(
+        stderr.contains("3 --format values for 2 --data values"),
         "{stderr}"
     );
     Ok(())

@@ -6,7 +6,10 @@
 //!   three labellers, moves no aggregated label by more than the bound;
 //! * the server binary SIGKILLed mid-round and restarted on the same
 //!   database and port completes the round, each cloud artifact made once,
-//!   no label stored twice.
+//!   no label stored twice;
+//! * a robot whose data is AirSim drives plus Cityscapes-layout annotated
+//!   frames (the formats `parl-client run --format` reads) completes a
+//!   round beside two robots with data in ours.
 
 mod common;
 
@@ -15,14 +18,15 @@ use std::time::{Duration, Instant};
 
 use common::{ADMIN_TOKEN, ok, register_robot, spawn_server};
 use parl_client::Connection;
-use parl_client::pipeline::data::RobotData;
+use parl_client::pipeline::data::{DataFormat, DataSource, RobotData};
 use parl_client::pipeline::supervise::{RetryPolicy, run_robot_supervised};
 use parl_client::pipeline::training::TrainingConfig;
 use parl_client::pipeline::{Labeller, PipelineConfig, RobotOutcome};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 use parl_server::round::aggregate::{Answer, LabelSet, MapToLabel, aggregate_map};
-use parl_sim::dataset::{Dataset, ours};
+use parl_sim::dataset::{Dataset, Sample, ours};
 use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
+use parl_test_support::foreign_datasets::{write_airsim, write_cityscapes};
 use parl_test_support::{assert_closed, collect_download};
 
 const ENVIRONMENTS: [&str; 3] = ["suburb", "downtown", "mountain"];
@@ -119,12 +123,58 @@ async fn wait_for(
     }
 }
 
-/// Starts a round, three robots on it (robot `i` labels with `labellers[i]`),
-/// waits until they joined and opens generator training.
+/// Records robot `i`'s world as a user with AirSim drives and a few
+/// annotated frames would have it: 48 steered frames as an AirSim
+/// recording (no maps), 12 frames of the same world with maps in the
+/// Cityscapes layout (no steering); its data sources.
+fn airsim_and_cityscapes(root: &Path, i: usize) -> Vec<DataSource> {
+    let env = parl_sim::environments::by_name(ENVIRONMENTS[i]).expect("environment");
+    let cfg = RecordingConfig {
+        height: 16,
+        width: 32,
+        ..RecordingConfig::default()
+    };
+    let seed = 100 + i as u64;
+    let frames = |seed, n| -> Vec<Sample> {
+        record(&env, seed, n, cfg)
+            .into_iter()
+            .map(Sample::from)
+            .collect()
+    };
+    let (drives, annotated) = (root.join("drives"), root.join("annotated"));
+    write_airsim(&drives.join("run-1"), &frames(seed, 48));
+    write_cityscapes(&annotated, "train", ENVIRONMENTS[i], &frames(seed + 50, 12));
+    vec![
+        DataSource {
+            dir: drives,
+            format: DataFormat::Airsim,
+        },
+        DataSource {
+            dir: annotated,
+            format: DataFormat::Cityscapes,
+        },
+    ]
+}
+
+/// Starts a round, three robots on it (robot `i` labels with `labellers[i]`,
+/// its data in ours), waits until they joined and opens generator training.
 async fn start_robots(
     url: &str,
     root: &Path,
     labellers: [Labeller; 3],
+) -> (u64, Vec<tokio::task::JoinHandle<RobotOutcome>>) {
+    let sources = (0..3)
+        .map(|i| vec![DataSource::ours(world(root, i))])
+        .collect();
+    start_robots_on(url, root, labellers, sources).await
+}
+
+/// [`start_robots`] with robot `i`'s data read from `sources[i]`.
+async fn start_robots_on(
+    url: &str,
+    root: &Path,
+    labellers: [Labeller; 3],
+    sources: Vec<Vec<DataSource>>,
 ) -> (u64, Vec<tokio::task::JoinHandle<RobotOutcome>>) {
     let admin = Connection::connect(url, Some(ADMIN_TOKEN))
         .await
@@ -139,8 +189,7 @@ async fn start_robots(
         .into_inner()
         .id;
     let mut tasks = Vec::new();
-    for (i, labeller) in labellers.into_iter().enumerate() {
-        let data_dir = world(root, i);
+    for (i, (labeller, sources)) in labellers.into_iter().zip(sources).enumerate() {
         let (_, _, conn) = register_robot(url, ENVIRONMENTS[i]).await;
         let cfg = pipeline(
             round_id,
@@ -152,7 +201,7 @@ async fn start_robots(
             run_robot_supervised(
                 &conn,
                 ENVIRONMENTS[i],
-                || Ok(RobotData::load(&data_dir)?),
+                || Ok(RobotData::load_sources(&sources, Some((16, 32)))?),
                 &cfg,
                 RetryPolicy::default(),
             )
@@ -285,6 +334,41 @@ async fn a_random_labeller_among_three_moves_no_label_beyond_the_bound() {
         compared > 0,
         "no map kept a label with and without the random labeller"
     );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_with_airsim_drives_and_cityscapes_annotations_completes_a_round() {
+    let server = common::TestServer::start().await;
+    let root = tempfile::tempdir().expect("tempdir");
+    let sources = vec![
+        vec![DataSource::ours(world(root.path(), 0))],
+        airsim_and_cityscapes(&root.path().join("foreign"), 1),
+        vec![DataSource::ours(world(root.path(), 2))],
+    ];
+    let (round_id, tasks) = start_robots_on(
+        &server.url,
+        root.path(),
+        [Labeller::LocalPolicy; 3],
+        sources,
+    )
+    .await;
+    let mut outcomes = Vec::new();
+    for t in tasks {
+        outcomes.push(t.await.expect("robot task"));
+    }
+    let admin = server.connect(Some(ADMIN_TOKEN)).await;
+    assert_closed(&get_round(&admin, round_id).await);
+    let foreign = &outcomes[1];
+    // The AirSim drives: the last fifth held out, the rest imitated.
+    assert_eq!((foreign.train_frames, foreign.heldout_frames), (38, 10));
+    // The segmenter learnt from the 12 annotated frames and predicted maps
+    // for the 38 drives; the bundle holds both.
+    let segmentation = foreign.segmentation.as_ref().expect("drives segmented");
+    assert_eq!((segmentation.trained_on, segmentation.segmented), (12, 38));
+    assert_eq!(foreign.bundle_frames, 38 + 12);
+    assert!(foreign.offline.overall.mae.is_finite());
+    assert!(!foreign.labels.is_empty(), "it labelled for the others");
     server.stop().await;
 }
 

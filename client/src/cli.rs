@@ -587,4 +587,60 @@ mod tests {
         assert_eq!(json.log_format, LogFormat::Json);
         assert!(parse(&["parl-client", "--log-format", "xml", "status"]).is_err());
     }
+
+    #[test]
+    fn run_reads_several_data_directories_each_in_its_format() {
+        use crate::pipeline::data::DataFormat;
+        let parse = |args: &[&str]| Cli::try_parse_from(args.iter().copied());
+        let cli = parse(&[
+            "parl-client",
+            "run",
+            "--round",
+            "1",
+            "--data",
+            "drives",
+            "--format",
+            "airsim",
+            "--data",
+            "annotated",
+            "--format",
+            "cityscapes",
+        ])
+        .expect("ok");
+        let Command::Run(args) = cli.command else {
+            panic!("not run")
+        };
+        assert_eq!(
+            args.data,
+            [PathBuf::from("drives"), PathBuf::from("annotated")]
+        );
+        assert_eq!(args.format, [DataFormat::Airsim, DataFormat::Cityscapes]);
+        let Command::Run(args) = parse(&["parl-client", "run", "--round", "1", "--data", "d"])
+            .expect("ok")
+            .command
+        else {
+            panic!("not run")
+        };
+        assert!(args.format.is_empty(), "ours unless told");
+        let err = parse(&[
+            "parl-client",
+            "run",
+            "--round",
+            "1",
+            "--data",
+            "d",
+            "--format",
+            "kitti",
+        ])
+        .expect_err("unknown format");
+        assert!(
+            err.to_string()
+                .contains("possible values: ours, cityscapes, airsim"),
+            "{err}"
+        );
+        assert!(
+            parse(&["parl-client", "run", "--round", "1"]).is_err(),
+            "--data is required"
+        );
+    }
 }

@@ -10,11 +10,12 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use crate::connection::Connection;
-use crate::pipeline::data::RobotData;
+use crate::pipeline::data::{DataFormat, DataSource, RobotData};
 use crate::pipeline::training::{DEFAULT_COLOUR_JITTER, TrainingConfig};
 use crate::pipeline::{PipelineConfig, run_robot};
 use crate::robot_state::RobotState;
 use parl_dat::train::policy::ColourJitter;
+use parl_proto::v1 as pb;
 
 /// `parl-client run`.
 #[derive(Debug, Args)]
@@ -22,10 +23,19 @@ pub struct RunArgs {
     /// Server URL.
     #[arg(long, env = "PARL_SERVER", default_value = "http://127.0.0.1:50051")]
     pub server: String,
-    /// The robot's dataset: `DIR/train` + `DIR/heldout`, or one dataset
-    /// whose last fifth is held out (our format, see `parl-client sim`).
-    #[arg(long)]
-    pub data: PathBuf,
+    /// The robot's dataset; give it again for more directories, which are
+    /// read as one robot's data (e.g. AirSim drives and Cityscapes-layout
+    /// annotated frames). In our format (see `parl-client sim`):
+    /// `DIR/train` + `DIR/heldout`, or one dataset whose last fifth is held
+    /// out.
+    #[arg(long, required = true)]
+    pub data: Vec<PathBuf>,
+    /// Layout of the `--data` directories: once for all, or once per
+    /// `--data` in order. Cityscapes frames carry maps but no steering,
+    /// AirSim frames steering but no maps; their frames are resized to the
+    /// round's resolution as they are read.
+    #[arg(long, value_enum)]
+    pub format: Vec<DataFormat>,
     /// Round to join (must be OPEN).
     #[arg(long)]
     pub round: u64,
@@ -35,7 +45,7 @@ pub struct RunArgs {
     /// Robot name when registering.
     #[arg(long, default_value = "robot")]
     pub name: String,
-    /// Checkpoint and upload files (default: `<data>/parl-work`).
+    /// Checkpoint and upload files (default: `<first --data>/parl-work`).
     #[arg(long)]
     pub work_dir: Option<PathBuf>,
     /// Local IL epochs.
@@ -105,12 +115,25 @@ async fn robot_connection(state: &Path, args: &RunArgs) -> Result<(RobotState, C
 
 /// Runs the robot pipeline and prints its measurements.
 pub async fn run(state: &Path, args: RunArgs) -> Result<()> {
+    let sources = DataSource::pair(&args.data, &args.format)?;
     let (robot, conn) = robot_connection(state, &args).await?;
-    let data = RobotData::load(&args.data)?;
+    let round = conn
+        .robot()
+        .get_round(pb::GetRoundRequest {
+            round_id: args.round,
+        })
+        .await
+        .with_context(|| format!("round {}", args.round))?
+        .into_inner();
+    let resolution = (round.config.as_ref()).map(|c| (c.image_height, c.image_width));
+    let data = RobotData::load_sources(&sources, resolution).with_context(|| {
+        let dirs: Vec<String> = args.data.iter().map(|d| d.display().to_string()).collect();
+        format!("loading --data {}", dirs.join(", "))
+    })?;
     let work_dir = args
         .work_dir
         .clone()
-        .unwrap_or_else(|| args.data.join("parl-work"));
+        .unwrap_or_else(|| sources[0].dir.join("parl-work"));
     let cfg = PipelineConfig {
         training: TrainingConfig {
             epochs: args.epochs,

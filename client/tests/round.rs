@@ -109,6 +109,7 @@ fn robot_data(seed: u64, unmapped: usize) -> RobotData {
     RobotData {
         source: PathBuf::from("test"),
         train,
+        maps_only: Vec::new(),
         heldout,
         validation: Vec::new(),
         world_environment: Some("suburb".into()),

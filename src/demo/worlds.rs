@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use parl_client::pipeline::dagger::{Learner, record_with_recovery};
+use parl_client::pipeline::data::{DataError, DataSource, RobotData};
 use parl_sim::dataset::{Dataset, ours};
 use parl_sim::environments;
 use parl_sim::frames::{RecordingConfig, balanced_eval_set};
@@ -26,8 +27,20 @@ pub struct RobotWorld {
     pub environment: String,
     /// Its world seed.
     pub seed: u64,
-    /// `train/` + `heldout/` (+ `validation/`) inside.
+    /// `train/` + `heldout/` (+ `validation/`) inside, for world data; the
+    /// first of `sources` for a user's.
     pub data_dir: PathBuf,
+    /// The directories its data is read from (world data: `data_dir`, in
+    /// our format).
+    pub sources: Vec<DataSource>,
+}
+
+impl RobotWorld {
+    /// Its data; frames of foreign layouts resized to `resolution`
+    /// (height, width).
+    pub fn load_data(&self, resolution: (u32, u32)) -> Result<RobotData, DataError> {
+        RobotData::load_sources(&self.sources, Some(resolution))
+    }
 }
 
 /// Mixed into a robot's world seed for its held-out scenarios.
@@ -111,6 +124,7 @@ pub fn generate(
         name,
         environment: env_name.to_owned(),
         seed,
+        sources: vec![DataSource::ours(&data_dir)],
         data_dir,
     })
 }

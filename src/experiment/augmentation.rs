@@ -300,7 +300,10 @@ fn compute(
     let sizes = StudySizes::new(quick, seed);
     let data = worlds
         .iter()
-        .map(|w| RobotData::load(&w.data_dir).with_context(|| format!("{}'s data", w.name)))
+        .map(|w| {
+            w.load_data((art.config.image_height, art.config.image_width))
+                .with_context(|| format!("{}'s data", w.name))
+        })
         .collect::<Result<Vec<_>>>()?;
     let (classifier, classifier_report) = style_classifier(art, &data, &sizes, seed)?;
     tracing::info!(

@@ -30,7 +30,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use parl_client::pipeline::data::RobotData;
+use parl_client::pipeline::data::{DataFormat, DataSource, RobotData};
 
 use crate::demo::baselines::{self, RobotReference};
 use crate::demo::results as demo_results;
@@ -52,11 +52,16 @@ pub struct ExperimentArgs {
     /// Report directory (replaced files inside; other files kept).
     #[arg(long, default_value = "experiment-out")]
     pub out: PathBuf,
-    /// The robots' own datasets instead of the built-in world: one directory
-    /// per robot, in the layout `parl-client run --data` reads (`train/` +
-    /// `heldout/`, or one dataset whose last fifth is held out). At least 2.
-    #[arg(long, num_args = 1.., value_name = "DIR")]
-    pub data: Vec<PathBuf>,
+    /// The robots' own datasets instead of the built-in world: one value
+    /// per robot, at least 2, each a directory in a layout `parl-client run
+    /// --data` reads, or several joined by `+` that are one robot's data
+    /// (e.g. `drives+annotated`).
+    #[arg(long, num_args = 1.., value_name = "DIR[+DIR]")]
+    pub data: Vec<String>,
+    /// Layout of the `--data` directories (ours, cityscapes, airsim): once
+    /// for all, or once per `--data` value, `+`-joined as it is.
+    #[arg(long, num_args = 1.., value_name = "FORMAT[+FORMAT]")]
+    pub format: Vec<String>,
     /// Master seeds (comma-separated) instead of the preset's.
     #[arg(long, value_delimiter = ',')]
     pub seeds: Option<Vec<u64>>,
@@ -111,21 +116,55 @@ fn settings_for(args: &ExperimentArgs) -> ExperimentSettings {
 /// Loads the user's datasets (each must load as `parl-client run --data`
 /// would load it) and fits the plan to them: the main fleet is all of them,
 /// fleets larger than that are dropped.
+/// Each robot's data sources from `--data` and `--format` values.
+fn robot_sources(data: &[String], formats: &[String]) -> Result<Vec<Vec<DataSource>>> {
+    if formats.len() > 1 && formats.len() != data.len() {
+        bail!(
+            "{} --format values for {} --data values: give one for all, or one per --data",
+            formats.len(),
+            data.len()
+        );
+    }
+    data.iter()
+        .enumerate()
+        .map(|(i, value)| {
+            let dirs: Vec<PathBuf> = value.split('+').map(PathBuf::from).collect();
+            let formats = match formats {
+                [] => Vec::new(),
+                [one] => vec![one],
+                many => vec![&many[i]],
+            }
+            .into_iter()
+            .flat_map(|f| f.split('+'))
+            .map(|f| {
+                <DataFormat as clap::ValueEnum>::from_str(f, true).map_err(|_| {
+                    anyhow::anyhow!("--format {f:?}: not one of ours, cityscapes, airsim")
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+            DataSource::pair(&dirs, &formats).with_context(|| format!("--data {value}"))
+        })
+        .collect()
+}
+
 fn load_datasets(
-    dirs: &[PathBuf],
+    values: &[String],
+    formats: &[String],
     s: &mut ExperimentSettings,
     notes: &mut Vec<String>,
 ) -> Result<Source> {
-    if dirs.len() < 2 {
+    if values.len() < 2 {
         bail!(
             "--data needs at least 2 dataset directories (one per robot), got {}",
-            dirs.len()
+            values.len()
         );
     }
+    let resolution = (s.base.height, s.base.width);
     let mut robots = Vec::new();
-    for (i, dir) in dirs.iter().enumerate() {
-        let data =
-            RobotData::load(dir).with_context(|| format!("loading --data {}", dir.display()))?;
+    for (i, sources) in robot_sources(values, formats)?.into_iter().enumerate() {
+        let dir = sources[0].dir.clone();
+        let data = RobotData::load_sources(&sources, Some(resolution))
+            .with_context(|| format!("loading --data {}", values[i]))?;
         let stem = dir.file_name().map_or_else(
             || format!("dataset-{i}"),
             |n| n.to_string_lossy().into_owned(),
@@ -134,7 +173,8 @@ fn load_datasets(
             name: format!("robot-{}-{stem}", i + 1),
             environment: data.world_environment.clone().unwrap_or(stem),
             seed: 0,
-            data_dir: dir.clone(),
+            data_dir: dir,
+            sources,
         };
         robots.push((world, data));
     }
@@ -384,13 +424,8 @@ pub async fn run(args: ExperimentArgs) -> Result<()> {
             ),
         )
     } else {
-        let source = load_datasets(&args.data, &mut settings, &mut notes)?;
-        let dirs = args
-            .data
-            .iter()
-            .map(|d| d.display().to_string())
-            .collect::<Vec<_>>()
-            .join(", ");
+        let source = load_datasets(&args.data, &args.format, &mut settings, &mut notes)?;
+        let dirs = args.data.join(", ");
         (source, format!("user datasets: {dirs}"))
     };
     let out = args.out.clone();

@@ -1,7 +1,18 @@
 //! A robot's dataset as the pipeline uses it: the training split, the
 //! held-out split, and the tensors PilotNet trains on.
 //!
-//! Layout of `--data DIR` (our dataset format, `parl_sim::dataset::ours`):
+//! A robot's data is one or more directories, each in a [`DataFormat`]:
+//! ours, the Cityscapes layout or AirSim recordings
+//! (`parl_sim::dataset`). Real formats are partial: Cityscapes has maps but
+//! no steering, AirSim steering but no maps. Frames with a steering torque
+//! are what local IL imitates and what the robot is evaluated on; frames
+//! with maps but no torque ([`RobotData::maps_only`]) still teach the
+//! segmenter and the generator and go into the map bundle. So a robot that
+//! recorded AirSim drives and annotated some frames in Cityscapes' layout
+//! takes part with both directories; either alone cannot (no maps to learn
+//! the generator from; nothing to imitate).
+//!
+//! Layout of a directory in our format (`parl_sim::dataset::ours`):
 //! either `DIR/train` + `DIR/heldout` (world data: the held-out set is a
 //! balanced evaluation set of the robot's own environment, so situations
 //! rare in its own driving are tested as often as common ones, paper
@@ -17,7 +28,9 @@ use candle_core::{Device, Tensor};
 use image::RgbImage;
 use image::imageops::FilterType;
 use parl_dat::encoding::image_from_rgb8;
-use parl_sim::dataset::{Dataset, DatasetError, Sample, ours};
+use parl_sim::dataset::airsim::{self, AirSimOptions};
+use parl_sim::dataset::cityscapes::{self, CityscapesOptions};
+use parl_sim::dataset::{DatasetError, Sample, ours};
 
 /// Fraction of a single dataset that is held out when no `heldout/` exists.
 const HOLDOUT_FRACTION: f64 = 0.2;
@@ -42,6 +55,16 @@ pub enum DataError {
     Unlabelled {
         /// The dataset directory.
         path: PathBuf,
+    },
+    /// `--data` and `--format` do not pair up.
+    #[error(
+        "{formats} --format values for {dirs} --data directories: give one for all, or one per directory"
+    )]
+    Formats {
+        /// `--data` values.
+        dirs: usize,
+        /// `--format` values.
+        formats: usize,
     },
     /// Too few samples to split.
     #[error("{path}: {found} labelled samples, need at least {needed} to hold some out")]
@@ -72,13 +95,131 @@ pub enum DataError {
     Candle(#[from] candle_core::Error),
 }
 
+/// How a dataset directory is laid out on disk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum DataFormat {
+    /// Ours (`parl-client sim` writes it): `DIR/train` + `DIR/heldout`
+    /// (+ `DIR/validation`), or one dataset whose last fifth is held out.
+    #[default]
+    Ours,
+    /// The Cityscapes layout (`leftImg8bit/` + `gtFine/`), split `train`:
+    /// maps, no steering, so nothing to hold out for evaluation.
+    Cityscapes,
+    /// AirSim recordings (`airsim_rec.txt` + `images/`, one run or a folder
+    /// of runs): the last fifth held out. Steering, no maps.
+    Airsim,
+}
+
+/// One directory of a robot's data.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DataSource {
+    /// The directory.
+    pub dir: PathBuf,
+    /// Its layout.
+    pub format: DataFormat,
+}
+
+impl DataSource {
+    /// A directory in our format.
+    pub fn ours(dir: impl Into<PathBuf>) -> Self {
+        Self {
+            dir: dir.into(),
+            format: DataFormat::Ours,
+        }
+    }
+
+    /// Pairs `--data` directories with `--format` values: none (ours), one
+    /// for every directory, or one per directory in order.
+    pub fn pair(dirs: &[PathBuf], formats: &[DataFormat]) -> Result<Vec<Self>, DataError> {
+        let format_of = |i: usize| match formats {
+            [] => Some(DataFormat::Ours),
+            [one] => Some(*one),
+            many => many.get(i).copied(),
+        };
+        if formats.len() > 1 && formats.len() != dirs.len() {
+            return Err(DataError::Formats {
+                dirs: dirs.len(),
+                formats: formats.len(),
+            });
+        }
+        Ok(dirs
+            .iter()
+            .enumerate()
+            .filter_map(|(i, dir)| {
+                format_of(i).map(|format| Self {
+                    dir: dir.clone(),
+                    format,
+                })
+            })
+            .collect())
+    }
+
+    /// Its splits, unfiltered; frames resized to `resize` as they are read.
+    fn read(&self, resize: Option<(u32, u32)>) -> Result<Splits, DataError> {
+        let dir = &self.dir;
+        Ok(match self.format {
+            DataFormat::Ours => {
+                let (train_dir, heldout_dir) = (dir.join("train"), dir.join("heldout"));
+                if train_dir.is_dir() && heldout_dir.is_dir() {
+                    let validation_dir = dir.join("validation");
+                    let validation = if validation_dir.is_dir() {
+                        ours::read(&validation_dir)?.samples
+                    } else {
+                        Vec::new()
+                    };
+                    Splits {
+                        train: ours::read(&train_dir)?.samples,
+                        heldout: Some(ours::read(&heldout_dir)?.samples),
+                        validation,
+                    }
+                } else {
+                    Splits::train_only(ours::read(dir)?.samples)
+                }
+            }
+            DataFormat::Cityscapes => {
+                let options = CityscapesOptions {
+                    resize,
+                    limit: None,
+                };
+                Splits::train_only(cityscapes::load(dir, "train", &options)?.samples)
+            }
+            DataFormat::Airsim => {
+                Splits::train_only(airsim::load(dir, &AirSimOptions { resize })?.samples)
+            }
+        })
+    }
+}
+
+/// The splits of one source as read.
+struct Splits {
+    train: Vec<Sample>,
+    /// `None` when the layout has no held-out split.
+    heldout: Option<Vec<Sample>>,
+    validation: Vec<Sample>,
+}
+
+impl Splits {
+    fn train_only(train: Vec<Sample>) -> Self {
+        Self {
+            train,
+            heldout: None,
+            validation: Vec::new(),
+        }
+    }
+}
+
 /// Training and held-out samples of one robot.
 #[derive(Debug, Clone)]
 pub struct RobotData {
-    /// Where the data came from.
+    /// Where the data came from (the first directory when there are
+    /// several).
     pub source: PathBuf,
-    /// Frames the robot trains on.
+    /// Frames the robot trains on, each with a steering torque.
     pub train: Vec<Sample>,
+    /// Training frames with maps but no steering (e.g. Cityscapes'): the
+    /// segmenter and the generator learn from them and they go into the map
+    /// bundle; local IL and fine-tuning cannot use them.
+    pub maps_only: Vec<Sample>,
     /// Frames it is evaluated on, never trained on.
     pub heldout: Vec<Sample>,
     /// Frames that choose the epoch a policy keeps: `DIR/validation` when
@@ -94,45 +235,58 @@ pub struct RobotData {
 }
 
 impl RobotData {
-    /// Reads `dir` (see the module docs for the layout).
+    /// Reads `dir`, in our format (see the module docs for the layout).
     pub fn load(dir: &Path) -> Result<Self, DataError> {
-        let train_dir = dir.join("train");
-        let heldout_dir = dir.join("heldout");
-        let validation_dir = dir.join("validation");
-        let (train, heldout, validation) = if train_dir.is_dir() && heldout_dir.is_dir() {
-            let validation = if validation_dir.is_dir() {
-                labelled(ours::read(&validation_dir)?)
-            } else {
-                Vec::new()
+        Self::load_sources(&[DataSource::ours(dir)], None)
+    }
+
+    /// Reads every source into one robot's data: the training frames of
+    /// all, the held-out frames of all (a source without a held-out split
+    /// gives the last fifth of its steered frames). Frames of the Cityscapes
+    /// and AirSim layouts are resized to `resize` as they are read (the
+    /// pipeline works at the round's resolution; Cityscapes is 1024×2048).
+    pub fn load_sources(
+        sources: &[DataSource],
+        resize: Option<(u32, u32)>,
+    ) -> Result<Self, DataError> {
+        let first = sources.first().map(|s| s.dir.clone()).unwrap_or_default();
+        let (mut train, mut maps_only, mut heldout, mut validation) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for source in sources {
+            let foreign = source.format != DataFormat::Ours;
+            let read = source.read(if foreign { resize } else { None })?;
+            let (steered, unsteered): (Vec<Sample>, Vec<Sample>) =
+                read.train.into_iter().partition(|s| s.torque.is_some());
+            maps_only.extend(unsteered.into_iter().filter(|s| s.semantic.is_some()));
+            let (source_train, source_heldout) = match read.heldout {
+                Some(h) => (steered, labelled(h)),
+                None if steered.is_empty() => (steered, Vec::new()),
+                None => {
+                    if steered.len() < 5 {
+                        return Err(DataError::TooSmall {
+                            path: source.dir.clone(),
+                            found: steered.len(),
+                            needed: 5,
+                        });
+                    }
+                    let n_out = ((steered.len() as f64 * HOLDOUT_FRACTION).round() as usize).max(1);
+                    let mut train = steered;
+                    let heldout = train.split_off(train.len() - n_out);
+                    (train, heldout)
+                }
             };
-            (
-                labelled(ours::read(&train_dir)?),
-                labelled(ours::read(&heldout_dir)?),
-                validation,
-            )
-        } else {
-            let all = labelled(ours::read(dir)?);
-            if all.len() < 5 {
-                return Err(DataError::TooSmall {
-                    path: dir.to_owned(),
-                    found: all.len(),
-                    needed: 5,
-                });
-            }
-            let n_out = ((all.len() as f64 * HOLDOUT_FRACTION).round() as usize).max(1);
-            let mut train = all;
-            let heldout = train.split_off(train.len() - n_out);
-            (train, heldout, Vec::new())
-        };
+            train.extend(source_train);
+            heldout.extend(source_heldout);
+            validation.extend(labelled(read.validation));
+        }
         if train.is_empty() || heldout.is_empty() {
-            return Err(DataError::Unlabelled {
-                path: dir.to_owned(),
-            });
+            return Err(DataError::Unlabelled { path: first });
         }
         let world_environment = world_environment(train.iter().chain(&heldout));
         Ok(Self {
-            source: dir.to_owned(),
+            source: first,
             train,
+            maps_only,
             heldout,
             validation,
             world_environment,
@@ -158,21 +312,20 @@ impl RobotData {
         self.validation = validation.into_iter().map(|(_, s)| s).collect();
     }
 
-    /// Training samples that carry semantic and instance maps (what the map
-    /// bundle is built from). Frames without maps would have to be segmented
+    /// Training samples, steered and maps-only, that carry semantic and
+    /// instance maps (what the generator trains on and the map bundle is
+    /// built from). Frames without maps would have to be segmented
     /// first (design, "A round", step 1).
     pub fn train_with_maps(&self) -> impl Iterator<Item = &Sample> {
         self.train
             .iter()
+            .chain(&self.maps_only)
             .filter(|s| s.semantic.is_some() && s.instance.is_some())
     }
 }
 
-fn labelled(data: Dataset) -> Vec<Sample> {
-    data.iter()
-        .filter(|s| s.torque.is_some())
-        .cloned()
-        .collect()
+fn labelled(samples: Vec<Sample>) -> Vec<Sample> {
+    samples.into_iter().filter(|s| s.torque.is_some()).collect()
 }
 
 fn world_environment<'a>(mut samples: impl Iterator<Item = &'a Sample>) -> Option<String> {
@@ -225,6 +378,7 @@ pub fn policy_tensors<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use parl_sim::dataset::Dataset;
     use parl_sim::frames::{RecordingConfig, record};
 
     fn data(n: usize) -> RobotData {
@@ -245,6 +399,7 @@ mod tests {
             source: PathBuf::from("test"),
             heldout: samples.split_off(n - 2),
             train: samples,
+            maps_only: Vec::new(),
             validation: Vec::new(),
             world_environment: Some("suburb".into()),
         }
@@ -317,6 +472,107 @@ mod tests {
             (110, 10),
             "without one, blocks of the recording are set aside"
         );
+        Ok(())
+    }
+
+    fn frames(seed: u64, n: usize) -> Vec<Sample> {
+        let env = parl_sim::environments::by_name("downtown").expect("built-in environment");
+        let cfg = RecordingConfig {
+            height: 16,
+            width: 32,
+            ..RecordingConfig::default()
+        };
+        record(&env, seed, n, cfg)
+            .into_iter()
+            .map(Sample::from)
+            .collect()
+    }
+
+    #[test]
+    fn formats_pair_with_directories_once_for_all_or_one_each() {
+        use DataFormat::{Airsim, Cityscapes, Ours};
+        let dirs = [PathBuf::from("a"), PathBuf::from("b")];
+        let formats = |sources: Vec<DataSource>| -> Vec<DataFormat> {
+            sources.into_iter().map(|s| s.format).collect()
+        };
+        assert_eq!(
+            formats(DataSource::pair(&dirs, &[]).expect("paired")),
+            [Ours, Ours]
+        );
+        assert_eq!(
+            formats(DataSource::pair(&dirs, &[Airsim]).expect("paired")),
+            [Airsim, Airsim]
+        );
+        assert_eq!(
+            formats(DataSource::pair(&dirs, &[Airsim, Cityscapes]).expect("paired")),
+            [Airsim, Cityscapes]
+        );
+        let err = DataSource::pair(&dirs, &[Ours, Ours, Airsim]).expect_err("3 for 2");
+        assert_eq!(
+            err.to_string(),
+            "3 --format values for 2 --data directories: give one for all, or one per directory"
+        );
+    }
+
+    #[test]
+    fn airsim_drives_and_cityscapes_annotations_are_one_robots_data() -> anyhow::Result<()> {
+        use parl_test_support::foreign_datasets::{write_airsim, write_cityscapes};
+        let dir = tempfile::tempdir()?;
+        let (drives, annotated) = (dir.path().join("drives"), dir.path().join("annotated"));
+        write_airsim(&drives, &frames(1, 20));
+        write_cityscapes(&annotated, "train", "downtown", &frames(2, 6));
+        let airsim = DataSource {
+            dir: drives.clone(),
+            format: DataFormat::Airsim,
+        };
+        let cityscapes = DataSource {
+            dir: annotated.clone(),
+            format: DataFormat::Cityscapes,
+        };
+
+        let d = RobotData::load_sources(&[airsim.clone(), cityscapes.clone()], Some((8, 16)))?;
+        assert_eq!(
+            (d.train.len(), d.heldout.len()),
+            (16, 4),
+            "the last fifth held out"
+        );
+        assert_eq!(d.maps_only.len(), 6);
+        assert_eq!(
+            d.train_with_maps().count(),
+            6,
+            "the drives have no maps yet"
+        );
+        assert!(
+            d.train
+                .iter()
+                .chain(&d.maps_only)
+                .all(|s| s.size() == (8, 16)),
+            "foreign frames are read at the round's size"
+        );
+        assert!(d.maps_only.iter().all(|s| s.torque.is_none()));
+
+        // Alone, the drives are a robot's data without maps (the segmenter
+        // then has nothing to learn from: see `segmentation`); the
+        // annotations alone have nothing to imitate.
+        let d = RobotData::load_sources(std::slice::from_ref(&airsim), None)?;
+        assert_eq!((d.train.len(), d.maps_only.len()), (16, 0));
+        assert!(d.train.iter().all(|s| s.size() == (16, 32)));
+        let err = RobotData::load_sources(std::slice::from_ref(&cityscapes), None)
+            .expect_err("nothing to imitate");
+        assert!(
+            matches!(err, DataError::Unlabelled { ref path } if *path == annotated),
+            "{err}"
+        );
+        // A directory of another layout names what is missing.
+        let err = RobotData::load_sources(
+            &[DataSource {
+                dir: annotated.clone(),
+                format: DataFormat::Airsim,
+            }],
+            None,
+        )
+        .expect_err("not an AirSim recording");
+        assert!(err.to_string().contains("airsim_rec.txt"), "{err}");
         Ok(())
     }
 }

@@ -78,6 +78,10 @@ pub async fn prepare(
             let mut on_epoch = |epoch: usize, loss: f32| {
                 tracing::info!(robot = %name, epoch, of = seg_cfg.epochs, cross_entropy = loss, "segmenter epoch");
             };
+            // Maps-only frames teach the segmenter too (and are brought to
+            // the round's size with the rest).
+            let steered = data.train.len();
+            data.train.append(&mut data.maps_only);
             let done = ensure_maps(
                 &mut data.train,
                 &model.segmenter,
@@ -86,8 +90,9 @@ pub async fn prepare(
                 &seg_cfg,
                 &checkpoint,
                 &mut on_epoch,
-            )?;
-            Ok((data, done))
+            );
+            data.maps_only = data.train.split_off(steered);
+            Ok((data, done?))
         })
         .await?
     };

@@ -9,6 +9,7 @@
 
 pub mod content;
 pub mod db;
+pub mod foreign_datasets;
 pub mod round;
 pub mod server;
 pub mod transfer;

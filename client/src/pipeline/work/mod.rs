@@ -187,7 +187,7 @@ impl Worker<'_> {
             return Ok(Arc::clone(p));
         }
         let pairs = Arc::new(PairSource::new(
-            &self.local.data.train,
+            self.local.data.train_with_maps(),
             self.model.num_classes,
             self.model.height,
             self.model.width,
