@@ -131,11 +131,6 @@ impl DataSource {
     /// Pairs `--data` directories with `--format` values: none (ours), one
     /// for every directory, or one per directory in order.
     pub fn pair(dirs: &[PathBuf], formats: &[DataFormat]) -> Result<Vec<Self>, DataError> {
-        let format_of = |i: usize| match formats {
-            [] => Some(DataFormat::Ours),
-            [one] => Some(*one),
-            many => many.get(i).copied(),
-        };
         if formats.len() > 1 && formats.len() != dirs.len() {
             return Err(DataError::Formats {
                 dirs: dirs.len(),
@@ -145,11 +140,13 @@ impl DataSource {
         Ok(dirs
             .iter()
             .enumerate()
-            .filter_map(|(i, dir)| {
-                format_of(i).map(|format| Self {
-                    dir: dir.clone(),
-                    format,
-                })
+            .map(|(i, dir)| Self {
+                dir: dir.clone(),
+                format: formats
+                    .get(i)
+                    .or(formats.first())
+                    .copied()
+                    .unwrap_or_default(),
             })
             .collect())
     }
