@@ -27,24 +27,16 @@ use image::{DynamicImage, GrayImage, ImageBuffer, Luma};
 use parl_client::Connection;
 use parl_proto::bundle::{BundleIndex, BundleWriter, Layer, VERSION};
 use parl_proto::v1::{self as pb, RoundStage};
-use server_process::{ADMIN, KEY, Server};
+use server_process::{ADMIN, KEY, Server, numeric_flag};
 
 /// The whole round, uploads included, must end within this.
 const TIME_LIMIT: Duration = Duration::from_secs(1800);
 
 fn args() -> Result<(usize, usize)> {
-    let args: Vec<String> = std::env::args().collect();
-    let get = |flag: &str, default: usize| -> Result<usize> {
-        match args.iter().position(|a| a == flag) {
-            Some(i) => args
-                .get(i + 1)
-                .with_context(|| format!("{flag} needs a number"))?
-                .parse()
-                .with_context(|| format!("{flag}: not a number")),
-            None => Ok(default),
-        }
-    };
-    Ok((get("--robots", 4)?, get("--frames", 10_000)?))
+    Ok((
+        numeric_flag("--robots", 4)?,
+        numeric_flag("--frames", 10_000)?,
+    ))
 }
 
 /// The longest PNG the server accepts for a frame of `width` × `height`

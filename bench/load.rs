@@ -33,7 +33,7 @@ use parl_client::Connection;
 use parl_proto::bundle::{BundleIndex, BundleWriter, Layer, VERSION};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, WorkKind};
 use parl_test_support::upload_messages;
-use server_process::{ADMIN, KEY, Server};
+use server_process::{ADMIN, KEY, Server, numeric_flag};
 use tokio::sync::Semaphore;
 
 const MIB: usize = 1 << 20;
@@ -108,21 +108,10 @@ impl Stats {
 }
 
 fn args() -> Result<(usize, usize, usize)> {
-    let args: Vec<String> = std::env::args().collect();
-    let get = |flag: &str, default: usize| -> Result<usize> {
-        match args.iter().position(|a| a == flag) {
-            Some(i) => args
-                .get(i + 1)
-                .with_context(|| format!("{flag} needs a number"))?
-                .parse()
-                .with_context(|| format!("{flag}: not a number")),
-            None => Ok(default),
-        }
-    };
     Ok((
-        get("--robots", 200)?,
-        get("--tasks", 2)?,
-        get("--idle", 1000)?,
+        numeric_flag("--robots", 200)?,
+        numeric_flag("--tasks", 2)?,
+        numeric_flag("--idle", 1000)?,
     ))
 }
 

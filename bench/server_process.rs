@@ -126,3 +126,16 @@ impl Drop for Server {
         let _ = self.child.wait();
     }
 }
+
+/// The number after `flag` on the command line, `default` without the flag.
+pub fn numeric_flag(flag: &str, default: usize) -> Result<usize> {
+    let args: Vec<String> = std::env::args().collect();
+    match args.iter().position(|a| a == flag) {
+        Some(i) => args
+            .get(i + 1)
+            .with_context(|| format!("{flag} needs a number"))?
+            .parse()
+            .with_context(|| format!("{flag}: not a number")),
+        None => Ok(default),
+    }
+}

@@ -17,7 +17,7 @@ use results_json::{
 };
 use serde_json::Value;
 
-use parl_sim::dataset::{Dataset, Sample, ours};
+use parl_sim::dataset::{Dataset, ours};
 use parl_sim::environments;
 use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
 
@@ -401,19 +401,9 @@ fn write_airsim_and_cityscapes(
     name: &str,
     seed: u64,
     frames: usize,
-) -> anyhow::Result<()> {
-    let env = environments::by_name(name).ok_or_else(|| anyhow::anyhow!("no {name}"))?;
-    let cfg = RecordingConfig {
-        height: 16,
-        width: 32,
-        ..RecordingConfig::default()
-    };
-    let samples = |seed, n| -> Vec<Sample> {
-        record(&env, seed, n, cfg)
-            .into_iter()
-            .map(Sample::from)
-            .collect()
-    };
+) {
+    use parl_test_support::foreign_datasets::recorded_samples;
+    let samples = |seed, n| recorded_samples(name, seed, n, 16, 32);
     parl_test_support::foreign_datasets::write_airsim(&drives.join(name), &samples(seed, frames));
     parl_test_support::foreign_datasets::write_cityscapes(
         annotated,
@@ -421,7 +411,6 @@ fn write_airsim_and_cityscapes(
         name,
         &samples(seed + 50, 12),
     );
-    Ok(())
 }
 
 #[test]
@@ -431,7 +420,7 @@ fn user_datasets_replace_the_world() -> anyhow::Result<()> {
     write_dataset(&a, "suburb", 11, 50)?;
     // Robot b's data: AirSim drives and Cityscapes-layout annotations.
     let (drives, annotated) = (dir.path().join("drives"), dir.path().join("annotated"));
-    write_airsim_and_cityscapes(&drives, &annotated, "mountain", 12, 50)?;
+    write_airsim_and_cityscapes(&drives, &annotated, "mountain", 12, 50);
     let b = format!("{}+{}", drives.display(), annotated.display());
     let out = dir.path().join("out");
     let args = [

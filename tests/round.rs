@@ -24,9 +24,9 @@ use parl_client::pipeline::training::TrainingConfig;
 use parl_client::pipeline::{Labeller, PipelineConfig, RobotOutcome};
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 use parl_server::round::aggregate::{Answer, LabelSet, MapToLabel, aggregate_map};
-use parl_sim::dataset::{Dataset, Sample, ours};
+use parl_sim::dataset::{Dataset, ours};
 use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
-use parl_test_support::foreign_datasets::{write_airsim, write_cityscapes};
+use parl_test_support::foreign_datasets::{recorded_samples, write_airsim, write_cityscapes};
 use parl_test_support::{assert_closed, collect_download};
 
 const ENVIRONMENTS: [&str; 3] = ["suburb", "downtown", "mountain"];
@@ -128,19 +128,8 @@ async fn wait_for(
 /// recording (no maps), 12 frames of the same world with maps in the
 /// Cityscapes layout (no steering); its data sources.
 fn airsim_and_cityscapes(root: &Path, i: usize) -> Vec<DataSource> {
-    let env = parl_sim::environments::by_name(ENVIRONMENTS[i]).expect("environment");
-    let cfg = RecordingConfig {
-        height: 16,
-        width: 32,
-        ..RecordingConfig::default()
-    };
     let seed = 100 + i as u64;
-    let frames = |seed, n| -> Vec<Sample> {
-        record(&env, seed, n, cfg)
-            .into_iter()
-            .map(Sample::from)
-            .collect()
-    };
+    let frames = |seed, n| recorded_samples(ENVIRONMENTS[i], seed, n, 16, 32);
     let (drives, annotated) = (root.join("drives"), root.join("annotated"));
     write_airsim(&drives.join("run-1"), &frames(seed, 48));
     write_cityscapes(&annotated, "train", ENVIRONMENTS[i], &frames(seed + 50, 12));

@@ -472,19 +472,6 @@ mod tests {
         Ok(())
     }
 
-    fn frames(seed: u64, n: usize) -> Vec<Sample> {
-        let env = parl_sim::environments::by_name("downtown").expect("built-in environment");
-        let cfg = RecordingConfig {
-            height: 16,
-            width: 32,
-            ..RecordingConfig::default()
-        };
-        record(&env, seed, n, cfg)
-            .into_iter()
-            .map(Sample::from)
-            .collect()
-    }
-
     #[test]
     fn formats_pair_with_directories_once_for_all_or_one_each() {
         use DataFormat::{Airsim, Cityscapes, Ours};
@@ -513,7 +500,10 @@ mod tests {
 
     #[test]
     fn airsim_drives_and_cityscapes_annotations_are_one_robots_data() -> anyhow::Result<()> {
-        use parl_test_support::foreign_datasets::{write_airsim, write_cityscapes};
+        use parl_test_support::foreign_datasets::{
+            recorded_samples, write_airsim, write_cityscapes,
+        };
+        let frames = |seed, n| recorded_samples("downtown", seed, n, 16, 32);
         let dir = tempfile::tempdir()?;
         let (drives, annotated) = (dir.path().join("drives"), dir.path().join("annotated"));
         write_airsim(&drives, &frames(1, 20));

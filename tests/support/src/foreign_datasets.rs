@@ -8,6 +8,29 @@ use std::path::Path;
 use image::{ImageBuffer, Luma};
 use parl_sim::classes::{self, CLASSES, INSTANCE_DIVISOR};
 use parl_sim::dataset::Sample;
+use parl_sim::frames::{RecordingConfig, record};
+
+/// `frames` frames the built-in world's expert records in `environment`
+/// (world seed `seed`) at `height` × `width`, as samples with maps,
+/// steering and task types: what the writers below turn into foreign data.
+pub fn recorded_samples(
+    environment: &str,
+    seed: u64,
+    frames: usize,
+    height: u32,
+    width: u32,
+) -> Vec<Sample> {
+    let env = parl_sim::environments::by_name(environment).expect("a built-in environment");
+    let cfg = RecordingConfig {
+        height,
+        width,
+        ..RecordingConfig::default()
+    };
+    record(&env, seed, frames, cfg)
+        .into_iter()
+        .map(Sample::from)
+        .collect()
+}
 
 /// Cityscapes' label id of the `road` class, which our lane marking (no
 /// Cityscapes label) is written as.

@@ -1,19 +1,9 @@
 use super::*;
 use candle_core::Tensor;
-use parl_sim::frames::{RecordingConfig, record};
 use parl_sim::world::Task;
 
 fn samples(seed: u64, n: usize) -> Vec<Sample> {
-    let env = parl_sim::environments::by_name("downtown").expect("built-in environment");
-    let cfg = RecordingConfig {
-        height: 16,
-        width: 32,
-        ..RecordingConfig::default()
-    };
-    record(&env, seed, n, cfg)
-        .into_iter()
-        .map(Sample::from)
-        .collect()
+    parl_test_support::foreign_datasets::recorded_samples("downtown", seed, n, 16, 32)
 }
 
 fn validation_mae(policy: &TrainedPolicy, validation: &[Sample]) -> anyhow::Result<f32> {
