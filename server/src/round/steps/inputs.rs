@@ -14,7 +14,7 @@ use parl_proto::v1::ArtifactKind;
 use crate::domain::{WorkKind, WorkState};
 
 use super::{CloudError, CloudResult};
-use crate::store::{Store, WorkRow};
+use crate::store::{BlobChunks, Store, WorkRow};
 
 /// What one robot handed in with its UPLOAD_ARTIFACTS item.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -143,12 +143,24 @@ pub async fn stored_json<T: serde::de::DeserializeOwned>(
         .map_err(|e| CloudError::Task(format!("stored {what}: {e}")))
 }
 
+fn not_stored(sha256: &str) -> CloudError {
+    CloudError::Task(format!("artifact {sha256} has no stored content"))
+}
+
 /// A stored blob's bytes.
 pub async fn blob(store: &Store, sha256: &str) -> CloudResult<Vec<u8>> {
     store
         .read_blob(sha256)
         .await?
-        .ok_or_else(|| CloudError::Task(format!("artifact {sha256} has no stored content")))
+        .ok_or_else(|| not_stored(sha256))
+}
+
+/// A stored blob, to be read a chunk at a time.
+async fn blob_chunks<'s>(store: &'s Store, sha256: &str) -> CloudResult<BlobChunks<'s>> {
+    store
+        .blob_chunks(sha256)
+        .await?
+        .ok_or_else(|| not_stored(sha256))
 }
 
 /// A safetensors artifact checked against the network it is loaded into.
@@ -252,6 +264,9 @@ impl<'a, K: FnOnce(&BundleIndex) -> Vec<usize>> Picker<'a, K> {
     }
 }
 
+/// The layers of a map bundle, in member order.
+const MAP_LAYERS: [Layer; 2] = [Layer::Semantic, Layer::Instance];
+
 /// [`Picker`] over a bundle in memory.
 fn split(
     bytes: &[u8],
@@ -280,17 +295,8 @@ pub async fn pick_stored_maps(
     what: &str,
     pick: impl FnOnce(&BundleIndex) -> Vec<usize>,
 ) -> CloudResult<PickedFrames> {
-    let mut chunks = store
-        .blob_chunks(sha256)
-        .await?
-        .ok_or_else(|| CloudError::Task(format!("artifact {sha256} has no stored content")))?;
-    let mut picker = Picker::new(
-        &[Layer::Semantic, Layer::Instance],
-        height,
-        width,
-        what,
-        pick,
-    );
+    let mut chunks = blob_chunks(store, sha256).await?;
+    let mut picker = Picker::new(&MAP_LAYERS, height, width, what, pick);
     while let Some(chunk) = chunks.next().await? {
         picker.feed(&chunk)?;
     }
@@ -304,10 +310,7 @@ pub async fn stored_bundle_index(
     sha256: &str,
     what: &str,
 ) -> CloudResult<BundleIndex> {
-    let mut chunks = store
-        .blob_chunks(sha256)
-        .await?
-        .ok_or_else(|| CloudError::Task(format!("artifact {sha256} has no stored content")))?;
+    let mut chunks = blob_chunks(store, sha256).await?;
     let mut splitter = BundleSplitter::new();
     while let Some(chunk) = chunks.next().await? {
         splitter
@@ -363,14 +366,7 @@ pub fn pick_maps(
     what: &str,
     pick: impl FnOnce(&BundleIndex) -> Vec<usize>,
 ) -> CloudResult<PickedFrames> {
-    split(
-        bytes,
-        &[Layer::Semantic, Layer::Instance],
-        height,
-        width,
-        what,
-        pick,
-    )
+    split(bytes, &MAP_LAYERS, height, width, what, pick)
 }
 
 /// Decodes picked map frames (semantic + instance members in pairs) with
@@ -469,7 +465,7 @@ pub fn encode_maps(
 ) -> CloudResult<Vec<u8>> {
     let bundle_error = |e: parl_proto::bundle::BundleError| CloudError::Task(e.to_string());
     let mut idx = index(
-        vec![Layer::Semantic, Layer::Instance],
+        MAP_LAYERS.to_vec(),
         height,
         width,
         maps.iter().map(|m| m.name.clone()).collect(),

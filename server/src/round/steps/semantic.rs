@@ -11,7 +11,7 @@ use parl_dat::checkpoint::{parameters_of, to_safetensors_bytes};
 use parl_dat::train::where_what::WhereWhatTrainer;
 use parl_dat::train::{LoopConfig, TensorSource, run_epochs};
 use parl_dat::where_what::{WhereWhatConfig, instance_tensors, real_instances};
-use parl_proto::bundle::{FrameSource, InsertedInstance};
+use parl_proto::bundle::{BundleIndex, FrameSource, InsertedInstance};
 use parl_proto::v1::ArtifactKind;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -52,16 +52,22 @@ pub struct RobotMaps {
     pub picked: PickedFrames,
 }
 
+/// The frames the cloud takes from a robot's bundle: at most
+/// `augment_maps_per_robot`, task-balanced.
+fn robot_pick(config: &RoundConfig) -> impl FnOnce(&BundleIndex) -> Vec<usize> + use<> {
+    let per_robot = config.augment_maps_per_robot as usize;
+    move |index| task_balanced(index.frames.len(), &index.tasks, per_robot)
+}
+
 impl RobotMaps {
     /// The pick from a MAP_BUNDLE in memory.
     pub fn from_bundle(robot: i64, bundle: &[u8], config: &RoundConfig) -> CloudResult<Self> {
-        let per_robot = config.augment_maps_per_robot as usize;
         let picked = pick_maps(
             bundle,
             config.image_height,
             config.image_width,
             &bundle_name(robot),
-            |index| task_balanced(index.frames.len(), &index.tasks, per_robot),
+            robot_pick(config),
         )?;
         Ok(Self { robot, picked })
     }
@@ -73,14 +79,13 @@ impl RobotMaps {
         sha256: &str,
         config: &RoundConfig,
     ) -> CloudResult<Self> {
-        let per_robot = config.augment_maps_per_robot as usize;
         let picked = pick_stored_maps(
             store,
             sha256,
             config.image_height,
             config.image_width,
             &bundle_name(robot),
-            |index| task_balanced(index.frames.len(), &index.tasks, per_robot),
+            robot_pick(config),
         )
         .await?;
         Ok(Self { robot, picked })
