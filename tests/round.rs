@@ -9,7 +9,9 @@
 //!   no label stored twice;
 //! * a robot whose data is AirSim drives plus Cityscapes-layout annotated
 //!   frames (the formats `parl-client run --format` reads) completes a
-//!   round beside two robots with data in ours.
+//!   round beside two robots with data in ours;
+//! * a Python robot (`clients/python`, NumPy policy, no generator) completes
+//!   a round beside two Rust robots (needs `PARL_PYTHON`).
 
 mod common;
 
@@ -19,9 +21,12 @@ use std::time::{Duration, Instant};
 use common::{ADMIN_TOKEN, ok, register_robot, spawn_server};
 use parl_client::Connection;
 use parl_client::pipeline::data::{DataFormat, DataSource, RobotData};
+use parl_client::pipeline::evaluation::offline;
 use parl_client::pipeline::supervise::{RetryPolicy, run_robot_supervised};
 use parl_client::pipeline::training::TrainingConfig;
 use parl_client::pipeline::{Labeller, PipelineConfig, RobotOutcome};
+use parl_dat::checkpoint::{validate_safetensors, var_builder_from};
+use parl_dat::policy::PilotNet;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 use parl_server::round::aggregate::{Answer, LabelSet, MapToLabel, aggregate_map};
 use parl_sim::dataset::{Dataset, ours};
@@ -165,6 +170,17 @@ async fn start_robots_on(
     labellers: [Labeller; 3],
     sources: Vec<Vec<DataSource>>,
 ) -> (u64, Vec<tokio::task::JoinHandle<RobotOutcome>>) {
+    let (admin, round_id) = start_round(url).await;
+    let mut handles = Vec::new();
+    for (i, (labeller, sources)) in labellers.into_iter().zip(sources).enumerate() {
+        handles.push(spawn_robot(url, root, round_id, i, labeller, sources).await);
+    }
+    open_generator_training(&admin, round_id, 3).await;
+    (round_id, handles)
+}
+
+/// A new round with [`round_config`], and the operator's connection.
+async fn start_round(url: &str) -> (Connection, u64) {
     let admin = Connection::connect(url, Some(ADMIN_TOKEN))
         .await
         .expect("admin");
@@ -177,29 +193,43 @@ async fn start_robots_on(
         .expect("start round")
         .into_inner()
         .id;
-    let mut tasks = Vec::new();
-    for (i, (labeller, sources)) in labellers.into_iter().zip(sources).enumerate() {
-        let (_, _, conn) = register_robot(url, ENVIRONMENTS[i]).await;
-        let cfg = pipeline(
-            round_id,
-            root.join("work").join(ENVIRONMENTS[i]),
-            i as u64,
-            labeller,
-        );
-        tasks.push(tokio::spawn(async move {
-            run_robot_supervised(
-                &conn,
-                ENVIRONMENTS[i],
-                || Ok(RobotData::load_sources(&sources, Some((16, 32)))?),
-                &cfg,
-                RetryPolicy::default(),
-            )
-            .await
-            .expect("robot")
-        }));
-    }
+    (admin, round_id)
+}
+
+/// Registers Rust robot `i` (named after its environment) and runs its
+/// whole round in a task.
+async fn spawn_robot(
+    url: &str,
+    root: &Path,
+    round_id: u64,
+    i: usize,
+    labeller: Labeller,
+    sources: Vec<DataSource>,
+) -> tokio::task::JoinHandle<RobotOutcome> {
+    let (_, _, conn) = register_robot(url, ENVIRONMENTS[i]).await;
+    let cfg = pipeline(
+        round_id,
+        root.join("work").join(ENVIRONMENTS[i]),
+        i as u64,
+        labeller,
+    );
+    tokio::spawn(async move {
+        run_robot_supervised(
+            &conn,
+            ENVIRONMENTS[i],
+            || Ok(RobotData::load_sources(&sources, Some((16, 32)))?),
+            &cfg,
+            RetryPolicy::default(),
+        )
+        .await
+        .expect("robot")
+    })
+}
+
+/// Waits until `participants` robots joined and opens generator training.
+async fn open_generator_training(admin: &Connection, round_id: u64, participants: usize) {
     let started = Instant::now();
-    while get_round(&admin, round_id).await.participants.len() < 3 {
+    while get_round(admin, round_id).await.participants.len() < participants {
         assert!(
             started.elapsed() < Duration::from_secs(120),
             "robots did not join"
@@ -215,7 +245,6 @@ async fn start_robots_on(
         })
         .await
         .expect("open generator training");
-    (round_id, tasks)
 }
 
 async fn cloud_artifact(admin: &Connection, round_id: u64, kind: ArtifactKind) -> Vec<Vec<u8>> {
@@ -358,6 +387,135 @@ async fn a_robot_with_airsim_drives_and_cityscapes_annotations_completes_a_round
     assert_eq!(foreign.bundle_frames, 38 + 12);
     assert!(foreign.offline.overall.mae.is_finite());
     assert!(!foreign.labels.is_empty(), "it labelled for the others");
+    server.stop().await;
+}
+
+/// The JSON report `parl_client.numpy_robot` prints last.
+#[derive(Debug, serde::Deserialize)]
+struct PythonRobotReport {
+    robot: i64,
+    labels: u64,
+    items: std::collections::BTreeMap<String, u32>,
+    assisted_mae: f64,
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_python_robot_completes_a_round_beside_two_rust_robots() {
+    let test = "a_python_robot_completes_a_round_beside_two_rust_robots";
+    let Some(python) = parl_test_support::python::interpreter(test) else {
+        return;
+    };
+    let server = common::TestServer::start().await;
+    let root = tempfile::tempdir().expect("tempdir");
+    let (admin, round_id) = start_round(&server.url).await;
+    let mut rust = Vec::new();
+    for i in 0..2 {
+        let sources = vec![DataSource::ours(world(root.path(), i))];
+        rust.push(
+            spawn_robot(
+                &server.url,
+                root.path(),
+                round_id,
+                i,
+                Labeller::LocalPolicy,
+                sources,
+            )
+            .await,
+        );
+    }
+    // Mountain's robot is the NumPy one: it trains no generator, so its maps
+    // are painted in the two Rust robots' styles only.
+    let data = world(root.path(), 2);
+    let python_robot = tokio::process::Command::new(&python)
+        .args(["-m", "parl_client.numpy_robot", "--server", &server.url])
+        .args([
+            "--enrollment-key",
+            common::ENROLLMENT_KEY,
+            "--name",
+            "mountain-numpy",
+        ])
+        .args(["--round", &round_id.to_string()])
+        .arg("--data")
+        .arg(data.join("train"))
+        .arg("--heldout")
+        .arg(data.join("heldout"))
+        .env("PYTHONDONTWRITEBYTECODE", "1")
+        .stdout(std::process::Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()
+        .expect("start the Python robot");
+    open_generator_training(&admin, round_id, 3).await;
+    for task in rust {
+        task.await.expect("robot task");
+    }
+    let output = tokio::time::timeout(Duration::from_secs(120), python_robot.wait_with_output())
+        .await
+        .expect("the Python robot ends with the round")
+        .expect("Python robot output");
+    assert!(output.status.success(), "Python robot: {}", output.status);
+    let round = get_round(&admin, round_id).await;
+    assert_closed(&round);
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let report: PythonRobotReport =
+        serde_json::from_str(stdout.lines().last().expect("a report line")).expect("report JSON");
+    for kind in [
+        "WORK_KIND_TRAIN_GENERATOR",
+        "WORK_KIND_UPLOAD_ARTIFACTS",
+        "WORK_KIND_FINE_TUNE",
+    ] {
+        assert_eq!(
+            report.items.get(kind),
+            Some(&1),
+            "{kind} done once: {report:?}"
+        );
+    }
+    assert!(report.labels > 0, "it labelled painted frames: {report:?}");
+
+    // Its maps were augmented and its votes counted; no style is its own.
+    let sets = cloud_artifact(&admin, round_id, ArtifactKind::LabelSet).await;
+    let set: LabelSet = serde_json::from_slice(&sets[0]).expect("label set JSON");
+    assert!(
+        set.maps
+            .iter()
+            .any(|m| m.votes.iter().any(|v| v.robot == report.robot)),
+        "its labels reached the label set"
+    );
+    let maps = cloud_artifact(&admin, round_id, ArtifactKind::AugmentedMapSet).await;
+    let mut splitter = parl_proto::bundle::BundleSplitter::new();
+    splitter.feed(&maps[0]).expect("augmented map set");
+    let index = splitter.finish().expect("bundle index");
+    assert!(
+        index.source.iter().any(|s| s.robot == report.robot as u64),
+        "its maps were augmented"
+    );
+    let scores = cloud_artifact(&admin, round_id, ArtifactKind::QualityScores).await;
+    let scores: serde_json::Value = serde_json::from_slice(&scores[0]).expect("scores JSON");
+    let styles: Vec<i64> = scores["styles"]
+        .as_array()
+        .expect("styles")
+        .iter()
+        .map(|s| s["style_robot"].as_i64().expect("style robot"))
+        .collect();
+    assert_eq!(styles.len(), 2);
+    assert!(!styles.contains(&report.robot));
+
+    // Its NumPy inference of the assisted policy is the Rust network's.
+    let policy = cloud_artifact(&admin, round_id, ArtifactKind::AssistedPolicy).await;
+    let cfg = parl_dat::policy::PolicyConfig::tiny();
+    let specs = PilotNet::tensor_specs(&cfg).expect("specs");
+    let params = validate_safetensors(&specs, &policy[0]).expect("assisted policy");
+    let vb = var_builder_from(&params, &specs, &candle_core::Device::Cpu).expect("weights");
+    let net = PilotNet::new(&cfg, vb).expect("policy");
+    let heldout = ours::read(&data.join("heldout")).expect("held-out data");
+    let rust_mae = offline(&net, &cfg, &heldout.samples, 0.1)
+        .expect("evaluation")
+        .overall
+        .mae;
+    assert!(
+        (f64::from(rust_mae) - report.assisted_mae).abs() < 1e-4,
+        "assisted policy MAE: Rust {rust_mae}, NumPy {}",
+        report.assisted_mae
+    );
     server.stop().await;
 }
 

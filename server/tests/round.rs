@@ -1,7 +1,7 @@
 //! The coordinator drives whole rounds through real gRPC with scripted
 //! robots: the stage sequence, the cloud's artifacts, labels with their
-//! provenance, reassignment of abandoned LABEL items, and a restart
-//! mid-round.
+//! provenance, reassignment of abandoned LABEL items, a restart mid-round,
+//! and robots with no generator or half a style.
 
 mod common;
 
@@ -387,6 +387,57 @@ async fn a_robot_item_that_fails_fails_the_round() {
             .starts_with("ROUND_STAGE_GENERATOR_TRAINING: work item")
             && round.failure_reason.contains("WORK_KIND_TRAIN_GENERATOR")
             && round.failure_reason.contains("camera unplugged"),
+        "{}",
+        round.failure_reason
+    );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_without_a_generator_is_painted_in_its_peers_styles() {
+    let (_dir, db) = database();
+    let server = TestServer::start(&db).await;
+    let mut scripts: Vec<Script> = (0..3).map(Script::honest).collect();
+    scripts[2].style = Style::NoGenerator;
+    let (round_id, ids, tasks) = robots_on_round(&server, round_config(3, 60), scripts).await;
+    let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
+    let logs = logs(tasks).await;
+    assert_eq!(
+        round.stage,
+        RoundStage::Closed as i32,
+        "{}",
+        round.failure_reason
+    );
+    assert!(logs[2].updates.is_empty());
+    let scores = json(&server, round_id, ArtifactKind::QualityScores).await;
+    let styles: Vec<u64> = scores["styles"]
+        .as_array()
+        .expect("styles")
+        .iter()
+        .map(|s| s["style_robot"].as_u64().expect("style robot"))
+        .collect();
+    assert_eq!(styles, vec![ids[0].0, ids[1].0]);
+    assert!(
+        !logs[2].labelled.is_empty(),
+        "it labels its peers' paintings"
+    );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_style_head_without_its_discriminator_fails_the_round_naming_the_robot() {
+    let (_dir, db) = database();
+    let server = TestServer::start(&db).await;
+    let mut scripts: Vec<Script> = (0..2).map(Script::honest).collect();
+    scripts[1].style = Style::HeadOnly;
+    let (round_id, ids, tasks) = robots_on_round(&server, round_config(2, 60), scripts).await;
+    let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
+    logs(tasks).await;
+    assert_eq!(round.stage, RoundStage::Failed as i32);
+    let robot = format!("robot {} completed work item", ids[1].0);
+    assert!(
+        round.failure_reason.contains(&robot)
+            && round.failure_reason.contains("ARTIFACT_KIND_DISCRIMINATOR"),
         "{}",
         round.failure_reason
     );

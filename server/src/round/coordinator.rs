@@ -272,7 +272,12 @@ async fn augmenting(
         cancel,
     )
     .await?;
-    let tasks = label_tasks(&view.config, &scores);
+    let without_style: Vec<i64> = uploads
+        .iter()
+        .filter(|u| u.style.is_none())
+        .map(|u| u.robot)
+        .collect();
+    let tasks = label_tasks(&view.config, &scores, &without_style);
     advance(
         state,
         view,

@@ -6,7 +6,7 @@
 //! * [`stage_work`]: one item per participant for the robot-side stages;
 //! * [`sub_round_work`]: the next federated generator sub-round;
 //! * [`label_tasks`]: one LABEL item per painted image set, addressed to the
-//!   robot whose style it shows;
+//!   robot whose style it shows (and to each robot without a style);
 //! * [`fine_tune_work`]: the FINE_TUNE items (design step 9) with their
 //!   rehearsal sets: each robot gets the assisted policy and, to mix into its
 //!   own frames while it fine-tunes, the labelled augmented maps painted in
@@ -98,27 +98,38 @@ pub fn sub_round_work(
 }
 
 /// The LABEL items of a round: one per image set, addressed to the robot
-/// whose style it shows (docs/round.md, "LABEL").
-pub fn label_tasks(config: &RoundConfig, scores: &QualityScores) -> Vec<NewWorkItem> {
+/// whose style it shows, and one per image set of every style for each robot
+/// in `without_style` (a robot with no generator labels every painting, its
+/// answers for a map averaged into one vote like every peer's; docs/round.md,
+/// "LABEL").
+pub fn label_tasks(
+    config: &RoundConfig,
+    scores: &QualityScores,
+    without_style: &[i64],
+) -> Vec<NewWorkItem> {
+    let labellers =
+        |style_robot: i64| std::iter::once(style_robot).chain(without_style.iter().copied());
     scores
         .styles
         .iter()
         .flat_map(|style| {
-            style.image_sets.iter().map(move |set| NewWorkItem {
-                stage: Stage::Labelling,
-                kind: WorkKind::Label,
-                robot_id: Some(style.style_robot),
-                sub_round: 0,
-                inputs: vec![set.sha256.clone()],
-                params_json: serde_json::json!({
-                    "frames": set.frames,
-                    "style_robot": style.style_robot,
-                    "map_set": scores.map_set,
-                    "first_map": set.first_map,
+            labellers(style.style_robot).flat_map(move |robot| {
+                style.image_sets.iter().map(move |set| NewWorkItem {
+                    stage: Stage::Labelling,
+                    kind: WorkKind::Label,
+                    robot_id: Some(robot),
+                    sub_round: 0,
+                    inputs: vec![set.sha256.clone()],
+                    params_json: serde_json::json!({
+                        "frames": set.frames,
+                        "style_robot": style.style_robot,
+                        "map_set": scores.map_set,
+                        "first_map": set.first_map,
+                    })
+                    .to_string(),
+                    max_attempts: config.max_attempts,
+                    lease_ms: config.lease_ms(),
                 })
-                .to_string(),
-                max_attempts: config.max_attempts,
-                lease_ms: config.lease_ms(),
             })
         })
         .collect()
@@ -247,7 +258,7 @@ mod tests {
                 .map(|robot| style(robot, &sets, vec![true; 40]))
                 .to_vec(),
         );
-        let tasks = label_tasks(&RoundConfig::default(), &scores);
+        let tasks = label_tasks(&RoundConfig::default(), &scores, &[]);
         assert_eq!(tasks.len(), 4);
         assert_eq!(tasks[3].robot_id, Some(7));
         assert_eq!(tasks[3].inputs, vec!["b".to_owned()]);
@@ -256,6 +267,31 @@ mod tests {
             params,
             serde_json::json!({"frames": 8, "style_robot": 7, "map_set": "m", "first_map": 32})
         );
+    }
+
+    #[test]
+    fn a_robot_without_a_style_labels_every_set_of_every_style() {
+        let sets = [("a", 0, 32), ("b", 32, 8)];
+        let scores = scores(
+            [4, 7]
+                .map(|robot| style(robot, &sets, vec![true; 40]))
+                .to_vec(),
+        );
+        let tasks = label_tasks(&RoundConfig::default(), &scores, &[9]);
+        assert_eq!(tasks.len(), 8);
+        let of_nine: Vec<(String, i64)> = tasks
+            .iter()
+            .filter(|t| t.robot_id == Some(9))
+            .map(|t| {
+                let params: serde_json::Value = serde_json::from_str(&t.params_json).expect("json");
+                (
+                    t.inputs[0].clone(),
+                    params["style_robot"].as_i64().expect("style"),
+                )
+            })
+            .collect();
+        let expected = [("a", 4), ("b", 4), ("a", 7), ("b", 7)].map(|(s, r)| (s.to_owned(), r));
+        assert_eq!(of_nine, expected);
     }
 
     fn scores(styles: Vec<StyleScores>) -> QualityScores {

@@ -528,6 +528,20 @@ pub struct Script {
     pub poison_encoder: Option<f32>,
     /// The MAP_BUNDLE it uploads instead of 7 synthetic streets.
     pub map_bundle: Option<std::sync::Arc<Vec<u8>>>,
+    /// What it has of a generator.
+    pub style: Style,
+}
+
+/// What a scripted robot has of a generator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Style {
+    /// Trains the encoder and uploads STYLE_HEAD and DISCRIMINATOR.
+    Own,
+    /// No generator: TRAIN_GENERATOR completed with `{"samples": 0}` and no
+    /// update, UPLOAD_ARTIFACTS without a style (a Python SDK robot).
+    NoGenerator,
+    /// Uploads a STYLE_HEAD but no DISCRIMINATOR.
+    HeadOnly,
 }
 
 impl Script {
@@ -543,6 +557,7 @@ impl Script {
             hold: None,
             poison_encoder: None,
             map_bundle: None,
+            style: Style::Own,
         }
     }
 }
@@ -673,6 +688,9 @@ pub async fn run_robot(url: String, token: String, round_id: u64, script: Script
                 .await
                 .expect("fail work");
             }
+            WorkKind::TrainGenerator if script.style == Style::NoGenerator => {
+                complete(&conn, &item, Vec::new(), serde_json::json!({"samples": 0})).await;
+            }
             WorkKind::TrainGenerator => train_generator(&conn, &item, &script, &mut log).await,
             WorkKind::UploadArtifacts => upload_artifacts(&conn, &item, &script).await,
             WorkKind::Label if script.abandon_a_label && log.abandoned.is_none() => {
@@ -734,15 +752,23 @@ async fn upload_artifacts(conn: &Connection, item: &pb::WorkItem, script: &Scrip
     let policy = seeded(seed + 20, |vb| {
         PilotNet::new(&cfg.policy, vb).expect("policy");
     });
-    let outputs = vec![
-        upload(conn, ArtifactKind::StyleHead, round, &safetensors(&head)).await,
-        upload(
-            conn,
-            ArtifactKind::Discriminator,
-            round,
-            &safetensors(&discriminator(seed + 30, script.discriminator_score)),
-        )
-        .await,
+    let mut outputs = Vec::new();
+    if script.style != Style::NoGenerator {
+        outputs.push(upload(conn, ArtifactKind::StyleHead, round, &safetensors(&head)).await);
+    }
+    if script.style == Style::Own {
+        let discriminator = discriminator(seed + 30, script.discriminator_score);
+        outputs.push(
+            upload(
+                conn,
+                ArtifactKind::Discriminator,
+                round,
+                &safetensors(&discriminator),
+            )
+            .await,
+        );
+    }
+    outputs.extend([
         match &script.map_bundle {
             Some(bundle) => upload(conn, ArtifactKind::MapBundle, round, bundle).await,
             None => upload(conn, ArtifactKind::MapBundle, round, &map_bundle(7, seed)).await,
@@ -762,7 +788,7 @@ async fn upload_artifacts(conn: &Connection, item: &pb::WorkItem, script: &Scrip
             br#"{"policy": "local_il", "offline": 0.2}"#,
         )
         .await,
-    ];
+    ]);
     complete(conn, item, outputs, serde_json::json!({})).await;
 }
 

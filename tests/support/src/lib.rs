@@ -1,7 +1,8 @@
 //! What the integration tests of `parl` and `parl-server`, and the server's
 //! benches, share: a real server on `127.0.0.1:0` (in this process or as a
 //! child process), the messages of an upload and the collection of a
-//! download, small test content, a database's tables, and a round's end.
+//! download, small test content, a database's tables, a round's end, and
+//! the Python SDK's interpreter.
 //!
 //! Dev-only: no crate depends on it outside `[dev-dependencies]`. Helpers
 //! panic on failures of the harness itself (a test's setup failing is that
@@ -10,6 +11,7 @@
 pub mod content;
 pub mod db;
 pub mod foreign_datasets;
+pub mod python;
 pub mod round;
 pub mod server;
 pub mod transfer;

@@ -11,7 +11,9 @@ use parl_proto::v1::ArtifactKind;
 
 use crate::domain::{WorkKind, WorkState};
 
-use super::inputs::{blob, json_of, output_of_kind, parameters, stored, worker};
+use super::inputs::{
+    blob, json_of, optional_output_of_kind, output_of_kind, parameters, stored, worker,
+};
 use super::{CloudError, CloudResult, blocking, model_config, publish, seed};
 use crate::domain::RoundConfig;
 use crate::round::lifecycle::{RoundView, advance_round_with_work};
@@ -63,6 +65,9 @@ struct Update {
     samples: u64,
 }
 
+/// The sub-round's updates. An item completed with no ENCODER_UPDATE and
+/// `{"samples": 0}` is a robot that trains no generator (docs/round.md): it
+/// adds no update.
 async fn sub_round_updates(
     state: &ServerState,
     round_id: i64,
@@ -71,7 +76,6 @@ async fn sub_round_updates(
     let mut updates = Vec::with_capacity(items.len());
     for item in items {
         let robot = worker(item)?;
-        let sha = output_of_kind(&state.store, round_id, item, ArtifactKind::EncoderUpdate).await?;
         let result = json_of(&item.result_json, "result_json")?;
         let samples = result
             .get("samples")
@@ -82,11 +86,26 @@ async fn sub_round_updates(
                     item.id
                 ))
             })?;
+        let sha = if samples == 0 {
+            let found =
+                optional_output_of_kind(&state.store, round_id, item, ArtifactKind::EncoderUpdate)
+                    .await?;
+            let Some(sha) = found else { continue };
+            sha
+        } else {
+            output_of_kind(&state.store, round_id, item, ArtifactKind::EncoderUpdate).await?
+        };
         updates.push(Update {
             robot,
             bytes: blob(&state.store, &sha).await?,
             samples,
         });
+    }
+    if updates.is_empty() {
+        return Err(CloudError::Input(format!(
+            "round {round_id}: no robot trained the shared encoder in this sub-round (every \
+             TRAIN_GENERATOR item completed with 0 samples and no ENCODER_UPDATE)"
+        )));
     }
     Ok(updates)
 }

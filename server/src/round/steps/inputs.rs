@@ -23,12 +23,20 @@ pub struct RobotUploads {
     pub robot: i64,
     /// The UPLOAD_ARTIFACTS item.
     pub work_id: i64,
+    /// Its style, `None` for a robot that trains no generator.
+    pub style: Option<RobotStyle>,
+    /// Its MAP_BUNDLE.
+    pub map_bundle: String,
+}
+
+/// A robot's visual style: what the cloud paints maps with and filters the
+/// paintings by.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RobotStyle {
     /// Its STYLE_HEAD H_j.
     pub head: String,
     /// Its DISCRIMINATOR D_j.
     pub discriminator: String,
-    /// Its MAP_BUNDLE.
-    pub map_bundle: String,
 }
 
 /// The decoded maps of one frame.
@@ -67,20 +75,54 @@ pub async fn output_of_kind(
     item: &WorkRow,
     kind: ArtifactKind,
 ) -> CloudResult<String> {
+    optional_output_of_kind(store, round_id, item, kind)
+        .await?
+        .ok_or_else(|| missing_output(item, kind))
+}
+
+/// The output of `kind` a robot attached to a completed item, if it attached one.
+pub async fn optional_output_of_kind(
+    store: &Store,
+    round_id: i64,
+    item: &WorkRow,
+    kind: ArtifactKind,
+) -> CloudResult<Option<String>> {
     let robot = worker(item)?;
     for sha in shas_of(&item.outputs_json, "outputs")? {
         if store.robot_artifact_kind(robot, round_id, &sha).await? == Some(i32::from(kind)) {
-            return Ok(sha);
+            return Ok(Some(sha));
         }
     }
-    Err(CloudError::Input(format!(
+    Ok(None)
+}
+
+fn missing_output(item: &WorkRow, kind: ArtifactKind) -> CloudError {
+    let robot = worker(item).map_or_else(|_| "?".to_owned(), |r| r.to_string());
+    CloudError::Input(format!(
         "robot {robot} completed work item {} without a {} output",
         item.id,
         kind.as_str_name()
-    )))
+    ))
 }
 
-/// Each robot's head, discriminator and map bundle, by robot id, from the
+/// A robot's style from its UPLOAD_ARTIFACTS outputs: a STYLE_HEAD and a
+/// DISCRIMINATOR, or neither (a robot that trains no generator, docs/round.md).
+async fn style_of(store: &Store, round_id: i64, item: &WorkRow) -> CloudResult<Option<RobotStyle>> {
+    let head = optional_output_of_kind(store, round_id, item, ArtifactKind::StyleHead).await?;
+    let discriminator =
+        optional_output_of_kind(store, round_id, item, ArtifactKind::Discriminator).await?;
+    match (head, discriminator) {
+        (Some(head), Some(discriminator)) => Ok(Some(RobotStyle {
+            head,
+            discriminator,
+        })),
+        (None, None) => Ok(None),
+        (Some(_), None) => Err(missing_output(item, ArtifactKind::Discriminator)),
+        (None, Some(_)) => Err(missing_output(item, ArtifactKind::StyleHead)),
+    }
+}
+
+/// Each robot's style and map bundle, by robot id, from the
 /// round's completed UPLOAD_ARTIFACTS items.
 pub async fn robot_uploads(
     store: &Store,
@@ -96,9 +138,7 @@ pub async fn robot_uploads(
         out.push(RobotUploads {
             robot: worker(item)?,
             work_id: item.id,
-            head: output_of_kind(store, round_id, item, ArtifactKind::StyleHead).await?,
-            discriminator: output_of_kind(store, round_id, item, ArtifactKind::Discriminator)
-                .await?,
+            style: style_of(store, round_id, item).await?,
             map_bundle: output_of_kind(store, round_id, item, ArtifactKind::MapBundle).await?,
         });
     }

@@ -66,15 +66,24 @@ pub async fn ensure_painted(
     let set_bytes = blob(store, map_set).await?;
     let encoder_bytes = blob(store, encoder).await?;
     let mut styles = Vec::with_capacity(uploads.len());
-    for upload in uploads {
+    for (robot, style) in uploads
+        .iter()
+        .filter_map(|u| u.style.as_ref().map(|s| (u.robot, s)))
+    {
         styles.push(StyleInputs {
-            robot: upload.robot,
-            head: (upload.head.clone(), blob(store, &upload.head).await?),
+            robot,
+            head: (style.head.clone(), blob(store, &style.head).await?),
             discriminator: (
-                upload.discriminator.clone(),
-                blob(store, &upload.discriminator).await?,
+                style.discriminator.clone(),
+                blob(store, &style.discriminator).await?,
             ),
         });
+    }
+    if styles.is_empty() {
+        return Err(CloudError::Input(format!(
+            "round {round_id}: no robot uploaded a style (STYLE_HEAD and DISCRIMINATOR), so \
+             there is nothing to paint the maps in"
+        )));
     }
     let started = std::time::Instant::now();
     let (config, cancel, map_set, encoder) = (
