@@ -8,10 +8,13 @@
 //!    `--tasks` (2) LABEL items per robot, which reach each robot through
 //!    its subscription; each downloads the task's image set and answers
 //!    with `SubmitLabels`.
-//! 2. **Idle fleet** — `--idle` (1,000) more robots register, join another
+//! 2. **Idle fleet** — `--idle` (10,000) more robots register, join another
 //!    round and keep a subscription open with nothing to do: the server's
 //!    resident memory per subscribed robot, and the CPU their idle streams
-//!    cost over 10 s.
+//!    cost over 10 s (target, issue "Past one machine": ≤ 10 KiB each and
+//!    ≤ 5 % of one core for 10,000). One connection a robot: the bench
+//!    raises its own open-file limit to its hard limit, and the server's
+//!    connection cap above the fleet.
 //!
 //! Prints per call type: calls, failures, p50/p99/max latency; throughput;
 //! the server's peak RSS and CPU time. Any failed call fails the bench.
@@ -40,7 +43,7 @@ const MIB: usize = 1 << 20;
 /// Frames of the labelling tasks' image set (16 × 32 RGB).
 const FRAMES: u32 = 8;
 /// The whole bench must end within this.
-const TIME_LIMIT: Duration = Duration::from_secs(120);
+const TIME_LIMIT: Duration = Duration::from_secs(300);
 
 /// Latencies and failures per call type.
 #[derive(Debug, Default)]
@@ -111,7 +114,7 @@ fn args() -> Result<(usize, usize, usize)> {
     Ok((
         numeric_flag("--robots", 200)?,
         numeric_flag("--tasks", 2)?,
-        numeric_flag("--idle", 1000)?,
+        numeric_flag("--idle", 10_000)?,
     ))
 }
 
@@ -502,6 +505,31 @@ async fn idle_fleet(server: &Server, robots: usize, stats: &Arc<Stats>) -> Resul
     })
 }
 
+/// Lifts this process's soft open-file limit to its hard limit: one socket
+/// a simulated robot, plus room for the runtime. The server child inherits it.
+fn raise_open_file_limit(robots: usize) -> Result<()> {
+    let mut limit = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit/setrlimit write/read only the struct passed.
+    if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut limit) } != 0 {
+        bail!("getrlimit: {}", std::io::Error::last_os_error());
+    }
+    limit.rlim_cur = limit.rlim_max;
+    if unsafe { libc::setrlimit(libc::RLIMIT_NOFILE, &limit) } != 0 {
+        bail!("setrlimit: {}", std::io::Error::last_os_error());
+    }
+    let needed = robots as u64 + 256;
+    if limit.rlim_cur < needed {
+        bail!(
+            "{robots} robots need {needed} open files; the hard limit is {} (ulimit -Hn)",
+            limit.rlim_cur
+        );
+    }
+    Ok(())
+}
+
 #[tokio::main]
 async fn main() -> Result<()> {
     let (robots, tasks, idle_robots) = args()?;
@@ -511,10 +539,14 @@ async fn main() -> Result<()> {
     // simulated robot comes from 127.0.0.1, so the per-peer Register limit is
     // lifted, and the connection cap raised above the fleet (one connection a
     // robot).
+    let max_connections = robots + idle_robots + 64;
     std::fs::write(
         &config,
-        "cloud_steps = false\n[limits]\nregister_per_minute = 0\nmax_connections = 4096\n",
+        format!(
+            "cloud_steps = false\n[limits]\nregister_per_minute = 0\nmax_connections = {max_connections}\n"
+        ),
     )?;
+    raise_open_file_limit(robots + idle_robots)?;
     let config = config.to_str().context("config path")?.to_owned();
     let server = Server::start_with(&dir.path().join("load.db"), &["--config", &config])?;
     let stats = Arc::new(Stats::default());
@@ -563,8 +595,9 @@ async fn main() -> Result<()> {
         idle.per_robot_kib
     );
     println!(
-        "| idle: server CPU over 10 s with every robot subscribed | {:.2} s |",
-        idle.idle_cpu_s
+        "| idle: server CPU over 10 s with every robot subscribed | {:.2} s ({:.1} % of one core) |",
+        idle.idle_cpu_s,
+        idle.idle_cpu_s * 10.0
     );
     println!(
         "| idle: enrolling and subscribing them | {:.1} s |",

@@ -844,6 +844,67 @@ async fn expired_leases_are_offered_again_and_completion_needs_the_lease() {
     server.stop().await;
 }
 
+/// An idle subscriber is woken by no timer: a lease another robot lets
+/// lapse reaches it when the lease runs out, not before.
+#[tokio::test]
+async fn a_lease_another_robot_lets_lapse_reaches_an_idle_subscriber() {
+    let server = TestServer::start().await;
+    let admin = server.admin().await;
+    let config = pb::RoundConfig {
+        lease_seconds: 1,
+        ..Default::default()
+    };
+    let round = start_round_with(&admin, config).await.id;
+    let (_, _, holder) = server.robot("holder").await;
+    let (_, _, waiter) = server.robot("waiter").await;
+    join(&holder, round).await;
+    join(&waiter, round).await;
+    advance_to(&admin, round, &TO_LABELLING).await;
+    let set = admin_upload(
+        &admin,
+        ArtifactKind::GeneratedImageSet,
+        round,
+        &image_set(2),
+    )
+    .await;
+    admin
+        .operator()
+        .create_work_item(pb::CreateWorkItemRequest {
+            round_id: round,
+            kind: pb::WorkKind::Label as i32,
+            inputs: vec![set],
+            params_json: r#"{"frames": 2}"#.into(),
+            ..Default::default()
+        })
+        .await
+        .expect("task");
+    let held = holder
+        .robot()
+        .poll_work(pb::PollWorkRequest { round_id: round })
+        .await
+        .expect("poll")
+        .into_inner()
+        .item
+        .expect("the holder leases the task");
+    let mut stream = waiter
+        .robot()
+        .subscribe(pb::SubscribeRequest { round_id: round })
+        .await
+        .expect("subscribe")
+        .into_inner();
+    let item = tokio::time::timeout(Duration::from_secs(5), stream.next())
+        .await
+        .expect("offered once the lease ran out")
+        .expect("item")
+        .expect("ok");
+    assert_eq!((item.id, item.attempt), (held.id, 2));
+    assert!(
+        item.lease_expires_at_ms >= held.lease_expires_at_ms + 1000,
+        "leased again only after the first lease ended"
+    );
+    server.stop().await;
+}
+
 #[tokio::test]
 async fn labelling_tasks_expose_their_images_and_take_valid_labels() {
     let server = TestServer::start().await;

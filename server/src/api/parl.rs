@@ -18,8 +18,21 @@ use crate::round;
 use crate::state::ServerState;
 use crate::store::Uploader;
 
-/// How often an idle `Subscribe` stream looks for expired leases.
-const SUBSCRIBE_POLL: Duration = Duration::from_millis(500);
+/// How long a robot whose `PollWork` found nothing is asked to wait.
+const POLL_RETRY: Duration = Duration::from_millis(500);
+
+/// Resolves once a lease that ran out at `expires_at_ms` (Unix ms) can be
+/// taken over (the store takes leases whose expiry is strictly past); never
+/// when there is none.
+async fn until_expired(expires_at_ms: Option<i64>) {
+    match expires_at_ms {
+        Some(at) => {
+            let wait = (at + 1).saturating_sub(crate::store::now_ms()).max(0);
+            tokio::time::sleep(Duration::from_millis(wait as u64)).await;
+        }
+        None => std::future::pending().await,
+    }
+}
 
 /// The robot service.
 #[derive(Debug, Clone)]
@@ -184,9 +197,20 @@ impl Parl for ParlService {
                         return;
                     }
                 }
+                // Nothing to take: what can change that is a change of the
+                // work (notified) or a lease running out (no event, so woken
+                // at its expiry). No timer otherwise: an idle robot costs
+                // nothing until one of the two happens.
+                let expiry = match state.store.next_lease_expiry(robot, round_id).await {
+                    Ok(at) => at,
+                    Err(error) => {
+                        let _ = tx.send(Err(error.into())).await;
+                        return;
+                    }
+                };
                 tokio::select! {
                     () = changed => {}
-                    () = tokio::time::sleep(SUBSCRIBE_POLL) => {}
+                    () = until_expired(expiry) => {}
                     () = tx.closed() => return,
                     () = claim.revoked() => {
                         let _ = tx.send(Err(Status::unauthenticated("token revoked"))).await;
@@ -215,7 +239,7 @@ impl Parl for ParlService {
             retry_after_ms: if work.is_some() {
                 0
             } else {
-                SUBSCRIBE_POLL.as_millis() as u32
+                POLL_RETRY.as_millis() as u32
             },
         }))
     }

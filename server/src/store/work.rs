@@ -185,6 +185,28 @@ impl Store {
         Ok(found.is_some())
     }
 
+    /// When the first lease the robot could take over runs out, Unix ms: the
+    /// earliest expiry among leased items of the stage their round is in,
+    /// addressed to the robot or to any participant (`round_id` 0: every
+    /// round it joined). `None` when no such lease is held: then only a
+    /// change (`ServerState::work_changed`) can bring it work.
+    pub async fn next_lease_expiry(&self, robot: RobotId, round_id: i64) -> Result<Option<i64>> {
+        let at: Option<i64> = sqlx::query_scalar(
+            r#"SELECT MIN(w.lease_expires_at) FROM work_items w
+               JOIN rounds r ON r.id = w.round_id
+               JOIN round_participants p ON p.round_id = w.round_id AND p.robot_id = ?1
+               WHERE w.stage = r.stage
+                 AND (w.robot_id IS NULL OR w.robot_id = ?1)
+                 AND (?2 = 0 OR w.round_id = ?2)
+                 AND w.state = 'leased'"#,
+        )
+        .bind(robot.0)
+        .bind(round_id)
+        .fetch_one(&self.reader)
+        .await?;
+        Ok(at)
+    }
+
     /// Leases the oldest item the robot may take now: pending, or leased with
     /// an expired lease, of the stage its round is in, addressed to the robot
     /// or to any participant. Items whose expired lease was their last
