@@ -4,7 +4,8 @@
 //!
 //! Per-robot isolation: admin calls need the admin token; a robot reads only
 //! shared artifacts, its own and inputs leased to it, and acts only on its own
-//! leases and in rounds it joined.
+//! leases and in rounds it joined, and sees no peer among a round's
+//! participants.
 
 mod common;
 mod security_common;
@@ -319,5 +320,41 @@ async fn a_robot_cannot_act_in_a_round_it_did_not_join() {
         .await
         .expect("joined round");
     assert!(poll(&member, round).await.is_some());
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn a_robot_sees_no_peer_among_a_rounds_participants() {
+    let server = TestServer::start().await;
+    let admin = server.admin().await;
+    let round = start_round(&admin).await;
+    let (me, _, robot) = server.robot("robot").await;
+    let (peer, _, other) = server.robot("peer").await;
+    join(&other, round).await;
+    let joined = robot
+        .robot()
+        .join_round(pb::JoinRoundRequest { round_id: round })
+        .await
+        .expect("join")
+        .into_inner()
+        .round
+        .expect("round");
+    assert_eq!(joined.participants, vec![me]);
+    let seen = robot
+        .robot()
+        .get_round(pb::GetRoundRequest { round_id: round })
+        .await
+        .expect("get round")
+        .into_inner();
+    assert_eq!(seen.participants, vec![me]);
+    let operator = admin
+        .operator()
+        .get_round(pb::GetRoundRequest { round_id: round })
+        .await
+        .expect("operator get round")
+        .into_inner();
+    let mut all = operator.participants;
+    all.sort_unstable();
+    assert_eq!(all, vec![me.min(peer), me.max(peer)]);
     server.stop().await;
 }
