@@ -3,7 +3,6 @@
 use parl_dat::fedavg::Aggregator;
 use parl_proto::v1 as pb;
 
-use crate::auth::RobotId;
 use crate::domain::{LabelWeighting, MAX_ROUND_PIXELS, RoundConfig};
 use crate::domain::{Stage, WorkKind, WorkState};
 use crate::error::{Error, Result};
@@ -47,15 +46,6 @@ pub fn artifact_info(row: &ArtifactRow) -> pb::ArtifactInfo {
 }
 
 /// A round as `Round`; `with_history` includes its transitions.
-/// A round as a robot sees it: [`round`] with `participants` holding only
-/// the caller (when it joined), so a robot never learns its peers' ids and
-/// the answer does not grow with the fleet.
-pub fn round_for_robot(view: &RoundView, robot: RobotId, with_history: bool) -> pb::Round {
-    let mut round = round(view, with_history);
-    round.participants.retain(|&p| p == robot.0 as u64);
-    round
-}
-
 pub fn round(view: &RoundView, with_history: bool) -> pb::Round {
     pb::Round {
         id: view.row.id as u64,

@@ -21,8 +21,7 @@ pub async fn require_participant(state: &ServerState, robot: RobotId, round_id: 
     if round_id == 0 {
         return Ok(());
     }
-    let participants = state.store.round_participants(round_id).await?;
-    if participants.contains(&robot.0) {
+    if state.store.is_participant(round_id, robot).await? {
         return Ok(());
     }
     if state.store.get_round(round_id).await?.is_none() {
@@ -34,14 +33,15 @@ pub async fn require_participant(state: &ServerState, robot: RobotId, round_id: 
     )))
 }
 
-/// A round as a robot may read it: one it joined, or an OPEN one (so it can
+/// A round as a robot may read it (itself its only participant, see
+/// [`round::round_view_for`]): one it joined, or an OPEN one (so it can
 /// decide to join); other rounds are PERMISSION_DENIED.
 pub async fn readable_round(
     state: &ServerState,
     robot: RobotId,
     round_id: i64,
 ) -> Result<RoundView> {
-    let view = round::round_view(state, round_id).await?;
+    let view = round::round_view_for(state, round_id, robot).await?;
     if view.stage == Stage::Open || view.participants.contains(&robot.0) {
         Ok(view)
     } else {

@@ -146,7 +146,7 @@ impl Parl for ParlService {
             .latest_cloud_artifact(pb::ArtifactKind::SharedEncoder, round_id)
             .await?;
         Ok(Response::new(pb::JoinRoundResponse {
-            round: Some(convert::round_for_robot(&view, robot, false)),
+            round: Some(convert::round(&view, false)),
             shared_encoder: encoder.as_ref().map(convert::artifact_info),
         }))
     }
@@ -158,7 +158,7 @@ impl Parl for ParlService {
         let robot = self.robot(&request).await?;
         let round_id = convert::id(request.get_ref().round_id, "round_id")?;
         let view = guard::readable_round(&self.state, robot, round_id).await?;
-        Ok(Response::new(convert::round_for_robot(&view, robot, true)))
+        Ok(Response::new(convert::round(&view, true)))
     }
 
     type SubscribeStream = WorkStream;

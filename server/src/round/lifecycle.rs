@@ -26,6 +26,31 @@ pub struct RoundView {
 
 /// Loads a round; NOT_FOUND when it does not exist.
 pub async fn round_view(state: &ServerState, round_id: i64) -> Result<RoundView> {
+    let participants = state.store.round_participants(round_id).await?;
+    load_view(state, round_id, participants).await
+}
+
+/// A round as `robot` sees it: `participants` holds only the robot, when it
+/// joined, so a robot never learns its peers' ids and neither the lookup
+/// nor the answer grows with the fleet.
+pub async fn round_view_for(
+    state: &ServerState,
+    round_id: i64,
+    robot: RobotId,
+) -> Result<RoundView> {
+    let participants = if state.store.is_participant(round_id, robot).await? {
+        vec![robot.0]
+    } else {
+        Vec::new()
+    };
+    load_view(state, round_id, participants).await
+}
+
+async fn load_view(
+    state: &ServerState,
+    round_id: i64,
+    participants: Vec<i64>,
+) -> Result<RoundView> {
     let row = state
         .store
         .get_round(round_id)
@@ -35,7 +60,6 @@ pub async fn round_view(state: &ServerState, round_id: i64) -> Result<RoundView>
         .ok_or_else(|| Error::Internal(format!("round {round_id} has stage {}", row.stage)))?;
     let config: RoundConfig = serde_json::from_str(&row.config_json)
         .map_err(|e| Error::Internal(format!("round {round_id} config: {e}")))?;
-    let participants = state.store.round_participants(round_id).await?;
     let history = state.store.round_history(round_id).await?;
     Ok(RoundView {
         row,
@@ -56,7 +80,7 @@ pub async fn start_round(state: &ServerState, config: RoundConfig) -> Result<Rou
 
 /// Adds a robot to an OPEN round (joining twice is a no-op).
 pub async fn join_round(state: &ServerState, robot: RobotId, round_id: i64) -> Result<RoundView> {
-    let view = round_view(state, round_id).await?;
+    let view = round_view_for(state, round_id, robot).await?;
     if !state.store.join_round(round_id, robot, Stage::Open).await? {
         return Err(Error::FailedPrecondition(format!(
             "round {round_id} is {}, not OPEN: it can no longer be joined",
@@ -64,7 +88,7 @@ pub async fn join_round(state: &ServerState, robot: RobotId, round_id: i64) -> R
         )));
     }
     tracing::info!(round = round_id, robot = robot.0, "robot joined round");
-    round_view(state, round_id).await
+    round_view_for(state, round_id, robot).await
 }
 
 /// Checks that a round may be moved to `to` by an operator now: a legal

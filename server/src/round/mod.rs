@@ -38,6 +38,8 @@ pub use coordinator::{advance_round, spawn_coordinator};
 pub use leases::{
     LeasedWork, complete_work, create_work_item, fail_work, lease_work, submit_labels,
 };
-pub use lifecycle::{RoundView, advance_round_with_work, join_round, round_view, start_round};
+pub use lifecycle::{
+    RoundView, advance_round_with_work, join_round, round_view, round_view_for, start_round,
+};
 pub use stage::{Stage, check_transition};
 pub use strategy::{generator_params, stage_work};

@@ -134,6 +134,19 @@ impl Store {
         .await?)
     }
 
+    /// Whether a robot joined a round (one indexed lookup, whatever the
+    /// fleet's size).
+    pub async fn is_participant(&self, round_id: i64, robot: RobotId) -> Result<bool> {
+        let found: Option<i64> = sqlx::query_scalar(
+            r#"SELECT 1 FROM round_participants WHERE round_id = ? AND robot_id = ?"#,
+        )
+        .bind(round_id)
+        .bind(robot.0)
+        .fetch_optional(&self.reader)
+        .await?;
+        Ok(found.is_some())
+    }
+
     /// Rounds a robot joined, newest first.
     pub async fn rounds_of_robot(&self, robot: RobotId) -> Result<Vec<i64>> {
         Ok(sqlx::query_scalar(
