@@ -10,7 +10,7 @@ use std::time::Duration;
 use common::*;
 use futures::StreamExt;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage, UploadHeader};
-use security_common::{labelling_round, poll};
+use security_common::{labelling_round, labelling_round_with, poll};
 use tonic::Code;
 
 #[tokio::test]
@@ -849,35 +849,13 @@ async fn expired_leases_are_offered_again_and_completion_needs_the_lease() {
 #[tokio::test]
 async fn a_lease_another_robot_lets_lapse_reaches_an_idle_subscriber() {
     let server = TestServer::start().await;
-    let admin = server.admin().await;
+    let (_, _, holder) = server.robot("holder").await;
+    let (_, _, waiter) = server.robot("waiter").await;
     let config = pb::RoundConfig {
         lease_seconds: 1,
         ..Default::default()
     };
-    let round = start_round_with(&admin, config).await.id;
-    let (_, _, holder) = server.robot("holder").await;
-    let (_, _, waiter) = server.robot("waiter").await;
-    join(&holder, round).await;
-    join(&waiter, round).await;
-    advance_to(&admin, round, &TO_LABELLING).await;
-    let set = admin_upload(
-        &admin,
-        ArtifactKind::GeneratedImageSet,
-        round,
-        &image_set(2),
-    )
-    .await;
-    admin
-        .operator()
-        .create_work_item(pb::CreateWorkItemRequest {
-            round_id: round,
-            kind: pb::WorkKind::Label as i32,
-            inputs: vec![set],
-            params_json: r#"{"frames": 2}"#.into(),
-            ..Default::default()
-        })
-        .await
-        .expect("task");
+    let (round, _) = labelling_round_with(&server, &[&holder, &waiter], 2, config).await;
     let held = holder
         .robot()
         .poll_work(pb::PollWorkRequest { round_id: round })

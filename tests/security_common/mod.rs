@@ -102,8 +102,18 @@ pub async fn labelling_round(
     robots: &[&Connection],
     frames: usize,
 ) -> (u64, String) {
+    labelling_round_with(server, robots, frames, pb::RoundConfig::default()).await
+}
+
+/// [`labelling_round`] with the round's `config`.
+pub async fn labelling_round_with(
+    server: &TestServer,
+    robots: &[&Connection],
+    frames: usize,
+    config: pb::RoundConfig,
+) -> (u64, String) {
     let admin = server.admin().await;
-    let round = start_round(&admin).await;
+    let round = start_round_with(&admin, config).await.id;
     for robot in robots {
         join(robot, round).await;
     }
