@@ -34,7 +34,7 @@ import numpy as np
 
 from . import bundle, dataset
 from .policy import POLICY_STRIDES, PilotNet, RidgePolicy, mean_absolute_error, policy_preset_of
-from .robot import ArtifactKind, Robot, WorkKind, open_channel
+from .robot import ArtifactKind, Robot, RoundStage, WorkKind, open_channel
 
 K = ArtifactKind
 
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
     worker.report["stage"] = final.stage
     worker.report["failure_reason"] = final.failure_reason
     print(json.dumps(worker.report, default=dict), flush=True)
-    return 0 if final.stage == 8 else 1
+    return 0 if final.stage == RoundStage.ROUND_STAGE_CLOSED else 1
 
 
 if __name__ == "__main__":
