@@ -391,28 +391,6 @@ fn write_dataset(dir: &Path, env: &str, seed: u64, frames: usize) -> anyhow::Res
     Ok(())
 }
 
-/// `frames` steered frames of `name` as an AirSim recording in
-/// `drives/name` and 12 more with maps in the Cityscapes layout under
-/// `annotated` (city `name`): every sample's environment is the world's, so
-/// the robot is driven in it closed loop like world data.
-fn write_airsim_and_cityscapes(
-    drives: &Path,
-    annotated: &Path,
-    name: &str,
-    seed: u64,
-    frames: usize,
-) {
-    use parl_test_support::foreign_datasets::recorded_samples;
-    let samples = |seed, n| recorded_samples(name, seed, n, 16, 32);
-    parl_test_support::foreign_datasets::write_airsim(&drives.join(name), &samples(seed, frames));
-    parl_test_support::foreign_datasets::write_cityscapes(
-        annotated,
-        "train",
-        name,
-        &samples(seed + 50, 12),
-    );
-}
-
 #[test]
 fn user_datasets_replace_the_world() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
@@ -420,7 +398,15 @@ fn user_datasets_replace_the_world() -> anyhow::Result<()> {
     write_dataset(&a, "suburb", 11, 50)?;
     // Robot b's data: AirSim drives and Cityscapes-layout annotations.
     let (drives, annotated) = (dir.path().join("drives"), dir.path().join("annotated"));
-    write_airsim_and_cityscapes(&drives, &annotated, "mountain", 12, 50);
+    // Every sample's environment is the world's, so the robot is driven in
+    // it closed loop like world data.
+    parl_test_support::foreign_datasets::write_drives_and_annotations(
+        &drives.join("mountain"),
+        &annotated,
+        "mountain",
+        12,
+        50,
+    );
     let b = format!("{}+{}", drives.display(), annotated.display());
     let out = dir.path().join("out");
     let args = [

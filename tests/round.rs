@@ -29,9 +29,10 @@ use parl_dat::checkpoint::{validate_safetensors, var_builder_from};
 use parl_dat::policy::PilotNet;
 use parl_proto::v1::{self as pb, ArtifactKind, RoundStage};
 use parl_server::round::aggregate::{Answer, LabelSet, MapToLabel, aggregate_map};
+use parl_server::round::quality::QualityScores;
 use parl_sim::dataset::{Dataset, ours};
 use parl_sim::frames::{RecordingConfig, balanced_eval_set, record};
-use parl_test_support::foreign_datasets::{recorded_samples, write_airsim, write_cityscapes};
+use parl_test_support::foreign_datasets::write_drives_and_annotations;
 use parl_test_support::{assert_closed, collect_download};
 
 const ENVIRONMENTS: [&str; 3] = ["suburb", "downtown", "mountain"];
@@ -133,11 +134,9 @@ async fn wait_for(
 /// recording (no maps), 12 frames of the same world with maps in the
 /// Cityscapes layout (no steering); its data sources.
 fn airsim_and_cityscapes(root: &Path, i: usize) -> Vec<DataSource> {
-    let seed = 100 + i as u64;
-    let frames = |seed, n| recorded_samples(ENVIRONMENTS[i], seed, n, 16, 32);
     let (drives, annotated) = (root.join("drives"), root.join("annotated"));
-    write_airsim(&drives.join("run-1"), &frames(seed, 48));
-    write_cityscapes(&annotated, "train", ENVIRONMENTS[i], &frames(seed + 50, 12));
+    let run = drives.join("run-1");
+    write_drives_and_annotations(&run, &annotated, ENVIRONMENTS[i], 100 + i as u64, 48);
     vec![
         DataSource {
             dir: drives,
@@ -489,13 +488,8 @@ async fn a_python_robot_completes_a_round_beside_two_rust_robots() {
         "its maps were augmented"
     );
     let scores = cloud_artifact(&admin, round_id, ArtifactKind::QualityScores).await;
-    let scores: serde_json::Value = serde_json::from_slice(&scores[0]).expect("scores JSON");
-    let styles: Vec<i64> = scores["styles"]
-        .as_array()
-        .expect("styles")
-        .iter()
-        .map(|s| s["style_robot"].as_i64().expect("style robot"))
-        .collect();
+    let scores: QualityScores = serde_json::from_slice(&scores[0]).expect("QUALITY_SCORES");
+    let styles: Vec<i64> = scores.styles.iter().map(|s| s.style_robot).collect();
     assert_eq!(styles.len(), 2);
     assert!(!styles.contains(&report.robot));
 

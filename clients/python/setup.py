@@ -5,7 +5,6 @@ import importlib.util
 from pathlib import Path
 
 from setuptools import setup
-from setuptools.command.build_py import build_py
 
 HERE = Path(__file__).resolve().parent
 
@@ -19,13 +18,10 @@ def _generator():
     return module
 
 
-class BuildPyWithStubs(build_py):
-    """Generates `parl_client/_proto/` before the package is copied."""
-
-    def run(self):
-        _generator().generate()
-        super().run()
-
+# Generated before `setup()` is told the packages: every command (the
+# `egg_info` pip runs first, `build_py`, editable installs) checks that
+# `parl_client/_proto` exists, and on a fresh clone it does not yet.
+_generator().generate()
 
 setup(
     packages=[
@@ -34,5 +30,4 @@ setup(
         "parl_client._proto.parl",
         "parl_client._proto.parl.v1",
     ],
-    cmdclass={"build_py": BuildPyWithStubs},
 )

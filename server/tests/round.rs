@@ -11,6 +11,7 @@ use parl_dat::fedavg::fedavg;
 use parl_dat::generator::Encoder;
 use parl_proto::bundle::BundleSplitter;
 use parl_proto::v1::{ArtifactKind, RoundStage, WorkKind, WorkState};
+use parl_server::round::quality::QualityScores;
 
 async fn json(server: &TestServer, round_id: u64, kind: ArtifactKind) -> serde_json::Value {
     let found = artifacts(server, round_id, kind).await;
@@ -409,14 +410,11 @@ async fn a_robot_without_a_generator_is_painted_in_its_peers_styles() {
         round.failure_reason
     );
     assert!(logs[2].updates.is_empty());
-    let scores = json(&server, round_id, ArtifactKind::QualityScores).await;
-    let styles: Vec<u64> = scores["styles"]
-        .as_array()
-        .expect("styles")
-        .iter()
-        .map(|s| s["style_robot"].as_u64().expect("style robot"))
-        .collect();
-    assert_eq!(styles, vec![ids[0].0, ids[1].0]);
+    let scores: QualityScores =
+        serde_json::from_value(json(&server, round_id, ArtifactKind::QualityScores).await)
+            .expect("QUALITY_SCORES");
+    let styles: Vec<i64> = scores.styles.iter().map(|s| s.style_robot).collect();
+    assert_eq!(styles, vec![ids[0].0 as i64, ids[1].0 as i64]);
     assert!(
         !logs[2].labelled.is_empty(),
         "it labels its peers' paintings"

@@ -9,7 +9,6 @@ use anyhow::{Context, Result, bail};
 use image::RgbImage;
 use parl_client::Connection;
 use parl_client::pipeline::RobotOutcome;
-use parl_client::pipeline::data::RobotData;
 use parl_proto::bundle::{BundleSplitter, Layer};
 use parl_proto::v1::ArtifactKind;
 use parl_server::round::aggregate::{LabelSet, MapLabel};
@@ -356,7 +355,7 @@ pub async fn read(
     // Source frames and maps by the augmented map's name.
     let mut sources = HashMap::new();
     for (world, outcome) in robots {
-        let data = RobotData::load(&world.data_dir)?;
+        let data = world.load_data(None)?;
         for s in data.train {
             sources.insert(format!("r{}/{}", outcome.client_id, s.name), s);
         }

@@ -183,7 +183,7 @@ fn robot_frame_digests(
 ) -> Result<std::collections::HashSet<[u8; 32]>> {
     let mut digests = std::collections::HashSet::new();
     for (world, _) in robots {
-        let data = RobotData::load(&world.data_dir)?;
+        let data = world.load_data(None)?;
         digests.extend(privacy::frame_digests(
             data.train
                 .iter()
@@ -225,7 +225,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let inputs = worlds_made
         .into_iter()
         .map(|w| {
-            let data = RobotData::load(&w.data_dir)?;
+            let data = w.load_data(None)?;
             Ok((w, data))
         })
         .collect::<Result<Vec<_>>>()?;
@@ -295,7 +295,7 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             // The robot's validation set (or the same split it set aside), so
             // centralised IL chooses its epoch on the pooled validation
             // frames as local IL does.
-            let mut data = RobotData::load(&w.data_dir)?;
+            let mut data = w.load_data(None)?;
             data.set_aside_validation();
             Ok((w.name.clone(), data))
         })

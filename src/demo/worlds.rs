@@ -7,7 +7,7 @@
 //! All are written in our dataset format, which the robot pipeline then
 //! loads like any user's data.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, Result};
 use parl_client::pipeline::dagger::{Learner, record_with_recovery};
@@ -27,19 +27,16 @@ pub struct RobotWorld {
     pub environment: String,
     /// Its world seed.
     pub seed: u64,
-    /// `train/` + `heldout/` (+ `validation/`) inside, for world data; the
-    /// first of `sources` for a user's.
-    pub data_dir: PathBuf,
-    /// The directories its data is read from (world data: `data_dir`, in
-    /// our format).
+    /// The directories its data is read from, at least one (world data:
+    /// one in our format, `train/` + `heldout/` (+ `validation/`) inside).
     pub sources: Vec<DataSource>,
 }
 
 impl RobotWorld {
-    /// Its data; frames of foreign layouts resized to `resolution`
-    /// (height, width).
-    pub fn load_data(&self, resolution: (u32, u32)) -> Result<RobotData, DataError> {
-        RobotData::load_sources(&self.sources, Some(resolution))
+    /// Its data, from every source; frames of foreign layouts resized to
+    /// `resolution` (height, width) when given.
+    pub fn load_data(&self, resolution: Option<(u32, u32)>) -> Result<RobotData, DataError> {
+        RobotData::load_sources(&self.sources, resolution)
     }
 }
 
@@ -125,7 +122,6 @@ pub fn generate(
         environment: env_name.to_owned(),
         seed,
         sources: vec![DataSource::ours(&data_dir)],
-        data_dir,
     })
 }
 
@@ -174,7 +170,7 @@ mod tests {
 
     /// Every frame's pixels of one split of `world`.
     fn pixels(world: &RobotWorld, split: &str) -> Result<Vec<Vec<u8>>> {
-        Ok(ours::read(&world.data_dir.join(split))?
+        Ok(ours::read(&world.sources[0].dir.join(split))?
             .iter()
             .map(|s| s.rgb.as_raw().clone())
             .collect())
@@ -192,7 +188,7 @@ mod tests {
         };
         let dir = tempfile::tempdir()?;
         let world = generate(&settings, 1, "downtown", dir.path())?;
-        let validation = ours::read(&world.data_dir.join("validation"))?;
+        let validation = ours::read(&world.sources[0].dir.join("validation"))?;
         for task in parl_sim::world::Task::ALL {
             let n = validation.iter().filter(|s| s.task == Some(task)).count();
             assert_eq!(n, 6, "{task:?}: drawn like the held-out set, balanced");
@@ -240,7 +236,7 @@ mod tests {
         };
         let dir = tempfile::tempdir()?;
         let world = generate(&settings, 1, "downtown", dir.path())?;
-        assert!(!world.data_dir.join("validation").exists());
+        assert!(!world.sources[0].dir.join("validation").exists());
         Ok(())
     }
 

@@ -301,7 +301,7 @@ fn compute(
     let data = worlds
         .iter()
         .map(|w| {
-            w.load_data((art.config.image_height, art.config.image_width))
+            w.load_data(Some((art.config.image_height, art.config.image_width)))
                 .with_context(|| format!("{}'s data", w.name))
         })
         .collect::<Result<Vec<_>>>()?;

@@ -30,7 +30,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use parl_client::pipeline::data::{DataFormat, DataSource, RobotData};
+use parl_client::pipeline::data::{DataFormat, DataSource, RobotData, one_for_all_or_each};
 
 use crate::demo::baselines::{self, RobotReference};
 use crate::demo::results as demo_results;
@@ -113,40 +113,36 @@ fn settings_for(args: &ExperimentArgs) -> ExperimentSettings {
     s
 }
 
-/// Loads the user's datasets (each must load as `parl-client run --data`
-/// would load it) and fits the plan to them: the main fleet is all of them,
-/// fleets larger than that are dropped.
 /// Each robot's data sources from `--data` and `--format` values.
 fn robot_sources(data: &[String], formats: &[String]) -> Result<Vec<Vec<DataSource>>> {
-    if formats.len() > 1 && formats.len() != data.len() {
-        bail!(
+    let per_robot = one_for_all_or_each(formats, data.len()).with_context(|| {
+        format!(
             "{} --format values for {} --data values: give one for all, or one per --data",
             formats.len(),
             data.len()
-        );
-    }
+        )
+    })?;
     data.iter()
-        .enumerate()
-        .map(|(i, value)| {
+        .zip(per_robot)
+        .map(|(value, formats)| {
             let dirs: Vec<PathBuf> = value.split('+').map(PathBuf::from).collect();
-            let formats = match formats {
-                [] => Vec::new(),
-                [one] => vec![one],
-                many => vec![&many[i]],
-            }
-            .into_iter()
-            .flat_map(|f| f.split('+'))
-            .map(|f| {
-                <DataFormat as clap::ValueEnum>::from_str(f, true).map_err(|_| {
-                    anyhow::anyhow!("--format {f:?}: not one of ours, cityscapes, airsim")
+            let formats = formats
+                .into_iter()
+                .flat_map(|f| f.split('+'))
+                .map(|f| {
+                    <DataFormat as clap::ValueEnum>::from_str(f, true).map_err(|_| {
+                        anyhow::anyhow!("--format {f:?}: not one of ours, cityscapes, airsim")
+                    })
                 })
-            })
-            .collect::<Result<Vec<_>>>()?;
+                .collect::<Result<Vec<_>>>()?;
             DataSource::pair(&dirs, &formats).with_context(|| format!("--data {value}"))
         })
         .collect()
 }
 
+/// Loads the user's datasets (each must load as `parl-client run --data`
+/// would load it) and fits the plan to them: the main fleet is all of them,
+/// fleets larger than that are dropped.
 fn load_datasets(
     values: &[String],
     formats: &[String],
@@ -162,10 +158,9 @@ fn load_datasets(
     let resolution = (s.base.height, s.base.width);
     let mut robots = Vec::new();
     for (i, sources) in robot_sources(values, formats)?.into_iter().enumerate() {
-        let dir = sources[0].dir.clone();
         let data = RobotData::load_sources(&sources, Some(resolution))
             .with_context(|| format!("loading --data {}", values[i]))?;
-        let stem = dir.file_name().map_or_else(
+        let stem = sources[0].dir.file_name().map_or_else(
             || format!("dataset-{i}"),
             |n| n.to_string_lossy().into_owned(),
         );
@@ -173,7 +168,6 @@ fn load_datasets(
             name: format!("robot-{}-{stem}", i + 1),
             environment: data.world_environment.clone().unwrap_or(stem),
             seed: 0,
-            data_dir: dir,
             sources,
         };
         robots.push((world, data));
@@ -222,7 +216,7 @@ fn round_inputs(
         Source::World => worlds::fleet(settings, plan.fleet, &dir.join("robots"))?
             .into_iter()
             .map(|w| {
-                let data = RobotData::load(&w.data_dir)?;
+                let data = w.load_data(None)?;
                 Ok((w, data))
             })
             .collect(),

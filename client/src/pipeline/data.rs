@@ -131,22 +131,16 @@ impl DataSource {
     /// Pairs `--data` directories with `--format` values: none (ours), one
     /// for every directory, or one per directory in order.
     pub fn pair(dirs: &[PathBuf], formats: &[DataFormat]) -> Result<Vec<Self>, DataError> {
-        if formats.len() > 1 && formats.len() != dirs.len() {
-            return Err(DataError::Formats {
-                dirs: dirs.len(),
-                formats: formats.len(),
-            });
-        }
+        let per_dir = one_for_all_or_each(formats, dirs.len()).ok_or(DataError::Formats {
+            dirs: dirs.len(),
+            formats: formats.len(),
+        })?;
         Ok(dirs
             .iter()
-            .enumerate()
-            .map(|(i, dir)| Self {
+            .zip(per_dir)
+            .map(|(dir, format)| Self {
                 dir: dir.clone(),
-                format: formats
-                    .get(i)
-                    .or(formats.first())
-                    .copied()
-                    .unwrap_or_default(),
+                format: format.copied().unwrap_or_default(),
             })
             .collect())
     }
@@ -185,6 +179,16 @@ impl DataSource {
             }
         })
     }
+}
+
+/// Spreads `values` over `n` items given once for all or once each, in
+/// order: each item's value (`None` for every item when none was given), or
+/// `None` when the count fits neither.
+pub fn one_for_all_or_each<T>(values: &[T], n: usize) -> Option<Vec<Option<&T>>> {
+    if values.len() > 1 && values.len() != n {
+        return None;
+    }
+    Some((0..n).map(|i| values.get(i).or(values.first())).collect())
 }
 
 /// The splits of one source as read.

@@ -51,10 +51,10 @@ class NumpyRobot:
         self.policy = RidgePolicy.fit(frames, torques)
         self.heldout_frames = np.stack([s.rgb for s in heldout.labelled()])
         self.heldout_torques = np.array([s.torque for s in heldout.labelled()])
+        self.local_mae = mean_absolute_error(
+            self.policy.predict(self.heldout_frames), self.heldout_torques
+        )
         self.report = {"robot": robot.client_id, "labels": 0, "items": Counter()}
-
-    def local_mae(self) -> float:
-        return mean_absolute_error(self.policy.predict(self.heldout_frames), self.heldout_torques)
 
     def handle(self, item) -> None:
         kind = WorkKind.Name(item.kind)
@@ -86,7 +86,7 @@ class NumpyRobot:
             "frames_with_maps": len(mapped),
             "train_tasks": dict(Counter(s.task for s in self.train.labelled() if s.task)),
         }
-        metrics = {"policy": "local_ridge", "offline_mae": self.local_mae()}
+        metrics = {"policy": "local_ridge", "offline_mae": self.local_mae}
         outputs = [
             self.robot.upload(maps, K.ARTIFACT_KIND_MAP_BUNDLE, self.round_id).sha256,
             self.robot.upload(
@@ -115,10 +115,10 @@ class NumpyRobot:
             "assisted_policy": sha,
             "fine_tuned": False,
             "offline_mae": assisted_mae,
-            "local_offline_mae": self.local_mae(),
+            "local_offline_mae": self.local_mae,
         }
         self.report["assisted_mae"] = assisted_mae
-        self.report["local_mae"] = metrics["local_offline_mae"]
+        self.report["local_mae"] = self.local_mae
         out = self.robot.upload(
             json.dumps(metrics).encode(), K.ARTIFACT_KIND_METRICS, self.round_id
         )

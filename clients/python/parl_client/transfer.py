@@ -58,6 +58,15 @@ class RetryPolicy:
             wait = min(wait * 2, self.max_wait_s)
 
 
+def _wait_or_raise(waits: Iterator[float], error: grpc.RpcError) -> None:
+    """Sleeps before the next try of a resumable failure; raises `error` when
+    it is not resumable or the tries are used up."""
+    wait = next(waits, None)
+    if error.code() not in RESUMABLE or wait is None:
+        raise error
+    time.sleep(wait)
+
+
 def _open(content: Content) -> tuple[BinaryIO, int]:
     if isinstance(content, (bytes, bytearray, memoryview)):
         data = bytes(content)
@@ -131,10 +140,7 @@ def upload(
                 )
                 reply = stub.UploadArtifact(_messages(source, header, progress), metadata=metadata)
         except grpc.RpcError as e:
-            wait = next(waits, None)
-            if e.code() not in RESUMABLE or wait is None:
-                raise
-            time.sleep(wait)
+            _wait_or_raise(waits, e)
             continue
         if reply.artifact.sha256 != sha:
             raise IntegrityError(f"the server committed {reply.artifact.sha256} for content {sha}")
@@ -178,10 +184,7 @@ def download(
                         progress(len(received), size)
             break
         except grpc.RpcError as e:
-            wait = next(waits, None)
-            if e.code() not in RESUMABLE or wait is None:
-                raise
-            time.sleep(wait)
+            _wait_or_raise(waits, e)
     if size is None or len(received) != size:
         raise IntegrityError(f"artifact {sha256}: {len(received)} bytes of {size} arrived")
     actual = hashlib.sha256(received).hexdigest()

@@ -110,6 +110,24 @@ pub(super) async fn insert_work_items(
     Ok(ids)
 }
 
+/// The items robot `?1` may be offered, as `FROM … WHERE …`: of the stage
+/// their round is in, in a round it joined, addressed to it or to any
+/// participant; `round` names the round's parameter (0: every round).
+fn robot_work(round: &str) -> String {
+    format!(
+        r#"FROM work_items w
+           JOIN rounds r ON r.id = w.round_id
+           JOIN round_participants p ON p.round_id = w.round_id AND p.robot_id = ?1
+           WHERE w.stage = r.stage
+             AND (w.robot_id IS NULL OR w.robot_id = ?1)
+             AND ({round} = 0 OR w.round_id = {round})"#
+    )
+}
+
+/// An item that can be leased at time `?2` (Unix ms): pending, or leased
+/// with a lease that ran out.
+const TAKEABLE: &str = "(w.state = 'pending' OR (w.state = 'leased' AND w.lease_expires_at < ?2))";
+
 impl Store {
     /// Queues one work item.
     pub async fn insert_work_item(&self, round_id: i64, item: &NewWorkItem) -> Result<WorkRow> {
@@ -163,20 +181,14 @@ impl Store {
     }
 
     /// Whether [`Self::lease_next_work`] could lease the robot anything now,
-    /// asked on a read connection: idle robots (every open `Subscribe`
-    /// wakes on each change and every half second) then cost a read each,
-    /// in parallel, not a turn of the one writer.
+    /// asked on a read connection: an idle robot's `Subscribe` stream wakes
+    /// on each change, and each look is then a read, in parallel, not a turn
+    /// of the one writer.
     pub async fn has_offerable_work(&self, robot: RobotId, round_id: i64) -> Result<bool> {
-        let found: Option<i64> = sqlx::query_scalar(
-            r#"SELECT 1 FROM work_items w
-               JOIN rounds r ON r.id = w.round_id
-               JOIN round_participants p ON p.round_id = w.round_id AND p.robot_id = ?1
-               WHERE w.stage = r.stage
-                 AND (w.robot_id IS NULL OR w.robot_id = ?1)
-                 AND (?3 = 0 OR w.round_id = ?3)
-                 AND (w.state = 'pending' OR (w.state = 'leased' AND w.lease_expires_at < ?2))
-               LIMIT 1"#,
-        )
+        let found: Option<i64> = sqlx::query_scalar(&format!(
+            "SELECT 1 {} AND {TAKEABLE} LIMIT 1",
+            robot_work("?3")
+        ))
         .bind(robot.0)
         .bind(now_ms())
         .bind(round_id)
@@ -186,20 +198,14 @@ impl Store {
     }
 
     /// When the first lease the robot could take over runs out, Unix ms: the
-    /// earliest expiry among leased items of the stage their round is in,
-    /// addressed to the robot or to any participant (`round_id` 0: every
-    /// round it joined). `None` when no such lease is held: then only a
-    /// change (`ServerState::work_changed`) can bring it work.
+    /// earliest expiry among leased items it may be offered (`round_id` 0:
+    /// every round it joined). `None` when no such lease is held: then only
+    /// a change (`ServerState::work_changed`) can bring it work.
     pub async fn next_lease_expiry(&self, robot: RobotId, round_id: i64) -> Result<Option<i64>> {
-        let at: Option<i64> = sqlx::query_scalar(
-            r#"SELECT MIN(w.lease_expires_at) FROM work_items w
-               JOIN rounds r ON r.id = w.round_id
-               JOIN round_participants p ON p.round_id = w.round_id AND p.robot_id = ?1
-               WHERE w.stage = r.stage
-                 AND (w.robot_id IS NULL OR w.robot_id = ?1)
-                 AND (?2 = 0 OR w.round_id = ?2)
-                 AND w.state = 'leased'"#,
-        )
+        let at: Option<i64> = sqlx::query_scalar(&format!(
+            "SELECT MIN(w.lease_expires_at) {} AND w.state = 'leased'",
+            robot_work("?2")
+        ))
         .bind(robot.0)
         .bind(round_id)
         .fetch_one(&self.reader)
@@ -209,8 +215,8 @@ impl Store {
 
     /// Leases the oldest item the robot may take now: pending, or leased with
     /// an expired lease, of the stage its round is in, addressed to the robot
-    /// or to any participant. Items whose expired lease was their last
-    /// attempt are failed first.
+    /// or to any participant, unless the robot is revoked. Items whose
+    /// expired lease was their last attempt are failed first.
     pub async fn lease_next_work(&self, robot: RobotId, round_id: i64) -> Result<Option<WorkRow>> {
         let now = now_ms();
         let mut tx = self.writer.begin().await?;
@@ -227,16 +233,12 @@ impl Store {
                SET state = 'leased', lease_owner = ?1, lease_expires_at = ?2 + lease_ms, attempts = attempts + 1,
                    updated_at = ?3
                WHERE id = (
-                   SELECT w.id FROM work_items w
-                   JOIN rounds r ON r.id = w.round_id
-                   JOIN round_participants p ON p.round_id = w.round_id AND p.robot_id = ?1
-                   JOIN robots b ON b.id = ?1 AND b.revoked_at IS NULL
-                   WHERE w.stage = r.stage
-                     AND (w.robot_id IS NULL OR w.robot_id = ?1)
-                     AND (?4 = 0 OR w.round_id = ?4)
-                     AND (w.state = 'pending' OR (w.state = 'leased' AND w.lease_expires_at < ?2))
+                   SELECT w.id {items}
+                     AND {TAKEABLE}
+                     AND EXISTS (SELECT 1 FROM robots b WHERE b.id = ?1 AND b.revoked_at IS NULL)
                    ORDER BY w.id LIMIT 1)
-               RETURNING {WORK_COLUMNS}"#
+               RETURNING {WORK_COLUMNS}"#,
+            items = robot_work("?4"),
         ))
         .bind(robot.0)
         .bind(now)

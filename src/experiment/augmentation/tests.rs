@@ -41,7 +41,6 @@ fn demo_worlds(settings: &DemoSettings, out: &Path) -> Vec<RobotWorld> {
             name: format!("robot-{env}"),
             environment: (*env).to_owned(),
             seed: settings.robot_seed(i),
-            data_dir: out.join("robots").join(format!("robot-{env}")),
             sources: vec![parl_client::pipeline::data::DataSource::ours(
                 out.join("robots").join(format!("robot-{env}")),
             )],

@@ -98,3 +98,28 @@ pub fn write_airsim(run: &Path, samples: &[Sample]) {
     }
     std::fs::write(run.join("airsim_rec.txt"), record).expect("write airsim_rec.txt");
 }
+
+/// Frames with maps a user annotated beside their drives.
+const ANNOTATED_FRAMES: usize = 12;
+
+/// A user's data as AirSim drives plus a few annotated frames, at 16 × 32:
+/// `steered` frames the expert records in `environment` (world seed
+/// `seed`) as one AirSim recording in `run`, and 12 more of the same world
+/// (seed + 50) with maps in the Cityscapes layout under `annotated`, split
+/// `train`, city `environment`.
+pub fn write_drives_and_annotations(
+    run: &Path,
+    annotated: &Path,
+    environment: &str,
+    seed: u64,
+    steered: usize,
+) {
+    let frames = |seed, n| recorded_samples(environment, seed, n, 16, 32);
+    write_airsim(run, &frames(seed, steered));
+    write_cityscapes(
+        annotated,
+        "train",
+        environment,
+        &frames(seed + 50, ANNOTATED_FRAMES),
+    );
+}
