@@ -103,6 +103,8 @@ impl Default for ClosedLoopConfig {
 #[serde(rename_all = "snake_case")]
 pub enum Outcome {
     Completed,
+    /// Off the road, or out of its lane where no stopped car asks for it
+    /// ([`World::out_of_lane`]), or turned across the road.
     LaneDeparture,
     Collision,
     /// The episode's distance was not covered in twice the nominal time.
@@ -349,7 +351,10 @@ impl<'w> Drive<'w> {
             .step(&self.ego, steer_from_torque(torque), cfg.dt);
         if self.world.collides(&self.ego) {
             self.outcome = Some(Outcome::Collision);
-        } else if self.world.off_road(&self.ego) || self.ego.heading_error.abs() > 1.2 {
+        } else if self.world.off_road(&self.ego)
+            || self.world.out_of_lane(&self.ego)
+            || self.ego.heading_error.abs() > 1.2
+        {
             self.outcome = Some(Outcome::LaneDeparture);
         }
     }

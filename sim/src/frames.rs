@@ -380,12 +380,14 @@ pub const MAX_BALANCED_SCENARIOS: u64 = 10_000;
 /// A balanced evaluation set in `env`'s style: `per_task` frames each of turn,
 /// obstacle and straight, drawn from forced scenarios ([`World::scenario`]) with
 /// the expert driving. At most 6 frames come from one scenario, spread evenly
-/// over the states where the task rule says `task`. Of the obstacle frames
-/// on the approach to the stopped car, every second one is a [`late_view`]:
-/// the state a policy that reacts late is in. Why: on the expert's path the
-/// decision to change lanes shows in few frames, and a policy that never
-/// changes lanes erred on as few as 0 % of them while failing every
-/// closed-loop obstacle episode (docs/driving.md, "Both lanes and colour jitter").
+/// over the states where the task rule says `task`; for obstacles, over the
+/// approach to the stopped car only ([`approaching_stopped_car`]), where the
+/// action decides whether the car is passed, and every second of them is a
+/// [`late_view`]: the state a policy that reacts late is in. Why: beside and
+/// past the car a policy blind to stopped cars acts as the expert does, so
+/// over the whole obstacle span it could fail every closed-loop obstacle
+/// episode and err on few held-out frames (docs/driving.md, "What a
+/// held-out frame can tell").
 pub fn balanced_eval_set(
     env: &Environment,
     seed: u64,
@@ -409,7 +411,9 @@ pub fn balanced_eval_set(
             let mut ego = world.start_state(s0);
             let mut candidates = Vec::new();
             while ego.s < s1 {
-                if world.task_at(&ego) == task {
+                if world.task_at(&ego) == task
+                    && (task != Task::Obstacle || approaching_stopped_car(&world, &ego))
+                {
                     candidates.push(ego);
                 }
                 ego = world.step(&ego, expert.steer(&world, &ego), dt);

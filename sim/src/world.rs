@@ -540,6 +540,31 @@ impl World {
         ego.d.abs() > self.road.lane_width - 0.5 * CAR_WIDTH + 0.3
     }
 
+    /// The world as a driver blind to stopped cars takes it at `ego`: no
+    /// stopped cars, and its path the centre of the lane `ego` is in. The
+    /// expert's torque in it is the best a camera policy that never learnt
+    /// to avoid a stopped car can do (docs/driving.md, "What a held-out
+    /// frame can tell").
+    pub fn car_blind(&self, ego: &EgoState) -> World {
+        let mut blind = self.clone();
+        blind.obstacles.clear();
+        blind.start_lane = if ego.d > 0.0 { Lane::Left } else { Lane::Right };
+        blind
+    }
+
+    /// Whether the ego has left its lane where nothing asks it to: outside an
+    /// obstacle situation ([`World::task_at`]), its centre is further from
+    /// the expert's path (a lane centre there) than half a lane minus half a
+    /// car plus 0.3 m, i.e. a wheel pair is across the lane line, as
+    /// [`World::off_road`] draws it at the road's edge. A car that wanders
+    /// out of its lane in a corner has failed the corner even where the road
+    /// goes on beside it.
+    pub fn out_of_lane(&self, ego: &EgoState) -> bool {
+        self.task_at(ego) != Task::Obstacle
+            && (ego.d - self.lateral_target(ego.s)).abs()
+                > 0.5 * self.road.lane_width - 0.5 * CAR_WIDTH + 0.3
+    }
+
     /// The ego state at the start of an episode at `s`, on the expert's path.
     pub fn start_state(&self, s: f32) -> EgoState {
         EgoState {

@@ -36,6 +36,89 @@ fn never_steering_fails_most_turns_and_obstacles() {
 }
 
 #[test]
+fn drifting_out_of_the_lane_in_a_corner_fails_it_while_still_on_the_road() {
+    use parl_sim::closed_loop::{Observation, Policy, run_episode};
+    use parl_sim::expert::{Expert, torque_from_steer};
+    use parl_sim::render::{FrameBuffers, Renderer};
+    use parl_sim::world::World;
+
+    /// Steers a share of what the expert would: it under-steers every corner.
+    struct UnderSteer(f32);
+    impl Policy for UnderSteer {
+        fn torque(&mut self, obs: &Observation<'_>) -> f32 {
+            torque_from_steer(self.0 * Expert::default().steer(obs.world, obs.ego))
+        }
+    }
+    let env = environments::by_name("downtown").expect("env");
+    let cfg = cfg();
+    let (mut renderer, mut buffers) = (Renderer::new(16, 32), FrameBuffers::new(16, 32));
+    let mut departures = 0;
+    for seed in 0..8 {
+        let world = World::scenario(&env, Task::Turn, seed);
+        let start = world.start_state(world.scenario_span(Task::Turn).0);
+        // In the lane on the inside of the bend, under-steering carries the
+        // car across the centre line onto the other lane, still on the road.
+        let mut ego = start;
+        let (mut out_of_lane, mut off_road) = (false, false);
+        while ego.s < world.scenario_span(Task::Turn).1 && !off_road {
+            let steer = 0.4 * Expert::default().steer(&world, &ego);
+            ego = world.step(&ego, steer, cfg.dt);
+            out_of_lane |= world.out_of_lane(&ego);
+            off_road |= world.off_road(&ego);
+        }
+        let outcome = run_episode(
+            &mut UnderSteer(0.4),
+            &world,
+            Task::Turn,
+            start,
+            &cfg,
+            &mut renderer,
+            &mut buffers,
+        );
+        assert_eq!(
+            outcome == Outcome::LaneDeparture,
+            out_of_lane || off_road,
+            "seed {seed}"
+        );
+        departures += usize::from(out_of_lane && !off_road);
+    }
+    assert!(
+        departures >= 2,
+        "{departures} of 8 under-steered corners left the lane on the road"
+    );
+}
+
+#[test]
+fn the_expert_changing_lanes_for_a_stopped_car_is_not_a_lane_departure() {
+    use parl_sim::expert::Expert;
+    use parl_sim::world::World;
+    for env in environments::all() {
+        for seed in 0..4 {
+            let world = World::scenario(&env, Task::Obstacle, seed);
+            let (s0, s1) = world.scenario_span(Task::Obstacle);
+            let mut ego = world.start_state(s0);
+            let mut lanes = std::collections::HashSet::new();
+            while ego.s < s1 {
+                assert!(
+                    !world.out_of_lane(&ego),
+                    "{} seed {seed} at s {}",
+                    env.name,
+                    ego.s
+                );
+                lanes.insert(ego.d > 0.0);
+                ego = world.step(&ego, Expert::default().steer(&world, &ego), 0.1);
+            }
+            assert_eq!(
+                lanes.len(),
+                2,
+                "{} seed {seed}: the expert changed lanes",
+                env.name
+            );
+        }
+    }
+}
+
+#[test]
 fn evaluation_is_deterministic_and_takes_camera_closures() {
     let env = environments::by_name("harbour").expect("env");
     // A camera-only policy: steer towards the brighter half of the lower image.
@@ -100,7 +183,7 @@ fn episode_records_add_up_to_the_report_and_start_in_both_lanes() {
 }
 
 /// The expert, except on frames whose pixel sum is a multiple of
-/// [`JOLT_EVERY`], where it jolts to full left lock: each torque depends on
+/// [`JOLT_EVERY`], where it jolts left ([`JOLT`]): each torque depends on
 /// the episode's own frame, and some episodes fail. Records how many
 /// observations each call of `torques` carried.
 struct BrightSide {
@@ -108,13 +191,15 @@ struct BrightSide {
 }
 
 const JOLT_EVERY: u64 = 4;
+/// The jolt's torque: a hard left, not full lock.
+const JOLT: f32 = 0.3;
 
 impl BrightSide {
     fn steer(obs: &parl_sim::closed_loop::Observation<'_>) -> f32 {
         use parl_sim::closed_loop::Policy;
         let sum: u64 = obs.rgb.as_raw().iter().map(|&v| u64::from(v)).sum();
         if sum.is_multiple_of(JOLT_EVERY) {
-            0.0
+            JOLT
         } else {
             ExpertPolicy::default().torque(obs)
         }

@@ -319,17 +319,39 @@ fn a_robot_that_meets_no_stopped_car_still_drives_both_lanes() {
 }
 
 #[test]
-fn the_balanced_set_asks_for_the_lane_change_a_late_policy_still_owes() {
-    // Late views put obstacle frames in the blocked lane with the car ahead,
-    // where the expert steers hard: a policy that never changes lanes errs
-    // on them, not only on the few frames of the manoeuvre itself.
-    let env = environments::by_name("downtown").expect("env");
-    let frames = balanced_eval_set(&env, 4, 24, 16, 32);
-    let obstacle: Vec<&Frame> = frames.iter().filter(|f| f.task == Task::Obstacle).collect();
-    assert_eq!(obstacle.len(), 24);
-    let hard = obstacle
-        .iter()
-        .filter(|f| (f.torque - 0.5).abs() > 0.3)
-        .count();
-    assert!(hard >= 6, "{hard} of 24 obstacle frames steer hard");
+fn held_out_obstacle_frames_are_the_approach_where_a_car_blind_policy_errs() {
+    // Obstacle frames come from the approach to the stopped car, half of them
+    // late views in the blocked lane with the car ahead: a policy that keeps
+    // its lane perfectly but never reacts to the car errs (by more than the
+    // 0.1 threshold) on most of them, not only on the few frames of the
+    // expert's own manoeuvre.
+    use parl_sim::expert::Expert;
+    use parl_sim::frames::{approaching_stopped_car, balanced_scenario_seed};
+    use parl_sim::world::World;
+    for name in ["suburb", "downtown"] {
+        let env = environments::by_name(name).expect("env");
+        let frames = balanced_eval_set(&env, 4, 24, 16, 32);
+        let obstacle: Vec<&Frame> = frames.iter().filter(|f| f.task == Task::Obstacle).collect();
+        assert_eq!(obstacle.len(), 24);
+        let mut blind_errs = 0;
+        // Six frames a scenario, scenario by scenario (every one shows a car).
+        for (k, f) in obstacle.iter().enumerate() {
+            let world = World::scenario(
+                &env,
+                Task::Obstacle,
+                balanced_scenario_seed(4, (k / 6) as u64),
+            );
+            assert!(
+                approaching_stopped_car(&world, &f.ego),
+                "{name}: frame {k} at s {}",
+                f.ego.s
+            );
+            let blind = Expert::default().torque(&world.car_blind(&f.ego), &f.ego);
+            blind_errs += usize::from((blind - f.torque).abs() > 0.1);
+        }
+        assert!(
+            blind_errs >= 14,
+            "{name}: a car-blind policy errs on {blind_errs} of 24"
+        );
+    }
 }

@@ -55,8 +55,12 @@ fn task_rule_follows_the_situation() {
 #[test]
 fn every_stopped_car_blocks_the_ego_path_and_no_vehicle_drives_through_one() {
     for env in environments::all() {
-        let w = World::generate(&env, 11, 3000.0);
-        assert!(!w.obstacles.is_empty(), "{}", env.name);
+        // Mountain's stopped cars are rare (0.03 per 100 m): take the first
+        // of a few roads that has one.
+        let w = (11..31)
+            .map(|seed| World::generate(&env, seed, 3000.0))
+            .find(|w| !w.obstacles.is_empty())
+            .unwrap_or_else(|| panic!("{}: no stopped car on 20 roads of 3 km", env.name));
         for o in &w.obstacles {
             let (_, d) = w.obstacle_position(o);
             // On the approach the ego is in the car's lane, beside it in the other.
