@@ -113,6 +113,11 @@ struct Args {
     /// outcome) and trace the first failed one per robot (stderr).
     #[arg(long)]
     trace: bool,
+    /// Split each policy's held-out obstacle error between the frames on the
+    /// expert's path and the late views (`balanced_eval_set` alternates
+    /// them, six frames a scenario), with the mean signed torque error.
+    #[arg(long)]
+    approach_detail: bool,
 }
 
 /// A policy's scores on one robot.
@@ -273,6 +278,7 @@ fn main() -> Result<()> {
             })
         };
         let mut local = Vec::new();
+        let mut local_nets = Vec::new();
         for r in &robots {
             eprintln!(
                 "seed {master}: {} records {} ({})",
@@ -300,6 +306,7 @@ fn main() -> Result<()> {
                 );
             }
             local.push(score(trained.net(), r)?);
+            local_nets.push(trained.net().clone());
         }
         let pooled_validation: Vec<Sample> = robots
             .iter()
@@ -317,7 +324,7 @@ fn main() -> Result<()> {
             "\n### seed {master} ({:.0} s)\n\n| robot | policy | error % turn | obstacle | straight | closed-loop failure % turn | obstacle | straight |\n|---|---|---:|---:|---:|---:|---:|---:|",
             started.elapsed().as_secs_f64()
         );
-        for (r, local) in robots.iter().zip(local) {
+        for (i, (r, local)) in robots.iter().zip(local).enumerate() {
             let expert = Scores {
                 offline: None,
                 closed_loop: evaluation::expert_closed_loop(
@@ -337,6 +344,14 @@ fn main() -> Result<()> {
                     closed_loop_seed,
                     args.episodes,
                 );
+            }
+            if args.approach_detail {
+                for (name, net) in [
+                    ("local IL", &local_nets[i]),
+                    ("centralised IL", centralised.net()),
+                ] {
+                    approach_detail(name, net, &policy, r)?;
+                }
             }
             for (name, s) in [
                 ("expert", expert),
@@ -483,4 +498,44 @@ fn trace(
             break;
         }
     }
+}
+
+/// `--approach-detail`: `net`'s held-out obstacle error rate (> 0.1) and mean
+/// signed error (policy − expert) on the frames on the expert's path and on
+/// the late views, which `balanced_eval_set` alternates (stdout).
+fn approach_detail(
+    label: &str,
+    net: &parl_dat::policy::PilotNet,
+    policy: &PolicyConfig,
+    r: &Robot,
+) -> Result<()> {
+    let obstacle: Vec<&Sample> = r
+        .heldout
+        .iter()
+        .filter(|s| s.task == Some(Task::Obstacle))
+        .collect();
+    let predicted = parl_client::pipeline::predict::predict_samples(net, policy, &obstacle)?;
+    let mut parts = Vec::new();
+    for (kind, late) in [("on path", false), ("late views", true)] {
+        let errors: Vec<f32> = obstacle
+            .iter()
+            .zip(&predicted)
+            .enumerate()
+            .filter(|(k, _)| (k % 2 == 1) == late)
+            .map(|(_, (s, p))| p - s.torque.unwrap_or(0.5))
+            .collect();
+        let n = errors.len().max(1) as f32;
+        parts.push(format!(
+            "{kind}: {:.0} % of {} over 0.1, mean signed {:+.3}",
+            100.0 * errors.iter().filter(|e| e.abs() > 0.1).count() as f32 / n,
+            errors.len(),
+            errors.iter().sum::<f32>() / n
+        ));
+    }
+    println!(
+        "approach detail | {} | {label} | {}",
+        r.env.name,
+        parts.join("; ")
+    );
+    Ok(())
 }

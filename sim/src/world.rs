@@ -542,9 +542,9 @@ impl World {
 
     /// The world as a driver blind to stopped cars takes it at `ego`: no
     /// stopped cars, and its path the centre of the lane `ego` is in. The
-    /// expert's torque in it is the best a camera policy that never learnt
-    /// to avoid a stopped car can do (docs/driving.md, "What a held-out
-    /// frame can tell").
+    /// expert's torque in it is what a policy answers that keeps its lane
+    /// perfectly but never learnt to avoid a stopped car (docs/driving.md,
+    /// "What a held-out frame can tell").
     pub fn car_blind(&self, ego: &EgoState) -> World {
         let mut blind = self.clone();
         blind.obstacles.clear();
