@@ -8,8 +8,12 @@
 //! its stopped cars removed, keeping the lane the pose is in. A policy that
 //! keeps its lane perfectly but never reacts to a stopped car errs on
 //! exactly that share, so it bounds the offline gap a peer's data can show
-//! on obstacles. For the turn frames, the share where the expert steers more
-//! than the threshold away from straight ahead.
+//! on obstacles. Beside it, how precisely a policy that did learn the
+//! situation must judge the distance to the car: the share of obstacle
+//! frames where the expert's torque moves by more than the threshold when
+//! the car stands 2, 3 or 4 m nearer or farther. For the turn frames, the
+//! share where the expert steers more than the threshold away from straight
+//! ahead.
 //!
 //! ```sh
 //! cargo run --release -p parl-sim --example heldout_signal -- 0,1,2
@@ -26,6 +30,8 @@ const THRESHOLD: f32 = 0.1;
 /// scenario gives (`balanced_eval_set`).
 const PER_TASK: usize = 60;
 const PER_SCENARIO: usize = 6;
+/// Distance misjudgements (m) whose cost the table shows.
+const MISJUDGED: [f32; 3] = [2.0, 3.0, 4.0];
 /// The demo's salt for its held-out sets and how it draws robot seeds.
 const HELDOUT_SALT: u64 = 0x00e7_a15e;
 
@@ -38,9 +44,9 @@ fn main() {
         .collect();
     let expert = Expert::default();
     println!(
-        "| environment | seed | obstacle frames decided by the car | by position 1..6 | turn frames steering > 0.1 |"
+        "| environment | seed | obstacle frames decided by the car | by position 1..6 | cost > 0.1 if the car is misjudged by 2 / 3 / 4 m | turn frames steering > 0.1 |"
     );
-    println!("|---|---:|---:|---|---:|");
+    println!("|---|---:|---:|---|---|---:|");
     for (i, name) in ["suburb", "downtown", "mountain"].iter().enumerate() {
         let env = environments::by_name(name).expect("built-in environment");
         for &master in &seeds {
@@ -48,6 +54,7 @@ fn main() {
             let set = balanced_eval_set(&env, seed, PER_TASK, 64, 128);
             let mut by_position = [0usize; PER_SCENARIO];
             let mut decided = 0;
+            let mut misjudged = [0usize; MISJUDGED.len()];
             let obstacle: Vec<_> = set.iter().filter(|f| f.task == Task::Obstacle).collect();
             for (k, frame) in obstacle.iter().enumerate() {
                 let world = World::scenario(
@@ -62,16 +69,27 @@ fn main() {
                     decided += 1;
                     by_position[k % PER_SCENARIO] += 1;
                 }
+                let torque = expert.torque(&world, &frame.ego);
+                for (count, &metres) in misjudged.iter_mut().zip(&MISJUDGED) {
+                    let costly = [-metres, metres].iter().any(|&shift| {
+                        let mut moved = world.clone();
+                        moved.obstacles[0].s += shift;
+                        (expert.torque(&moved, &frame.ego) - torque).abs() > THRESHOLD
+                    });
+                    *count += usize::from(costly);
+                }
             }
             let turns = set
                 .iter()
                 .filter(|f| f.task == Task::Turn && (f.torque - 0.5).abs() > THRESHOLD)
                 .count();
             let n_turn = set.iter().filter(|f| f.task == Task::Turn).count();
+            let share = |n: usize| format!("{:.0} %", 100.0 * n as f32 / obstacle.len() as f32);
             println!(
-                "| {name} | {master} | {:.0} % | {:?} | {:.0} % |",
-                100.0 * decided as f32 / obstacle.len() as f32,
+                "| {name} | {master} | {} | {:?} | {} | {:.0} % |",
+                share(decided),
                 by_position,
+                misjudged.map(share).join(" / "),
                 100.0 * turns as f32 / n_turn as f32,
             );
         }
