@@ -10,6 +10,7 @@ pub mod ops;
 pub mod allocator;
 pub mod augment;
 pub mod checkpoint;
+pub mod class_colours;
 pub mod config;
 pub mod discriminator;
 pub mod encoding;

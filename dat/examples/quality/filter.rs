@@ -10,11 +10,14 @@
 //!
 //! and every threshold rule is applied: a quantile of D_j's scores on the robot's real
 //! validation frames, or on its own paintings of its validation maps (both sets disjoint from
-//! the scored ones).
+//! the scored ones). The same sets and rules are then applied to the class-colour score
+//! (`parl_dat::class_colours`, fitted on the robot's training frames): the share of a
+//! painting's pixels whose colour fits their class in the robot's real frames.
 
 use anyhow::Result;
 use candle_core::{Device, Module, Tensor};
 use clap::Args;
+use parl_dat::class_colours::{ClassColours, share};
 use parl_dat::train::TensorSource;
 use parl_dat::train::gan::GanTrainer;
 use parl_sim::classes::NUM_CLASSES;
@@ -104,6 +107,41 @@ fn class_mean_painting(style: &[Frame], maps: &[Frame], dev: &Device) -> Result<
     Ok(Tensor::from_vec(v, (maps.len(), 3, H, W), dev)?)
 }
 
+fn refs(maps: &[Vec<u8>]) -> Vec<&[u8]> {
+    maps.iter().map(Vec::as_slice).collect()
+}
+
+/// Pixels a class must cover in a map for the class-balanced score to judge it.
+const BALANCED_MIN_PIXELS: u64 = 32;
+
+/// The class-colour score of each image of `images` (n, 3, h, w) under its
+/// map: the share of pixels in style, or its class-balanced mean.
+fn colour_scores(
+    model: &ClassColours,
+    images: &Tensor,
+    maps: &[&[u8]],
+    balanced: bool,
+) -> Result<Vec<f32>> {
+    let flat: Vec<f32> = images.flatten_all()?.to_vec1()?;
+    let per_image = flat.len() / maps.len().max(1);
+    flat.chunks(per_image)
+        .zip(maps)
+        .map(|(rgb, map)| {
+            if !balanced {
+                return Ok(model.score(rgb, map)?);
+            }
+            // Every class that covers enough of the map weighs alike.
+            let shares: Vec<f32> = model
+                .class_counts(rgb, map)?
+                .iter()
+                .filter(|c| c.judged >= BALANCED_MIN_PIXELS)
+                .map(|c| share(c.in_style, c.judged))
+                .collect();
+            Ok(shares.iter().sum::<f32>() / shares.len().max(1) as f32)
+        })
+        .collect()
+}
+
 fn quantile(scores: &[f32], q: f32) -> f32 {
     let mut s = scores.to_vec();
     s.sort_by(f32::total_cmp);
@@ -187,20 +225,131 @@ pub fn run(args: &FilterArgs, seed: u64, report: &mut Report) -> Result<()> {
         ),
     ];
 
-    let mut dist = Table::new(
+    distribution_table(
+        report,
         "D_j's scores (mean patch output)",
-        &["set", "good", "mean", "5 %", "50 %", "95 %"],
+        &calib_real,
+        &calib_painted,
+        &sets,
     );
+
+    rule_table(
+        report,
+        "D_j: share kept (score ≥ threshold)",
+        &calib_real,
+        &calib_painted,
+        &sets,
+    );
+
+    let train_rgb = train
+        .iter()
+        .map(world::image_values)
+        .collect::<Result<Vec<_>>>()?;
+    let colours = ClassColours::fit(
+        train_rgb
+            .iter()
+            .zip(&train)
+            .map(|(rgb, fr)| (rgb.as_slice(), fr.semantic.as_raw().as_slice())),
+    )?;
+    let maps = |frames: &[Frame]| -> Vec<Vec<u8>> {
+        frames
+            .iter()
+            .map(|fr| fr.semantic.as_raw().clone())
+            .collect()
+    };
+    let (calib_maps, scored_maps, peer_maps) = (maps(calib), maps(scored), maps(&peer));
+    let shuffled_maps: Vec<Vec<u8>> = shuffled
+        .iter()
+        .map(|&i| scored_maps[i as usize].clone())
+        .collect();
+    // Each set's images and the maps they are judged under.
+    let calib_real_set = (world::images(calib, &dev)?, calib_maps.clone());
+    let calib_painted_set = (paint(&trainer, &calib_cond)?, calib_maps);
+    let judged: Vec<(&str, bool, Tensor, Vec<Vec<u8>>)> = vec![
+        (
+            "real held-out frames",
+            true,
+            world::images(scored, &dev)?,
+            scored_maps.clone(),
+        ),
+        (
+            "paintings of held-out maps",
+            true,
+            painted.clone(),
+            scored_maps.clone(),
+        ),
+        ("paintings + noise", false, noise, scored_maps.clone()),
+        (
+            "maps in the other robot's colours",
+            false,
+            class_mean_painting(&peer, scored, &dev)?,
+            scored_maps,
+        ),
+        (
+            "the other robot's real frames",
+            false,
+            world::images(&peer, &dev)?,
+            peer_maps,
+        ),
+        (
+            "paintings under a shuffled map",
+            false,
+            painted,
+            shuffled_maps,
+        ),
+    ];
+    for (variant, balanced) in [
+        ("share of pixels in style", false),
+        ("class-balanced", true),
+    ] {
+        let score = |(images, maps): &(Tensor, Vec<Vec<u8>>)| {
+            colour_scores(&colours, images, &refs(maps), balanced)
+        };
+        let calib_real = score(&calib_real_set)?;
+        let calib_painted = score(&calib_painted_set)?;
+        let sets = judged
+            .iter()
+            .map(|(name, good, images, maps)| {
+                Ok((*name, *good, score(&(images.clone(), maps.clone()))?))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        distribution_table(
+            report,
+            &format!("Class-colour scores ({variant})"),
+            &calib_real,
+            &calib_painted,
+            &sets,
+        );
+        rule_table(
+            report,
+            &format!("Class colours ({variant}): share kept (score ≥ threshold)"),
+            &calib_real,
+            &calib_painted,
+            &sets,
+        );
+    }
+    Ok(())
+}
+
+/// Mean and quantiles of every set's scores, calibration sets first.
+fn distribution_table(
+    report: &mut Report,
+    title: &str,
+    calib_real: &[f32],
+    calib_painted: &[f32],
+    sets: &[(&str, bool, Vec<f32>)],
+) {
+    let mut dist = Table::new(title, &["set", "good", "mean", "5 %", "50 %", "95 %"]);
     for (name, good, s) in [
-        ("calibration: real validation frames", true, &calib_real),
+        ("calibration: real validation frames", true, calib_real),
         (
             "calibration: paintings of validation maps",
             true,
-            &calib_painted,
+            calib_painted,
         ),
     ]
     .into_iter()
-    .chain(sets.iter().map(|(n, g, s)| (*n, *g, s)))
+    .chain(sets.iter().map(|(n, g, s)| (*n, *g, s.as_slice())))
     {
         dist.row(vec![
             name.into(),
@@ -212,18 +361,27 @@ pub fn run(args: &FilterArgs, seed: u64, report: &mut Report) -> Result<()> {
         ]);
     }
     report.table(&dist);
+}
 
+/// The share of every set each threshold rule keeps: a quantile of the
+/// robot's real validation frames' scores or of its own paintings'.
+fn rule_table(
+    report: &mut Report,
+    title: &str,
+    calib_real: &[f32],
+    calib_painted: &[f32],
+    sets: &[(&str, bool, Vec<f32>)],
+) {
     let mut header = vec!["rule", "threshold"];
     header.extend(sets.iter().map(|(n, _, _)| *n));
-    let mut rules = Table::new("Share kept (score ≥ threshold)", &header);
-    for (base, reference) in [("real", &calib_real), ("painted", &calib_painted)] {
-        for q in [0.05f32, 0.1, 0.2] {
+    let mut rules = Table::new(title, &header);
+    for (base, reference) in [("real", calib_real), ("painted", calib_painted)] {
+        for q in [0.05f32, 0.1, 0.15, 0.2] {
             let t = quantile(reference, q);
-            let mut row = vec![format!("{} % quantile of {base}", q * 100.), f(t, 3)];
+            let mut row = vec![format!("{:.0} % quantile of {base}", q * 100.), f(t, 3)];
             row.extend(sets.iter().map(|(_, _, s)| f(share_at_least(s, t), 2)));
             rules.row(row);
         }
     }
     report.table(&rules);
-    Ok(())
 }

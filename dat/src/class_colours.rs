@@ -1,0 +1,312 @@
+//! How well a painting fits a robot's style, judged against the colours each
+//! class takes in the robot's own real frames (issue "PARL's effect", "a
+//! filter that filters").
+//!
+//! Why not D_j's score, as the paper filters: measured in docs/quality.md
+//! ("The quality filter"), D_j ranks G_j's good paintings below every
+//! degraded set but noise, so no threshold on it keeps good paintings and
+//! rejects bad ones. What a good painting of map m in robot j's style must
+//! do is what this model checks directly: each pixel of class c looks like
+//! class c does in j's frames. So a painting in another robot's colours, one
+//! under noise, or one whose pixels do not follow its map falls out.
+//!
+//! The model is one Gaussian per class over RGB ([−1, 1] units): a mean and
+//! a covariance, 9 numbers a class, aggregate statistics of the robot's
+//! frames that it may share as it shares its dataset statistics. A pixel is
+//! *in style* when its squared Mahalanobis distance under its class's
+//! Gaussian is at most [`IN_STYLE_CHI2`]; a painting's score is the share of
+//! its pixels in style, counting only classes the robot has seen.
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// χ² with 3 degrees of freedom at 0.99: a pixel drawn from its class's
+/// Gaussian lies within it 99 % of the time.
+pub const IN_STYLE_CHI2: f64 = 11.345;
+
+/// Added to each covariance's diagonal ([−1, 1]² units, σ ≈ 0.03, about
+/// 4/255): a class of one flat colour would otherwise reject any painting
+/// that is a shade off.
+pub const COVARIANCE_FLOOR: f64 = 1e-3;
+
+/// A class is judged only where the robot's frames showed it on at least
+/// this many pixels.
+pub const MIN_CLASS_PIXELS: u64 = 64;
+
+/// One class's colour Gaussian.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClassColour {
+    /// The class id (`parl_sim::classes`).
+    pub class: u8,
+    /// Pixels it was fitted on.
+    pub pixels: u64,
+    /// Mean RGB in [−1, 1].
+    pub mean: [f64; 3],
+    /// Covariance, row-major 3×3, floor included.
+    pub covariance: [f64; 9],
+}
+
+/// Per-class colour Gaussians of one robot's real frames.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClassColours {
+    /// The classes seen on at least [`MIN_CLASS_PIXELS`] pixels.
+    pub classes: Vec<ClassColour>,
+}
+
+/// Running sums for one class.
+#[derive(Debug, Clone, Copy, Default)]
+struct Sums {
+    n: u64,
+    x: [f64; 3],
+    xx: [f64; 9],
+}
+
+/// Fits [`ClassColours`] frame by frame.
+#[derive(Debug, Clone)]
+pub struct ClassColourFit {
+    sums: Vec<Sums>,
+}
+
+impl Default for ClassColourFit {
+    fn default() -> Self {
+        Self {
+            sums: vec![Sums::default(); 256],
+        }
+    }
+}
+
+/// Checks that a planar (3, h, w) image and a map of h·w classes agree.
+fn check_sizes(rgb: &[f32], classes: &[u8]) -> Result<()> {
+    if rgb.len() != 3 * classes.len() {
+        return Err(Error::Input(format!(
+            "class colours: image of {} values for a map of {} pixels (want 3 per pixel)",
+            rgb.len(),
+            classes.len()
+        )));
+    }
+    Ok(())
+}
+
+impl ClassColourFit {
+    /// Adds one real frame: `rgb` planar (3, h, w) in [−1, 1], `classes` its
+    /// map (255 = ignore).
+    pub fn add(&mut self, rgb: &[f32], classes: &[u8]) -> Result<()> {
+        check_sizes(rgb, classes)?;
+        let plane = classes.len();
+        for (i, &c) in classes.iter().enumerate() {
+            if c == 255 {
+                continue;
+            }
+            let px = [rgb[i], rgb[plane + i], rgb[2 * plane + i]].map(f64::from);
+            let s = &mut self.sums[usize::from(c)];
+            s.n += 1;
+            for a in 0..3 {
+                s.x[a] += px[a];
+                for b in 0..3 {
+                    s.xx[3 * a + b] += px[a] * px[b];
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The Gaussians of every class seen often enough.
+    pub fn finish(&self) -> ClassColours {
+        let classes = self
+            .sums
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.n >= MIN_CLASS_PIXELS)
+            .map(|(c, s)| {
+                let n = s.n as f64;
+                let mean = s.x.map(|v| v / n);
+                let mut covariance = [0.0; 9];
+                for a in 0..3 {
+                    for b in 0..3 {
+                        covariance[3 * a + b] = s.xx[3 * a + b] / n - mean[a] * mean[b];
+                    }
+                    covariance[4 * a] += COVARIANCE_FLOOR;
+                }
+                ClassColour {
+                    class: c as u8,
+                    pixels: s.n,
+                    mean,
+                    covariance,
+                }
+            })
+            .collect();
+        ClassColours { classes }
+    }
+}
+
+/// The inverse of a symmetric positive-definite 3×3 matrix (row-major), or
+/// `None` if it is singular.
+fn invert3(m: &[f64; 9]) -> Option<[f64; 9]> {
+    let cof = [
+        m[4] * m[8] - m[5] * m[7],
+        m[2] * m[7] - m[1] * m[8],
+        m[1] * m[5] - m[2] * m[4],
+        m[5] * m[6] - m[3] * m[8],
+        m[0] * m[8] - m[2] * m[6],
+        m[2] * m[3] - m[0] * m[5],
+        m[3] * m[7] - m[4] * m[6],
+        m[1] * m[6] - m[0] * m[7],
+        m[0] * m[4] - m[1] * m[3],
+    ];
+    let det = m[0] * cof[0] + m[1] * cof[3] + m[2] * cof[6];
+    (det.abs() > f64::EPSILON).then(|| cof.map(|v| v / det))
+}
+
+impl ClassColours {
+    /// Fits the Gaussians to real frames, each a planar (3, h, w) image in
+    /// [−1, 1] and its map.
+    pub fn fit<'a>(frames: impl IntoIterator<Item = (&'a [f32], &'a [u8])>) -> Result<Self> {
+        let mut fit = ClassColourFit::default();
+        for (rgb, classes) in frames {
+            fit.add(rgb, classes)?;
+        }
+        Ok(fit.finish())
+    }
+
+    /// The share of `rgb`'s pixels in style for their class in `classes`
+    /// (planar (3, h, w) in [−1, 1]); pixels of a class the model lacks do
+    /// not count. A map with no judged pixel scores 0: nothing shows that
+    /// the painting is in style.
+    pub fn score(&self, rgb: &[f32], classes: &[u8]) -> Result<f32> {
+        let counts = self.class_counts(rgb, classes)?;
+        let (judged, in_style) = counts
+            .iter()
+            .fold((0, 0), |(j, i), c| (j + c.judged, i + c.in_style));
+        Ok(share(in_style, judged))
+    }
+
+    /// Judged and in-style pixels of each class the model has that the map
+    /// shows.
+    pub fn class_counts(&self, rgb: &[f32], classes: &[u8]) -> Result<Vec<ClassCount>> {
+        check_sizes(rgb, classes)?;
+        let mut inverse: Vec<Option<([f64; 3], [f64; 9])>> = vec![None; 256];
+        for c in &self.classes {
+            let inv = invert3(&c.covariance).ok_or_else(|| {
+                Error::Config(format!(
+                    "class colours: class {} has a singular covariance",
+                    c.class
+                ))
+            })?;
+            inverse[usize::from(c.class)] = Some((c.mean, inv));
+        }
+        let plane = classes.len();
+        let mut counts = vec![(0u64, 0u64); 256];
+        for (i, &c) in classes.iter().enumerate() {
+            let Some((mean, inv)) = &inverse[usize::from(c)] else {
+                continue;
+            };
+            let px = [rgb[i], rgb[plane + i], rgb[2 * plane + i]].map(f64::from);
+            let d = [px[0] - mean[0], px[1] - mean[1], px[2] - mean[2]];
+            let mut m2 = 0.0;
+            for a in 0..3 {
+                for b in 0..3 {
+                    m2 += d[a] * inv[3 * a + b] * d[b];
+                }
+            }
+            let count = &mut counts[usize::from(c)];
+            count.0 += 1;
+            count.1 += u64::from(m2 <= IN_STYLE_CHI2);
+        }
+        Ok(counts
+            .into_iter()
+            .enumerate()
+            .filter(|(_, (judged, _))| *judged > 0)
+            .map(|(class, (judged, in_style))| ClassCount {
+                class: class as u8,
+                judged,
+                in_style,
+            })
+            .collect())
+    }
+}
+
+/// One class's pixels in a scored painting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ClassCount {
+    /// The class id.
+    pub class: u8,
+    /// Its pixels in the map (of a class the model has).
+    pub judged: u64,
+    /// Those whose colour is in style.
+    pub in_style: u64,
+}
+
+/// `part / whole`, 0 for an empty whole.
+pub fn share(part: u64, whole: u64) -> f32 {
+    if whole == 0 {
+        0.0
+    } else {
+        (part as f64 / whole as f64) as f32
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 4×8 image: class 0 (top half) around `a`, class 1 (bottom) around
+    /// `b`, with a small deterministic wobble; returns (planar rgb, map).
+    fn two_class_frame(a: [f32; 3], b: [f32; 3], wobble: f32) -> (Vec<f32>, Vec<u8>) {
+        let (h, w) = (4, 8);
+        let classes: Vec<u8> = (0..h * w).map(|i| u8::from(i >= h * w / 2)).collect();
+        let mut rgb = vec![0.0; 3 * h * w];
+        for (i, &c) in classes.iter().enumerate() {
+            let base = if c == 0 { a } else { b };
+            for k in 0..3 {
+                let jitter = wobble * (((i * 7 + k * 3) % 5) as f32 - 2.0) / 2.0;
+                rgb[k * h * w + i] = base[k] + jitter;
+            }
+        }
+        (rgb, classes)
+    }
+
+    fn model() -> ClassColours {
+        let frames: Vec<_> = (0..8)
+            .map(|_| two_class_frame([0.5, 0.1, -0.3], [-0.4, -0.4, -0.2], 0.05))
+            .collect();
+        ClassColours::fit(frames.iter().map(|(r, c)| (r.as_slice(), c.as_slice()))).expect("valid sizes")
+    }
+
+    #[test]
+    fn a_frame_in_the_robots_colours_is_in_style() {
+        let (rgb, classes) = two_class_frame([0.5, 0.1, -0.3], [-0.4, -0.4, -0.2], 0.05);
+        assert_eq!(model().score(&rgb, &classes).expect("valid sizes"), 1.0);
+    }
+
+    #[test]
+    fn another_robots_colours_and_a_swapped_map_are_not() {
+        let m = model();
+        let (other, classes) = two_class_frame([-0.2, 0.6, 0.6], [0.3, 0.3, 0.3], 0.05);
+        assert_eq!(m.score(&other, &classes).expect("valid sizes"), 0.0);
+        // The right colours under the wrong classes: the map is not followed.
+        let (rgb, mut swapped) = two_class_frame([0.5, 0.1, -0.3], [-0.4, -0.4, -0.2], 0.05);
+        swapped.iter_mut().for_each(|c| *c = 1 - *c);
+        assert_eq!(m.score(&rgb, &swapped).expect("valid sizes"), 0.0);
+    }
+
+    #[test]
+    fn noise_lowers_the_score() {
+        let (rgb, classes) = two_class_frame([0.5, 0.1, -0.3], [-0.4, -0.4, -0.2], 0.6);
+        let s = model().score(&rgb, &classes).expect("valid sizes");
+        assert!(s < 0.5, "noisy frame scored {s}");
+    }
+
+    #[test]
+    fn unseen_classes_are_not_judged_and_sizes_must_agree() {
+        let m = model();
+        let (rgb, _) = two_class_frame([0.5, 0.1, -0.3], [-0.4, -0.4, -0.2], 0.05);
+        assert_eq!(m.score(&rgb, &vec![7u8; rgb.len() / 3]).expect("valid sizes"), 0.0);
+        assert!(
+            m.score(&rgb[..rgb.len() - 1], &vec![0u8; rgb.len() / 3])
+                .is_err()
+        );
+        assert_eq!(m.classes.len(), 2);
+        assert_eq!(m.classes[0].pixels, 8 * 16);
+    }
+}
