@@ -122,3 +122,40 @@ fn policy_beats_the_mean_torque_on_held_out_world_frames() -> anyhow::Result<()>
     assert!(mae < 0.75 * constant, "MAE {mae} vs constant {constant}");
     Ok(())
 }
+
+/// Planar (3, h, w) values in [−1, 1] of one frame.
+fn values(frame: &Frame) -> Vec<f32> {
+    image_from_rgb8(frame.rgb.as_raw(), H, W, &Device::Cpu)
+        .and_then(|t| t.flatten_all().map_err(Into::into))
+        .and_then(|t| t.to_vec1::<f32>().map_err(Into::into))
+        .expect("frame")
+}
+
+/// Class colours fitted on one robot's frames take its other worlds' real frames as in style
+/// and another robot's real frames, under their own maps, as not.
+#[test]
+fn class_colours_tell_a_robots_style_from_another_robots() -> anyhow::Result<()> {
+    use parl_dat::class_colours::ClassColours;
+    let train = frames("downtown", 1, 40, 6);
+    let own = frames("downtown", 2, 20, 6);
+    let other = frames("mountain", 2, 20, 6);
+    let train_values: Vec<Vec<f32>> = train.iter().map(values).collect();
+    let model = ClassColours::fit(
+        train_values
+            .iter()
+            .zip(&train)
+            .map(|(v, f)| (v.as_slice(), f.semantic.as_raw().as_slice())),
+    )?;
+    let score = |set: &[Frame]| -> anyhow::Result<f32> {
+        let scores = set
+            .iter()
+            .map(|f| model.score(&values(f), f.semantic.as_raw()))
+            .collect::<parl_dat::Result<Vec<f32>>>()?;
+        Ok(mean(scores.into_iter()))
+    };
+    let (own, other) = (score(&own)?, score(&other)?);
+    // At 64×128 (docs/quality.md) real frames score 0.99 and another robot's 0.00–0.16.
+    assert!(own > 0.9, "own style's held-out frames scored {own}");
+    assert!(other < 0.5, "another robot's frames scored {other}");
+    Ok(())
+}
