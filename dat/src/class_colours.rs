@@ -270,7 +270,8 @@ mod tests {
         let frames: Vec<_> = (0..8)
             .map(|_| two_class_frame([0.5, 0.1, -0.3], [-0.4, -0.4, -0.2], 0.05))
             .collect();
-        ClassColours::fit(frames.iter().map(|(r, c)| (r.as_slice(), c.as_slice()))).expect("valid sizes")
+        ClassColours::fit(frames.iter().map(|(r, c)| (r.as_slice(), c.as_slice())))
+            .expect("valid sizes")
     }
 
     #[test]
@@ -301,7 +302,11 @@ mod tests {
     fn unseen_classes_are_not_judged_and_sizes_must_agree() {
         let m = model();
         let (rgb, _) = two_class_frame([0.5, 0.1, -0.3], [-0.4, -0.4, -0.2], 0.05);
-        assert_eq!(m.score(&rgb, &vec![7u8; rgb.len() / 3]).expect("valid sizes"), 0.0);
+        assert_eq!(
+            m.score(&rgb, &vec![7u8; rgb.len() / 3])
+                .expect("valid sizes"),
+            0.0
+        );
         assert!(
             m.score(&rgb[..rgb.len() - 1], &vec![0u8; rgb.len() / 3])
                 .is_err()
