@@ -11,11 +11,14 @@
 //! under noise, or one whose pixels do not follow its map falls out.
 //!
 //! The model is one Gaussian per class over RGB ([−1, 1] units): a mean and
-//! a covariance, 9 numbers a class, aggregate statistics of the robot's
+//! a covariance, 3 + 6 numbers a class, aggregate statistics of the robot's
 //! frames that it may share as it shares its dataset statistics. A pixel is
 //! *in style* when its squared Mahalanobis distance under its class's
 //! Gaussian is at most [`IN_STYLE_CHI2`]; a painting's score is the share of
-//! its pixels in style, counting only classes the robot has seen.
+//! its pixels in style, counting only classes the robot has seen. Real
+//! frames score about 0.99 and G_j's paintings 0.4–0.6, so the threshold is
+//! calibrated on the robot's own paintings of its validation maps (their
+//! 15 % quantile, chosen on a development run: docs/quality.md).
 
 use serde::{Deserialize, Serialize};
 
