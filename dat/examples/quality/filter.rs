@@ -302,16 +302,14 @@ pub fn run(args: &FilterArgs, seed: u64, report: &mut Report) -> Result<()> {
         ("share of pixels in style", false),
         ("class-balanced", true),
     ] {
-        let score = |(images, maps): &(Tensor, Vec<Vec<u8>>)| {
+        let score = |images: &Tensor, maps: &[Vec<u8>]| {
             colour_scores(&colours, images, &refs(maps), balanced)
         };
-        let calib_real = score(&calib_real_set)?;
-        let calib_painted = score(&calib_painted_set)?;
+        let calib_real = score(&calib_real_set.0, &calib_real_set.1)?;
+        let calib_painted = score(&calib_painted_set.0, &calib_painted_set.1)?;
         let sets = judged
             .iter()
-            .map(|(name, good, images, maps)| {
-                Ok((*name, *good, score(&(images.clone(), maps.clone()))?))
-            })
+            .map(|(name, good, images, maps)| Ok((*name, *good, score(images, maps)?)))
             .collect::<Result<Vec<_>>>()?;
         distribution_table(
             report,
