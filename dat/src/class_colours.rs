@@ -65,9 +65,9 @@ struct Sums {
     xx: [f64; 9],
 }
 
-/// Fits [`ClassColours`] frame by frame.
+/// The running sums [`ClassColours::fit`] takes frame by frame.
 #[derive(Debug, Clone)]
-pub struct ClassColourFit {
+struct ClassColourFit {
     sums: Vec<Sums>,
 }
 
@@ -94,7 +94,7 @@ fn check_sizes(rgb: &[f32], classes: &[u8]) -> Result<()> {
 impl ClassColourFit {
     /// Adds one real frame: `rgb` planar (3, h, w) in [−1, 1], `classes` its
     /// map (255 = ignore).
-    pub fn add(&mut self, rgb: &[f32], classes: &[u8]) -> Result<()> {
+    fn add(&mut self, rgb: &[f32], classes: &[u8]) -> Result<()> {
         check_sizes(rgb, classes)?;
         let plane = classes.len();
         for (i, &c) in classes.iter().enumerate() {
@@ -115,7 +115,7 @@ impl ClassColourFit {
     }
 
     /// The Gaussians of every class seen often enough.
-    pub fn finish(&self) -> ClassColours {
+    fn finish(&self) -> ClassColours {
         let classes = self
             .sums
             .iter()

@@ -62,14 +62,12 @@ fn main() {
                     Task::Obstacle,
                     balanced_scenario_seed(seed, (k / PER_SCENARIO) as u64),
                 );
+                let torque = expert.torque(&world, &frame.ego);
                 let blind = world.car_blind(&frame.ego);
-                let diff =
-                    (expert.torque(&world, &frame.ego) - expert.torque(&blind, &frame.ego)).abs();
-                if diff > THRESHOLD {
+                if (torque - expert.torque(&blind, &frame.ego)).abs() > THRESHOLD {
                     decided += 1;
                     by_position[k % PER_SCENARIO] += 1;
                 }
-                let torque = expert.torque(&world, &frame.ego);
                 for (count, &metres) in misjudged.iter_mut().zip(&MISJUDGED) {
                     let costly = [-metres, metres].iter().any(|&shift| {
                         let mut moved = world.clone();

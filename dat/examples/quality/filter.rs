@@ -107,10 +107,6 @@ fn class_mean_painting(style: &[Frame], maps: &[Frame], dev: &Device) -> Result<
     Ok(Tensor::from_vec(v, (maps.len(), 3, H, W), dev)?)
 }
 
-fn refs(maps: &[Vec<u8>]) -> Vec<&[u8]> {
-    maps.iter().map(Vec::as_slice).collect()
-}
-
 /// Pixels a class must cover in a map for the class-balanced score to judge it.
 const BALANCED_MIN_PIXELS: u64 = 32;
 
@@ -162,9 +158,10 @@ pub fn run(args: &FilterArgs, seed: u64, report: &mut Report) -> Result<()> {
     let held = world::heldout_frames(&env, seed, 2 * args.eval_frames);
     let (calib, scored) = held.split_at(args.eval_frames);
     let peer = world::heldout_frames(&other, seed, args.eval_frames);
+    let train_images = world::images(&train, &dev)?;
     let data = TensorSource::new(vec![
         world::conditions(&train, NUM_CLASSES, &dev)?,
-        world::images(&train, &dev)?,
+        train_images.clone(),
     ])?;
     let mut trainer = GanTrainer::new(&cfg.generator, &cfg.discriminator, &cfg.gan, seed, &dev)?;
     for epoch in 0..args.epochs {
@@ -186,8 +183,20 @@ pub fn run(args: &FilterArgs, seed: u64, report: &mut Report) -> Result<()> {
     ));
 
     let calib_cond = world::conditions(calib, NUM_CLASSES, &dev)?;
-    let calib_real = score(&trainer, &calib_cond, &world::images(calib, &dev)?)?;
-    let calib_painted = score(&trainer, &calib_cond, &paint(&trainer, &calib_cond)?)?;
+    let calib_real = Judged {
+        name: "calibration: real validation frames",
+        good: true,
+        cond: calib_cond.clone(),
+        images: world::images(calib, &dev)?,
+        maps: maps(calib),
+    };
+    let calib_painted = Judged {
+        name: "calibration: paintings of validation maps",
+        good: true,
+        images: paint(&trainer, &calib_cond)?,
+        cond: calib_cond,
+        maps: maps(calib),
+    };
 
     let cond = world::conditions(scored, NUM_CLASSES, &dev)?;
     let painted = paint(&trainer, &cond)?;
@@ -195,137 +204,145 @@ pub fn run(args: &FilterArgs, seed: u64, report: &mut Report) -> Result<()> {
     let n = scored.len();
     let shuffled: Vec<u32> = (0..n).map(|i| ((i + n / 2) % n) as u32).collect();
     let shuffled_cond = cond.index_select(&Tensor::new(shuffled.as_slice(), &dev)?, 0)?;
-    let peer_cond = world::conditions(&peer, NUM_CLASSES, &dev)?;
-    let sets: Vec<(&str, bool, Vec<f32>)> = vec![
-        (
-            "real held-out frames",
-            true,
-            score(&trainer, &cond, &world::images(scored, &dev)?)?,
-        ),
-        (
-            "paintings of held-out maps",
-            true,
-            score(&trainer, &cond, &painted)?,
-        ),
-        ("paintings + noise", false, score(&trainer, &cond, &noise)?),
-        (
-            "maps in the other robot's colours",
-            false,
-            score(&trainer, &cond, &class_mean_painting(&peer, scored, &dev)?)?,
-        ),
-        (
-            "the other robot's real frames",
-            false,
-            score(&trainer, &peer_cond, &world::images(&peer, &dev)?)?,
-        ),
-        (
-            "paintings under a shuffled map",
-            false,
-            score(&trainer, &shuffled_cond, &painted)?,
-        ),
-    ];
-
-    distribution_table(
-        report,
-        "D_j's scores (mean patch output)",
-        &calib_real,
-        &calib_painted,
-        &sets,
-    );
-
-    rule_table(
-        report,
-        "D_j: share kept (score ≥ threshold)",
-        &calib_real,
-        &calib_painted,
-        &sets,
-    );
-
-    let train_rgb = train
-        .iter()
-        .map(world::image_values)
-        .collect::<Result<Vec<_>>>()?;
-    let colours = ClassColours::fit(
-        train_rgb
-            .iter()
-            .zip(&train)
-            .map(|(rgb, fr)| (rgb.as_slice(), fr.semantic.as_raw().as_slice())),
-    )?;
-    let maps = |frames: &[Frame]| -> Vec<Vec<u8>> {
-        frames
-            .iter()
-            .map(|fr| fr.semantic.as_raw().clone())
-            .collect()
+    let scored_maps = maps(scored);
+    let shuffled_maps = shuffled.iter().map(|&i| scored_maps[i as usize]).collect();
+    let judged = |name, good, cond: &Tensor, images, maps| Judged {
+        name,
+        good,
+        cond: cond.clone(),
+        images,
+        maps,
     };
-    let (calib_maps, scored_maps, peer_maps) = (maps(calib), maps(scored), maps(&peer));
-    let shuffled_maps: Vec<Vec<u8>> = shuffled
-        .iter()
-        .map(|&i| scored_maps[i as usize].clone())
-        .collect();
-    // Each set's images and the maps they are judged under.
-    let calib_real_set = (world::images(calib, &dev)?, calib_maps.clone());
-    let calib_painted_set = (paint(&trainer, &calib_cond)?, calib_maps);
-    let judged: Vec<(&str, bool, Tensor, Vec<Vec<u8>>)> = vec![
-        (
+    let sets = vec![
+        judged(
             "real held-out frames",
             true,
+            &cond,
             world::images(scored, &dev)?,
             scored_maps.clone(),
         ),
-        (
+        judged(
             "paintings of held-out maps",
             true,
+            &cond,
             painted.clone(),
             scored_maps.clone(),
         ),
-        ("paintings + noise", false, noise, scored_maps.clone()),
-        (
+        judged(
+            "paintings + noise",
+            false,
+            &cond,
+            noise,
+            scored_maps.clone(),
+        ),
+        judged(
             "maps in the other robot's colours",
             false,
+            &cond,
             class_mean_painting(&peer, scored, &dev)?,
             scored_maps,
         ),
-        (
+        judged(
             "the other robot's real frames",
             false,
+            &world::conditions(&peer, NUM_CLASSES, &dev)?,
             world::images(&peer, &dev)?,
-            peer_maps,
+            maps(&peer),
         ),
-        (
+        judged(
             "paintings under a shuffled map",
             false,
+            &shuffled_cond,
             painted,
             shuffled_maps,
         ),
     ];
+
+    // The same images and maps, scored by D_j and by the class colours.
+    let d_scores = |set: &Judged| score(&trainer, &set.cond, &set.images);
+    scored_tables(
+        report,
+        "D_j's scores (mean patch output)",
+        "D_j",
+        &calib_real,
+        &calib_painted,
+        &sets,
+        d_scores,
+    )?;
+
+    let train_values: Vec<f32> = train_images.flatten_all()?.to_vec1()?;
+    let colours = ClassColours::fit(
+        train_values
+            .chunks(train_values.len() / train.len().max(1))
+            .zip(maps(&train)),
+    )?;
     for (variant, balanced) in [
         ("share of pixels in style", false),
         ("class-balanced", true),
     ] {
-        let score = |images: &Tensor, maps: &[Vec<u8>]| {
-            colour_scores(&colours, images, &refs(maps), balanced)
-        };
-        let calib_real = score(&calib_real_set.0, &calib_real_set.1)?;
-        let calib_painted = score(&calib_painted_set.0, &calib_painted_set.1)?;
-        let sets = judged
-            .iter()
-            .map(|(name, good, images, maps)| Ok((*name, *good, score(images, maps)?)))
-            .collect::<Result<Vec<_>>>()?;
-        distribution_table(
+        scored_tables(
             report,
             &format!("Class-colour scores ({variant})"),
+            &format!("Class colours ({variant})"),
             &calib_real,
             &calib_painted,
             &sets,
-        );
-        rule_table(
-            report,
-            &format!("Class colours ({variant}): share kept (score ≥ threshold)"),
-            &calib_real,
-            &calib_painted,
-            &sets,
-        );
+            |set: &Judged| colour_scores(&colours, &set.images, &set.maps, balanced),
+        )?;
     }
+    Ok(())
+}
+
+/// Each frame's semantic map.
+fn maps(frames: &[Frame]) -> Vec<&[u8]> {
+    frames
+        .iter()
+        .map(|fr| fr.semantic.as_raw().as_slice())
+        .collect()
+}
+
+/// One scored set: images, the condition D_j sees them under, and the maps
+/// the class colours judge them under.
+struct Judged<'a> {
+    name: &'a str,
+    /// Whether a filter should keep it.
+    good: bool,
+    cond: Tensor,
+    images: Tensor,
+    maps: Vec<&'a [u8]>,
+}
+
+/// One scorer's distribution table and threshold-rule table over the
+/// calibration sets and the scored ones.
+fn scored_tables(
+    report: &mut Report,
+    distribution_title: &str,
+    scorer: &str,
+    calib_real: &Judged,
+    calib_painted: &Judged,
+    sets: &[Judged],
+    score: impl Fn(&Judged) -> Result<Vec<f32>>,
+) -> Result<()> {
+    let calib_real = score(calib_real)?;
+    let calib_painted = score(calib_painted)?;
+    let sets = sets
+        .iter()
+        .map(|set| Ok((set.name, set.good, score(set)?)))
+        .collect::<Result<Vec<_>>>()?;
+    distribution_table(
+        report,
+        distribution_title,
+        &calib_real,
+        &calib_painted,
+        &sets,
+    );
+    rule_table(
+        report,
+        &format!("{scorer}: share kept (score ≥ threshold)"),
+        &calib_real,
+        &calib_painted,
+        &sets,
+    );
     Ok(())
 }
 

@@ -68,13 +68,6 @@ pub fn images(frames: &[Frame], dev: &Device) -> Result<Tensor> {
     Ok(Tensor::stack(&items, 0)?)
 }
 
-/// One frame as planar (3, h, w) values in [−1, 1].
-pub fn image_values(frame: &Frame) -> Result<Vec<f32>> {
-    Ok(image_from_rgb8(frame.rgb.as_raw(), H, W, &Device::Cpu)?
-        .flatten_all()?
-        .to_vec1()?)
-}
-
 /// (n, h, w) u32 class ids (255 = ignore), the segmenter's targets.
 pub fn labels(frames: &[Frame], dev: &Device) -> Result<Tensor> {
     let flat: Vec<u32> = frames
