@@ -69,7 +69,6 @@ type SetThreads = unsafe extern "C" fn(c_int);
 #[derive(Debug)]
 struct OpenBlas {
     sgemm: CblasSgemm,
-    set_threads: Option<SetThreads>,
 }
 
 unsafe extern "C" {
@@ -93,11 +92,13 @@ fn load_openblas() -> Option<OpenBlas> {
         if sgemm.is_null() {
             return None;
         }
+        // Single-threaded for good (see `BlasProduct::run`); the parallelism is ours.
         let st = dlsym(handle, c"openblas_set_num_threads".as_ptr());
+        if !st.is_null() {
+            std::mem::transmute::<*mut c_void, SetThreads>(st)(1);
+        }
         Some(OpenBlas {
             sgemm: std::mem::transmute::<*mut c_void, CblasSgemm>(sgemm),
-            set_threads: (!st.is_null())
-                .then(|| std::mem::transmute::<*mut c_void, SetThreads>(st)),
         })
     }
 }
@@ -107,20 +108,109 @@ fn openblas() -> Option<&'static OpenBlas> {
     LIB.get_or_init(load_openblas).as_ref()
 }
 
-/// The thread count last given to OpenBLAS (0: never set).
-static OPENBLAS_THREADS: AtomicUsize = AtomicUsize::new(0);
+/// One OpenBLAS product, `c = a·b` (`beta` 1: `c += a·b`), all row-major with leading
+/// dimensions; a transposed operand's buffer holds the transposed matrix.
+struct BlasProduct {
+    m: usize,
+    n: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    a_trans: bool,
+    b: *const f32,
+    ldb: usize,
+    b_trans: bool,
+    beta: f32,
+    c: *mut f32,
+    ldc: usize,
+}
 
-/// Gives OpenBLAS `threads` for the products that follow, only when it differs
-/// from what it was last given: the count is process-wide state of OpenBLAS,
-/// set in this one place instead of before every product.
-fn openblas_threads(lib: &OpenBlas, threads: usize) {
-    let Some(set) = lib.set_threads else {
-        return;
-    };
-    if OPENBLAS_THREADS.swap(threads, Ordering::Relaxed) != threads {
-        // SAFETY: `openblas_set_num_threads(int)` has this C signature (checked
-        // non-null at load); it only sets OpenBLAS's thread count.
-        unsafe { set(threads as c_int) }
+// SAFETY: the pointers are only read (a, b) or written in disjoint blocks (c, one block
+// per thread, see `BlasProduct::run`) while the caller's borrows are alive.
+unsafe impl Sync for BlasProduct {}
+
+/// Rows or columns of `c` one thread's block starts at (kept a multiple of this, the width
+/// of OpenBLAS's micro-kernels, so no block computes a ragged edge it would not have had).
+const BLOCK_ALIGN: usize = 16;
+/// Products smaller than this (m·n·k) run on one thread: splitting costs more than it gains.
+const SPLIT_MIN_WORK: usize = 1 << 16;
+
+impl BlasProduct {
+    /// Runs the product on `threads` threads.
+    ///
+    /// OpenBLAS itself always runs single-threaded (set once at load): its thread count is
+    /// process-wide state, so with several trainings in one process (the demo trains three
+    /// robots at once) a count set for one product applied to another's, and its threaded
+    /// products round differently from its single-threaded ones, which made runs differ.
+    /// Here the product is split into blocks of `c`'s rows or columns, one per thread, each
+    /// a single-threaded OpenBLAS call, so a product's result depends only on its operands
+    /// and `threads`, never on what other threads of the process are doing. (A different
+    /// `threads` may still round differently: OpenBLAS picks its kernels by block shape.)
+    ///
+    /// # Safety
+    /// The pointers and leading dimensions describe in-bounds row-major operands, and `c`
+    /// is not read or written by anyone else during the call.
+    unsafe fn run(&self, lib: &OpenBlas, threads: usize) {
+        let split_rows = self.m >= self.n;
+        let len = if split_rows { self.m } else { self.n };
+        let parts = threads.min(len / BLOCK_ALIGN).max(1).min(
+            if self.m * self.n * self.k < SPLIT_MIN_WORK {
+                1
+            } else {
+                usize::MAX
+            },
+        );
+        if parts < 2 {
+            // SAFETY: the caller's contract.
+            return unsafe { self.block(lib, 0, self.m, 0, self.n) };
+        }
+        let per = len.div_ceil(parts).div_ceil(BLOCK_ALIGN) * BLOCK_ALIGN;
+        let work = |tid: usize| {
+            let (lo, hi) = ((tid * per).min(len), ((tid + 1) * per).min(len));
+            if lo == hi {
+                return;
+            }
+            // SAFETY: blocks of distinct tids cover disjoint rows (or columns) of `c`.
+            unsafe {
+                if split_rows {
+                    self.block(lib, lo, hi, 0, self.n)
+                } else {
+                    self.block(lib, 0, self.m, lo, hi)
+                }
+            }
+        };
+        super::workers::run(parts, super::storage::pool_threads(), &work);
+    }
+
+    /// Rows `r0..r1`, columns `c0..c1` of `c`, on the calling thread.
+    ///
+    /// # Safety
+    /// As [`BlasProduct::run`], and no other thread touches this block of `c`.
+    unsafe fn block(&self, lib: &OpenBlas, r0: usize, r1: usize, c0: usize, c1: usize) {
+        const ROW_MAJOR: c_int = 101;
+        const NO_TRANS: c_int = 111;
+        const TRANS: c_int = 112;
+        let a_off = if self.a_trans { r0 } else { r0 * self.lda };
+        let b_off = if self.b_trans { c0 * self.ldb } else { c0 };
+        // SAFETY: offsets stay inside the operands the caller described.
+        unsafe {
+            (lib.sgemm)(
+                ROW_MAJOR,
+                if self.a_trans { TRANS } else { NO_TRANS },
+                if self.b_trans { TRANS } else { NO_TRANS },
+                (r1 - r0) as c_int,
+                (c1 - c0) as c_int,
+                self.k as c_int,
+                1.0,
+                self.a.add(a_off),
+                self.lda as c_int,
+                self.b.add(b_off),
+                self.ldb as c_int,
+                self.beta,
+                self.c.add(r0 * self.ldc + c0),
+                self.ldc as c_int,
+            )
+        }
     }
 }
 
@@ -198,32 +288,23 @@ pub fn sgemm_with(
     assert!(a.data.len() >= m * k && b.data.len() >= k * n && c.len() >= m * n);
     match (engine, openblas()) {
         (GemmEngine::OpenBlas, Some(lib)) => {
-            const ROW_MAJOR: c_int = 101;
-            const NO_TRANS: c_int = 111;
-            const TRANS: c_int = 112;
-            let (ta, lda) = if a.trans { (TRANS, m) } else { (NO_TRANS, k) };
-            let (tb, ldb) = if b.trans { (TRANS, k) } else { (NO_TRANS, n) };
-            openblas_threads(lib, threads);
+            let product = BlasProduct {
+                m,
+                n,
+                k,
+                a: a.data.as_ptr(),
+                lda: if a.trans { m } else { k },
+                a_trans: a.trans,
+                b: b.data.as_ptr(),
+                ldb: if b.trans { k } else { n },
+                b_trans: b.trans,
+                beta: if accumulate { 1.0 } else { 0.0 },
+                c: c.as_mut_ptr(),
+                ldc: n,
+            };
             // SAFETY: buffer sizes checked above; leading dimensions match the contiguous
-            // row-major layouts.
-            unsafe {
-                (lib.sgemm)(
-                    ROW_MAJOR,
-                    ta,
-                    tb,
-                    m as c_int,
-                    n as c_int,
-                    k as c_int,
-                    1.0,
-                    a.data.as_ptr(),
-                    lda as c_int,
-                    b.data.as_ptr(),
-                    ldb as c_int,
-                    if accumulate { 1.0 } else { 0.0 },
-                    c.as_mut_ptr(),
-                    n as c_int,
-                );
-            }
+            // row-major layouts; `c` is borrowed mutably for the call.
+            unsafe { product.run(lib, threads) }
         }
         _ => {
             // Strides (column stride, row stride) of each row-major operand.
@@ -307,26 +388,23 @@ pub fn sgemm_ld_t(
     }
     match (engine, openblas()) {
         (GemmEngine::OpenBlas, Some(lib)) => {
-            openblas_threads(lib, threads);
-            // SAFETY: sizes checked above; row-major with leading dimensions k, ldb, n.
-            unsafe {
-                (lib.sgemm)(
-                    101,
-                    111,
-                    if b_trans { 112 } else { 111 },
-                    m as c_int,
-                    n as c_int,
-                    k as c_int,
-                    1.0,
-                    a.as_ptr(),
-                    k as c_int,
-                    b.as_ptr(),
-                    ldb as c_int,
-                    if accumulate { 1.0 } else { 0.0 },
-                    c.as_mut_ptr(),
-                    n as c_int,
-                );
-            }
+            let product = BlasProduct {
+                m,
+                n,
+                k,
+                a: a.as_ptr(),
+                lda: k,
+                a_trans: false,
+                b: b.as_ptr(),
+                ldb,
+                b_trans,
+                beta: if accumulate { 1.0 } else { 0.0 },
+                c: c.as_mut_ptr(),
+                ldc: n,
+            };
+            // SAFETY: sizes checked above; row-major with leading dimensions k, ldb, n; `c`
+            // is borrowed mutably for the call.
+            unsafe { product.run(lib, threads) }
         }
         _ => {
             let par = if threads > 1 {
