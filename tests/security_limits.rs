@@ -869,3 +869,54 @@ async fn a_robot_holds_at_most_its_round_quota_staged_uploads_included() {
         .expect("another robot's 2 MiB");
     server.stop().await;
 }
+
+#[tokio::test]
+async fn dataset_stats_with_a_quality_filter_that_cannot_judge_are_refused() {
+    let server = TestServer::start().await;
+    let (_, _, robot) = server.robot("alice").await;
+    let admin = server.admin().await;
+    let round = start_round_with(&admin, pb::RoundConfig::default())
+        .await
+        .id;
+    join(&robot, round).await;
+    let stats = |covariance: &str, threshold: f32| {
+        format!(
+            r#"{{"train_frames": 12, "style_filter": {{"colours": {{"classes": [{{"class": 0,
+            "pixels": 640, "mean": [0.1, -0.2, 0.3], "covariance": {covariance}}}]}},
+            "threshold": {threshold}, "quantile": 0.15, "calibration_paintings": 20}}}}"#
+        )
+    };
+    let positive = "[0.01, 0, 0, 0, 0.02, 0, 0, 0, 0.03]";
+    uploaded(
+        &robot,
+        ArtifactKind::DatasetStats,
+        round,
+        stats(positive, 0.4).as_bytes(),
+    )
+    .await;
+
+    for (what, bytes, says) in [
+        (
+            "a singular covariance",
+            stats("[0, 0, 0, 0, 0, 0, 0, 0, 0]", 0.4),
+            "covariance is not symmetric positive definite",
+        ),
+        (
+            "a threshold above 1",
+            stats(positive, 1.5),
+            "threshold 1.5 is not in [0, 1]",
+        ),
+        (
+            "no colours",
+            r#"{"style_filter": {"threshold": 0.4}}"#.to_owned(),
+            "style_filter",
+        ),
+    ] {
+        let before = Snapshot::take(&server).await;
+        let result = upload(&robot, ArtifactKind::DatasetStats, round, bytes.as_bytes()).await;
+        before
+            .assert_refused_saying(what, result, Code::InvalidArgument, says)
+            .await;
+    }
+    server.stop().await;
+}

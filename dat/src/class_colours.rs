@@ -164,10 +164,16 @@ fn invert3(m: &[f64; 9]) -> Option<[f64; 9]> {
 impl ClassColours {
     /// Fits the Gaussians to real frames, each a planar (3, h, w) image in
     /// [−1, 1] and its map.
-    pub fn fit<'a>(frames: impl IntoIterator<Item = (&'a [f32], &'a [u8])>) -> Result<Self> {
+    /// Frames are taken one at a time, so they may be converted as they come.
+    pub fn fit<I, R, C>(frames: I) -> Result<Self>
+    where
+        I: IntoIterator<Item = (R, C)>,
+        R: AsRef<[f32]>,
+        C: AsRef<[u8]>,
+    {
         let mut fit = ClassColourFit::default();
         for (rgb, classes) in frames {
-            fit.add(rgb, classes)?;
+            fit.add(rgb.as_ref(), classes.as_ref())?;
         }
         Ok(fit.finish())
     }
@@ -226,6 +232,110 @@ impl ClassColours {
                 in_style,
             })
             .collect())
+    }
+}
+
+/// An interleaved RGB8 frame as the planar (3, h, w) [−1, 1] values the model
+/// works in (the mapping of [`crate::encoding::image_from_rgb8`]).
+pub fn planar_from_rgb8(rgb: &[u8]) -> Vec<f32> {
+    let mut out = vec![0f32; rgb.len()];
+    let plane = rgb.len() / 3;
+    for (i, px) in rgb.chunks_exact(3).enumerate() {
+        for (k, &v) in px.iter().enumerate() {
+            out[k * plane + i] = f32::from(v) / 127.5 - 1.;
+        }
+    }
+    out
+}
+
+/// The quantile of the robot's own paintings of its validation maps that its
+/// threshold sits at: the smallest of 5, 10, 15 and 20 % that rejected ≥ 90 %
+/// of every degraded set on the development run (docs/quality.md).
+pub const CALIBRATION_QUANTILE: f32 = 0.15;
+
+/// The `q` quantile of `scores` (nearest rank), `None` for no scores.
+pub fn quantile(scores: &[f32], q: f32) -> Option<f32> {
+    let mut s: Vec<f32> = scores.iter().copied().filter(|v| v.is_finite()).collect();
+    if s.is_empty() {
+        return None;
+    }
+    s.sort_by(f32::total_cmp);
+    let i = ((s.len() as f32 - 1.) * q.clamp(0., 1.)).round() as usize;
+    Some(s[i.min(s.len() - 1)])
+}
+
+/// A robot's quality filter, as it uploads it with its dataset statistics: its
+/// class colours and the score a painting in its style must reach.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StyleFilter {
+    /// The colours of the robot's real training frames.
+    pub colours: ClassColours,
+    /// A painting passes when its score is at least this.
+    pub threshold: f32,
+    /// The quantile of the calibration paintings' scores `threshold` is.
+    pub quantile: f32,
+    /// Paintings of the robot's validation maps it was calibrated on.
+    pub calibration_paintings: usize,
+}
+
+impl StyleFilter {
+    /// The filter whose threshold is the `q` quantile of `painting_scores`,
+    /// the scores of the robot's own paintings of its validation maps.
+    pub fn calibrate(colours: ClassColours, painting_scores: &[f32], q: f32) -> Result<Self> {
+        let threshold = quantile(painting_scores, q).ok_or_else(|| {
+            Error::Input("style filter: no painting to calibrate the threshold on".into())
+        })?;
+        Ok(Self {
+            colours,
+            threshold,
+            quantile: q,
+            calibration_paintings: painting_scores.len(),
+        })
+    }
+
+    /// Whether a painting with this score passes.
+    pub fn keeps(&self, score: f32) -> bool {
+        score >= self.threshold
+    }
+
+    /// Checks a filter that came from elsewhere (a robot's upload): finite
+    /// numbers, a threshold and quantile in [0, 1], each class once, and
+    /// covariances that are symmetric with a positive determinant.
+    pub fn check(&self) -> Result<()> {
+        let bad = |what: String| Err(Error::Input(format!("style filter: {what}")));
+        for (name, v) in [("threshold", self.threshold), ("quantile", self.quantile)] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(format!("{name} {v} is not in [0, 1]"));
+            }
+        }
+        if self.colours.classes.is_empty() {
+            return bad("no class colours".into());
+        }
+        let mut seen = [false; 256];
+        for c in &self.colours.classes {
+            if std::mem::replace(&mut seen[usize::from(c.class)], true) {
+                return bad(format!("class {} appears twice", c.class));
+            }
+            let m = &c.covariance;
+            if c.mean.iter().chain(m).any(|v| !v.is_finite()) {
+                return bad(format!(
+                    "class {} has a non-finite mean or covariance",
+                    c.class
+                ));
+            }
+            let symmetric = [(1, 3), (2, 6), (5, 7)]
+                .iter()
+                .all(|&(a, b)| (m[a] - m[b]).abs() <= 1e-9 * (1. + m[a].abs()));
+            let det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6])
+                + m[2] * (m[3] * m[7] - m[4] * m[6]);
+            if !symmetric || m[0] <= 0. || m[4] <= 0. || m[8] <= 0. || det <= f64::EPSILON {
+                return bad(format!(
+                    "class {}'s covariance is not symmetric positive definite",
+                    c.class
+                ));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -316,5 +426,50 @@ mod tests {
         );
         assert_eq!(m.classes.len(), 2);
         assert_eq!(m.classes[0].pixels, 8 * 16);
+    }
+
+    #[test]
+    fn a_calibrated_filter_keeps_what_scores_at_least_its_quantile() {
+        let scores: Vec<f32> = (0..=100).map(|i| i as f32 / 100.).collect();
+        let filter = StyleFilter::calibrate(model(), &scores, CALIBRATION_QUANTILE)
+            .expect("finite scores calibrate");
+        assert_eq!(filter.threshold, 0.15);
+        assert_eq!(filter.calibration_paintings, 101);
+        let kept = scores.iter().filter(|&&s| filter.keeps(s)).count();
+        assert_eq!(kept, 86);
+        assert!(filter.check().is_ok());
+        assert!(StyleFilter::calibrate(model(), &[], 0.15).is_err());
+        assert!(StyleFilter::calibrate(model(), &[f32::NAN], 0.15).is_err());
+    }
+
+    #[test]
+    fn an_uploaded_filter_is_checked_before_use() {
+        let good = StyleFilter::calibrate(model(), &[0.5], 0.15).expect("one score calibrates");
+        let broken = |f: &dyn Fn(&mut StyleFilter)| {
+            let mut filter = good.clone();
+            f(&mut filter);
+            filter.check().expect_err("a broken filter").to_string()
+        };
+        assert!(broken(&|f| f.threshold = 1.5).contains("threshold"));
+        assert!(broken(&|f| f.colours.classes.clear()).contains("no class"));
+        assert!(
+            broken(&|f| {
+                let c = f.colours.classes[0].clone();
+                f.colours.classes.push(c)
+            })
+            .contains("twice")
+        );
+        assert!(broken(&|f| f.colours.classes[0].mean[1] = f64::NAN).contains("non-finite"));
+        assert!(broken(&|f| f.colours.classes[0].covariance = [0.0; 9]).contains("definite"));
+        assert!(broken(&|f| f.colours.classes[0].covariance[1] = 0.5).contains("definite"));
+    }
+
+    #[test]
+    fn rgb8_frames_map_to_planar_values_in_minus_one_to_one() {
+        let planar = planar_from_rgb8(&[0, 255, 51, 255, 0, 102]);
+        assert_eq!(
+            planar,
+            vec![-1., 1., 1., -1., 51. / 127.5 - 1., 102. / 127.5 - 1.]
+        );
     }
 }

@@ -144,6 +144,7 @@ fn main() -> Result<()> {
                         MultiscaleDiscriminator::new(&model.discriminator, vb)
                     })?,
                 ),
+                filter: None,
             })
         })
         .collect::<Result<Vec<_>>>()?;

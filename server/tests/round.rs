@@ -24,9 +24,18 @@ async fn json(server: &TestServer, round_id: u64, kind: ArtifactKind) -> serde_j
 async fn a_round_runs_from_open_to_closed() {
     let (_dir, db) = database();
     let server = TestServer::start(&db).await;
-    // Robot 2's discriminator rejects every image of its style.
+    // Robot 2's discriminator rejects every image of its style. Robot 1's
+    // would too, but it uploads a quality filter, which judges its style
+    // instead: its class colours, threshold 0.
     let mut scripts: Vec<Script> = (0..3).map(Script::honest).collect();
     scripts[2].discriminator_score = 0.1;
+    scripts[1].discriminator_score = 0.1;
+    scripts[1].dataset_stats = Some(
+        r#"{"frames": 7, "style_filter": {"colours": {"classes": [{"class": 0, "pixels": 99,
+        "mean": [0.5, 0.5, 0.5], "covariance": [0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01]}]},
+        "threshold": 0.0, "quantile": 0.15, "calibration_paintings": 9}}"#
+            .to_owned(),
+    );
     let (round_id, ids, tasks) = robots_on_round(&server, round_config(3, 60), scripts).await;
     let round = wait_for_stage(&server, round_id, RoundStage::Closed).await;
     let logs = logs(tasks).await;
@@ -114,6 +123,18 @@ async fn a_round_runs_from_open_to_closed() {
     assert_eq!(styles.len(), 3);
     assert_eq!(styles[0]["pass_rate"], 1.0);
     assert_eq!(styles[2]["pass_rate"], 0.0);
+    assert_eq!(styles[0]["judge"], "discriminator");
+    assert_eq!(styles[1]["judge"], "class_colours");
+    assert_eq!(styles[1]["threshold"], 0.0);
+    assert_eq!(styles[1]["pass_rate"], 1.0);
+    assert!(
+        styles[1]["scores"]
+            .as_array()
+            .expect("scores")
+            .iter()
+            .all(|s| s.as_f64().is_some_and(|s| (0.0..=1.0).contains(&s))),
+        "shares of pixels in style"
+    );
     assert_eq!(styles[1]["scores"].as_array().expect("scores").len(), 15);
     let image_sets = artifacts(&server, round_id, ArtifactKind::GeneratedImageSet).await;
     assert_eq!(

@@ -17,7 +17,7 @@ use parl_server::round::steps::inputs::decode_images;
 use parl_sim::world::Task;
 use serde::Serialize;
 
-use super::grid::GridRow;
+use super::grid::{FilterExample, FilterExamples, GridRow};
 use super::privacy::download;
 use super::worlds::RobotWorld;
 
@@ -196,6 +196,8 @@ pub struct CloudOutcome {
     pub label_quality: LabelQuality,
     /// Rows of the augmentation grid (one per source robot).
     pub grid: Vec<GridRow>,
+    /// Kept and removed paintings of each style.
+    pub filter_examples: Vec<FilterExamples>,
 }
 
 /// The bytes of the one artifact of `kind` the cloud stored in `round_id`.
@@ -406,6 +408,7 @@ pub async fn read(
             painted,
         });
     }
+    let filter_examples = filter_examples(operator, &quality, &maps).await?;
     let label_quality = label_quality(&labels, &|name| {
         let source = sources.get(name)?;
         Some((source.torque?, source.task))
@@ -419,7 +422,75 @@ pub async fn read(
         quality,
         labels,
         grid,
+        filter_examples,
     })
+}
+
+/// Examples the report shows of each style's filter.
+const FILTER_EXAMPLES: usize = 4;
+
+/// Each style's highest-scoring kept and lowest-scoring removed paintings.
+async fn filter_examples(
+    operator: &Connection,
+    quality: &QualityScores,
+    maps: &[AugmentedMap],
+) -> Result<Vec<FilterExamples>> {
+    let mut sets: HashMap<String, Vec<u8>> = HashMap::new();
+    let mut out = Vec::new();
+    for style in &quality.styles {
+        let mut order: Vec<usize> = (0..style.scores.len()).collect();
+        order.sort_by(|&a, &b| style.scores[a].total_cmp(&style.scores[b]));
+        let passed = |m: usize| style.passed.get(m).copied().unwrap_or(false);
+        let removed: Vec<usize> = order
+            .iter()
+            .copied()
+            .filter(|&m| !passed(m))
+            .take(FILTER_EXAMPLES)
+            .collect();
+        let kept: Vec<usize> = order
+            .iter()
+            .rev()
+            .copied()
+            .filter(|&m| passed(m))
+            .take(FILTER_EXAMPLES)
+            .collect();
+        let mut examples = FilterExamples {
+            style_robot: style.style_robot,
+            kept: Vec::new(),
+            removed: Vec::new(),
+        };
+        for (m, is_kept) in kept
+            .iter()
+            .map(|&m| (m, true))
+            .chain(removed.iter().map(|&m| (m, false)))
+        {
+            let set = style
+                .image_sets
+                .iter()
+                .find(|s| (s.first_map as usize..(s.first_map + s.frames) as usize).contains(&m))
+                .with_context(|| format!("style {} has no image of map {m}", style.style_robot))?;
+            if !sets.contains_key(&set.sha256) {
+                let bytes = download(operator, &set.sha256).await?;
+                sets.insert(set.sha256.clone(), bytes);
+            }
+            let example = FilterExample {
+                score: style.scores[m],
+                painting: painted_frame(&sets[&set.sha256], m - set.first_map as usize)?,
+                map: maps
+                    .get(m)
+                    .with_context(|| format!("no augmented map {m}"))?
+                    .semantic
+                    .clone(),
+            };
+            if is_kept {
+                examples.kept.push(example);
+            } else {
+                examples.removed.push(example);
+            }
+        }
+        out.push(examples);
+    }
+    Ok(out)
 }
 
 #[cfg(test)]

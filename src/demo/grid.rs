@@ -4,6 +4,9 @@
 //!
 //! The input frame is the robot's own (the demo has it on disk: it is never
 //! uploaded); everything to its right comes from the cloud's stored artifacts.
+//!
+//! Also the quality filter's examples: per style, kept and removed paintings,
+//! each above its map.
 
 use image::{GenericImage, Rgb, RgbImage};
 
@@ -109,6 +112,82 @@ pub fn augmentation_grid(rows: &[GridRow]) -> Result<RgbImage, GridError> {
     Ok(grid)
 }
 
+/// One painting the quality filter judged.
+#[derive(Debug, Clone)]
+pub struct FilterExample {
+    /// Its score.
+    pub score: f32,
+    /// The painting.
+    pub painting: RgbImage,
+    /// The map it was painted from (row-major train ids).
+    pub map: Vec<u8>,
+}
+
+/// Some of one style's kept and removed paintings.
+#[derive(Debug, Clone)]
+pub struct FilterExamples {
+    /// The robot whose style they are in.
+    pub style_robot: i64,
+    /// Kept paintings, highest score first.
+    pub kept: Vec<FilterExample>,
+    /// Removed paintings, lowest score first.
+    pub removed: Vec<FilterExample>,
+}
+
+/// Columns left blank between the kept and the removed paintings.
+const FILTER_DIVIDER: u32 = 1;
+
+/// One row per style: its kept paintings, a blank column, its removed ones;
+/// each painting above its colourised map. Every image must have the size
+/// of the first.
+pub fn filter_grid(rows: &[FilterExamples]) -> Result<RgbImage, GridError> {
+    let first = rows
+        .iter()
+        .flat_map(|r| r.kept.iter().chain(&r.removed))
+        .next()
+        .ok_or(GridError::Empty)?;
+    let (w, h) = first.painting.dimensions();
+    let kept_columns = rows.iter().map(|r| r.kept.len()).max().unwrap_or(0) as u32;
+    let removed_columns = rows.iter().map(|r| r.removed.len()).max().unwrap_or(0) as u32;
+    let columns = kept_columns + FILTER_DIVIDER + removed_columns;
+    let mut grid = RgbImage::from_pixel(
+        GAP + columns * (w + GAP),
+        GAP + rows.len() as u32 * (2 * h + GAP),
+        BACKGROUND,
+    );
+    for (i, row) in rows.iter().enumerate() {
+        let y = GAP + i as u32 * (2 * h + GAP);
+        let cells = row
+            .kept
+            .iter()
+            .enumerate()
+            .map(|(c, e)| (c as u32, e))
+            .chain(
+                row.removed
+                    .iter()
+                    .enumerate()
+                    .map(|(c, e)| (kept_columns + FILTER_DIVIDER + c as u32, e)),
+            );
+        for (column, example) in cells {
+            check(i, "a painting", example.painting.dimensions(), (w, h))?;
+            if example.map.len() != (w * h) as usize {
+                return Err(GridError::Size {
+                    row: i,
+                    what: "a painting's map".to_owned(),
+                    got: format!("{} pixels", example.map.len()),
+                    want: format!("{} pixels", w * h),
+                });
+            }
+            let x = GAP + column * (w + GAP);
+            grid.copy_from(&example.painting, x, y)
+                .expect("cells are checked to fit their slot");
+            grid.copy_from(&colourise(&example.map, w, h), x, y + h)
+                .expect("cells are checked to fit their slot");
+        }
+    }
+    Ok(grid)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -155,5 +234,49 @@ mod tests {
             Err(GridError::Size { row: 1, .. })
         ));
         assert!(matches!(augmentation_grid(&[]), Err(GridError::Empty)));
+    }
+
+    #[test]
+    fn filter_examples_sit_left_when_kept_and_right_when_removed() {
+        let (w, h) = (4, 2);
+        let example = |v: u8| FilterExample {
+            score: f32::from(v) / 255.,
+            painting: RgbImage::from_pixel(w, h, Rgb([v, v, v])),
+            map: vec![0; (w * h) as usize],
+        };
+        let rows = [
+            FilterExamples {
+                style_robot: 1,
+                kept: vec![example(10), example(20)],
+                removed: vec![example(30)],
+            },
+            FilterExamples {
+                style_robot: 2,
+                kept: vec![],
+                removed: vec![example(40)],
+            },
+        ];
+        let g = filter_grid(&rows).expect("a grid of equal-sized paintings");
+        assert_eq!(
+            g.dimensions(),
+            (GAP + 4 * (w + GAP), GAP + 2 * (2 * h + GAP))
+        );
+        let at = |column: u32, row: u32| {
+            g.get_pixel(GAP + column * (w + GAP), GAP + row * (2 * h + GAP))
+                .0
+        };
+        assert_eq!(at(0, 0), [10; 3]);
+        assert_eq!(at(1, 0), [20; 3]);
+        assert_eq!(at(2, 0), BACKGROUND.0);
+        assert_eq!(at(3, 0), [30; 3]);
+        assert_eq!(at(0, 1), BACKGROUND.0);
+        assert_eq!(at(3, 1), [40; 3]);
+        let mut bad = rows.clone();
+        bad[1].removed[0].map.pop();
+        assert!(matches!(
+            filter_grid(&bad),
+            Err(GridError::Size { row: 1, .. })
+        ));
+        assert!(matches!(filter_grid(&[]), Err(GridError::Empty)));
     }
 }

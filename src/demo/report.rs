@@ -11,6 +11,7 @@ use parl_client::pipeline::evaluation::{ClosedLoopScores, OfflineReport};
 use parl_client::pipeline::training::{EpochSelection, FINE_TUNE_MIXES};
 use parl_client::pipeline::{RobotOutcome, Transfer};
 use parl_server::domain::LabelWeighting;
+use parl_server::round::quality::StyleJudge;
 use parl_sim::world::Task;
 
 use super::DemoRun;
@@ -333,21 +334,51 @@ fn cloud_section(run: &DemoRun) -> String {
         c.inserted_instances,
         c.maps_with_insertions
     );
-    let _ = writeln!(
-        md,
-        "Style augmentation and quality filter (threshold {:.2} on D_j's mean patch score):\n\n| style (robot) | painted | passed | pass rate | mean score |\n|---|---:|---:|---:|---:|",
-        c.quality.threshold
+    md.push_str(
+        "Style augmentation and quality filter: each robot's paintings are judged by its own \
+         filter, the share of their pixels in the colours each class takes in the robot's real \
+         frames, kept from the threshold the robot calibrated on its own paintings of its \
+         validation maps (their 15 % quantile; docs/quality.md); a robot that uploaded no \
+         filter is judged by its discriminator's mean patch score against the round's \
+         threshold.\n\n| style (robot) | judge | threshold | painted | passed | pass rate | mean score |\n|---|---|---:|---:|---:|---:|---:|\n",
     );
     for style in &c.quality.styles {
         let name = robot_name(run, style.style_robot);
         let passed = style.passed.iter().filter(|&&p| p).count();
         let mean = style.scores.iter().sum::<f32>() / style.scores.len().max(1) as f32;
+        let judge = match style.judge {
+            StyleJudge::ClassColours => "class colours",
+            StyleJudge::Discriminator => "D_j",
+        };
         let _ = writeln!(
             md,
-            "| {name} | {} | {passed} | {} % | {mean:.3} |",
+            "| {name} | {judge} | {:.3} | {} | {passed} | {} % | {mean:.3} |",
+            style.threshold,
             style.scores.len(),
             pct(style.pass_rate)
         );
+    }
+    if !c.filter_examples.is_empty() {
+        md.push_str(
+            "\nWhat the filter removed (`filtered.png`): one row per style; on the left the \
+             highest-scoring kept paintings, on the right the lowest-scoring removed ones, \
+             each under its map.\n\n![filter examples](filtered.png)\n\n| style (robot) | kept (scores) | removed (scores) |\n|---|---|---|\n",
+        );
+        for ex in &c.filter_examples {
+            let list = |v: &[grid::FilterExample]| {
+                v.iter()
+                    .map(|e| format!("{:.3}", e.score))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} |",
+                robot_name(run, ex.style_robot),
+                list(&ex.kept),
+                list(&ex.removed)
+            );
+        }
     }
     let f = &c.farm;
     let _ = writeln!(
@@ -812,6 +843,11 @@ pub fn write(out: &Path, run: &DemoRun) -> Result<()> {
         grid::augmentation_grid(&run.cloud.grid)?
             .save(out.join("augmentation.png"))
             .context("writing augmentation.png")?;
+    }
+    if !run.cloud.filter_examples.is_empty() {
+        grid::filter_grid(&run.cloud.filter_examples)?
+            .save(out.join("filtered.png"))
+            .context("writing filtered.png")?;
     }
     let path = out.join("report.md");
     std::fs::write(&path, markdown(run)).with_context(|| format!("writing {}", path.display()))?;

@@ -234,6 +234,10 @@ pub struct TargetStudy {
     pub inputs_augmented: usize,
     /// Held-out frames.
     pub heldout_frames: usize,
+    /// What its quality filter judges with (`class colours` or `D_j`).
+    pub judge: String,
+    /// The score its filter keeps from.
+    pub threshold: f32,
     /// One row per method, in [`Method::ALL`] order.
     pub rows: Vec<MethodRow>,
     /// Samples of one input, per method (for the grid).
@@ -252,7 +256,7 @@ pub struct AugmentationStudy {
     pub height: u32,
     /// Frame width.
     pub width: u32,
-    /// The round's filter threshold.
+    /// The round's `filter_threshold` (for a robot judged by D_j).
     pub threshold: f32,
     /// Robots, in study order.
     pub robots: Vec<String>,
@@ -483,9 +487,12 @@ fn study_target(
 ) -> Result<TargetStudy> {
     let world = &worlds[target];
     let inputs = select_inputs(art, &data[target], target, sizes.scarce_fraction)?;
+    let style = &art.robots[target].style;
     let judge = Judge::load(
         &art.model,
-        &art.robots[target].style.discriminator.1,
+        style.filter.as_ref(),
+        &style.discriminator.1,
+        art.config.filter_threshold,
         &world.name,
     )?;
     let real_scores = judge.scores(
@@ -498,7 +505,7 @@ fn study_target(
             })
             .collect::<Vec<_>>(),
     )?;
-    let threshold = art.config.filter_threshold;
+    let threshold = judge.threshold();
     let generated = generate(art, &inputs, target, &judge, sizes, seed)?;
     tracing::info!(robot = %world.name, inputs = inputs.len(), "augmented samples made");
     let heldout = &data[target].heldout;
@@ -525,6 +532,8 @@ fn study_target(
         inputs: inputs.len(),
         inputs_augmented: inputs.iter().filter(|i| i.augmented.is_some()).count(),
         heldout_frames: heldout.len(),
+        judge: judge.name().to_owned(),
+        threshold,
         rows,
         examples: examples(&inputs, &generated),
     })

@@ -28,6 +28,7 @@ pub mod predict;
 pub mod progress;
 pub mod rehearsal;
 pub mod segmentation;
+pub mod style_filter;
 pub mod supervise;
 pub mod training;
 pub mod work;

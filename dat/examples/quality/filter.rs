@@ -17,7 +17,7 @@
 use anyhow::Result;
 use candle_core::{Device, Module, Tensor};
 use clap::Args;
-use parl_dat::class_colours::{ClassColours, share};
+use parl_dat::class_colours::{self, ClassColours, share};
 use parl_dat::train::TensorSource;
 use parl_dat::train::gan::GanTrainer;
 use parl_sim::classes::NUM_CLASSES;
@@ -138,11 +138,9 @@ fn colour_scores(
         .collect()
 }
 
+/// The `q` quantile of a set's scores (NaN for an empty set).
 fn quantile(scores: &[f32], q: f32) -> f32 {
-    let mut s = scores.to_vec();
-    s.sort_by(f32::total_cmp);
-    let i = ((s.len() as f32 - 1.) * q).round() as usize;
-    s[i.min(s.len() - 1)]
+    class_colours::quantile(scores, q).unwrap_or(f32::NAN)
 }
 
 fn share_at_least(scores: &[f32], t: f32) -> f32 {

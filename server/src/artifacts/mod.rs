@@ -26,7 +26,7 @@ pub fn size_cap(caps: &SizeCaps, kind: ArtifactKind) -> u64 {
     match format_of(kind) {
         Some(Format::Safetensors) => caps.model,
         Some(Format::MapBundle | Format::ImageBundle) => caps.bundle,
-        Some(Format::JsonObject | Format::Metrics) | None => caps.json,
+        Some(Format::JsonObject | Format::Metrics | Format::DatasetStats) | None => caps.json,
     }
 }
 

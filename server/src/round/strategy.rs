@@ -306,7 +306,7 @@ mod tests {
     }
 
     use crate::round::aggregate::MapLabel;
-    use crate::round::quality::ImageSetRef;
+    use crate::round::quality::{ImageSetRef, StyleJudge};
     use serde_json::json;
 
     fn map(m: usize, label: Option<f32>) -> MapLabel {
@@ -337,6 +337,8 @@ mod tests {
                     frames,
                 })
                 .collect(),
+            judge: StyleJudge::ClassColours,
+            threshold: 0.4,
             scores: vec![0.5; passed.len()],
             pass_rate: 1.0,
             passed,

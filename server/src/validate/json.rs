@@ -1,23 +1,52 @@
 //! JSON kinds (metrics, dataset statistics, label sets). Their size caps are
 //! small (MiB), so the document is buffered and parsed at the end.
 
+use parl_dat::class_colours::StyleFilter;
 use serde_json::Value;
 
 use super::ValidationError;
+
+/// The key of a DATASET_STATS document that holds the robot's quality
+/// filter (its class colours and calibrated threshold).
+pub const STYLE_FILTER_KEY: &str = "style_filter";
+
+/// What a JSON document must be beyond an object.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JsonCheck {
+    /// Any object.
+    Object,
+    /// Every leaf a number, string or boolean.
+    Metrics,
+    /// Dataset statistics: a `style_filter`, if present, is a valid filter.
+    DatasetStats,
+}
+
+/// The quality filter a DATASET_STATS document carries, checked; `None`
+/// when it carries none (the cloud then filters by the discriminator).
+pub fn style_filter_of(stats: &Value) -> Result<Option<StyleFilter>, ValidationError> {
+    let Some(value) = stats.get(STYLE_FILTER_KEY) else {
+        return Ok(None);
+    };
+    let filter: StyleFilter = serde_json::from_value(value.clone())
+        .map_err(|e| ValidationError::Json(format!("{STYLE_FILTER_KEY}: {e}")))?;
+    filter
+        .check()
+        .map_err(|e| ValidationError::Json(format!("{STYLE_FILTER_KEY}: {e}")))?;
+    Ok(Some(filter))
+}
 
 /// Buffers a JSON document and checks it at the end.
 #[derive(Debug)]
 pub struct JsonValidator {
     bytes: Vec<u8>,
-    metrics: bool,
+    check: JsonCheck,
 }
 
 impl JsonValidator {
-    /// `metrics`: also require every leaf to be a number, string or boolean.
-    pub fn new(metrics: bool) -> Self {
+    pub fn new(check: JsonCheck) -> Self {
         Self {
             bytes: Vec::new(),
-            metrics,
+            check,
         }
     }
 
@@ -33,8 +62,12 @@ impl JsonValidator {
         if !value.is_object() {
             return Err(ValidationError::Json("top level must be an object".into()));
         }
-        if self.metrics {
-            check_metric_leaves(&value, "$")?;
+        match self.check {
+            JsonCheck::Object => {}
+            JsonCheck::Metrics => check_metric_leaves(&value, "$")?,
+            JsonCheck::DatasetStats => {
+                style_filter_of(&value)?;
+            }
         }
         Ok(())
     }
@@ -61,7 +94,11 @@ mod tests {
     use super::*;
 
     fn check(text: &str, metrics: bool) -> Result<(), ValidationError> {
-        let mut v = JsonValidator::new(metrics);
+        let mut v = JsonValidator::new(if metrics {
+            JsonCheck::Metrics
+        } else {
+            JsonCheck::Object
+        });
         v.feed(text.as_bytes());
         v.finish()
     }
@@ -73,5 +110,28 @@ mod tests {
         assert!(check(r#"[1, 2]"#, true).is_err());
         assert!(check(r#"{"mae": 0.1"#, true).is_err());
         assert!(check(r#"{"x": null}"#, false).is_ok());
+    }
+
+    #[test]
+    fn dataset_stats_carry_a_valid_style_filter_or_none() {
+        let stats = |filter: &str| {
+            let mut v = JsonValidator::new(JsonCheck::DatasetStats);
+            v.feed(format!(r#"{{"train_frames": 9{filter}}}"#).as_bytes());
+            v.finish()
+        };
+        let colour = |cov: &str| {
+            format!(
+                r#", "style_filter": {{"colours": {{"classes": [{{"class": 0, "pixels": 99,
+                "mean": [0.1, 0.2, 0.3], "covariance": {cov}}}]}}, "threshold": 0.4,
+                "quantile": 0.15, "calibration_paintings": 20}}"#
+            )
+        };
+        assert!(stats("").is_ok());
+        assert!(stats(&colour("[0.01, 0, 0, 0, 0.01, 0, 0, 0, 0.01]")).is_ok());
+        let singular = stats(&colour("[0, 0, 0, 0, 0, 0, 0, 0, 0]"))
+            .expect_err("a singular covariance cannot judge");
+        assert!(singular.to_string().contains("style_filter"), "{singular}");
+        assert!(stats(&colour("[0.01, 0]")).is_err());
+        assert!(stats(r#", "style_filter": 3"#).is_err());
     }
 }

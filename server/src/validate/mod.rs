@@ -1,7 +1,7 @@
 //! Content validation per artifact kind, fed chunk by chunk as an upload
 //! arrives, so a bad artifact is refused without ever being held whole.
 
-mod json;
+pub mod json;
 mod maps;
 mod model_specs;
 mod safetensors;
@@ -118,6 +118,9 @@ pub enum Format {
     JsonObject,
     /// JSON metrics: an object whose leaves are numbers, strings or booleans.
     Metrics,
+    /// Dataset statistics: a JSON object whose `style_filter`, if any, is a
+    /// quality filter that can be used as it stands.
+    DatasetStats,
 }
 
 /// The format of each kind; `None` for UNSPECIFIED.
@@ -134,7 +137,8 @@ pub fn format_of(kind: ArtifactKind) -> Option<Format> {
         | K::WhereWhat => Format::Safetensors,
         K::MapBundle | K::AugmentedMapSet => Format::MapBundle,
         K::GeneratedImageSet => Format::ImageBundle,
-        K::DatasetStats | K::LabelSet | K::QualityScores => Format::JsonObject,
+        K::DatasetStats => Format::DatasetStats,
+        K::LabelSet | K::QualityScores => Format::JsonObject,
         K::Metrics => Format::Metrics,
     })
 }
@@ -185,8 +189,11 @@ impl ContentValidator {
                     frame_size: None,
                 }))
             }
-            Format::JsonObject => Self::Json(json::JsonValidator::new(false)),
-            Format::Metrics => Self::Json(json::JsonValidator::new(true)),
+            Format::JsonObject => Self::Json(json::JsonValidator::new(json::JsonCheck::Object)),
+            Format::Metrics => Self::Json(json::JsonValidator::new(json::JsonCheck::Metrics)),
+            Format::DatasetStats => {
+                Self::Json(json::JsonValidator::new(json::JsonCheck::DatasetStats))
+            }
         })
     }
 
@@ -211,7 +218,10 @@ impl ContentValidator {
             return self.feed(chunk);
         }
         // Moved to the thread and back; an empty JSON buffer stands in meanwhile.
-        let mut owned = std::mem::replace(self, Self::Json(json::JsonValidator::new(false)));
+        let mut owned = std::mem::replace(
+            self,
+            Self::Json(json::JsonValidator::new(json::JsonCheck::Object)),
+        );
         let chunk = chunk.clone();
         let (owned, result) = tokio::task::spawn_blocking(move || {
             let result = owned.feed(&chunk);

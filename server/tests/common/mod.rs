@@ -530,6 +530,9 @@ pub struct Script {
     pub map_bundle: Option<std::sync::Arc<Vec<u8>>>,
     /// What it has of a generator.
     pub style: Style,
+    /// The DATASET_STATS it uploads instead of `{"frames": 7}` (e.g. with a
+    /// `style_filter`).
+    pub dataset_stats: Option<String>,
 }
 
 /// What a scripted robot has of a generator.
@@ -558,6 +561,7 @@ impl Script {
             poison_encoder: None,
             map_bundle: None,
             style: Style::Own,
+            dataset_stats: None,
         }
     }
 }
@@ -773,7 +777,17 @@ async fn upload_artifacts(conn: &Connection, item: &pb::WorkItem, script: &Scrip
             Some(bundle) => upload(conn, ArtifactKind::MapBundle, round, bundle).await,
             None => upload(conn, ArtifactKind::MapBundle, round, &map_bundle(7, seed)).await,
         },
-        upload(conn, ArtifactKind::DatasetStats, round, br#"{"frames": 7}"#).await,
+        upload(
+            conn,
+            ArtifactKind::DatasetStats,
+            round,
+            script
+                .dataset_stats
+                .as_deref()
+                .unwrap_or(r#"{"frames": 7}"#)
+                .as_bytes(),
+        )
+        .await,
         upload(
             conn,
             ArtifactKind::LocalPolicy,

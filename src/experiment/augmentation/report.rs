@@ -37,11 +37,11 @@ fn target_table(out: &mut String, t: &TargetStudy) {
     let _ = writeln!(
         out,
         "{} of the {} inputs had their map augmented by the round (semantic edits exist only \
-         for those).\n",
-        t.inputs_augmented, t.inputs
+         for those). Quality filter: {} ≥ {:.3}.\n",
+        t.inputs_augmented, t.inputs, t.judge, t.threshold
     );
     out.push_str(
-        "| method | samples / input | new instances / input | D pass rate | mean D score \
+        "| method | samples / input | new instances / input | pass rate | mean score \
          | style fidelity | samples trained on | torque MAE | error rate | turn | obstacle \
          | straight | labels |\n\
          |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
@@ -148,9 +148,11 @@ pub fn markdown(study: &AugmentationStudy) -> String {
         "**Style classifier** (PilotNet convolutions, {}-way output, {} epochs on {:?} real \
          training frames per robot): accuracy on held-out real frames {:.2} ({}); chance is \
          {:.2}. *Style fidelity* is its accuracy at recognising the intended robot in a \
-         method's samples; *D pass rate* the share of samples the intended robot's \
-         discriminator scores ≥ {} (and its mean score). In the reference row they are of \
-         real frames (D of the inputs, fidelity on held-out frames).\n",
+         method's samples; *pass rate* the share of samples the intended robot's \
+         quality filter keeps (and their mean score): its class colours against its \
+         calibrated threshold, or its discriminator against the round's {} where it uploaded \
+         no filter (each table names which). In the reference row they are of real frames \
+         (the filter on the inputs, fidelity on held-out frames).\n",
         study.robots.len(),
         c.epochs,
         c.train_frames,
@@ -277,7 +279,10 @@ pub fn charts(study: &AugmentationStudy, dir: &Path) -> Result<Vec<PathBuf>> {
 
     let path = dir.join("augmentation_quality.png");
     let series = vec![
-        ("D pass rate".to_owned(), per_method(study, |r| r.pass_rate)),
+        (
+            "filter pass rate".to_owned(),
+            per_method(study, |r| r.pass_rate),
+        ),
         (
             "mean D score".to_owned(),
             per_method(study, |r| r.mean_score),

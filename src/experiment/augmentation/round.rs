@@ -16,6 +16,7 @@ use parl_server::round::aggregate::LabelSet;
 use parl_server::round::quality::QualityScores;
 use parl_server::round::steps::inputs::{MapFrame, decode_images, decode_maps};
 use parl_server::round::steps::paint::StyleInputs;
+use parl_server::validate::json::style_filter_of;
 
 use super::StudyError;
 use crate::demo::privacy::download;
@@ -193,6 +194,11 @@ pub async fn read(
         let bundle = only(operator, round_id, ArtifactKind::MapBundle, id).await?;
         let what = format!("{}'s MAP_BUNDLE", world.name);
         let (_, maps) = decode_maps(&bundle, h, w, &what).map_err(cloud_error)?;
+        let stats = only(operator, round_id, ArtifactKind::DatasetStats, id).await?;
+        let what = format!("{}'s DATASET_STATS", world.name);
+        let stats: serde_json::Value =
+            serde_json::from_slice(&stats).with_context(|| what.clone())?;
+        let filter = style_filter_of(&stats).with_context(|| what.clone())?;
         robots.push(RoundRobot {
             client_id: id,
             style: StyleInputs {
@@ -202,6 +208,7 @@ pub async fn read(
                     style.discriminator.clone(),
                     download(operator, &style.discriminator).await?,
                 ),
+                filter,
             },
             maps: maps.into_iter().map(|m| (m.name.clone(), m)).collect(),
         });

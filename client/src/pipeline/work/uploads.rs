@@ -1,7 +1,8 @@
 //! UPLOAD_ARTIFACTS (design, "A round", step 3): the robot's style head H_i
 //! and discriminator D_i from its last generator sub-round, its map bundle
-//! (semantic + instance maps, never frames), dataset statistics, and its
-//! local IL policy with that policy's metrics. None of them holds a frame.
+//! (semantic + instance maps, never frames), dataset statistics with its
+//! quality filter (`style_filter`), and its local IL policy with that
+//! policy's metrics. None of them holds a frame.
 
 use std::collections::BTreeMap;
 
@@ -16,6 +17,7 @@ use crate::pipeline::evaluation;
 use crate::pipeline::generator::{load_sub_round, parameter_files};
 use crate::pipeline::labeller::{LABELLER_FILE, paint_own, train_labeller};
 use crate::pipeline::map_bundle;
+use crate::pipeline::style_filter;
 use crate::pipeline::training::{TrainedPolicy, TrainingConfig};
 use crate::pipeline::{PipelineError, blocking, io};
 use parl_dat::checkpoint::parameters_of;
@@ -130,9 +132,16 @@ impl Worker<'_> {
             ..self.cfg.training.clone()
         };
         let started = std::time::Instant::now();
-        let ([_, head, discriminator], labeller) = blocking(move || {
+        let ([_, head, discriminator], labeller, style_filter) = blocking(move || {
             let trainer = load_sub_round(&model, &dir, last, encoder.as_ref(), seed)?;
             let files = parameter_files(&trainer)?;
+            let style_filter = style_filter::calibrate(
+                trainer.generator(),
+                &data,
+                model.num_classes,
+                model.height,
+                model.width,
+            )?;
             let labeller = if labeller_training.epochs > 0 {
                 Some(adapt_labeller(
                     &trainer,
@@ -146,9 +155,23 @@ impl Worker<'_> {
             } else {
                 None
             };
-            Ok((files, labeller))
+            Ok((files, labeller, style_filter))
         })
         .await?;
+        match &style_filter {
+            Some(f) => tracing::info!(
+                robot = self.name,
+                classes = f.colours.classes.len(),
+                threshold = f.threshold,
+                calibration_paintings = f.calibration_paintings,
+                "quality filter calibrated on the robot's own paintings"
+            ),
+            None => tracing::warn!(
+                robot = self.name,
+                "no validation frame with maps: the cloud filters this robot's style with its \
+                 discriminator's score"
+            ),
+        }
         if let Some(report) = labeller {
             self.progress
                 .add_seconds("labeller", started.elapsed().as_secs_f64());
@@ -158,7 +181,7 @@ impl Worker<'_> {
         let (bundle, bundle_frames) =
             blocking(move || Ok(map_bundle::build(data.train_with_maps())?)).await?;
         let data = &self.local.data;
-        let stats = json!({
+        let mut stats = json!({
             "train_frames": data.train.len(),
             "heldout_frames": data.heldout.len(),
             "validation_frames": data.validation.len(),
@@ -167,6 +190,9 @@ impl Worker<'_> {
             "train_tasks": task_counts(&data.train),
             "environment": data.world_environment.clone().unwrap_or_default(),
         });
+        if let Some(filter) = &style_filter {
+            stats["style_filter"] = serde_json::to_value(filter)?;
+        }
         let local =
             self.progress.local_il.clone().ok_or_else(|| {
                 PipelineError::Worker("local IL has no recorded evaluation".into())

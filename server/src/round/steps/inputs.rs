@@ -37,6 +37,8 @@ pub struct RobotStyle {
     pub head: String,
     /// Its DISCRIMINATOR D_j.
     pub discriminator: String,
+    /// Its DATASET_STATS, which may carry its quality filter.
+    pub dataset_stats: Option<String>,
 }
 
 /// The decoded maps of one frame.
@@ -115,6 +117,13 @@ async fn style_of(store: &Store, round_id: i64, item: &WorkRow) -> CloudResult<O
         (Some(head), Some(discriminator)) => Ok(Some(RobotStyle {
             head,
             discriminator,
+            dataset_stats: optional_output_of_kind(
+                store,
+                round_id,
+                item,
+                ArtifactKind::DatasetStats,
+            )
+            .await?,
         })),
         (None, None) => Ok(None),
         (Some(_), None) => Err(missing_output(item, ArtifactKind::Discriminator)),

@@ -1,11 +1,14 @@
 //! Style augmentation and quality filter (design steps 5–6): every augmented
-//! map painted by E_final ∘ H_j for every robot j and scored by D_j. Stores
+//! map painted by E_final ∘ H_j for every robot j and judged by j's quality
+//! filter (its class colours and calibrated threshold, from its
+//! DATASET_STATS), or by D_j where robot j uploaded none. Stores
 //! the painted images as GENERATED_IMAGE_SETs, one per LABEL item (style j,
 //! at most `label_task_frames` consecutive maps), and the filter's verdicts
 //! as QUALITY_SCORES, in one transaction; the LABEL items follow from them.
 
 use candle_core::{Device, Module};
 use parl_dat::checkpoint::var_builder_from;
+use parl_dat::class_colours::{StyleFilter, planar_from_rgb8};
 use parl_dat::discriminator::MultiscaleDiscriminator;
 use parl_dat::encoding::{generator_input_batch, image_to_rgb8};
 use parl_dat::generator::{Encoder, Generator, StyleHead};
@@ -14,9 +17,10 @@ use parl_proto::v1::ArtifactKind;
 use super::inputs::{MapFrame, RobotUploads, blob, decode_maps, encode_images, stored_json};
 use super::{Artifacts, Cancel, CloudError, CloudResult, blocking, model_config, publish};
 use crate::domain::RoundConfig;
-pub use crate::round::quality::{ImageSetRef, QualityScores, StyleScores};
+pub use crate::round::quality::{ImageSetRef, QualityScores, StyleJudge, StyleScores};
 use crate::state::ServerState;
 use crate::store::sha256_hex;
+use crate::validate::json::style_filter_of;
 
 /// Maps painted per forward pass.
 const PAINT_BATCH: usize = 8;
@@ -30,6 +34,8 @@ pub struct StyleInputs {
     pub head: (String, Vec<u8>),
     /// Its DISCRIMINATOR sha and bytes.
     pub discriminator: (String, Vec<u8>),
+    /// Its quality filter, when its DATASET_STATS carried one.
+    pub filter: Option<StyleFilter>,
 }
 
 /// A style's painted maps: RGB8 frames and scores, by map index.
@@ -37,7 +43,11 @@ pub struct StyleInputs {
 pub struct PaintedStyle {
     /// Interleaved RGB8 frames.
     pub frames: Vec<Vec<u8>>,
-    /// Clamped scores.
+    /// What scored them.
+    pub judge: StyleJudge,
+    /// The score a frame must reach.
+    pub threshold: f32,
+    /// Scores in [0, 1].
     pub scores: Vec<f32>,
 }
 
@@ -70,6 +80,17 @@ pub async fn ensure_painted(
         .iter()
         .filter_map(|u| u.style.as_ref().map(|s| (u.robot, s)))
     {
+        let filter = match &style.dataset_stats {
+            Some(sha) => {
+                let stats: serde_json::Value = serde_json::from_slice(&blob(store, sha).await?)
+                    .map_err(|e| {
+                        CloudError::Input(format!("robot {robot}'s DATASET_STATS: {e}"))
+                    })?;
+                style_filter_of(&stats)
+                    .map_err(|e| CloudError::Input(format!("robot {robot}'s DATASET_STATS: {e}")))?
+            }
+            None => None,
+        };
         styles.push(StyleInputs {
             robot,
             head: (style.head.clone(), blob(store, &style.head).await?),
@@ -77,6 +98,7 @@ pub async fn ensure_painted(
                 style.discriminator.clone(),
                 blob(store, &style.discriminator).await?,
             ),
+            filter,
         });
     }
     if styles.is_empty() {
@@ -118,7 +140,8 @@ pub async fn ensure_painted(
     Ok(scores)
 }
 
-/// Paints every map with E ∘ H_j and scores it with D_j.
+/// Paints every map with E ∘ H_j and scores it with j's quality filter, or
+/// with D_j against `filter_threshold` where j has none.
 pub fn paint_style(
     config: &RoundConfig,
     maps: &[MapFrame],
@@ -155,8 +178,14 @@ pub fn paint_style(
             "DISCRIMINATOR",
         )?,
     )?;
+    let (judge, threshold) = match &style.filter {
+        Some(f) => (StyleJudge::ClassColours, f.threshold),
+        None => (StyleJudge::Discriminator, config.filter_threshold),
+    };
     let mut out = PaintedStyle {
         frames: Vec::with_capacity(maps.len()),
+        judge,
+        threshold,
         scores: Vec::with_capacity(maps.len()),
     };
     for batch in maps.chunks(PAINT_BATCH) {
@@ -167,15 +196,26 @@ pub fn paint_style(
             .collect();
         let cond = generator_input_batch(&pairs, h, w, model.num_classes, &dev)?;
         let frames = generator.forward(&cond)?;
-        let scores = discriminator.score(&cond, &frames)?.to_vec1::<f32>()?;
-        for (i, score) in scores.into_iter().enumerate() {
-            out.frames.push(image_to_rgb8(&frames.get(i)?)?);
-            out.scores.push(if score.is_finite() {
+        let rgb: Vec<Vec<u8>> = (0..batch.len())
+            .map(|i| Ok(image_to_rgb8(&frames.get(i)?)?))
+            .collect::<CloudResult<_>>()?;
+        let scores = match &style.filter {
+            // Judged on the stored RGB8 frames, as the robot calibrated.
+            Some(f) => rgb
+                .iter()
+                .zip(batch)
+                .map(|(px, m)| f.colours.score(&planar_from_rgb8(px), &m.semantic))
+                .collect::<Result<Vec<_>, _>>()?,
+            None => discriminator.score(&cond, &frames)?.to_vec1::<f32>()?,
+        };
+        out.frames.extend(rgb);
+        out.scores.extend(scores.into_iter().map(|score| {
+            if score.is_finite() {
                 score.clamp(0., 1.)
             } else {
                 0.
-            });
-        }
+            }
+        }));
     }
     Ok(out)
 }
@@ -194,7 +234,7 @@ pub fn package(
     let chunk = config.label_task_frames.max(1) as usize;
     let mut artifacts = Vec::new();
     let mut scores = QualityScores {
-        version: 1,
+        version: 2,
         round: round_id,
         map_set: map_set.to_owned(),
         encoder: encoder.to_owned(),
@@ -218,17 +258,15 @@ pub fn package(
             });
             artifacts.push((ArtifactKind::GeneratedImageSet, bytes));
         }
-        let passed: Vec<bool> = paint
-            .scores
-            .iter()
-            .map(|&s| s >= config.filter_threshold)
-            .collect();
+        let passed: Vec<bool> = paint.scores.iter().map(|&s| s >= paint.threshold).collect();
         let pass_rate = passed.iter().filter(|&&p| p).count() as f32 / passed.len().max(1) as f32;
         scores.styles.push(StyleScores {
             style_robot: style.robot,
             head: style.head.0.clone(),
             discriminator: style.discriminator.0.clone(),
             image_sets,
+            judge: paint.judge,
+            threshold: paint.threshold,
             scores: paint.scores.clone(),
             passed,
             pass_rate,

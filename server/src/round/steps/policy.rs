@@ -243,15 +243,14 @@ pub fn train(
     if images.is_empty() {
         return Err(CloudError::Input(format!(
             "no labelled image to train the assisted policy on: {} of {} maps kept a label, \
-             pass rates of the quality filter {:?} at threshold {}",
+             pass rates of the quality filter (style: rate at threshold) {:?}",
             labels.kept,
             labels.maps.len(),
             scores
                 .styles
                 .iter()
-                .map(|s| s.pass_rate)
+                .map(|s| (s.style_robot, s.pass_rate, s.threshold))
                 .collect::<Vec<_>>(),
-            scores.threshold
         )));
     }
     // Task-balanced like the robots' own policies: a peer's stopped car is a
