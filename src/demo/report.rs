@@ -11,11 +11,12 @@ use parl_client::pipeline::evaluation::{ClosedLoopScores, OfflineReport};
 use parl_client::pipeline::training::{EpochSelection, FINE_TUNE_MIXES};
 use parl_client::pipeline::{RobotOutcome, Transfer};
 use parl_server::domain::LabelWeighting;
-use parl_server::round::quality::StyleJudge;
+use parl_server::round::quality::{StyleJudge, StyleScores};
 use parl_sim::world::Task;
 
 use super::DemoRun;
 use super::charts;
+use super::cloud::AugmentedMap;
 use super::grid;
 use super::settings::ROBOT_ENVIRONMENTS;
 
@@ -324,6 +325,40 @@ fn fidelity_section(run: &DemoRun) -> String {
 }
 
 /// The cloud's side in numbers: augmentation, filter, labelling farm.
+/// One style's paintings of maps from one side: the style robot's own maps or its peers'.
+struct SourceTally {
+    painted: usize,
+    passed: usize,
+    score_sum: f32,
+}
+
+impl SourceTally {
+    fn mean_score(&self) -> f32 {
+        self.score_sum / self.painted.max(1) as f32
+    }
+}
+
+/// `style`'s paintings of its own robot's maps (`own`) or of its peers' maps: an
+/// augmented map's name starts with `r<robot id>/` of the robot it came from.
+fn source_tally(maps: &[AugmentedMap], style: &StyleScores, own: bool) -> SourceTally {
+    let prefix = format!("r{}/", style.style_robot);
+    let mut t = SourceTally {
+        painted: 0,
+        passed: 0,
+        score_sum: 0.0,
+    };
+    for (m, score) in style.scores.iter().enumerate() {
+        let Some(map) = maps.get(m) else { continue };
+        if map.name.starts_with(&prefix) != own {
+            continue;
+        }
+        t.painted += 1;
+        t.passed += usize::from(style.passed.get(m).copied().unwrap_or(false));
+        t.score_sum += score;
+    }
+    t
+}
+
 fn cloud_section(run: &DemoRun) -> String {
     let c = &run.cloud;
     let mut md = String::new();
@@ -340,22 +375,29 @@ fn cloud_section(run: &DemoRun) -> String {
          frames, kept from the threshold the robot calibrated on its own paintings of its \
          validation maps (their 15 % quantile; docs/quality.md); a robot that uploaded no \
          filter is judged by its discriminator's mean patch score against the round's \
-         threshold.\n\n| style (robot) | judge | threshold | painted | passed | pass rate | mean score |\n|---|---|---:|---:|---:|---:|---:|\n",
+         threshold. Own maps are the robot's own (painted back in its style); the paintings \
+         of peers' maps that pass are what it rehearses while fine-tuning.\n\n| style (robot) | judge | threshold | painted | passed | pass rate | own maps passed | peers' maps passed | mean score, own / peers' maps |\n|---|---|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for style in &c.quality.styles {
         let name = robot_name(run, style.style_robot);
         let passed = style.passed.iter().filter(|&&p| p).count();
-        let mean = style.scores.iter().sum::<f32>() / style.scores.len().max(1) as f32;
         let judge = match style.judge {
             StyleJudge::ClassColours => "class colours",
             StyleJudge::Discriminator => "D_j",
         };
+        let [own, peers] = [true, false].map(|own| source_tally(&c.maps, style, own));
         let _ = writeln!(
             md,
-            "| {name} | {judge} | {:.3} | {} | {passed} | {} % | {mean:.3} |",
+            "| {name} | {judge} | {:.3} | {} | {passed} | {} % | {} of {} | {} of {} | {:.3} / {:.3} |",
             style.threshold,
             style.scores.len(),
-            pct(style.pass_rate)
+            pct(style.pass_rate),
+            own.passed,
+            own.painted,
+            peers.passed,
+            peers.painted,
+            own.mean_score(),
+            peers.mean_score(),
         );
     }
     if !c.filter_examples.is_empty() {
@@ -852,4 +894,44 @@ pub fn write(out: &Path, run: &DemoRun) -> Result<()> {
     let path = out.join("report.md");
     std::fs::write(&path, markdown(run)).with_context(|| format!("writing {}", path.display()))?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use parl_server::round::quality::ImageSetRef;
+
+    #[test]
+    fn a_styles_paintings_are_tallied_by_whose_map_they_paint() {
+        let maps: Vec<AugmentedMap> = ["r1/a", "r2/b", "r1/c", "r12/d"]
+            .into_iter()
+            .map(|name| AugmentedMap {
+                name: name.into(),
+                semantic: Vec::new(),
+                instance: Vec::new(),
+            })
+            .collect();
+        let style = StyleScores {
+            style_robot: 1,
+            head: "h".into(),
+            discriminator: "d".into(),
+            image_sets: vec![ImageSetRef {
+                sha256: "s".into(),
+                first_map: 0,
+                frames: 4,
+            }],
+            judge: StyleJudge::ClassColours,
+            threshold: 0.3,
+            scores: vec![0.5, 0.2, 0.3, 0.4],
+            passed: vec![true, false, true, true],
+            pass_rate: 0.75,
+        };
+        let own = source_tally(&maps, &style, true);
+        assert_eq!((own.painted, own.passed), (2, 2));
+        assert!((own.mean_score() - 0.4).abs() < 1e-6);
+        // r12/ is robot 12's map, not robot 1's.
+        let peers = source_tally(&maps, &style, false);
+        assert_eq!((peers.painted, peers.passed), (2, 1));
+        assert!((peers.mean_score() - 0.3).abs() < 1e-6);
+    }
 }
