@@ -157,8 +157,15 @@ fn invert3(m: &[f64; 9]) -> Option<[f64; 9]> {
         m[1] * m[6] - m[0] * m[7],
         m[0] * m[4] - m[1] * m[3],
     ];
-    let det = m[0] * cof[0] + m[1] * cof[3] + m[2] * cof[6];
+    let det = det3(m);
     (det.abs() > f64::EPSILON).then(|| cof.map(|v| v / det))
+}
+
+/// The determinant of a row-major 3×3 matrix.
+fn det3(m: &[f64; 9]) -> f64 {
+    m[0] * (m[4] * m[8] - m[5] * m[7])
+        + m[1] * (m[5] * m[6] - m[3] * m[8])
+        + m[2] * (m[3] * m[7] - m[4] * m[6])
 }
 
 impl ClassColours {
@@ -233,19 +240,6 @@ impl ClassColours {
             })
             .collect())
     }
-}
-
-/// An interleaved RGB8 frame as the planar (3, h, w) [−1, 1] values the model
-/// works in (the mapping of [`crate::encoding::image_from_rgb8`]).
-pub fn planar_from_rgb8(rgb: &[u8]) -> Vec<f32> {
-    let mut out = vec![0f32; rgb.len()];
-    let plane = rgb.len() / 3;
-    for (i, px) in rgb.chunks_exact(3).enumerate() {
-        for (k, &v) in px.iter().enumerate() {
-            out[k * plane + i] = f32::from(v) / 127.5 - 1.;
-        }
-    }
-    out
 }
 
 /// The quantile of the robot's own paintings of its validation maps that its
@@ -326,9 +320,7 @@ impl StyleFilter {
             let symmetric = [(1, 3), (2, 6), (5, 7)]
                 .iter()
                 .all(|&(a, b)| (m[a] - m[b]).abs() <= 1e-9 * (1. + m[a].abs()));
-            let det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6])
-                + m[2] * (m[3] * m[7] - m[4] * m[6]);
-            if !symmetric || m[0] <= 0. || m[4] <= 0. || m[8] <= 0. || det <= f64::EPSILON {
+            if !symmetric || m[0] <= 0. || m[4] <= 0. || m[8] <= 0. || det3(m) <= f64::EPSILON {
                 return bad(format!(
                     "class {}'s covariance is not symmetric positive definite",
                     c.class
@@ -462,14 +454,5 @@ mod tests {
         assert!(broken(&|f| f.colours.classes[0].mean[1] = f64::NAN).contains("non-finite"));
         assert!(broken(&|f| f.colours.classes[0].covariance = [0.0; 9]).contains("definite"));
         assert!(broken(&|f| f.colours.classes[0].covariance[1] = 0.5).contains("definite"));
-    }
-
-    #[test]
-    fn rgb8_frames_map_to_planar_values_in_minus_one_to_one() {
-        let planar = planar_from_rgb8(&[0, 255, 51, 255, 0, 102]);
-        assert_eq!(
-            planar,
-            vec![-1., 1., 1., -1., 51. / 127.5 - 1., 102. / 127.5 - 1.]
-        );
     }
 }

@@ -123,10 +123,24 @@ pub fn generator_input_batch<T: Copy + PartialEq>(
 /// An interleaved RGB8 frame (h·w·3 bytes) as a (3, h, w) tensor in [−1, 1].
 pub fn image_from_rgb8(rgb: &[u8], height: usize, width: usize, device: &Device) -> Result<Tensor> {
     check_len("RGB frame", rgb.len(), height, width, 3)?;
-    let data: Vec<f32> = rgb.iter().map(|&v| v as f32 / 127.5 - 1.).collect();
-    Ok(Tensor::from_vec(data, (height, width, 3), device)?
-        .permute((2, 0, 1))?
-        .contiguous()?)
+    Ok(Tensor::from_vec(
+        planar_from_rgb8(rgb),
+        (3, height, width),
+        device,
+    )?)
+}
+
+/// An interleaved RGB8 frame as planar (3, h, w) values in [−1, 1]
+/// (`pixel / 127.5 − 1`, the mapping every model input goes through).
+pub fn planar_from_rgb8(rgb: &[u8]) -> Vec<f32> {
+    let mut out = vec![0f32; rgb.len()];
+    let plane = rgb.len() / 3;
+    for (i, px) in rgb.chunks_exact(3).enumerate() {
+        for (k, &v) in px.iter().enumerate() {
+            out[k * plane + i] = f32::from(v) / 127.5 - 1.;
+        }
+    }
+    out
 }
 
 /// A (3, h, w) tensor in [−1, 1] as an interleaved RGB8 frame (values clamped).
@@ -141,6 +155,15 @@ pub fn image_to_rgb8(image: &Tensor) -> Result<Vec<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rgb8_frames_map_to_planar_values_in_minus_one_to_one() {
+        let planar = planar_from_rgb8(&[0, 255, 51, 255, 0, 102]);
+        assert_eq!(
+            planar,
+            vec![-1., 1., 1., -1., 51. / 127.5 - 1., 102. / 127.5 - 1.]
+        );
+    }
 
     #[test]
     fn one_hot_marks_one_channel_per_pixel_and_ignores_255() -> anyhow::Result<()> {

@@ -5,7 +5,8 @@
 //! painting in this robot's style only when it scores at least the
 //! threshold. Both are aggregates: no frame leaves the robot.
 
-use parl_dat::class_colours::{CALIBRATION_QUANTILE, ClassColours, StyleFilter, planar_from_rgb8};
+use parl_dat::class_colours::{CALIBRATION_QUANTILE, ClassColours, StyleFilter};
+use parl_dat::encoding::planar_from_rgb8;
 use parl_dat::generator::Generator;
 use parl_sim::dataset::Sample;
 
@@ -56,9 +57,6 @@ pub fn calibrate(
         .zip(&validation)
         .map(|(p, v)| colours.score(&planar_from_rgb8(p.rgb.as_raw()), classes(v)))
         .collect::<Result<Vec<_>, _>>()?;
-    if scores.is_empty() {
-        return Ok(None);
-    }
     Ok(Some(StyleFilter::calibrate(
         colours,
         &scores,

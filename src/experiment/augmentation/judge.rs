@@ -9,9 +9,9 @@
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use parl_dat::checkpoint::{validate_safetensors, var_builder_from};
-use parl_dat::class_colours::{StyleFilter, planar_from_rgb8};
+use parl_dat::class_colours::StyleFilter;
 use parl_dat::discriminator::MultiscaleDiscriminator;
-use parl_dat::encoding::{generator_input_batch, image_from_rgb8};
+use parl_dat::encoding::{generator_input_batch, image_from_rgb8, planar_from_rgb8};
 
 /// Images judged per forward pass.
 const BATCH: usize = 16;

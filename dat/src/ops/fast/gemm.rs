@@ -153,13 +153,11 @@ impl BlasProduct {
     unsafe fn run(&self, lib: &OpenBlas, threads: usize) {
         let split_rows = self.m >= self.n;
         let len = if split_rows { self.m } else { self.n };
-        let parts = threads.min(len / BLOCK_ALIGN).max(1).min(
-            if self.m * self.n * self.k < SPLIT_MIN_WORK {
-                1
-            } else {
-                usize::MAX
-            },
-        );
+        let parts = if self.m * self.n * self.k < SPLIT_MIN_WORK {
+            1
+        } else {
+            threads.min(len / BLOCK_ALIGN).max(1)
+        };
         if parts < 2 {
             // SAFETY: the caller's contract.
             return unsafe { self.block(lib, 0, self.m, 0, self.n) };

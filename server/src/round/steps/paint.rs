@@ -8,9 +8,9 @@
 
 use candle_core::{Device, Module};
 use parl_dat::checkpoint::var_builder_from;
-use parl_dat::class_colours::{StyleFilter, planar_from_rgb8};
+use parl_dat::class_colours::StyleFilter;
 use parl_dat::discriminator::MultiscaleDiscriminator;
-use parl_dat::encoding::{generator_input_batch, image_to_rgb8};
+use parl_dat::encoding::{generator_input_batch, image_to_rgb8, planar_from_rgb8};
 use parl_dat::generator::{Encoder, Generator, StyleHead};
 use parl_proto::v1::ArtifactKind;
 
@@ -140,6 +140,12 @@ pub async fn ensure_painted(
     Ok(scores)
 }
 
+/// What scores one style's paintings.
+enum Scorer<'a> {
+    ClassColours(&'a StyleFilter),
+    Discriminator(MultiscaleDiscriminator),
+}
+
 /// Paints every map with E ∘ H_j and scores it with j's quality filter, or
 /// with D_j against `filter_threshold` where j has none.
 pub fn paint_style(
@@ -170,17 +176,21 @@ pub fn paint_style(
             "STYLE_HEAD",
         )?,
     )?;
-    let discriminator = MultiscaleDiscriminator::new(
-        &model.discriminator,
-        load(
-            MultiscaleDiscriminator::tensor_specs(&model.discriminator)?,
-            &style.discriminator.1,
-            "DISCRIMINATOR",
-        )?,
-    )?;
-    let (judge, threshold) = match &style.filter {
-        Some(f) => (StyleJudge::ClassColours, f.threshold),
-        None => (StyleJudge::Discriminator, config.filter_threshold),
+    // D_j is only built where it judges: a robot's own filter replaces it.
+    let scorer = match &style.filter {
+        Some(f) => Scorer::ClassColours(f),
+        None => Scorer::Discriminator(MultiscaleDiscriminator::new(
+            &model.discriminator,
+            load(
+                MultiscaleDiscriminator::tensor_specs(&model.discriminator)?,
+                &style.discriminator.1,
+                "DISCRIMINATOR",
+            )?,
+        )?),
+    };
+    let (judge, threshold) = match &scorer {
+        Scorer::ClassColours(f) => (StyleJudge::ClassColours, f.threshold),
+        Scorer::Discriminator(_) => (StyleJudge::Discriminator, config.filter_threshold),
     };
     let mut out = PaintedStyle {
         frames: Vec::with_capacity(maps.len()),
@@ -199,14 +209,14 @@ pub fn paint_style(
         let rgb: Vec<Vec<u8>> = (0..batch.len())
             .map(|i| Ok(image_to_rgb8(&frames.get(i)?)?))
             .collect::<CloudResult<_>>()?;
-        let scores = match &style.filter {
+        let scores = match &scorer {
             // Judged on the stored RGB8 frames, as the robot calibrated.
-            Some(f) => rgb
+            Scorer::ClassColours(f) => rgb
                 .iter()
                 .zip(batch)
                 .map(|(px, m)| f.colours.score(&planar_from_rgb8(px), &m.semantic))
                 .collect::<Result<Vec<_>, _>>()?,
-            None => discriminator.score(&cond, &frames)?.to_vec1::<f32>()?,
+            Scorer::Discriminator(d) => d.score(&cond, &frames)?.to_vec1::<f32>()?,
         };
         out.frames.extend(rgb);
         out.scores.extend(scores.into_iter().map(|score| {
