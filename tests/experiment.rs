@@ -1,7 +1,8 @@
 //! End to end: `parl experiment --tiny` runs every planned round (real
 //! server, robots over gRPC) for two seeds and writes a report whose every
-//! result table has a row per method and seed plus a mean ± std row, with
-//! every cell measured; the charts and `results.json` exist, and every
+//! result table has a row per method and seed plus a mean ± 95 % CI row,
+//! with every cell measured, and whose paired comparisons say "beats" or
+//! "loses" only where the printed interval excludes 0; the charts and `results.json` exist, and every
 //! round's numbers are in the shape `parl demo` writes, equal to the
 //! report's. With `--data`, the robots' own dataset directories replace the
 //! world.
@@ -81,7 +82,7 @@ fn assert_tables_unmeasured_in(
         let methods: BTreeSet<&str> = table.iter().map(|r| r[0].as_str()).collect();
         assert!(methods.contains("local IL") && methods.contains("PARL"));
         for method in &methods {
-            for seed in seeds.iter().copied().chain(["mean ± std"]) {
+            for seed in seeds.iter().copied().chain(["mean ± 95 % CI"]) {
                 let rows = table
                     .iter()
                     .filter(|r| r[0] == *method && r[1] == seed)
@@ -124,7 +125,7 @@ fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
         "## Comparison 3",
         "## Comparison 4",
         "## Comparison 5",
-        "## Where PARL loses",
+        "## PARL against each rival, paired by seed",
         "| comparison 5 (other fleet sizes) |",
         "\\|torque error\\| > 0.1",
         "suburb turn",
@@ -160,7 +161,60 @@ fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
     assert!(json.to_string().contains("robot-suburb-2"));
     check_round_results(&out, &json, &report)?;
     check_communication(&json, &report);
+    check_paired_tables(&report);
     Ok(())
+}
+
+/// Every paired comparison row: the difference is PARL's mean minus the
+/// rival's (both ran on every seed), its interval holds it, and the verdict
+/// follows the interval's sign.
+fn check_paired_tables(report: &str) {
+    let section = report
+        .split("## PARL against each rival, paired by seed")
+        .nth(1)
+        .and_then(|s| s.split("\n## ").next())
+        .expect("the paired section");
+    let mean = |cell: &str| -> f64 {
+        cell.split(" ± ")
+            .next()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("a mean in {cell:?}"))
+    };
+    let mut rows = 0;
+    for line in section.lines().filter(|l| l.starts_with("| ")) {
+        let cells: Vec<&str> = line.trim_matches('|').split('|').map(str::trim).collect();
+        if cells[0] == "column" || cells.len() != 5 {
+            continue;
+        }
+        let (d, rest) = cells[3].split_once(" [").expect("difference [low, high]");
+        // One unit of the last printed digit: the cells are rounded to it.
+        let step = 10f64.powi(-(d.split('.').nth(1).map_or(0, str::len) as i32));
+        let (low, high) = rest
+            .trim_end_matches(']')
+            .split_once(", ")
+            .expect("an interval");
+        let [d, low, high]: [f64; 3] =
+            [d, low, high].map(|v| v.parse().unwrap_or_else(|_| panic!("{line}")));
+        assert!(
+            (d - (mean(cells[1]) - mean(cells[2]))).abs() <= 1.5 * step,
+            "{line}"
+        );
+        assert!(low <= d && d <= high, "{line}");
+        let verdict = cells[4].trim_matches('*');
+        let expected = if high < 0.0 {
+            "beats"
+        } else if low > 0.0 {
+            "loses"
+        } else {
+            "no difference shown"
+        };
+        // A bound printed as ±0.0 may be a hair either side of 0.
+        if low.abs() > step && high.abs() > step {
+            assert_eq!(verdict, expected, "{line}");
+        }
+        rows += 1;
+    }
+    assert!(rows > 10, "paired comparison rows: {rows}");
 }
 
 /// The communication table: one row per robot of the main rounds (3 robots,
@@ -203,11 +257,11 @@ fn check_communication(json: &Value, report: &str) {
 
 /// The report's names of the methods the demo's shape has, by key.
 /// The rows of `table` that hold one seed of a compared method (not its mean
-/// ± std), with the method's policy name.
+/// ± 95 % CI), with the method's policy name.
 fn seed_rows(table: &results_json::Table) -> impl Iterator<Item = (&Vec<String>, &'static str)> {
     table.rows.iter().filter_map(|row| {
         let (_, policy) = METHODS.iter().find(|(m, _)| *m == row[0])?;
-        (row[1] != "mean ± std").then_some((row, *policy))
+        (row[1] != "mean ± 95 % CI").then_some((row, *policy))
     })
 }
 

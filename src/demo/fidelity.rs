@@ -1,7 +1,7 @@
 //! The demo's style fidelity: every image the cloud painted, by the robot
-//! whose style it carries, classified by a style classifier trained on the
-//! robots' real frames ([`crate::fidelity`]) in the demo process, never by
-//! PARL.
+//! whose style it carries, classified by a style classifier trained on real
+//! frames of the robots' environments ([`crate::fidelity`]) in the demo
+//! process, never by PARL.
 
 use anyhow::{Context, Result};
 use image::RgbImage;
@@ -50,20 +50,25 @@ pub async fn paintings_by_robot(
         .collect()
 }
 
-/// Trains the classifier on each robot's real training frames and
-/// classifies its real held-out frames and `painted[k]`, robot k's style;
-/// `robots` are (name, data), the data the baselines used.
+/// Trains the classifier on reference frames of each robot's environment
+/// ([`style::reference_frames`], `environments` in robot order) and
+/// classifies each robot's real held-out frames and `painted[k]`, robot k's
+/// style; `robots` are (name, data), the data the baselines used.
 pub fn measure(
     robots: &[(String, RobotData)],
+    environments: &[&str],
     painted: &[Vec<RgbImage>],
     policy: &PolicyConfig,
     sizes: ClassifierSteps,
 ) -> Result<StyleFidelity> {
     let names: Vec<String> = robots.iter().map(|(n, _)| n.clone()).collect();
-    let train: Vec<Vec<&RgbImage>> = robots
-        .iter()
-        .map(|(_, d)| d.train.iter().map(|s| &s.rgb).collect())
-        .collect();
+    let reference = style::reference_frames(
+        environments,
+        sizes.seed,
+        style::REFERENCE_FRAMES_PER_TASK,
+        (policy.height as u32, policy.width as u32),
+    )?;
+    let train: Vec<Vec<&RgbImage>> = reference.iter().map(|f| f.iter().collect()).collect();
     let heldout: Vec<Vec<&RgbImage>> = robots
         .iter()
         .map(|(_, d)| d.heldout.iter().map(|s| &s.rgb).collect())

@@ -333,8 +333,11 @@ pub async fn run(args: DemoArgs) -> Result<()> {
     let fidelity = match painted {
         Some(painted) => {
             let (policy, sizes) = (model.policy.clone(), fidelity::sizes(&settings));
+            let environments: Vec<String> =
+                robots.iter().map(|(w, _)| w.environment.clone()).collect();
             let measured = tokio::task::spawn_blocking(move || {
-                fidelity::measure(&robot_data, &painted, &policy, sizes)
+                let environments: Vec<&str> = environments.iter().map(String::as_str).collect();
+                fidelity::measure(&robot_data, &environments, &painted, &policy, sizes)
             })
             .await??;
             phase(&mut seconds, "style fidelity", started);

@@ -299,7 +299,7 @@ fn fidelity_section(run: &DemoRun) -> String {
     };
     let names: Vec<&str> = fid.robots.iter().map(|r| r.robot.as_str()).collect();
     let mut md = format!(
-        "\n## Style fidelity\n\nA style classifier (the round's policy network with one output per robot) trained {} epochs on the robots' {} real training frames (final cross-entropy {:.3}), in the demo process, never by PARL, classifies each robot's real held-out frames and every image the cloud painted in that robot's style. Issue 19 asks for paintings recognised as their robot's style ≥ 90 % of the time, for every robot.\n\n| style (robot) | real held-out recognised | paintings | recognised as this robot | taken for {} |\n|---|---:|---:|---:|---|\n",
+        "\n## Style fidelity\n\nA style classifier (the round's policy network with one output per robot) trained {} epochs on {} real frames of the robots' environments (final cross-entropy {:.3}; in each environment equally many turn, obstacle and straight frames, from scenarios no robot drives, so that the situation cannot tell the styles apart), in the demo process, never by PARL, classifies each robot's real held-out frames and every image the cloud painted in that robot's style. Issue 19 asks for paintings recognised as their robot's style ≥ 90 % of the time, for every robot.\n\n| style (robot) | real held-out recognised | paintings | recognised as this robot | taken for {} |\n|---|---:|---:|---:|---|\n",
         fid.epochs,
         fid.train_frames,
         fid.final_loss,

@@ -191,7 +191,8 @@ impl DemoSettings {
     /// (DART, side and late views, no DAgger) and local IL (task-balanced,
     /// epochs ranked by validation drives) as in
     /// `client/examples/island_gate.rs`, whose development runs at seed 0
-    /// chose them (docs/driving.md).
+    /// chose them (docs/driving.md); the DAT models are `small`'s (ngf 16,
+    /// three residual blocks, ndf 16).
     pub fn full(seed: u64) -> Self {
         Self {
             preset: "default",
@@ -215,7 +216,7 @@ impl DemoSettings {
             style_classifier_steps: 600,
             seed,
             round: RoundKnobs {
-                model_preset: "tiny",
+                model_preset: "small",
                 policy_preset: "pilotnet",
                 generator_sub_rounds: 3,
                 generator_local_epochs: 1,

@@ -135,6 +135,9 @@ pub struct StudySizes {
     pub classifier_steps: usize,
     /// Style classifier mini-batch size.
     pub classifier_batch: usize,
+    /// Frames per task type of each environment's reference set, the
+    /// classifier's training frames ([`crate::fidelity::reference_frames`]).
+    pub classifier_frames_per_task: usize,
     /// Downstream policies.
     pub policy: PolicyTraining,
 }
@@ -149,6 +152,11 @@ impl StudySizes {
             targets: if quick { 1 } else { usize::MAX },
             classifier_steps: if quick { 300 } else { 600 },
             classifier_batch: 32,
+            classifier_frames_per_task: if quick {
+                40
+            } else {
+                crate::fidelity::REFERENCE_FRAMES_PER_TASK
+            },
             policy: PolicyTraining {
                 steps: if quick { 120 } else { 400 },
                 batch_size: 16,
@@ -309,7 +317,7 @@ fn compute(
                 .with_context(|| format!("{}'s data", w.name))
         })
         .collect::<Result<Vec<_>>>()?;
-    let (classifier, classifier_report) = style_classifier(art, &data, &sizes, seed)?;
+    let (classifier, classifier_report) = style_classifier(art, worlds, &data, &sizes, seed)?;
     tracing::info!(
         accuracy = classifier_report.heldout_accuracy,
         "style classifier trained on real frames"
@@ -346,19 +354,25 @@ fn compute(
 
 fn style_classifier(
     art: &RoundArtifacts,
+    worlds: &[RobotWorld],
     data: &[RobotData],
     sizes: &StudySizes,
     seed: u64,
 ) -> Result<(StyleClassifier, ClassifierReport)> {
-    let train: Vec<Vec<&RgbImage>> = data
-        .iter()
-        .map(|d| d.train.iter().map(|s| &s.rgb).collect())
-        .collect();
+    let seed = seed ^ crate::fidelity::CLASSIFIER_STREAM;
+    let environments: Vec<&str> = worlds.iter().map(|w| w.environment.as_str()).collect();
+    let reference = crate::fidelity::reference_frames(
+        &environments,
+        seed,
+        sizes.classifier_frames_per_task,
+        (art.config.image_height, art.config.image_width),
+    )?;
+    let train: Vec<Vec<&RgbImage>> = reference.iter().map(|f| f.iter().collect()).collect();
     let frames: usize = train.iter().map(Vec::len).sum();
     let training = ClassifierSteps {
         steps: sizes.classifier_steps,
         batch: sizes.classifier_batch,
-        seed: seed ^ crate::fidelity::CLASSIFIER_STREAM,
+        seed,
     }
     .training(frames);
     let epochs = training.epochs;

@@ -14,7 +14,8 @@ use super::Experiment;
 use super::augmentation;
 use super::results::{Method, RoundResult};
 use super::settings::ExperimentSettings;
-use super::tables::{self, MethodTable};
+use super::stats::Verdict;
+use super::tables::{self, MethodTable, Unit};
 use crate::demo::charts;
 
 /// The charts `write` draws.
@@ -172,7 +173,7 @@ fn settings_section(exp: &Experiment) -> String {
     md
 }
 
-fn losses_section(t: &Tables) -> String {
+fn paired_section(t: &Tables) -> String {
     let checks: [(&str, &MethodTable, Method); 9] = [
         (
             "offline error rate (comparison 2)",
@@ -217,38 +218,36 @@ fn losses_section(t: &Tables) -> String {
         ),
     ];
     let mut md = String::from(
-        "Every column where PARL's mean is worse (higher) than a rival's, computed from the tables above. \"within noise\": the gap is at most one standard deviation over seeds.\n\n",
+        "PARL against each rival, column by column, from the tables above: the paired difference PARL − rival over the seeds where both ran, its mean and 95 % confidence interval (Student's t over the seeds' differences). Lower is better, so PARL **beats** the rival only where the whole interval is below 0 and **loses** only where it is above 0; otherwise the seeds show no difference.\n",
     );
     for (what, table, rival) in checks {
-        let lost = table.worse(Method::Parl, rival);
-        let n = table.compared(Method::Parl, rival);
-        if lost.is_empty() {
-            let _ = writeln!(
-                md,
-                "- {what}, PARL vs {}: PARL is worse in none of {n} columns.",
-                rival.label()
-            );
-            continue;
-        }
-        let cells = lost
-            .iter()
-            .map(|l| {
-                format!(
-                    "{} ({} vs {}{})",
-                    l.column,
-                    l.ours,
-                    l.theirs,
-                    if l.within_noise { ", within noise" } else { "" }
-                )
-            })
-            .collect::<Vec<_>>()
-            .join("; ");
+        let rows = table.compare(Method::Parl, rival);
+        let count = |v: Verdict| rows.iter().filter(|r| r.paired.verdict == v).count();
         let _ = writeln!(
             md,
-            "- {what}, PARL vs {}: **PARL is worse in {} of {n} columns**: {cells}.",
+            "\n### {what}: PARL vs {}\n\nPARL beats it in {} of {} columns and loses in {}.\n\n| column | PARL | {} | PARL − {} [95 % CI] | verdict |\n|---|---:|---:|---:|---|",
             rival.label(),
-            lost.len()
+            count(Verdict::Beats),
+            rows.len(),
+            count(Verdict::Loses),
+            rival.label(),
+            rival.label(),
         );
+        let Unit { scale, digits } = table.unit;
+        for r in &rows {
+            let verdict = match r.paired.verdict {
+                Verdict::Unresolved => Verdict::Unresolved.label().to_owned(),
+                v => format!("**{}**", v.label()),
+            };
+            let _ = writeln!(
+                md,
+                "| {} | {} | {} | {} | {verdict} |",
+                r.column,
+                r.ours,
+                r.theirs,
+                r.paired.format(scale, digits)
+            );
+        }
     }
     md
 }
@@ -367,7 +366,7 @@ fn markdown(exp: &Experiment, t: &Tables) -> String {
 - **PARL**: the assisted policy fine-tuned by each robot on its own frames (measured by the robot);\n\
 - **FedAvg**: the standard federated baseline — robots share weights, not frames (see Settings);\n\
 - **centralised IL**: one PilotNet on all robots' raw frames pooled — what PARL must not do; the upper reference.\n\n\
-Rows per seed are single runs; the **mean ± std** row is over seeds (sample standard deviation). Lower is better everywhere.\n\n",
+Rows per seed are single runs; the **mean ± 95 % CI** row is over seeds (the half-width of the mean's 95 % confidence interval, Student's t with seeds − 1 degrees of freedom). Lower is better everywhere.\n\n",
     );
     md.push_str(&augmentation_section(exp));
     md.push_str("## Comparison 2: local IL vs PARL (paper Tables II and IV)\n\n### Offline error % (share of held-out frames over the threshold)\n\n");
@@ -382,8 +381,8 @@ Rows per seed are single runs; the **mean ± std** row is over seeds (sample sta
     md.push_str(&t.scarcity_error.markdown());
     md.push_str("\n![data scarcity](scarcity.png)\n\n## Comparison 5: fleet size\n\nMean over the robots of the overall held-out MAE, per number of robots in the round.\n\n");
     md.push_str(&t.fleet.markdown());
-    md.push_str("\n![fleet size](fleet.png)\n\n## Where PARL loses\n\n");
-    md.push_str(&losses_section(t));
+    md.push_str("\n![fleet size](fleet.png)\n\n## PARL against each rival, paired by seed\n\n");
+    md.push_str(&paired_section(t));
     let _ = writeln!(md, "\n## Communication\n\n{}", communication_section(exp));
     let _ = writeln!(md, "\n## Wall time\n\n{}", wall_time_section(exp));
     md.push_str("\nEvery measurement is also in `results.json`.\n");
@@ -571,12 +570,12 @@ pub fn write(out: &Path, exp: &Experiment) -> Result<()> {
 pub fn summary(exp: &Experiment) -> String {
     let t = Tables::of(exp);
     format!(
-        "\nPARL experiment ({} preset, seeds {:?}), {} rounds in {:.1} s\n\nOverall held-out MAE per environment:\n\n{}\nWhere PARL loses:\n\n{}",
+        "\nPARL experiment ({} preset, seeds {:?}), {} rounds in {:.1} s\n\nOverall held-out MAE per environment:\n\n{}\nPARL against each rival, paired by seed:\n\n{}",
         exp.settings.preset,
         tables::seeds(exp),
         exp.rounds.len(),
         exp.seconds,
         t.mae.markdown(),
-        losses_section(&t)
+        paired_section(&t)
     )
 }

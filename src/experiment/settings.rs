@@ -104,12 +104,15 @@ impl ExperimentSettings {
     }
 
     /// The committed run, at the demo's 64×128 so that the policy is PilotNet
-    /// (its five convolutions need at least 64 rows): an 8× range of data set
-    /// sizes and three seeds.
+    /// (its five convolutions need at least 64 rows) and the DAT models are
+    /// `small`'s (ngf 16, three residual blocks, ndf 16): an 8× range of data
+    /// set sizes and five fresh seeds. Every choice of the recipe was made on
+    /// seeds 0 and 1 (docs/driving.md, the demo's seed 0); seeds 100–104
+    /// chose nothing.
     pub fn full() -> Self {
         Self {
             preset: "full",
-            seeds: vec![0, 1, 2],
+            seeds: (100..105).collect(),
             main_frames: 150,
             main_fleet: 3,
             scarcity_frames: vec![50, 150, 400],
@@ -140,7 +143,7 @@ impl ExperimentSettings {
                 style_classifier_steps: 0,
                 seed: 0,
                 round: RoundKnobs {
-                    model_preset: "tiny",
+                    model_preset: "small",
                     policy_preset: "pilotnet",
                     generator_sub_rounds: 2,
                     generator_local_epochs: 1,

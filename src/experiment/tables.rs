@@ -1,6 +1,7 @@
 //! The report's result tables. Every one has a row per method and seed
-//! (the single run's value) and a `mean ± std` row per method over the
-//! seeds, so a reader sees both the spread and the runs behind it.
+//! (the single run's value) and a `mean ± 95 % CI` row per method over the
+//! seeds, so a reader sees both the spread and the runs behind it; two
+//! methods are compared by their paired difference on the same seeds.
 
 use std::fmt::Write as _;
 
@@ -8,10 +9,10 @@ use parl_sim::world::Task;
 
 use super::Experiment;
 use super::results::{Method, RobotResult, RoundResult};
-use super::stats::{self, MeanStd};
+use super::stats::{self, MeanStd, Paired};
 
 /// The seed column's text of the summary rows.
-pub const MEAN_ROW: &str = "mean ± std";
+pub const MEAN_ROW: &str = "mean ± 95 % CI";
 
 /// A measured quantity: how its values print.
 #[derive(Debug, Clone, Copy)]
@@ -33,17 +34,17 @@ pub const PERCENT: Unit = Unit {
     digits: 1,
 };
 
-/// A column where one method's mean is worse than another's.
+/// One column's paired comparison of two methods.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Loss {
+pub struct ColumnComparison {
     /// The column.
     pub column: String,
-    /// The method's `mean ± std`.
+    /// The method's `mean ± 95 % CI`.
     pub ours: String,
-    /// The rival's `mean ± std`.
+    /// The rival's.
     pub theirs: String,
-    /// The gap is at most the larger of the two standard deviations.
-    pub within_noise: bool,
+    /// Method − rival over the seeds where both were measured.
+    pub paired: Paired,
 }
 
 /// A method × seed table: `value(method, seed, column)`.
@@ -88,7 +89,7 @@ impl MethodTable {
         }
     }
 
-    /// Mean ± std over seeds of `method` in column `c`.
+    /// Mean, spread and 95 % CI over seeds of `method` in column `c`.
     pub fn summary(&self, method: Method, c: usize) -> Option<MeanStd> {
         let m = self.methods.iter().position(|&x| x == method)?;
         MeanStd::of(self.values[m].iter().filter_map(|row| row[c]))
@@ -125,27 +126,32 @@ impl MethodTable {
         t
     }
 
-    /// Columns where `method`'s mean is higher (worse) than `rival`'s.
-    pub fn worse(&self, method: Method, rival: Method) -> Vec<Loss> {
+    /// `method` − `rival` in column `c`, paired by seed.
+    pub fn paired(&self, method: Method, rival: Method, c: usize) -> Option<Paired> {
+        let m = self.methods.iter().position(|&x| x == method)?;
+        let r = self.methods.iter().position(|&x| x == rival)?;
+        Paired::of(
+            self.values[m]
+                .iter()
+                .zip(&self.values[r])
+                .filter_map(|(a, b)| Some((a[c]?, b[c]?))),
+        )
+    }
+
+    /// Every column where both methods were measured on a common seed,
+    /// `method` against `rival`.
+    pub fn compare(&self, method: Method, rival: Method) -> Vec<ColumnComparison> {
         let Unit { scale, digits } = self.unit;
         (0..self.columns.len())
             .filter_map(|c| {
-                let (a, b) = (self.summary(method, c)?, self.summary(rival, c)?);
-                (a.mean > b.mean).then(|| Loss {
+                Some(ColumnComparison {
                     column: self.columns[c].clone(),
-                    ours: a.format(scale, digits),
-                    theirs: b.format(scale, digits),
-                    within_noise: a.mean - b.mean <= a.std.max(b.std),
+                    ours: self.summary(method, c)?.format(scale, digits),
+                    theirs: self.summary(rival, c)?.format(scale, digits),
+                    paired: self.paired(method, rival, c)?,
                 })
             })
             .collect()
-    }
-
-    /// Columns where both methods were measured.
-    pub fn compared(&self, method: Method, rival: Method) -> usize {
-        (0..self.columns.len())
-            .filter(|&c| self.summary(method, c).is_some() && self.summary(rival, c).is_some())
-            .count()
     }
 }
 

@@ -3,12 +3,22 @@
 //! says how often an image painted in robot j's style looks like robot j.
 //! `parl demo` measures the cloud's paintings with it; `parl experiment`'s
 //! augmentation study measures each method's samples.
+//!
+//! The classifier trains on [`reference_frames`]: task-balanced frames of
+//! each environment, rendered for the measurement alone, not the robots'
+//! recordings. A recording's situation mix differs by robot (downtown
+//! drives almost no corner), so a classifier trained on recordings learns
+//! the road's shape as well as the style: it took downtown's real corners
+//! for mountain's and recognised 67 % of downtown's real held-out frames
+//! (docs/quality.md, "Style fidelity").
 
 pub mod classifier;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use image::RgbImage;
 use parl_dat::policy::PolicyConfig;
+use parl_sim::environments;
+use parl_sim::frames::balanced_eval_set;
 use serde::Serialize;
 
 use classifier::{ClassifierTraining, StyleClassifier};
@@ -16,6 +26,40 @@ use classifier::{ClassifierTraining, StyleClassifier};
 /// Mixed into a run's master seed for the classifier's random streams, so
 /// they differ from the policies' (which use the seed itself).
 pub const CLASSIFIER_STREAM: u64 = 0x5717_e000;
+
+/// Mixed into a run's master seed for the scenarios of the reference sets,
+/// so they are none of the robots' training, validation or held-out drives.
+const REFERENCE_SALT: u64 = 0x5717_e5e7;
+
+/// Frames per task type (turn, obstacle, straight) of each environment's
+/// reference set for the style classifier.
+pub const REFERENCE_FRAMES_PER_TASK: usize = 150;
+
+/// The style classifier's training frames: for each environment of `names`
+/// (the robots', in robot order), a balanced set ([`balanced_eval_set`]) of
+/// `per_task` frames of every task type, from scenarios of `seed` that no
+/// robot drives. Every style then shows the same situations, so only the
+/// style tells them apart.
+pub fn reference_frames(
+    names: &[&str],
+    seed: u64,
+    per_task: usize,
+    (height, width): (u32, u32),
+) -> Result<Vec<Vec<RgbImage>>> {
+    names
+        .iter()
+        .map(|name| {
+            let env = environments::by_name(name)
+                .with_context(|| format!("no built-in environment {name:?}"))?;
+            Ok(
+                balanced_eval_set(&env, seed ^ REFERENCE_SALT, per_task, height, width)
+                    .into_iter()
+                    .map(|f| f.rgb)
+                    .collect(),
+            )
+        })
+        .collect()
+}
 
 /// The classifier's verdicts on one robot's real frames and on the
 /// paintings in its style.
@@ -77,8 +121,8 @@ impl ClassifierSteps {
     }
 }
 
-/// Trains the classifier on `train[k]` (robot k's real training frames)
-/// and classifies `heldout[k]` (its real held-out frames) and `painted[k]`
+/// Trains the classifier on `train[k]` (real frames of robot k's
+/// environment: [`reference_frames`]) and classifies `heldout[k]` (its real held-out frames) and `painted[k]`
 /// (images painted in its style).
 pub fn measure(
     names: &[String],

@@ -146,7 +146,8 @@ pub fn markdown(study: &AugmentationStudy) -> String {
     let _ = writeln!(
         out,
         "**Style classifier** (PilotNet convolutions, {}-way output, {} epochs on {:?} real \
-         training frames per robot): accuracy on held-out real frames {:.2} ({}); chance is \
+         frames of each robot's environment, task-balanced and driven by no robot): accuracy \
+         on held-out real frames {:.2} ({}); chance is \
          {:.2}. *Style fidelity* is its accuracy at recognising the intended robot in a \
          method's samples; *pass rate* the share of samples the intended robot's \
          quality filter keeps (and their mean score): its class colours against its \
