@@ -148,7 +148,9 @@ impl DemoSettings {
         }
     }
 
-    /// For CI: ≤ 3 minutes on 2 cores (release).
+    /// For CI: ≤ 3 minutes on 2 cores (release), with the `tiny` DAT models
+    /// (the default's `small` generator costs about three times as long a
+    /// step: docs/results/README.md).
     pub fn quick(seed: u64) -> Self {
         Self {
             preset: "quick",

@@ -1,7 +1,7 @@
 //! `parl experiment`: the paper's comparisons, many real PARL rounds on
 //! loopback (each one like `parl demo`'s: a fresh in-process server, every
 //! robot's full work loop over gRPC), several seeds, and a report with
-//! mean ± std tables and PNG charts.
+//! tables of means with 95 % confidence intervals, paired comparisons and PNG charts.
 //!
 //! Per seed it runs the main round (comparisons 2 and 3: local IL vs PARL
 //! per environment and task type, offline and in closed loop; centralised
@@ -15,7 +15,7 @@
 //! * [`results`] — every method's scores per robot and round (and each
 //!   round's numbers in the demo's `results.json` shape,
 //!   [`crate::demo::results`]);
-//! * [`stats`] — mean ± std over seeds;
+//! * [`stats`] — means, 95 % confidence intervals and paired differences over seeds;
 //! * [`tables`], [`report`] — `report.md` and its charts.
 
 pub mod augmentation;
