@@ -501,6 +501,46 @@ fn user_datasets_replace_the_world() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Datasets from outside the built-in world name no environment the
+/// experiment can render reference frames of: comparison 1's style
+/// classifier then trains on the robots' own frames, and the report says so.
+#[test]
+fn datasets_outside_the_world_still_get_a_style_classifier() -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let (a, b) = (dir.path().join("lab-a"), dir.path().join("lab-b"));
+    write_dataset(&a, "suburb", 21, 40)?;
+    write_dataset(&b, "downtown", 22, 40)?;
+    // Robot b recorded in a lab: no built-in environment by that name.
+    for split in ["train", "heldout"] {
+        for file in [ours::LABELS, ours::MANIFEST] {
+            let path = b.join(split).join(file);
+            let text = std::fs::read_to_string(&path)?;
+            std::fs::write(&path, text.replace("downtown", "lab"))?;
+        }
+    }
+    let out = dir.path().join("out");
+    let args = [
+        "--tiny",
+        "--seeds",
+        "5",
+        "--data",
+        &a.display().to_string(),
+        &b.display().to_string(),
+    ];
+    let done = run(&args, &out)?;
+    assert!(
+        done.status.success(),
+        "parl experiment --data failed: {}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let report = std::fs::read_to_string(out.join("report.md"))?;
+    assert!(
+        report.contains("its own training frames (data from outside the built-in world)"),
+        "the report names what the classifier trained on"
+    );
+    Ok(())
+}
+
 #[test]
 fn one_dataset_is_refused_with_a_clear_message() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;

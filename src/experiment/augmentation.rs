@@ -175,6 +175,10 @@ impl StudySizes {
 pub struct ClassifierReport {
     /// Real training frames per robot.
     pub train_frames: Vec<usize>,
+    /// Whether they are reference frames of each robot's built-in
+    /// environment ([`crate::fidelity::reference_frames`]) or, for data
+    /// from outside the built-in world, the robots' own training frames.
+    pub reference_frames: bool,
     /// Epochs trained.
     pub epochs: usize,
     /// Mean cross-entropy per epoch.
@@ -361,13 +365,29 @@ fn style_classifier(
 ) -> Result<(StyleClassifier, ClassifierReport)> {
     let seed = seed ^ crate::fidelity::CLASSIFIER_STREAM;
     let environments: Vec<&str> = worlds.iter().map(|w| w.environment.as_str()).collect();
-    let reference = crate::fidelity::reference_frames(
-        &environments,
-        seed,
-        sizes.classifier_frames_per_task,
-        (art.config.image_height, art.config.image_width),
-    )?;
-    let train: Vec<Vec<&RgbImage>> = reference.iter().map(|f| f.iter().collect()).collect();
+    let built_in = environments
+        .iter()
+        .all(|e| parl_sim::environments::by_name(e).is_some());
+    let reference = if built_in {
+        crate::fidelity::reference_frames(
+            &environments,
+            seed,
+            sizes.classifier_frames_per_task,
+            (art.config.image_height, art.config.image_width),
+        )?
+    } else {
+        Vec::new()
+    };
+    let train: Vec<Vec<&RgbImage>> = if built_in {
+        reference.iter().map(|f| f.iter().collect()).collect()
+    } else {
+        // A user's datasets have no environment to render a reference set
+        // of, so their own training frames stand in (situations then tell
+        // the robots apart too).
+        data.iter()
+            .map(|d| d.train.iter().map(|s| &s.rgb).collect())
+            .collect()
+    };
     let frames: usize = train.iter().map(Vec::len).sum();
     let training = ClassifierSteps {
         steps: sizes.classifier_steps,
@@ -390,6 +410,7 @@ fn style_classifier(
     }
     let report = ClassifierReport {
         train_frames: train.iter().map(Vec::len).collect(),
+        reference_frames: built_in,
         epochs,
         epoch_losses: classifier.epoch_losses.clone(),
         heldout_accuracy: right / total.max(1) as f32,

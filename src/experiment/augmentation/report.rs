@@ -146,8 +146,7 @@ pub fn markdown(study: &AugmentationStudy) -> String {
     let _ = writeln!(
         out,
         "**Style classifier** (PilotNet convolutions, {}-way output, {} epochs on {:?} real \
-         frames of each robot's environment, task-balanced and driven by no robot): accuracy \
-         on held-out real frames {:.2} ({}); chance is \
+         frames {}): accuracy on held-out real frames {:.2} ({}); chance is \
          {:.2}. *Style fidelity* is its accuracy at recognising the intended robot in a \
          method's samples; *pass rate* the share of samples the intended robot's \
          quality filter keeps (and their mean score): its class colours against its \
@@ -157,6 +156,11 @@ pub fn markdown(study: &AugmentationStudy) -> String {
         study.robots.len(),
         c.epochs,
         c.train_frames,
+        if c.reference_frames {
+            "of each robot's environment, task-balanced and driven by no robot"
+        } else {
+            "per robot, its own training frames (data from outside the built-in world)"
+        },
         c.heldout_accuracy,
         per_robot.join(", "),
         1. / study.robots.len().max(1) as f32,
