@@ -61,6 +61,18 @@ fn run(args: &[&str], out: &Path) -> anyhow::Result<std::process::Output> {
         .output()?)
 }
 
+/// Runs `parl experiment ARGS --out OUT`, which must succeed, and returns
+/// its report.
+fn run_report(args: &[&str], out: &Path) -> anyhow::Result<String> {
+    let done = run(args, out)?;
+    assert!(
+        done.status.success(),
+        "parl experiment {args:?} failed: {}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    Ok(std::fs::read_to_string(out.join("report.md"))?)
+}
+
 /// Asserts every method table has, for each of its methods, one row per
 /// seed and a mean row, and that no cell is unmeasured.
 fn assert_tables(report: &str, seeds: &[&str], tables_expected: usize) {
@@ -474,13 +486,7 @@ fn user_datasets_replace_the_world() -> anyhow::Result<()> {
         "ours",
         "airsim+cityscapes",
     ];
-    let done = run(&args, &out)?;
-    assert!(
-        done.status.success(),
-        "parl experiment --data failed: {}",
-        String::from_utf8_lossy(&done.stderr)
-    );
-    let report = std::fs::read_to_string(out.join("report.md"))?;
+    let report = run_report(&args, &out)?;
     assert!(report.contains("user datasets:"), "report names the data");
     assert!(report.contains("Fleet sizes [3, 5] need more than the 2 datasets given"));
     // AirSim drives carry no task types: the mountain robot's offline
@@ -527,13 +533,7 @@ fn datasets_outside_the_world_still_get_a_style_classifier() -> anyhow::Result<(
         &a.display().to_string(),
         &b.display().to_string(),
     ];
-    let done = run(&args, &out)?;
-    assert!(
-        done.status.success(),
-        "parl experiment --data failed: {}",
-        String::from_utf8_lossy(&done.stderr)
-    );
-    let report = std::fs::read_to_string(out.join("report.md"))?;
+    let report = run_report(&args, &out)?;
     assert!(
         report.contains("its own training frames (data from outside the built-in world)"),
         "the report names what the classifier trained on"
