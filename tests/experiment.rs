@@ -2,9 +2,9 @@
 //! server, robots over gRPC) for two seeds and writes a report whose every
 //! result table has a row per method and seed plus a mean ± 95 % CI row,
 //! with every cell measured, and whose paired comparisons say "beats" or
-//! "loses" only where the printed interval excludes 0; the charts and `results.json` exist, and every
-//! round's numbers are in the shape `parl demo` writes, equal to the
-//! report's. With `--data`, the robots' own dataset directories replace the
+//! "loses" only where the printed interval excludes 0; the charts and
+//! `results.json` exist, and every round's numbers are in the shape `parl
+//! demo` writes, equal to the report's. With `--data`, the robots' own dataset directories replace the
 //! world.
 
 mod results_json;
@@ -118,13 +118,7 @@ fn assert_tables_unmeasured_in(
 fn tiny_experiment_reports_every_method_and_seed() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let out = dir.path().join("experiment-out");
-    let done = run(&["--tiny"], &out)?;
-    assert!(
-        done.status.success(),
-        "parl experiment --tiny failed: {}",
-        String::from_utf8_lossy(&done.stderr)
-    );
-    let report = std::fs::read_to_string(out.join("report.md"))?;
+    let report = run_report(&["--tiny"], &out)?;
     for needle in [
         "All 8 planned rounds ran: 8 finished, 0 failed.",
         "Command: `",

@@ -56,7 +56,7 @@ pub async fn paintings_by_robot(
 /// style; `robots` are (name, data), the data the baselines used.
 pub fn measure(
     robots: &[(String, RobotData)],
-    environments: &[&str],
+    environments: &[String],
     painted: &[Vec<RgbImage>],
     policy: &PolicyConfig,
     sizes: ClassifierSteps,

@@ -336,7 +336,6 @@ pub async fn run(args: DemoArgs) -> Result<()> {
             let environments: Vec<String> =
                 robots.iter().map(|(w, _)| w.environment.clone()).collect();
             let measured = tokio::task::spawn_blocking(move || {
-                let environments: Vec<&str> = environments.iter().map(String::as_str).collect();
                 fidelity::measure(&robot_data, &environments, &painted, &policy, sizes)
             })
             .await??;

@@ -368,25 +368,25 @@ fn style_classifier(
     let built_in = environments
         .iter()
         .all(|e| parl_sim::environments::by_name(e).is_some());
-    let reference = if built_in {
-        crate::fidelity::reference_frames(
-            &environments,
-            seed,
-            sizes.classifier_frames_per_task,
-            (art.config.image_height, art.config.image_width),
-        )?
-    } else {
-        Vec::new()
-    };
-    let train: Vec<Vec<&RgbImage>> = if built_in {
-        reference.iter().map(|f| f.iter().collect()).collect()
-    } else {
+    let reference = built_in
+        .then(|| {
+            crate::fidelity::reference_frames(
+                &environments,
+                seed,
+                sizes.classifier_frames_per_task,
+                (art.config.image_height, art.config.image_width),
+            )
+        })
+        .transpose()?;
+    let train: Vec<Vec<&RgbImage>> = match &reference {
+        Some(frames) => frames.iter().map(|f| f.iter().collect()).collect(),
         // A user's datasets have no environment to render a reference set
         // of, so their own training frames stand in (situations then tell
         // the robots apart too).
-        data.iter()
+        None => data
+            .iter()
             .map(|d| d.train.iter().map(|s| &s.rgb).collect())
-            .collect()
+            .collect(),
     };
     let frames: usize = train.iter().map(Vec::len).sum();
     let training = ClassifierSteps {
@@ -410,7 +410,7 @@ fn style_classifier(
     }
     let report = ClassifierReport {
         train_frames: train.iter().map(Vec::len).collect(),
-        reference_frames: built_in,
+        reference_frames: reference.is_some(),
         epochs,
         epoch_losses: classifier.epoch_losses.clone(),
         heldout_accuracy: right / total.max(1) as f32,

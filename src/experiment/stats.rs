@@ -100,14 +100,11 @@ pub struct Paired {
 }
 
 impl Paired {
-    /// A − B over the pairs whose values are both finite; `None` if none.
+    /// A − B over the pairs whose values are both finite (a difference with
+    /// a non-finite side is itself non-finite, which [`MeanStd::of`] leaves
+    /// out); `None` if none.
     pub fn of(pairs: impl IntoIterator<Item = (f64, f64)>) -> Option<Self> {
-        let difference = MeanStd::of(
-            pairs
-                .into_iter()
-                .filter(|(a, b)| a.is_finite() && b.is_finite())
-                .map(|(a, b)| a - b),
-        )?;
+        let difference = MeanStd::of(pairs.into_iter().map(|(a, b)| a - b))?;
         let verdict = match difference.ci() {
             Some((_, high)) if high < 0.0 => Verdict::Beats,
             Some((low, _)) if low > 0.0 => Verdict::Loses,

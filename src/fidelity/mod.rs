@@ -41,7 +41,7 @@ pub const REFERENCE_FRAMES_PER_TASK: usize = 150;
 /// robot drives. Every style then shows the same situations, so only the
 /// style tells them apart.
 pub fn reference_frames(
-    names: &[&str],
+    names: &[impl AsRef<str>],
     seed: u64,
     per_task: usize,
     (height, width): (u32, u32),
@@ -49,6 +49,7 @@ pub fn reference_frames(
     names
         .iter()
         .map(|name| {
+            let name = name.as_ref();
             let env = environments::by_name(name)
                 .with_context(|| format!("no built-in environment {name:?}"))?;
             Ok(
@@ -122,8 +123,8 @@ impl ClassifierSteps {
 }
 
 /// Trains the classifier on `train[k]` (real frames of robot k's
-/// environment: [`reference_frames`]) and classifies `heldout[k]` (its real held-out frames) and `painted[k]`
-/// (images painted in its style).
+/// environment: [`reference_frames`]) and classifies `heldout[k]` (its real
+/// held-out frames) and `painted[k]` (images painted in its style).
 pub fn measure(
     names: &[String],
     train: &[Vec<&RgbImage>],
